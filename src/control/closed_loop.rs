@@ -1,0 +1,1 @@
+//! The decoupled closed loop (paper §III-F).

@@ -1,0 +1,37 @@
+//! The paper's problems on top of the plant contract: the MPC objective (SPEC §1 terms), the
+//! receding-horizon controller (eqs. 5–6), parameter estimation (eqs. 10, 17) and the decoupled
+//! closed loop of §III-F.
+
+pub mod closed_loop;
+pub mod estimation;
+pub mod mpc;
+pub mod objective;
+
+/// How a solve ended (separate from whether the call failed, as in OSQP).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SolveStatus {
+    /// The stopping test was met (projected-gradient norm or step below tolerance).
+    Converged,
+    /// The iteration limit was reached first. Not an error: the best iterate is returned.
+    MaxIterations,
+    /// The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+    NonFinite,
+    /// The line search could not decrease the loss any further (at the solver's precision).
+    Stalled,
+}
+
+/// What a solve did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolveInfo {
+    pub status: SolveStatus,
+    pub iterations: usize,
+    /// Forward rollouts (loss evaluations) performed.
+    pub loss_evaluations: usize,
+    /// Reverse sweeps (gradients) performed.
+    pub gradient_evaluations: usize,
+    /// Loss of the returned iterate.
+    pub final_loss: f64,
+    /// Norm of the projected gradient (or step) at the returned iterate.
+    pub optimality: f64,
+    pub solve_time_s: f64,
+}

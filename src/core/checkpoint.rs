@@ -1,0 +1,272 @@
+//! Reverse sweeps over long chains s_{i+1} = F_i(s_i) under a memory budget.
+//!
+//! The reverse sweep needs every s_i, in reverse order. Storing all n costs O(n) states; instead we
+//! store m checkpoints on a first forward pass, then recompute each segment (storing all of its
+//! states) just before its reverse pass. With m ≈ √n segments of length ≈ √n the peak is ≈ 2√n
+//! states at the price of one extra forward pass. When a budget is tighter than that, segments are
+//! split recursively (each level one more forward pass), the classical trade of recursive
+//! checkpointing. Horizons of a plant and the solver sub-steps inside a plant both use this.
+
+use crate::error::{Error, Result};
+
+/// The chain to be reversed: `forward` is F_i, `backward` consumes s_i and updates the adjoint the
+/// implementor holds (from the cotangent of s_{i+1} to that of s_i). Backward is called exactly
+/// once per index, in order n-1, n-2, ..., 0.
+pub trait ReverseSweep<S> {
+    fn forward(&mut self, index: usize, state: &S, next: &mut S) -> Result<()>;
+    fn backward(&mut self, index: usize, state: &S) -> Result<()>;
+}
+
+/// How many states may be held at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MemoryBudget {
+    /// ≈ 2√n + 2 states: one extra forward pass.
+    #[default]
+    Auto,
+    /// Keep every state: no recomputation.
+    StoreAll,
+    /// At most this many states alive at once (≥ 3), recursing as deep as needed.
+    States(usize),
+}
+
+/// What a sweep cost, for tests and benchmarks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SweepStats {
+    /// Largest number of states alive at once (checkpoints, segment states and scratch).
+    pub peak_states: usize,
+    /// Calls of `forward`, including recomputation (a plain forward pass is n - 1 or n).
+    pub forward_steps: usize,
+}
+
+/// Runs the full reverse sweep of an n-step chain starting at `s0`.
+pub fn reverse_sweep<S: Clone>(
+    chain: &mut dyn ReverseSweep<S>,
+    n: usize,
+    s0: &S,
+    budget: MemoryBudget,
+) -> Result<SweepStats> {
+    if n == 0 {
+        return Ok(SweepStats::default());
+    }
+    let limit = match budget {
+        MemoryBudget::StoreAll => n,
+        MemoryBudget::Auto => {
+            let m = (n as f64).sqrt().ceil() as usize;
+            (m + n.div_ceil(m) + 2).min(n)
+        }
+        MemoryBudget::States(k) => {
+            if k < 3 {
+                return Err(Error::InvalidArgument(format!(
+                    "checkpoint budget of {k} states is below the minimum of 3"
+                )));
+            }
+            k
+        }
+    };
+    let mut sweeper = Sweeper {
+        chain,
+        pool: Vec::new(),
+        live: 0,
+        stats: SweepStats::default(),
+    };
+    let first = sweeper.take(s0);
+    sweeper.segment(0, n, first, limit - 1)?;
+    Ok(sweeper.stats)
+}
+
+struct Sweeper<'c, S> {
+    chain: &'c mut dyn ReverseSweep<S>,
+    /// Released buffers, reused so a sweep allocates O(peak) states once, not one per step.
+    pool: Vec<S>,
+    live: usize,
+    stats: SweepStats,
+}
+
+impl<S: Clone> Sweeper<'_, S> {
+    fn take(&mut self, like: &S) -> S {
+        self.live += 1;
+        self.stats.peak_states = self.stats.peak_states.max(self.live);
+        self.pool.pop().unwrap_or_else(|| like.clone())
+    }
+
+    fn give(&mut self, state: S) {
+        self.live -= 1;
+        self.pool.push(state);
+    }
+
+    fn advance(&mut self, index: usize, state: &S) -> Result<S> {
+        let mut next = self.take(state);
+        self.stats.forward_steps += 1;
+        self.chain.forward(index, state, &mut next)?;
+        Ok(next)
+    }
+
+    /// Reverses steps [a, b) given s_a (owned, counted live), with at most `extra` more states
+    /// alive at once.
+    fn segment(&mut self, a: usize, b: usize, s_a: S, extra: usize) -> Result<()> {
+        let n = b - a;
+        if n <= extra + 1 {
+            return self.store_all(a, b, s_a);
+        }
+        let Some(m) = segment_count(n, extra) else {
+            return self.peel(a, b, s_a, extra);
+        };
+        let length = n.div_ceil(m);
+        let starts: Vec<usize> = (0..m).map(|j| a + j * length).filter(|&c| c < b).collect();
+
+        let mut checkpoints: Vec<S> = vec![s_a];
+        let mut scratch: Option<S> = None;
+        let last_start = *starts.last().expect("at least one segment");
+        for i in a..last_start {
+            let next = {
+                let src = scratch
+                    .as_ref()
+                    .unwrap_or_else(|| checkpoints.last().unwrap());
+                self.advance(i, src)?
+            };
+            if starts.contains(&(i + 1)) {
+                checkpoints.push(next);
+                if let Some(old) = scratch.take() {
+                    self.give(old);
+                }
+            } else if let Some(old) = scratch.replace(next) {
+                self.give(old);
+            }
+        }
+        for (j, &start) in starts.iter().enumerate().rev() {
+            let end = starts.get(j + 1).copied().unwrap_or(b);
+            let base = checkpoints.pop().expect("one checkpoint per segment");
+            self.segment(start, end, base, extra - j)?;
+        }
+        Ok(())
+    }
+
+    /// The last resort of a tiny budget: recompute each state from s_a with two scratch buffers,
+    /// reverse the last step, and shrink the range until the rest can be stored whole.
+    fn peel(&mut self, a: usize, b: usize, s_a: S, extra: usize) -> Result<()> {
+        let mut end = b;
+        while end - a > extra + 1 {
+            let mut current: Option<S> = None;
+            for i in a..end - 1 {
+                let next = self.advance(i, current.as_ref().unwrap_or(&s_a))?;
+                if let Some(old) = current.replace(next) {
+                    self.give(old);
+                }
+            }
+            let state = current.expect("end - a > 1 leaves at least one step");
+            let result = self.chain.backward(end - 1, &state);
+            self.give(state);
+            result?;
+            end -= 1;
+        }
+        self.store_all(a, end, s_a)
+    }
+
+    fn store_all(&mut self, a: usize, b: usize, s_a: S) -> Result<()> {
+        let mut states = Vec::with_capacity(b - a);
+        states.push(s_a);
+        for i in a..b - 1 {
+            let next = self.advance(i, states.last().unwrap())?;
+            states.push(next);
+        }
+        for i in (a..b).rev() {
+            let state = states.pop().unwrap();
+            let result = self.chain.backward(i, &state);
+            self.give(state);
+            result?;
+        }
+        Ok(())
+    }
+}
+
+/// The number of segments for n steps with `extra` spare states. Two levels need, on the forward
+/// pass, the checkpoints plus two scratch states (m + 1 spare), and on the reverse pass the
+/// checkpoints below the last segment plus that segment stored whole (m − 1 + ⌈n/m⌉ − 1 spare);
+/// the fewest segments that fit win. When none fits, about half the spare states become checkpoints
+/// and the segments recurse with the rest; `None` when not even two checkpoints fit.
+fn segment_count(n: usize, extra: usize) -> Option<usize> {
+    let mut m = 2;
+    while m <= n && m * m <= 4 * n {
+        if m + 1 <= extra && m + n.div_ceil(m) - 2 <= extra {
+            return Some(m);
+        }
+        m += 1;
+    }
+    if extra >= 3 {
+        Some(extra.div_ceil(2).clamp(2, extra - 1).min(n))
+    } else {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A scalar chain s_{i+1} = sin(s_i) + c_i whose adjoint is easy to check by hand.
+    struct SineChain {
+        c: Vec<f64>,
+        adjoint: f64,
+        visited: Vec<usize>,
+    }
+
+    impl ReverseSweep<f64> for SineChain {
+        fn forward(&mut self, i: usize, s: &f64, next: &mut f64) -> Result<()> {
+            *next = s.sin() + self.c[i];
+            Ok(())
+        }
+        fn backward(&mut self, i: usize, s: &f64) -> Result<()> {
+            self.visited.push(i);
+            self.adjoint *= s.cos();
+            Ok(())
+        }
+    }
+
+    fn run(n: usize, budget: MemoryBudget) -> (f64, SweepStats, Vec<usize>) {
+        let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
+        let mut chain = SineChain {
+            c,
+            adjoint: 1.0,
+            visited: vec![],
+        };
+        let stats = reverse_sweep(&mut chain, n, &0.7, budget).unwrap();
+        (chain.adjoint, stats, chain.visited)
+    }
+
+    #[test]
+    fn every_budget_visits_each_step_once_in_reverse_and_gives_the_same_adjoint() {
+        let n = 137;
+        let (reference, _, _) = run(n, MemoryBudget::StoreAll);
+        for budget in [
+            MemoryBudget::Auto,
+            MemoryBudget::States(3),
+            MemoryBudget::States(7),
+            MemoryBudget::States(30),
+        ] {
+            let (adjoint, stats, visited) = run(n, budget);
+            assert_eq!(visited, (0..n).rev().collect::<Vec<_>>(), "{budget:?}");
+            // Same arithmetic in the same order: bitwise equal.
+            assert_eq!(adjoint, reference, "{budget:?}");
+            if let MemoryBudget::States(k) = budget {
+                assert!(
+                    stats.peak_states <= k,
+                    "{budget:?}: peak {}",
+                    stats.peak_states
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn auto_budget_holds_order_sqrt_n_states_with_one_extra_forward_pass() {
+        let n = 10_000;
+        let (_, stats, _) = run(n, MemoryBudget::Auto);
+        // 2√n + 2 = 202; one extra forward pass means < 2n forward calls.
+        assert!(stats.peak_states <= 202, "peak {}", stats.peak_states);
+        assert!(
+            stats.forward_steps < 2 * n,
+            "forward {}",
+            stats.forward_steps
+        );
+    }
+}

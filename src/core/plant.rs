@@ -1,0 +1,113 @@
+//! The plant contract: one differentiable discrete-time map (paper eqs. 1–2)
+//!
+//!     (x_{t+1}, y_t) = step(x_t, u_t; phi, theta)
+//!
+//! with phi fixed in the plant (its config) and theta passed on every call. A static plant has
+//! nx = 0 and y_t = h(u_t; phi, theta). The reverse-mode rule `step_vjp` maps cotangents
+//! (x̄_{t+1}, ȳ_t) to (x̄_t, ū_t, θ̄) at the primal point (x_t, u_t, theta); it recomputes whatever
+//! forward intermediates it needs, so the contract carries no tape between calls. Plants whose one
+//! control step is thousands of solver sub-steps checkpoint those internally with
+//! [`crate::core::checkpoint`], the same machinery the horizon rollout uses.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+
+/// The four dimensions of a plant (SPEC §1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    /// State dimension; 0 for a static plant.
+    pub nx: usize,
+    /// Input dimension.
+    pub nu: usize,
+    /// Measurement dimension.
+    pub ny: usize,
+    /// Unknown-parameter dimension.
+    pub ntheta: usize,
+}
+
+/// Progress of a long operation, as a fraction in [0, 1]. Returning `false` asks the plant to
+/// stop; it then fails with [`Error::Cancelled`]. Shared (`Arc`) so a cloned plant keeps it.
+pub type Progress = Arc<dyn Fn(f64) -> bool + Send + Sync>;
+
+/// A discrete-time differentiable plant. Every slice argument has exactly the length its
+/// dimension says (`x`: nx, `u`: nu, `theta`: ntheta, `y`: ny); callers check, plants may assume.
+/// Outputs are overwritten, never accumulated. Plants own their scratch buffers, hence `&mut self`.
+pub trait Plant: Send {
+    /// The plant's kind as written in its config (`"linear"`, `"beamline"`, `"swimmer"`).
+    fn kind(&self) -> &'static str;
+
+    fn dims(&self) -> Dims;
+
+    /// The config's default input (e.g. the lattice's quadrupole settings, the initial gait).
+    fn nominal_input(&self) -> Vec<f64>;
+
+    /// The config's default theta.
+    fn nominal_theta(&self) -> Vec<f64>;
+
+    /// The state the plant starts in (after any warm-up the config asks for). Empty when nx = 0.
+    fn initial_state(&mut self) -> Result<Vec<f64>>;
+
+    /// One control step: writes x_{t+1} into `x_next` (empty when nx = 0) and y_t into `y`.
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()>;
+
+    /// Reverse-mode rule of [`Plant::step`] at (x, u, theta): from x̄_{t+1} and ȳ_t, writes x̄_t,
+    /// ū_t and θ̄. Exact to the discrete forward computation.
+    #[allow(clippy::too_many_arguments)]
+    fn step_vjp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next_bar: &[f64],
+        y_bar: &[f64],
+        x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()>;
+
+    /// Forward-mode rule: the directional derivative (ẋ_{t+1}, ẏ_t) along (ẋ_t, u̇_t, θ̇).
+    /// Optional; used by the dot-product tests and by Jacobian assembly when ntheta < ny.
+    #[allow(clippy::too_many_arguments)]
+    fn step_jvp(
+        &mut self,
+        _x: &[f64],
+        _u: &[f64],
+        _theta: &[f64],
+        _x_dot: &[f64],
+        _u_dot: &[f64],
+        _theta_dot: &[f64],
+        _x_next_dot: &mut [f64],
+        _y_dot: &mut [f64],
+    ) -> Result<()> {
+        Err(Error::Unsupported(format!(
+            "the {} plant has no forward-mode (JVP) rule",
+            self.kind()
+        )))
+    }
+
+    /// An independent copy (own scratch buffers), so an MPC and an estimator each own theirs.
+    fn clone_box(&self) -> Box<dyn Plant>;
+
+    /// Installs (or removes) a progress/cancel callback for long operations. Plants whose steps
+    /// are fast ignore it.
+    fn set_progress(&mut self, _progress: Option<Progress>) {}
+
+    /// A short description of the state layout for users (which index means what).
+    fn state_layout(&self) -> String {
+        format!("{} opaque state values", self.dims().nx)
+    }
+}
+
+impl Clone for Box<dyn Plant> {
+    fn clone(&self) -> Self {
+        self.clone_box()
+    }
+}
