@@ -1,15 +1,54 @@
-//! The beamline plant (paper §VI, SPEC §3). Placeholder until the beam module lands.
+//! The beamline plant (paper §VI, SPEC §3): linear optics on beam moments exactly as Cheetah 0.8.4
+//! does it (`data/ipf/CONVENTIONS.md`), with exact derivatives with respect to every element and
+//! beam key.
+//!
+//! Phase space is 7-D affine (x, px, y, py, τ, p, 1), p = ΔE/(P0 c); an element with map R sends
+//! mu → R mu and cov → R cov Rᵀ. Code map:
+//!
+//! - [`species`]: particle species and relativistic factors;
+//! - one file per element type, each with its map and the map's derivative with respect to every
+//!   key: [`drift`], [`quadrupole`], [`dipole`] (sector bend and rbend, edges and fringe),
+//!   [`corrector`], [`solenoid`], [`sextupole`], [`marker`] (marker/screen/bpm), sharing
+//!   [`body`] (Cheetah's `base_rmatrix`) and [`transform`] (tilt, misalignment);
+//! - [`element`]: the element enum, its keys and the common map/derivative/VJP contract;
+//! - [`moments`]: the incoming beam (mu, cov) and its derivative;
+//! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
+//! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
+//!   and its exact VJP/JVP.
+
+pub mod body;
+pub mod corrector;
+pub mod dipole;
+pub mod drift;
+pub mod element;
+pub mod engine;
+pub mod lattice;
+pub mod marker;
+pub mod moments;
+pub mod plant;
+pub mod quadrupole;
+pub mod sextupole;
+pub mod solenoid;
+pub mod species;
+pub mod transform;
 
 use serde_json::Value;
 
 use crate::core::plant::Plant;
-use crate::error::{Error, Result};
+use crate::error::Result;
+
+pub use lattice::Lattice;
+pub use plant::BeamlinePlant;
+
+/// A 7×7 affine map (or a 7×7 moment matrix).
+pub type Map7 = nalgebra::SMatrix<f64, 7, 7>;
+/// A 7-vector (the beam mean, mu[6] = 1).
+pub type Vec7 = nalgebra::SVector<f64, 7>;
 
 /// The embedded `"ipf"` lattice (a copy of the shared IPF plant, so no file is read at run time).
 pub const IPF_CONFIG: &str = include_str!("../../data/ipf/plant.json");
 
-pub fn plant_from_config(_config: &Value) -> Result<Box<dyn Plant>> {
-    Err(Error::Unsupported(
-        "the beamline plant is not built yet".into(),
-    ))
+/// The plant of a `"kind": "beamline"` config.
+pub fn plant_from_config(config: &Value) -> Result<Box<dyn Plant>> {
+    Ok(Box::new(BeamlinePlant::from_config(config)?))
 }

@@ -1,0 +1,187 @@
+//! Cheetah's universal first-order body map `base_rmatrix(L, k1, hx)` (CONVENTIONS §3.1), shared by
+//! the quadrupole and the dipoles, and its derivative with respect to (L, k1, hx).
+//!
+//! With Kx = k1 + hx², Ky = −k1 and z = K L², every entry is a polynomial in (L, K, hx) times one of
+//! the Stumpff functions c_k(z) = Σ_n (−z)^n / (2n + k)!:
+//!
+//!     cos(√K L) = c0(Kx L²),   sin(√K L)/√K = L c1,   hx (1 − cos)/K = hx L² c2,
+//!     hx² (L − sin/√K)/K = hx² L³ c3,
+//!
+//! which are entire in z: focusing (z > 0), defocusing (z < 0) and the drift limit (z = 0) are one
+//! formula with no 0/0, and their derivatives follow from c_k' = (k c_{k+2} − c_{k+1})/2.
+
+use super::species::Relativistic;
+use super::Map7;
+
+/// c_0(z) … c_5(z). A power series for |z| < 1 (then the downward recurrence
+/// c_k = 1/k! − z c_{k+2}, which is stable there), closed forms beyond.
+pub fn stumpff(z: f64) -> [f64; 6] {
+    if z.abs() < 1.0 {
+        // Terms (−z)^n/(2n+k)! with n ≤ 9 leave < 1/22! ≈ 9e-22 relative.
+        let mut c4 = 0.0;
+        let mut c5 = 0.0;
+        for n in (0..10).rev() {
+            let m = 2 * n as u32;
+            c4 = c4 * -z + 1.0 / factorial(m + 4);
+            c5 = c5 * -z + 1.0 / factorial(m + 5);
+        }
+        let c3 = 1.0 / 6.0 - z * c5;
+        let c2 = 0.5 - z * c4;
+        let c1 = 1.0 - z * c3;
+        let c0 = 1.0 - z * c2;
+        [c0, c1, c2, c3, c4, c5]
+    } else {
+        let (c0, c1) = if z > 0.0 {
+            let s = z.sqrt();
+            (s.cos(), s.sin() / s)
+        } else {
+            let s = (-z).sqrt();
+            (s.cosh(), s.sinh() / s)
+        };
+        let c2 = (1.0 - c0) / z;
+        let c3 = (1.0 - c1) / z;
+        let c4 = (0.5 - c2) / z;
+        let c5 = (1.0 / 6.0 - c3) / z;
+        [c0, c1, c2, c3, c4, c5]
+    }
+}
+
+/// dc_k/dz for k = 0..3 from c_0..c_5.
+pub fn stumpff_derivative(c: &[f64; 6]) -> [f64; 4] {
+    [
+        -0.5 * c[1],
+        0.5 * (c[3] - c[2]),
+        0.5 * (2.0 * c[4] - c[3]),
+        0.5 * (3.0 * c[5] - c[4]),
+    ]
+}
+
+fn factorial(n: u32) -> f64 {
+    (1..=n).fold(1.0, |acc, k| acc * k as f64)
+}
+
+/// The body map of a thick element of path length `length`, focusing `k1` and curvature `hx`.
+pub fn body_map(length: f64, k1: f64, hx: f64, rel: &Relativistic) -> Map7 {
+    let kx2 = k1 + hx * hx;
+    let ky2 = -k1;
+    let l2 = length * length;
+    let cx = stumpff(kx2 * l2);
+    let cy = stumpff(ky2 * l2);
+    let beta = rel.beta;
+    let mut r = Map7::identity();
+    r[(0, 0)] = cx[0];
+    r[(0, 1)] = length * cx[1];
+    r[(1, 0)] = -kx2 * length * cx[1];
+    r[(1, 1)] = cx[0];
+    r[(2, 2)] = cy[0];
+    r[(2, 3)] = length * cy[1];
+    r[(3, 2)] = -ky2 * length * cy[1];
+    r[(3, 3)] = cy[0];
+    // p is an energy deviation dE/(P0 c): momentum deviation p/β, hence the 1/β (CONVENTIONS §7.2).
+    let dispersion = hx * l2 * cx[2] / beta;
+    let bend_sine = hx * length * cx[1] / beta;
+    r[(0, 5)] = dispersion;
+    r[(1, 5)] = bend_sine;
+    r[(4, 0)] = bend_sine;
+    r[(4, 1)] = dispersion;
+    r[(4, 5)] = hx * hx * l2 * length * cx[3] / (beta * beta) - length * rel.igamma2 / (beta * beta);
+    r
+}
+
+/// The directional derivative of [`body_map`] along (d_length, d_k1, d_hx).
+pub fn body_map_jvp(
+    length: f64,
+    k1: f64,
+    hx: f64,
+    rel: &Relativistic,
+    d_length: f64,
+    d_k1: f64,
+    d_hx: f64,
+) -> Map7 {
+    let kx2 = k1 + hx * hx;
+    let ky2 = -k1;
+    let l2 = length * length;
+    let cx = stumpff(kx2 * l2);
+    let cy = stumpff(ky2 * l2);
+    let dcx = stumpff_derivative(&cx);
+    let dcy = stumpff_derivative(&cy);
+    let d_kx2 = d_k1 + 2.0 * hx * d_hx;
+    let d_ky2 = -d_k1;
+    let d_zx = d_kx2 * l2 + 2.0 * kx2 * length * d_length;
+    let d_zy = d_ky2 * l2 + 2.0 * ky2 * length * d_length;
+    let beta = rel.beta;
+    let mut r = Map7::zeros();
+    // x plane
+    let d_c0x = dcx[0] * d_zx;
+    let d_c1x = dcx[1] * d_zx;
+    r[(0, 0)] = d_c0x;
+    r[(1, 1)] = d_c0x;
+    r[(0, 1)] = d_length * cx[1] + length * d_c1x;
+    r[(1, 0)] = -(d_kx2 * length * cx[1] + kx2 * d_length * cx[1] + kx2 * length * d_c1x);
+    // y plane
+    let d_c0y = dcy[0] * d_zy;
+    let d_c1y = dcy[1] * d_zy;
+    r[(2, 2)] = d_c0y;
+    r[(3, 3)] = d_c0y;
+    r[(2, 3)] = d_length * cy[1] + length * d_c1y;
+    r[(3, 2)] = -(d_ky2 * length * cy[1] + ky2 * d_length * cy[1] + ky2 * length * d_c1y);
+    // dispersion terms
+    let d_dispersion =
+        (d_hx * l2 * cx[2] + hx * 2.0 * length * d_length * cx[2] + hx * l2 * dcx[2] * d_zx) / beta;
+    let d_bend_sine =
+        (d_hx * length * cx[1] + hx * d_length * cx[1] + hx * length * d_c1x) / beta;
+    r[(0, 5)] = d_dispersion;
+    r[(1, 5)] = d_bend_sine;
+    r[(4, 0)] = d_bend_sine;
+    r[(4, 1)] = d_dispersion;
+    r[(4, 5)] = (2.0 * hx * d_hx * l2 * length * cx[3]
+        + hx * hx * 3.0 * l2 * d_length * cx[3]
+        + hx * hx * l2 * length * dcx[3] * d_zx)
+        / (beta * beta)
+        - d_length * rel.igamma2 / (beta * beta);
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn closed_form(z: f64) -> [f64; 4] {
+        let (c0, c1) = if z > 0.0 {
+            (z.sqrt().cos(), z.sqrt().sin() / z.sqrt())
+        } else {
+            ((-z).sqrt().cosh(), (-z).sqrt().sinh() / (-z).sqrt())
+        };
+        [c0, c1, (1.0 - c0) / z, (1.0 - c1) / z]
+    }
+
+    #[test]
+    fn series_and_closed_forms_agree_on_both_sides_of_the_switch() {
+        // At |z| just below 1 the series is used, just above the closed form: the two must meet.
+        for z in [-1.0 + 1e-12, 1.0 - 1e-12, 0.3, -0.7, 0.999] {
+            let s = stumpff(z);
+            let c = closed_form(z);
+            for k in 0..4 {
+                assert!((s[k] - c[k]).abs() < 1e-15, "z={z} k={k}: {} vs {}", s[k], c[k]);
+            }
+        }
+        let below = stumpff(1.0 - 1e-15);
+        let above = stumpff(1.0 + 1e-15);
+        for k in 0..6 {
+            assert!((below[k] - above[k]).abs() < 1e-14, "k={k}");
+        }
+    }
+
+    #[test]
+    fn stumpff_derivatives_match_central_differences() {
+        for z in [-3.0, -0.4, 1e-3, 0.6, 2.5, 30.0] {
+            let d = stumpff_derivative(&stumpff(z));
+            let h = 1e-6 * (1.0 + z.abs());
+            let (p, m) = (stumpff(z + h), stumpff(z - h));
+            for k in 0..4 {
+                let fd = (p[k] - m[k]) / (2.0 * h);
+                assert!((d[k] - fd).abs() < 1e-8, "z={z} k={k}: {} vs {fd}", d[k]);
+            }
+        }
+    }
+}

@@ -1,0 +1,450 @@
+//! The fast propagation behind the plant: beam moments pushed through a precomputed list of stages,
+//! with the reverse (VJP) and forward (JVP) sweeps of that propagation beside it.
+//!
+//! Each stage is either one *variable* element (one whose keys are inputs or parameters; its map is
+//! rebuilt per call) or the merged product of a run of *fixed* elements between variable elements
+//! and read-out points (built once). The 7-D moments are carried as independent planes of the
+//! phase-space components the measurements can see: τ never feeds x, px, y, py or p at first order,
+//! and p is invariant, so τ is dropped. Without x–y coupling (no tilt, no solenoid) the planes are
+//! (x, px, p) and (y, py), 3×3 and 2×2 instead of 7×7; otherwise one (x, px, y, py, p) plane.
+//!
+//! Per stage, with map (A, b) on a plane and stored input (μ, C):
+//!
+//!     forward   μ' = A μ + b,                C' = A C Aᵀ
+//!     reverse   Ā += 2 C̄' A C + μ̄' μᵀ,  b̄ += μ̄',  μ̄ = Aᵀ μ̄',  C̄ = Aᵀ C̄' A   (C̄ symmetric)
+//!     tangent   μ̇' = A μ̇ + Ȧ μ + ḃ,       Ċ' = A Ċ Aᵀ + Ȧ C Aᵀ + A C Ȧᵀ
+
+use nalgebra::{SMatrix, SVector};
+
+use super::lattice::{Lattice, Quantity};
+use super::{Map7, Vec7};
+use crate::error::{Error, Result};
+
+/// An affine map on one plane.
+#[derive(Debug, Clone, Copy)]
+struct Affine<const N: usize> {
+    a: SMatrix<f64, N, N>,
+    b: SVector<f64, N>,
+}
+
+impl<const N: usize> Affine<N> {
+    fn zeros() -> Self {
+        Affine {
+            a: SMatrix::zeros(),
+            b: SVector::zeros(),
+        }
+    }
+
+    /// The plane's block of a 7×7 affine map.
+    fn extract(r: &Map7, idx: &[usize; N]) -> Self {
+        let mut m = Affine::zeros();
+        for (i, &p) in idx.iter().enumerate() {
+            for (j, &q) in idx.iter().enumerate() {
+                m.a[(i, j)] = r[(p, q)];
+            }
+            m.b[i] = r[(p, 6)];
+        }
+        m
+    }
+}
+
+/// Moments (or their cotangents / tangents) on one plane.
+#[derive(Debug, Clone, Copy)]
+struct Moments<const N: usize> {
+    mu: SVector<f64, N>,
+    cov: SMatrix<f64, N, N>,
+}
+
+impl<const N: usize> Moments<N> {
+    fn zeros() -> Self {
+        Moments {
+            mu: SVector::zeros(),
+            cov: SMatrix::zeros(),
+        }
+    }
+
+    fn extract(mu7: &Vec7, cov7: &Map7, idx: &[usize; N]) -> Self {
+        let mut m = Moments::zeros();
+        for (i, &p) in idx.iter().enumerate() {
+            m.mu[i] = mu7[p];
+            for (j, &q) in idx.iter().enumerate() {
+                m.cov[(i, j)] = cov7[(p, q)];
+            }
+        }
+        m
+    }
+
+    /// Adds this plane's part into 7-D (mu, cov).
+    fn scatter(&self, idx: &[usize; N], mu7: &mut Vec7, cov7: &mut Map7) {
+        for (i, &p) in idx.iter().enumerate() {
+            mu7[p] += self.mu[i];
+            for (j, &q) in idx.iter().enumerate() {
+                cov7[(p, q)] += self.cov[(i, j)];
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    /// Index into the fixed maps.
+    Fixed(usize),
+    /// Index of the variable slot.
+    Variable(usize),
+}
+
+/// One plane's maps and per-call states.
+#[derive(Debug, Clone)]
+struct Plane<const N: usize> {
+    idx: [usize; N],
+    fixed: Vec<Affine<N>>,
+    variable: Vec<Affine<N>>,
+    /// states[s] is the input of stage s; states[stages] the output of the last.
+    states: Vec<Moments<N>>,
+    /// Tangents of the states (forward mode), same layout.
+    dots: Vec<Moments<N>>,
+}
+
+impl<const N: usize> Plane<N> {
+    fn map(&self, stage: Stage) -> &Affine<N> {
+        match stage {
+            Stage::Fixed(i) => &self.fixed[i],
+            Stage::Variable(slot) => &self.variable[slot],
+        }
+    }
+
+    fn forward(&mut self, stages: &[Stage]) {
+        for (s, &stage) in stages.iter().enumerate() {
+            let m = *self.map(stage);
+            let input = self.states[s];
+            self.states[s + 1] = Moments {
+                mu: m.a * input.mu + m.b,
+                cov: m.a * input.cov * m.a.transpose(),
+            };
+        }
+    }
+
+    /// One reverse stage: accumulates the stage's map cotangent into `r_bar` (7×7) when given,
+    /// then pulls `bar` back through the stage.
+    fn backward_stage(
+        &self,
+        s: usize,
+        stage: Stage,
+        bar: &mut Moments<N>,
+        r_bar: Option<&mut Map7>,
+    ) {
+        let m = self.map(stage);
+        if let Some(r_bar) = r_bar {
+            let input = &self.states[s];
+            let a_bar = (bar.cov * m.a * input.cov) * 2.0 + bar.mu * input.mu.transpose();
+            for (i, &p) in self.idx.iter().enumerate() {
+                for (j, &q) in self.idx.iter().enumerate() {
+                    r_bar[(p, q)] += a_bar[(i, j)];
+                }
+                r_bar[(p, 6)] += bar.mu[i];
+            }
+        }
+        bar.mu = m.a.transpose() * bar.mu;
+        bar.cov = m.a.transpose() * bar.cov * m.a;
+    }
+
+    /// dots[s + 1] from dots[s] through stage s, with the stage's 7×7 map tangent if it moves.
+    fn tangent_stage(&mut self, s: usize, stage: Stage, r_dot: Option<&Map7>) {
+        let m = *self.map(stage);
+        let input = &self.states[s];
+        let dot = &self.dots[s];
+        let mut mu = m.a * dot.mu;
+        let mut cov = m.a * dot.cov * m.a.transpose();
+        if let Some(r_dot) = r_dot {
+            let d = Affine::extract(r_dot, &self.idx);
+            mu += d.a * input.mu + d.b;
+            let cross = d.a * input.cov * m.a.transpose();
+            cov += cross + cross.transpose();
+        }
+        self.dots[s + 1] = Moments { mu, cov };
+    }
+}
+
+/// Where a measurement reads: plane 0 or 1, local indices.
+#[derive(Debug, Clone, Copy)]
+struct Readout {
+    state: usize,
+    plane: usize,
+    quantity: Quantity,
+}
+
+/// The stage list and its two planes (NB = 0 when the planes are coupled into one).
+#[derive(Debug, Clone)]
+pub struct Engine<const NA: usize, const NB: usize> {
+    stages: Vec<Stage>,
+    a: Plane<NA>,
+    b: Plane<NB>,
+    readouts: Vec<Readout>,
+    /// Measurement indices read at each state.
+    reads_at: Vec<Vec<usize>>,
+}
+
+impl<const NA: usize, const NB: usize> Engine<NA, NB> {
+    /// Builds the stages from the lattice at its current values; `slot_of[e]` is the variable
+    /// slot of element e, if it has one. The planes must be closed under every map.
+    pub fn new(
+        lattice: &Lattice,
+        slot_of: &[Option<usize>],
+        slots: usize,
+        idx_a: [usize; NA],
+        idx_b: [usize; NB],
+    ) -> Result<Self> {
+        let mut engine = Engine {
+            stages: vec![],
+            a: Plane {
+                idx: idx_a,
+                fixed: vec![],
+                variable: vec![Affine::zeros(); slots],
+                states: vec![],
+                dots: vec![],
+            },
+            b: Plane {
+                idx: idx_b,
+                fixed: vec![],
+                variable: vec![Affine::zeros(); slots],
+                states: vec![],
+                dots: vec![],
+            },
+            readouts: vec![],
+            reads_at: vec![],
+        };
+        let last_read = lattice
+            .measurements
+            .iter()
+            .map(|m| m.element)
+            .max()
+            .expect("a plant has measurements");
+        let mut pending: Option<Map7> = None;
+        let mut reads: Vec<(usize, usize)> = vec![]; // (state, measurement)
+        for (e, named) in lattice.elements.iter().enumerate().take(last_read + 1) {
+            if let Some(slot) = slot_of[e] {
+                engine.flush(&mut pending);
+                engine.stages.push(Stage::Variable(slot));
+            } else if !named.element.is_identity() {
+                let r = named.element.optics().map(&lattice.rel);
+                pending = Some(match pending {
+                    None => r,
+                    Some(p) => r * p,
+                });
+            }
+            let measured: Vec<usize> = lattice
+                .measurements
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| m.element == e)
+                .map(|(i, _)| i)
+                .collect();
+            if !measured.is_empty() {
+                engine.flush(&mut pending);
+                for i in measured {
+                    reads.push((engine.stages.len(), i));
+                }
+            }
+        }
+        engine.readouts = vec![
+            Readout {
+                state: 0,
+                plane: 0,
+                quantity: Quantity::Mu(0)
+            };
+            lattice.measurements.len()
+        ];
+        engine.reads_at = vec![vec![]; engine.stages.len() + 1];
+        for (state, i) in reads {
+            let (plane, quantity) = engine.locate(lattice.measurements[i].quantity)?;
+            engine.readouts[i] = Readout {
+                state,
+                plane,
+                quantity,
+            };
+            engine.reads_at[state].push(i);
+        }
+        engine.a.states = vec![Moments::zeros(); engine.stages.len() + 1];
+        engine.b.states = vec![Moments::zeros(); engine.stages.len() + 1];
+        engine.a.dots = engine.a.states.clone();
+        engine.b.dots = engine.b.states.clone();
+        Ok(engine)
+    }
+
+    fn flush(&mut self, pending: &mut Option<Map7>) {
+        if let Some(r) = pending.take() {
+            self.a.fixed.push(Affine::extract(&r, &self.a.idx));
+            self.b.fixed.push(Affine::extract(&r, &self.b.idx));
+            self.stages.push(Stage::Fixed(self.a.fixed.len() - 1));
+        }
+    }
+
+    /// The plane and local indices of a 7-D quantity.
+    fn locate(&self, q: Quantity) -> Result<(usize, Quantity)> {
+        let find = |i: usize| -> Option<(usize, usize)> {
+            if let Some(k) = self.a.idx.iter().position(|&p| p == i) {
+                return Some((0, k));
+            }
+            self.b.idx.iter().position(|&p| p == i).map(|k| (1, k))
+        };
+        let missing = || Error::Unsupported(format!("{q:?} is not carried by the propagation planes"));
+        Ok(match q {
+            Quantity::Sigma(i) => {
+                let (p, k) = find(i).ok_or_else(missing)?;
+                (p, Quantity::Sigma(k))
+            }
+            Quantity::Mu(i) => {
+                let (p, k) = find(i).ok_or_else(missing)?;
+                (p, Quantity::Mu(k))
+            }
+            Quantity::Cov(i, j) => {
+                let (p, k) = find(i).ok_or_else(missing)?;
+                let (p2, l) = find(j).ok_or_else(missing)?;
+                if p != p2 {
+                    return Err(missing());
+                }
+                (p, Quantity::Cov(k, l))
+            }
+        })
+    }
+
+    pub fn load_beam(&mut self, mu7: &Vec7, cov7: &Map7) {
+        self.a.states[0] = Moments::extract(mu7, cov7, &self.a.idx);
+        self.b.states[0] = Moments::extract(mu7, cov7, &self.b.idx);
+    }
+
+    pub fn load_variable(&mut self, slot: usize, r: &Map7) {
+        self.a.variable[slot] = Affine::extract(r, &self.a.idx);
+        self.b.variable[slot] = Affine::extract(r, &self.b.idx);
+    }
+
+    pub fn forward(&mut self) {
+        self.a.forward(&self.stages);
+        self.b.forward(&self.stages);
+    }
+
+    fn value(&self, r: &Readout) -> f64 {
+        let v = if r.plane == 0 {
+            read(&self.a.states[r.state], r.quantity)
+        } else {
+            read(&self.b.states[r.state], r.quantity)
+        };
+        match r.quantity {
+            Quantity::Sigma(_) => v.sqrt(),
+            _ => v,
+        }
+    }
+
+    /// The measurements after [`Engine::forward`].
+    pub fn outputs(&self, y: &mut [f64]) {
+        for (out, r) in y.iter_mut().zip(&self.readouts) {
+            *out = self.value(r);
+        }
+    }
+
+    /// Reverse sweep after [`Engine::forward`]: from ȳ, adds each variable slot's 7×7 map
+    /// cotangent into `r_bars` and the incoming beam's (mū, cov̄) into `beam_bar`.
+    pub fn backward(
+        &self,
+        y_bar: &[f64],
+        r_bars: &mut [Map7],
+        beam_bar: &mut (Vec7, Map7),
+    ) -> Result<()> {
+        let mut bar_a = Moments::<NA>::zeros();
+        let mut bar_b = Moments::<NB>::zeros();
+        let mut active = false;
+        for s in (0..=self.stages.len()).rev() {
+            for &i in &self.reads_at[s] {
+                if y_bar[i] == 0.0 {
+                    continue;
+                }
+                active = true;
+                let r = &self.readouts[i];
+                let weight = match r.quantity {
+                    Quantity::Sigma(_) => {
+                        let sigma = self.value(r);
+                        if !(sigma > 0.0) {
+                            return Err(Error::Numerical(format!(
+                                "measurement {i} is a beam size of {sigma}: its derivative is infinite"
+                            )));
+                        }
+                        0.5 / sigma
+                    }
+                    _ => 1.0,
+                };
+                let g = y_bar[i] * weight;
+                if r.plane == 0 {
+                    add_readout(&mut bar_a, r.quantity, g);
+                } else {
+                    add_readout(&mut bar_b, r.quantity, g);
+                }
+            }
+            if s == 0 || !active {
+                continue;
+            }
+            let stage = self.stages[s - 1];
+            match stage {
+                Stage::Variable(slot) => {
+                    self.a
+                        .backward_stage(s - 1, stage, &mut bar_a, Some(&mut r_bars[slot]));
+                    self.b
+                        .backward_stage(s - 1, stage, &mut bar_b, Some(&mut r_bars[slot]));
+                }
+                Stage::Fixed(_) => {
+                    self.a.backward_stage(s - 1, stage, &mut bar_a, None);
+                    self.b.backward_stage(s - 1, stage, &mut bar_b, None);
+                }
+            }
+        }
+        bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
+        bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
+        Ok(())
+    }
+
+    /// Forward-mode sweep after [`Engine::forward`]: ẏ from each slot's map tangent (`None` when
+    /// the slot does not move) and the incoming beam's tangent.
+    pub fn tangent(&mut self, r_dots: &[Option<Map7>], beam_dot: &(Vec7, Map7), y_dot: &mut [f64]) {
+        self.a.dots[0] = Moments::extract(&beam_dot.0, &beam_dot.1, &self.a.idx);
+        self.b.dots[0] = Moments::extract(&beam_dot.0, &beam_dot.1, &self.b.idx);
+        for (s, &stage) in self.stages.iter().enumerate() {
+            let r_dot = match stage {
+                Stage::Variable(slot) => r_dots[slot].as_ref(),
+                Stage::Fixed(_) => None,
+            };
+            self.a.tangent_stage(s, stage, r_dot);
+            self.b.tangent_stage(s, stage, r_dot);
+        }
+        for (out, r) in y_dot.iter_mut().zip(&self.readouts) {
+            let dot = if r.plane == 0 {
+                read(&self.a.dots[r.state], r.quantity)
+            } else {
+                read(&self.b.dots[r.state], r.quantity)
+            };
+            *out = match r.quantity {
+                Quantity::Sigma(_) => 0.5 * dot / self.value(r),
+                _ => dot,
+            };
+        }
+    }
+}
+
+/// A quantity of one plane's moments; for `Sigma` the variance (the caller takes the root).
+fn read<const N: usize>(m: &Moments<N>, q: Quantity) -> f64 {
+    match q {
+        Quantity::Sigma(i) => m.cov[(i, i)],
+        Quantity::Mu(i) => m.mu[i],
+        Quantity::Cov(i, j) => m.cov[(i, j)],
+    }
+}
+
+fn add_readout<const N: usize>(bar: &mut Moments<N>, q: Quantity, g: f64) {
+    match q {
+        Quantity::Sigma(i) => bar.cov[(i, i)] += g,
+        Quantity::Mu(i) => bar.mu[i] += g,
+        Quantity::Cov(i, j) => {
+            // Kept symmetric: half on each of the two equal entries.
+            bar.cov[(i, j)] += 0.5 * g;
+            bar.cov[(j, i)] += 0.5 * g;
+        }
+    }
+}

@@ -1,0 +1,319 @@
+//! The lattice read from a `"kind": "beamline"` config (SPEC §3): species and energy, the incoming
+//! beam, the ordered elements, and the three lists of paths that make it a plant — `inputs` (u),
+//! `parameters` (θ), both `ELEMENT.key` or `beam.key`, and `measurements` (y), `ELEMENT.quantity`
+//! read at the exit of that element.
+//!
+//! [`Lattice::track`] is the plain reference propagation, element by element on full 7×7 moments
+//! (mu' = R mu, cov' = R cov Rᵀ): what Cheetah does, and the oracle the fast plant is tested against.
+
+use std::collections::HashMap;
+
+use serde_json::Value;
+
+use super::element::{unknown_key_message, Element, Key};
+use super::moments::{beam_moments, Beam, BeamKey};
+use super::species::{Relativistic, Species};
+use super::{Map7, Vec7};
+use crate::core::config::ConfigObject;
+use crate::error::{Error, Result};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedElement {
+    pub name: String,
+    pub element: Element,
+}
+
+/// What an input or parameter path names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Path {
+    Element { index: usize, key: Key },
+    Beam(BeamKey),
+}
+
+/// A measured quantity of the beam moments (phase-space indices x 0, px 1, y 2, py 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Quantity {
+    /// sqrt(cov[i][i])
+    Sigma(usize),
+    /// mu[i]
+    Mu(usize),
+    /// cov[i][j]
+    Cov(usize, usize),
+}
+
+/// The quantities a measurement may name.
+pub const QUANTITIES: [(&str, Quantity); 10] = [
+    ("sigma_x", Quantity::Sigma(0)),
+    ("sigma_px", Quantity::Sigma(1)),
+    ("sigma_y", Quantity::Sigma(2)),
+    ("sigma_py", Quantity::Sigma(3)),
+    ("mu_x", Quantity::Mu(0)),
+    ("mu_px", Quantity::Mu(1)),
+    ("mu_y", Quantity::Mu(2)),
+    ("mu_py", Quantity::Mu(3)),
+    ("cov_x_px", Quantity::Cov(0, 1)),
+    ("cov_y_py", Quantity::Cov(2, 3)),
+];
+
+impl Quantity {
+    pub fn evaluate(self, mu: &Vec7, cov: &Map7) -> f64 {
+        match self {
+            Quantity::Sigma(i) => cov[(i, i)].sqrt(),
+            Quantity::Mu(i) => mu[i],
+            Quantity::Cov(i, j) => cov[(i, j)],
+        }
+    }
+}
+
+/// A measurement: `quantity` read at the exit of element `element`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Measurement {
+    pub element: usize,
+    pub quantity: Quantity,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lattice {
+    pub species: Species,
+    pub rel: Relativistic,
+    pub beam: Beam,
+    pub elements: Vec<NamedElement>,
+    pub inputs: Vec<Path>,
+    pub parameters: Vec<Path>,
+    pub measurements: Vec<Measurement>,
+}
+
+impl Lattice {
+    pub fn from_config(config: &Value) -> Result<Lattice> {
+        let mut top = ConfigObject::new("", config)?;
+        let kind = top.required_str("kind")?;
+        if kind != "beamline" {
+            return Err(top.error("kind", format!("expected \"beamline\", got \"{kind}\"")));
+        }
+        top.str("description")?;
+        let species = Species::from_config(&mut top)?;
+        let rel = Relativistic::from_config(&mut top, &species)?;
+        let mut beam_obj = top
+            .object("beam")?
+            .ok_or_else(|| top.error("beam", "required key is missing"))?;
+        let beam = Beam::from_config(&mut beam_obj)?;
+        beam_obj.finish()?;
+
+        let items = match top.required_value("elements")? {
+            Value::Array(items) => items,
+            other => return Err(top.error("elements", format!("expected an array, got {other}"))),
+        };
+        let mut elements = Vec::with_capacity(items.len());
+        let mut by_name: HashMap<String, usize> = HashMap::new();
+        for (i, item) in items.iter().enumerate() {
+            let label = format!("elements[{i}]");
+            let mut probe = ConfigObject::new(&label, item)?;
+            let name = probe.required_str("name")?.to_string();
+            let type_name = probe.required_str("type")?;
+            let at = format!("elements[{i}] ({name})");
+            if name.is_empty() || name.contains('.') || name == "beam" {
+                return Err(Error::Config(format!(
+                    "{at}.name: element names must be non-empty, contain no '.', and not be \"beam\" (paths are NAME.key)"
+                )));
+            }
+            if let Some(&first) = by_name.get(&name) {
+                return Err(Error::Config(format!(
+                    "{at}.name: duplicate element name \"{name}\" (also elements[{first}])"
+                )));
+            }
+            let mut obj = ConfigObject::new(&at, item)?;
+            obj.required_str("name")?;
+            obj.required_str("type")?;
+            let element = Element::from_config(type_name, &mut obj)?;
+            obj.finish()?;
+            by_name.insert(name.clone(), i);
+            elements.push(NamedElement { name, element });
+        }
+        if elements.is_empty() {
+            return Err(top.error("elements", "a lattice needs at least one element"));
+        }
+
+        let mut lattice = Lattice {
+            species,
+            rel,
+            beam,
+            elements,
+            inputs: vec![],
+            parameters: vec![],
+            measurements: vec![],
+        };
+        let mut seen: HashMap<Path, String> = HashMap::new();
+        for list in ["inputs", "parameters"] {
+            let list: &'static str = list;
+            let texts = top.str_array(list)?.unwrap_or_default();
+            let mut paths = Vec::with_capacity(texts.len());
+            for (i, text) in texts.iter().enumerate() {
+                let at = format!("{list}[{i}]");
+                let path = lattice.parse_path(&at, text, &by_name)?;
+                if let Some(other) = seen.insert(path, at.clone()) {
+                    return Err(Error::Config(format!(
+                        "{at}: \"{text}\" is already {other} (each path may appear once)"
+                    )));
+                }
+                paths.push(path);
+            }
+            if list == "inputs" {
+                lattice.inputs = paths;
+            } else {
+                lattice.parameters = paths;
+            }
+        }
+        if lattice.inputs.is_empty() {
+            return Err(top.error("inputs", "a plant needs at least one input path"));
+        }
+        let texts = top.str_array("measurements")?.unwrap_or_default();
+        for (i, text) in texts.iter().enumerate() {
+            let at = format!("measurements[{i}]");
+            lattice
+                .measurements
+                .push(parse_measurement(&at, text, &by_name, &lattice.elements)?);
+        }
+        if lattice.measurements.is_empty() {
+            return Err(top.error("measurements", "a plant needs at least one measurement"));
+        }
+        top.finish()?;
+
+        // A varied fint_exit on a dipole that did not give one starts from fint and is independent
+        // of it from then on.
+        for path in lattice.inputs.clone().iter().chain(lattice.parameters.clone().iter()) {
+            if let Path::Element {
+                index,
+                key: Key::FintExit,
+            } = *path
+            {
+                let optics = lattice.elements[index].element.optics_mut();
+                let value = optics.get(Key::FintExit);
+                optics.set(Key::FintExit, value);
+            }
+        }
+        Ok(lattice)
+    }
+
+    fn parse_path(&self, at: &str, text: &str, by_name: &HashMap<String, usize>) -> Result<Path> {
+        let (owner, key) = text.split_once('.').ok_or_else(|| {
+            Error::Config(format!("{at}: \"{text}\" is not a path ELEMENT.key or beam.key"))
+        })?;
+        if owner == "beam" {
+            return BeamKey::from_name(key).map(Path::Beam).ok_or_else(|| {
+                let known: Vec<String> = BeamKey::all().iter().map(|k| k.name()).collect();
+                Error::Config(format!(
+                    "{at}: \"{text}\": the beam has no key \"{key}\" (its keys: {})",
+                    known.join(", ")
+                ))
+            });
+        }
+        let index = *by_name.get(owner).ok_or_else(|| {
+            Error::Config(format!("{at}: \"{text}\": no element named \"{owner}\""))
+        })?;
+        let element = &self.elements[index].element;
+        match Key::from_name(key) {
+            Some(k) if element.optics().keys().contains(&k) => Ok(Path::Element { index, key: k }),
+            _ => Err(Error::Config(format!(
+                "{at}: \"{text}\": element {owner}: {}",
+                unknown_key_message(element, key)
+            ))),
+        }
+    }
+
+    pub fn get(&self, path: &Path) -> f64 {
+        match *path {
+            Path::Element { index, key } => self.elements[index].element.optics().get(key),
+            Path::Beam(key) => self.beam.get(key),
+        }
+    }
+
+    pub fn set(&mut self, path: &Path, value: f64) {
+        match *path {
+            Path::Element { index, key } => {
+                self.elements[index].element.optics_mut().set(key, value)
+            }
+            Path::Beam(key) => self.beam.set(key, value),
+        }
+    }
+
+    /// `"Q1.k1"` / `"beam.sigma_x"`.
+    pub fn path_name(&self, path: &Path) -> String {
+        match *path {
+            Path::Element { index, key } => format!("{}.{}", self.elements[index].name, key.name()),
+            Path::Beam(key) => format!("beam.{}", key.name()),
+        }
+    }
+
+    pub fn element_index(&self, name: &str) -> Option<usize> {
+        self.elements.iter().position(|e| e.name == name)
+    }
+
+    /// Writes u and θ into the lattice.
+    pub fn load(&mut self, u: &[f64], theta: &[f64]) {
+        for (path, &v) in self.inputs.clone().iter().zip(u) {
+            self.set(path, v);
+        }
+        for (path, &v) in self.parameters.clone().iter().zip(theta) {
+            self.set(path, v);
+        }
+    }
+
+    /// Every element's map at the current values.
+    pub fn maps(&self) -> Vec<Map7> {
+        self.elements
+            .iter()
+            .map(|e| e.element.optics().map(&self.rel))
+            .collect()
+    }
+
+    /// The beam moments (mu, cov) at the exit of every element, propagated element by element.
+    pub fn track(&self) -> Vec<(Vec7, Map7)> {
+        let (mut mu, mut cov) = beam_moments(&self.beam);
+        self.maps()
+            .iter()
+            .map(|r| {
+                mu = r * mu;
+                cov = r * cov * r.transpose();
+                (mu, cov)
+            })
+            .collect()
+    }
+
+    /// The measurements from a [`Lattice::track`] result.
+    pub fn measure(&self, tracked: &[(Vec7, Map7)]) -> Vec<f64> {
+        self.measurements
+            .iter()
+            .map(|m| {
+                let (mu, cov) = &tracked[m.element];
+                m.quantity.evaluate(mu, cov)
+            })
+            .collect()
+    }
+}
+
+fn parse_measurement(
+    at: &str,
+    text: &str,
+    by_name: &HashMap<String, usize>,
+    elements: &[NamedElement],
+) -> Result<Measurement> {
+    let (owner, quantity) = text.split_once('.').ok_or_else(|| {
+        Error::Config(format!("{at}: \"{text}\" is not a measurement ELEMENT.quantity"))
+    })?;
+    let element = *by_name.get(owner).ok_or_else(|| {
+        Error::Config(format!("{at}: \"{text}\": no element named \"{owner}\""))
+    })?;
+    let _ = &elements[element];
+    let quantity = QUANTITIES
+        .iter()
+        .find(|(name, _)| *name == quantity)
+        .map(|(_, q)| *q)
+        .ok_or_else(|| {
+            let known: Vec<&str> = QUANTITIES.iter().map(|(n, _)| *n).collect();
+            Error::Config(format!(
+                "{at}: \"{text}\": unknown quantity \"{quantity}\" (known: {})",
+                known.join(", ")
+            ))
+        })?;
+    Ok(Measurement { element, quantity })
+}

@@ -1,0 +1,425 @@
+//! The beamline as a static plant (paper §VI, SPEC §3): nx = 0 and y = h(u; θ), with u and θ any
+//! element or beam keys and y any moments at read-out points. `step_vjp` and `step_jvp` are exact:
+//! the propagation's reverse/forward sweeps ([`super::engine`]) composed with each element's map
+//! derivative and the beam moments' derivative.
+
+use serde_json::Value;
+
+use super::element::Key;
+use super::engine::Engine;
+use super::lattice::{Lattice, Path};
+use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
+use super::{Map7, Vec7};
+use crate::core::plant::{Dims, Plant};
+use crate::error::{Error, Result};
+
+/// Where a varied value comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    Input(usize),
+    Parameter(usize),
+}
+
+impl Source {
+    fn read(self, u: &[f64], theta: &[f64]) -> f64 {
+        match self {
+            Source::Input(i) => u[i],
+            Source::Parameter(i) => theta[i],
+        }
+    }
+
+    fn name(self) -> String {
+        match self {
+            Source::Input(i) => format!("u[{i}]"),
+            Source::Parameter(i) => format!("theta[{i}]"),
+        }
+    }
+}
+
+/// An element with at least one varied key.
+#[derive(Debug, Clone)]
+struct Slot {
+    element: usize,
+    keys: Vec<(Key, Source)>,
+}
+
+/// How the runtime beam is checked when beam keys vary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BeamCheck {
+    /// No correlation is set or varied: positive definite iff every sigma is non-zero; sigmas
+    /// must stay > 0 as in the config.
+    Sigmas,
+    /// Correlations present: a Cholesky per call.
+    Cholesky,
+}
+
+#[derive(Debug, Clone)]
+enum Propagation {
+    /// (x, px, p) and (y, py) planes.
+    Planes(Engine<3, 2>),
+    /// One (x, px, y, py, p) plane (tilted magnets or solenoids).
+    Coupled(Engine<5, 0>),
+}
+
+macro_rules! with_engine {
+    ($prop:expr, $e:ident => $body:expr) => {
+        match $prop {
+            Propagation::Planes($e) => $body,
+            Propagation::Coupled($e) => $body,
+        }
+    };
+}
+
+/// The `"kind": "beamline"` plant.
+#[derive(Debug, Clone)]
+pub struct BeamlinePlant {
+    lattice: Lattice,
+    dims: Dims,
+    nominal_input: Vec<f64>,
+    nominal_theta: Vec<f64>,
+    slots: Vec<Slot>,
+    beam_keys: Vec<(BeamKey, Source)>,
+    beam_check: BeamCheck,
+    propagation: Propagation,
+    // Scratch, sized once.
+    r_bars: Vec<Map7>,
+    r_dots: Vec<Option<Map7>>,
+    derivatives: Vec<Map7>,
+    unit: Vec<f64>,
+}
+
+impl BeamlinePlant {
+    pub fn from_config(config: &Value) -> Result<BeamlinePlant> {
+        BeamlinePlant::new(Lattice::from_config(config)?)
+    }
+
+    pub fn new(lattice: Lattice) -> Result<BeamlinePlant> {
+        let nominal_input: Vec<f64> = lattice.inputs.iter().map(|p| lattice.get(p)).collect();
+        let nominal_theta: Vec<f64> = lattice.parameters.iter().map(|p| lattice.get(p)).collect();
+        let sources = lattice
+            .inputs
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (*p, Source::Input(i)))
+            .chain(
+                lattice
+                    .parameters
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (*p, Source::Parameter(i))),
+            );
+        let mut slots: Vec<Slot> = vec![];
+        let mut slot_of = vec![None; lattice.elements.len()];
+        let mut beam_keys = vec![];
+        for (path, source) in sources {
+            match path {
+                Path::Element { index, key } => {
+                    let slot = *slot_of[index].get_or_insert_with(|| {
+                        slots.push(Slot {
+                            element: index,
+                            keys: vec![],
+                        });
+                        slots.len() - 1
+                    });
+                    slots[slot].keys.push((key, source));
+                }
+                Path::Beam(key) => beam_keys.push((key, source)),
+            }
+        }
+        let coupled = lattice.elements.iter().enumerate().any(|(e, named)| {
+            let varied: Vec<Key> = slot_of[e]
+                .map(|s| slots[s].keys.iter().map(|(k, _)| *k).collect())
+                .unwrap_or_default();
+            named.element.optics().couples_planes(&varied)
+        });
+        let n = slots.len();
+        let mut propagation = if coupled {
+            Propagation::Coupled(Engine::new(&lattice, &slot_of, n, [0, 1, 2, 3, 5], [])?)
+        } else {
+            Propagation::Planes(Engine::new(&lattice, &slot_of, n, [0, 1, 5], [2, 3])?)
+        };
+        let beam_check = if lattice.beam.is_diagonal()
+            && beam_keys.iter().all(|(k, _)| !matches!(k, BeamKey::Cov(..)))
+        {
+            BeamCheck::Sigmas
+        } else {
+            BeamCheck::Cholesky
+        };
+        let (mu, cov) = beam_moments(&lattice.beam);
+        with_engine!(&mut propagation, e => e.load_beam(&mu, &cov));
+        let pairs: usize = slots.iter().map(|s| s.keys.len()).sum();
+        Ok(BeamlinePlant {
+            dims: Dims {
+                nx: 0,
+                nu: lattice.inputs.len(),
+                ny: lattice.measurements.len(),
+                ntheta: lattice.parameters.len(),
+            },
+            nominal_input,
+            nominal_theta,
+            beam_check,
+            r_bars: vec![Map7::zeros(); n],
+            r_dots: vec![None; n],
+            derivatives: vec![Map7::zeros(); pairs],
+            unit: vec![0.0; lattice.measurements.len()],
+            slots,
+            beam_keys,
+            propagation,
+            lattice,
+        })
+    }
+
+    /// The lattice at the values of the last call.
+    pub fn lattice(&self) -> &Lattice {
+        &self.lattice
+    }
+
+    /// `"Q1.k1"`, … in input order.
+    pub fn input_names(&self) -> Vec<String> {
+        self.lattice.inputs.iter().map(|p| self.lattice.path_name(p)).collect()
+    }
+
+    pub fn parameter_names(&self) -> Vec<String> {
+        self.lattice
+            .parameters
+            .iter()
+            .map(|p| self.lattice.path_name(p))
+            .collect()
+    }
+
+    /// Whether the propagation runs as separate (x, px, p) and (y, py) planes.
+    pub fn planes_decoupled(&self) -> bool {
+        matches!(self.propagation, Propagation::Planes(_))
+    }
+
+    fn path_of(&self, source: Source) -> String {
+        let path = match source {
+            Source::Input(i) => &self.lattice.inputs[i],
+            Source::Parameter(i) => &self.lattice.parameters[i],
+        };
+        self.lattice.path_name(path)
+    }
+
+    /// Writes u and θ into the varied elements and the beam, rebuilds their maps, and runs the
+    /// forward propagation.
+    fn load_and_forward(&mut self, u: &[f64], theta: &[f64]) -> Result<()> {
+        for (s, slot) in self.slots.iter().enumerate() {
+            let optics = self.lattice.elements[slot.element].element.optics_mut();
+            for &(key, source) in &slot.keys {
+                optics.set(key, source.read(u, theta));
+            }
+            if let Err((key, why)) = optics.validate() {
+                let named = &self.lattice.elements[slot.element];
+                return Err(Error::InvalidArgument(format!(
+                    "beamline: {}.{}: {why}",
+                    named.name,
+                    key.name()
+                )));
+            }
+            let r = optics.map(&self.lattice.rel);
+            with_engine!(&mut self.propagation, e => e.load_variable(s, &r));
+        }
+        if !self.beam_keys.is_empty() {
+            for &(key, source) in &self.beam_keys {
+                let value = source.read(u, theta);
+                if matches!(key, BeamKey::Sigma(_)) && !(value > 0.0) {
+                    return Err(Error::InvalidArgument(format!(
+                        "beamline: {} ({}) = {value}: a beam size must be > 0",
+                        source.name(),
+                        self.path_of(source)
+                    )));
+                }
+                self.lattice.beam.set(key, value);
+            }
+            if self.beam_check == BeamCheck::Cholesky {
+                self.lattice
+                    .beam
+                    .check_positive_definite()
+                    .map_err(|why| Error::InvalidArgument(format!("beamline: beam: {why}")))?;
+            }
+            let (mu, cov) = beam_moments(&self.lattice.beam);
+            with_engine!(&mut self.propagation, e => e.load_beam(&mu, &cov));
+        }
+        with_engine!(&mut self.propagation, e => e.forward());
+        Ok(())
+    }
+
+    /// One reverse sweep from ȳ after `load_and_forward`; uses `self.derivatives` when
+    /// `precomputed`, else evaluates each map derivative on the fly.
+    fn reverse(
+        &mut self,
+        y_bar: &[f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+        precomputed: bool,
+    ) -> Result<()> {
+        u_bar.fill(0.0);
+        theta_bar.fill(0.0);
+        for r in self.r_bars.iter_mut() {
+            *r = Map7::zeros();
+        }
+        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+        with_engine!(&self.propagation, e => e.backward(y_bar, &mut self.r_bars, &mut beam_bar))?;
+        let rel = self.lattice.rel;
+        let mut pair = 0;
+        for (s, slot) in self.slots.iter().enumerate() {
+            let optics = self.lattice.elements[slot.element].element.optics();
+            for &(key, source) in &slot.keys {
+                let bar = if precomputed {
+                    self.r_bars[s].dot(&self.derivatives[pair])
+                } else {
+                    optics.map_vjp(&rel, &self.r_bars[s], key)
+                };
+                pair += 1;
+                write(source, bar, u_bar, theta_bar);
+            }
+        }
+        for &(key, source) in &self.beam_keys {
+            let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
+            write(source, bar, u_bar, theta_bar);
+        }
+        Ok(())
+    }
+
+    /// The Jacobians dy/du (ny × nu) and dy/dθ (ny × ntheta), row-major: one forward pass, the
+    /// element derivatives once, then one reverse sweep per measurement.
+    pub fn jacobian(
+        &mut self,
+        u: &[f64],
+        theta: &[f64],
+        j_u: &mut [f64],
+        j_theta: &mut [f64],
+    ) -> Result<()> {
+        let Dims { nu, ny, ntheta, .. } = self.dims;
+        self.load_and_forward(u, theta)?;
+        let rel = self.lattice.rel;
+        let mut pair = 0;
+        for slot in &self.slots {
+            let optics = self.lattice.elements[slot.element].element.optics();
+            for &(key, _) in &slot.keys {
+                self.derivatives[pair] = optics.map_derivative(&rel, key);
+                pair += 1;
+            }
+        }
+        let mut unit = std::mem::take(&mut self.unit);
+        for i in 0..ny {
+            unit.fill(0.0);
+            unit[i] = 1.0;
+            let result = self.reverse(
+                &unit,
+                &mut j_u[i * nu..(i + 1) * nu],
+                &mut j_theta[i * ntheta..(i + 1) * ntheta],
+                true,
+            );
+            if result.is_err() {
+                self.unit = unit;
+                return result;
+            }
+        }
+        self.unit = unit;
+        Ok(())
+    }
+}
+
+fn write(source: Source, value: f64, u_bar: &mut [f64], theta_bar: &mut [f64]) {
+    match source {
+        Source::Input(i) => u_bar[i] = value,
+        Source::Parameter(i) => theta_bar[i] = value,
+    }
+}
+
+impl Plant for BeamlinePlant {
+    fn kind(&self) -> &'static str {
+        "beamline"
+    }
+
+    fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    fn nominal_input(&self) -> Vec<f64> {
+        self.nominal_input.clone()
+    }
+
+    fn nominal_theta(&self) -> Vec<f64> {
+        self.nominal_theta.clone()
+    }
+
+    fn initial_state(&mut self) -> Result<Vec<f64>> {
+        Ok(vec![])
+    }
+
+    fn step(
+        &mut self,
+        _x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        _x_next: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
+        self.load_and_forward(u, theta)?;
+        with_engine!(&self.propagation, e => e.outputs(y));
+        Ok(())
+    }
+
+    fn step_vjp(
+        &mut self,
+        _x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        _x_next_bar: &[f64],
+        y_bar: &[f64],
+        _x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.load_and_forward(u, theta)?;
+        self.reverse(y_bar, u_bar, theta_bar, false)
+    }
+
+    fn step_jvp(
+        &mut self,
+        _x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        _x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        _x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+    ) -> Result<()> {
+        self.load_and_forward(u, theta)?;
+        let rel = self.lattice.rel;
+        for (s, slot) in self.slots.iter().enumerate() {
+            let optics = self.lattice.elements[slot.element].element.optics();
+            let mut r_dot: Option<Map7> = None;
+            for &(key, source) in &slot.keys {
+                let dot = source.read(u_dot, theta_dot);
+                if dot != 0.0 {
+                    let d = optics.map_derivative(&rel, key) * dot;
+                    r_dot = Some(r_dot.map_or(d, |acc| acc + d));
+                }
+            }
+            self.r_dots[s] = r_dot;
+        }
+        let mut beam_dot = (Vec7::zeros(), Map7::zeros());
+        for &(key, source) in &self.beam_keys {
+            let dot = source.read(u_dot, theta_dot);
+            if dot != 0.0 {
+                let (mu, cov) = beam_moments_derivative(&self.lattice.beam, key);
+                beam_dot.0 += mu * dot;
+                beam_dot.1 += cov * dot;
+            }
+        }
+        with_engine!(&mut self.propagation, e => e.tangent(&self.r_dots, &beam_dot, y_dot));
+        Ok(())
+    }
+
+    fn clone_box(&self) -> Box<dyn Plant> {
+        Box::new(self.clone())
+    }
+
+    fn state_layout(&self) -> String {
+        "no state: a static plant, y = h(u; theta)".into()
+    }
+}

@@ -1,0 +1,108 @@
+//! Thick quadrupole with tilt and misalignment (CONVENTIONS §3.3; Cheetah has no thin lens):
+//!
+//!     R = T(+d) Rot(t)ᵀ B(L, k1, hx = 0) Rot(t) T(−d)
+//!
+//! k1 > 0 focuses x. tilt = π/4 makes a skew quadrupole.
+
+use super::body::{body_map, body_map_jvp};
+use super::element::{read_length, read_misalignment, Key, Optics};
+use super::species::Relativistic;
+use super::transform::{
+    misaligned, misaligned_jvp, misaligned_offset_derivative, tilted, tilted_jvp,
+    tilted_tilt_derivative,
+};
+use super::Map7;
+use crate::core::config::ConfigObject;
+use crate::error::Result;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Quadrupole {
+    /// m
+    pub length: f64,
+    /// 1/m², geometric (divided by Bρ)
+    pub k1: f64,
+    /// rad
+    pub tilt: f64,
+    /// (dx, dy), m
+    pub misalignment: [f64; 2],
+}
+
+impl Quadrupole {
+    pub fn from_config(obj: &mut ConfigObject) -> Result<Quadrupole> {
+        Ok(Quadrupole {
+            length: read_length(obj)?,
+            k1: obj.f64_or("k1", 0.0)?,
+            tilt: obj.f64_or("tilt", 0.0)?,
+            misalignment: read_misalignment(obj)?,
+        })
+    }
+}
+
+/// The quadrupole map.
+pub fn quadrupole_map(q: &Quadrupole, rel: &Relativistic) -> Map7 {
+    let body = body_map(q.length, q.k1, 0.0, rel);
+    let [dx, dy] = q.misalignment;
+    misaligned(&tilted(&body, q.tilt), dx, dy)
+}
+
+/// d(quadrupole_map)/d(key).
+pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -> Map7 {
+    let [dx, dy] = q.misalignment;
+    match key {
+        Key::Length | Key::K1 => {
+            let (d_length, d_k1) = if key == Key::Length { (1.0, 0.0) } else { (0.0, 1.0) };
+            let d_body = body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0);
+            misaligned_jvp(&tilted_jvp(&d_body, q.tilt), dx, dy)
+        }
+        Key::Tilt => {
+            let body = body_map(q.length, q.k1, 0.0, rel);
+            misaligned_jvp(&tilted_tilt_derivative(&body, q.tilt), dx, dy)
+        }
+        Key::MisalignmentX | Key::MisalignmentY => {
+            let inner = tilted(&body_map(q.length, q.k1, 0.0, rel), q.tilt);
+            misaligned_offset_derivative(&inner, usize::from(key == Key::MisalignmentY))
+        }
+        other => unreachable!("a quadrupole has no key {}", other.name()),
+    }
+}
+
+impl Optics for Quadrupole {
+    fn keys(&self) -> &'static [Key] {
+        &[
+            Key::Length,
+            Key::K1,
+            Key::Tilt,
+            Key::MisalignmentX,
+            Key::MisalignmentY,
+        ]
+    }
+    fn get(&self, key: Key) -> f64 {
+        match key {
+            Key::Length => self.length,
+            Key::K1 => self.k1,
+            Key::Tilt => self.tilt,
+            Key::MisalignmentX => self.misalignment[0],
+            Key::MisalignmentY => self.misalignment[1],
+            other => unreachable!("a quadrupole has no key {}", other.name()),
+        }
+    }
+    fn set(&mut self, key: Key, value: f64) {
+        match key {
+            Key::Length => self.length = value,
+            Key::K1 => self.k1 = value,
+            Key::Tilt => self.tilt = value,
+            Key::MisalignmentX => self.misalignment[0] = value,
+            Key::MisalignmentY => self.misalignment[1] = value,
+            other => unreachable!("a quadrupole has no key {}", other.name()),
+        }
+    }
+    fn map(&self, rel: &Relativistic) -> Map7 {
+        quadrupole_map(self, rel)
+    }
+    fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
+        quadrupole_map_derivative(self, rel, key)
+    }
+    fn couples_planes(&self, variable: &[Key]) -> bool {
+        self.tilt != 0.0 || variable.contains(&Key::Tilt)
+    }
+}
