@@ -21,9 +21,8 @@ pub fn stumpff(z: f64) -> [f64; 6] {
         let mut c4 = 0.0;
         let mut c5 = 0.0;
         for n in (0..10).rev() {
-            let m = 2 * n as u32;
-            c4 = c4 * -z + 1.0 / factorial(m + 4);
-            c5 = c5 * -z + 1.0 / factorial(m + 5);
+            c4 = c4 * -z + INVERSE_FACTORIAL[2 * n + 4];
+            c5 = c5 * -z + INVERSE_FACTORIAL[2 * n + 5];
         }
         let c3 = 1.0 / 6.0 - z * c5;
         let c2 = 0.5 - z * c4;
@@ -56,9 +55,33 @@ pub fn stumpff_derivative(c: &[f64; 6]) -> [f64; 4] {
     ]
 }
 
-fn factorial(n: u32) -> f64 {
-    (1..=n).fold(1.0, |acc, k| acc * k as f64)
-}
+/// 1/n! for n = 0..=23, as `1.0 / (n! as f64)` (Python-printed, round-trip exact).
+const INVERSE_FACTORIAL: [f64; 24] = [
+    1.0,
+    1.0,
+    0.5,
+    0.16666666666666666,
+    0.041666666666666664,
+    0.008333333333333333,
+    0.001388888888888889,
+    0.0001984126984126984,
+    2.48015873015873e-05,
+    2.7557319223985893e-06,
+    2.755731922398589e-07,
+    2.505210838544172e-08,
+    2.08767569878681e-09,
+    1.6059043836821613e-10,
+    1.1470745597729725e-11,
+    7.647163731819816e-13,
+    4.779477332387385e-14,
+    2.8114572543455206e-15,
+    1.5619206968586225e-16,
+    8.22063524662433e-18,
+    4.110317623312165e-19,
+    1.9572941063391263e-20,
+    8.896791392450574e-22,
+    3.8681701706306835e-23,
+];
 
 /// The body map of a thick element of path length `length`, focusing `k1` and curvature `hx`.
 pub fn body_map(length: f64, k1: f64, hx: f64, rel: &Relativistic) -> Map7 {

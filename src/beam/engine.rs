@@ -13,6 +13,11 @@
 //!     forward   μ' = A μ + b,                C' = A C Aᵀ
 //!     reverse   Ā += 2 C̄' A C + μ̄' μᵀ,  b̄ += μ̄',  μ̄ = Aᵀ μ̄',  C̄ = Aᵀ C̄' A   (C̄ symmetric)
 //!     tangent   μ̇' = A μ̇ + Ȧ μ + ḃ,       Ċ' = A Ċ Aᵀ + Ȧ C Aᵀ + A C Ȧᵀ
+//!
+//! The forward states of the last [`FRAMES`] distinct (u, θ) are kept, keyed by their exact bits:
+//! an optimiser evaluates h at the N plans of a horizon and then asks for the N VJPs at the same
+//! points, and with the frames the VJP is the reverse sweep alone. A hit returns bit-identical
+//! results to a recomputation (the same code on the same numbers produced the frame).
 
 use nalgebra::{SMatrix, SVector};
 
@@ -93,65 +98,105 @@ enum Stage {
     Variable(usize),
 }
 
-/// One plane's maps and per-call states.
+/// How many forward evaluations are kept (see the module doc).
+pub const FRAMES: usize = 16;
+
+/// One plane's maps and states.
 #[derive(Debug, Clone)]
 struct Plane<const N: usize> {
     idx: [usize; N],
     fixed: Vec<Affine<N>>,
+    /// Variable maps, frame-major: variable[frame * slots + slot].
     variable: Vec<Affine<N>>,
-    /// states[s] is the input of stage s; states[stages] the output of the last.
+    slots: usize,
+    /// States, frame-major: states[frame * width + s] is the input of stage s, width = stages + 1.
     states: Vec<Moments<N>>,
-    /// Tangents of the states (forward mode), same layout.
+    width: usize,
+    /// Tangents of one frame's states (forward mode).
     dots: Vec<Moments<N>>,
+    /// Per-slot map cotangents of the last reverse sweep.
+    slot_bars: Vec<Affine<N>>,
 }
 
 impl<const N: usize> Plane<N> {
-    fn map(&self, stage: Stage) -> &Affine<N> {
-        match stage {
-            Stage::Fixed(i) => &self.fixed[i],
-            Stage::Variable(slot) => &self.variable[slot],
+    fn new(idx: [usize; N]) -> Self {
+        Plane {
+            idx,
+            fixed: vec![],
+            variable: vec![],
+            slots: 0,
+            states: vec![],
+            width: 0,
+            dots: vec![],
+            slot_bars: vec![],
         }
     }
 
-    fn forward(&mut self, stages: &[Stage]) {
+    fn allocate(&mut self, slots: usize, width: usize) {
+        self.slots = slots;
+        self.width = width;
+        self.variable = vec![Affine::zeros(); FRAMES * slots];
+        self.states = vec![Moments::zeros(); FRAMES * width];
+        self.dots = vec![Moments::zeros(); width];
+        self.slot_bars = vec![Affine::zeros(); slots];
+    }
+
+    fn map(&self, frame: usize, stage: Stage) -> &Affine<N> {
+        match stage {
+            Stage::Fixed(i) => &self.fixed[i],
+            Stage::Variable(slot) => &self.variable[frame * self.slots + slot],
+        }
+    }
+
+    fn state(&self, frame: usize, s: usize) -> &Moments<N> {
+        &self.states[frame * self.width + s]
+    }
+
+    fn forward(&mut self, frame: usize, stages: &[Stage]) {
+        let base = frame * self.width;
         for (s, &stage) in stages.iter().enumerate() {
-            let m = *self.map(stage);
-            let input = self.states[s];
-            self.states[s + 1] = Moments {
+            let m = *self.map(frame, stage);
+            let input = self.states[base + s];
+            self.states[base + s + 1] = Moments {
                 mu: m.a * input.mu + m.b,
                 cov: m.a * input.cov * m.a.transpose(),
             };
         }
     }
 
-    /// One reverse stage: accumulates the stage's map cotangent into `r_bar` (7×7) when given,
-    /// then pulls `bar` back through the stage.
-    fn backward_stage(
-        &self,
-        s: usize,
-        stage: Stage,
-        bar: &mut Moments<N>,
-        r_bar: Option<&mut Map7>,
-    ) {
-        let m = self.map(stage);
-        if let Some(r_bar) = r_bar {
-            let input = &self.states[s];
+    /// One reverse stage: for a variable stage, accumulates the map cotangent (Ā, b̄) of its
+    /// slot; then pulls `bar` back through the stage.
+    fn backward_stage(&mut self, frame: usize, s: usize, stage: Stage, bar: &mut Moments<N>) {
+        let m = *self.map(frame, stage);
+        if let Stage::Variable(slot) = stage {
+            let input = self.state(frame, s);
             let a_bar = (bar.cov * m.a * input.cov) * 2.0 + bar.mu * input.mu.transpose();
-            for (i, &p) in self.idx.iter().enumerate() {
-                for (j, &q) in self.idx.iter().enumerate() {
-                    r_bar[(p, q)] += a_bar[(i, j)];
-                }
-                r_bar[(p, 6)] += bar.mu[i];
-            }
+            let slot_bar = &mut self.slot_bars[slot];
+            slot_bar.a += a_bar;
+            slot_bar.b += bar.mu;
         }
         bar.mu = m.a.transpose() * bar.mu;
         bar.cov = m.a.transpose() * bar.cov * m.a;
     }
 
+    /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
+    fn slot_dot(&self, slot: usize, d: &Map7) -> f64 {
+        let bar = &self.slot_bars[slot];
+        let mut acc = 0.0;
+        for (i, &p) in self.idx.iter().enumerate() {
+            let mut row = bar.b[i] * d[(p, 6)];
+            for (j, &q) in self.idx.iter().enumerate() {
+                row += bar.a[(i, j)] * d[(p, q)];
+            }
+            acc += row;
+        }
+        acc
+    }
+
     /// dots[s + 1] from dots[s] through stage s, with the stage's 7×7 map tangent if it moves.
-    fn tangent_stage(&mut self, s: usize, stage: Stage, r_dot: Option<&Map7>) {
-        let m = *self.map(stage);
-        let input = &self.states[s];
+    fn tangent_stage(&mut self, frame: usize, s: usize, stage: Stage, r_dot: Option<&Map7>) {
+        let m = *self.map(frame, stage);
+        let input = *self.state(frame, s);
         let dot = &self.dots[s];
         let mut mu = m.a * dot.mu;
         let mut cov = m.a * dot.cov * m.a.transpose();
@@ -165,12 +210,21 @@ impl<const N: usize> Plane<N> {
     }
 }
 
-/// Where a measurement reads: plane 0 or 1, local indices.
+/// Where a measurement reads: state index, plane 0 or 1, local indices.
 #[derive(Debug, Clone, Copy)]
 struct Readout {
     state: usize,
     plane: usize,
     quantity: Quantity,
+}
+
+/// Which (u, θ) each frame holds.
+#[derive(Debug, Clone)]
+struct FrameKeys {
+    len: usize,
+    bits: Vec<u64>,
+    valid: [bool; FRAMES],
+    next: usize,
 }
 
 /// The stage list and its two planes (NB = 0 when the planes are coupled into one).
@@ -182,36 +236,33 @@ pub struct Engine<const NA: usize, const NB: usize> {
     readouts: Vec<Readout>,
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
+    frames: FrameKeys,
 }
 
 impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     /// Builds the stages from the lattice at its current values; `slot_of[e]` is the variable
-    /// slot of element e, if it has one. The planes must be closed under every map.
+    /// slot of element e, if it has one; `key_len` = nu + ntheta. The planes must be closed under
+    /// every map.
     pub fn new(
         lattice: &Lattice,
         slot_of: &[Option<usize>],
         slots: usize,
+        key_len: usize,
         idx_a: [usize; NA],
         idx_b: [usize; NB],
     ) -> Result<Self> {
         let mut engine = Engine {
             stages: vec![],
-            a: Plane {
-                idx: idx_a,
-                fixed: vec![],
-                variable: vec![Affine::zeros(); slots],
-                states: vec![],
-                dots: vec![],
-            },
-            b: Plane {
-                idx: idx_b,
-                fixed: vec![],
-                variable: vec![Affine::zeros(); slots],
-                states: vec![],
-                dots: vec![],
-            },
+            a: Plane::new(idx_a),
+            b: Plane::new(idx_b),
             readouts: vec![],
             reads_at: vec![],
+            frames: FrameKeys {
+                len: key_len,
+                bits: vec![0; FRAMES * key_len],
+                valid: [false; FRAMES],
+                next: 0,
+            },
         };
         let last_read = lattice
             .measurements
@@ -246,15 +297,16 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 }
             }
         }
+        let width = engine.stages.len() + 1;
         engine.readouts = vec![
             Readout {
                 state: 0,
                 plane: 0,
-                quantity: Quantity::Mu(0)
+                quantity: Quantity::Mu(0),
             };
             lattice.measurements.len()
         ];
-        engine.reads_at = vec![vec![]; engine.stages.len() + 1];
+        engine.reads_at = vec![vec![]; width];
         for (state, i) in reads {
             let (plane, quantity) = engine.locate(lattice.measurements[i].quantity)?;
             engine.readouts[i] = Readout {
@@ -264,10 +316,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             };
             engine.reads_at[state].push(i);
         }
-        engine.a.states = vec![Moments::zeros(); engine.stages.len() + 1];
-        engine.b.states = vec![Moments::zeros(); engine.stages.len() + 1];
-        engine.a.dots = engine.a.states.clone();
-        engine.b.dots = engine.b.states.clone();
+        engine.a.allocate(slots, width);
+        engine.b.allocate(slots, width);
         Ok(engine)
     }
 
@@ -287,7 +337,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             }
             self.b.idx.iter().position(|&p| p == i).map(|k| (1, k))
         };
-        let missing = || Error::Unsupported(format!("{q:?} is not carried by the propagation planes"));
+        let missing =
+            || Error::Unsupported(format!("{q:?} is not carried by the propagation planes"));
         Ok(match q {
             Quantity::Sigma(i) => {
                 let (p, k) = find(i).ok_or_else(missing)?;
@@ -308,26 +359,67 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         })
     }
 
-    pub fn load_beam(&mut self, mu7: &Vec7, cov7: &Map7) {
-        self.a.states[0] = Moments::extract(mu7, cov7, &self.a.idx);
-        self.b.states[0] = Moments::extract(mu7, cov7, &self.b.idx);
+    /// The frame holding exactly this (u, θ), if any.
+    pub fn find(&self, key: &[f64]) -> Option<usize> {
+        let len = self.frames.len;
+        (0..FRAMES).find(|&f| {
+            self.frames.valid[f]
+                && self.frames.bits[f * len..(f + 1) * len]
+                    .iter()
+                    .zip(key)
+                    .all(|(b, k)| *b == k.to_bits())
+        })
     }
 
-    pub fn load_variable(&mut self, slot: usize, r: &Map7) {
-        self.a.variable[slot] = Affine::extract(r, &self.a.idx);
-        self.b.variable[slot] = Affine::extract(r, &self.b.idx);
+    /// The next frame to fill (round robin); invalid until [`Engine::commit`].
+    pub fn claim(&mut self) -> usize {
+        let f = self.frames.next;
+        self.frames.next = (f + 1) % FRAMES;
+        self.frames.valid[f] = false;
+        f
     }
 
-    pub fn forward(&mut self) {
-        self.a.forward(&self.stages);
-        self.b.forward(&self.stages);
+    /// Marks `frame` as holding the forward pass at `key`.
+    pub fn commit(&mut self, frame: usize, key: &[f64]) {
+        let len = self.frames.len;
+        for (b, k) in self.frames.bits[frame * len..(frame + 1) * len]
+            .iter_mut()
+            .zip(key)
+        {
+            *b = k.to_bits();
+        }
+        self.frames.valid[frame] = true;
     }
 
-    fn value(&self, r: &Readout) -> f64 {
+    pub fn load_beam(&mut self, frame: usize, mu7: &Vec7, cov7: &Map7) {
+        let (wa, wb) = (self.a.width, self.b.width);
+        self.a.states[frame * wa] = Moments::extract(mu7, cov7, &self.a.idx);
+        self.b.states[frame * wb] = Moments::extract(mu7, cov7, &self.b.idx);
+    }
+
+    /// The same incoming beam in every frame (when no beam key varies).
+    pub fn load_beam_everywhere(&mut self, mu7: &Vec7, cov7: &Map7) {
+        for f in 0..FRAMES {
+            self.load_beam(f, mu7, cov7);
+        }
+    }
+
+    pub fn load_variable(&mut self, frame: usize, slot: usize, r: &Map7) {
+        let (sa, sb) = (self.a.slots, self.b.slots);
+        self.a.variable[frame * sa + slot] = Affine::extract(r, &self.a.idx);
+        self.b.variable[frame * sb + slot] = Affine::extract(r, &self.b.idx);
+    }
+
+    pub fn forward(&mut self, frame: usize) {
+        self.a.forward(frame, &self.stages);
+        self.b.forward(frame, &self.stages);
+    }
+
+    fn value(&self, frame: usize, r: &Readout) -> f64 {
         let v = if r.plane == 0 {
-            read(&self.a.states[r.state], r.quantity)
+            read(self.a.state(frame, r.state), r.quantity)
         } else {
-            read(&self.b.states[r.state], r.quantity)
+            read(self.b.state(frame, r.state), r.quantity)
         };
         match r.quantity {
             Quantity::Sigma(_) => v.sqrt(),
@@ -335,37 +427,38 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         }
     }
 
-    /// The measurements after [`Engine::forward`].
-    pub fn outputs(&self, y: &mut [f64]) {
+    /// The measurements of a frame.
+    pub fn outputs(&self, frame: usize, y: &mut [f64]) {
         for (out, r) in y.iter_mut().zip(&self.readouts) {
-            *out = self.value(r);
+            *out = self.value(frame, r);
         }
     }
 
-    /// Reverse sweep after [`Engine::forward`]: from ȳ, adds each variable slot's 7×7 map
-    /// cotangent into `r_bars` and the incoming beam's (mū, cov̄) into `beam_bar`.
-    pub fn backward(
-        &self,
-        y_bar: &[f64],
-        r_bars: &mut [Map7],
-        beam_bar: &mut (Vec7, Map7),
-    ) -> Result<()> {
+    /// Reverse sweep of a frame from ȳ: leaves each variable slot's map cotangent for
+    /// [`Engine::slot_vjp`] and returns the incoming beam's (mū, cov̄).
+    pub fn backward(&mut self, frame: usize, y_bar: &[f64]) -> Result<(Vec7, Map7)> {
+        for bar in self.a.slot_bars.iter_mut() {
+            *bar = Affine::zeros();
+        }
+        for bar in self.b.slot_bars.iter_mut() {
+            *bar = Affine::zeros();
+        }
         let mut bar_a = Moments::<NA>::zeros();
         let mut bar_b = Moments::<NB>::zeros();
         let mut active = false;
-        for s in (0..=self.stages.len()).rev() {
+        for s in (0..self.a.width).rev() {
             for &i in &self.reads_at[s] {
                 if y_bar[i] == 0.0 {
                     continue;
                 }
                 active = true;
-                let r = &self.readouts[i];
+                let r = self.readouts[i];
                 let weight = match r.quantity {
                     Quantity::Sigma(_) => {
-                        let sigma = self.value(r);
+                        let sigma = self.value(frame, &r);
                         if !(sigma > 0.0) {
                             return Err(Error::Numerical(format!(
-                                "measurement {i} is a beam size of {sigma}: its derivative is infinite"
+                                "beamline: measurement {i} is a beam size of {sigma}: its derivative is infinite"
                             )));
                         }
                         0.5 / sigma
@@ -383,27 +476,30 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 continue;
             }
             let stage = self.stages[s - 1];
-            match stage {
-                Stage::Variable(slot) => {
-                    self.a
-                        .backward_stage(s - 1, stage, &mut bar_a, Some(&mut r_bars[slot]));
-                    self.b
-                        .backward_stage(s - 1, stage, &mut bar_b, Some(&mut r_bars[slot]));
-                }
-                Stage::Fixed(_) => {
-                    self.a.backward_stage(s - 1, stage, &mut bar_a, None);
-                    self.b.backward_stage(s - 1, stage, &mut bar_b, None);
-                }
-            }
+            self.a.backward_stage(frame, s - 1, stage, &mut bar_a);
+            self.b.backward_stage(frame, s - 1, stage, &mut bar_b);
         }
+        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
         bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
-        Ok(())
+        Ok(beam_bar)
     }
 
-    /// Forward-mode sweep after [`Engine::forward`]: ẏ from each slot's map tangent (`None` when
-    /// the slot does not move) and the incoming beam's tangent.
-    pub fn tangent(&mut self, r_dots: &[Option<Map7>], beam_dot: &(Vec7, Map7), y_dot: &mut [f64]) {
+    /// After [`Engine::backward`]: ⟨R̄ of `slot`, dR⟩ for a 7×7 map derivative dR, over the
+    /// entries the planes carry (the others cannot reach a measurement).
+    pub fn slot_vjp(&self, slot: usize, d: &Map7) -> f64 {
+        self.a.slot_dot(slot, d) + self.b.slot_dot(slot, d)
+    }
+
+    /// Forward-mode sweep of a frame: ẏ from each slot's map tangent (`None` when the slot does
+    /// not move) and the incoming beam's tangent.
+    pub fn tangent(
+        &mut self,
+        frame: usize,
+        r_dots: &[Option<Map7>],
+        beam_dot: &(Vec7, Map7),
+        y_dot: &mut [f64],
+    ) {
         self.a.dots[0] = Moments::extract(&beam_dot.0, &beam_dot.1, &self.a.idx);
         self.b.dots[0] = Moments::extract(&beam_dot.0, &beam_dot.1, &self.b.idx);
         for (s, &stage) in self.stages.iter().enumerate() {
@@ -411,8 +507,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 Stage::Variable(slot) => r_dots[slot].as_ref(),
                 Stage::Fixed(_) => None,
             };
-            self.a.tangent_stage(s, stage, r_dot);
-            self.b.tangent_stage(s, stage, r_dot);
+            self.a.tangent_stage(frame, s, stage, r_dot);
+            self.b.tangent_stage(frame, s, stage, r_dot);
         }
         for (out, r) in y_dot.iter_mut().zip(&self.readouts) {
             let dot = if r.plane == 0 {
@@ -421,7 +517,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 read(&self.b.dots[r.state], r.quantity)
             };
             *out = match r.quantity {
-                Quantity::Sigma(_) => 0.5 * dot / self.value(r),
+                Quantity::Sigma(_) => 0.5 * dot / self.value(frame, r),
                 _ => dot,
             };
         }

@@ -82,7 +82,7 @@ pub struct BeamlinePlant {
     beam_check: BeamCheck,
     propagation: Propagation,
     // Scratch, sized once.
-    r_bars: Vec<Map7>,
+    key: Vec<f64>,
     r_dots: Vec<Option<Map7>>,
     derivatives: Vec<Map7>,
     unit: Vec<f64>,
@@ -133,10 +133,11 @@ impl BeamlinePlant {
             named.element.optics().couples_planes(&varied)
         });
         let n = slots.len();
+        let key_len = lattice.inputs.len() + lattice.parameters.len();
         let mut propagation = if coupled {
-            Propagation::Coupled(Engine::new(&lattice, &slot_of, n, [0, 1, 2, 3, 5], [])?)
+            Propagation::Coupled(Engine::new(&lattice, &slot_of, n, key_len, [0, 1, 2, 3, 5], [])?)
         } else {
-            Propagation::Planes(Engine::new(&lattice, &slot_of, n, [0, 1, 5], [2, 3])?)
+            Propagation::Planes(Engine::new(&lattice, &slot_of, n, key_len, [0, 1, 5], [2, 3])?)
         };
         let beam_check = if lattice.beam.is_diagonal()
             && beam_keys.iter().all(|(k, _)| !matches!(k, BeamKey::Cov(..)))
@@ -146,7 +147,7 @@ impl BeamlinePlant {
             BeamCheck::Cholesky
         };
         let (mu, cov) = beam_moments(&lattice.beam);
-        with_engine!(&mut propagation, e => e.load_beam(&mu, &cov));
+        with_engine!(&mut propagation, e => e.load_beam_everywhere(&mu, &cov));
         let pairs: usize = slots.iter().map(|s| s.keys.len()).sum();
         Ok(BeamlinePlant {
             dims: Dims {
@@ -158,7 +159,7 @@ impl BeamlinePlant {
             nominal_input,
             nominal_theta,
             beam_check,
-            r_bars: vec![Map7::zeros(); n],
+            key: Vec::with_capacity(key_len),
             r_dots: vec![None; n],
             derivatives: vec![Map7::zeros(); pairs],
             unit: vec![0.0; lattice.measurements.len()],
@@ -200,16 +201,30 @@ impl BeamlinePlant {
         self.lattice.path_name(path)
     }
 
-    /// Writes u and θ into the varied elements and the beam, rebuilds their maps, and runs the
-    /// forward propagation.
-    fn load_and_forward(&mut self, u: &[f64], theta: &[f64]) -> Result<()> {
-        for (s, slot) in self.slots.iter().enumerate() {
+    /// Writes u and θ into the varied elements and the beam and returns the frame holding the
+    /// forward pass at (u, θ): a kept one, or a new one (maps rebuilt, propagation run).
+    fn prepare(&mut self, u: &[f64], theta: &[f64]) -> Result<usize> {
+        // The element and beam values are written even on a hit: the derivatives read them.
+        for slot in &self.slots {
             let optics = self.lattice.elements[slot.element].element.optics_mut();
             for &(key, source) in &slot.keys {
                 optics.set(key, source.read(u, theta));
             }
+        }
+        for &(key, source) in &self.beam_keys {
+            self.lattice.beam.set(key, source.read(u, theta));
+        }
+        self.key.clear();
+        self.key.extend_from_slice(u);
+        self.key.extend_from_slice(theta);
+        if let Some(frame) = with_engine!(&self.propagation, e => e.find(&self.key)) {
+            return Ok(frame);
+        }
+        let frame = with_engine!(&mut self.propagation, e => e.claim());
+        for (s, slot) in self.slots.iter().enumerate() {
+            let named = &self.lattice.elements[slot.element];
+            let optics = named.element.optics();
             if let Err((key, why)) = optics.validate() {
-                let named = &self.lattice.elements[slot.element];
                 return Err(Error::InvalidArgument(format!(
                     "beamline: {}.{}: {why}",
                     named.name,
@@ -217,11 +232,11 @@ impl BeamlinePlant {
                 )));
             }
             let r = optics.map(&self.lattice.rel);
-            with_engine!(&mut self.propagation, e => e.load_variable(s, &r));
+            with_engine!(&mut self.propagation, e => e.load_variable(frame, s, &r));
         }
         if !self.beam_keys.is_empty() {
             for &(key, source) in &self.beam_keys {
-                let value = source.read(u, theta);
+                let value = self.lattice.beam.get(key);
                 if matches!(key, BeamKey::Sigma(_)) && !(value > 0.0) {
                     return Err(Error::InvalidArgument(format!(
                         "beamline: {} ({}) = {value}: a beam size must be > 0",
@@ -229,7 +244,6 @@ impl BeamlinePlant {
                         self.path_of(source)
                     )));
                 }
-                self.lattice.beam.set(key, value);
             }
             if self.beam_check == BeamCheck::Cholesky {
                 self.lattice
@@ -238,16 +252,20 @@ impl BeamlinePlant {
                     .map_err(|why| Error::InvalidArgument(format!("beamline: beam: {why}")))?;
             }
             let (mu, cov) = beam_moments(&self.lattice.beam);
-            with_engine!(&mut self.propagation, e => e.load_beam(&mu, &cov));
+            with_engine!(&mut self.propagation, e => e.load_beam(frame, &mu, &cov));
         }
-        with_engine!(&mut self.propagation, e => e.forward());
-        Ok(())
+        with_engine!(&mut self.propagation, e => {
+            e.forward(frame);
+            e.commit(frame, &self.key);
+        });
+        Ok(frame)
     }
 
-    /// One reverse sweep from ȳ after `load_and_forward`; uses `self.derivatives` when
-    /// `precomputed`, else evaluates each map derivative on the fly.
+    /// One reverse sweep of `frame` from ȳ; uses `self.derivatives` when `precomputed`, else
+    /// evaluates each map derivative on the fly.
     fn reverse(
         &mut self,
+        frame: usize,
         y_bar: &[f64],
         u_bar: &mut [f64],
         theta_bar: &mut [f64],
@@ -255,20 +273,17 @@ impl BeamlinePlant {
     ) -> Result<()> {
         u_bar.fill(0.0);
         theta_bar.fill(0.0);
-        for r in self.r_bars.iter_mut() {
-            *r = Map7::zeros();
-        }
-        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
-        with_engine!(&self.propagation, e => e.backward(y_bar, &mut self.r_bars, &mut beam_bar))?;
+        let beam_bar = with_engine!(&mut self.propagation, e => e.backward(frame, y_bar))?;
         let rel = self.lattice.rel;
         let mut pair = 0;
         for (s, slot) in self.slots.iter().enumerate() {
             let optics = self.lattice.elements[slot.element].element.optics();
             for &(key, source) in &slot.keys {
                 let bar = if precomputed {
-                    self.r_bars[s].dot(&self.derivatives[pair])
+                    with_engine!(&self.propagation, e => e.slot_vjp(s, &self.derivatives[pair]))
                 } else {
-                    optics.map_vjp(&rel, &self.r_bars[s], key)
+                    let d = optics.map_derivative(&rel, key);
+                    with_engine!(&self.propagation, e => e.slot_vjp(s, &d))
                 };
                 pair += 1;
                 write(source, bar, u_bar, theta_bar);
@@ -291,7 +306,7 @@ impl BeamlinePlant {
         j_theta: &mut [f64],
     ) -> Result<()> {
         let Dims { nu, ny, ntheta, .. } = self.dims;
-        self.load_and_forward(u, theta)?;
+        let frame = self.prepare(u, theta)?;
         let rel = self.lattice.rel;
         let mut pair = 0;
         for slot in &self.slots {
@@ -306,6 +321,7 @@ impl BeamlinePlant {
             unit.fill(0.0);
             unit[i] = 1.0;
             let result = self.reverse(
+                frame,
                 &unit,
                 &mut j_u[i * nu..(i + 1) * nu],
                 &mut j_theta[i * ntheta..(i + 1) * ntheta],
@@ -357,8 +373,8 @@ impl Plant for BeamlinePlant {
         _x_next: &mut [f64],
         y: &mut [f64],
     ) -> Result<()> {
-        self.load_and_forward(u, theta)?;
-        with_engine!(&self.propagation, e => e.outputs(y));
+        let frame = self.prepare(u, theta)?;
+        with_engine!(&self.propagation, e => e.outputs(frame, y));
         Ok(())
     }
 
@@ -373,8 +389,8 @@ impl Plant for BeamlinePlant {
         u_bar: &mut [f64],
         theta_bar: &mut [f64],
     ) -> Result<()> {
-        self.load_and_forward(u, theta)?;
-        self.reverse(y_bar, u_bar, theta_bar, false)
+        let frame = self.prepare(u, theta)?;
+        self.reverse(frame, y_bar, u_bar, theta_bar, false)
     }
 
     fn step_jvp(
@@ -388,7 +404,7 @@ impl Plant for BeamlinePlant {
         _x_next_dot: &mut [f64],
         y_dot: &mut [f64],
     ) -> Result<()> {
-        self.load_and_forward(u, theta)?;
+        let frame = self.prepare(u, theta)?;
         let rel = self.lattice.rel;
         for (s, slot) in self.slots.iter().enumerate() {
             let optics = self.lattice.elements[slot.element].element.optics();
@@ -411,7 +427,7 @@ impl Plant for BeamlinePlant {
                 beam_dot.1 += cov * dot;
             }
         }
-        with_engine!(&mut self.propagation, e => e.tangent(&self.r_dots, &beam_dot, y_dot));
+        with_engine!(&mut self.propagation, e => e.tangent(frame, &self.r_dots, &beam_dot, y_dot));
         Ok(())
     }
 

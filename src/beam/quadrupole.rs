@@ -42,6 +42,9 @@ impl Quadrupole {
 pub fn quadrupole_map(q: &Quadrupole, rel: &Relativistic) -> Map7 {
     let body = body_map(q.length, q.k1, 0.0, rel);
     let [dx, dy] = q.misalignment;
+    if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
+        return body;
+    }
     misaligned(&tilted(&body, q.tilt), dx, dy)
 }
 
@@ -52,6 +55,9 @@ pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -
         Key::Length | Key::K1 => {
             let (d_length, d_k1) = if key == Key::Length { (1.0, 0.0) } else { (0.0, 1.0) };
             let d_body = body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0);
+            if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
+                return d_body;
+            }
             misaligned_jvp(&tilted_jvp(&d_body, q.tilt), dx, dy)
         }
         Key::Tilt => {
