@@ -22,7 +22,11 @@ fn plant_config() -> Value {
 }
 
 fn vector(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
 }
 
 fn matrix(v: &Value) -> Vec<Vec<f64>> {
@@ -76,7 +80,11 @@ fn the_eight_sizes_match_cheetah_to_1e_12_relative_in_all_six_cases() {
         for (k, (a, b)) in y.iter().zip(&expected).enumerate() {
             let rel = (a - b).abs() / b.abs();
             worst = worst.max(rel);
-            assert!(rel <= 1e-12, "{} y[{k}]: {a} vs {b} (rel {rel:e})", case["label"]);
+            assert!(
+                rel <= 1e-12,
+                "{} y[{k}]: {a} vs {b} (rel {rel:e})",
+                case["label"]
+            );
         }
     }
     eprintln!("worst size error vs Cheetah: {worst:e} relative");
@@ -89,7 +97,11 @@ fn assert_jacobian(label: &str, what: &str, ours: &[f64], theirs: &[Vec<f64>], w
         for (j, &t) in row.iter().enumerate() {
             let o = ours[i * cols + j];
             // Structural zeros (a downstream magnet cannot move an upstream size) must be exact.
-            let rel = if t == 0.0 { (o != 0.0) as u8 as f64 } else { (o - t).abs() / t.abs() };
+            let rel = if t == 0.0 {
+                (o != 0.0) as u8 as f64
+            } else {
+                (o - t).abs() / t.abs()
+            };
             *worst = worst.max(rel);
             assert!(
                 rel <= 1e-9,
@@ -111,14 +123,29 @@ fn jacobians_from_reverse_mode_match_cheetah_autograd_to_1e_9() {
         let mut j_theta = vec![0.0; 8 * 4];
         plant.jacobian(&u, &theta, &mut j_u, &mut j_theta).unwrap();
         assert_jacobian(&label, "J_u", &j_u, &matrix(&case["J_u"]), &mut worst);
-        assert_jacobian(&label, "J_theta", &j_theta, &matrix(&case["J_theta"]), &mut worst);
+        assert_jacobian(
+            &label,
+            "J_theta",
+            &j_theta,
+            &matrix(&case["J_theta"]),
+            &mut worst,
+        );
         // The same rows through the Plant trait's VJP.
         for i in 0..8 {
             let mut y_bar = vec![0.0; 8];
             y_bar[i] = 1.0;
             let (mut u_bar, mut theta_bar) = (vec![0.0; 7], vec![0.0; 4]);
             plant
-                .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+                .step_vjp(
+                    &[],
+                    &u,
+                    &theta,
+                    &[],
+                    &y_bar,
+                    &mut [],
+                    &mut u_bar,
+                    &mut theta_bar,
+                )
                 .unwrap();
             assert_eq!(&u_bar[..], &j_u[i * 7..(i + 1) * 7]);
             assert_eq!(&theta_bar[..], &j_theta[i * 4..(i + 1) * 4]);
@@ -147,7 +174,16 @@ fn jacobians_from_forward_mode_match_cheetah_autograd_to_1e_9() {
             }
             let mut y_dot = vec![0.0; 8];
             plant
-                .step_jvp(&[], &u, &theta, &[], &u_dot, &theta_dot, &mut [], &mut y_dot)
+                .step_jvp(
+                    &[],
+                    &u,
+                    &theta,
+                    &[],
+                    &u_dot,
+                    &theta_dot,
+                    &mut [],
+                    &mut y_dot,
+                )
                 .unwrap();
             for i in 0..8 {
                 if col < 7 {
@@ -158,7 +194,13 @@ fn jacobians_from_forward_mode_match_cheetah_autograd_to_1e_9() {
             }
         }
         assert_jacobian(&label, "J_u", &j_u, &matrix(&case["J_u"]), &mut worst);
-        assert_jacobian(&label, "J_theta", &j_theta, &matrix(&case["J_theta"]), &mut worst);
+        assert_jacobian(
+            &label,
+            "J_theta",
+            &j_theta,
+            &matrix(&case["J_theta"]),
+            &mut worst,
+        );
     }
     eprintln!("worst Jacobian error vs Cheetah (forward mode): {worst:e} relative");
 }

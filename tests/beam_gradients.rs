@@ -52,8 +52,23 @@ const QUANTITIES: [&str; 10] = [
 ];
 
 const BEAM_KEYS: [&str; 17] = [
-    "mu_x", "mu_px", "mu_y", "mu_py", "mu_tau", "mu_p", "sigma_x", "sigma_px", "sigma_y",
-    "sigma_py", "sigma_tau", "sigma_p", "cov_x_px", "cov_y_py", "cov_tau_p", "cov_x_p", "cov_px_p",
+    "mu_x",
+    "mu_px",
+    "mu_y",
+    "mu_py",
+    "mu_tau",
+    "mu_p",
+    "sigma_x",
+    "sigma_px",
+    "sigma_y",
+    "sigma_py",
+    "sigma_tau",
+    "sigma_p",
+    "cov_x_px",
+    "cov_y_py",
+    "cov_tau_p",
+    "cov_x_p",
+    "cov_px_p",
 ];
 
 /// The numeric keys of each element type that a random lattice varies.
@@ -62,7 +77,15 @@ fn keys_of(type_name: &str) -> &'static [&'static str] {
         "drift" => &["length"],
         "quadrupole" => &["length", "k1", "tilt", "misalignment_x", "misalignment_y"],
         "dipole" | "rbend" => &[
-            "length", "angle", "k1", "e1", "e2", "fint", "fint_exit", "gap", "tilt",
+            "length",
+            "angle",
+            "k1",
+            "e1",
+            "e2",
+            "fint",
+            "fint_exit",
+            "gap",
+            "tilt",
         ],
         "horizontal_corrector" | "vertical_corrector" => &["length", "angle"],
         "solenoid" => &["length", "k", "misalignment_x", "misalignment_y"],
@@ -166,7 +189,8 @@ fn random_case(seed: u64, coupled: bool) -> Case {
                 varied.push((t.to_string(), key.to_string()));
             }
         }
-        elements.push(json!({"type": "drift", "name": format!("D{n}"), "length": rng.range(0.3, 1.5)}));
+        elements
+            .push(json!({"type": "drift", "name": format!("D{n}"), "length": rng.range(0.3, 1.5)}));
         if n % 3 == 2 || n + 1 == types.len() {
             let marker = format!("M{n}");
             let kind = ["marker", "screen", "bpm"][n % 3];
@@ -268,7 +292,11 @@ fn check_against_central_differences(case: &Case) {
         x[k] = x0 - h;
         let minus = eval(&mut plant, &x[..dims.nu], &x[dims.nu..]);
         x[k] = x0;
-        let fd: Vec<f64> = plus.iter().zip(&minus).map(|(p, m)| (p - m) / (2.0 * h)).collect();
+        let fd: Vec<f64> = plus
+            .iter()
+            .zip(&minus)
+            .map(|(p, m)| (p - m) / (2.0 * h))
+            .collect();
         let (mut u_dot, mut theta_dot) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         if k < dims.nu {
             u_dot[k] = 1.0;
@@ -301,7 +329,16 @@ fn check_against_central_differences(case: &Case) {
         y_bar[i] = 1.0;
         let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         plant
-            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+            .step_vjp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
             .unwrap();
         for (k, bar) in u_bar.iter().chain(&theta_bar).enumerate() {
             let col = &columns[k];
@@ -354,11 +391,12 @@ fn element_map_derivatives_match_central_differences_for_every_key() {
                     let key = Key::from_name(key_name).unwrap();
                     let analytic = base.optics().map_derivative(&rel, key);
                     let value = base.optics().get(key);
-                    let h = 1e-6 * value.abs().max(if key_name.contains("misalignment") {
-                        1e-3
-                    } else {
-                        1.0
-                    });
+                    let h = 1e-6
+                        * value.abs().max(if key_name.contains("misalignment") {
+                            1e-3
+                        } else {
+                            1.0
+                        });
                     let mut plus = base.clone();
                     plus.optics_mut().set(key, value + h);
                     let mut minus = base.clone();
@@ -384,7 +422,10 @@ fn plant_gradients_match_central_differences_without_coupling() {
     for seed in 0..6 {
         let case = random_case(1000 + seed, false);
         let plant = BeamlinePlant::from_config(&case.config).unwrap();
-        assert!(plant.planes_decoupled(), "seed {seed}: expected decoupled planes");
+        assert!(
+            plant.planes_decoupled(),
+            "seed {seed}: expected decoupled planes"
+        );
         covered.extend(case.varied.iter().cloned());
         check_against_central_differences(&case);
     }
@@ -397,7 +438,10 @@ fn plant_gradients_match_central_differences_with_tilts_and_solenoids() {
     for seed in 0..6 {
         let case = random_case(2000 + seed, true);
         let plant = BeamlinePlant::from_config(&case.config).unwrap();
-        assert!(!plant.planes_decoupled(), "seed {seed}: expected a coupled lattice");
+        assert!(
+            !plant.planes_decoupled(),
+            "seed {seed}: expected a coupled lattice"
+        );
         covered.extend(case.varied.iter().cloned());
         check_against_central_differences(&case);
     }
@@ -490,7 +534,16 @@ fn taylor_remainder_shrinks_at_second_order() {
         let y0 = eval(&mut plant, &u, &theta);
         let mut jv = vec![0.0; dims.ny];
         plant
-            .step_jvp(&[], &u, &theta, &[], &v[..dims.nu], &v[dims.nu..], &mut [], &mut jv)
+            .step_jvp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &v[..dims.nu],
+                &v[dims.nu..],
+                &mut [],
+                &mut jv,
+            )
             .unwrap();
         let y_bar: Vec<f64> = (0..dims.ny).map(|_| rng.signed(0.5, 1.0)).collect();
         let remainder = |plant: &mut BeamlinePlant, t: f64| -> f64 {
@@ -516,7 +569,10 @@ fn taylor_remainder_shrinks_at_second_order() {
         // Second order: halving t divides the remainder by 4 (3.5..4.5 allows the third-order
         // term at the largest t).
         for r in &ratios {
-            assert!((3.5..4.5).contains(r), "seed {seed}: remainder ratios {ratios:?}");
+            assert!(
+                (3.5..4.5).contains(r),
+                "seed {seed}: remainder ratios {ratios:?}"
+            );
         }
     }
 }
@@ -531,19 +587,43 @@ fn vjp_and_jvp_satisfy_the_dot_product_identity() {
         let theta = plant.nominal_theta();
         let mut rng = Rng(seed + 7);
         let u_dot: Vec<f64> = (0..dims.nu).map(|_| rng.signed(0.1, 1.0)).collect();
-        let theta_dot: Vec<f64> = (0..dims.ntheta).map(|_| rng.signed(0.1, 1.0) * 1e-4).collect();
+        let theta_dot: Vec<f64> = (0..dims.ntheta)
+            .map(|_| rng.signed(0.1, 1.0) * 1e-4)
+            .collect();
         let y_bar: Vec<f64> = (0..dims.ny).map(|_| rng.signed(0.1, 1.0)).collect();
         let mut y_dot = vec![0.0; dims.ny];
         plant
-            .step_jvp(&[], &u, &theta, &[], &u_dot, &theta_dot, &mut [], &mut y_dot)
+            .step_jvp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &u_dot,
+                &theta_dot,
+                &mut [],
+                &mut y_dot,
+            )
             .unwrap();
         let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         plant
-            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+            .step_vjp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
             .unwrap();
         let lhs: f64 = y_bar.iter().zip(&y_dot).map(|(a, b)| a * b).sum();
         let rhs: f64 = u_bar.iter().zip(&u_dot).map(|(a, b)| a * b).sum::<f64>()
-            + theta_bar.iter().zip(&theta_dot).map(|(a, b)| a * b).sum::<f64>();
+            + theta_bar
+                .iter()
+                .zip(&theta_dot)
+                .map(|(a, b)| a * b)
+                .sum::<f64>();
         let terms: f64 = y_bar.iter().zip(&y_dot).map(|(a, b)| (a * b).abs()).sum();
         assert!(
             (lhs - rhs).abs() <= 1e-10 * terms,

@@ -71,7 +71,11 @@ fn a_short_quadrupole_is_a_thin_lens_of_focal_length_one_over_k1_l() {
         // Thick lens: R10 = −√k1 sin(√k1 L) = −(1/f)(1 − k1 L²/6 + …); the thin-lens limit is
         // approached at first order in L/f.
         let thick = -(k1.sqrt()) * (k1.sqrt() * l).sin();
-        assert!(close(r[(1, 0)], thick, 1e-13), "L={l}: {} vs {thick}", r[(1, 0)]);
+        assert!(
+            close(r[(1, 0)], thick, 1e-13),
+            "L={l}: {} vs {thick}",
+            r[(1, 0)]
+        );
         assert!(close(r[(1, 0)], -1.0 / f, l / f), "L={l}: {}", r[(1, 0)]);
         // Defocusing in y with the same focal length.
         assert!(close(r[(3, 2)], 1.0 / f, l / f));
@@ -91,7 +95,11 @@ fn a_short_quadrupole_is_a_thin_lens_of_focal_length_one_over_k1_l() {
         .unwrap();
         let mut y = [0.0];
         plant.step(&[], &[k1], &[], &mut [], &mut y).unwrap();
-        assert!(y[0].abs() <= x0 * l / f, "L={l}: ray at {} m at the focus", y[0]);
+        assert!(
+            y[0].abs() <= x0 * l / f,
+            "L={l}: ray at {} m at the focus",
+            y[0]
+        );
     }
 }
 
@@ -101,7 +109,11 @@ fn a_pure_sector_bend_has_the_textbook_dispersion() {
     let (r, rel) = map_of(json!({"type": "dipole", "name": "B", "length": l, "angle": angle}));
     let rho = l / angle;
     // R16 = ρ(1 − cos θ), R26 = sin θ, in momentum deviation; p is an energy deviation, so /β.
-    assert!(close(r[(0, 5)], rho * (1.0 - angle.cos()) / rel.beta, 1e-14));
+    assert!(close(
+        r[(0, 5)],
+        rho * (1.0 - angle.cos()) / rel.beta,
+        1e-14
+    ));
     assert!(close(r[(1, 5)], angle.sin() / rel.beta, 1e-14));
     assert!(close(r[(0, 0)], angle.cos(), 1e-15));
     assert!(close(r[(0, 1)], rho * angle.sin(), 1e-15));
@@ -117,14 +129,22 @@ fn a_pure_sector_bend_has_the_textbook_dispersion() {
 fn a_quadrupole_tilted_by_a_quarter_pi_is_a_skew_quadrupole() {
     let (l, k1) = (0.3, 2.2);
     let (b, _) = map_of(json!({"type": "quadrupole", "name": "Q", "length": l, "k1": k1}));
-    let (r, _) = map_of(json!({"type": "quadrupole", "name": "Q", "length": l, "k1": k1,
-                               "tilt": std::f64::consts::FRAC_PI_4}));
+    let (r, _) = map_of(
+        json!({"type": "quadrupole", "name": "Q", "length": l, "k1": k1,
+                               "tilt": std::f64::consts::FRAC_PI_4}),
+    );
     // Rot(π/4)ᵀ diag(Bx, By) Rot(π/4): diagonal blocks (Bx + By)/2, off-diagonal (Bx − By)/2.
     for i in 0..2 {
         for j in 0..2 {
             let (bx, by) = (b[(i, j)], b[(i + 2, j + 2)]);
-            assert!((r[(i, j)] - 0.5 * (bx + by)).abs() < 1e-15, "x block [{i}][{j}]");
-            assert!((r[(i + 2, j + 2)] - 0.5 * (bx + by)).abs() < 1e-15, "y block");
+            assert!(
+                (r[(i, j)] - 0.5 * (bx + by)).abs() < 1e-15,
+                "x block [{i}][{j}]"
+            );
+            assert!(
+                (r[(i + 2, j + 2)] - 0.5 * (bx + by)).abs() < 1e-15,
+                "y block"
+            );
             assert!((r[(i, j + 2)] - 0.5 * (bx - by)).abs() < 1e-15, "x-y block");
             assert!((r[(i + 2, j)] - 0.5 * (bx - by)).abs() < 1e-15, "y-x block");
         }
@@ -156,8 +176,16 @@ fn misalignment_moves_only_the_centroid() {
                {"type": "drift", "name": "D", "length": 1.2},
                {"type": "marker", "name": "M"}])
     };
-    let measurements = json!(["M.sigma_x", "M.sigma_y", "M.cov_x_px", "M.cov_y_py", "M.mu_x",
-                              "M.mu_y", "M.mu_px", "M.mu_py"]);
+    let measurements = json!([
+        "M.sigma_x",
+        "M.sigma_y",
+        "M.cov_x_px",
+        "M.cov_y_py",
+        "M.mu_x",
+        "M.mu_y",
+        "M.mu_px",
+        "M.mu_py"
+    ]);
     let mut aligned = BeamlinePlant::from_config(&config(
         elements(0.0, 0.0),
         plain_beam(),
@@ -193,11 +221,15 @@ fn misalignment_moves_only_the_centroid() {
 
 #[test]
 fn a_corrector_kicks_at_its_exit_without_a_half_kick_offset() {
-    let (r, _) = map_of(json!({"type": "horizontal_corrector", "name": "H", "length": 0.2,
-                               "angle": 1e-3}));
+    let (r, _) = map_of(
+        json!({"type": "horizontal_corrector", "name": "H", "length": 0.2,
+                               "angle": 1e-3}),
+    );
     assert_eq!((r[(1, 6)], r[(0, 6)], r[(0, 1)]), (1e-3, 0.0, 0.2));
-    let (r, _) = map_of(json!({"type": "vertical_corrector", "name": "V", "length": 0.2,
-                               "angle": -2e-3}));
+    let (r, _) = map_of(
+        json!({"type": "vertical_corrector", "name": "V", "length": 0.2,
+                               "angle": -2e-3}),
+    );
     assert_eq!((r[(3, 6)], r[(2, 6)], r[(1, 6)]), (-2e-3, 0.0, 0.0));
 }
 
@@ -218,8 +250,10 @@ fn a_solenoid_without_field_is_a_drift_and_with_field_rotates_by_kl() {
 
 #[test]
 fn a_sextupole_is_a_drift_at_first_order() {
-    let (s, _) = map_of(json!({"type": "sextupole", "name": "S", "length": 0.25, "k2": 30.0,
-                               "tilt": 0.3, "misalignment": [1e-3, 1e-3]}));
+    let (s, _) = map_of(
+        json!({"type": "sextupole", "name": "S", "length": 0.25, "k2": 30.0,
+                               "tilt": 0.3, "misalignment": [1e-3, 1e-3]}),
+    );
     let (d, _) = map_of(json!({"type": "drift", "name": "S", "length": 0.25}));
     assert_eq!(s, d);
 }
@@ -228,7 +262,11 @@ fn a_sextupole_is_a_drift_at_first_order() {
 fn species_and_energy_set_beta_and_gamma() {
     let e = Relativistic::new(5e8, &Species::ELECTRON).unwrap();
     assert!(close(e.gamma, 5e8 / 510_998.950_69, 1e-15));
-    assert!(close(e.beta, (1.0 - 1.0 / (e.gamma * e.gamma)).sqrt(), 1e-15));
+    assert!(close(
+        e.beta,
+        (1.0 - 1.0 / (e.gamma * e.gamma)).sqrt(),
+        1e-15
+    ));
     // Kinetic energy in the config: total = kinetic + mass.
     let (_, rel) = map_of(json!({"type": "drift", "name": "D", "length": 1.0}));
     assert_eq!(rel.energy_ev, 1e8 + PROTON_MASS_EV);

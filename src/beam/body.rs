@@ -107,7 +107,8 @@ pub fn body_map(length: f64, k1: f64, hx: f64, rel: &Relativistic) -> Map7 {
     r[(1, 5)] = bend_sine;
     r[(4, 0)] = bend_sine;
     r[(4, 1)] = dispersion;
-    r[(4, 5)] = hx * hx * l2 * length * cx[3] / (beta * beta) - length * rel.igamma2 / (beta * beta);
+    r[(4, 5)] =
+        hx * hx * l2 * length * cx[3] / (beta * beta) - length * rel.igamma2 / (beta * beta);
     r
 }
 
@@ -151,8 +152,7 @@ pub fn body_map_jvp(
     // dispersion terms
     let d_dispersion =
         (d_hx * l2 * cx[2] + hx * 2.0 * length * d_length * cx[2] + hx * l2 * dcx[2] * d_zx) / beta;
-    let d_bend_sine =
-        (d_hx * length * cx[1] + hx * d_length * cx[1] + hx * length * d_c1x) / beta;
+    let d_bend_sine = (d_hx * length * cx[1] + hx * d_length * cx[1] + hx * length * d_c1x) / beta;
     r[(0, 5)] = d_dispersion;
     r[(1, 5)] = d_bend_sine;
     r[(4, 0)] = d_bend_sine;
@@ -185,7 +185,12 @@ mod tests {
             let s = stumpff(z);
             let c = closed_form(z);
             for k in 0..4 {
-                assert!((s[k] - c[k]).abs() < 1e-15, "z={z} k={k}: {} vs {}", s[k], c[k]);
+                assert!(
+                    (s[k] - c[k]).abs() < 1e-15,
+                    "z={z} k={k}: {} vs {}",
+                    s[k],
+                    c[k]
+                );
             }
         }
         let below = stumpff(1.0 - 1e-15);

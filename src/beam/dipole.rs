@@ -52,7 +52,10 @@ impl Dipole {
             rbend,
         };
         if dipole.gap < 0.0 {
-            return Err(obj.error("gap", format!("must be ≥ 0 (the full gap), got {}", dipole.gap)));
+            return Err(obj.error(
+                "gap",
+                format!("must be ≥ 0 (the full gap), got {}", dipole.gap),
+            ));
         }
         Ok(dipole)
     }
@@ -229,7 +232,7 @@ impl Optics for Dipole {
         self.tilt != 0.0 || variable.contains(&Key::Tilt)
     }
     fn validate(&self) -> std::result::Result<(), (Key, String)> {
-        if !(self.length > 0.0) {
+        if self.length.is_nan() || self.length <= 0.0 {
             return Err((
                 Key::Length,
                 format!(
@@ -239,9 +242,13 @@ impl Optics for Dipole {
             ));
         }
         let (e1, e2) = self.faces();
-        let what = if self.rbend { " (with angle/2 added, rbend)" } else { "" };
+        let what = if self.rbend {
+            " (with angle/2 added, rbend)"
+        } else {
+            ""
+        };
         for (key, e) in [(Key::E1, e1), (Key::E2, e2)] {
-            if !(e.abs() < 0.5 * std::f64::consts::PI - 1e-9) {
+            if e.is_nan() || e.abs() >= 0.5 * std::f64::consts::PI - 1e-9 {
                 return Err((
                     key,
                     format!("pole-face angle{what} {e} rad must be inside (−π/2, π/2)"),

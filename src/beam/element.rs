@@ -238,7 +238,10 @@ pub(crate) fn read_misalignment(obj: &mut ConfigObject) -> Result<[f64; 2]> {
 pub fn unknown_key_message(element: &Element, key: &str) -> String {
     let keys: Vec<&str> = element.optics().keys().iter().map(|k| k.name()).collect();
     if keys.is_empty() {
-        format!("a {} has no numeric keys (asked for \"{key}\")", element.type_name())
+        format!(
+            "a {} has no numeric keys (asked for \"{key}\")",
+            element.type_name()
+        )
     } else {
         format!(
             "a {} has no key \"{key}\" (its keys: {})",

@@ -456,7 +456,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 let weight = match r.quantity {
                     Quantity::Sigma(_) => {
                         let sigma = self.value(frame, &r);
-                        if !(sigma > 0.0) {
+                        if sigma.is_nan() || sigma <= 0.0 {
                             return Err(Error::Numerical(format!(
                                 "beamline: measurement {i} is a beam size of {sigma}: its derivative is infinite"
                             )));

@@ -180,7 +180,12 @@ impl Lattice {
 
         // A varied fint_exit on a dipole that did not give one starts from fint and is independent
         // of it from then on.
-        for path in lattice.inputs.clone().iter().chain(lattice.parameters.clone().iter()) {
+        for path in lattice
+            .inputs
+            .clone()
+            .iter()
+            .chain(lattice.parameters.clone().iter())
+        {
             if let Path::Element {
                 index,
                 key: Key::FintExit,
@@ -196,7 +201,9 @@ impl Lattice {
 
     fn parse_path(&self, at: &str, text: &str, by_name: &HashMap<String, usize>) -> Result<Path> {
         let (owner, key) = text.split_once('.').ok_or_else(|| {
-            Error::Config(format!("{at}: \"{text}\" is not a path ELEMENT.key or beam.key"))
+            Error::Config(format!(
+                "{at}: \"{text}\" is not a path ELEMENT.key or beam.key"
+            ))
         })?;
         if owner == "beam" {
             return BeamKey::from_name(key).map(Path::Beam).ok_or_else(|| {
@@ -298,11 +305,13 @@ fn parse_measurement(
     elements: &[NamedElement],
 ) -> Result<Measurement> {
     let (owner, quantity) = text.split_once('.').ok_or_else(|| {
-        Error::Config(format!("{at}: \"{text}\" is not a measurement ELEMENT.quantity"))
+        Error::Config(format!(
+            "{at}: \"{text}\" is not a measurement ELEMENT.quantity"
+        ))
     })?;
-    let element = *by_name.get(owner).ok_or_else(|| {
-        Error::Config(format!("{at}: \"{text}\": no element named \"{owner}\""))
-    })?;
+    let element = *by_name
+        .get(owner)
+        .ok_or_else(|| Error::Config(format!("{at}: \"{text}\": no element named \"{owner}\"")))?;
     let _ = &elements[element];
     let quantity = QUANTITIES
         .iter()

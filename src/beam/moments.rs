@@ -69,7 +69,12 @@ impl Beam {
         };
         const MU: [&str; 6] = ["mu_x", "mu_px", "mu_y", "mu_py", "mu_tau", "mu_p"];
         const SIGMA: [&str; 6] = [
-            "sigma_x", "sigma_px", "sigma_y", "sigma_py", "sigma_tau", "sigma_p",
+            "sigma_x",
+            "sigma_px",
+            "sigma_y",
+            "sigma_py",
+            "sigma_tau",
+            "sigma_p",
         ];
         const COV: [&str; 5] = ["cov_x_px", "cov_y_py", "cov_tau_p", "cov_x_p", "cov_px_p"];
         for (i, key) in MU.iter().enumerate() {
@@ -118,11 +123,8 @@ impl Beam {
         let cov = beam_moments(self).1;
         let mut l = [[0.0f64; 6]; 6];
         for j in 0..6 {
-            let mut pivot = cov[(j, j)];
-            for k in 0..j {
-                pivot -= l[j][k] * l[j][k];
-            }
-            if !(pivot > 0.0) {
+            let pivot = cov[(j, j)] - l[j][..j].iter().map(|v| v * v).sum::<f64>();
+            if pivot.is_nan() || pivot <= 0.0 {
                 let mut involved = vec![format!("sigma_{}", COMPONENTS[j])];
                 for &(a, b) in &CORRELATIONS {
                     if (a == j || b == j) && self.correlations[correlation_slot(a, b)] != 0.0 {
@@ -138,10 +140,12 @@ impl Beam {
             let d = pivot.sqrt();
             l[j][j] = d;
             for i in j + 1..6 {
-                let mut v = cov[(i, j)];
-                for k in 0..j {
-                    v -= l[i][k] * l[j][k];
-                }
+                let v = cov[(i, j)]
+                    - l[i][..j]
+                        .iter()
+                        .zip(&l[j][..j])
+                        .map(|(a, b)| a * b)
+                        .sum::<f64>();
                 l[i][j] = v / d;
             }
         }

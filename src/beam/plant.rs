@@ -135,12 +135,28 @@ impl BeamlinePlant {
         let n = slots.len();
         let key_len = lattice.inputs.len() + lattice.parameters.len();
         let mut propagation = if coupled {
-            Propagation::Coupled(Engine::new(&lattice, &slot_of, n, key_len, [0, 1, 2, 3, 5], [])?)
+            Propagation::Coupled(Engine::new(
+                &lattice,
+                &slot_of,
+                n,
+                key_len,
+                [0, 1, 2, 3, 5],
+                [],
+            )?)
         } else {
-            Propagation::Planes(Engine::new(&lattice, &slot_of, n, key_len, [0, 1, 5], [2, 3])?)
+            Propagation::Planes(Engine::new(
+                &lattice,
+                &slot_of,
+                n,
+                key_len,
+                [0, 1, 5],
+                [2, 3],
+            )?)
         };
         let beam_check = if lattice.beam.is_diagonal()
-            && beam_keys.iter().all(|(k, _)| !matches!(k, BeamKey::Cov(..)))
+            && beam_keys
+                .iter()
+                .all(|(k, _)| !matches!(k, BeamKey::Cov(..)))
         {
             BeamCheck::Sigmas
         } else {
@@ -177,7 +193,11 @@ impl BeamlinePlant {
 
     /// `"Q1.k1"`, … in input order.
     pub fn input_names(&self) -> Vec<String> {
-        self.lattice.inputs.iter().map(|p| self.lattice.path_name(p)).collect()
+        self.lattice
+            .inputs
+            .iter()
+            .map(|p| self.lattice.path_name(p))
+            .collect()
     }
 
     pub fn parameter_names(&self) -> Vec<String> {
@@ -237,7 +257,7 @@ impl BeamlinePlant {
         if !self.beam_keys.is_empty() {
             for &(key, source) in &self.beam_keys {
                 let value = self.lattice.beam.get(key);
-                if matches!(key, BeamKey::Sigma(_)) && !(value > 0.0) {
+                if matches!(key, BeamKey::Sigma(_)) && (value.is_nan() || value <= 0.0) {
                     return Err(Error::InvalidArgument(format!(
                         "beamline: {} ({}) = {value}: a beam size must be > 0",
                         source.name(),

@@ -53,7 +53,11 @@ pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -
     let [dx, dy] = q.misalignment;
     match key {
         Key::Length | Key::K1 => {
-            let (d_length, d_k1) = if key == Key::Length { (1.0, 0.0) } else { (0.0, 1.0) };
+            let (d_length, d_k1) = if key == Key::Length {
+                (1.0, 0.0)
+            } else {
+                (0.0, 1.0)
+            };
             let d_body = body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0);
             if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
                 return d_body;

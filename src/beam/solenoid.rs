@@ -84,7 +84,13 @@ fn body(s: &Solenoid, rel: &Relativistic) -> Map7 {
     let st = stumpff((s.k * s.length).powi(2));
     let c = st[0];
     let sk = s.length * st[1];
-    solenoid_block(c, s.k * sk, sk, s.k, s.length / (1.0 - rel.gamma * rel.gamma))
+    solenoid_block(
+        c,
+        s.k * sk,
+        sk,
+        s.k,
+        s.length / (1.0 - rel.gamma * rel.gamma),
+    )
 }
 
 pub fn solenoid_map(s: &Solenoid, rel: &Relativistic) -> Map7 {
@@ -96,7 +102,11 @@ pub fn solenoid_map_derivative(s: &Solenoid, rel: &Relativistic, key: Key) -> Ma
     let [dx, dy] = s.misalignment;
     match key {
         Key::Length | Key::K => {
-            let (d_length, dk) = if key == Key::Length { (1.0, 0.0) } else { (0.0, 1.0) };
+            let (d_length, dk) = if key == Key::Length {
+                (1.0, 0.0)
+            } else {
+                (0.0, 1.0)
+            };
             let (k, l) = (s.k, s.length);
             let phase = k * l;
             let st = stumpff(phase * phase);

@@ -82,7 +82,7 @@ pub struct Relativistic {
 impl Relativistic {
     /// From a total energy above the rest energy.
     pub fn new(energy_ev: f64, species: &Species) -> Result<Relativistic> {
-        if !(energy_ev > species.mass_ev) {
+        if energy_ev.is_nan() || energy_ev <= species.mass_ev {
             return Err(Error::InvalidArgument(format!(
                 "total energy {energy_ev} eV is not above the rest energy {} eV",
                 species.mass_ev
