@@ -1,1 +1,225 @@
-//! The decoupled closed loop (paper §III-F).
+//! The decoupled closed loop of paper §III-F: at every step solve the MPC at (x̂_t, θ̂_t) with the
+//! state known (x̂_t = x_t, as in both of the paper's experiments), apply u_t to the true plant,
+//! record the (optionally noisy) measurement, and every M steps re-estimate θ over the window.
+
+use std::time::Instant;
+
+use crate::control::estimation::Estimator;
+use crate::control::mpc::Mpc;
+use crate::control::SolveInfo;
+use crate::core::plant::Plant;
+use crate::error::{check_vector, Error, Result};
+
+/// Loop settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClosedLoopOptions {
+    /// M: re-estimate θ after every M-th step (1 = every step; 0 = never).
+    pub estimate_every: usize,
+    /// Standard deviation of additive Gaussian measurement noise per output (empty = none).
+    pub noise_std: Vec<f64>,
+    pub seed: u64,
+}
+
+impl Default for ClosedLoopOptions {
+    fn default() -> Self {
+        ClosedLoopOptions {
+            estimate_every: 1,
+            noise_std: Vec::new(),
+            seed: 0x5eed,
+        }
+    }
+}
+
+/// Everything that happened in one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    pub step: usize,
+    /// u_t as applied.
+    pub u: Vec<f64>,
+    /// The true plant's y_t, and what the estimator saw (with noise).
+    pub y_true: Vec<f64>,
+    pub y_measured: Vec<f64>,
+    /// θ̂ used by this step's MPC, and θ̂ after this step's estimation.
+    pub theta_used: Vec<f64>,
+    pub theta_after: Vec<f64>,
+    pub mpc: SolveInfo,
+    pub mpc_loss_history: Vec<f64>,
+    pub estimation: Option<SolveInfo>,
+    pub estimation_loss_history: Vec<f64>,
+    pub time_mpc_s: f64,
+    pub time_plant_s: f64,
+    pub time_estimation_s: f64,
+}
+
+/// The closed loop: a true plant (with θ_true) controlled by an MPC and watched by an estimator.
+pub struct ClosedLoop {
+    true_plant: Box<dyn Plant>,
+    theta_true: Vec<f64>,
+    x: Vec<f64>,
+    mpc: Mpc,
+    estimator: Estimator,
+    theta_hat: Vec<f64>,
+    u_prev: Vec<f64>,
+    options: ClosedLoopOptions,
+    rng: SplitMix64,
+    t: usize,
+}
+
+impl ClosedLoop {
+    pub fn new(
+        mut true_plant: Box<dyn Plant>,
+        theta_true: &[f64],
+        mpc: Mpc,
+        estimator: Estimator,
+        theta_guess: &[f64],
+        u_initial: &[f64],
+        options: ClosedLoopOptions,
+    ) -> Result<ClosedLoop> {
+        let dims = true_plant.dims();
+        check_vector("closed loop: theta_true", theta_true, dims.ntheta)?;
+        check_vector("closed loop: theta_guess", theta_guess, dims.ntheta)?;
+        check_vector("closed loop: u_initial", u_initial, dims.nu)?;
+        if mpc.dims() != dims || estimator.dims() != dims {
+            return Err(Error::InvalidArgument(
+                "closed loop: the MPC, the estimator and the true plant have different dimensions"
+                    .into(),
+            ));
+        }
+        if !options.noise_std.is_empty() {
+            check_vector("closed loop: noise_std", &options.noise_std, dims.ny)?;
+        }
+        let x = true_plant.initial_state()?;
+        Ok(ClosedLoop {
+            true_plant,
+            theta_true: theta_true.to_vec(),
+            x,
+            mpc,
+            estimator,
+            theta_hat: theta_guess.to_vec(),
+            u_prev: u_initial.to_vec(),
+            rng: SplitMix64(options.seed),
+            options,
+            t: 0,
+        })
+    }
+
+    pub fn mpc(&self) -> &Mpc {
+        &self.mpc
+    }
+
+    pub fn mpc_mut(&mut self) -> &mut Mpc {
+        &mut self.mpc
+    }
+
+    pub fn estimator_mut(&mut self) -> &mut Estimator {
+        &mut self.estimator
+    }
+
+    pub fn theta_hat(&self) -> &[f64] {
+        &self.theta_hat
+    }
+
+    /// The true plant's current state.
+    pub fn state(&self) -> &[f64] {
+        &self.x
+    }
+
+    /// The true plant's y at the current state and the last applied input, without advancing it
+    /// (static plants: the measurement before the first move).
+    pub fn measure_current(&mut self) -> Result<Vec<f64>> {
+        let dims = self.true_plant.dims();
+        let mut x_next = vec![0.0; dims.nx];
+        let mut y = vec![0.0; dims.ny];
+        self.true_plant
+            .step(&self.x, &self.u_prev, &self.theta_true, &mut x_next, &mut y)?;
+        Ok(y)
+    }
+
+    /// One step of the loop.
+    pub fn step(&mut self) -> Result<StepRecord> {
+        let dims = self.true_plant.dims();
+        let started = Instant::now();
+        let solution = self.mpc.solve(&self.x, &self.theta_hat, &self.u_prev)?;
+        let time_mpc_s = started.elapsed().as_secs_f64();
+        let mpc_loss_history = self.mpc.loss_history().to_vec();
+
+        let started = Instant::now();
+        let mut x_next = vec![0.0; dims.nx];
+        let mut y_true = vec![0.0; dims.ny];
+        self.true_plant.step(
+            &self.x,
+            &solution.u_apply,
+            &self.theta_true,
+            &mut x_next,
+            &mut y_true,
+        )?;
+        let time_plant_s = started.elapsed().as_secs_f64();
+        let mut y_measured = y_true.clone();
+        for (y, s) in y_measured.iter_mut().zip(&self.options.noise_std) {
+            *y += s * self.rng.gaussian();
+        }
+        self.estimator.push(&self.x, &solution.u_apply, &y_measured)?;
+
+        let theta_used = self.theta_hat.clone();
+        let started = Instant::now();
+        let m = self.options.estimate_every;
+        let (estimation, estimation_loss_history) = if m > 0 && (self.t + 1) % m == 0 {
+            let info = self.estimator.estimate(&mut self.theta_hat)?;
+            (Some(info), self.estimator.loss_history().to_vec())
+        } else {
+            (None, Vec::new())
+        };
+        let time_estimation_s = started.elapsed().as_secs_f64();
+
+        self.x = x_next;
+        self.u_prev.clone_from(&solution.u_apply);
+        let record = StepRecord {
+            step: self.t,
+            u: solution.u_apply,
+            y_true,
+            y_measured,
+            theta_used,
+            theta_after: self.theta_hat.clone(),
+            mpc: solution.info,
+            mpc_loss_history,
+            estimation,
+            estimation_loss_history,
+            time_mpc_s,
+            time_plant_s,
+            time_estimation_s,
+        };
+        self.t += 1;
+        Ok(record)
+    }
+
+    /// `steps` steps of the loop.
+    pub fn run(&mut self, steps: usize) -> Result<Vec<StepRecord>> {
+        (0..steps).map(|_| self.step()).collect()
+    }
+}
+
+/// A small, seedable generator for measurement noise (SplitMix64 with Box–Muller), so runs are
+/// reproducible without a dependency.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in (0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    /// Standard normal.
+    pub fn gaussian(&mut self) -> f64 {
+        let (u1, u2) = (self.uniform(), self.uniform());
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+}

@@ -1,9 +1,21 @@
-//! MPC objective terms (SPEC §1).
-use crate::error::Result;
+//! The MPC objective J(y_{0..N-1}, u_{0..N-1}; u_prev) as a weighted sum of terms (SPEC §1,
+//! paper eqs. 20–22 and 25). Outputs are first multiplied by `output_scale` (the IPF experiment
+//! works in mm while the plant speaks metres); every term sees the scaled outputs ỹ = s ∘ y.
+//!
+//! - `track`:    (1/N) Σ_k ‖ỹ_k[o] − r‖²            (eq. 20)
+//! - `terminal`: ‖ỹ_{N−1}[o] − r‖²
+//! - `smooth`:   ‖u_0 − u_prev‖² + Σ_{k≥1} ‖u_k − u_{k−1}‖²   (eq. 21)
+//! - `soft_upper` / `soft_lower`: Σ_k ‖max(0, ±(ỹ_k[o] − b))‖²   (eq. 22)
+//! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
+//! - `custom`:   a callback returning its loss and gradients.
 
-pub struct Objective {}
+use serde_json::Value;
 
-/// A user-supplied term: loss and its gradient w.r.t. the scaled outputs and the inputs.
+use crate::core::config::{f64_array, parse_json, ConfigObject};
+use crate::error::{Error, Result};
+
+/// A user-supplied term. `y` are the scaled outputs (N × ny), `u` the plan (N × nu); the term
+/// writes its gradients into the zeroed `y_bar` and `u_bar` and returns its loss.
 pub trait CustomTerm: Send {
     fn evaluate(
         &mut self,
@@ -15,11 +27,354 @@ pub trait CustomTerm: Send {
     ) -> Result<f64>;
 }
 
-impl Objective {
-    pub fn from_json(_text: &str, _ny: usize, _nu: usize) -> Result<Objective> {
-        todo!()
+enum Term {
+    Track {
+        outputs: Vec<usize>,
+        reference: Vec<f64>,
+    },
+    Terminal {
+        outputs: Vec<usize>,
+        reference: Vec<f64>,
+    },
+    Smooth,
+    SoftUpper {
+        outputs: Vec<usize>,
+        bound: Vec<f64>,
+    },
+    SoftLower {
+        outputs: Vec<usize>,
+        bound: Vec<f64>,
+    },
+    Ratio {
+        num: usize,
+        den: usize,
+        maximize: bool,
+    },
+    Custom(Box<dyn CustomTerm>),
+}
+
+/// The weighted sum of terms.
+pub struct Objective {
+    ny: usize,
+    nu: usize,
+    output_scale: Vec<f64>,
+    terms: Vec<(f64, Term)>,
+    /// Scratch: scaled outputs and their cotangent, sized on first use.
+    y_scaled: Vec<f64>,
+    y_scaled_bar: Vec<f64>,
+    custom_y_bar: Vec<f64>,
+    custom_u_bar: Vec<f64>,
+}
+
+/// The value of an objective and its gradients.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    pub loss: f64,
+    /// The loss of each term (weighted), in order.
+    pub terms: Vec<f64>,
+}
+
+fn outputs_list(obj: &mut ConfigObject, ny: usize) -> Result<Vec<usize>> {
+    let path = obj.key_path("outputs");
+    match obj.value("outputs") {
+        None => Err(Error::Config(format!("{path}: required key is missing"))),
+        Some(Value::String(s)) if s == "all" => Ok((0..ny).collect()),
+        Some(v @ Value::Array(_)) => {
+            let indices = f64_array(&path, v)?;
+            indices
+                .iter()
+                .enumerate()
+                .map(|(i, &x)| {
+                    if x.fract() != 0.0 || x < 0.0 || x as usize >= ny {
+                        Err(Error::Config(format!(
+                            "{path}[{i}]: output index {x} is out of range (the plant has {ny} outputs)"
+                        )))
+                    } else {
+                        Ok(x as usize)
+                    }
+                })
+                .collect()
+        }
+        Some(other) => Err(Error::Config(format!(
+            "{path}: expected \"all\" or an array of output indices, got {other}"
+        ))),
     }
-    pub fn add_custom(&mut self, _weight: f64, _term: Box<dyn CustomTerm>) -> Result<()> {
-        todo!()
+}
+
+/// A number (broadcast) or one value per listed output.
+fn per_output(obj: &mut ConfigObject, key: &'static str, count: usize) -> Result<Vec<f64>> {
+    let path = obj.key_path(key);
+    let v = obj
+        .value(key)
+        .ok_or_else(|| Error::Config(format!("{path}: required key is missing")))?;
+    if let Some(x) = v.as_f64() {
+        return Ok(vec![x; count]);
+    }
+    let values = f64_array(&path, v)?;
+    if values.len() != count {
+        return Err(Error::Config(format!(
+            "{path}: has {} values, expected 1 or {count} (one per output)",
+            values.len()
+        )));
+    }
+    Ok(values)
+}
+
+fn output_index(obj: &mut ConfigObject, key: &'static str, ny: usize) -> Result<usize> {
+    let path = obj.key_path(key);
+    let x = obj.required_f64(key)?;
+    if x.fract() != 0.0 || x < 0.0 || x as usize >= ny {
+        return Err(Error::Config(format!(
+            "{path}: output index {x} is out of range (the plant has {ny} outputs)"
+        )));
+    }
+    Ok(x as usize)
+}
+
+/// Σ_k ‖max(0, sign·(ỹ_k[o] − b))‖², accumulating w × its gradient into `gs`.
+#[allow(clippy::too_many_arguments)]
+fn hinge_squared(
+    ys: &[f64],
+    gs: &mut [f64],
+    ny: usize,
+    horizon: usize,
+    outputs: &[usize],
+    bound: &[f64],
+    sign: f64,
+    w: f64,
+) -> f64 {
+    let mut loss = 0.0;
+    for k in 0..horizon {
+        for (&o, &b) in outputs.iter().zip(bound) {
+            let excess = sign * (ys[k * ny + o] - b);
+            if excess > 0.0 {
+                loss += excess * excess;
+                gs[k * ny + o] += w * 2.0 * excess * sign;
+            }
+        }
+    }
+    loss
+}
+
+impl Objective {
+    /// An objective with no terms (add them with the builder methods or from JSON).
+    pub fn new(ny: usize, nu: usize) -> Self {
+        Objective {
+            ny,
+            nu,
+            output_scale: vec![1.0; ny],
+            terms: Vec::new(),
+            y_scaled: Vec::new(),
+            y_scaled_bar: Vec::new(),
+            custom_y_bar: Vec::new(),
+            custom_u_bar: Vec::new(),
+        }
+    }
+
+    /// Parses the objective JSON of SPEC §2 for a plant with `ny` outputs and `nu` inputs.
+    pub fn from_json(text: &str, ny: usize, nu: usize) -> Result<Objective> {
+        let value = parse_json(text)?;
+        let mut top = ConfigObject::new("objective", &value)?;
+        let mut objective = Objective::new(ny, nu);
+        if let Some(v) = top.value("output_scale") {
+            let scale = match v.as_f64() {
+                Some(s) => vec![s; ny],
+                None => f64_array("objective.output_scale", v)?,
+            };
+            if scale.len() != ny {
+                return Err(Error::Config(format!(
+                    "objective.output_scale: has {} values, expected 1 or ny = {ny}",
+                    scale.len()
+                )));
+            }
+            if scale.iter().any(|s| !s.is_finite() || *s == 0.0) {
+                return Err(Error::Config(
+                    "objective.output_scale: every scale must be finite and non-zero".into(),
+                ));
+            }
+            objective.output_scale = scale;
+        }
+        let terms = top.required_value("terms")?;
+        let terms = terms.as_array().ok_or_else(|| {
+            Error::Config("objective.terms: expected an array of term objects".into())
+        })?;
+        if terms.is_empty() {
+            return Err(Error::Config("objective.terms: is empty".into()));
+        }
+        for (i, term) in terms.iter().enumerate() {
+            let path = format!("objective.terms[{i}]");
+            let mut obj = ConfigObject::new(&path, term)?;
+            let kind = obj.required_str("type")?;
+            let weight = obj.f64_or("weight", 1.0)?;
+            if weight < 0.0 {
+                return Err(obj.error("weight", format!("must be ≥ 0, got {weight}")));
+            }
+            let term = match kind {
+                "track" | "terminal" => {
+                    let outputs = outputs_list(&mut obj, ny)?;
+                    let reference = per_output(&mut obj, "reference", outputs.len())?;
+                    if kind == "track" {
+                        Term::Track { outputs, reference }
+                    } else {
+                        Term::Terminal { outputs, reference }
+                    }
+                }
+                "smooth" => Term::Smooth,
+                "soft_upper" | "soft_lower" => {
+                    let outputs = outputs_list(&mut obj, ny)?;
+                    let bound = per_output(&mut obj, "bound", outputs.len())?;
+                    if kind == "soft_upper" {
+                        Term::SoftUpper { outputs, bound }
+                    } else {
+                        Term::SoftLower { outputs, bound }
+                    }
+                }
+                "ratio" => Term::Ratio {
+                    num: output_index(&mut obj, "num", ny)?,
+                    den: output_index(&mut obj, "den", ny)?,
+                    maximize: obj.bool_or("maximize", true)?,
+                },
+                other => {
+                    return Err(obj.error(
+                        "type",
+                        format!(
+                            "unknown term type \"{other}\" (known: track, terminal, smooth, \
+                             soft_upper, soft_lower, ratio; custom terms are added by callback)"
+                        ),
+                    ))
+                }
+            };
+            obj.finish()?;
+            objective.terms.push((weight, term));
+        }
+        top.finish()?;
+        Ok(objective)
+    }
+
+    pub fn ny(&self) -> usize {
+        self.ny
+    }
+
+    pub fn nu(&self) -> usize {
+        self.nu
+    }
+
+    /// Adds a custom term with a weight.
+    pub fn add_custom(&mut self, weight: f64, term: Box<dyn CustomTerm>) -> Result<()> {
+        if !(weight.is_finite() && weight >= 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "custom term weight must be finite and ≥ 0, got {weight}"
+            )));
+        }
+        self.terms.push((weight, Term::Custom(term)));
+        Ok(())
+    }
+
+    /// J and its gradients: `y_bar` (N × ny, w.r.t. the unscaled plant outputs) and `u_bar`
+    /// (N × nu, the direct dependence through `smooth` and custom terms) are overwritten.
+    pub fn evaluate(
+        &mut self,
+        y: &[f64],
+        u: &[f64],
+        u_prev: &[f64],
+        y_bar: &mut [f64],
+        u_bar: &mut [f64],
+    ) -> Result<Evaluation> {
+        let (ny, nu) = (self.ny, self.nu);
+        let horizon = y.len() / ny;
+        let inv_n = 1.0 / horizon as f64;
+        self.y_scaled.clear();
+        self.y_scaled
+            .extend(y.iter().enumerate().map(|(i, v)| v * self.output_scale[i % ny]));
+        self.y_scaled_bar.clear();
+        self.y_scaled_bar.resize(y.len(), 0.0);
+        u_bar.fill(0.0);
+        let ys = &self.y_scaled;
+        let gs = &mut self.y_scaled_bar;
+        let mut term_losses = Vec::with_capacity(self.terms.len());
+        for (weight, term) in self.terms.iter_mut() {
+            let w = *weight;
+            let mut loss = 0.0;
+            match term {
+                Term::Track { outputs, reference } => {
+                    for k in 0..horizon {
+                        for (&o, &r) in outputs.iter().zip(reference.iter()) {
+                            let e = ys[k * ny + o] - r;
+                            loss += inv_n * e * e;
+                            gs[k * ny + o] += w * 2.0 * inv_n * e;
+                        }
+                    }
+                }
+                Term::Terminal { outputs, reference } => {
+                    let k = horizon - 1;
+                    for (&o, &r) in outputs.iter().zip(reference.iter()) {
+                        let e = ys[k * ny + o] - r;
+                        loss += e * e;
+                        gs[k * ny + o] += w * 2.0 * e;
+                    }
+                }
+                Term::Smooth => {
+                    for k in 0..horizon {
+                        for j in 0..nu {
+                            let prev = if k == 0 { u_prev[j] } else { u[(k - 1) * nu + j] };
+                            let d = u[k * nu + j] - prev;
+                            loss += d * d;
+                            u_bar[k * nu + j] += w * 2.0 * d;
+                            if k > 0 {
+                                u_bar[(k - 1) * nu + j] -= w * 2.0 * d;
+                            }
+                        }
+                    }
+                }
+                Term::SoftUpper { outputs, bound } => {
+                    loss = hinge_squared(ys, gs, ny, horizon, outputs, bound, 1.0, w);
+                }
+                Term::SoftLower { outputs, bound } => {
+                    loss = hinge_squared(ys, gs, ny, horizon, outputs, bound, -1.0, w);
+                }
+                Term::Ratio { num, den, maximize } => {
+                    let sign = if *maximize { -1.0 } else { 1.0 };
+                    for k in 0..horizon {
+                        let (a, b) = (ys[k * ny + *num], ys[k * ny + *den]);
+                        if b == 0.0 {
+                            return Err(Error::Numerical(format!(
+                                "ratio term: output {den} is zero at stage {k}"
+                            )));
+                        }
+                        loss += sign * inv_n * a / b;
+                        gs[k * ny + *num] += w * sign * inv_n / b;
+                        gs[k * ny + *den] -= w * sign * inv_n * a / (b * b);
+                    }
+                }
+                Term::Custom(custom) => {
+                    self.custom_y_bar.clear();
+                    self.custom_y_bar.resize(y.len(), 0.0);
+                    self.custom_u_bar.clear();
+                    self.custom_u_bar.resize(u.len(), 0.0);
+                    loss = custom
+                        .evaluate(ys, u, horizon, &mut self.custom_y_bar, &mut self.custom_u_bar)
+                        .map_err(|e| e.context("custom objective term"))?;
+                    if !loss.is_finite() {
+                        return Err(Error::Numerical(format!(
+                            "custom objective term returned a non-finite loss ({loss})"
+                        )));
+                    }
+                    for (g, c) in gs.iter_mut().zip(&self.custom_y_bar) {
+                        *g += w * c;
+                    }
+                    for (g, c) in u_bar.iter_mut().zip(&self.custom_u_bar) {
+                        *g += w * c;
+                    }
+                }
+            }
+            term_losses.push(w * loss);
+        }
+        for (i, (yb, g)) in y_bar.iter_mut().zip(gs.iter()).enumerate() {
+            *yb = g * self.output_scale[i % ny];
+        }
+        Ok(Evaluation {
+            loss: term_losses.iter().sum(),
+            terms: term_losses,
+        })
     }
 }
