@@ -158,7 +158,8 @@ impl ClosedLoop {
         for (y, s) in y_measured.iter_mut().zip(&self.options.noise_std) {
             *y += s * self.rng.gaussian();
         }
-        self.estimator.push(&self.x, &solution.u_apply, &y_measured)?;
+        self.estimator
+            .push(&self.x, &solution.u_apply, &y_measured)?;
 
         let theta_used = self.theta_hat.clone();
         let started = Instant::now();

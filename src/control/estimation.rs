@@ -158,7 +158,10 @@ impl Estimator {
             return bad("max_iterations must be ≥ 1".into());
         }
         if !(options.learning_rate.is_finite() && options.learning_rate > 0.0) {
-            return bad(format!("learning_rate must be > 0, got {}", options.learning_rate));
+            return bad(format!(
+                "learning_rate must be > 0, got {}",
+                options.learning_rate
+            ));
         }
         if !(options.tolerance.is_finite() && options.tolerance >= 0.0) {
             return bad(format!("tolerance must be ≥ 0, got {}", options.tolerance));
@@ -207,7 +210,9 @@ impl Estimator {
                 )));
             }
             if let Some(i) = v.iter().position(|x| x.is_nan()) {
-                return Err(Error::NonFinite(format!("estimator bounds: {name}[{i}] is NaN")));
+                return Err(Error::NonFinite(format!(
+                    "estimator bounds: {name}[{i}] is NaN"
+                )));
             }
         }
         if let Some(i) = (0..n).find(|&i| theta_min[i] > theta_max[i]) {
@@ -431,7 +436,8 @@ impl Estimator {
                         Ok(()) => {
                             self.has_jvp = Some(true);
                             for o in 0..ny {
-                                jac[(row_block * ny + o, i)] = self.weights[o].sqrt() * s * y_dot[o];
+                                jac[(row_block * ny + o, i)] =
+                                    self.weights[o].sqrt() * s * y_dot[o];
                             }
                         }
                         Err(Error::Unsupported(_)) => {
@@ -517,7 +523,12 @@ impl Estimator {
     }
 
     /// The paper's estimator: Adam steps in φ, each projected onto the box.
-    fn adam(&mut self, phi: &mut [f64], lo: &[f64], hi: &[f64]) -> Result<(SolveStatus, usize, f64, f64)> {
+    fn adam(
+        &mut self,
+        phi: &mut [f64],
+        lo: &[f64],
+        hi: &[f64],
+    ) -> Result<(SolveStatus, usize, f64, f64)> {
         let n = phi.len();
         let mut adam = Adam::new(n, AdamParameters::default());
         let rates = vec![self.options.learning_rate; n];
@@ -598,7 +609,9 @@ impl Estimator {
                     mu *= 4.0;
                     continue;
                 };
-                let trial: Vec<f64> = (0..n).map(|i| (phi[i] + delta[i]).clamp(lo[i], hi[i])).collect();
+                let trial: Vec<f64> = (0..n)
+                    .map(|i| (phi[i] + delta[i]).clamp(lo[i], hi[i]))
+                    .collect();
                 let trial_theta = self.theta_of(&trial);
                 let trial_r = match self.residuals(&trial_theta) {
                     Ok(r) => r,

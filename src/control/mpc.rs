@@ -106,7 +106,10 @@ impl MpcOptions {
             return bad("max_iterations must be ≥ 1".into());
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad(format!("learning_rate must be > 0, got {}", self.learning_rate));
+            return bad(format!(
+                "learning_rate must be > 0, got {}",
+                self.learning_rate
+            ));
         }
         if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) {
             return bad(format!(
@@ -121,7 +124,10 @@ impl MpcOptions {
             return bad(format!("tolerance must be ≥ 0, got {}", self.tolerance));
         }
         if !(self.armijo_c > 0.0 && self.armijo_c < 1.0) {
-            return bad(format!("armijo_c must lie in (0, 1), got {}", self.armijo_c));
+            return bad(format!(
+                "armijo_c must lie in (0, 1), got {}",
+                self.armijo_c
+            ));
         }
         if !(self.backtrack_factor > 0.0 && self.backtrack_factor < 1.0) {
             return bad(format!(
@@ -318,7 +324,11 @@ impl Mpc {
     /// trial plan) counts as an infinite loss, so the search just shrinks the step.
     fn trial_loss(&mut self, p: &Problem, v: &[f64]) -> Result<f64> {
         match self.evaluate(p, v, None) {
-            Ok(loss) => Ok(if loss.is_finite() { loss } else { f64::INFINITY }),
+            Ok(loss) => Ok(if loss.is_finite() {
+                loss
+            } else {
+                f64::INFINITY
+            }),
             Err(Error::Numerical(_)) => Ok(f64::INFINITY),
             Err(e) => Err(e),
         }
@@ -326,7 +336,12 @@ impl Mpc {
 
     /// One receding-horizon solve at (x̂_t, θ̂_t) given the last applied input u_{t−1}.
     /// `x_hat` is empty for a static plant.
-    pub fn solve(&mut self, x_hat: &[f64], theta_hat: &[f64], u_prev: &[f64]) -> Result<MpcSolution> {
+    pub fn solve(
+        &mut self,
+        x_hat: &[f64],
+        theta_hat: &[f64],
+        u_prev: &[f64],
+    ) -> Result<MpcSolution> {
         let start = Instant::now();
         let Dims { nx, nu, ntheta, .. } = self.dims;
         check_vector("mpc solve: x_hat", x_hat, nx)?;
@@ -407,7 +422,8 @@ impl Mpc {
         let mut last_finite = None;
         let mut iterations = 0;
         for _ in 0..self.options.max_iterations {
-            self.bounds.sequential_clamp(&z, p.u_prev, &mut v, &mut active);
+            self.bounds
+                .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
             let loss = self.evaluate(p, &v, Some(&mut g_v))?;
             iterations += 1;
             self.loss_history.push(loss);
@@ -430,7 +446,8 @@ impl Mpc {
         if status == SolveStatus::NonFinite {
             z = last_finite.unwrap_or(z);
         }
-        self.bounds.sequential_clamp(&z, p.u_prev, &mut v, &mut active);
+        self.bounds
+            .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
         let step_size = norm_inf(&step);
         Ok((v, status, iterations, last_loss, step_size))
     }
@@ -442,7 +459,8 @@ impl Mpc {
         let mut adam = self.adam(len);
         let mut active = vec![Clamp::Free; len];
         let mut v = vec![0.0; len];
-        self.bounds.sequential_clamp(&initial, p.u_prev, &mut v, &mut active);
+        self.bounds
+            .sequential_clamp(&initial, p.u_prev, &mut v, &mut active);
         let mut g = vec![0.0; len];
         let mut loss = self.evaluate(p, &v, Some(&mut g))?;
         self.loss_history.push(loss);
@@ -462,7 +480,8 @@ impl Mpc {
                 for i in 0..len {
                     z[i] = v[i] + alpha * step[i];
                 }
-                self.bounds.sequential_clamp(&z, p.u_prev, &mut trial, &mut active);
+                self.bounds
+                    .sequential_clamp(&z, p.u_prev, &mut trial, &mut active);
                 let moved: Vec<f64> = trial.iter().zip(&v).map(|(a, b)| a - b).collect();
                 let decrease = dot(&g, &moved).min(0.0);
                 let trial_loss = self.trial_loss(p, &trial)?;
@@ -544,7 +563,12 @@ impl Mpc {
                 alpha *= self.options.backtrack_factor;
             }
             let Some(trial) = accepted else {
-                status = SolveStatus::Stalled;
+                // No decrease along a tiny direction means the loss is flat to round-off there.
+                status = if optimality <= 1e-8 * (1.0 + norm_inf(&v)) {
+                    SolveStatus::Converged
+                } else {
+                    SolveStatus::Stalled
+                };
                 break;
             };
             let new_loss = self.evaluate(p, &trial, Some(&mut g_new))?;
@@ -573,7 +597,12 @@ impl Mpc {
 
     /// The Euclidean projection onto the feasible polytope, started from the sequential clamp
     /// (which is feasible).
-    fn project_exact(&self, z: &[f64], u_prev: &[f64], constraints: &[Constraint]) -> Result<Vec<f64>> {
+    fn project_exact(
+        &self,
+        z: &[f64],
+        u_prev: &[f64],
+        constraints: &[Constraint],
+    ) -> Result<Vec<f64>> {
         let len = z.len();
         let mut v = vec![0.0; len];
         let mut active = vec![Clamp::Free; len];

@@ -284,8 +284,11 @@ impl Objective {
         let horizon = y.len() / ny;
         let inv_n = 1.0 / horizon as f64;
         self.y_scaled.clear();
-        self.y_scaled
-            .extend(y.iter().enumerate().map(|(i, v)| v * self.output_scale[i % ny]));
+        self.y_scaled.extend(
+            y.iter()
+                .enumerate()
+                .map(|(i, v)| v * self.output_scale[i % ny]),
+        );
         self.y_scaled_bar.clear();
         self.y_scaled_bar.resize(y.len(), 0.0);
         u_bar.fill(0.0);
@@ -316,7 +319,11 @@ impl Objective {
                 Term::Smooth => {
                     for k in 0..horizon {
                         for j in 0..nu {
-                            let prev = if k == 0 { u_prev[j] } else { u[(k - 1) * nu + j] };
+                            let prev = if k == 0 {
+                                u_prev[j]
+                            } else {
+                                u[(k - 1) * nu + j]
+                            };
                             let d = u[k * nu + j] - prev;
                             loss += d * d;
                             u_bar[k * nu + j] += w * 2.0 * d;
@@ -352,7 +359,13 @@ impl Objective {
                     self.custom_u_bar.clear();
                     self.custom_u_bar.resize(u.len(), 0.0);
                     loss = custom
-                        .evaluate(ys, u, horizon, &mut self.custom_y_bar, &mut self.custom_u_bar)
+                        .evaluate(
+                            ys,
+                            u,
+                            horizon,
+                            &mut self.custom_y_bar,
+                            &mut self.custom_u_bar,
+                        )
                         .map_err(|e| e.context("custom objective term"))?;
                     if !loss.is_finite() {
                         return Err(Error::Numerical(format!(

@@ -68,6 +68,9 @@ mod tests {
         let mut adam = Adam::new(2, AdamParameters::default());
         let mut step = [0.0; 2];
         adam.direction(&[3.0, -0.5], &[0.1, 0.01], &mut step);
-        assert!((step[0] + 0.1).abs() < 1e-9 && (step[1] - 0.01).abs() < 1e-9, "{step:?}");
+        assert!(
+            (step[0] + 0.1).abs() < 1e-9 && (step[1] - 0.01).abs() < 1e-9,
+            "{step:?}"
+        );
     }
 }

@@ -39,7 +39,9 @@ impl PlanBounds {
         }
         for j in 0..nu {
             if u_min[j].is_nan() || u_max[j].is_nan() || du_max[j].is_nan() {
-                return Err(Error::NonFinite(format!("bounds: input {j} has a NaN bound")));
+                return Err(Error::NonFinite(format!(
+                    "bounds: input {j} has a NaN bound"
+                )));
             }
             if u_min[j] > u_max[j] {
                 return Err(Error::InvalidArgument(format!(

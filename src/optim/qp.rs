@@ -37,7 +37,10 @@ impl Constraint {
     }
 
     pub fn dot(&self, p: &[f64]) -> f64 {
-        self.terms[..self.count].iter().map(|&(i, a)| a * p[i]).sum()
+        self.terms[..self.count]
+            .iter()
+            .map(|&(i, a)| a * p[i])
+            .sum()
     }
 
     /// How far the constraint is satisfied (≥ 0 when feasible).
@@ -74,22 +77,22 @@ pub fn solve_qp(
     working = independent_subset(constraints, &working, n);
 
     let max_iterations = 10 * (n + constraints.len()) + 100;
+    // After a full, unblocked step p minimises the model on the working set; the next step is zero
+    // up to the round-off of an ill-conditioned G, so it is not trusted to be exactly zero.
+    let mut at_working_set_minimum = false;
     for iteration in 0..max_iterations {
-        // Gradient at p: G p + g.
         let pv = DVector::from_column_slice(p);
         let grad = g_matrix * &pv + DVector::from_column_slice(g);
         let (step, multipliers) = equality_qp(g_matrix, &grad, constraints, &working)?;
         let step_norm = step.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        if step_norm <= 1e-14 * scale {
-            // Stationary on the working set: optimal if every multiplier is non-negative.
-            let most_negative = multipliers
-                .iter()
-                .enumerate()
-                .min_by(|a, b| a.1.total_cmp(b.1))
-                .filter(|(_, &l)| l < -1e-12 * (1.0 + grad.amax()));
-            match most_negative {
+        if at_working_set_minimum || step_norm <= 1e-14 * scale {
+            at_working_set_minimum = false;
+            // Stationary on the working set: optimal if every multiplier is non-negative;
+            // otherwise release the lowest-index negative one (Bland's rule, against cycling).
+            let tol = 1e-12 * (1.0 + grad.amax());
+            match multipliers.iter().position(|&l| l < -tol) {
                 None => return Ok(iteration),
-                Some((w, _)) => {
+                Some(w) => {
                     working.remove(w);
                 }
             }
@@ -104,7 +107,13 @@ pub fn solve_qp(
             }
             let a_step = c.dot(step.as_slice());
             if a_step < 0.0 {
-                let limit = c.slack(p).max(0.0) / -a_step;
+                let slack = c.slack(p);
+                let limit = slack.max(0.0) / -a_step;
+                // An active constraint in the span of the working set has a·step = 0 but for
+                // round-off; it cannot block (adding it would be pruned again: a cycle).
+                if slack <= feasibility_tol && depends_on(constraints, &working, i, n) {
+                    continue;
+                }
                 if limit < alpha {
                     alpha = limit;
                     blocking = Some(i);
@@ -114,9 +123,12 @@ pub fn solve_qp(
         for (pi, si) in p.iter_mut().zip(step.iter()) {
             *pi += alpha * si;
         }
-        if let Some(i) = blocking {
-            working.push(i);
-            working = independent_subset(constraints, &working, n);
+        match blocking {
+            Some(i) => {
+                working.push(i);
+                working = independent_subset(constraints, &working, n);
+            }
+            None => at_working_set_minimum = true,
         }
     }
     Err(Error::Numerical(format!(
@@ -152,6 +164,13 @@ fn equality_qp(
     let step = solution.rows(0, n).into_owned();
     let multipliers = solution.rows(n, m).iter().copied().collect();
     Ok((step, multipliers))
+}
+
+/// Whether constraint i's normal lies in the span of the working set's normals.
+fn depends_on(constraints: &[Constraint], working: &[usize], i: usize, n: usize) -> bool {
+    let mut with = working.to_vec();
+    with.push(i);
+    independent_subset(constraints, &with, n).len() == working.len()
 }
 
 /// A linearly independent subset of the given constraints' normals (Gram–Schmidt on the dense
@@ -208,6 +227,9 @@ mod tests {
         let cons = [Constraint::pair(0, -1.0, 1, 1.0, -1.0)];
         let mut p = [0.0, 0.0];
         solve_qp(&g, &[-1.0, 1.0], &cons, &mut p).unwrap();
-        assert!((p[0] - 0.5).abs() < 1e-15 && (p[1] + 0.5).abs() < 1e-15, "{p:?}");
+        assert!(
+            (p[0] - 0.5).abs() < 1e-15 && (p[1] + 0.5).abs() < 1e-15,
+            "{p:?}"
+        );
     }
 }
