@@ -1,0 +1,168 @@
+//! Parameter estimation on the linear plant: exact recovery from noise-free data, recovery within
+//! the standard error from noisy data, and Levenberg–Marquardt's few iterations against Adam's many.
+
+mod common;
+
+use common::Rng;
+use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver, Reparameterization};
+use diffmpc::control::SolveStatus;
+use diffmpc::linear::LinearPlant;
+use diffmpc::{Error, Plant};
+
+/// y = C x + D u depends on theta through C and D entries; one record is one step, so those are
+/// the parameters one record's measurement can see.
+fn plant() -> LinearPlant {
+    let a = vec![0.9, 0.1, 0.0, -0.2, 0.8, 0.1, 0.0, 0.3, 0.7];
+    let b = vec![1.0, 0.0, 0.5, 1.0, 0.0, 0.3];
+    let c = vec![1.0, 0.4, 0.0, 0.0, 1.0, -0.6];
+    let d = vec![0.1, 0.0, 0.0, 0.2];
+    LinearPlant::new(a, b, c, d, 3, 2, 2, &["C.0.1", "C.1.2", "D.0.0"]).unwrap()
+}
+
+const THETA_TRUE: [f64; 3] = [0.55, -0.35, 0.25];
+
+fn estimator(solver: EstimatorSolver, iterations: usize, lr: f64, noise: f64, records: usize, seed: u64) -> Estimator {
+    let mut truth = plant();
+    let mut rng = Rng(seed);
+    let mut est = Estimator::new(
+        Box::new(plant()),
+        EstimatorOptions { solver, max_iterations: iterations, learning_rate: lr, window: 0, ..EstimatorOptions::default() },
+    )
+    .unwrap();
+    let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+    for _ in 0..records {
+        let x = rng.vector(3, -1.0, 1.0);
+        let u = rng.vector(2, -1.0, 1.0);
+        truth.step(&x, &u, &THETA_TRUE, &mut x_next, &mut y).unwrap();
+        let measured: Vec<f64> = y.iter().map(|v| v + noise * rng.gaussian()).collect();
+        est.push(&x, &u, &measured).unwrap();
+    }
+    est
+}
+
+fn max_abs_err(theta: &[f64]) -> f64 {
+    theta.iter().zip(THETA_TRUE).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
+}
+
+#[test]
+fn levenberg_marquardt_recovers_theta_exactly_from_noise_free_data_in_few_iterations() {
+    let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 10, 1e-3, 0.0, 12, 1);
+    let mut theta = vec![0.1, 0.1, -0.2];
+    let info = est.estimate(&mut theta).unwrap();
+    assert!(max_abs_err(&theta) <= 1e-9, "theta {theta:?}, {info:?}");
+    assert!(info.iterations <= 10, "{info:?}");
+    assert_eq!(info.status, SolveStatus::Converged, "{info:?}");
+}
+
+#[test]
+fn adam_needs_hundreds_of_iterations_for_what_lm_does_in_a_few() {
+    let target = 1e-6;
+    let mut est = estimator(EstimatorSolver::Adam, 100, 1e-2, 0.0, 12, 1);
+    let mut theta = vec![0.1, 0.1, -0.2];
+    est.estimate(&mut theta).unwrap();
+    assert!(max_abs_err(&theta) > target, "Adam after 100 iterations already at {}", max_abs_err(&theta));
+    // ... and it does get there eventually: the cost really is the one LM minimises.
+    let mut est = estimator(EstimatorSolver::Adam, 3000, 1e-2, 0.0, 12, 1);
+    let mut theta = vec![0.1, 0.1, -0.2];
+    est.estimate(&mut theta).unwrap();
+    assert!(max_abs_err(&theta) < 1e-3, "Adam after 3000 iterations at {}", max_abs_err(&theta));
+    let history = est.loss_history();
+    assert!(history.last().unwrap() < &(1e-4 * history[0]), "loss {} -> {}", history[0], history.last().unwrap());
+}
+
+#[test]
+fn noisy_estimate_lies_within_its_standard_errors() {
+    let noise = 0.01;
+    let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 20, 1e-3, noise, 200, 2);
+    let mut theta = vec![0.1, 0.1, -0.2];
+    est.estimate(&mut theta).unwrap();
+    let se = est.standard_errors(&theta).unwrap();
+    for i in 0..3 {
+        // 200 records × 2 outputs, σ = 0.01: SE ≈ σ/√(Σ regressor²) ~ 1e-3; 4 SE is a 6e-5 event.
+        assert!(se[i] > 1e-4 && se[i] < 1e-2, "se {se:?}");
+        assert!((theta[i] - THETA_TRUE[i]).abs() < 4.0 * se[i], "theta {theta:?} se {se:?}");
+    }
+    assert!(max_abs_err(&theta) > 1e-6, "noise should move the estimate: {theta:?}");
+}
+
+#[test]
+fn log_and_scale_reparameterisations_reach_the_same_estimate() {
+    for kinds in [
+        vec![Reparameterization::Log, Reparameterization::Identity, Reparameterization::Scale(0.3)],
+        vec![Reparameterization::Scale(2.0), Reparameterization::Scale(0.5), Reparameterization::Log],
+    ] {
+        let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 30, 1e-3, 0.0, 12, 3);
+        est.set_reparameterization(&kinds).unwrap();
+        let mut theta = vec![0.3, -0.1, 0.4];
+        if kinds[1] == Reparameterization::Scale(0.5) {
+            // θ1 < 0 is reached through a positive scale of a negative φ.
+            theta[1] = -0.9;
+        }
+        est.estimate(&mut theta).unwrap();
+        assert!(max_abs_err(&theta) < 1e-9, "{kinds:?}: {theta:?}");
+    }
+}
+
+#[test]
+fn box_bounds_and_window_and_prior_are_respected() {
+    let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 30, 1e-3, 0.0, 12, 4);
+    est.set_bounds(&[0.0, -1.0, 0.3], &[0.5, 1.0, 1.0]).unwrap();
+    let mut theta = vec![0.1, 0.1, 0.5];
+    est.estimate(&mut theta).unwrap();
+    // θ0 = 0.55 and θ2 = 0.25 lie outside the box: the estimate sits on its faces.
+    assert!((theta[0] - 0.5).abs() < 1e-12 && (theta[2] - 0.3).abs() < 1e-12, "{theta:?}");
+    // A huge prior pins theta to theta_bar.
+    let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 30, 1e-3, 0.0, 12, 4);
+    est.set_prior(&[0.0, 0.0, 0.0], 1e12).unwrap();
+    let mut theta = vec![0.1, 0.1, 0.1];
+    est.estimate(&mut theta).unwrap();
+    assert!(theta.iter().all(|t| t.abs() < 1e-6), "{theta:?}");
+    // Window 3 of a capacity-5 buffer fits only the last three records: the first four come from
+    // another theta and would bias any larger window.
+    let mut small = Estimator::new(
+        Box::new(plant()),
+        EstimatorOptions {
+            window: 3,
+            capacity: 5,
+            solver: EstimatorSolver::LevenbergMarquardt,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    let mut truth = plant();
+    let mut rng = Rng(9);
+    let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+    for k in 0..7 {
+        let (x, u) = (rng.vector(3, -1.0, 1.0), rng.vector(2, -1.0, 1.0));
+        let theta = if k < 4 { [0.0, 0.0, 0.0] } else { THETA_TRUE };
+        truth.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
+        small.push(&x, &u, &y).unwrap();
+    }
+    assert_eq!(small.len(), 5);
+    let mut theta = vec![0.1, 0.1, 0.1];
+    small.estimate(&mut theta).unwrap();
+    assert!(max_abs_err(&theta) < 1e-9, "{theta:?}");
+}
+
+#[test]
+fn bad_estimator_inputs_are_typed_errors() {
+    let mut est = Estimator::new(Box::new(plant()), EstimatorOptions::default()).unwrap();
+    let e = est.estimate(&mut [0.1, 0.1, 0.1]).unwrap_err();
+    assert!(e.to_string().contains("window is empty"), "{e}");
+    let e = est.push(&[0.0; 2], &[0.0; 2], &[0.0; 2]).unwrap_err();
+    assert!(matches!(e, Error::LengthMismatch(_)) && e.to_string().contains("x_start has 2 values, expected 3"), "{e}");
+    let e = est.push(&[0.0; 3], &[f64::INFINITY, 0.0], &[0.0; 2]).unwrap_err();
+    assert!(matches!(e, Error::NonFinite(_)), "{e}");
+    let e = est.set_bounds(&[1.0, 0.0, 0.0], &[0.0, 1.0, 1.0]).unwrap_err();
+    assert!(e.to_string().contains("inverted"), "{e}");
+    let e = est.set_prior(&[0.0; 3], -1.0).unwrap_err();
+    assert!(e.to_string().contains("lambda"), "{e}");
+    let e = Estimator::new(Box::new(plant()), EstimatorOptions { window: 20, capacity: 10, ..EstimatorOptions::default() })
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("window 20 exceeds capacity 10"), "{e}");
+    est.set_reparameterization(&[Reparameterization::Log, Reparameterization::Identity, Reparameterization::Identity]).unwrap();
+    est.push(&[0.0; 3], &[0.0; 2], &[0.0; 2]).unwrap();
+    let e = est.estimate(&mut [-0.1, 0.1, 0.1]).unwrap_err();
+    assert!(e.to_string().contains("must be > 0 under a log"), "{e}");
+}
