@@ -28,9 +28,14 @@ fn bench_gradient(c: &mut Criterion) {
     for n in [20usize, 1000] {
         let u: Vec<f64> = (0..2 * n).map(|i| (i as f64 * 0.37).sin()).collect();
         let y_bar: Vec<f64> = (0..2 * n).map(|i| (i as f64 * 0.11).cos()).collect();
-        for (name, budget) in [("store_all", MemoryBudget::StoreAll), ("sqrt_checkpoints", MemoryBudget::Auto)] {
+        for (name, budget) in [
+            ("store_all", MemoryBudget::StoreAll),
+            ("sqrt_checkpoints", MemoryBudget::Auto),
+        ] {
             c.bench_function(&format!("linear rollout+gradient n={n} {name}"), |b| {
-                b.iter(|| rollout_vjp(&mut p, &x0, &u, &theta, black_box(&y_bar), None, budget).unwrap())
+                b.iter(|| {
+                    rollout_vjp(&mut p, &x0, &u, &theta, black_box(&y_bar), None, budget).unwrap()
+                })
             });
         }
     }
@@ -42,7 +47,11 @@ fn bench_mpc(c: &mut Criterion) {
     for (name, solver, iterations) in [
         ("projected_adam 50 it", MpcSolver::ProjectedAdam, 50),
         ("adam_backtracking 50 it", MpcSolver::AdamBacktracking, 50),
-        ("projected_quasi_newton", MpcSolver::ProjectedQuasiNewton, 100),
+        (
+            "projected_quasi_newton",
+            MpcSolver::ProjectedQuasiNewton,
+            100,
+        ),
     ] {
         let mut p = plant();
         let x0 = p.initial_state().unwrap();
@@ -56,8 +65,14 @@ fn bench_mpc(c: &mut Criterion) {
             tolerance: 1e-9,
             ..MpcOptions::default()
         };
-        let mut mpc = Mpc::new(Box::new(p.clone()), options, Objective::from_json(objective, 2, 2).unwrap()).unwrap();
-        mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[0.2, 0.2]).unwrap();
+        let mut mpc = Mpc::new(
+            Box::new(p.clone()),
+            options,
+            Objective::from_json(objective, 2, 2).unwrap(),
+        )
+        .unwrap();
+        mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[0.2, 0.2])
+            .unwrap();
         c.bench_function(&format!("linear mpc solve N=10 {name}"), |b| {
             b.iter(|| mpc.solve(&x0, &theta, black_box(&[0.0, 0.0])).unwrap())
         });

@@ -8,6 +8,9 @@
 //! - [`plants`]: building a plant from its JSON config or an embedded default.
 //! - `ffi`: the C ABI.
 
+// Numerical kernels index several arrays with one loop variable, as the formulas they implement do.
+#![allow(clippy::needless_range_loop)]
+
 pub mod beam;
 pub mod control;
 pub mod core;

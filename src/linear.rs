@@ -64,6 +64,7 @@ fn flatten(path: &str, m: &[Vec<f64>], rows: usize, cols: usize) -> Result<Vec<f
 impl LinearPlant {
     /// Builds the plant from row-major matrices (A: nx×nx, B: nx×nu, C: ny×nx, D: ny×nu) and the
     /// named theta entries.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         a: Vec<f64>,
         b: Vec<f64>,

@@ -6,7 +6,6 @@ use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver}
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
 use diffmpc::linear::LinearPlant;
-use diffmpc::Plant;
 
 /// A 2-state plant whose output gain C.0.0 and feedthrough D.0.0 are unknown.
 fn plant() -> LinearPlant {
@@ -35,11 +34,22 @@ fn run(noise: f64) -> (Vec<diffmpc::control::closed_loop::StepRecord>, Vec<f64>)
         tolerance: 1e-10,
         ..MpcOptions::default()
     };
-    let mut mpc = Mpc::new(Box::new(plant()), options, Objective::from_json(objective, 1, 2).unwrap()).unwrap();
-    mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[0.2, 0.2]).unwrap();
+    let mut mpc = Mpc::new(
+        Box::new(plant()),
+        options,
+        Objective::from_json(objective, 1, 2).unwrap(),
+    )
+    .unwrap();
+    mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[0.2, 0.2])
+        .unwrap();
     let estimator = Estimator::new(
         Box::new(plant()),
-        EstimatorOptions { solver: EstimatorSolver::LevenbergMarquardt, window: 0, max_iterations: 20, ..EstimatorOptions::default() },
+        EstimatorOptions {
+            solver: EstimatorSolver::LevenbergMarquardt,
+            window: 0,
+            max_iterations: 20,
+            ..EstimatorOptions::default()
+        },
     )
     .unwrap();
     let mut lp = ClosedLoop::new(
@@ -49,7 +59,11 @@ fn run(noise: f64) -> (Vec<diffmpc::control::closed_loop::StepRecord>, Vec<f64>)
         estimator,
         &theta_guess,
         &[0.0, 0.0],
-        ClosedLoopOptions { estimate_every: 2, noise_std: if noise > 0.0 { vec![noise] } else { vec![] }, seed: 3 },
+        ClosedLoopOptions {
+            estimate_every: 2,
+            noise_std: if noise > 0.0 { vec![noise] } else { vec![] },
+            seed: 3,
+        },
     )
     .unwrap();
     (lp.run(30).unwrap(), theta_true.to_vec())
@@ -78,9 +92,19 @@ fn noise_free_loop_identifies_theta_and_tracks_the_reference() {
 fn noisy_measurements_are_reproducible_from_the_seed_and_still_converge() {
     let (a, theta_true) = run(1e-3);
     let (b, _) = run(1e-3);
-    assert_eq!(a.last().unwrap().theta_after, b.last().unwrap().theta_after, "same seed, same run");
+    assert_eq!(
+        a.last().unwrap().theta_after,
+        b.last().unwrap().theta_after,
+        "same seed, same run"
+    );
     assert_ne!(a[3].y_measured, a[3].y_true);
     let theta = &a.last().unwrap().theta_after;
     // 30 records with σ = 1e-3: the estimate is within a few 1e-3 of the truth.
-    assert!(theta.iter().zip(&theta_true).all(|(x, y)| (x - y).abs() < 2e-2), "{theta:?}");
+    assert!(
+        theta
+            .iter()
+            .zip(&theta_true)
+            .all(|(x, y)| (x - y).abs() < 2e-2),
+        "{theta:?}"
+    );
 }

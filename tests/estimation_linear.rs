@@ -4,7 +4,9 @@
 mod common;
 
 use common::Rng;
-use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver, Reparameterization};
+use diffmpc::control::estimation::{
+    Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
+};
 use diffmpc::control::SolveStatus;
 use diffmpc::linear::LinearPlant;
 use diffmpc::{Error, Plant};
@@ -21,19 +23,34 @@ fn plant() -> LinearPlant {
 
 const THETA_TRUE: [f64; 3] = [0.55, -0.35, 0.25];
 
-fn estimator(solver: EstimatorSolver, iterations: usize, lr: f64, noise: f64, records: usize, seed: u64) -> Estimator {
+fn estimator(
+    solver: EstimatorSolver,
+    iterations: usize,
+    lr: f64,
+    noise: f64,
+    records: usize,
+    seed: u64,
+) -> Estimator {
     let mut truth = plant();
     let mut rng = Rng(seed);
     let mut est = Estimator::new(
         Box::new(plant()),
-        EstimatorOptions { solver, max_iterations: iterations, learning_rate: lr, window: 0, ..EstimatorOptions::default() },
+        EstimatorOptions {
+            solver,
+            max_iterations: iterations,
+            learning_rate: lr,
+            window: 0,
+            ..EstimatorOptions::default()
+        },
     )
     .unwrap();
     let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
     for _ in 0..records {
         let x = rng.vector(3, -1.0, 1.0);
         let u = rng.vector(2, -1.0, 1.0);
-        truth.step(&x, &u, &THETA_TRUE, &mut x_next, &mut y).unwrap();
+        truth
+            .step(&x, &u, &THETA_TRUE, &mut x_next, &mut y)
+            .unwrap();
         let measured: Vec<f64> = y.iter().map(|v| v + noise * rng.gaussian()).collect();
         est.push(&x, &u, &measured).unwrap();
     }
@@ -41,7 +58,11 @@ fn estimator(solver: EstimatorSolver, iterations: usize, lr: f64, noise: f64, re
 }
 
 fn max_abs_err(theta: &[f64]) -> f64 {
-    theta.iter().zip(THETA_TRUE).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
+    theta
+        .iter()
+        .zip(THETA_TRUE)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -60,14 +81,27 @@ fn adam_needs_hundreds_of_iterations_for_what_lm_does_in_a_few() {
     let mut est = estimator(EstimatorSolver::Adam, 100, 1e-2, 0.0, 12, 1);
     let mut theta = vec![0.1, 0.1, -0.2];
     est.estimate(&mut theta).unwrap();
-    assert!(max_abs_err(&theta) > target, "Adam after 100 iterations already at {}", max_abs_err(&theta));
+    assert!(
+        max_abs_err(&theta) > target,
+        "Adam after 100 iterations already at {}",
+        max_abs_err(&theta)
+    );
     // ... and it does get there eventually: the cost really is the one LM minimises.
     let mut est = estimator(EstimatorSolver::Adam, 3000, 1e-2, 0.0, 12, 1);
     let mut theta = vec![0.1, 0.1, -0.2];
     est.estimate(&mut theta).unwrap();
-    assert!(max_abs_err(&theta) < 1e-3, "Adam after 3000 iterations at {}", max_abs_err(&theta));
+    assert!(
+        max_abs_err(&theta) < 1e-3,
+        "Adam after 3000 iterations at {}",
+        max_abs_err(&theta)
+    );
     let history = est.loss_history();
-    assert!(history.last().unwrap() < &(1e-4 * history[0]), "loss {} -> {}", history[0], history.last().unwrap());
+    assert!(
+        history.last().unwrap() < &(1e-4 * history[0]),
+        "loss {} -> {}",
+        history[0],
+        history.last().unwrap()
+    );
 }
 
 #[test]
@@ -80,16 +114,30 @@ fn noisy_estimate_lies_within_its_standard_errors() {
     for i in 0..3 {
         // 200 records × 2 outputs, σ = 0.01: SE ≈ σ/√(Σ regressor²) ~ 1e-3; 4 SE is a 6e-5 event.
         assert!(se[i] > 1e-4 && se[i] < 1e-2, "se {se:?}");
-        assert!((theta[i] - THETA_TRUE[i]).abs() < 4.0 * se[i], "theta {theta:?} se {se:?}");
+        assert!(
+            (theta[i] - THETA_TRUE[i]).abs() < 4.0 * se[i],
+            "theta {theta:?} se {se:?}"
+        );
     }
-    assert!(max_abs_err(&theta) > 1e-6, "noise should move the estimate: {theta:?}");
+    assert!(
+        max_abs_err(&theta) > 1e-6,
+        "noise should move the estimate: {theta:?}"
+    );
 }
 
 #[test]
 fn log_and_scale_reparameterisations_reach_the_same_estimate() {
     for kinds in [
-        vec![Reparameterization::Log, Reparameterization::Identity, Reparameterization::Scale(0.3)],
-        vec![Reparameterization::Scale(2.0), Reparameterization::Scale(0.5), Reparameterization::Log],
+        vec![
+            Reparameterization::Log,
+            Reparameterization::Identity,
+            Reparameterization::Scale(0.3),
+        ],
+        vec![
+            Reparameterization::Scale(2.0),
+            Reparameterization::Scale(0.5),
+            Reparameterization::Log,
+        ],
     ] {
         let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 30, 1e-3, 0.0, 12, 3);
         est.set_reparameterization(&kinds).unwrap();
@@ -110,7 +158,10 @@ fn box_bounds_and_window_and_prior_are_respected() {
     let mut theta = vec![0.1, 0.1, 0.5];
     est.estimate(&mut theta).unwrap();
     // θ0 = 0.55 and θ2 = 0.25 lie outside the box: the estimate sits on its faces.
-    assert!((theta[0] - 0.5).abs() < 1e-12 && (theta[2] - 0.3).abs() < 1e-12, "{theta:?}");
+    assert!(
+        (theta[0] - 0.5).abs() < 1e-12 && (theta[2] - 0.3).abs() < 1e-12,
+        "{theta:?}"
+    );
     // A huge prior pins theta to theta_bar.
     let mut est = estimator(EstimatorSolver::LevenbergMarquardt, 30, 1e-3, 0.0, 12, 4);
     est.set_prior(&[0.0, 0.0, 0.0], 1e12).unwrap();
@@ -150,18 +201,41 @@ fn bad_estimator_inputs_are_typed_errors() {
     let e = est.estimate(&mut [0.1, 0.1, 0.1]).unwrap_err();
     assert!(e.to_string().contains("window is empty"), "{e}");
     let e = est.push(&[0.0; 2], &[0.0; 2], &[0.0; 2]).unwrap_err();
-    assert!(matches!(e, Error::LengthMismatch(_)) && e.to_string().contains("x_start has 2 values, expected 3"), "{e}");
-    let e = est.push(&[0.0; 3], &[f64::INFINITY, 0.0], &[0.0; 2]).unwrap_err();
+    assert!(
+        matches!(e, Error::LengthMismatch(_))
+            && e.to_string().contains("x_start has 2 values, expected 3"),
+        "{e}"
+    );
+    let e = est
+        .push(&[0.0; 3], &[f64::INFINITY, 0.0], &[0.0; 2])
+        .unwrap_err();
     assert!(matches!(e, Error::NonFinite(_)), "{e}");
-    let e = est.set_bounds(&[1.0, 0.0, 0.0], &[0.0, 1.0, 1.0]).unwrap_err();
+    let e = est
+        .set_bounds(&[1.0, 0.0, 0.0], &[0.0, 1.0, 1.0])
+        .unwrap_err();
     assert!(e.to_string().contains("inverted"), "{e}");
     let e = est.set_prior(&[0.0; 3], -1.0).unwrap_err();
     assert!(e.to_string().contains("lambda"), "{e}");
-    let e = Estimator::new(Box::new(plant()), EstimatorOptions { window: 20, capacity: 10, ..EstimatorOptions::default() })
-        .err()
-        .unwrap();
-    assert!(e.to_string().contains("window 20 exceeds capacity 10"), "{e}");
-    est.set_reparameterization(&[Reparameterization::Log, Reparameterization::Identity, Reparameterization::Identity]).unwrap();
+    let e = Estimator::new(
+        Box::new(plant()),
+        EstimatorOptions {
+            window: 20,
+            capacity: 10,
+            ..EstimatorOptions::default()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(
+        e.to_string().contains("window 20 exceeds capacity 10"),
+        "{e}"
+    );
+    est.set_reparameterization(&[
+        Reparameterization::Log,
+        Reparameterization::Identity,
+        Reparameterization::Identity,
+    ])
+    .unwrap();
     est.push(&[0.0; 3], &[0.0; 2], &[0.0; 2]).unwrap();
     let e = est.estimate(&mut [-0.1, 0.1, 0.1]).unwrap_err();
     assert!(e.to_string().contains("must be > 0 under a log"), "{e}");

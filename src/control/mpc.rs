@@ -7,11 +7,12 @@
 //!   sequentially clamped plan v = P(z), and the gradient flows back through P.
 //! - `AdamBacktracking`, the paper's fluid variant: the Adam step, projected, with Armijo
 //!   backtracking, so every iterate is feasible and the loss never rises.
-//! - `ProjectedQuasiNewton`: sequential quadratic programming with a damped-BFGS model. Each
+//! - `ProjectedQuasiNewton`: sequential quadratic programming with a BFGS model. Each
 //!   direction solves min gᵀd + ½dᵀBd over the exact polytope (box ∩ rate) with the active-set
 //!   QP, then an Armijo line search along the segment, which stays feasible by convexity. This is
 //!   the "principled constrained solver" the paper names as future work: feasible iterates,
-//!   superlinear convergence, a KKT-based stopping test.
+//!   superlinear convergence, a KKT-based stopping test. The model is kept as the inverse
+//!   Hessian (BFGS inverse update), which is what the range-space QP needs.
 
 use std::time::Instant;
 
@@ -511,7 +512,7 @@ impl Mpc {
         Ok((v, status, iterations, loss, last_move))
     }
 
-    /// SQP with a damped-BFGS Hessian model over the exact box ∩ rate polytope.
+    /// SQP with a BFGS Hessian model over the exact box ∩ rate polytope.
     fn quasi_newton(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
         let len = initial.len();
         let horizon = self.options.horizon;
@@ -524,15 +525,15 @@ impl Mpc {
             return Ok((v, SolveStatus::NonFinite, 1, loss, f64::NAN));
         }
         let rates = self.rates_over_plan();
-        let mut b = DMatrix::<f64>::from_diagonal(&DVector::from_iterator(
-            len,
-            rates.iter().map(|r| 1.0 / r),
-        ));
+        // The inverse-Hessian model H ≈ ∇²J⁻¹, first diag(learning rates): a gradient step of
+        // those sizes.
+        let mut h = DMatrix::<f64>::from_diagonal(&DVector::from_column_slice(&rates));
         let mut first_update = true;
         let mut status = SolveStatus::MaxIterations;
         let mut iterations = 1;
         let mut optimality = f64::INFINITY;
         let mut shifted: Vec<Constraint> = constraints.clone();
+        let mut working: Vec<usize> = Vec::new();
         let mut g_new = vec![0.0; len];
         while iterations <= self.options.max_iterations {
             // Constraints on the step d: a(v + d) ≥ b ⇔ a d ≥ b − a v.
@@ -540,7 +541,7 @@ impl Mpc {
                 s.rhs = (c.rhs - c.dot(&v)).min(0.0);
             }
             let mut d = vec![0.0; len];
-            solve_qp(&b, &g, &shifted, &mut d)?;
+            solve_qp(&h, &g, &shifted, &mut d, &mut working)?;
             optimality = norm_inf(&d);
             if optimality <= self.options.tolerance * (1.0 + norm_inf(&v)) {
                 status = SolveStatus::Converged;
@@ -579,15 +580,13 @@ impl Mpc {
             }
             let s = DVector::from_iterator(len, trial.iter().zip(&v).map(|(a, b)| a - b));
             let y = DVector::from_iterator(len, g_new.iter().zip(&g).map(|(a, b)| a - b));
-            if first_update {
+            let sy = s.dot(&y);
+            if first_update && sy > 0.0 {
                 // Shanno–Phua scaling: start the curvature model at the observed scale.
-                let sy = s.dot(&y);
-                if sy > 0.0 {
-                    b = DMatrix::identity(len, len) * (y.dot(&y) / sy);
-                }
+                h = DMatrix::identity(len, len) * (sy / y.dot(&y));
                 first_update = false;
             }
-            damped_bfgs_update(&mut b, &s, &y);
+            bfgs_inverse_update(&mut h, &s, &y);
             v = trial;
             std::mem::swap(&mut g, &mut g_new);
             loss = new_loss;
@@ -609,7 +608,7 @@ impl Mpc {
         self.bounds.sequential_clamp(z, u_prev, &mut v, &mut active);
         let identity = DMatrix::<f64>::identity(len, len);
         let linear: Vec<f64> = z.iter().map(|x| -x).collect();
-        solve_qp(&identity, &linear, constraints, &mut v)?;
+        solve_qp(&identity, &linear, constraints, &mut v, &mut Vec::new())?;
         Ok(v)
     }
 }
@@ -617,25 +616,18 @@ impl Mpc {
 /// (plan, status, iterations, final loss, optimality measure)
 type SolverOutcome = (Vec<f64>, SolveStatus, usize, f64, f64);
 
-/// Powell's damped BFGS update of B with step s and gradient change y: keeps B positive
-/// definite even where the objective is locally concave (sᵀy ≤ 0).
-fn damped_bfgs_update(b: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
-    let bs = &*b * s;
-    let sbs = s.dot(&bs);
-    if sbs <= 0.0 || !sbs.is_finite() {
-        return;
-    }
+/// The BFGS update of the inverse Hessian, H⁺ = (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ with
+/// ρ = 1/(sᵀy), skipped when the curvature sᵀy is not clearly positive (an Armijo step on a
+/// non-convex loss does not guarantee it), which keeps H positive definite.
+fn bfgs_inverse_update(h: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
     let sy = s.dot(y);
-    let theta = if sy >= 0.2 * sbs {
-        1.0
-    } else {
-        0.8 * sbs / (sbs - sy)
-    };
-    let r = y * theta + &bs * (1.0 - theta);
-    let sr = s.dot(&r);
-    if sr <= 0.0 || !sr.is_finite() {
+    if sy.is_nan() || sy <= 1e-12 * s.norm() * y.norm() {
         return;
     }
-    *b -= &bs * bs.transpose() / sbs;
-    *b += &r * r.transpose() / sr;
+    let rho = 1.0 / sy;
+    let hy = &*h * y;
+    let yhy = y.dot(&hy);
+    // Expanded form: H − ρ (H y sᵀ + s yᵀ H) + (ρ² yᵀHy + ρ) s sᵀ (H symmetric).
+    *h -= (&hy * s.transpose() + s * hy.transpose()) * rho;
+    *h += s * s.transpose() * (rho * rho * yhy + rho);
 }

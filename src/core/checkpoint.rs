@@ -187,7 +187,7 @@ impl<S: Clone> Sweeper<'_, S> {
 fn segment_count(n: usize, extra: usize) -> Option<usize> {
     let mut m = 2;
     while m <= n && m * m <= 4 * n {
-        if m + 1 <= extra && m + n.div_ceil(m) - 2 <= extra {
+        if m < extra && m + n.div_ceil(m) - 2 <= extra {
             return Some(m);
         }
         m += 1;

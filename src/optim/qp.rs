@@ -2,8 +2,9 @@
 //!
 //!     minimise ½ pᵀ G p + gᵀ p   subject to  a_iᵀ p ≥ b_i,
 //!
-//! G symmetric positive definite, by the primal active-set method (Nocedal & Wright, Alg. 16.3)
-//! from a feasible start. Each constraint touches at most two variables (box and rate limits), so
+//! G symmetric positive definite and given through its inverse H, by the primal active-set method
+//! (Nocedal & Wright, Alg. 16.3) from a feasible start, each equality subproblem solved in range
+//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables (box and rate limits), so
 //! they are stored sparsely. The answer is exact up to the round-off of the KKT solves, which makes
 //! it both the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver.
 
@@ -49,13 +50,17 @@ impl Constraint {
     }
 }
 
-/// Solves the QP from the feasible point `p` (overwritten with the solution). Returns the number
-/// of active-set iterations. Fails if `p` is infeasible or the iteration limit is hit (cycling).
+/// Solves the QP from the feasible point `p` (overwritten with the solution), given H = G⁻¹ (the
+/// inverse Hessian, which quasi-Newton methods maintain directly). `working` is a warm start for
+/// the active set (indices of constraints believed active; filtered to those active at `p`) and
+/// returns the final active set. Returns the number of active-set iterations. Fails if `p` is
+/// infeasible or the iteration limit is hit.
 pub fn solve_qp(
-    g_matrix: &DMatrix<f64>,
+    h: &DMatrix<f64>,
     g: &[f64],
     constraints: &[Constraint],
     p: &mut [f64],
+    working: &mut Vec<usize>,
 ) -> Result<usize> {
     let n = p.len();
     let scale = 1.0 + p.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -66,25 +71,36 @@ pub fn solve_qp(
             -constraints[i].slack(p)
         )));
     }
-    let mut working: Vec<usize> = constraints
+    let is_active = |i: usize, p: &[f64]| constraints[i].slack(p).abs() <= feasibility_tol;
+    let warm: Vec<usize> = working
         .iter()
-        .enumerate()
-        .filter(|(_, c)| c.slack(p).abs() <= feasibility_tol)
-        .map(|(i, _)| i)
+        .copied()
+        .filter(|&i| is_active(i, p))
         .collect();
-    // Drop linearly dependent active constraints (e.g. a box and a rate bound on the same entry):
-    // keep the first of each dependent group so the KKT matrix stays non-singular.
-    working = independent_subset(constraints, &working, n);
+    let mut candidates = warm.clone();
+    candidates.extend((0..constraints.len()).filter(|i| !warm.contains(i) && is_active(*i, p)));
+    // Keep only independent normals so the reduced system stays regular (e.g. a box and a rate
+    // bound on the same entry have the same normal).
+    *working = independent_subset(constraints, &candidates, n);
+    let g = DVector::from_column_slice(g);
+    // The model gradient G p + g (G = H⁻¹ is never formed beyond this one solve), then kept up to
+    // date from the EQP's own relation G·step = Aᵀλ − grad.
+    let mut grad = if p.iter().all(|v| *v == 0.0) {
+        g.clone()
+    } else {
+        let factor = h.clone().cholesky().ok_or_else(|| {
+            Error::Numerical("qp: the inverse Hessian is not positive definite".into())
+        })?;
+        factor.solve(&DVector::from_column_slice(p)) + &g
+    };
 
     let max_iterations = 10 * (n + constraints.len()) + 100;
     // After a full, unblocked step p minimises the model on the working set; the next step is zero
-    // up to the round-off of an ill-conditioned G, so it is not trusted to be exactly zero.
+    // up to round-off, so it is not trusted to be exactly zero.
     let mut at_working_set_minimum = false;
     for iteration in 0..max_iterations {
-        let pv = DVector::from_column_slice(p);
-        let grad = g_matrix * &pv + DVector::from_column_slice(g);
-        let (step, multipliers) = equality_qp(g_matrix, &grad, constraints, &working)?;
-        let step_norm = step.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let (step, multipliers) = equality_qp(h, &grad, constraints, working)?;
+        let step_norm = step.amax();
         if at_working_set_minimum || step_norm <= 1e-14 * scale {
             at_working_set_minimum = false;
             // Stationary on the working set: optimal if every multiplier is non-negative;
@@ -111,7 +127,11 @@ pub fn solve_qp(
                 let limit = slack.max(0.0) / -a_step;
                 // An active constraint in the span of the working set has a·step = 0 but for
                 // round-off; it cannot block (adding it would be pruned again: a cycle).
-                if slack <= feasibility_tol && depends_on(constraints, &working, i, n) {
+                let parallel_to_working_set = -a_step <= 1e-8 * step_norm;
+                if slack <= feasibility_tol
+                    && parallel_to_working_set
+                    && depends_on(constraints, working, i, n)
+                {
                     continue;
                 }
                 if limit < alpha {
@@ -123,10 +143,14 @@ pub fn solve_qp(
         for (pi, si) in p.iter_mut().zip(step.iter()) {
             *pi += alpha * si;
         }
+        // G step = −grad + Aᵀλ  ⇒  grad(p + α step) = grad + α (Aᵀλ − grad).
+        let a_lambda = constraint_combination(constraints, working, &multipliers, n);
+        let change = (a_lambda - &grad) * alpha;
+        grad += change;
         match blocking {
             Some(i) => {
                 working.push(i);
-                working = independent_subset(constraints, &working, n);
+                *working = independent_subset(constraints, working, n);
             }
             None => at_working_set_minimum = true,
         }
@@ -136,34 +160,63 @@ pub fn solve_qp(
     )))
 }
 
-/// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working): the step and the multipliers λ of
-/// G s + grad = Σ λ_i a_i.
+/// Σ_w λ_w a_w as a dense vector.
+fn constraint_combination(
+    constraints: &[Constraint],
+    working: &[usize],
+    lambda: &[f64],
+    n: usize,
+) -> DVector<f64> {
+    let mut out = DVector::zeros(n);
+    for (&ci, &l) in working.iter().zip(lambda) {
+        let c = &constraints[ci];
+        for &(i, a) in &c.terms[..c.count] {
+            out[i] += l * a;
+        }
+    }
+    out
+}
+
+/// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working), with H = G⁻¹, by the range-space
+/// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad). A has one or two non-zeros per row, so
+/// H Aᵀ costs O(n) per constraint and the reduced system is |W| × |W|.
 fn equality_qp(
-    g_matrix: &DMatrix<f64>,
+    h: &DMatrix<f64>,
     grad: &DVector<f64>,
     constraints: &[Constraint],
     working: &[usize],
 ) -> Result<(DVector<f64>, Vec<f64>)> {
     let n = grad.len();
     let m = working.len();
-    let mut kkt = DMatrix::<f64>::zeros(n + m, n + m);
-    kkt.view_mut((0, 0), (n, n)).copy_from(g_matrix);
+    let mut ha = DMatrix::<f64>::zeros(n, m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
         for &(i, a) in &c.terms[..c.count] {
-            kkt[(i, n + w)] = -a;
-            kkt[(n + w, i)] = -a;
+            ha.column_mut(w).axpy(a, &h.column(i), 1.0);
         }
     }
-    let mut rhs = DVector::<f64>::zeros(n + m);
-    rhs.rows_mut(0, n).copy_from(&(-grad));
-    let solution = kkt
-        .lu()
-        .solve(&rhs)
-        .ok_or_else(|| Error::Numerical("qp: singular KKT system".into()))?;
-    let step = solution.rows(0, n).into_owned();
-    let multipliers = solution.rows(n, m).iter().copied().collect();
-    Ok((step, multipliers))
+    let h_grad = h * grad;
+    let lambda = if m == 0 {
+        DVector::zeros(0)
+    } else {
+        let mut reduced = DMatrix::<f64>::zeros(m, m);
+        let mut rhs = DVector::<f64>::zeros(m);
+        for (w, &ci) in working.iter().enumerate() {
+            let c = &constraints[ci];
+            for &(i, a) in &c.terms[..c.count] {
+                for v in 0..m {
+                    reduced[(w, v)] += a * ha[(i, v)];
+                }
+                rhs[w] += a * h_grad[i];
+            }
+        }
+        reduced
+            .cholesky()
+            .ok_or_else(|| Error::Numerical("qp: singular reduced KKT system".into()))?
+            .solve(&rhs)
+    };
+    let step = &ha * &lambda - h_grad;
+    Ok((step, lambda.iter().copied().collect()))
 }
 
 /// Whether constraint i's normal lies in the span of the working set's normals.
@@ -216,7 +269,7 @@ mod tests {
             cons.push(Constraint::single(i, -1.0, -1.0));
         }
         let mut p = [0.0; 3];
-        solve_qp(&g, &lin, &cons, &mut p).unwrap();
+        solve_qp(&g, &lin, &cons, &mut p, &mut vec![]).unwrap();
         assert_eq!(p, [1.0, -1.0, 0.5]);
     }
 
@@ -226,7 +279,7 @@ mod tests {
         let g = DMatrix::<f64>::identity(2, 2);
         let cons = [Constraint::pair(0, -1.0, 1, 1.0, -1.0)];
         let mut p = [0.0, 0.0];
-        solve_qp(&g, &[-1.0, 1.0], &cons, &mut p).unwrap();
+        solve_qp(&g, &[-1.0, 1.0], &cons, &mut p, &mut vec![]).unwrap();
         assert!(
             (p[0] - 0.5).abs() < 1e-15 && (p[1] + 0.5).abs() < 1e-15,
             "{p:?}"
