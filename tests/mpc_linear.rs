@@ -313,6 +313,72 @@ fn constrained_solution_is_feasible_and_matches_an_independent_qp() {
 }
 
 #[test]
+fn hard_output_limit_by_augmented_lagrangian_matches_an_independent_qp() {
+    let lq = lq_problem(33, 2, 1, 1, 4);
+    let n = lq.n;
+    let dims = lq.plant.dims();
+    let (ka, kb, kc, kd) = matrices(&lq.plant, &mut Rng(0));
+    let (phi, gamma) = prediction(&lq.plant, &ka, &kb, &kc, &kd, n);
+    let free = &phi * DVector::from_column_slice(&lq.x0);
+    let unconstrained = lq.hessian.clone().cholesky().unwrap().solve(&(-&lq.linear));
+    let y_free = &gamma * &unconstrained + &free;
+    // An output limit below the unconstrained optimum's largest output, so it binds.
+    let y_limit = y_free.max() - 0.3 * (y_free.max() - y_free.min());
+    let (u_min, u_max, du) = (-10.0, 10.0, 10.0);
+    // y_k ≤ limit  ⇔  −Γ_k U ≥ −(limit − Φ_k x0); plus loose box/rate rows as in the MPC.
+    let mut rows: Vec<(Vec<f64>, f64)> = vec![];
+    for k in 0..n {
+        rows.push((
+            (0..n).map(|j| -gamma[(k, j)]).collect(),
+            -(y_limit - free[k]),
+        ));
+    }
+    let a = DMatrix::from_fn(rows.len(), n, |i, j| rows[i].0[j]);
+    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
+    let exact = brute_force_qp(&lq.hessian, &lq.linear, &a, &b);
+    assert!(
+        (&gamma * &exact + &free).max() > y_limit - 1e-9,
+        "the limit must bind"
+    );
+
+    let base = objective_json(&lq);
+    let json = format!(
+        r#"{},{{"type":"hard_upper","outputs":[0],"bound":{y_limit:e}}}]}}"#,
+        base.strip_suffix("]}").unwrap()
+    );
+    let objective = Objective::from_json(&json, dims.ny, dims.nu).unwrap();
+    let options = MpcOptions {
+        horizon: n,
+        solver: MpcSolver::ProjectedQuasiNewton,
+        max_iterations: 200,
+        learning_rate: 0.1,
+        tolerance: 1e-11,
+        constraint_tolerance: 1e-9,
+        warm_start: false,
+        ..MpcOptions::default()
+    };
+    let mut mpc = Mpc::new(Box::new(lq.plant.clone()), options, objective).unwrap();
+    mpc.set_bounds(&[u_min], &[u_max], &[du]).unwrap();
+    let solution = mpc
+        .solve(&lq.x0, &lq.plant.nominal_theta(), &lq.u_prev)
+        .unwrap();
+    assert_eq!(
+        solution.info.status,
+        SolveStatus::Converged,
+        "{:?}",
+        solution.info
+    );
+    assert!(
+        solution.info.optimality <= 1e-9,
+        "violation {}",
+        solution.info.optimality
+    );
+    for (k, (u, e)) in mpc.plan().iter().zip(exact.iter()).enumerate() {
+        assert!((u - e).abs() <= 1e-6, "stage {k}: {u} vs QP {e}");
+    }
+}
+
+#[test]
 fn every_applied_input_is_feasible_in_closed_loop_for_every_solver() {
     let lq = lq_problem(44, 3, 2, 2, 5);
     let (u_min, u_max, du) = ([-0.3, -0.2], [0.25, 0.3], [0.05, 0.08]);

@@ -75,6 +75,14 @@ pub struct MpcOptions {
     pub warm_start: bool,
     /// States the gradient of a dynamic plant's rollout may hold at once.
     pub memory_budget: MemoryBudget,
+    /// Hard output constraints (`hard_upper`/`hard_lower` terms): the largest violation accepted,
+    /// in the objective's scaled output units.
+    pub constraint_tolerance: f64,
+    /// Augmented-Lagrangian outer iterations (each a full run of the chosen solver).
+    pub max_outer_iterations: usize,
+    /// The first penalty ρ of the augmented Lagrangian (multiplied by 10 when the violation
+    /// does not shrink fourfold in an outer iteration).
+    pub penalty: f64,
 }
 
 impl Default for MpcOptions {
@@ -93,6 +101,9 @@ impl Default for MpcOptions {
             max_backtracks: 20,
             warm_start: true,
             memory_budget: MemoryBudget::Auto,
+            constraint_tolerance: 1e-6,
+            max_outer_iterations: 20,
+            penalty: 10.0,
         }
     }
 }
@@ -136,6 +147,18 @@ impl MpcOptions {
                 self.backtrack_factor
             ));
         }
+        if !(self.constraint_tolerance.is_finite() && self.constraint_tolerance > 0.0) {
+            return bad(format!(
+                "constraint_tolerance must be > 0, got {}",
+                self.constraint_tolerance
+            ));
+        }
+        if self.max_outer_iterations == 0 {
+            return bad("max_outer_iterations must be ≥ 1".into());
+        }
+        if !(self.penalty.is_finite() && self.penalty > 0.0) {
+            return bad(format!("penalty must be > 0, got {}", self.penalty));
+        }
         if let MemoryBudget::States(k) = self.memory_budget {
             if k < 3 {
                 return bad(format!("memory budget of {k} states is below 3"));
@@ -169,6 +192,8 @@ pub struct Mpc {
     // Scratch for the objective's gradients.
     y_bar: Vec<f64>,
     u_bar: Vec<f64>,
+    /// Hard-constraint values g at the last evaluated plan.
+    constraint_values: Vec<f64>,
 }
 
 /// The fixed data of one solve: where the plan starts from.
@@ -201,6 +226,7 @@ impl Mpc {
             gradient_evaluations: 0,
             y_bar: vec![0.0; options.horizon * dims.ny],
             u_bar: vec![0.0; options.horizon * dims.nu],
+            constraint_values: Vec::new(),
             plant,
             dims,
             options,
@@ -299,6 +325,7 @@ impl Mpc {
             &mut self.y_bar,
             &mut self.u_bar,
         )?;
+        self.constraint_values = evaluation.constraint_values;
         if let Some(gradient) = gradient {
             if evaluation.loss.is_finite() && all_finite(&self.y_bar) {
                 let g = rollout_vjp(
@@ -368,11 +395,12 @@ impl Mpc {
             theta_hat,
             u_prev,
         };
-        let (plan, status, iterations, final_loss, optimality) = match self.options.solver {
-            MpcSolver::ProjectedAdam => self.projected_adam(&problem, initial)?,
-            MpcSolver::AdamBacktracking => self.adam_backtracking(&problem, initial)?,
-            MpcSolver::ProjectedQuasiNewton => self.quasi_newton(&problem, initial)?,
-        };
+        let (plan, status, iterations, final_loss, optimality) =
+            if self.objective.has_hard_constraints() {
+                self.augmented_lagrangian(&problem, initial)?
+            } else {
+                self.run_solver(&problem, initial)?
+            };
         self.plan = plan;
         self.has_plan = true;
         Ok(MpcSolution {
@@ -387,6 +415,66 @@ impl Mpc {
                 solve_time_s: start.elapsed().as_secs_f64(),
             },
         })
+    }
+
+    fn run_solver(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
+        match self.options.solver {
+            MpcSolver::ProjectedAdam => self.projected_adam(p, initial),
+            MpcSolver::AdamBacktracking => self.adam_backtracking(p, initial),
+            MpcSolver::ProjectedQuasiNewton => self.quasi_newton(p, initial),
+        }
+    }
+
+    /// Hard output constraints g(y) ≤ 0 by the method of multipliers: each outer iteration runs the
+    /// chosen solver on J + Σ (ρ/2)[max(0, g + λ/ρ)² − (λ/ρ)²] from the previous plan, then
+    /// λ ← max(0, λ + ρ g), and ρ grows tenfold whenever the violation did not shrink fourfold.
+    /// Box and rate limits stay exact throughout (the inner solvers keep them); the output
+    /// constraints hold to `constraint_tolerance` on convergence. The optimality measure reported is
+    /// the final violation.
+    fn augmented_lagrangian(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
+        let count = self.objective.constraint_count(self.options.horizon);
+        let mut multipliers = vec![0.0; count];
+        let mut penalty = self.options.penalty;
+        let mut plan = initial;
+        let mut iterations = 0;
+        let mut previous_violation = f64::INFINITY;
+        let mut outcome_status = SolveStatus::MaxIterations;
+        let mut final_loss = f64::NAN;
+        let mut violation = f64::INFINITY;
+        for _ in 0..self.options.max_outer_iterations {
+            self.objective
+                .set_augmented_lagrangian(&multipliers, penalty);
+            let (next, status, inner, loss, _) = self.run_solver(p, plan)?;
+            plan = next;
+            iterations += inner;
+            final_loss = loss;
+            if status == SolveStatus::NonFinite {
+                outcome_status = status;
+                break;
+            }
+            // g at the returned plan (the inner solvers end on an evaluated or projected plan).
+            self.evaluate(p, &plan, None)?;
+            violation = self.constraint_values.iter().fold(0.0f64, |m, g| m.max(*g));
+            for (lambda, g) in multipliers.iter_mut().zip(&self.constraint_values) {
+                *lambda = (*lambda + penalty * g).max(0.0);
+            }
+            if violation <= self.options.constraint_tolerance {
+                outcome_status = if status == SolveStatus::MaxIterations {
+                    SolveStatus::MaxIterations
+                } else {
+                    SolveStatus::Converged
+                };
+                if outcome_status == SolveStatus::Converged {
+                    break;
+                }
+            }
+            if violation > 0.25 * previous_violation {
+                penalty *= 10.0;
+            }
+            previous_violation = violation;
+        }
+        self.objective.set_augmented_lagrangian(&[], 0.0);
+        Ok((plan, outcome_status, iterations, final_loss, violation))
     }
 
     fn rates_over_plan(&self) -> Vec<f64> {

@@ -8,6 +8,10 @@
 //! - `soft_upper` / `soft_lower`: Σ_k ‖max(0, ±(ỹ_k[o] − b))‖²   (eq. 22)
 //! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
 //! - `custom`:   a callback returning its loss and gradients.
+//!
+//! Hard output constraints `hard_upper` / `hard_lower` (g = ±(ỹ_k[o] − b) ≤ 0 at every stage) are
+//! not part of J: the MPC enforces them by an augmented Lagrangian, for which the objective adds
+//! Σ (ρ/2) [max(0, g + λ/ρ)² − (λ/ρ)²] with the multipliers λ and penalty ρ the MPC sets.
 
 use serde_json::Value;
 
@@ -53,12 +57,23 @@ enum Term {
     Custom(Box<dyn CustomTerm>),
 }
 
+/// A hard output constraint sign·(ỹ_k[o] − b) ≤ 0 for every stage k and listed output o.
+struct HardConstraint {
+    outputs: Vec<usize>,
+    bound: Vec<f64>,
+    sign: f64,
+}
+
 /// The weighted sum of terms.
 pub struct Objective {
     ny: usize,
     nu: usize,
     output_scale: Vec<f64>,
     terms: Vec<(f64, Term)>,
+    constraints: Vec<HardConstraint>,
+    /// Augmented-Lagrangian multipliers, one per (constraint, stage, output), and the penalty ρ.
+    multipliers: Vec<f64>,
+    penalty: f64,
     /// Scratch: scaled outputs and their cotangent, sized on first use.
     y_scaled: Vec<f64>,
     y_scaled_bar: Vec<f64>,
@@ -69,9 +84,12 @@ pub struct Objective {
 /// The value of an objective and its gradients.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Evaluation {
+    /// J plus the augmented-Lagrangian terms of the hard constraints (if any).
     pub loss: f64,
     /// The loss of each term (weighted), in order.
     pub terms: Vec<f64>,
+    /// g for every hard constraint instance (≤ 0 when satisfied), in multiplier order.
+    pub constraint_values: Vec<f64>,
 }
 
 fn outputs_list(obj: &mut ConfigObject, ny: usize) -> Result<Vec<usize>> {
@@ -164,6 +182,9 @@ impl Objective {
             nu,
             output_scale: vec![1.0; ny],
             terms: Vec::new(),
+            constraints: Vec::new(),
+            multipliers: Vec::new(),
+            penalty: 0.0,
             y_scaled: Vec::new(),
             y_scaled_bar: Vec::new(),
             custom_y_bar: Vec::new(),
@@ -201,6 +222,18 @@ impl Objective {
         if terms.is_empty() {
             return Err(Error::Config("objective.terms: is empty".into()));
         }
+        // A "weight" on a hard constraint means nothing; reject it rather than ignore it.
+        for (i, term) in terms.iter().enumerate() {
+            let hard = matches!(
+                term.get("type").and_then(|t| t.as_str()),
+                Some("hard_upper" | "hard_lower")
+            );
+            if hard && term.get("weight").is_some() {
+                return Err(Error::Config(format!(
+                    "objective.terms[{i}].weight: hard constraints take no weight"
+                )));
+            }
+        }
         for (i, term) in terms.iter().enumerate() {
             let path = format!("objective.terms[{i}]");
             let mut obj = ConfigObject::new(&path, term)?;
@@ -229,6 +262,18 @@ impl Objective {
                         Term::SoftLower { outputs, bound }
                     }
                 }
+                "hard_upper" | "hard_lower" => {
+                    let outputs = outputs_list(&mut obj, ny)?;
+                    let bound = per_output(&mut obj, "bound", outputs.len())?;
+                    let sign = if kind == "hard_upper" { 1.0 } else { -1.0 };
+                    obj.finish()?;
+                    objective.constraints.push(HardConstraint {
+                        outputs,
+                        bound,
+                        sign,
+                    });
+                    continue;
+                }
                 "ratio" => Term::Ratio {
                     num: output_index(&mut obj, "num", ny)?,
                     den: output_index(&mut obj, "den", ny)?,
@@ -239,7 +284,8 @@ impl Objective {
                         "type",
                         format!(
                             "unknown term type \"{other}\" (known: track, terminal, smooth, \
-                             soft_upper, soft_lower, ratio; custom terms are added by callback)"
+                             soft_upper, soft_lower, ratio, hard_upper, hard_lower; custom terms \
+                             are added by callback)"
                         ),
                     ))
                 }
@@ -257,6 +303,27 @@ impl Objective {
 
     pub fn nu(&self) -> usize {
         self.nu
+    }
+
+    /// Whether any hard output constraint is present (the MPC then runs an augmented Lagrangian).
+    pub fn has_hard_constraints(&self) -> bool {
+        !self.constraints.is_empty()
+    }
+
+    /// The number of constraint instances over a horizon of `n` stages.
+    pub fn constraint_count(&self, n: usize) -> usize {
+        n * self
+            .constraints
+            .iter()
+            .map(|c| c.outputs.len())
+            .sum::<usize>()
+    }
+
+    /// Sets the augmented-Lagrangian multipliers (one per constraint instance, ≥ 0) and ρ > 0.
+    pub fn set_augmented_lagrangian(&mut self, multipliers: &[f64], penalty: f64) {
+        self.multipliers.clear();
+        self.multipliers.extend_from_slice(multipliers);
+        self.penalty = penalty;
     }
 
     /// Adds a custom term with a weight.
@@ -382,12 +449,31 @@ impl Objective {
             }
             term_losses.push(w * loss);
         }
+        let mut constraint_values = Vec::new();
+        let mut al = 0.0;
+        for c in &self.constraints {
+            for k in 0..horizon {
+                for (&o, &b) in c.outputs.iter().zip(&c.bound) {
+                    let g = c.sign * (ys[k * ny + o] - b);
+                    let index = constraint_values.len();
+                    constraint_values.push(g);
+                    if self.penalty > 0.0 {
+                        let rho = self.penalty;
+                        let lambda = self.multipliers.get(index).copied().unwrap_or(0.0);
+                        let shifted = (g + lambda / rho).max(0.0);
+                        al += 0.5 * rho * (shifted * shifted - (lambda / rho).powi(2));
+                        gs[k * ny + o] += rho * shifted * c.sign;
+                    }
+                }
+            }
+        }
         for (i, (yb, g)) in y_bar.iter_mut().zip(gs.iter()).enumerate() {
             *yb = g * self.output_scale[i % ny];
         }
         Ok(Evaluation {
-            loss: term_losses.iter().sum(),
+            loss: term_losses.iter().sum::<f64>() + al,
             terms: term_losses,
+            constraint_values,
         })
     }
 }
