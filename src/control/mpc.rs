@@ -468,7 +468,9 @@ impl Mpc {
                     break;
                 }
             }
-            if violation > 0.25 * previous_violation {
+            // ρ is capped: an infeasible horizon (the rate limit cannot reach the set in time)
+            // would otherwise grow it without bound; the multipliers still push the violation down.
+            if violation > 0.25 * previous_violation && penalty < 1e6 * self.options.penalty {
                 penalty *= 10.0;
             }
             previous_violation = violation;

@@ -196,26 +196,40 @@ fn equality_qp(
         }
     }
     let h_grad = h * grad;
-    let lambda = if m == 0 {
-        DVector::zeros(0)
-    } else {
-        let mut reduced = DMatrix::<f64>::zeros(m, m);
-        let mut rhs = DVector::<f64>::zeros(m);
-        for (w, &ci) in working.iter().enumerate() {
-            let c = &constraints[ci];
-            for &(i, a) in &c.terms[..c.count] {
-                for v in 0..m {
-                    reduced[(w, v)] += a * ha[(i, v)];
-                }
-                rhs[w] += a * h_grad[i];
+    if m == 0 {
+        return Ok((-h_grad, Vec::new()));
+    }
+    let mut reduced = DMatrix::<f64>::zeros(m, m);
+    let mut rhs = DVector::<f64>::zeros(m);
+    for (w, &ci) in working.iter().enumerate() {
+        let c = &constraints[ci];
+        for &(i, a) in &c.terms[..c.count] {
+            for v in 0..m {
+                reduced[(w, v)] += a * ha[(i, v)];
             }
+            rhs[w] += a * h_grad[i];
         }
-        reduced
-            .cholesky()
-            .ok_or_else(|| Error::Numerical("qp: singular reduced KKT system".into()))?
-            .solve(&rhs)
-    };
-    let step = &ha * &lambda - h_grad;
+    }
+    let factor = reduced
+        .cholesky()
+        .ok_or_else(|| Error::Numerical("qp: singular reduced KKT system".into()))?;
+    let mut lambda = factor.solve(&rhs);
+    let mut step = &ha * &lambda - h_grad;
+    // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing penalty)
+    // leaves A·step visibly non-zero, and a step that leaves its own working set lets dependent
+    // constraints block it and the method cycle. Two corrections restore A·step = 0 to round-off.
+    for _ in 0..2 {
+        let residual = DVector::from_iterator(
+            m,
+            working.iter().map(|&ci| constraints[ci].dot(step.as_slice())),
+        );
+        if residual.amax() <= 1e-15 * step.amax() {
+            break;
+        }
+        let correction = factor.solve(&residual);
+        step -= &ha * &correction;
+        lambda -= correction;
+    }
     Ok((step, lambda.iter().copied().collect()))
 }
 
