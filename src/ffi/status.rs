@@ -1,0 +1,163 @@
+//! Call status codes and the one place where [`crate::Error`] variants become C codes.
+//!
+//! A *call status* says whether a call did what it was asked; how an optimisation ended
+//! (converged, out of iterations) is a *solve status* and lives in [`DmpcSolveInfo`], as in OSQP.
+
+use std::ffi::c_char;
+
+use crate::control::{SolveInfo, SolveStatus};
+use crate::error::Error;
+
+/// What a fallible `dmpc_*` call returns. `DMPC_OK` is 0; every other value names one class of
+/// failure, and `dmpc_last_error_message` says what exactly went wrong.
+#[allow(non_camel_case_types)]
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DmpcStatus {
+    /// The call succeeded.
+    DMPC_OK = 0,
+    /// A required pointer was NULL (a handle, an out-pointer, a string, or an array whose
+    /// length is non-zero).
+    DMPC_ERROR_NULL_POINTER = 1,
+    /// A value is out of its range or contradicts another (inverted bounds, horizon 0, unknown
+    /// enum value, wrong `struct_size`, a call made in the wrong order).
+    DMPC_ERROR_INVALID_ARGUMENT = 2,
+    /// An array's length does not match the plant's dimensions.
+    DMPC_ERROR_LENGTH_MISMATCH = 3,
+    /// NaN or infinity where a finite number is required.
+    DMPC_ERROR_NON_FINITE = 4,
+    /// A JSON config or objective is malformed, has an unknown key, a wrong type or an
+    /// impossible value.
+    DMPC_ERROR_CONFIG = 5,
+    /// The computation failed: blow-up, stability limit, divergence, singular system, or a
+    /// user callback reported failure.
+    DMPC_ERROR_NUMERICAL = 6,
+    /// The plant or build does not provide this operation.
+    DMPC_ERROR_UNSUPPORTED = 7,
+    /// A progress callback asked to stop.
+    DMPC_ERROR_CANCELLED = 8,
+    /// The library panicked (a bug in diffmpc). The handle used by the call is poisoned.
+    DMPC_ERROR_PANIC = 9,
+    /// The handle was poisoned by an earlier panic; free it and create a new one.
+    DMPC_ERROR_POISONED = 10,
+}
+
+impl DmpcStatus {
+    /// Every status, in code order (for `dmpc_status_string` and the bindings' tests).
+    pub const ALL: [DmpcStatus; 11] = [
+        DmpcStatus::DMPC_OK,
+        DmpcStatus::DMPC_ERROR_NULL_POINTER,
+        DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT,
+        DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+        DmpcStatus::DMPC_ERROR_NON_FINITE,
+        DmpcStatus::DMPC_ERROR_CONFIG,
+        DmpcStatus::DMPC_ERROR_NUMERICAL,
+        DmpcStatus::DMPC_ERROR_UNSUPPORTED,
+        DmpcStatus::DMPC_ERROR_CANCELLED,
+        DmpcStatus::DMPC_ERROR_PANIC,
+        DmpcStatus::DMPC_ERROR_POISONED,
+    ];
+
+    /// The static, NUL-terminated name of the code (`"DMPC_ERROR_CONFIG"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            DmpcStatus::DMPC_OK => "DMPC_OK\0",
+            DmpcStatus::DMPC_ERROR_NULL_POINTER => "DMPC_ERROR_NULL_POINTER\0",
+            DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT => "DMPC_ERROR_INVALID_ARGUMENT\0",
+            DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH => "DMPC_ERROR_LENGTH_MISMATCH\0",
+            DmpcStatus::DMPC_ERROR_NON_FINITE => "DMPC_ERROR_NON_FINITE\0",
+            DmpcStatus::DMPC_ERROR_CONFIG => "DMPC_ERROR_CONFIG\0",
+            DmpcStatus::DMPC_ERROR_NUMERICAL => "DMPC_ERROR_NUMERICAL\0",
+            DmpcStatus::DMPC_ERROR_UNSUPPORTED => "DMPC_ERROR_UNSUPPORTED\0",
+            DmpcStatus::DMPC_ERROR_CANCELLED => "DMPC_ERROR_CANCELLED\0",
+            DmpcStatus::DMPC_ERROR_PANIC => "DMPC_ERROR_PANIC\0",
+            DmpcStatus::DMPC_ERROR_POISONED => "DMPC_ERROR_POISONED\0",
+        }
+    }
+}
+
+/// The one mapping from the crate's error variants to C codes.
+impl From<&Error> for DmpcStatus {
+    fn from(error: &Error) -> DmpcStatus {
+        match error {
+            Error::InvalidArgument(_) => DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT,
+            Error::LengthMismatch(_) => DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+            Error::NonFinite(_) => DmpcStatus::DMPC_ERROR_NON_FINITE,
+            Error::Config(_) => DmpcStatus::DMPC_ERROR_CONFIG,
+            Error::Numerical(_) => DmpcStatus::DMPC_ERROR_NUMERICAL,
+            Error::Unsupported(_) => DmpcStatus::DMPC_ERROR_UNSUPPORTED,
+            Error::Cancelled(_) => DmpcStatus::DMPC_ERROR_CANCELLED,
+        }
+    }
+}
+
+/// The static name of a status code, e.g. `"DMPC_ERROR_CONFIG"`; `"DMPC_UNKNOWN_STATUS"` for a
+/// value that is not a `DmpcStatus`. Never NULL; the string must not be freed. Thread-safe.
+///
+/// Declared in the header with a `DmpcStatus` parameter (cbindgen.toml's trailer); taking a plain
+/// int here keeps an out-of-range value from C well defined.
+#[no_mangle]
+pub extern "C" fn dmpc_status_string(status: i32) -> *const c_char {
+    let name = DmpcStatus::ALL
+        .iter()
+        .find(|s| **s as i32 == status)
+        .map_or("DMPC_UNKNOWN_STATUS\0", |s| s.name());
+    name.as_ptr().cast()
+}
+
+/// How a solve ended. Separate from the call status: a solve that hits its iteration limit
+/// still succeeds (`DMPC_OK`) and returns its best iterate.
+#[allow(non_camel_case_types)]
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DmpcSolveStatus {
+    /// The stopping test was met (projected-gradient norm or step below tolerance).
+    DMPC_SOLVE_CONVERGED = 0,
+    /// The iteration limit was reached first; the best iterate is returned.
+    DMPC_SOLVE_MAX_ITERATIONS = 1,
+    /// The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+    DMPC_SOLVE_NON_FINITE = 2,
+    /// The line search could not decrease the loss any further.
+    DMPC_SOLVE_STALLED = 3,
+}
+
+/// What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
+/// the library fills every other field on success and leaves it untouched on failure.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DmpcSolveInfo {
+    /// `sizeof(DmpcSolveInfo)`, set by the caller.
+    pub struct_size: usize,
+    pub status: DmpcSolveStatus,
+    pub iterations: usize,
+    /// Forward rollouts (loss evaluations) performed.
+    pub loss_evaluations: usize,
+    /// Reverse sweeps (gradients) performed.
+    pub gradient_evaluations: usize,
+    /// Loss of the returned iterate.
+    pub final_loss: f64,
+    /// Norm of the projected gradient (or step) at the returned iterate.
+    pub optimality: f64,
+    /// Wall-clock time of the solve in seconds.
+    pub solve_time_s: f64,
+}
+
+impl From<&SolveInfo> for DmpcSolveInfo {
+    fn from(info: &SolveInfo) -> DmpcSolveInfo {
+        DmpcSolveInfo {
+            struct_size: std::mem::size_of::<DmpcSolveInfo>(),
+            status: match info.status {
+                SolveStatus::Converged => DmpcSolveStatus::DMPC_SOLVE_CONVERGED,
+                SolveStatus::MaxIterations => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
+                SolveStatus::NonFinite => DmpcSolveStatus::DMPC_SOLVE_NON_FINITE,
+                SolveStatus::Stalled => DmpcSolveStatus::DMPC_SOLVE_STALLED,
+            },
+            iterations: info.iterations,
+            loss_evaluations: info.loss_evaluations,
+            gradient_evaluations: info.gradient_evaluations,
+            final_loss: info.final_loss,
+            optimality: info.optimality,
+            solve_time_s: info.solve_time_s,
+        }
+    }
+}
