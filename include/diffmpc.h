@@ -43,6 +43,80 @@
 #define DMPC_ABI_VERSION 0
 
 /**
+ * The estimator solvers (values of `DmpcEstimatorOptions.solver`).
+ */
+typedef enum DmpcEstimatorSolver {
+  /**
+   * Projected Adam steps (the paper).
+   */
+  DMPC_ESTIMATOR_ADAM = 0,
+  /**
+   * Gauss–Newton with Marquardt damping, the Jacobian assembled exactly from VJPs or JVPs.
+   */
+  DMPC_ESTIMATOR_LEVENBERG_MARQUARDT = 1,
+} DmpcEstimatorSolver;
+
+/**
+ * The MPC solvers (values of `DmpcMpcOptions.solver`).
+ */
+typedef enum DmpcMpcSolver {
+  /**
+   * Adam on a free plan, the objective evaluated on its projection (the paper).
+   */
+  DMPC_MPC_PROJECTED_ADAM = 0,
+  /**
+   * Projected Adam steps with Armijo backtracking (the paper's fluid variant).
+   */
+  DMPC_MPC_ADAM_BACKTRACKING = 1,
+  /**
+   * SQP with a damped-BFGS model over the exact box ∩ rate polytope; feasible iterates.
+   */
+  DMPC_MPC_PROJECTED_QUASI_NEWTON = 2,
+} DmpcMpcSolver;
+
+/**
+ * How one component of theta is searched (values of the `kinds` array of
+ * `dmpc_estimator_set_reparameterization`).
+ */
+typedef enum DmpcReparameterization {
+  /**
+   * theta = phi.
+   */
+  DMPC_REPARAM_IDENTITY = 0,
+  /**
+   * theta = c · phi with c > 0 from the `scales` array (search in units of c).
+   */
+  DMPC_REPARAM_SCALE = 1,
+  /**
+   * theta = exp(phi), for positive parameters (the paper's log viscosity).
+   */
+  DMPC_REPARAM_LOG = 2,
+} DmpcReparameterization;
+
+/**
+ * How a solve ended. Separate from the call status: a solve that hits its iteration limit
+ * still succeeds (`DMPC_OK`) and returns its best iterate.
+ */
+typedef enum DmpcSolveStatus {
+  /**
+   * The stopping test was met (projected-gradient norm or step below tolerance).
+   */
+  DMPC_SOLVE_CONVERGED = 0,
+  /**
+   * The iteration limit was reached first; the best iterate is returned.
+   */
+  DMPC_SOLVE_MAX_ITERATIONS = 1,
+  /**
+   * The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+   */
+  DMPC_SOLVE_NON_FINITE = 2,
+  /**
+   * The line search could not decrease the loss any further.
+   */
+  DMPC_SOLVE_STALLED = 3,
+} DmpcSolveStatus;
+
+/**
  * What a fallible `dmpc_*` call returns. `DMPC_OK` is 0; every other value names one class of
  * failure, and `dmpc_last_error_message` says what exactly went wrong.
  */
@@ -98,10 +172,188 @@ typedef enum DmpcStatus {
 } DmpcStatus;
 
 /**
+ * Opaque estimator handle; owns its own copy of the plant. A `const DmpcEstimator *` may be
+ * used from several threads at once (serialised); a `DmpcEstimator *` needs exclusive access.
+ */
+typedef struct DmpcEstimator DmpcEstimator;
+
+/**
+ * Opaque controller handle; owns its own copy of the plant, so it outlives the plant it was
+ * created from. A `const DmpcMpc *` may be used from several threads at once (serialised); a
+ * `DmpcMpc *` argument needs exclusive access.
+ */
+typedef struct DmpcMpc DmpcMpc;
+
+/**
  * Opaque plant handle. A `const DmpcPlant *` may be used from several threads at once (calls
  * are serialised on an internal lock); a `DmpcPlant *` argument needs exclusive access.
  */
 typedef struct DmpcPlant DmpcPlant;
+
+/**
+ * Estimator settings: fill with `dmpc_estimator_options_default`, then change what you need.
+ */
+typedef struct DmpcEstimatorOptions {
+  /**
+   * `sizeof(DmpcEstimatorOptions)`; set by `dmpc_estimator_options_default`.
+   */
+  size_t struct_size;
+  /**
+   * W, the number of most recent records fitted; 0 = every record so far (expanding window).
+   */
+  size_t window;
+  /**
+   * The most records kept (oldest dropped first; ≥ 1, ≥ window).
+   */
+  size_t capacity;
+  /**
+   * A `DmpcEstimatorSolver` value.
+   */
+  uint32_t solver;
+  /**
+   * Iterations per estimate (≥ 1).
+   */
+  size_t max_iterations;
+  /**
+   * Adam's step size in the search variable phi (> 0).
+   */
+  double learning_rate;
+  /**
+   * Levenberg–Marquardt's relative stopping tolerance (≥ 0).
+   */
+  double tolerance;
+  /**
+   * Outputs and measurements are multiplied by this before the mismatch (e.g. 1e3 for mm);
+   * finite and non-zero.
+   */
+  double output_scale;
+} DmpcEstimatorOptions;
+
+/**
+ * What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
+ * the library fills every other field on success and leaves it untouched on failure.
+ */
+typedef struct DmpcSolveInfo {
+  /**
+   * `sizeof(DmpcSolveInfo)`, set by the caller.
+   */
+  size_t struct_size;
+  enum DmpcSolveStatus status;
+  size_t iterations;
+  /**
+   * Forward rollouts (loss evaluations) performed.
+   */
+  size_t loss_evaluations;
+  /**
+   * Reverse sweeps (gradients) performed.
+   */
+  size_t gradient_evaluations;
+  /**
+   * Loss of the returned iterate.
+   */
+  double final_loss;
+  /**
+   * Norm of the projected gradient (or step) at the returned iterate.
+   */
+  double optimality;
+  /**
+   * Wall-clock time of the solve in seconds.
+   */
+  double solve_time_s;
+} DmpcSolveInfo;
+
+/**
+ * Controller settings: fill with `dmpc_mpc_options_default`, then change what you need.
+ */
+typedef struct DmpcMpcOptions {
+  /**
+   * `sizeof(DmpcMpcOptions)`; set by `dmpc_mpc_options_default`.
+   */
+  size_t struct_size;
+  /**
+   * N, the number of planned stages (≥ 1).
+   */
+  size_t horizon;
+  /**
+   * A `DmpcMpcSolver` value.
+   */
+  uint32_t solver;
+  /**
+   * Iterations per solve (≥ 1).
+   */
+  size_t max_iterations;
+  /**
+   * Adam's step size in input units, for every input (see `dmpc_mpc_set_learning_rates`);
+   * for the quasi-Newton solver, the size of the first (gradient) step.
+   */
+  double learning_rate;
+  /**
+   * Adam's first-moment decay, in [0, 1).
+   */
+  double beta1;
+  /**
+   * Adam's second-moment decay, in [0, 1).
+   */
+  double beta2;
+  /**
+   * Adam's denominator guard (> 0).
+   */
+  double epsilon;
+  /**
+   * Stop when the step is below this, relative to 1 + ‖u‖∞ (≥ 0).
+   */
+  double tolerance;
+  /**
+   * Armijo's sufficient-decrease constant, in (0, 1).
+   */
+  double armijo_c;
+  /**
+   * Step shrink factor of the backtracking line search, in (0, 1).
+   */
+  double backtrack_factor;
+  /**
+   * Backtracking steps allowed per iteration.
+   */
+  size_t max_backtracks;
+  /**
+   * Non-zero: start each solve from the previous plan shifted by one (the paper); zero: from
+   * u_prev repeated.
+   */
+  uint32_t warm_start;
+  /**
+   * States a dynamic plant's gradient may keep at once: 0 = automatic (≈ 2√N), `SIZE_MAX` =
+   * all, otherwise at most this many (≥ 3).
+   */
+  size_t checkpoint_states;
+} DmpcMpcOptions;
+
+/**
+ * A custom objective term: from the scaled outputs `y` (horizon × ny, row-major) and the plan
+ * `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
+ * length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
+ * by the term's weight. Return 0 on success; any other value fails the solve with
+ * `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; must not call back
+ * into that controller.
+ */
+typedef int (*DmpcCustomTermFn)(const double *y, size_t ny, const double *u, size_t nu, size_t horizon, double *y_bar, double *u_bar, double *loss, void *user_data);
+
+/**
+ * One custom objective term for `dmpc_mpc_create_with_terms`.
+ */
+typedef struct DmpcCustomTerm {
+  /**
+   * The callback (non-NULL).
+   */
+  DmpcCustomTermFn evaluate;
+  /**
+   * Passed back to `evaluate` unchanged; must stay valid while the controller lives.
+   */
+  void *user_data;
+  /**
+   * The term's weight (finite, ≥ 0).
+   */
+  double weight;
+} DmpcCustomTerm;
 
 /**
  * The four dimensions of a plant.
@@ -157,6 +409,231 @@ uint32_t dmpc_abi_version(void);
  * `buf` must be NULL or point to `len` writable bytes.
  */
 size_t dmpc_last_error_message(char *buf, size_t len);
+
+/**
+ * Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
+ * learning rate 1e-3, output scale 1) and sets `struct_size`.
+ *
+ * # Safety
+ * `options` must be NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_options_default(struct DmpcEstimatorOptions *options);
+
+/**
+ * Creates an estimator of theta for plant `p` (copied) with `options` (NULL = defaults). The
+ * box is unbounded, there is no prior, every output weighs 1 and every component is searched
+ * as itself until changed. On success `*out` owns it (free with `dmpc_estimator_free`); on
+ * failure `*out` is NULL.
+ *
+ * # Safety
+ * `p` NULL or a live plant; `options` NULL or a filled `DmpcEstimatorOptions`; `out` NULL or
+ * writable.
+ */
+enum DmpcStatus dmpc_estimator_create(const struct DmpcPlant *p, const struct DmpcEstimatorOptions *options, struct DmpcEstimator **out);
+
+/**
+ * Frees an estimator. NULL is a no-op; independent of the plant's lifetime.
+ *
+ * # Safety
+ * `e` must be NULL or an estimator not freed before, with no call running on it.
+ */
+void dmpc_estimator_free(struct DmpcEstimator *e);
+
+/**
+ * The box Θ: `theta_min ≤ theta ≤ theta_max`, both exactly ntheta values (`n` = ntheta);
+ * ±INFINITY = unbounded, NaN or inverted bounds are errors.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_bounds(struct DmpcEstimator *e, const double *theta_min, const double *theta_max, size_t n);
+
+/**
+ * The prior term λ‖theta − theta_bar‖² (theta_bar: ntheta values, `n` = ntheta; λ finite ≥ 0).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `theta_bar` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_prior(struct DmpcEstimator *e, const double *theta_bar, size_t n, double lambda);
+
+/**
+ * The output weights R = diag(weights): ny non-negative values (`n` = ny).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `weights` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_output_weights(struct DmpcEstimator *e, const double *weights, size_t n);
+
+/**
+ * How each component of theta is searched: `kinds` holds ntheta `DmpcReparameterization`
+ * values; `scales` holds ntheta values, read only where the kind is `DMPC_REPARAM_SCALE`
+ * (finite, > 0), and may be `(NULL, 0)` when no component is scaled. Under `DMPC_REPARAM_LOG`
+ * a component's starting guess and bounds must be positive.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_set_reparameterization(struct DmpcEstimator *e, const uint32_t *kinds, size_t nkinds, const double *scales, size_t nscales);
+
+/**
+ * Adds one record of a control step: the state it started from (`x_start`, nx values;
+ * `(NULL, 0)` for a static plant), the input applied (`u`, nu) and the measurement (`y`, ny).
+ * At capacity the oldest record is dropped.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_push(struct DmpcEstimator *e, const double *x_start, size_t nx, const double *u, size_t nu, const double *y, size_t ny);
+
+/**
+ * The number of records stored, in `*count`. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `e` NULL or a live estimator; `count` NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_record_count(const struct DmpcEstimator *e, size_t *count);
+
+/**
+ * Drops every stored record.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call.
+ */
+enum DmpcStatus dmpc_estimator_clear(struct DmpcEstimator *e);
+
+/**
+ * Estimates theta over the window: `theta` (ntheta values) is the starting guess on entry and
+ * the estimate on success (unchanged on failure). `info` as in `dmpc_mpc_solve`. With no record
+ * pushed yet this is a call-order error (`DMPC_ERROR_INVALID_ARGUMENT`).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `theta` NULL or `ntheta` doubles; `info`
+ * NULL or a writable `DmpcSolveInfo`.
+ */
+enum DmpcStatus dmpc_estimate_theta(struct DmpcEstimator *e, double *theta, size_t ntheta, struct DmpcSolveInfo *info);
+
+/**
+ * Standard errors of theta at `theta` (ntheta values) from the Gauss–Newton approximation of
+ * the window's cost, written to `se` (ntheta values).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const double *theta, size_t ntheta, double *se, size_t nse);
+
+/**
+ * The loss at every iteration of the last estimate; semantics of `dmpc_mpc_loss_history`.
+ *
+ * # Safety
+ * `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
+
+/**
+ * Fills `*options` with the defaults (the paper's accelerator experiment: horizon 5, projected
+ * Adam, 50 iterations, learning rate 1e-2) and sets `struct_size`.
+ *
+ * # Safety
+ * `options` must be NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_options_default(struct DmpcMpcOptions *options);
+
+/**
+ * Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
+ * objective `objective_json` (SPEC §2: `{"terms": [...], "output_scale": ...}`). On success
+ * `*out` owns the controller (free with `dmpc_mpc_free`); on failure `*out` is NULL.
+ *
+ * # Safety
+ * `p` NULL or a live plant; `options` NULL or a filled `DmpcMpcOptions`; `objective_json` NULL or
+ * a NUL-terminated string; `out` NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_create(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, struct DmpcMpc **out);
+
+/**
+ * As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
+ * objective after those of `objective_json` (which may have `"terms": []`).
+ *
+ * # Safety
+ * As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.
+ */
+enum DmpcStatus dmpc_mpc_create_with_terms(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, const struct DmpcCustomTerm *terms, size_t nterms, struct DmpcMpc **out);
+
+/**
+ * Frees a controller. NULL is a no-op; independent of the plant's lifetime.
+ *
+ * # Safety
+ * `m` must be NULL or a controller not freed before, with no call running on it.
+ */
+void dmpc_mpc_free(struct DmpcMpc *m);
+
+/**
+ * Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
+ * (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
+ * ±INFINITY means no limit. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_mpc_set_bounds(struct DmpcMpc *m, const double *u_min, const double *u_max, size_t nu, const double *du_max, size_t ndu);
+
+/**
+ * One learning rate per input (nu values, each > 0), replacing `options.learning_rate` (inputs
+ * of different scales, e.g. the swimmer's pitch and heave coefficients, need different ones).
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `rates` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_mpc_set_learning_rates(struct DmpcMpc *m, const double *rates, size_t n);
+
+/**
+ * Replaces the warm-start plan (horizon × nu values), e.g. to seed the first solve.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `u_seq` NULL or `len` doubles.
+ */
+enum DmpcStatus dmpc_mpc_set_plan(struct DmpcMpc *m, const double *u_seq, size_t len);
+
+/**
+ * Forgets the warm start: the next solve starts from u_prev repeated.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call.
+ */
+enum DmpcStatus dmpc_mpc_reset(struct DmpcMpc *m);
+
+/**
+ * One receding-horizon solve at the state estimate `x_hat` (nx values; `(NULL, 0)` for a static
+ * plant) and parameter estimate `theta_hat` (ntheta) given the last applied input `u_prev` (nu).
+ * Writes the input to apply now to `u_apply` (`nu_out` = nu) and, if `info` is non-NULL (its
+ * `struct_size` set by the caller), what the solve did. Hitting the iteration limit is not an
+ * error: see `info->status`.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; arrays NULL or of the given length;
+ * `info` NULL or a writable `DmpcSolveInfo`.
+ */
+enum DmpcStatus dmpc_mpc_solve(struct DmpcMpc *m, const double *x_hat, size_t nx, const double *theta_hat, size_t ntheta, const double *u_prev, size_t nu, double *u_apply, size_t nu_out, struct DmpcSolveInfo *info);
+
+/**
+ * Copies the plan of the last solve (horizon × nu values, row-major, feasible) to `u_seq`,
+ * which must hold exactly that many. Before the first solve this is a call-order error
+ * (`DMPC_ERROR_INVALID_ARGUMENT`). Thread-safe on a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live controller; `u_seq` NULL or `len` writable doubles.
+ */
+enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len);
+
+/**
+ * Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
+ * stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
+ * `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
+ * a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_loss_history(const struct DmpcMpc *m, double *buf, size_t len, size_t *written);
 
 /**
  * Builds a plant from a JSON config (SPEC §2–4; `"kind"` picks the plant). On success `*out`

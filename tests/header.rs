@@ -41,10 +41,9 @@ fn macro_value(header: &str, name: &str) -> u64 {
 
 #[test]
 fn version_macros_match_cargo_toml() {
-    let header = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("include/diffmpc.h"),
-    )
-    .expect("include/diffmpc.h");
+    let header =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("include/diffmpc.h"))
+            .expect("include/diffmpc.h");
     for (name, cargo) in [
         ("DMPC_VERSION_MAJOR", env!("CARGO_PKG_VERSION_MAJOR")),
         ("DMPC_VERSION_MINOR", env!("CARGO_PKG_VERSION_MINOR")),

@@ -248,7 +248,9 @@ fn check_pointer<T>(what: &str, ptr: *const T, len: usize) -> FfiResult<bool> {
         )));
     }
     if len > isize::MAX as usize / std::mem::size_of::<T>().max(1) {
-        return Err(Failure::invalid(format!("{what}: length {len} is impossibly large")));
+        return Err(Failure::invalid(format!(
+            "{what}: length {len} is impossibly large"
+        )));
     }
     Ok(true)
 }
@@ -377,7 +379,12 @@ pub unsafe fn write_string(text: &str, buf: *mut c_char, len: usize) -> usize {
 }
 
 /// Checks the `struct_size` of an options struct against this library's layout.
-pub fn check_struct_size(what: &str, got: usize, expected: usize, default_fn: &str) -> FfiResult<()> {
+pub fn check_struct_size(
+    what: &str,
+    got: usize,
+    expected: usize,
+    default_fn: &str,
+) -> FfiResult<()> {
     if got != expected {
         return Err(Failure::invalid(format!(
             "{what}.struct_size is {got}, expected {expected} (sizeof in this library's header): \

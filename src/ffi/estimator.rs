@@ -1,1 +1,422 @@
-//! stub
+//! `DmpcEstimator`: windowed parameter estimation (paper eqs. 10, 17), its options struct and
+//! per-component reparameterisation.
+
+use crate::control::estimation::{
+    Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
+};
+use crate::ffi::boundary::{
+    call, call_void, check_struct_size, give, handle_ref, input, out_handle, take, write_out,
+    Failure, FfiResult, Handle, Output,
+};
+use crate::ffi::mpc::check_info;
+use crate::ffi::plant::DmpcPlant;
+use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
+
+/// The estimator solvers (values of `DmpcEstimatorOptions.solver`).
+#[allow(non_camel_case_types)]
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DmpcEstimatorSolver {
+    /// Projected Adam steps (the paper).
+    DMPC_ESTIMATOR_ADAM = 0,
+    /// Gauss–Newton with Marquardt damping, the Jacobian assembled exactly from VJPs or JVPs.
+    DMPC_ESTIMATOR_LEVENBERG_MARQUARDT = 1,
+}
+
+/// How one component of theta is searched (values of the `kinds` array of
+/// `dmpc_estimator_set_reparameterization`).
+#[allow(non_camel_case_types)]
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DmpcReparameterization {
+    /// theta = phi.
+    DMPC_REPARAM_IDENTITY = 0,
+    /// theta = c · phi with c > 0 from the `scales` array (search in units of c).
+    DMPC_REPARAM_SCALE = 1,
+    /// theta = exp(phi), for positive parameters (the paper's log viscosity).
+    DMPC_REPARAM_LOG = 2,
+}
+
+/// Estimator settings: fill with `dmpc_estimator_options_default`, then change what you need.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DmpcEstimatorOptions {
+    /// `sizeof(DmpcEstimatorOptions)`; set by `dmpc_estimator_options_default`.
+    pub struct_size: usize,
+    /// W, the number of most recent records fitted; 0 = every record so far (expanding window).
+    pub window: usize,
+    /// The most records kept (oldest dropped first; ≥ 1, ≥ window).
+    pub capacity: usize,
+    /// A `DmpcEstimatorSolver` value.
+    pub solver: u32,
+    /// Iterations per estimate (≥ 1).
+    pub max_iterations: usize,
+    /// Adam's step size in the search variable phi (> 0).
+    pub learning_rate: f64,
+    /// Levenberg–Marquardt's relative stopping tolerance (≥ 0).
+    pub tolerance: f64,
+    /// Outputs and measurements are multiplied by this before the mismatch (e.g. 1e3 for mm);
+    /// finite and non-zero.
+    pub output_scale: f64,
+}
+
+impl From<&EstimatorOptions> for DmpcEstimatorOptions {
+    fn from(o: &EstimatorOptions) -> DmpcEstimatorOptions {
+        DmpcEstimatorOptions {
+            struct_size: std::mem::size_of::<DmpcEstimatorOptions>(),
+            window: o.window,
+            capacity: o.capacity,
+            solver: (match o.solver {
+                EstimatorSolver::Adam => DmpcEstimatorSolver::DMPC_ESTIMATOR_ADAM,
+                EstimatorSolver::LevenbergMarquardt => {
+                    DmpcEstimatorSolver::DMPC_ESTIMATOR_LEVENBERG_MARQUARDT
+                }
+            }) as u32,
+            max_iterations: o.max_iterations,
+            learning_rate: o.learning_rate,
+            tolerance: o.tolerance,
+            output_scale: o.output_scale,
+        }
+    }
+}
+
+impl DmpcEstimatorOptions {
+    fn to_rust(self) -> FfiResult<EstimatorOptions> {
+        Ok(EstimatorOptions {
+            window: self.window,
+            capacity: self.capacity,
+            solver: match self.solver {
+                0 => EstimatorSolver::Adam,
+                1 => EstimatorSolver::LevenbergMarquardt,
+                other => {
+                    return Err(Failure::invalid(format!(
+                        "options.solver = {other} is not a DmpcEstimatorSolver (0 or 1)"
+                    )))
+                }
+            },
+            max_iterations: self.max_iterations,
+            learning_rate: self.learning_rate,
+            tolerance: self.tolerance,
+            output_scale: self.output_scale,
+        })
+    }
+}
+
+/// Opaque estimator handle; owns its own copy of the plant. A `const DmpcEstimator *` may be
+/// used from several threads at once (serialised); a `DmpcEstimator *` needs exclusive access.
+pub struct DmpcEstimator {
+    handle: Handle<Estimator>,
+}
+
+/// Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
+/// learning rate 1e-3, output scale 1) and sets `struct_size`.
+///
+/// # Safety
+/// `options` must be NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_options_default(
+    options: *mut DmpcEstimatorOptions,
+) -> DmpcStatus {
+    call("dmpc_estimator_options_default", || unsafe {
+        write_out(
+            "options",
+            options,
+            DmpcEstimatorOptions::from(&EstimatorOptions::default()),
+        )
+    })
+}
+
+/// Creates an estimator of theta for plant `p` (copied) with `options` (NULL = defaults). The
+/// box is unbounded, there is no prior, every output weighs 1 and every component is searched
+/// as itself until changed. On success `*out` owns it (free with `dmpc_estimator_free`); on
+/// failure `*out` is NULL.
+///
+/// # Safety
+/// `p` NULL or a live plant; `options` NULL or a filled `DmpcEstimatorOptions`; `out` NULL or
+/// writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_create(
+    p: *const DmpcPlant,
+    options: *const DmpcEstimatorOptions,
+    out: *mut *mut DmpcEstimator,
+) -> DmpcStatus {
+    call("dmpc_estimator_create", || unsafe {
+        let out = out_handle(out, "out")?;
+        let plant = handle_ref(p, "plant")?;
+        let options = if options.is_null() {
+            EstimatorOptions::default()
+        } else {
+            check_struct_size(
+                "options",
+                (*options).struct_size,
+                std::mem::size_of::<DmpcEstimatorOptions>(),
+                "dmpc_estimator_options_default",
+            )?;
+            options.read().to_rust()?
+        };
+        let plant = plant.handle.lock()?.plant.clone_box();
+        let estimator = Estimator::new(plant, options)?;
+        give(
+            out,
+            DmpcEstimator {
+                handle: Handle::new("estimator", estimator),
+            },
+        );
+        Ok(())
+    })
+}
+
+/// Frees an estimator. NULL is a no-op; independent of the plant's lifetime.
+///
+/// # Safety
+/// `e` must be NULL or an estimator not freed before, with no call running on it.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_free(e: *mut DmpcEstimator) {
+    call_void(|| unsafe { take(e) })
+}
+
+/// The box Θ: `theta_min ≤ theta ≤ theta_max`, both exactly ntheta values (`n` = ntheta);
+/// ±INFINITY = unbounded, NaN or inverted bounds are errors.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_set_bounds(
+    e: *mut DmpcEstimator,
+    theta_min: *const f64,
+    theta_max: *const f64,
+    n: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_set_bounds", || unsafe {
+        let theta_min = input("theta_min", theta_min, n)?;
+        let theta_max = input("theta_max", theta_max, n)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.set_bounds(theta_min, theta_max)?;
+        Ok(())
+    })
+}
+
+/// The prior term λ‖theta − theta_bar‖² (theta_bar: ntheta values, `n` = ntheta; λ finite ≥ 0).
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; `theta_bar` NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_set_prior(
+    e: *mut DmpcEstimator,
+    theta_bar: *const f64,
+    n: usize,
+    lambda: f64,
+) -> DmpcStatus {
+    call("dmpc_estimator_set_prior", || unsafe {
+        let theta_bar = input("theta_bar", theta_bar, n)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.set_prior(theta_bar, lambda)?;
+        Ok(())
+    })
+}
+
+/// The output weights R = diag(weights): ny non-negative values (`n` = ny).
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; `weights` NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_set_output_weights(
+    e: *mut DmpcEstimator,
+    weights: *const f64,
+    n: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_set_output_weights", || unsafe {
+        let weights = input("weights", weights, n)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.set_output_weights(weights)?;
+        Ok(())
+    })
+}
+
+/// How each component of theta is searched: `kinds` holds ntheta `DmpcReparameterization`
+/// values; `scales` holds ntheta values, read only where the kind is `DMPC_REPARAM_SCALE`
+/// (finite, > 0), and may be `(NULL, 0)` when no component is scaled. Under `DMPC_REPARAM_LOG`
+/// a component's starting guess and bounds must be positive.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_set_reparameterization(
+    e: *mut DmpcEstimator,
+    kinds: *const u32,
+    nkinds: usize,
+    scales: *const f64,
+    nscales: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_set_reparameterization", || unsafe {
+        let kinds = input("kinds", kinds, nkinds)?;
+        let scales = input("scales", scales, nscales)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        let parsed = kinds
+            .iter()
+            .enumerate()
+            .map(|(i, &kind)| match kind {
+                0 => Ok(Reparameterization::Identity),
+                1 => scales
+                    .get(i)
+                    .map(|&c| Reparameterization::Scale(c))
+                    .ok_or_else(|| {
+                        Failure::new(
+                            DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+                            format!(
+                                "kinds[{i}] is DMPC_REPARAM_SCALE but scales has {} values \
+                                 (expected one per component, {nkinds})",
+                                scales.len()
+                            ),
+                        )
+                    }),
+                2 => Ok(Reparameterization::Log),
+                other => Err(Failure::invalid(format!(
+                    "kinds[{i}] = {other} is not a DmpcReparameterization (0, 1 or 2)"
+                ))),
+            })
+            .collect::<FfiResult<Vec<_>>>()?;
+        if !scales.is_empty() && scales.len() != nkinds {
+            return Err(Failure::new(
+                DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+                format!(
+                    "scales has {} values, expected {nkinds} (one per kind) or (NULL, 0)",
+                    scales.len()
+                ),
+            ));
+        }
+        estimator.set_reparameterization(&parsed)?;
+        Ok(())
+    })
+}
+
+/// Adds one record of a control step: the state it started from (`x_start`, nx values;
+/// `(NULL, 0)` for a static plant), the input applied (`u`, nu) and the measurement (`y`, ny).
+/// At capacity the oldest record is dropped.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_push(
+    e: *mut DmpcEstimator,
+    x_start: *const f64,
+    nx: usize,
+    u: *const f64,
+    nu: usize,
+    y: *const f64,
+    ny: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_push", || unsafe {
+        let x_start = input("x_start", x_start, nx)?;
+        let u = input("u", u, nu)?;
+        let y = input("y", y, ny)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.push(x_start, u, y)?;
+        Ok(())
+    })
+}
+
+/// The number of records stored, in `*count`. Thread-safe on a const handle.
+///
+/// # Safety
+/// `e` NULL or a live estimator; `count` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_record_count(
+    e: *const DmpcEstimator,
+    count: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_record_count", || unsafe {
+        let n = handle_ref(e, "estimator")?.handle.lock()?.len();
+        write_out("count", count, n)
+    })
+}
+
+/// Drops every stored record.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_clear(e: *mut DmpcEstimator) -> DmpcStatus {
+    call("dmpc_estimator_clear", || unsafe {
+        handle_ref(e.cast_const(), "estimator")?
+            .handle
+            .lock()?
+            .clear();
+        Ok(())
+    })
+}
+
+/// Estimates theta over the window: `theta` (ntheta values) is the starting guess on entry and
+/// the estimate on success (unchanged on failure). `info` as in `dmpc_mpc_solve`. With no record
+/// pushed yet this is a call-order error (`DMPC_ERROR_INVALID_ARGUMENT`).
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; `theta` NULL or `ntheta` doubles; `info`
+/// NULL or a writable `DmpcSolveInfo`.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimate_theta(
+    e: *mut DmpcEstimator,
+    theta: *mut f64,
+    ntheta: usize,
+    info: *mut DmpcSolveInfo,
+) -> DmpcStatus {
+    call("dmpc_estimate_theta", || unsafe {
+        let out = Output::new("theta", theta, ntheta)?;
+        let mut estimate = input("theta", theta.cast_const(), ntheta)?.to_vec();
+        check_info(info)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        let result = estimator.estimate(&mut estimate)?;
+        out.write(&estimate);
+        if !info.is_null() {
+            info.write(DmpcSolveInfo::from(&result));
+        }
+        Ok(())
+    })
+}
+
+/// Standard errors of theta at `theta` (ntheta values) from the Gauss–Newton approximation of
+/// the window's cost, written to `se` (ntheta values).
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_standard_errors(
+    e: *mut DmpcEstimator,
+    theta: *const f64,
+    ntheta: usize,
+    se: *mut f64,
+    nse: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_standard_errors", || unsafe {
+        let theta = input("theta", theta, ntheta)?;
+        let se = Output::new("se", se, nse)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        se.expect(estimator.dims().ntheta, "ntheta of the plant")?;
+        let values = estimator.standard_errors(theta)?;
+        se.write(&values);
+        Ok(())
+    })
+}
+
+/// The loss at every iteration of the last estimate; semantics of `dmpc_mpc_loss_history`.
+///
+/// # Safety
+/// `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_loss_history(
+    e: *const DmpcEstimator,
+    buf: *mut f64,
+    len: usize,
+    written: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_loss_history", || unsafe {
+        let buf = Output::new("buf", buf, len)?;
+        if written.is_null() {
+            return Err(Failure::null("written"));
+        }
+        let estimator = handle_ref(e, "estimator")?.handle.lock()?;
+        let history = estimator.loss_history();
+        buf.write(history);
+        write_out("written", written, history.len())
+    })
+}

@@ -18,8 +18,8 @@ pub mod mpc;
 pub mod plant;
 pub mod status;
 
-
-
+pub use estimator::DmpcEstimator;
+pub use mpc::DmpcMpc;
 pub use plant::DmpcPlant;
 pub use status::{DmpcSolveInfo, DmpcSolveStatus, DmpcStatus};
 

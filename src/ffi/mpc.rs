@@ -1,1 +1,560 @@
-//! stub
+//! `DmpcMpc`: the receding-horizon controller (paper eqs. 5–6), its options struct and the
+//! custom objective term callback.
+
+use std::ffi::{c_char, c_int, c_void};
+
+use crate::control::mpc::{Mpc, MpcOptions, MpcSolver};
+use crate::control::objective::{CustomTerm, Objective};
+use crate::core::checkpoint::MemoryBudget;
+use crate::error::{check_finite, Error, Result};
+use crate::ffi::boundary::{
+    call, call_void, check_struct_size, give, handle_ref, input, out_handle, string, take,
+    write_out, Failure, FfiResult, Handle, Output,
+};
+use crate::ffi::plant::DmpcPlant;
+use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
+
+/// The MPC solvers (values of `DmpcMpcOptions.solver`).
+#[allow(non_camel_case_types)]
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DmpcMpcSolver {
+    /// Adam on a free plan, the objective evaluated on its projection (the paper).
+    DMPC_MPC_PROJECTED_ADAM = 0,
+    /// Projected Adam steps with Armijo backtracking (the paper's fluid variant).
+    DMPC_MPC_ADAM_BACKTRACKING = 1,
+    /// SQP with a damped-BFGS model over the exact box ∩ rate polytope; feasible iterates.
+    DMPC_MPC_PROJECTED_QUASI_NEWTON = 2,
+}
+
+/// Controller settings: fill with `dmpc_mpc_options_default`, then change what you need.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DmpcMpcOptions {
+    /// `sizeof(DmpcMpcOptions)`; set by `dmpc_mpc_options_default`.
+    pub struct_size: usize,
+    /// N, the number of planned stages (≥ 1).
+    pub horizon: usize,
+    /// A `DmpcMpcSolver` value.
+    pub solver: u32,
+    /// Iterations per solve (≥ 1).
+    pub max_iterations: usize,
+    /// Adam's step size in input units, for every input (see `dmpc_mpc_set_learning_rates`);
+    /// for the quasi-Newton solver, the size of the first (gradient) step.
+    pub learning_rate: f64,
+    /// Adam's first-moment decay, in [0, 1).
+    pub beta1: f64,
+    /// Adam's second-moment decay, in [0, 1).
+    pub beta2: f64,
+    /// Adam's denominator guard (> 0).
+    pub epsilon: f64,
+    /// Stop when the step is below this, relative to 1 + ‖u‖∞ (≥ 0).
+    pub tolerance: f64,
+    /// Armijo's sufficient-decrease constant, in (0, 1).
+    pub armijo_c: f64,
+    /// Step shrink factor of the backtracking line search, in (0, 1).
+    pub backtrack_factor: f64,
+    /// Backtracking steps allowed per iteration.
+    pub max_backtracks: usize,
+    /// Non-zero: start each solve from the previous plan shifted by one (the paper); zero: from
+    /// u_prev repeated.
+    pub warm_start: u32,
+    /// States a dynamic plant's gradient may keep at once: 0 = automatic (≈ 2√N), `SIZE_MAX` =
+    /// all, otherwise at most this many (≥ 3).
+    pub checkpoint_states: usize,
+}
+
+fn solver_code(solver: MpcSolver) -> u32 {
+    (match solver {
+        MpcSolver::ProjectedAdam => DmpcMpcSolver::DMPC_MPC_PROJECTED_ADAM,
+        MpcSolver::AdamBacktracking => DmpcMpcSolver::DMPC_MPC_ADAM_BACKTRACKING,
+        MpcSolver::ProjectedQuasiNewton => DmpcMpcSolver::DMPC_MPC_PROJECTED_QUASI_NEWTON,
+    }) as u32
+}
+
+fn solver_from_code(code: u32) -> FfiResult<MpcSolver> {
+    match code {
+        0 => Ok(MpcSolver::ProjectedAdam),
+        1 => Ok(MpcSolver::AdamBacktracking),
+        2 => Ok(MpcSolver::ProjectedQuasiNewton),
+        other => Err(Failure::invalid(format!(
+            "options.solver = {other} is not a DmpcMpcSolver (0, 1 or 2)"
+        ))),
+    }
+}
+
+pub(crate) fn budget_code(budget: MemoryBudget) -> usize {
+    match budget {
+        MemoryBudget::Auto => 0,
+        MemoryBudget::StoreAll => usize::MAX,
+        MemoryBudget::States(k) => k,
+    }
+}
+
+fn budget_from_code(code: usize) -> MemoryBudget {
+    match code {
+        0 => MemoryBudget::Auto,
+        usize::MAX => MemoryBudget::StoreAll,
+        k => MemoryBudget::States(k),
+    }
+}
+
+impl From<&MpcOptions> for DmpcMpcOptions {
+    fn from(o: &MpcOptions) -> DmpcMpcOptions {
+        DmpcMpcOptions {
+            struct_size: std::mem::size_of::<DmpcMpcOptions>(),
+            horizon: o.horizon,
+            solver: solver_code(o.solver),
+            max_iterations: o.max_iterations,
+            learning_rate: o.learning_rate,
+            beta1: o.beta1,
+            beta2: o.beta2,
+            epsilon: o.epsilon,
+            tolerance: o.tolerance,
+            armijo_c: o.armijo_c,
+            backtrack_factor: o.backtrack_factor,
+            max_backtracks: o.max_backtracks,
+            warm_start: o.warm_start as u32,
+            checkpoint_states: budget_code(o.memory_budget),
+        }
+    }
+}
+
+impl DmpcMpcOptions {
+    fn to_rust(self) -> FfiResult<MpcOptions> {
+        Ok(MpcOptions {
+            horizon: self.horizon,
+            solver: solver_from_code(self.solver)?,
+            max_iterations: self.max_iterations,
+            learning_rate: self.learning_rate,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            epsilon: self.epsilon,
+            tolerance: self.tolerance,
+            armijo_c: self.armijo_c,
+            backtrack_factor: self.backtrack_factor,
+            max_backtracks: self.max_backtracks,
+            warm_start: self.warm_start != 0,
+            memory_budget: budget_from_code(self.checkpoint_states),
+        })
+    }
+}
+
+/// A custom objective term: from the scaled outputs `y` (horizon × ny, row-major) and the plan
+/// `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
+/// length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
+/// by the term's weight. Return 0 on success; any other value fails the solve with
+/// `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; must not call back
+/// into that controller.
+pub type DmpcCustomTermFn = Option<
+    unsafe extern "C" fn(
+        y: *const f64,
+        ny: usize,
+        u: *const f64,
+        nu: usize,
+        horizon: usize,
+        y_bar: *mut f64,
+        u_bar: *mut f64,
+        loss: *mut f64,
+        user_data: *mut c_void,
+    ) -> c_int,
+>;
+
+/// One custom objective term for `dmpc_mpc_create_with_terms`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct DmpcCustomTerm {
+    /// The callback (non-NULL).
+    pub evaluate: DmpcCustomTermFn,
+    /// Passed back to `evaluate` unchanged; must stay valid while the controller lives.
+    pub user_data: *mut c_void,
+    /// The term's weight (finite, ≥ 0).
+    pub weight: f64,
+}
+
+struct CTerm {
+    index: usize,
+    evaluate: unsafe extern "C" fn(
+        *const f64,
+        usize,
+        *const f64,
+        usize,
+        usize,
+        *mut f64,
+        *mut f64,
+        *mut f64,
+        *mut c_void,
+    ) -> c_int,
+    user_data: *mut c_void,
+}
+
+// SAFETY: the header requires the callback and its user data to be usable from the thread that
+// runs the controller; the library calls it from one thread at a time.
+unsafe impl Send for CTerm {}
+
+impl CustomTerm for CTerm {
+    fn evaluate(
+        &mut self,
+        y: &[f64],
+        u: &[f64],
+        horizon: usize,
+        y_bar: &mut [f64],
+        u_bar: &mut [f64],
+    ) -> Result<f64> {
+        let mut loss = f64::NAN;
+        // SAFETY: the slices are valid for their lengths; the callback's validity is the caller's
+        // promise at registration.
+        let rc = unsafe {
+            (self.evaluate)(
+                y.as_ptr(),
+                y.len(),
+                u.as_ptr(),
+                u.len(),
+                horizon,
+                y_bar.as_mut_ptr(),
+                u_bar.as_mut_ptr(),
+                &mut loss,
+                self.user_data,
+            )
+        };
+        let what = format!("custom term {}", self.index);
+        if rc != 0 {
+            return Err(Error::Numerical(format!("{what}: callback returned {rc}")));
+        }
+        if !loss.is_finite() {
+            return Err(Error::NonFinite(format!(
+                "{what}: callback's loss is {loss}"
+            )));
+        }
+        check_finite(&format!("{what}: y_bar"), y_bar)?;
+        check_finite(&format!("{what}: u_bar"), u_bar)?;
+        Ok(loss)
+    }
+}
+
+pub(crate) struct MpcState {
+    mpc: Mpc,
+    /// Whether a solve has produced a plan yet (`dmpc_mpc_plan` before that is a call-order error).
+    solved: bool,
+}
+
+/// Opaque controller handle; owns its own copy of the plant, so it outlives the plant it was
+/// created from. A `const DmpcMpc *` may be used from several threads at once (serialised); a
+/// `DmpcMpc *` argument needs exclusive access.
+pub struct DmpcMpc {
+    handle: Handle<MpcState>,
+}
+
+/// Fills `*options` with the defaults (the paper's accelerator experiment: horizon 5, projected
+/// Adam, 50 iterations, learning rate 1e-2) and sets `struct_size`.
+///
+/// # Safety
+/// `options` must be NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_options_default(options: *mut DmpcMpcOptions) -> DmpcStatus {
+    call("dmpc_mpc_options_default", || unsafe {
+        write_out(
+            "options",
+            options,
+            DmpcMpcOptions::from(&MpcOptions::default()),
+        )
+    })
+}
+
+/// Checks `struct_size` and converts; NULL means the defaults.
+///
+/// # Safety
+/// `options` must be NULL or point to a `DmpcMpcOptions` of at least `struct_size` bytes.
+unsafe fn read_options(options: *const DmpcMpcOptions) -> FfiResult<MpcOptions> {
+    if options.is_null() {
+        return Ok(MpcOptions::default());
+    }
+    // SAFETY: non-NULL; struct_size is the first field of every version of the struct.
+    let size = unsafe { (*options).struct_size };
+    check_struct_size(
+        "options",
+        size,
+        std::mem::size_of::<DmpcMpcOptions>(),
+        "dmpc_mpc_options_default",
+    )?;
+    // SAFETY: the caller's struct has this library's size; every field is plain data.
+    unsafe { options.read() }.to_rust()
+}
+
+/// Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
+/// objective `objective_json` (SPEC §2: `{"terms": [...], "output_scale": ...}`). On success
+/// `*out` owns the controller (free with `dmpc_mpc_free`); on failure `*out` is NULL.
+///
+/// # Safety
+/// `p` NULL or a live plant; `options` NULL or a filled `DmpcMpcOptions`; `objective_json` NULL or
+/// a NUL-terminated string; `out` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_create(
+    p: *const DmpcPlant,
+    options: *const DmpcMpcOptions,
+    objective_json: *const c_char,
+    out: *mut *mut DmpcMpc,
+) -> DmpcStatus {
+    call("dmpc_mpc_create", || unsafe {
+        create(p, options, objective_json, &[], out)
+    })
+}
+
+/// As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
+/// objective after those of `objective_json` (which may have `"terms": []`).
+///
+/// # Safety
+/// As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_create_with_terms(
+    p: *const DmpcPlant,
+    options: *const DmpcMpcOptions,
+    objective_json: *const c_char,
+    terms: *const DmpcCustomTerm,
+    nterms: usize,
+    out: *mut *mut DmpcMpc,
+) -> DmpcStatus {
+    call("dmpc_mpc_create_with_terms", || unsafe {
+        let terms = input("terms", terms, nterms)?;
+        create(p, options, objective_json, terms, out)
+    })
+}
+
+unsafe fn create(
+    p: *const DmpcPlant,
+    options: *const DmpcMpcOptions,
+    objective_json: *const c_char,
+    terms: &[DmpcCustomTerm],
+    out: *mut *mut DmpcMpc,
+) -> FfiResult<()> {
+    // SAFETY: forwarded from the entry points' contracts.
+    unsafe {
+        let out = out_handle(out, "out")?;
+        let plant = handle_ref(p, "plant")?;
+        let options = read_options(options)?;
+        let text = string("objective_json", objective_json)?;
+        let plant = plant.handle.lock()?.plant.clone_box();
+        let dims = plant.dims();
+        let mut objective =
+            Objective::from_json(text, dims.ny, dims.nu).map_err(|e| e.context("objective"))?;
+        for (index, term) in terms.iter().enumerate() {
+            let evaluate = term
+                .evaluate
+                .ok_or_else(|| Failure::null(&format!("terms[{index}].evaluate")))?;
+            objective.add_custom(
+                term.weight,
+                Box::new(CTerm {
+                    index,
+                    evaluate,
+                    user_data: term.user_data,
+                }),
+            )?;
+        }
+        let mpc = Mpc::new(plant, options, objective)?;
+        give(
+            out,
+            DmpcMpc {
+                handle: Handle::new("mpc", MpcState { mpc, solved: false }),
+            },
+        );
+        Ok(())
+    }
+}
+
+/// Frees a controller. NULL is a no-op; independent of the plant's lifetime.
+///
+/// # Safety
+/// `m` must be NULL or a controller not freed before, with no call running on it.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_free(m: *mut DmpcMpc) {
+    call_void(|| unsafe { take(m) })
+}
+
+/// Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
+/// (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
+/// ±INFINITY means no limit. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_bounds(
+    m: *mut DmpcMpc,
+    u_min: *const f64,
+    u_max: *const f64,
+    nu: usize,
+    du_max: *const f64,
+    ndu: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_bounds", || unsafe {
+        let u_min = input("u_min", u_min, nu)?;
+        let u_max = input("u_max", u_max, nu)?;
+        let du_max = input("du_max", du_max, ndu)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        state.mpc.set_bounds(u_min, u_max, du_max)?;
+        Ok(())
+    })
+}
+
+/// One learning rate per input (nu values, each > 0), replacing `options.learning_rate` (inputs
+/// of different scales, e.g. the swimmer's pitch and heave coefficients, need different ones).
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `rates` NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_learning_rates(
+    m: *mut DmpcMpc,
+    rates: *const f64,
+    n: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_learning_rates", || unsafe {
+        let rates = input("rates", rates, n)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        state.mpc.set_learning_rates(rates)?;
+        Ok(())
+    })
+}
+
+/// Replaces the warm-start plan (horizon × nu values), e.g. to seed the first solve.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `u_seq` NULL or `len` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_plan(
+    m: *mut DmpcMpc,
+    u_seq: *const f64,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_plan", || unsafe {
+        let u_seq = input("u_seq", u_seq, len)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        state.mpc.set_plan(u_seq)?;
+        Ok(())
+    })
+}
+
+/// Forgets the warm start: the next solve starts from u_prev repeated.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_reset(m: *mut DmpcMpc) -> DmpcStatus {
+    call("dmpc_mpc_reset", || unsafe {
+        handle_ref(m.cast_const(), "mpc")?
+            .handle
+            .lock()?
+            .mpc
+            .reset();
+        Ok(())
+    })
+}
+
+/// One receding-horizon solve at the state estimate `x_hat` (nx values; `(NULL, 0)` for a static
+/// plant) and parameter estimate `theta_hat` (ntheta) given the last applied input `u_prev` (nu).
+/// Writes the input to apply now to `u_apply` (`nu_out` = nu) and, if `info` is non-NULL (its
+/// `struct_size` set by the caller), what the solve did. Hitting the iteration limit is not an
+/// error: see `info->status`.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; arrays NULL or of the given length;
+/// `info` NULL or a writable `DmpcSolveInfo`.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_solve(
+    m: *mut DmpcMpc,
+    x_hat: *const f64,
+    nx: usize,
+    theta_hat: *const f64,
+    ntheta: usize,
+    u_prev: *const f64,
+    nu: usize,
+    u_apply: *mut f64,
+    nu_out: usize,
+    info: *mut DmpcSolveInfo,
+) -> DmpcStatus {
+    call("dmpc_mpc_solve", || unsafe {
+        let x_hat = input("x_hat", x_hat, nx)?;
+        let theta_hat = input("theta_hat", theta_hat, ntheta)?;
+        let u_prev = input("u_prev", u_prev, nu)?;
+        let u_apply = Output::new("u_apply", u_apply, nu_out)?;
+        check_info(info)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        u_apply.expect(state.mpc.dims().nu, "nu of the plant")?;
+        let solution = state.mpc.solve(x_hat, theta_hat, u_prev)?;
+        state.solved = true;
+        u_apply.write(&solution.u_apply);
+        if !info.is_null() {
+            info.write(DmpcSolveInfo::from(&solution.info));
+        }
+        Ok(())
+    })
+}
+
+/// Checks a caller's info struct before any work is done.
+///
+/// # Safety
+/// `info` NULL or pointing to at least a `size_t`.
+pub(crate) unsafe fn check_info(info: *const DmpcSolveInfo) -> FfiResult<()> {
+    if info.is_null() {
+        return Ok(());
+    }
+    // SAFETY: non-NULL; struct_size is the first field.
+    let size = unsafe { (*info).struct_size };
+    check_struct_size(
+        "info",
+        size,
+        std::mem::size_of::<DmpcSolveInfo>(),
+        "sizeof(DmpcSolveInfo)",
+    )
+}
+
+/// Copies the plan of the last solve (horizon × nu values, row-major, feasible) to `u_seq`,
+/// which must hold exactly that many. Before the first solve this is a call-order error
+/// (`DMPC_ERROR_INVALID_ARGUMENT`). Thread-safe on a const handle.
+///
+/// # Safety
+/// `m` NULL or a live controller; `u_seq` NULL or `len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_plan(
+    m: *const DmpcMpc,
+    u_seq: *mut f64,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_plan", || unsafe {
+        let u_seq = Output::new("u_seq", u_seq, len)?;
+        let state = handle_ref(m, "mpc")?.handle.lock()?;
+        if !state.solved {
+            return Err(Failure::invalid(
+                "there is no plan yet: call dmpc_mpc_solve first",
+            ));
+        }
+        let plan = state.mpc.plan();
+        u_seq.expect(plan.len(), "horizon × nu")?;
+        u_seq.write(plan);
+        Ok(())
+    })
+}
+
+/// Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
+/// stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
+/// `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
+/// a const handle.
+///
+/// # Safety
+/// `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_loss_history(
+    m: *const DmpcMpc,
+    buf: *mut f64,
+    len: usize,
+    written: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_loss_history", || unsafe {
+        let buf = Output::new("buf", buf, len)?;
+        if written.is_null() {
+            return Err(Failure::null("written"));
+        }
+        let state = handle_ref(m, "mpc")?.handle.lock()?;
+        let history = state.mpc.loss_history();
+        buf.write(history);
+        write_out("written", written, history.len())
+    })
+}

@@ -8,8 +8,8 @@ use crate::core::plant::{Plant, Progress};
 use crate::core::rollout::{rollout, rollout_vjp, steps_of};
 use crate::error::check_vector;
 use crate::ffi::boundary::{
-    call, call_void, give, Failure, handle_ref, input, optional_input, out_handle, string, take,
-    write_out, write_string, FfiResult, Handle, Output,
+    call, call_void, give, handle_ref, input, optional_input, out_handle, string, take, write_out,
+    write_string, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::status::DmpcStatus;
 use crate::plants::{default_plant, plant_from_json};
@@ -88,7 +88,10 @@ impl CProgress {
     }
 }
 
-unsafe fn create(out: *mut *mut DmpcPlant, make: impl FnOnce() -> FfiResult<Box<dyn Plant>>) -> FfiResult<()> {
+unsafe fn create(
+    out: *mut *mut DmpcPlant,
+    make: impl FnOnce() -> FfiResult<Box<dyn Plant>>,
+) -> FfiResult<()> {
     // SAFETY: forwarded from the entry point's contract.
     let out = unsafe { out_handle(out, "out") }?;
     let plant = make()?;
@@ -148,7 +151,10 @@ pub unsafe extern "C" fn dmpc_plant_create_default(
 /// # Safety
 /// `p` must be NULL or a live plant; `out` NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn dmpc_plant_clone(p: *const DmpcPlant, out: *mut *mut DmpcPlant) -> DmpcStatus {
+pub unsafe extern "C" fn dmpc_plant_clone(
+    p: *const DmpcPlant,
+    out: *mut *mut DmpcPlant,
+) -> DmpcStatus {
     call("dmpc_plant_clone", || unsafe {
         let out = out_handle(out, "out")?;
         let source = handle_ref(p, "plant")?.handle.lock()?;
@@ -265,7 +271,11 @@ pub unsafe extern "C" fn dmpc_plant_get_state(
 /// # Safety
 /// `p` must be NULL or a live plant with no other call running on it; `x` NULL or `nx` doubles.
 #[no_mangle]
-pub unsafe extern "C" fn dmpc_plant_set_state(p: *mut DmpcPlant, x: *const f64, nx: usize) -> DmpcStatus {
+pub unsafe extern "C" fn dmpc_plant_set_state(
+    p: *mut DmpcPlant,
+    x: *const f64,
+    nx: usize,
+) -> DmpcStatus {
     call("dmpc_plant_set_state", || unsafe {
         let x = input("x", x, nx)?;
         let mut plant = handle_ref(p.cast_const(), "plant")?.handle.lock()?;
@@ -354,7 +364,10 @@ pub unsafe extern "C" fn dmpc_rollout(
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
         let steps = steps_of(dims, u_seq)?;
-        y_seq.expect(steps * dims.ny, &format!("{steps} steps × ny = {}", dims.ny))?;
+        y_seq.expect(
+            steps * dims.ny,
+            &format!("{steps} steps × ny = {}", dims.ny),
+        )?;
         if let Some(x_final) = &x_final {
             x_final.expect(dims.nx, "nx of the plant")?;
         }
