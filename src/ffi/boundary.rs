@@ -212,9 +212,13 @@ pub unsafe fn take<H>(ptr: *mut H) {
 pub unsafe fn handle_ref<'a, H>(ptr: *const H, what: &str) -> FfiResult<&'a H> {
     // SAFETY: checked by the caller.
     unsafe { ptr.as_ref() }.ok_or_else(|| {
-        Failure::null(&format!(
-            "{what} handle (a failed create leaves it NULL; check its status)"
-        ))
+        Failure::new(
+            DmpcStatus::DMPC_ERROR_NULL_POINTER,
+            format!(
+                "the {what} handle is NULL (a failed create leaves it NULL: check the status it \
+                 returned)"
+            ),
+        )
     })
 }
 

@@ -301,7 +301,8 @@ pub unsafe extern "C" fn dmpc_mpc_create(
 }
 
 /// As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
-/// objective after those of `objective_json` (which may have `"terms": []`).
+/// objective after those of `objective_json`. With at least one custom term, `objective_json`
+/// may be NULL: the objective is then the custom terms alone (no output scaling).
 ///
 /// # Safety
 /// As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.
@@ -332,11 +333,18 @@ unsafe fn create(
         let out = out_handle(out, "out")?;
         let plant = handle_ref(p, "plant")?;
         let options = read_options(options)?;
-        let text = string("objective_json", objective_json)?;
+        let text = if objective_json.is_null() && !terms.is_empty() {
+            None
+        } else {
+            Some(string("objective_json", objective_json)?)
+        };
         let plant = plant.handle.lock()?.plant.clone_box();
         let dims = plant.dims();
-        let mut objective =
-            Objective::from_json(text, dims.ny, dims.nu).map_err(|e| e.context("objective"))?;
+        let mut objective = match text {
+            Some(text) => Objective::from_json(text, dims.ny, dims.nu)
+                .map_err(|e| e.context("objective"))?,
+            None => Objective::new(dims.ny, dims.nu),
+        };
         for (index, term) in terms.iter().enumerate() {
             let evaluate = term
                 .evaluate

@@ -1,0 +1,21 @@
+# The C examples, built against the *installed* diffmpc package exactly as a user's project
+# would: cmake -S c_examples -B build/c_examples -DCMAKE_PREFIX_PATH=<install prefix>.
+cmake_minimum_required(VERSION 3.16)
+project(diffmpc_examples LANGUAGES C)
+
+find_package(diffmpc 0.1 CONFIG REQUIRED)
+find_package(Threads REQUIRED)
+message(STATUS "diffmpc ${diffmpc_VERSION} (ABI ${diffmpc_ABI_VERSION}) from ${diffmpc_DIR}")
+
+set(CMAKE_C_STANDARD 11)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+set(CMAKE_C_EXTENSIONS OFF)
+
+enable_testing()
+foreach(example linear_example hostile_caller threads)
+  add_executable(${example} ${example}.c)
+  target_compile_options(${example} PRIVATE -Wall -Wextra -Wpedantic -Werror)
+  target_link_libraries(${example} PRIVATE diffmpc::diffmpc m)
+  add_test(NAME ${example} COMMAND ${example})
+endforeach()
+target_link_libraries(threads PRIVATE Threads::Threads)
