@@ -551,7 +551,8 @@ enum DmpcStatus dmpc_mpc_create(const struct DmpcPlant *p, const struct DmpcMpcO
 
 /**
  * As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
- * objective after those of `objective_json` (which may have `"terms": []`).
+ * objective after those of `objective_json`. With at least one custom term, `objective_json`
+ * may be NULL: the objective is then the custom terms alone (no output scaling).
  *
  * # Safety
  * As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.

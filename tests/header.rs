@@ -24,10 +24,18 @@ fn checked_in_header_matches_cbindgen_output() {
         std::fs::write(&path, &generated).expect("write include/diffmpc.h");
     }
     let checked_in = std::fs::read_to_string(&path).unwrap_or_default();
-    assert!(
-        checked_in == generated,
-        "include/diffmpc.h is stale: run `DMPC_BLESS=1 cargo test --test header` and commit it"
-    );
+    if checked_in != generated {
+        let first_difference = checked_in
+            .lines()
+            .zip(generated.lines())
+            .position(|(a, b)| a != b)
+            .unwrap_or(checked_in.lines().count().min(generated.lines().count()));
+        panic!(
+            "include/diffmpc.h is stale (first difference at line {}): run \
+             `DMPC_BLESS=1 cargo test --test header` and commit it",
+            first_difference + 1
+        );
+    }
 }
 
 fn macro_value(header: &str, name: &str) -> u64 {
