@@ -7,11 +7,12 @@
 //!   sequentially clamped plan v = P(z), and the gradient flows back through P.
 //! - `AdamBacktracking`, the paper's fluid variant: the Adam step, projected, with Armijo
 //!   backtracking, so every iterate is feasible and the loss never rises.
-//! - `ProjectedQuasiNewton`: sequential quadratic programming with a damped-BFGS model. Each
+//! - `ProjectedQuasiNewton`: sequential quadratic programming with a BFGS model. Each
 //!   direction solves min gᵀd + ½dᵀBd over the exact polytope (box ∩ rate) with the active-set
 //!   QP, then an Armijo line search along the segment, which stays feasible by convexity. This is
 //!   the "principled constrained solver" the paper names as future work: feasible iterates,
-//!   superlinear convergence, a KKT-based stopping test.
+//!   superlinear convergence, a KKT-based stopping test. The model is kept as the inverse
+//!   Hessian (BFGS inverse update), which is what the range-space QP needs.
 
 use std::time::Instant;
 
@@ -106,7 +107,10 @@ impl MpcOptions {
             return bad("max_iterations must be ≥ 1".into());
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad(format!("learning_rate must be > 0, got {}", self.learning_rate));
+            return bad(format!(
+                "learning_rate must be > 0, got {}",
+                self.learning_rate
+            ));
         }
         if !(0.0..1.0).contains(&self.beta1) || !(0.0..1.0).contains(&self.beta2) {
             return bad(format!(
@@ -121,7 +125,10 @@ impl MpcOptions {
             return bad(format!("tolerance must be ≥ 0, got {}", self.tolerance));
         }
         if !(self.armijo_c > 0.0 && self.armijo_c < 1.0) {
-            return bad(format!("armijo_c must lie in (0, 1), got {}", self.armijo_c));
+            return bad(format!(
+                "armijo_c must lie in (0, 1), got {}",
+                self.armijo_c
+            ));
         }
         if !(self.backtrack_factor > 0.0 && self.backtrack_factor < 1.0) {
             return bad(format!(
@@ -318,7 +325,11 @@ impl Mpc {
     /// trial plan) counts as an infinite loss, so the search just shrinks the step.
     fn trial_loss(&mut self, p: &Problem, v: &[f64]) -> Result<f64> {
         match self.evaluate(p, v, None) {
-            Ok(loss) => Ok(if loss.is_finite() { loss } else { f64::INFINITY }),
+            Ok(loss) => Ok(if loss.is_finite() {
+                loss
+            } else {
+                f64::INFINITY
+            }),
             Err(Error::Numerical(_)) => Ok(f64::INFINITY),
             Err(e) => Err(e),
         }
@@ -326,7 +337,12 @@ impl Mpc {
 
     /// One receding-horizon solve at (x̂_t, θ̂_t) given the last applied input u_{t−1}.
     /// `x_hat` is empty for a static plant.
-    pub fn solve(&mut self, x_hat: &[f64], theta_hat: &[f64], u_prev: &[f64]) -> Result<MpcSolution> {
+    pub fn solve(
+        &mut self,
+        x_hat: &[f64],
+        theta_hat: &[f64],
+        u_prev: &[f64],
+    ) -> Result<MpcSolution> {
         let start = Instant::now();
         let Dims { nx, nu, ntheta, .. } = self.dims;
         check_vector("mpc solve: x_hat", x_hat, nx)?;
@@ -407,7 +423,8 @@ impl Mpc {
         let mut last_finite = None;
         let mut iterations = 0;
         for _ in 0..self.options.max_iterations {
-            self.bounds.sequential_clamp(&z, p.u_prev, &mut v, &mut active);
+            self.bounds
+                .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
             let loss = self.evaluate(p, &v, Some(&mut g_v))?;
             iterations += 1;
             self.loss_history.push(loss);
@@ -430,7 +447,8 @@ impl Mpc {
         if status == SolveStatus::NonFinite {
             z = last_finite.unwrap_or(z);
         }
-        self.bounds.sequential_clamp(&z, p.u_prev, &mut v, &mut active);
+        self.bounds
+            .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
         let step_size = norm_inf(&step);
         Ok((v, status, iterations, last_loss, step_size))
     }
@@ -442,7 +460,8 @@ impl Mpc {
         let mut adam = self.adam(len);
         let mut active = vec![Clamp::Free; len];
         let mut v = vec![0.0; len];
-        self.bounds.sequential_clamp(&initial, p.u_prev, &mut v, &mut active);
+        self.bounds
+            .sequential_clamp(&initial, p.u_prev, &mut v, &mut active);
         let mut g = vec![0.0; len];
         let mut loss = self.evaluate(p, &v, Some(&mut g))?;
         self.loss_history.push(loss);
@@ -462,7 +481,8 @@ impl Mpc {
                 for i in 0..len {
                     z[i] = v[i] + alpha * step[i];
                 }
-                self.bounds.sequential_clamp(&z, p.u_prev, &mut trial, &mut active);
+                self.bounds
+                    .sequential_clamp(&z, p.u_prev, &mut trial, &mut active);
                 let moved: Vec<f64> = trial.iter().zip(&v).map(|(a, b)| a - b).collect();
                 let decrease = dot(&g, &moved).min(0.0);
                 let trial_loss = self.trial_loss(p, &trial)?;
@@ -492,7 +512,7 @@ impl Mpc {
         Ok((v, status, iterations, loss, last_move))
     }
 
-    /// SQP with a damped-BFGS Hessian model over the exact box ∩ rate polytope.
+    /// SQP with a BFGS Hessian model over the exact box ∩ rate polytope.
     fn quasi_newton(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
         let len = initial.len();
         let horizon = self.options.horizon;
@@ -505,15 +525,15 @@ impl Mpc {
             return Ok((v, SolveStatus::NonFinite, 1, loss, f64::NAN));
         }
         let rates = self.rates_over_plan();
-        let mut b = DMatrix::<f64>::from_diagonal(&DVector::from_iterator(
-            len,
-            rates.iter().map(|r| 1.0 / r),
-        ));
+        // The inverse-Hessian model H ≈ ∇²J⁻¹, first diag(learning rates): a gradient step of
+        // those sizes.
+        let mut h = DMatrix::<f64>::from_diagonal(&DVector::from_column_slice(&rates));
         let mut first_update = true;
         let mut status = SolveStatus::MaxIterations;
         let mut iterations = 1;
         let mut optimality = f64::INFINITY;
         let mut shifted: Vec<Constraint> = constraints.clone();
+        let mut working: Vec<usize> = Vec::new();
         let mut g_new = vec![0.0; len];
         while iterations <= self.options.max_iterations {
             // Constraints on the step d: a(v + d) ≥ b ⇔ a d ≥ b − a v.
@@ -521,7 +541,7 @@ impl Mpc {
                 s.rhs = (c.rhs - c.dot(&v)).min(0.0);
             }
             let mut d = vec![0.0; len];
-            solve_qp(&b, &g, &shifted, &mut d)?;
+            solve_qp(&h, &g, &shifted, &mut d, &mut working)?;
             optimality = norm_inf(&d);
             if optimality <= self.options.tolerance * (1.0 + norm_inf(&v)) {
                 status = SolveStatus::Converged;
@@ -544,7 +564,12 @@ impl Mpc {
                 alpha *= self.options.backtrack_factor;
             }
             let Some(trial) = accepted else {
-                status = SolveStatus::Stalled;
+                // No decrease along a tiny direction means the loss is flat to round-off there.
+                status = if optimality <= 1e-8 * (1.0 + norm_inf(&v)) {
+                    SolveStatus::Converged
+                } else {
+                    SolveStatus::Stalled
+                };
                 break;
             };
             let new_loss = self.evaluate(p, &trial, Some(&mut g_new))?;
@@ -555,15 +580,13 @@ impl Mpc {
             }
             let s = DVector::from_iterator(len, trial.iter().zip(&v).map(|(a, b)| a - b));
             let y = DVector::from_iterator(len, g_new.iter().zip(&g).map(|(a, b)| a - b));
-            if first_update {
+            let sy = s.dot(&y);
+            if first_update && sy > 0.0 {
                 // Shanno–Phua scaling: start the curvature model at the observed scale.
-                let sy = s.dot(&y);
-                if sy > 0.0 {
-                    b = DMatrix::identity(len, len) * (y.dot(&y) / sy);
-                }
+                h = DMatrix::identity(len, len) * (sy / y.dot(&y));
                 first_update = false;
             }
-            damped_bfgs_update(&mut b, &s, &y);
+            bfgs_inverse_update(&mut h, &s, &y);
             v = trial;
             std::mem::swap(&mut g, &mut g_new);
             loss = new_loss;
@@ -573,14 +596,19 @@ impl Mpc {
 
     /// The Euclidean projection onto the feasible polytope, started from the sequential clamp
     /// (which is feasible).
-    fn project_exact(&self, z: &[f64], u_prev: &[f64], constraints: &[Constraint]) -> Result<Vec<f64>> {
+    fn project_exact(
+        &self,
+        z: &[f64],
+        u_prev: &[f64],
+        constraints: &[Constraint],
+    ) -> Result<Vec<f64>> {
         let len = z.len();
         let mut v = vec![0.0; len];
         let mut active = vec![Clamp::Free; len];
         self.bounds.sequential_clamp(z, u_prev, &mut v, &mut active);
         let identity = DMatrix::<f64>::identity(len, len);
         let linear: Vec<f64> = z.iter().map(|x| -x).collect();
-        solve_qp(&identity, &linear, constraints, &mut v)?;
+        solve_qp(&identity, &linear, constraints, &mut v, &mut Vec::new())?;
         Ok(v)
     }
 }
@@ -588,25 +616,18 @@ impl Mpc {
 /// (plan, status, iterations, final loss, optimality measure)
 type SolverOutcome = (Vec<f64>, SolveStatus, usize, f64, f64);
 
-/// Powell's damped BFGS update of B with step s and gradient change y: keeps B positive
-/// definite even where the objective is locally concave (sᵀy ≤ 0).
-fn damped_bfgs_update(b: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
-    let bs = &*b * s;
-    let sbs = s.dot(&bs);
-    if sbs <= 0.0 || !sbs.is_finite() {
-        return;
-    }
+/// The BFGS update of the inverse Hessian, H⁺ = (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ with
+/// ρ = 1/(sᵀy), skipped when the curvature sᵀy is not clearly positive (an Armijo step on a
+/// non-convex loss does not guarantee it), which keeps H positive definite.
+fn bfgs_inverse_update(h: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
     let sy = s.dot(y);
-    let theta = if sy >= 0.2 * sbs {
-        1.0
-    } else {
-        0.8 * sbs / (sbs - sy)
-    };
-    let r = y * theta + &bs * (1.0 - theta);
-    let sr = s.dot(&r);
-    if sr <= 0.0 || !sr.is_finite() {
+    if sy.is_nan() || sy <= 1e-12 * s.norm() * y.norm() {
         return;
     }
-    *b -= &bs * bs.transpose() / sbs;
-    *b += &r * r.transpose() / sr;
+    let rho = 1.0 / sy;
+    let hy = &*h * y;
+    let yhy = y.dot(&hy);
+    // Expanded form: H − ρ (H y sᵀ + s yᵀ H) + (ρ² yᵀHy + ρ) s sᵀ (H symmetric).
+    *h -= (&hy * s.transpose() + s * hy.transpose()) * rho;
+    *h += s * s.transpose() * (rho * rho * yhy + rho);
 }
