@@ -341,8 +341,9 @@ unsafe fn create(
         let plant = plant.handle.lock()?.plant.clone_box();
         let dims = plant.dims();
         let mut objective = match text {
-            Some(text) => Objective::from_json(text, dims.ny, dims.nu)
-                .map_err(|e| e.context("objective"))?,
+            Some(text) => {
+                Objective::from_json(text, dims.ny, dims.nu).map_err(|e| e.context("objective"))?
+            }
             None => Objective::new(dims.ny, dims.nu),
         };
         for (index, term) in terms.iter().enumerate() {
