@@ -1187,3 +1187,62 @@ fn a_shared_const_plant_handle_gives_the_same_rollouts_from_two_threads() {
     assert_eq!((a.join().unwrap(), b.join().unwrap()), expected);
     unsafe { dmpc_plant_free(p.0 as *mut DmpcPlant) };
 }
+
+#[test]
+fn a_panic_inside_a_controller_poisons_the_controller_but_not_its_plant() {
+    let p = DmpcPlant::into_raw(Box::new(Hostile { progress: None }));
+    let objective =
+        CString::new(r#"{"terms": [{"type": "track", "outputs": [0], "reference": [1.0]}]}"#)
+            .unwrap();
+    let mut m = null_mut();
+    assert_eq!(
+        unsafe { dmpc_mpc_create(p, null(), objective.as_ptr(), &mut m) },
+        DMPC_OK,
+        "{}",
+        last_error()
+    );
+    let (theta, mut u) = ([1.0], [0.0]);
+    // u_prev = 0.5 > 0: the warm start repeats it, and the plant's step panics on it.
+    let status = unsafe {
+        dmpc_mpc_solve(
+            m,
+            null(),
+            0,
+            theta.as_ptr(),
+            1,
+            [0.5].as_ptr(),
+            1,
+            u.as_mut_ptr(),
+            1,
+            null_mut(),
+        )
+    };
+    expect_error(status, DMPC_ERROR_PANIC, "hostile plant");
+    let status = unsafe {
+        dmpc_mpc_solve(
+            m,
+            null(),
+            0,
+            theta.as_ptr(),
+            1,
+            [-0.5].as_ptr(),
+            1,
+            u.as_mut_ptr(),
+            1,
+            null_mut(),
+        )
+    };
+    expect_error(
+        status,
+        DMPC_ERROR_POISONED,
+        "the mpc handle is poisoned: an earlier call (dmpc_mpc_solve)",
+    );
+    let mut y = [0.0];
+    let status =
+        unsafe { dmpc_plant_step(p, [-0.5].as_ptr(), 1, theta.as_ptr(), 1, y.as_mut_ptr(), 1) };
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    unsafe {
+        dmpc_mpc_free(m);
+        dmpc_plant_free(p);
+    }
+}
