@@ -1,0 +1,195 @@
+//! The staggered (MAC, Arakawa-C) periodic grid of REFERENCE_SCHEME.md §1 and its finite-difference
+//! operators. A field is a `[T]` of nx·ny values indexed `[i·ny + j]` (i along x, j along y, so a
+//! row of fixed i is contiguous); u_x[i,j] sits at ((i+1)h, (j+½)h), u_y[i,j] at ((i+½)h, (j+1)h),
+//! centred fields at ((i+½)h, (j+½)h) and corner fields at ((i+1)h, (j+1)h). All index arithmetic
+//! wraps. The divergence uses backward differences and the gradient forward ones, so
+//! div = −gradᵀ and div∘grad is the 5-point Laplacian: the projection is exact to round-off.
+
+use rayon::prelude::*;
+
+use super::real::Real;
+
+/// Grid geometry: square cells (h = lx/nx = ly/ny), all four sides periodic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Grid {
+    pub nx: usize,
+    pub ny: usize,
+    /// Box lengths in metres.
+    pub lx: f64,
+    pub ly: f64,
+    /// Cell size in metres.
+    pub h: f64,
+}
+
+/// Rows per rayon task: large enough that scheduling costs stay far below the work.
+pub const MIN_ROWS_PER_TASK: usize = 8;
+
+impl Grid {
+    pub fn new(nx: usize, ny: usize, lx: f64, ly: f64) -> Grid {
+        Grid {
+            nx,
+            ny,
+            lx,
+            ly,
+            h: lx / nx as f64,
+        }
+    }
+
+    pub fn cells(&self) -> usize {
+        self.nx * self.ny
+    }
+
+    #[inline(always)]
+    pub fn idx(&self, i: usize, j: usize) -> usize {
+        i * self.ny + j
+    }
+
+    #[inline(always)]
+    pub fn ip(&self, i: usize) -> usize {
+        if i + 1 == self.nx {
+            0
+        } else {
+            i + 1
+        }
+    }
+
+    #[inline(always)]
+    pub fn im(&self, i: usize) -> usize {
+        if i == 0 {
+            self.nx - 1
+        } else {
+            i - 1
+        }
+    }
+
+    #[inline(always)]
+    pub fn jp(&self, j: usize) -> usize {
+        if j + 1 == self.ny {
+            0
+        } else {
+            j + 1
+        }
+    }
+
+    #[inline(always)]
+    pub fn jm(&self, j: usize) -> usize {
+        if j == 0 {
+            self.ny - 1
+        } else {
+            j - 1
+        }
+    }
+
+    /// Index i + k wrapped (|k| < nx).
+    #[inline(always)]
+    pub fn wrap_i(&self, i: usize, k: isize) -> usize {
+        (i as isize + k).rem_euclid(self.nx as isize) as usize
+    }
+
+    #[inline(always)]
+    pub fn wrap_j(&self, j: usize, k: isize) -> usize {
+        (j as isize + k).rem_euclid(self.ny as isize) as usize
+    }
+}
+
+/// Runs `f(i, row)` over the rows of `out` in parallel.
+pub fn par_rows<T: Send>(grid: &Grid, out: &mut [T], f: impl Fn(usize, &mut [T]) + Sync) {
+    out.par_chunks_mut(grid.ny)
+        .enumerate()
+        .with_min_len(MIN_ROWS_PER_TASK)
+        .for_each(|(i, row)| f(i, row));
+}
+
+/// Runs `f(i, row_a, row_b)` over the rows of two fields in parallel.
+pub fn par_rows2<T: Send, U: Send>(
+    grid: &Grid,
+    a: &mut [T],
+    b: &mut [U],
+    f: impl Fn(usize, &mut [T], &mut [U]) + Sync,
+) {
+    a.par_chunks_mut(grid.ny)
+        .zip(b.par_chunks_mut(grid.ny))
+        .enumerate()
+        .with_min_len(MIN_ROWS_PER_TASK)
+        .for_each(|(i, (ra, rb))| f(i, ra, rb));
+}
+
+/// Runs `f(i, a, b, c)` over the rows of three fields in parallel.
+pub fn par_rows3<T: Send>(
+    grid: &Grid,
+    a: &mut [T],
+    b: &mut [T],
+    c: &mut [T],
+    f: impl Fn(usize, &mut [T], &mut [T], &mut [T]) + Sync,
+) {
+    a.par_chunks_mut(grid.ny)
+        .zip(b.par_chunks_mut(grid.ny))
+        .zip(c.par_chunks_mut(grid.ny))
+        .enumerate()
+        .with_min_len(MIN_ROWS_PER_TASK)
+        .for_each(|(i, ((ra, rb), rc))| f(i, ra, rb, rc));
+}
+
+/// div(v)[i,j] = D⁻_x v_x + D⁻_y v_y at cell centres, written as part `k` of the values into `out`.
+pub fn divergence_part<T: Real>(grid: &Grid, vx: &[T], vy: &[T], k: usize, out: &mut [f64]) {
+    let g = *grid;
+    let inv_h = 1.0 / g.h;
+    par_rows(grid, out, |i, row| {
+        let im = g.im(i);
+        let (x, xm, y) = (
+            &vx[i * g.ny..(i + 1) * g.ny],
+            &vx[im * g.ny..(im + 1) * g.ny],
+            &vy[i * g.ny..(i + 1) * g.ny],
+        );
+        for j in 0..g.ny {
+            let jm = g.jm(j);
+            row[j] = ((x[j].part(k) - xm[j].part(k)) + (y[j].part(k) - y[jm].part(k))) * inv_h;
+        }
+    });
+}
+
+/// max |div(v)|, for the tests and the per-step diagnostics.
+pub fn max_abs_divergence(grid: &Grid, vx: &[f64], vy: &[f64]) -> f64 {
+    let mut d = vec![0.0; grid.cells()];
+    divergence_part(grid, vx, vy, 0, &mut d);
+    d.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+}
+
+/// The 5-point Laplacian L g of a field on its own points.
+#[inline(always)]
+pub fn laplacian_at<T: Real>(grid: &Grid, g: &[T], i: usize, j: usize) -> T {
+    let n = grid.ny;
+    let c = g[i * n + j];
+    let s = g[grid.im(i) * n + j] + g[grid.ip(i) * n + j] + g[i * n + grid.jm(j)] + g[i * n + grid.jp(j)]
+        - c * 4.0;
+    s / (grid.h * grid.h)
+}
+
+/// Σ_i f(i) over rows in parallel with a fixed summation order (per-row partials in `rows`,
+/// then a serial sum), so repeated runs are bitwise identical whatever the scheduling.
+pub fn row_sums<const K: usize>(rows: &mut [[f64; K]], f: impl Fn(usize) -> [f64; K] + Sync) -> [f64; K] {
+    rows.par_iter_mut()
+        .enumerate()
+        .with_min_len(MIN_ROWS_PER_TASK)
+        .for_each(|(i, r)| *r = f(i));
+    let mut total = [0.0; K];
+    for r in rows.iter() {
+        for k in 0..K {
+            total[k] += r[k];
+        }
+    }
+    total
+}
+
+/// Row i + k (wrapped) of a field.
+#[inline(always)]
+pub fn row_at<'a, X>(f: &'a [X], g: &Grid, i: usize, k: isize) -> &'a [X] {
+    let r = g.wrap_i(i, k);
+    &f[r * g.ny..(r + 1) * g.ny]
+}
+
+/// Rows i − 3 ..= i + 3 of a field (index k + 3 is row i + k).
+#[inline(always)]
+pub fn rows_around<'a, X>(f: &'a [X], g: &Grid, i: usize) -> [&'a [X]; 7] {
+    std::array::from_fn(|k| row_at(f, g, i, k as isize - 3))
+}

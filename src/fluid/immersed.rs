@@ -1,0 +1,474 @@
+//! Immersed-boundary direct forcing (REFERENCE_SCHEME.md §5.3 and §6) and its adjoint.
+//!
+//! With the Gaussian φ(d) = exp(−½(d/h)²)/(h√(2π)) (σ = h), for each velocity component α on its
+//! own staggered points:
+//! - interpolation ũ_l = Σ u*[i,j] φ(x_i − X_l) φ(y_j − Y_l) h² (2-D normalised);
+//! - marker force F_l = (U_l − ũ_l)/Δt, the force the body puts on the fluid;
+//! - spreading with the radial 1-D-normalised kernel, f = Σ_l F_l ΔS_l φ(|x − X_l|)
+//!   = h√(2π) Σ_l F_l ΔS_l φ(x − X_l) φ(y − Y_l); then u** = u* + Δt f.
+//!
+//! The kernel is truncated to the points within 7h of the marker (the tail below is < 3e-11 of
+//! the peak) with periodic wrap-around: the stencil is the 16 × 16 block i0 … i0+15 with
+//! i0 = ⌊X_w/h − o_x⌋ − 7 around the wrapped marker X_w. All markers are interpolated before any
+//! force is spread (one forcing pass, jax_ib's order), so both passes see the same u*.
+
+use super::grid::Grid;
+use super::real::Real;
+
+/// Points per direction of the truncated kernel's stencil.
+pub const STENCIL: usize = 16;
+/// Cut-off radius of the kernel in cells.
+pub const CUTOFF_CELLS: f64 = 7.0;
+
+/// The kernel weights of one marker for one component.
+#[derive(Debug, Clone, Copy)]
+pub struct Stencil<T> {
+    pub i: [usize; STENCIL],
+    pub j: [usize; STENCIL],
+    /// φ(x_i − X) and φ(y_j − Y).
+    pub wx: [T; STENCIL],
+    pub wy: [T; STENCIL],
+    /// Displacements x_i − X, y_j − Y (values; for the cut-off and the adjoint).
+    pub dx: [f64; STENCIL],
+    pub dy: [f64; STENCIL],
+}
+
+impl<T: Real> Default for Stencil<T> {
+    fn default() -> Self {
+        Stencil {
+            i: [0; STENCIL],
+            j: [0; STENCIL],
+            wx: [T::default(); STENCIL],
+            wy: [T::default(); STENCIL],
+            dx: [0.0; STENCIL],
+            dy: [0.0; STENCIL],
+        }
+    }
+}
+
+/// Staggering offsets (in cells) of u_x and u_y.
+pub const OFFSETS: [(f64, f64); 2] = [(1.0, 0.5), (0.5, 1.0)];
+
+/// The Gaussian of width h.
+#[inline(always)]
+fn gaussian<T: Real>(d: T, h: f64) -> T {
+    let r = d / h;
+    (r * r * -0.5).exp() * (1.0 / (h * (2.0 * std::f64::consts::PI).sqrt()))
+}
+
+/// One axis of the stencil: indices, weights and displacements for a marker coordinate.
+#[inline(always)]
+fn axis<T: Real>(
+    coordinate: T,
+    length: f64,
+    cells: usize,
+    h: f64,
+    offset: f64,
+    index: &mut [usize; STENCIL],
+    weight: &mut [T; STENCIL],
+    displacement: &mut [f64; STENCIL],
+) {
+    let wrapped = coordinate - length * (coordinate.value() / length).floor();
+    let first = (wrapped.value() / h - offset).floor() as isize - (STENCIL as isize / 2 - 1);
+    for a in 0..STENCIL {
+        let ii = first + a as isize;
+        let d = wrapped * -1.0 + (ii as f64 + offset) * h;
+        index[a] = ii.rem_euclid(cells as isize) as usize;
+        weight[a] = gaussian(d, h);
+        displacement[a] = d.value();
+    }
+}
+
+impl<T: Real> Stencil<T> {
+    pub fn new(grid: &Grid, component: usize, x: T, y: T) -> Self {
+        let (ox, oy) = OFFSETS[component];
+        let mut s = Stencil::default();
+        axis(x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx);
+        axis(y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy);
+        s
+    }
+
+    /// Whether point (a, b) is inside the cut-off radius.
+    #[inline(always)]
+    pub fn inside(&self, a: usize, b: usize, radius2: f64) -> bool {
+        self.dx[a] * self.dx[a] + self.dy[b] * self.dy[b] <= radius2
+    }
+}
+
+/// The marker set the forcing acts on, in world coordinates (m, m/s).
+#[derive(Debug, Clone, Default)]
+pub struct Markers<T> {
+    pub x: Vec<T>,
+    pub y: Vec<T>,
+    pub velocity_x: Vec<T>,
+    pub velocity_y: Vec<T>,
+    /// ΔS_l = |X_{l+1} − X_l|, the arc length owned by marker l.
+    pub ds: Vec<f64>,
+}
+
+impl<T: Real> Markers<T> {
+    pub fn new(count: usize) -> Self {
+        Markers {
+            x: vec![T::default(); count],
+            y: vec![T::default(); count],
+            velocity_x: vec![T::default(); count],
+            velocity_y: vec![T::default(); count],
+            ds: vec![0.0; count],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    pub fn velocity(&self, component: usize) -> &[T] {
+        if component == 0 {
+            &self.velocity_x
+        } else {
+            &self.velocity_y
+        }
+    }
+}
+
+/// The integrated forces of one forcing pass: F = Σ_l F_l ΔS_l and P_osc = Σ_l F_l·U_l ΔS_l.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Forces<T> {
+    pub fx: T,
+    pub fy: T,
+    pub p_osc: T,
+}
+
+/// Per-component scratch of the forcing (kept between the forward and its adjoint).
+#[derive(Debug, Clone, Default)]
+pub struct ComponentWork<T> {
+    pub stencils: Vec<Stencil<T>>,
+    /// ũ_l (interpolated u*).
+    pub interpolated: Vec<T>,
+    /// F_l = (U_l − ũ_l)/Δt.
+    pub force: Vec<T>,
+}
+
+/// Scratch of the forcing for both components.
+#[derive(Debug, Clone, Default)]
+pub struct ForcingWork<T> {
+    pub components: [ComponentWork<T>; 2],
+}
+
+impl<T: Real> ForcingWork<T> {
+    pub fn new(markers: usize) -> Self {
+        let c = || ComponentWork {
+            stencils: vec![Stencil::default(); markers],
+            interpolated: vec![T::default(); markers],
+            force: vec![T::default(); markers],
+        };
+        ForcingWork {
+            components: [c(), c()],
+        }
+    }
+}
+
+/// ũ at one marker from a stencil.
+#[inline(always)]
+fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64, radius2: f64) -> T {
+    let mut acc = T::cst(0.0);
+    for a in 0..STENCIL {
+        let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
+        let mut line = T::cst(0.0);
+        for b in 0..STENCIL {
+            if s.inside(a, b, radius2) {
+                line += row[s.j[b]] * s.wy[b];
+            }
+        }
+        acc += line * s.wx[a];
+    }
+    acc * h2
+}
+
+/// field += coefficient · φ(x − X)φ(y − Y) over the stencil.
+#[inline(always)]
+fn spread_one<T: Real>(field: &mut [T], s: &Stencil<T>, ny: usize, coefficient: T, radius2: f64) {
+    for a in 0..STENCIL {
+        let wa = s.wx[a] * coefficient;
+        let row = &mut field[s.i[a] * ny..(s.i[a] + 1) * ny];
+        for b in 0..STENCIL {
+            if s.inside(a, b, radius2) {
+                row[s.j[b]] += wa * s.wy[b];
+            }
+        }
+    }
+}
+
+/// Interpolation of u* at every marker and the marker forces F_l = (U_l − ũ_l)/Δt.
+fn interpolate_component<T: Real>(
+    grid: &Grid,
+    component: usize,
+    markers: &Markers<T>,
+    dt: f64,
+    field: &[T],
+    work: &mut ComponentWork<T>,
+) {
+    let h = grid.h;
+    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
+    let velocity = markers.velocity(component);
+    for l in 0..markers.len() {
+        let s = Stencil::new(grid, component, markers.x[l], markers.y[l]);
+        let u = interpolate_one(field, &s, grid.ny, h * h, radius2);
+        work.stencils[l] = s;
+        work.interpolated[l] = u;
+        work.force[l] = (velocity[l] - u) / dt;
+    }
+}
+
+/// field ← field + Δt·f with f the spread marker forces of `work`.
+fn spread_component<T: Real>(
+    grid: &Grid,
+    markers: &Markers<T>,
+    dt: f64,
+    field: &mut [T],
+    work: &ComponentWork<T>,
+) {
+    let h = grid.h;
+    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
+    // The radial 1-D-normalised kernel is h√(2π) times the separable 2-D one.
+    let spread_scale = dt * h * (2.0 * std::f64::consts::PI).sqrt();
+    for l in 0..markers.len() {
+        let coefficient = work.force[l] * (markers.ds[l] * spread_scale);
+        spread_one(field, &work.stencils[l], grid.ny, coefficient, radius2);
+    }
+}
+
+/// The interpolation half of [`immersed_boundary`] (what its adjoint recomputes).
+pub fn interpolate_markers<T: Real>(
+    grid: &Grid,
+    markers: &Markers<T>,
+    dt: f64,
+    ux: &[T],
+    uy: &[T],
+    work: &mut ForcingWork<T>,
+) {
+    let [wx, wy] = &mut work.components;
+    rayon::join(
+        || interpolate_component(grid, 0, markers, dt, ux, wx),
+        || interpolate_component(grid, 1, markers, dt, uy, wy),
+    );
+}
+
+/// One direct-forcing pass on u* (in place, u* → u**), returning the integrated forces.
+pub fn immersed_boundary<T: Real>(
+    grid: &Grid,
+    markers: &Markers<T>,
+    dt: f64,
+    ux: &mut [T],
+    uy: &mut [T],
+    work: &mut ForcingWork<T>,
+) -> Forces<T> {
+    let [wx, wy] = &mut work.components;
+    rayon::join(
+        || {
+            interpolate_component(grid, 0, markers, dt, ux, wx);
+            spread_component(grid, markers, dt, ux, wx);
+        },
+        || {
+            interpolate_component(grid, 1, markers, dt, uy, wy);
+            spread_component(grid, markers, dt, uy, wy);
+        },
+    );
+    let mut forces = Forces {
+        fx: T::cst(0.0),
+        fy: T::cst(0.0),
+        p_osc: T::cst(0.0),
+    };
+    for l in 0..markers.len() {
+        let gx = wx.force[l] * markers.ds[l];
+        let gy = wy.force[l] * markers.ds[l];
+        forces.fx += gx;
+        forces.fy += gy;
+        forces.p_osc += gx * markers.velocity_x[l] + gy * markers.velocity_y[l];
+    }
+    forces
+}
+
+/// Cotangents of the markers' positions and velocities.
+#[derive(Debug, Clone, Default)]
+pub struct MarkersBar {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub velocity_x: Vec<f64>,
+    pub velocity_y: Vec<f64>,
+}
+
+impl MarkersBar {
+    pub fn new(count: usize) -> Self {
+        MarkersBar {
+            x: vec![0.0; count],
+            y: vec![0.0; count],
+            velocity_x: vec![0.0; count],
+            velocity_y: vec![0.0; count],
+        }
+    }
+}
+
+/// Per-component marker cotangents (position x, position y, velocity), summed after the join.
+#[derive(Debug, Clone, Default)]
+pub struct ComponentBar {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    velocity: Vec<f64>,
+}
+
+/// Scratch of the forcing's adjoint.
+#[derive(Debug, Clone, Default)]
+pub struct ForcingBarWork {
+    components: [ComponentBar; 2],
+}
+
+impl ForcingBarWork {
+    pub fn new(markers: usize) -> Self {
+        let c = || ComponentBar {
+            x: vec![0.0; markers],
+            y: vec![0.0; markers],
+            velocity: vec![0.0; markers],
+        };
+        ForcingBarWork {
+            components: [c(), c()],
+        }
+    }
+}
+
+/// Adjoint of interpolation + spreading of one component: `field_bar` enters as ū** and leaves as ū*; `field` is u*
+/// (the forcing's input) and `work` holds the forward pass's stencils and forces.
+#[allow(clippy::too_many_arguments)]
+fn force_component_vjp(
+    grid: &Grid,
+    component: usize,
+    markers: &Markers<f64>,
+    dt: f64,
+    field: &[f64],
+    work: &ComponentWork<f64>,
+    forces_bar: (f64, f64),
+    field_bar: &mut [f64],
+    bar: &mut ComponentBar,
+) {
+    let h = grid.h;
+    let ny = grid.ny;
+    let inv_h2 = 1.0 / (h * h);
+    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
+    let spread_scale = dt * h * (2.0 * std::f64::consts::PI).sqrt();
+    let velocity = markers.velocity(component);
+    let (f_bar, p_osc_bar) = forces_bar;
+    // Spreading: coefficient_l = F_l ΔS_l·Δt h√(2π); read ū** before the interpolation adjoint
+    // changes it.
+    let mut f_marker_bar = std::mem::take(&mut bar.velocity);
+    for l in 0..markers.len() {
+        let s = &work.stencils[l];
+        let (mut sum, mut sum_dx, mut sum_dy) = (0.0, 0.0, 0.0);
+        for a in 0..STENCIL {
+            let row = &field_bar[s.i[a] * ny..(s.i[a] + 1) * ny];
+            let (mut line, mut line_dy) = (0.0, 0.0);
+            for b in 0..STENCIL {
+                if s.inside(a, b, radius2) {
+                    let v = row[s.j[b]] * s.wy[b];
+                    line += v;
+                    line_dy += v * s.dy[b];
+                }
+            }
+            sum += line * s.wx[a];
+            sum_dx += line * s.wx[a] * s.dx[a];
+            sum_dy += line_dy * s.wx[a];
+        }
+        let coefficient = work.force[l] * markers.ds[l] * spread_scale;
+        // ∂φ(x_i − X)/∂X = φ·(x_i − X)/h².
+        bar.x[l] = coefficient * sum_dx * inv_h2;
+        bar.y[l] = coefficient * sum_dy * inv_h2;
+        // Ḡ_l (G = F ΔS) from the spreading and the two force outputs, then F̄ = Ḡ ΔS.
+        let g_bar = sum * spread_scale + f_bar + p_osc_bar * velocity[l];
+        f_marker_bar[l] = g_bar * markers.ds[l];
+    }
+    // F = (U − ũ)/Δt and the interpolation.
+    for l in 0..markers.len() {
+        let s = &work.stencils[l];
+        let force_bar = f_marker_bar[l];
+        let interp_bar = -force_bar / dt;
+        let (mut sum_dx, mut sum_dy) = (0.0, 0.0);
+        let w = interp_bar * h * h;
+        for a in 0..STENCIL {
+            let wa = w * s.wx[a];
+            let row_bar = &mut field_bar[s.i[a] * ny..(s.i[a] + 1) * ny];
+            let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
+            let (mut line, mut line_dy) = (0.0, 0.0);
+            for b in 0..STENCIL {
+                if s.inside(a, b, radius2) {
+                    row_bar[s.j[b]] += wa * s.wy[b];
+                    let v = row[s.j[b]] * s.wy[b];
+                    line += v;
+                    line_dy += v * s.dy[b];
+                }
+            }
+            sum_dx += line * s.wx[a] * s.dx[a];
+            sum_dy += line_dy * s.wx[a];
+        }
+        bar.x[l] += w * sum_dx * inv_h2;
+        bar.y[l] += w * sum_dy * inv_h2;
+        // U_l enters F directly and P_osc through G·U.
+        f_marker_bar[l] = force_bar / dt + p_osc_bar * work.force[l] * markers.ds[l];
+    }
+    bar.velocity = f_marker_bar;
+}
+
+/// The adjoint of [`immersed_boundary`]: ū** → ū* in place, marker cotangents written into
+/// `markers_bar` (overwritten). `ux`, `uy` are u* and `work` the forward pass's scratch.
+#[allow(clippy::too_many_arguments)]
+pub fn immersed_boundary_vjp(
+    grid: &Grid,
+    markers: &Markers<f64>,
+    dt: f64,
+    ux: &[f64],
+    uy: &[f64],
+    work: &ForcingWork<f64>,
+    forces_bar: Forces<f64>,
+    ux_bar: &mut [f64],
+    uy_bar: &mut [f64],
+    bar_work: &mut ForcingBarWork,
+    markers_bar: &mut MarkersBar,
+) {
+    let [bx, by] = &mut bar_work.components;
+    let [wx, wy] = &work.components;
+    rayon::join(
+        || {
+            force_component_vjp(
+                grid,
+                0,
+                markers,
+                dt,
+                ux,
+                wx,
+                (forces_bar.fx, forces_bar.p_osc),
+                ux_bar,
+                bx,
+            )
+        },
+        || {
+            force_component_vjp(
+                grid,
+                1,
+                markers,
+                dt,
+                uy,
+                wy,
+                (forces_bar.fy, forces_bar.p_osc),
+                uy_bar,
+                by,
+            )
+        },
+    );
+    for l in 0..markers.len() {
+        markers_bar.x[l] = bx.x[l] + by.x[l];
+        markers_bar.y[l] = bx.y[l] + by.y[l];
+        markers_bar.velocity_x[l] = bx.velocity[l];
+        markers_bar.velocity_y[l] = by.velocity[l];
+    }
+}

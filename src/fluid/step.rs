@@ -1,0 +1,460 @@
+//! One solver step (REFERENCE_SCHEME.md §5), composed from the operators, and its adjoint
+//! assembled from theirs in reverse order:
+//!
+//!     u*   = uⁿ − ∇Pⁿ + Δt [A(uⁿ) + ∇·τ(uⁿ) + f_body]         (explicit terms, old pressure)
+//!     u**  = u* + Δt f_IB(u*; X(tⁿ), U(tⁿ))                     (one direct-forcing pass)
+//!     uⁿ⁺¹ = u** − ∇q,  Pⁿ⁺¹ = Pⁿ + q,  ∇²q = div u**            (projection)
+//!     tⁿ⁺¹ = tⁿ + Δt,  y_cⁿ⁺¹ = y_cⁿ + Δt ḣ(tⁿ⁺¹)                  (clock and body)
+//!     uⁿ⁺¹_x += U − ⟨uⁿ⁺¹_x⟩                                     (station keeping)
+
+use std::sync::Arc;
+
+use super::advection::{advect, advect_vjp, Scheme};
+use super::body::{place_markers, place_markers_vjp, Ellipse, Pose};
+use super::gait::{Gait, Kinematics};
+use super::grid::{divergence_part, par_rows2, row_sums, Grid};
+use super::immersed::{
+    immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
+    ForcingWork, Markers, MarkersBar,
+};
+use super::pressure::Projection;
+use super::real::Real;
+use super::rheology::{viscous, viscous_vjp, Rheology, RheologyBar, ViscousScratch};
+use crate::error::{Error, Result};
+
+/// A steady body force f_x = amplitude·sin(2π·wavenumber·y/ly) on u_x (m/s²): Kolmogorov forcing,
+/// for generalised-Newtonian shear flows with a 1-D steady solution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyForce {
+    pub amplitude: f64,
+    pub wavenumber: usize,
+}
+
+/// The known parameters (phi) of the solver.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolverConfig {
+    pub grid: Grid,
+    /// Δt (s).
+    pub dt: f64,
+    /// U (m/s), the held mean of u_x.
+    pub background_velocity: f64,
+    pub advection: Scheme,
+    /// None: no immersed body (Taylor–Green and shear-flow checks).
+    pub body: Option<Ellipse>,
+    pub gait: Gait,
+    pub body_force: Option<BodyForce>,
+}
+
+/// The solver's state (ux, uy, P fields; t; body centre).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolverState<T> {
+    pub ux: Vec<T>,
+    pub uy: Vec<T>,
+    pub p: Vec<T>,
+    pub time: T,
+    pub centre_x: T,
+    pub centre_y: T,
+}
+
+impl<T: Real> SolverState<T> {
+    pub fn zeros(grid: &Grid) -> Self {
+        SolverState {
+            ux: vec![T::default(); grid.cells()],
+            uy: vec![T::default(); grid.cells()],
+            p: vec![T::default(); grid.cells()],
+            time: T::default(),
+            centre_x: T::default(),
+            centre_y: T::default(),
+        }
+    }
+
+    /// The reference's start: u = (U, 0), P = 0, t = 0, centre given.
+    pub fn at_rest(grid: &Grid, background_velocity: f64, centre: [f64; 2]) -> Self {
+        let mut s = Self::zeros(grid);
+        s.ux.fill(T::cst(background_velocity));
+        s.centre_x = T::cst(centre[0]);
+        s.centre_y = T::cst(centre[1]);
+        s
+    }
+
+    pub fn fill_zero(&mut self) {
+        self.ux.fill(T::default());
+        self.uy.fill(T::default());
+        self.p.fill(T::default());
+        self.time = T::default();
+        self.centre_x = T::default();
+        self.centre_y = T::default();
+    }
+}
+
+/// What is held over a control step: the gait coefficients, the pitch continuity offset δψ and
+/// the rheology (theta).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepControls<T> {
+    pub gait: Vec<T>,
+    pub pitch_continuity: T,
+    pub rheology: Rheology<T>,
+}
+
+/// Cotangents of [`StepControls`], accumulated over steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlsBar {
+    pub gait: Vec<f64>,
+    pub pitch_continuity: f64,
+    pub rheology: RheologyBar,
+}
+
+impl ControlsBar {
+    pub fn new(inputs: usize) -> Self {
+        ControlsBar {
+            gait: vec![0.0; inputs],
+            pitch_continuity: 0.0,
+            rheology: [0.0; 5],
+        }
+    }
+}
+
+/// Per-step outputs: the forcing's integrated forces and diagnostics.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StepRecord<T> {
+    pub forces: Forces<T>,
+    /// ⟨u_x⟩ after the projection, before station keeping.
+    pub mean_ux_before_station_keeping: f64,
+    /// The advective Courant number (max|u_x| + max|u_y|)Δt/h of the new field.
+    pub courant: f64,
+    /// The body pose the forcing used.
+    pub pose: Pose<T>,
+}
+
+/// The solver: configuration, FFT plans and every scratch buffer (allocated once).
+#[derive(Clone)]
+pub struct Solver<T: Real> {
+    pub config: Arc<SolverConfig>,
+    projection: Projection,
+    viscous: ViscousScratch<T>,
+    forcing: ForcingWork<T>,
+    markers: Markers<T>,
+    rows: Vec<[f64; 5]>,
+    /// Adjoint-only scratch (empty for a forward-mode solver until first used).
+    adjoint: Option<AdjointScratch>,
+}
+
+#[derive(Clone)]
+struct AdjointScratch {
+    ustar_x: Vec<f64>,
+    ustar_y: Vec<f64>,
+    bar_x: Vec<f64>,
+    bar_y: Vec<f64>,
+    divergence: Vec<f64>,
+    forcing_bar: ForcingBarWork,
+    markers_bar: MarkersBar,
+    viscous: ViscousScratch<f64>,
+}
+
+impl<T: Real> Solver<T> {
+    pub fn new(config: Arc<SolverConfig>, rheology: &Rheology<f64>) -> Self {
+        let grid = config.grid;
+        let count = config.body.as_ref().map_or(0, |b| b.len());
+        Solver {
+            projection: Projection::new(&grid),
+            viscous: ViscousScratch::new(&grid, rheology),
+            forcing: ForcingWork::new(count),
+            markers: Markers::new(count),
+            rows: vec![[0.0; 5]; grid.nx],
+            adjoint: None,
+            config,
+        }
+    }
+
+    pub fn grid(&self) -> &Grid {
+        &self.config.grid
+    }
+
+    /// The body pose at the start of a step (what its forcing uses).
+    pub fn pose(&self, state: &SolverState<T>, controls: &StepControls<T>) -> (Pose<T>, Kinematics<T>) {
+        let k = self
+            .config
+            .gait
+            .kinematics(&controls.gait, controls.pitch_continuity, state.time);
+        (
+            Pose {
+                pitch: k.pitch,
+                pitch_rate: k.pitch_rate,
+                heave_rate: k.heave_rate,
+                centre_x: state.centre_x,
+                centre_y: state.centre_y,
+            },
+            k,
+        )
+    }
+
+    /// u* = u − ∇P + Δt [A(u) + ∇·τ(u) + f_body] into (out_x, out_y).
+    fn predictor(
+        &mut self,
+        state: &SolverState<T>,
+        rheology: &Rheology<T>,
+        out_x: &mut [T],
+        out_y: &mut [T],
+    ) {
+        let config = &*self.config;
+        let g = config.grid;
+        let n = g.ny;
+        let dt = config.dt;
+        let inv_h = 1.0 / g.h;
+        let (ux, uy, p) = (&state.ux, &state.uy, &state.p);
+        let force = config.body_force;
+        par_rows2(&g, out_x, out_y, |i, ox, oy| {
+            let ip = g.ip(i);
+            let y_force = |j: usize| match force {
+                Some(f) => {
+                    let y = (j as f64 + 0.5) * g.h;
+                    dt * f.amplitude * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
+                }
+                None => 0.0,
+            };
+            for j in 0..n {
+                let c = p[i * n + j];
+                ox[j] = ux[i * n + j] - (p[ip * n + j] - c) * inv_h + y_force(j);
+                oy[j] = uy[i * n + j] - (p[i * n + g.jp(j)] - c) * inv_h;
+            }
+        });
+        advect(&g, config.advection, dt, ux, uy, dt, out_x, out_y);
+        viscous(&g, rheology, ux, uy, dt, out_x, out_y, &mut self.viscous);
+    }
+
+    /// One step from `state` into `next`.
+    pub fn step(
+        &mut self,
+        state: &SolverState<T>,
+        controls: &StepControls<T>,
+        next: &mut SolverState<T>,
+    ) -> Result<StepRecord<T>> {
+        let config = Arc::clone(&self.config);
+        let g = config.grid;
+        let dt = config.dt;
+        let SolverState { ux, uy, p, .. } = next;
+        self.predictor(state, &controls.rheology, ux, uy);
+        let (pose, _) = self.pose(state, controls);
+        let forces = match &config.body {
+            Some(body) => {
+                place_markers(body, &pose, &mut self.markers);
+                immersed_boundary(&g, &self.markers, dt, ux, uy, &mut self.forcing)
+            }
+            None => Forces::default(),
+        };
+        p.copy_from_slice(&state.p);
+        self.projection.project(&g, ux, uy, p);
+        next.time = state.time + dt;
+        next.centre_x = state.centre_x;
+        let k_new = config
+            .gait
+            .kinematics(&controls.gait, controls.pitch_continuity, next.time);
+        next.centre_y = state.centre_y + k_new.heave_rate * dt;
+        let (mean, courant) = self.station_keeping(&mut next.ux, &next.uy);
+        if !(courant <= 1.0) {
+            return Err(Error::Numerical(format!(
+                "swimmer solver: the flow blew up at t = {:.6} s (advective Courant number {courant:.3e} \
+                 after the step, limit 1)",
+                state.time.value()
+            )));
+        }
+        Ok(StepRecord {
+            forces,
+            mean_ux_before_station_keeping: mean,
+            courant,
+            pose,
+        })
+    }
+
+    /// u_x += U − ⟨u_x⟩ (each part), returning the value mean before and the Courant number.
+    fn station_keeping(&mut self, ux: &mut [T], uy: &[T]) -> (f64, f64) {
+        let g = self.config.grid;
+        let n = g.ny;
+        // Compensated (Neumaier) sums: the mean must be held at U to round-off of the field, not
+        // of a 65536-term naive sum (which drifts by ~1e-14).
+        row_sums(&mut self.rows, |i| {
+            let mut s = [0.0; 5];
+            let (mut c0, mut c1) = (0.0, 0.0);
+            for j in 0..n {
+                let (x, y) = (ux[i * n + j], uy[i * n + j]);
+                neumaier(&mut s[0], &mut c0, x.part(0));
+                if T::PARTS > 1 {
+                    neumaier(&mut s[1], &mut c1, x.part(1));
+                }
+                s[2] = s[2].max(x.value().abs());
+                s[3] = s[3].max(y.value().abs());
+                // NaN does not survive max(): count it separately.
+                if !(x.value().is_finite() && y.value().is_finite()) {
+                    s[4] += 1.0;
+                }
+            }
+            s[0] += c0;
+            s[1] += c1;
+            s
+        });
+        let mut sums = [0.0; 5];
+        let (mut c0, mut c1) = (0.0, 0.0);
+        for r in &self.rows {
+            neumaier(&mut sums[0], &mut c0, r[0]);
+            neumaier(&mut sums[1], &mut c1, r[1]);
+            sums[4] += r[4];
+        }
+        sums[0] += c0;
+        sums[1] += c1;
+        let cells = g.cells() as f64;
+        let maxima = self.rows.iter().fold([0.0f64; 2], |m, r| [m[0].max(r[2]), m[1].max(r[3])]);
+        let mut shift = T::cst(self.config.background_velocity - sums[0] / cells);
+        if T::PARTS > 1 {
+            shift.set_part(1, -sums[1] / cells);
+        }
+        super::grid::par_rows(&g, ux, |_, row| {
+            for v in row.iter_mut() {
+                *v += shift;
+            }
+        });
+        let u_max = (maxima[0] + shift.value().abs()) + maxima[1];
+        let courant = if sums[4] > 0.0 {
+            f64::NAN
+        } else {
+            u_max * self.config.dt / g.h
+        };
+        (sums[0] / cells, courant)
+    }
+}
+
+/// One step of Neumaier's compensated summation.
+#[inline(always)]
+fn neumaier(sum: &mut f64, carry: &mut f64, v: f64) {
+    let t = *sum + v;
+    if sum.abs() >= v.abs() {
+        *carry += (*sum - t) + v;
+    } else {
+        *carry += (v - t) + *sum;
+    }
+    *sum = t;
+}
+
+impl Solver<f64> {
+    /// The adjoint of [`Solver::step`] at (state, controls): `adjoint` enters as the cotangent of
+    /// the next state and leaves as that of `state`; `forces_bar` is the cotangent of the step's
+    /// forces; the controls' cotangents are accumulated into `controls_bar`.
+    pub fn step_vjp(
+        &mut self,
+        state: &SolverState<f64>,
+        controls: &StepControls<f64>,
+        forces_bar: Forces<f64>,
+        adjoint: &mut SolverState<f64>,
+        controls_bar: &mut ControlsBar,
+    ) -> Result<()> {
+        let config = Arc::clone(&self.config);
+        let g = config.grid;
+        let n = g.ny;
+        let dt = config.dt;
+        let mut scratch = self.adjoint.take().unwrap_or_else(|| AdjointScratch {
+            ustar_x: vec![0.0; g.cells()],
+            ustar_y: vec![0.0; g.cells()],
+            bar_x: vec![0.0; g.cells()],
+            bar_y: vec![0.0; g.cells()],
+            divergence: vec![0.0; g.cells()],
+            forcing_bar: ForcingBarWork::new(self.markers.len()),
+            markers_bar: MarkersBar::new(self.markers.len()),
+            viscous: ViscousScratch::new(&g, &controls.rheology),
+        });
+        // Forward recomputation up to the forcing's interpolation.
+        self.predictor(state, &controls.rheology, &mut scratch.ustar_x, &mut scratch.ustar_y);
+        let (pose, _) = self.pose(state, controls);
+        if let Some(body) = &config.body {
+            place_markers(body, &pose, &mut self.markers);
+            interpolate_markers(&g, &self.markers, dt, &scratch.ustar_x, &scratch.ustar_y, &mut self.forcing);
+        }
+
+        // Station keeping: ū_x ← ū_x − ⟨ū_x⟩.
+        let [sum, ..] = row_sums(&mut self.rows, |i| [adjoint.ux[i * n..(i + 1) * n].iter().sum(), 0.0, 0.0, 0.0, 0.0]);
+        let mean = sum / g.cells() as f64;
+        for v in adjoint.ux.iter_mut() {
+            *v -= mean;
+        }
+        // Clock and body: y_cⁿ⁺¹ = y_cⁿ + Δt ḣ(tⁿ + Δt).
+        let mut time_bar = adjoint.time;
+        let new_time = state.time + dt;
+        let (_, t_bar) = config.gait.kinematics_vjp(
+            &controls.gait,
+            new_time,
+            &Kinematics {
+                pitch: 0.0,
+                pitch_rate: 0.0,
+                heave_rate: adjoint.centre_y * dt,
+            },
+            &mut controls_bar.gait,
+        );
+        time_bar += t_bar;
+        // Projection.
+        self.projection.project_vjp(&g, &mut adjoint.ux, &mut adjoint.uy, &adjoint.p);
+        // Forcing: ū** → ū*.
+        if let Some(body) = &config.body {
+            immersed_boundary_vjp(
+                &g,
+                &self.markers,
+                dt,
+                &scratch.ustar_x,
+                &scratch.ustar_y,
+                &self.forcing,
+                forces_bar,
+                &mut adjoint.ux,
+                &mut adjoint.uy,
+                &mut scratch.forcing_bar,
+                &mut scratch.markers_bar,
+            );
+            let pose_bar = place_markers_vjp(body, &pose, &scratch.markers_bar);
+            adjoint.centre_x += pose_bar.centre_x;
+            adjoint.centre_y += pose_bar.centre_y;
+            let (offset_bar, t_bar) = config.gait.kinematics_vjp(
+                &controls.gait,
+                state.time,
+                &Kinematics {
+                    pitch: pose_bar.pitch,
+                    pitch_rate: pose_bar.pitch_rate,
+                    heave_rate: pose_bar.heave_rate,
+                },
+                &mut controls_bar.gait,
+            );
+            controls_bar.pitch_continuity += offset_bar;
+            time_bar += t_bar;
+        }
+        // Predictor: ūⁿ = ū* + Δt (∂A + ∂∇·τ)ᵀ ū*, P̄ⁿ = P̄ⁿ⁺¹ + div ū*.
+        scratch.bar_x.copy_from_slice(&adjoint.ux);
+        scratch.bar_y.copy_from_slice(&adjoint.uy);
+        advect_vjp(
+            &g,
+            config.advection,
+            dt,
+            &state.ux,
+            &state.uy,
+            dt,
+            &scratch.bar_x,
+            &scratch.bar_y,
+            &mut adjoint.ux,
+            &mut adjoint.uy,
+        );
+        viscous_vjp(
+            &g,
+            &controls.rheology,
+            &state.ux,
+            &state.uy,
+            dt,
+            &scratch.bar_x,
+            &scratch.bar_y,
+            &mut adjoint.ux,
+            &mut adjoint.uy,
+            &mut controls_bar.rheology,
+            &mut scratch.viscous,
+        );
+        divergence_part(&g, &scratch.bar_x, &scratch.bar_y, 0, &mut scratch.divergence);
+        for (p, d) in adjoint.p.iter_mut().zip(&scratch.divergence) {
+            *p += *d;
+        }
+        adjoint.time = time_bar;
+        self.adjoint = Some(scratch);
+        Ok(())
+    }
+}
