@@ -165,3 +165,76 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
     assert!((window[0] - j[0]).abs() <= 1e-9 * j[0].abs(), "mean Fx {}", window[0]);
     assert!((window[1] - j[1]).abs() <= 1e-9 * j[1].abs(), "mean P_osc {}", window[1]);
 }
+
+#[test]
+fn gradients_match_jax_ib_reverse_mode_through_600_steps() {
+    use diffmpc::core::checkpoint::MemoryBudget;
+    use diffmpc::fluid::immersed::Forces;
+    use diffmpc::fluid::rollout::{run_vjp, RunPlan};
+    let r = reference();
+    let g = &r["gradient"];
+    let order: Vec<String> = r["run"]["u_order"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let (mut solver, controls, state) = reference_solver();
+    let grid = *solver.grid();
+    let plan = RunPlan {
+        steps: 600,
+        window_start: 300,
+    };
+    for (name, bar) in [
+        (
+            "Fx",
+            Forces {
+                fx: 1.0,
+                fy: 0.0,
+                p_osc: 0.0,
+            },
+        ),
+        (
+            "P_osc",
+            Forces {
+                fx: 0.0,
+                fy: 0.0,
+                p_osc: 1.0,
+            },
+        ),
+    ] {
+        let (_, controls_bar, stats) = run_vjp(
+            &mut solver,
+            &state,
+            &controls,
+            plan,
+            bar,
+            SolverState::zeros(&grid),
+            MemoryBudget::Auto,
+            &None,
+        )
+        .unwrap();
+        assert!(stats.peak_states <= 52, "peak {}", stats.peak_states);
+        let mut worst = 0.0f64;
+        let scale = order
+            .iter()
+            .map(|n| g["d_du"][name][n].as_f64().unwrap().abs())
+            .fold(0.0f64, f64::max);
+        for (k, n) in order.iter().enumerate() {
+            let expected = g["d_du"][name][n].as_f64().unwrap();
+            let rel = (controls_bar.gait[k] - expected).abs() / scale;
+            worst = worst.max(rel);
+            assert!(
+                rel <= 1e-9,
+                "d {name}/d {n}: {} vs {expected} (rel {rel:e})",
+                controls_bar.gait[k]
+            );
+        }
+        let d_log_nu = controls_bar.rheology[0] * 1e-3;
+        let expected = g["d_dlog_viscosity"][name].as_f64().unwrap();
+        let rel_nu = (d_log_nu - expected).abs() / expected.abs();
+        eprintln!("{name}: max rel diff of d/du {worst:e}, d/dlog nu {rel_nu:e}");
+        // The reference's own truncated-vs-dense gradient gap is 1.8e-11.
+        assert!(rel_nu <= 1e-9, "d {name}/d log nu: {d_log_nu} vs {expected}");
+    }
+}

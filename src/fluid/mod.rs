@@ -22,6 +22,7 @@ pub mod immersed;
 pub mod pressure;
 pub mod real;
 pub mod rheology;
+pub mod rollout;
 pub mod step;
 
 use serde_json::Value;

@@ -1,0 +1,139 @@
+//! A run of many solver steps with the controls held, the window means of the forces it
+//! measures, and the run's exact adjoint by a checkpointed reverse sweep
+//! ([`crate::core::checkpoint::reverse_sweep`]): O(√steps) stored states, one extra forward pass.
+
+use crate::core::checkpoint::{reverse_sweep, MemoryBudget, ReverseSweep, SweepStats};
+use crate::core::plant::Progress;
+use crate::error::{Error, Result};
+
+use super::immersed::Forces;
+use super::real::Real;
+use super::step::{ControlsBar, Solver, SolverState, StepControls};
+
+/// Which steps a run takes and which it measures: steps `window_start..steps` are averaged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunPlan {
+    pub steps: usize,
+    pub window_start: usize,
+}
+
+impl RunPlan {
+    pub fn window_len(&self) -> usize {
+        self.steps - self.window_start
+    }
+}
+
+/// How often (in solver steps) the progress callback is asked.
+const PROGRESS_EVERY: usize = 64;
+
+fn report(progress: &Option<Progress>, done: usize, total: usize) -> Result<()> {
+    if let Some(p) = progress {
+        if done % PROGRESS_EVERY == 0 && !p(done as f64 / total as f64) {
+            return Err(Error::Cancelled(format!(
+                "swimmer: stopped by the progress callback after {done} of {total} solver steps"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `plan.steps` steps from `state` (left holding the final state; `scratch` is a second
+/// buffer) and returns the window means of the forces.
+pub fn run<T: Real>(
+    solver: &mut Solver<T>,
+    state: &mut SolverState<T>,
+    scratch: &mut SolverState<T>,
+    controls: &StepControls<T>,
+    plan: RunPlan,
+    progress: &Option<Progress>,
+) -> Result<Forces<T>> {
+    let mut means = Forces {
+        fx: T::cst(0.0),
+        fy: T::cst(0.0),
+        p_osc: T::cst(0.0),
+    };
+    let weight = 1.0 / plan.window_len().max(1) as f64;
+    for i in 0..plan.steps {
+        report(progress, i, plan.steps)?;
+        let record = solver.step(state, controls, scratch)?;
+        std::mem::swap(state, scratch);
+        if i >= plan.window_start {
+            means.fx += record.forces.fx * weight;
+            means.fy += record.forces.fy * weight;
+            means.p_osc += record.forces.p_osc * weight;
+        }
+    }
+    Ok(means)
+}
+
+/// The reverse sweep's chain: forward is one solver step, backward one step's adjoint.
+struct Chain<'a> {
+    solver: &'a mut Solver<f64>,
+    controls: &'a StepControls<f64>,
+    plan: RunPlan,
+    step_bar: Forces<f64>,
+    adjoint: SolverState<f64>,
+    controls_bar: ControlsBar,
+    progress: &'a Option<Progress>,
+    calls: usize,
+    total_calls: usize,
+}
+
+impl Chain<'_> {
+    fn tick(&mut self) -> Result<()> {
+        self.calls += 1;
+        report(self.progress, self.calls, self.total_calls)
+    }
+}
+
+impl ReverseSweep<SolverState<f64>> for Chain<'_> {
+    fn forward(&mut self, _index: usize, state: &SolverState<f64>, next: &mut SolverState<f64>) -> Result<()> {
+        self.tick()?;
+        self.solver.step(state, self.controls, next).map(|_| ())
+    }
+
+    fn backward(&mut self, index: usize, state: &SolverState<f64>) -> Result<()> {
+        self.tick()?;
+        let forces_bar = if index >= self.plan.window_start {
+            self.step_bar
+        } else {
+            Forces::default()
+        };
+        self.solver
+            .step_vjp(state, self.controls, forces_bar, &mut self.adjoint, &mut self.controls_bar)
+    }
+}
+
+/// The adjoint of [`run`] at (state0, controls): from the cotangents of the window means and of
+/// the final state, the cotangents of state0 and of the controls.
+#[allow(clippy::too_many_arguments)]
+pub fn run_vjp(
+    solver: &mut Solver<f64>,
+    state0: &SolverState<f64>,
+    controls: &StepControls<f64>,
+    plan: RunPlan,
+    means_bar: Forces<f64>,
+    final_bar: SolverState<f64>,
+    budget: MemoryBudget,
+    progress: &Option<Progress>,
+) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
+    let weight = 1.0 / plan.window_len().max(1) as f64;
+    let mut chain = Chain {
+        solver,
+        controls,
+        plan,
+        step_bar: Forces {
+            fx: means_bar.fx * weight,
+            fy: means_bar.fy * weight,
+            p_osc: means_bar.p_osc * weight,
+        },
+        adjoint: final_bar,
+        controls_bar: ControlsBar::new(controls.gait.len()),
+        progress,
+        calls: 0,
+        // One forward pass plus its recomputation, and the backward pass.
+        total_calls: 3 * plan.steps,
+    };
+    let stats = reverse_sweep(&mut chain, plan.steps, state0, budget)?;
+    Ok((chain.adjoint, chain.controls_bar, stats))
+}
