@@ -16,9 +16,11 @@
 
 pub mod advection;
 pub mod body;
+pub mod config;
 pub mod gait;
 pub mod grid;
 pub mod immersed;
+pub mod plant;
 pub mod pressure;
 pub mod real;
 pub mod rheology;
@@ -28,11 +30,16 @@ pub mod step;
 use serde_json::Value;
 
 use crate::core::plant::Plant;
-use crate::error::{Error, Result};
+use crate::error::Result;
 
-pub const SWIMMER_CONFIG: &str = "{\"kind\": \"swimmer\"}";
-pub const SWIMMER_SMALL_CONFIG: &str = "{\"kind\": \"swimmer\"}";
+pub use plant::SwimmerPlant;
 
-pub fn plant_from_config(_config: &Value) -> Result<Box<dyn Plant>> {
-    Err(Error::Unsupported("the swimmer plant is not built yet".into()))
+/// The paper's 256² case (SPEC §4).
+pub const SWIMMER_CONFIG: &str = include_str!("../../data/swimmer/swimmer.json");
+/// A coarse variant whose control step runs in about a second, for tests and CI.
+pub const SWIMMER_SMALL_CONFIG: &str = include_str!("../../data/swimmer/swimmer_small.json");
+
+/// The plant of a `"kind": "swimmer"` config.
+pub fn plant_from_config(config: &Value) -> Result<Box<dyn Plant>> {
+    Ok(Box::new(SwimmerPlant::from_config(config)?))
 }

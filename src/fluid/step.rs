@@ -68,6 +68,18 @@ impl<T: Real> SolverState<T> {
         }
     }
 
+    /// A state holding no buffers (a placeholder while the real one is borrowed out).
+    pub fn empty() -> Self {
+        SolverState {
+            ux: Vec::new(),
+            uy: Vec::new(),
+            p: Vec::new(),
+            time: T::default(),
+            centre_x: T::default(),
+            centre_y: T::default(),
+        }
+    }
+
     /// The reference's start: u = (U, 0), P = 0, t = 0, centre given.
     pub fn at_rest(grid: &Grid, background_velocity: f64, centre: [f64; 2]) -> Self {
         let mut s = Self::zeros(grid);

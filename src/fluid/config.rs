@@ -1,0 +1,336 @@
+//! The `"kind": "swimmer"` config (SPEC §4), read strictly, with the paper's values as defaults,
+//! and every physically or numerically impossible setting rejected with its reason.
+
+use serde_json::Value;
+
+use crate::core::config::ConfigObject;
+use crate::error::{Error, Result};
+
+use super::advection::Scheme;
+use super::body::Ellipse;
+use super::gait::Gait;
+use super::grid::Grid;
+use super::immersed::STENCIL;
+use super::rheology::Rheology;
+use super::step::{BodyForce, SolverConfig};
+
+/// Explicit diffusion is stable for Δt·η_max/h² below this (the 2-D 5-point bound).
+pub const DIFFUSION_LIMIT: f64 = 0.25;
+/// The config-time advective bound on (U + max body speed)·Δt/h: half the explicit limit, since
+/// the flow around the body runs faster than either; every step then checks the real Courant
+/// number against 1.
+pub const ADVECTIVE_CONFIG_LIMIT: f64 = 0.5;
+
+/// One theta entry: which rheology parameter, and whether theta is its logarithm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ThetaPath {
+    pub index: usize,
+    pub log: bool,
+}
+
+/// Everything the plant needs, validated.
+#[derive(Debug, Clone)]
+pub struct SwimmerConfig {
+    pub solver: SolverConfig,
+    pub rheology: Rheology<f64>,
+    pub centre: [f64; 2],
+    pub initial_gait: Vec<f64>,
+    pub parameters: Vec<ThetaPath>,
+    pub parameter_names: Vec<String>,
+    pub steps_per_period: usize,
+    pub periods_per_step: usize,
+    pub measure_periods: usize,
+    pub warmup_periods: usize,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+}
+
+fn positive(obj: &ConfigObject, key: &str, v: f64) -> Result<f64> {
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(obj.error(key, format!("must be positive, got {v}")))
+    }
+}
+
+impl SwimmerConfig {
+    pub fn from_value(config: &Value) -> Result<SwimmerConfig> {
+        let mut top = ConfigObject::new("", config)?;
+        let kind = top.required_str("kind")?;
+        if kind != "swimmer" {
+            return Err(top.error("kind", format!("expected \"swimmer\", got \"{kind}\"")));
+        }
+        top.str("description")?;
+
+        // Grid.
+        let (nx, ny, lx, ly) = match top.object("grid")? {
+            Some(mut g) => {
+                let nx = g.usize_or("nx", 256)?;
+                let ny = g.usize_or("ny", 256)?;
+                let lx = g.f64_or("lx", 10.0)?;
+                let ly = g.f64_or("ly", 10.0)?;
+                let lx = positive(&g, "lx", lx)?;
+                let ly = positive(&g, "ly", ly)?;
+                for (key, n) in [("nx", nx), ("ny", ny)] {
+                    if n < STENCIL {
+                        return Err(g.error(
+                            key,
+                            format!("must be at least {STENCIL} (the immersed-boundary stencil), got {n}"),
+                        ));
+                    }
+                }
+                g.finish()?;
+                (nx, ny, lx, ly)
+            }
+            None => (256, 256, 10.0, 10.0),
+        };
+        let (hx, hy) = (lx / nx as f64, ly / ny as f64);
+        if (hx - hy).abs() > 1e-12 * hx {
+            return Err(Error::Config(format!(
+                "grid: cells must be square (lx/nx = ly/ny), got h_x = {hx} m and h_y = {hy} m"
+            )));
+        }
+        let grid = Grid::new(nx, ny, lx, ly);
+        let h = grid.h;
+
+        let dt = top.f64_or("dt", 1e-3)?;
+        let dt = positive(&top, "dt", dt)?;
+        let background_velocity = top.f64_or("background_velocity", 1.0)?;
+
+        // Rheology.
+        let rheology = match top.object("rheology")? {
+            Some(mut r) => {
+                let model = r.str("model")?.unwrap_or("newtonian");
+                let rheology = match model {
+                    "newtonian" => {
+                        let viscosity = r.f64_or("viscosity", 1e-3)?;
+                        if viscosity < 0.0 {
+                            return Err(r.error("viscosity", format!("must not be negative, got {viscosity}")));
+                        }
+                        Rheology::Newtonian { viscosity }
+                    }
+                    "carreau_yasuda" => {
+                        let eta_0 = r.required_f64("eta_0")?;
+                        let eta_inf = r.required_f64("eta_inf")?;
+                        for (key, v) in [("eta_0", eta_0), ("eta_inf", eta_inf)] {
+                            if v < 0.0 {
+                                return Err(r.error(key, format!("must not be negative, got {v}")));
+                            }
+                        }
+                        let lambda = r.required_f64("lambda")?;
+                        let n = r.required_f64("n")?;
+                        let a = r.required_f64("a")?;
+                        Rheology::CarreauYasuda {
+                            eta_0,
+                            eta_inf,
+                            lambda: positive(&r, "lambda", lambda)?,
+                            n: positive(&r, "n", n)?,
+                            a: positive(&r, "a", a)?,
+                        }
+                    }
+                    other => {
+                        return Err(r.error(
+                            "model",
+                            format!("unknown model \"{other}\" (newtonian, carreau_yasuda)"),
+                        ))
+                    }
+                };
+                r.finish()?;
+                rheology
+            }
+            None => Rheology::Newtonian { viscosity: 1e-3 },
+        };
+        let diffusion = dt * rheology.max_viscosity() / (h * h);
+        if diffusion >= DIFFUSION_LIMIT {
+            return Err(Error::Config(format!(
+                "dt: explicit diffusion is unstable: dt·η_max/h² = {diffusion:.3e} must stay below \
+                 {DIFFUSION_LIMIT} (dt = {dt} s, η_max = {} m²/s, h = {h} m)",
+                rheology.max_viscosity()
+            )));
+        }
+
+        // Body.
+        let (semi_major, semi_minor, centre, markers) = match top.object("body")? {
+            Some(mut b) => {
+                let a = b.f64_or("semi_major", 0.5)?;
+                let a = positive(&b, "semi_major", a)?;
+                let bb = b.f64_or("semi_minor", 0.06)?;
+                let bb = positive(&b, "semi_minor", bb)?;
+                let centre = match b.f64_array("center")? {
+                    Some(c) if c.len() == 2 => [c[0], c[1]],
+                    Some(c) => return Err(b.error("center", format!("expected 2 values, got {}", c.len()))),
+                    None => [3.0, 5.0],
+                };
+                let markers = b.usize_or("markers", 298)?;
+                if markers < 3 {
+                    return Err(b.error("markers", format!("a closed body needs at least 3 markers, got {markers}")));
+                }
+                b.finish()?;
+                (a, bb, centre, markers)
+            }
+            None => (0.5, 0.06, [3.0, 5.0], 298),
+        };
+        let reach = semi_major.max(semi_minor);
+        if centre[0] - reach < 0.0 || centre[0] + reach > lx || centre[1] - reach < 0.0 || centre[1] + reach > ly {
+            return Err(Error::Config(format!(
+                "body.center: the body (radius {reach} m around ({}, {})) must lie inside the box [0, {lx}] × [0, {ly}]",
+                centre[0], centre[1]
+            )));
+        }
+
+        // Gait.
+        let mut gait = Gait {
+            modes: 6,
+            frequency: 0.5,
+            phase_lag: std::f64::consts::FRAC_PI_2,
+            pitch_offset: 0.0,
+        };
+        let mut initial = [vec![], vec![0.2], vec![], vec![0.25]];
+        if let Some(mut g) = top.object("gait")? {
+            let f = g.f64_or("frequency", gait.frequency)?;
+            gait.frequency = positive(&g, "frequency", f)?;
+            gait.modes = g.usize_or("modes", gait.modes)?;
+            if gait.modes == 0 {
+                return Err(g.error("modes", "must be at least 1"));
+            }
+            gait.phase_lag = g.f64_or("phase_lag", gait.phase_lag)?;
+            gait.pitch_offset = g.f64_or("pitch_offset", gait.pitch_offset)?;
+            if let Some(mut i) = g.object("initial")? {
+                initial = [vec![], vec![], vec![], vec![]];
+                for (k, key) in ["pitch_cos", "pitch_sin", "heave_cos", "heave_sin"].into_iter().enumerate() {
+                    if let Some(v) = i.f64_array(key)? {
+                        if v.len() > gait.modes {
+                            return Err(i.error(key, format!("has {} coefficients, but modes = {}", v.len(), gait.modes)));
+                        }
+                        initial[k] = v;
+                    }
+                }
+                i.finish()?;
+            }
+            g.finish()?;
+        }
+        let m = gait.modes;
+        let mut initial_gait = vec![0.0; 4 * m];
+        for (k, coefficients) in initial.iter().enumerate() {
+            if coefficients.len() > m {
+                return Err(Error::Config(format!("gait.initial: more coefficients than modes = {m}")));
+            }
+            initial_gait[k * m..k * m + coefficients.len()].copy_from_slice(coefficients);
+        }
+        let per_period = 1.0 / (gait.frequency * dt);
+        let steps_per_period = per_period.round() as usize;
+        if steps_per_period == 0 || (per_period - steps_per_period as f64).abs() > 1e-9 * per_period {
+            return Err(Error::Config(format!(
+                "dt: a flapping period (1/f = {} s) must be a whole number of solver steps, got {per_period}",
+                1.0 / gait.frequency
+            )));
+        }
+
+        let periods_per_step = top.usize_or("periods_per_step", 2)?;
+        if periods_per_step == 0 {
+            return Err(top.error("periods_per_step", "must be at least 1"));
+        }
+        let measure_periods = top.usize_or("measure_periods", 1)?;
+        if measure_periods == 0 || measure_periods > periods_per_step {
+            return Err(top.error(
+                "measure_periods",
+                format!("must be between 1 and periods_per_step = {periods_per_step}, got {measure_periods}"),
+            ));
+        }
+        let warmup_periods = top.usize_or("warmup_periods", 8)?;
+        let advection = match top.str("advection")? {
+            None => Scheme::VanLeer,
+            Some(name) => Scheme::parse(name).ok_or_else(|| {
+                top.error("advection", format!("unknown scheme \"{name}\" (upwind, van_leer, central)"))
+            })?,
+        };
+        if let Some(inputs) = top.str("inputs")? {
+            if inputs != "gait" {
+                return Err(top.error("inputs", format!("only \"gait\" is supported, got \"{inputs}\"")));
+            }
+        }
+        let names: Vec<String> = match top.str_array("parameters")? {
+            Some(list) => list.iter().map(|s| s.to_string()).collect(),
+            None => vec!["rheology.log_viscosity".to_string()],
+        };
+        let mut parameters = Vec::with_capacity(names.len());
+        for name in &names {
+            let path = parse_theta_path(&rheology, name)?;
+            if parameters.iter().any(|p: &ThetaPath| p.index == path.index) {
+                return Err(Error::Config(format!("parameters: \"{name}\" names a parameter already listed")));
+            }
+            if path.log && rheology.parameters()[path.index] <= 0.0 {
+                return Err(Error::Config(format!(
+                    "parameters: \"{name}\" needs a positive value, got {}",
+                    rheology.parameters()[path.index]
+                )));
+            }
+            parameters.push(path);
+        }
+        let body_force = match top.object("body_force")? {
+            Some(mut f) => {
+                let amplitude = f.required_f64("amplitude")?;
+                let wavenumber = f.usize_or("wavenumber", 1)?;
+                if wavenumber == 0 {
+                    return Err(f.error("wavenumber", "must be at least 1"));
+                }
+                f.finish()?;
+                Some(BodyForce { amplitude, wavenumber })
+            }
+            None => None,
+        };
+        let threads = top.usize_or("threads", 0)?;
+        top.finish()?;
+
+        let courant = (background_velocity.abs() + gait.speed_bound(&initial_gait, semi_major)) * dt / h;
+        if courant >= ADVECTIVE_CONFIG_LIMIT {
+            return Err(Error::Config(format!(
+                "dt: advective Courant number (|U| + max body speed)·dt/h = {courant:.3e} must stay below \
+                 {ADVECTIVE_CONFIG_LIMIT} (dt = {dt} s, h = {h} m)"
+            )));
+        }
+        Ok(SwimmerConfig {
+            solver: SolverConfig {
+                grid,
+                dt,
+                background_velocity,
+                advection,
+                body: Some(Ellipse::new(semi_major, semi_minor, markers)),
+                gait,
+                body_force,
+            },
+            rheology,
+            centre,
+            initial_gait,
+            parameters,
+            parameter_names: names,
+            steps_per_period,
+            periods_per_step,
+            measure_periods,
+            warmup_periods,
+            threads,
+        })
+    }
+}
+
+fn parse_theta_path(rheology: &Rheology<f64>, name: &str) -> Result<ThetaPath> {
+    let known = rheology.parameter_names();
+    let list = || {
+        known
+            .iter()
+            .flat_map(|k| [format!("rheology.{k}"), format!("rheology.log_{k}")])
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let rest = name.strip_prefix("rheology.").ok_or_else(|| {
+        Error::Config(format!("parameters: unknown path \"{name}\" (known: {})", list()))
+    })?;
+    let (log, base) = match rest.strip_prefix("log_") {
+        Some(b) => (true, b),
+        None => (false, rest),
+    };
+    let index = known.iter().position(|k| *k == base).ok_or_else(|| {
+        Error::Config(format!("parameters: unknown path \"{name}\" for this model (known: {})", list()))
+    })?;
+    Ok(ThetaPath { index, log })
+}
