@@ -325,6 +325,20 @@ typedef struct DmpcMpcOptions {
    * all, otherwise at most this many (≥ 3).
    */
   size_t checkpoint_states;
+  /**
+   * Hard output constraints (`hard_upper`/`hard_lower` objective terms): the largest violation
+   * accepted, in the objective's scaled output units (default 1e-6).
+   */
+  double constraint_tolerance;
+  /**
+   * Augmented-Lagrangian outer iterations for hard output constraints (default 20).
+   */
+  size_t max_outer_iterations;
+  /**
+   * First augmented-Lagrangian penalty ρ (default 10; grows tenfold while the violation does
+   * not shrink fourfold, up to 1e6 times this).
+   */
+  double penalty;
 } DmpcMpcOptions;
 
 /**

@@ -80,7 +80,8 @@ class DmpcMpcOptions(Structure):
                 ("beta2", c_double), ("epsilon", c_double), ("tolerance", c_double),
                 ("armijo_c", c_double), ("backtrack_factor", c_double),
                 ("max_backtracks", c_size_t), ("warm_start", c_uint32),
-                ("checkpoint_states", c_size_t)]
+                ("checkpoint_states", c_size_t), ("constraint_tolerance", c_double),
+                ("max_outer_iterations", c_size_t), ("penalty", c_double)]
 
 
 class DmpcEstimatorOptions(Structure):

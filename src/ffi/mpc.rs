@@ -62,6 +62,14 @@ pub struct DmpcMpcOptions {
     /// States a dynamic plant's gradient may keep at once: 0 = automatic (≈ 2√N), `SIZE_MAX` =
     /// all, otherwise at most this many (≥ 3).
     pub checkpoint_states: usize,
+    /// Hard output constraints (`hard_upper`/`hard_lower` objective terms): the largest violation
+    /// accepted, in the objective's scaled output units (default 1e-6).
+    pub constraint_tolerance: f64,
+    /// Augmented-Lagrangian outer iterations for hard output constraints (default 20).
+    pub max_outer_iterations: usize,
+    /// First augmented-Lagrangian penalty ρ (default 10; grows tenfold while the violation does
+    /// not shrink fourfold, up to 1e6 times this).
+    pub penalty: f64,
 }
 
 fn solver_code(solver: MpcSolver) -> u32 {
@@ -116,6 +124,9 @@ impl From<&MpcOptions> for DmpcMpcOptions {
             max_backtracks: o.max_backtracks,
             warm_start: o.warm_start as u32,
             checkpoint_states: budget_code(o.memory_budget),
+            constraint_tolerance: o.constraint_tolerance,
+            max_outer_iterations: o.max_outer_iterations,
+            penalty: o.penalty,
         }
     }
 }
@@ -136,6 +147,9 @@ impl DmpcMpcOptions {
             max_backtracks: self.max_backtracks,
             warm_start: self.warm_start != 0,
             memory_budget: budget_from_code(self.checkpoint_states),
+            constraint_tolerance: self.constraint_tolerance,
+            max_outer_iterations: self.max_outer_iterations,
+            penalty: self.penalty,
         })
     }
 }

@@ -98,7 +98,11 @@ pub fn face_flux_partials(
             let slope = |p: f64, q: f64| -> (f64, f64, f64) {
                 if p * q > 0.0 {
                     let s = p + q;
-                    (2.0 * p * q / s, 2.0 * q * q / (s * s), 2.0 * p * p / (s * s))
+                    (
+                        2.0 * p * q / s,
+                        2.0 * q * q / (s * s),
+                        2.0 * p * p / (s * s),
+                    )
                 } else {
                     (0.0, 0.0, 0.0)
                 }
@@ -148,8 +152,10 @@ pub fn advect<T: Real>(
     let c = scale / g.h;
     par_rows2(grid, out_x, out_y, |i, ox, oy| {
         let row = |f, k| row_at(f, &g, i, k);
-        let (xm2, xm1, x0, xp1, xp2) = (row(ux, -2), row(ux, -1), row(ux, 0), row(ux, 1), row(ux, 2));
-        let (ym2, ym1, y0, yp1, yp2) = (row(uy, -2), row(uy, -1), row(uy, 0), row(uy, 1), row(uy, 2));
+        let (xm2, xm1, x0, xp1, xp2) =
+            (row(ux, -2), row(ux, -1), row(ux, 0), row(ux, 1), row(ux, 2));
+        let (ym2, ym1, y0, yp1, yp2) =
+            (row(uy, -2), row(uy, -1), row(uy, 0), row(uy, 1), row(uy, 2));
         let flux = |cm1, c0, c1, c2, a| face_flux(scheme, courant, cm1, c0, c1, c2, a);
         for j in 0..n {
             let (jm2, jm1, jp1, jp2) = (g.wrap_j(j, -2), g.jm(j), g.jp(j), g.wrap_j(j, 2));

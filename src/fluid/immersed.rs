@@ -83,8 +83,12 @@ impl<T: Real> Stencil<T> {
     pub fn new(grid: &Grid, component: usize, x: T, y: T) -> Self {
         let (ox, oy) = OFFSETS[component];
         let mut s = Stencil::default();
-        axis(x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx);
-        axis(y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy);
+        axis(
+            x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx,
+        );
+        axis(
+            y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy,
+        );
         s
     }
 

@@ -87,7 +87,12 @@ impl Chain<'_> {
 }
 
 impl ReverseSweep<SolverState<f64>> for Chain<'_> {
-    fn forward(&mut self, _index: usize, state: &SolverState<f64>, next: &mut SolverState<f64>) -> Result<()> {
+    fn forward(
+        &mut self,
+        _index: usize,
+        state: &SolverState<f64>,
+        next: &mut SolverState<f64>,
+    ) -> Result<()> {
         self.tick()?;
         self.solver.step(state, self.controls, next).map(|_| ())
     }
@@ -99,8 +104,13 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
         } else {
             Forces::default()
         };
-        self.solver
-            .step_vjp(state, self.controls, forces_bar, &mut self.adjoint, &mut self.controls_bar)
+        self.solver.step_vjp(
+            state,
+            self.controls,
+            forces_bar,
+            &mut self.adjoint,
+            &mut self.controls_bar,
+        )
     }
 }
 

@@ -183,7 +183,11 @@ impl<T: Real> Solver<T> {
     }
 
     /// The body pose at the start of a step (what its forcing uses).
-    pub fn pose(&self, state: &SolverState<T>, controls: &StepControls<T>) -> (Pose<T>, Kinematics<T>) {
+    pub fn pose(
+        &self,
+        state: &SolverState<T>,
+        controls: &StepControls<T>,
+    ) -> (Pose<T>, Kinematics<T>) {
         let k = self
             .config
             .gait
@@ -220,7 +224,8 @@ impl<T: Real> Solver<T> {
             let y_force = |j: usize| match force {
                 Some(f) => {
                     let y = (j as f64 + 0.5) * g.h;
-                    dt * f.amplitude * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
+                    dt * f.amplitude
+                        * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
                 }
                 None => 0.0,
             };
@@ -314,7 +319,10 @@ impl<T: Real> Solver<T> {
         sums[0] += c0;
         sums[1] += c1;
         let cells = g.cells() as f64;
-        let maxima = self.rows.iter().fold([0.0f64; 2], |m, r| [m[0].max(r[2]), m[1].max(r[3])]);
+        let maxima = self
+            .rows
+            .iter()
+            .fold([0.0f64; 2], |m, r| [m[0].max(r[2]), m[1].max(r[3])]);
         let mut shift = T::cst(self.config.background_velocity - sums[0] / cells);
         if T::PARTS > 1 {
             shift.set_part(1, -sums[1] / cells);
@@ -373,15 +381,35 @@ impl Solver<f64> {
             viscous: ViscousScratch::new(&g, &controls.rheology),
         });
         // Forward recomputation up to the forcing's interpolation.
-        self.predictor(state, &controls.rheology, &mut scratch.ustar_x, &mut scratch.ustar_y);
+        self.predictor(
+            state,
+            &controls.rheology,
+            &mut scratch.ustar_x,
+            &mut scratch.ustar_y,
+        );
         let (pose, _) = self.pose(state, controls);
         if let Some(body) = &config.body {
             place_markers(body, &pose, &mut self.markers);
-            interpolate_markers(&g, &self.markers, dt, &scratch.ustar_x, &scratch.ustar_y, &mut self.forcing);
+            interpolate_markers(
+                &g,
+                &self.markers,
+                dt,
+                &scratch.ustar_x,
+                &scratch.ustar_y,
+                &mut self.forcing,
+            );
         }
 
         // Station keeping: ū_x ← ū_x − ⟨ū_x⟩.
-        let [sum, ..] = row_sums(&mut self.rows, |i| [adjoint.ux[i * n..(i + 1) * n].iter().sum(), 0.0, 0.0, 0.0, 0.0]);
+        let [sum, ..] = row_sums(&mut self.rows, |i| {
+            [
+                adjoint.ux[i * n..(i + 1) * n].iter().sum(),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]
+        });
         let mean = sum / g.cells() as f64;
         for v in adjoint.ux.iter_mut() {
             *v -= mean;
@@ -401,7 +429,8 @@ impl Solver<f64> {
         );
         time_bar += t_bar;
         // Projection.
-        self.projection.project_vjp(&g, &mut adjoint.ux, &mut adjoint.uy, &adjoint.p);
+        self.projection
+            .project_vjp(&g, &mut adjoint.ux, &mut adjoint.uy, &adjoint.p);
         // Forcing: ū** → ū*.
         if let Some(body) = &config.body {
             immersed_boundary_vjp(
@@ -461,7 +490,13 @@ impl Solver<f64> {
             &mut controls_bar.rheology,
             &mut scratch.viscous,
         );
-        divergence_part(&g, &scratch.bar_x, &scratch.bar_y, 0, &mut scratch.divergence);
+        divergence_part(
+            &g,
+            &scratch.bar_x,
+            &scratch.bar_y,
+            0,
+            &mut scratch.divergence,
+        );
         for (p, d) in adjoint.p.iter_mut().zip(&scratch.divergence) {
             *p += *d;
         }

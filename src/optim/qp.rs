@@ -221,7 +221,9 @@ fn equality_qp(
     for _ in 0..2 {
         let residual = DVector::from_iterator(
             m,
-            working.iter().map(|&ci| constraints[ci].dot(step.as_slice())),
+            working
+                .iter()
+                .map(|&ci| constraints[ci].dot(step.as_slice())),
         );
         if residual.amax() <= 1e-15 * step.amax() {
             break;

@@ -1,0 +1,293 @@
+/* The paper's accelerator experiment (Sec. VI) through the C ABI: 11 closed-loop steps of
+ * static-horizon MPC on the IPF beamline with expanding-window estimation of the incoming beam
+ * (theta = sigma_x, sigma_px, sigma_y, sigma_py), exactly as data/ipf/experiment.json says; then
+ * the same loop with diffmpc's own solvers (SQP/quasi-Newton MPC, Levenberg-Marquardt), side by side.
+ *
+ * Each step t: measure the true plant's 8 beam sizes at the applied setpoints u_t, add the record,
+ * re-estimate theta over all records so far, and solve the MPC from u_t for u_{t+1}.
+ *
+ * Usage: ipf_mpc [--out DIR] [--steps N] [--check] [--quiet]
+ *   --out DIR   write ipf_<variant>.csv and the two figures (SVG) into DIR (default: .)
+ *   --check     exit non-zero unless the paper's result holds (used by CTest)
+ */
+#include <math.h>
+#include <string.h>
+#include <time.h>
+
+#include "common.h"
+#include "svg_plot.h"
+
+#define MAX_STEPS 64
+#define NU 7
+#define NY 8
+#define NTHETA 4
+#define HORIZON 5
+#define MAX_HISTORY 256
+
+/* experiment.json */
+static const double THETA_TRUE[NTHETA] = {0.005, 0.001, 0.0045, 0.0009};
+static const double THETA_GUESS[NTHETA] = {0.0065, 0.0007, 0.003375, 0.00126};
+static const double THETA_MIN[NTHETA] = {1e-4, 1e-5, 1e-4, 1e-5};
+static const double THETA_MAX[NTHETA] = {0.05, 0.01, 0.05, 0.01};
+static const double U_MIN = -4.0, U_MAX = 4.0, DU_MAX = 0.1;
+static const double LIMIT_MM = 14.0, TARGET_MM = 10.0;
+/* Losses in mm (output_scale 1e3): the paper's eq. (20)-(22) with lambda_smooth = 1e-4. */
+static const char *OBJECTIVE =
+    "{\"output_scale\": 1000.0, \"terms\": ["
+    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [10.0, 10.0], \"weight\": 1.0},"
+    "{\"type\": \"smooth\", \"weight\": 1e-4},"
+    "{\"type\": \"soft_upper\", \"outputs\": \"all\", \"bound\": 14.0, \"weight\": 1.0}]}";
+
+/* diffmpc's variant enforces the 14 mm limit as a hard constraint (augmented Lagrangian) with a
+ * 0.1 mm margin, instead of the paper's soft hinge that the exact optimiser is free to trade
+ * against tracking. */
+static const char *OBJECTIVE_HARD =
+    "{\"output_scale\": 1000.0, \"terms\": ["
+    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [10.0, 10.0], \"weight\": 1.0},"
+    "{\"type\": \"smooth\", \"weight\": 1e-4},"
+    "{\"type\": \"hard_upper\", \"outputs\": \"all\", \"bound\": 13.9}]}";
+
+typedef struct {
+  const char *name;
+  const char *objective;
+  uint32_t mpc_solver;
+  size_t mpc_iterations;
+  double mpc_learning_rate;
+  uint32_t estimator_solver;
+  size_t estimator_iterations;
+  double estimator_learning_rate;
+} Variant;
+
+static const Variant VARIANTS[2] = {
+    {"paper", "soft 14 mm hinge", DMPC_MPC_PROJECTED_ADAM, 50, 1e-2, DMPC_ESTIMATOR_ADAM, 50, 1e-3},
+    {"diffmpc", "hard 13.9 mm limit", DMPC_MPC_PROJECTED_QUASI_NEWTON, 100, 1e-2, DMPC_ESTIMATOR_LEVENBERG_MARQUARDT, 20, 1e-3},
+};
+
+typedef struct {
+  double u[MAX_STEPS][NU];
+  double y_mm[MAX_STEPS][NY];
+  double theta[MAX_STEPS][NTHETA];
+  double theta_error[MAX_STEPS]; /* max relative error of theta-hat after the step's update */
+  double mpc_loss[MAX_STEPS];
+  double estimation_loss[MAX_STEPS];
+  double time_ms[MAX_STEPS];
+  double mpc_history[MAX_STEPS][MAX_HISTORY];
+  size_t mpc_history_len[MAX_STEPS];
+  double estimation_history[MAX_STEPS][MAX_HISTORY];
+  size_t estimation_history_len[MAX_STEPS];
+} Run;
+
+static double now_ms(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec * 1e3 + ts.tv_nsec * 1e-6;
+}
+
+static void run_loop(const Variant *v, int steps, Run *run) {
+  DmpcPlant *truth = NULL, *model = NULL;
+  CHECK(dmpc_plant_create_default("ipf", &truth));
+  CHECK(dmpc_plant_create_default("ipf", &model));
+  DmpcDims dims;
+  CHECK(dmpc_plant_dims(model, &dims));
+  if (dims.nu != NU || dims.ny != NY || dims.ntheta != NTHETA || dims.nx != 0) {
+    fprintf(stderr, "unexpected ipf dimensions\n");
+    exit(EXIT_FAILURE);
+  }
+
+  DmpcMpcOptions mpc_options;
+  CHECK(dmpc_mpc_options_default(&mpc_options));
+  mpc_options.horizon = HORIZON;
+  mpc_options.solver = v->mpc_solver;
+  mpc_options.max_iterations = v->mpc_iterations;
+  mpc_options.learning_rate = v->mpc_learning_rate;
+  DmpcMpc *mpc = NULL;
+  CHECK(dmpc_mpc_create(model, &mpc_options, v->mpc_solver == DMPC_MPC_PROJECTED_ADAM ? OBJECTIVE : OBJECTIVE_HARD, &mpc));
+  double u_min[NU], u_max[NU], du_max[NU];
+  for (int j = 0; j < NU; j++) u_min[j] = U_MIN, u_max[j] = U_MAX, du_max[j] = DU_MAX;
+  CHECK(dmpc_mpc_set_bounds(mpc, u_min, u_max, NU, du_max, NU));
+
+  DmpcEstimatorOptions est_options;
+  CHECK(dmpc_estimator_options_default(&est_options));
+  est_options.window = 0; /* expanding: all records so far */
+  est_options.solver = v->estimator_solver;
+  est_options.max_iterations = v->estimator_iterations;
+  est_options.learning_rate = v->estimator_learning_rate;
+  est_options.output_scale = 1000.0;
+  DmpcEstimator *estimator = NULL;
+  CHECK(dmpc_estimator_create(model, &est_options, &estimator));
+  CHECK(dmpc_estimator_set_bounds(estimator, THETA_MIN, THETA_MAX, NTHETA));
+  /* The paper's Adam works on theta / theta_guess. */
+  uint32_t kinds[NTHETA] = {DMPC_REPARAM_SCALE, DMPC_REPARAM_SCALE, DMPC_REPARAM_SCALE, DMPC_REPARAM_SCALE};
+  CHECK(dmpc_estimator_set_reparameterization(estimator, kinds, NTHETA, THETA_GUESS, NTHETA));
+
+  double u[NU], theta_hat[NTHETA], y[NY];
+  CHECK(dmpc_plant_nominal_input(truth, u, NU)); /* u_initial = the lattice's settings */
+  memcpy(theta_hat, THETA_GUESS, sizeof theta_hat);
+  for (int t = 0; t < steps; t++) {
+    double start = now_ms();
+    CHECK(dmpc_plant_step(truth, u, NU, THETA_TRUE, NTHETA, y, NY));
+    CHECK(dmpc_estimator_push(estimator, NULL, 0, u, NU, y, NY));
+    DmpcSolveInfo est_info = {.struct_size = sizeof est_info};
+    CHECK(dmpc_estimate_theta(estimator, theta_hat, NTHETA, &est_info));
+    CHECK(dmpc_estimator_loss_history(estimator, run->estimation_history[t], MAX_HISTORY,
+                                      &run->estimation_history_len[t]));
+    DmpcSolveInfo mpc_info = {.struct_size = sizeof mpc_info};
+    double u_next[NU];
+    CHECK(dmpc_mpc_solve(mpc, NULL, 0, theta_hat, NTHETA, u, NU, u_next, NU, &mpc_info));
+    CHECK(dmpc_mpc_loss_history(mpc, run->mpc_history[t], MAX_HISTORY, &run->mpc_history_len[t]));
+    run->time_ms[t] = now_ms() - start;
+
+    memcpy(run->u[t], u, sizeof u);
+    for (int i = 0; i < NY; i++) run->y_mm[t][i] = 1e3 * y[i];
+    memcpy(run->theta[t], theta_hat, sizeof theta_hat);
+    double err = 0;
+    for (int i = 0; i < NTHETA; i++) err = fmax(err, fabs(theta_hat[i] / THETA_TRUE[i] - 1));
+    run->theta_error[t] = err;
+    run->mpc_loss[t] = mpc_info.final_loss;
+    run->estimation_loss[t] = est_info.final_loss;
+    memcpy(u, u_next, sizeof u);
+  }
+  dmpc_estimator_free(estimator);
+  dmpc_mpc_free(mpc);
+  dmpc_plant_free(model);
+  dmpc_plant_free(truth);
+}
+
+static void print_run(const Variant *v, const Run *r, int steps) {
+  printf("\n== %s solvers (%s) ==\n", v->name, v->objective);
+  printf("%4s |%s| %-55s | %9s | %10s %10s | %7s\n", "step",
+         "  sx_a  sy_a  sx_b  sy_b  sx_c  sy_c  sx_d  sy_d [mm] ", "Q1..Q7 [1/m^2]", "theta err",
+         "MPC loss", "est. loss", "ms");
+  for (int t = 0; t < steps; t++) {
+    printf("%4d |", t);
+    for (int i = 0; i < NY; i++) printf("%6.2f", r->y_mm[t][i]);
+    printf(" | ");
+    for (int j = 0; j < NU; j++) printf("%7.3f ", r->u[t][j]);
+    printf("| %9.2e | %10.3e %10.3e | %7.3f\n", r->theta_error[t], r->mpc_loss[t],
+           r->estimation_loss[t], r->time_ms[t]);
+  }
+}
+
+static int first_feasible_step(const Run *r, int steps) {
+  for (int t = 0; t < steps; t++) {
+    int ok = 1;
+    for (int s = t; s < steps && ok; s++)
+      for (int i = 0; i < NY; i++) ok &= r->y_mm[s][i] < LIMIT_MM;
+    if (ok) return t;
+  }
+  return -1;
+}
+
+static double terminal_error_mm(const Run *r, int steps) {
+  return fmax(fabs(r->y_mm[steps - 1][6] - TARGET_MM), fabs(r->y_mm[steps - 1][7] - TARGET_MM));
+}
+
+static void write_csv(const char *dir, const Variant *v, const Run *r, int steps) {
+  char path[1024];
+  snprintf(path, sizeof path, "%s/ipf_%s.csv", dir, v->name);
+  FILE *f = fopen(path, "w");
+  if (f == NULL) {
+    perror(path);
+    exit(EXIT_FAILURE);
+  }
+  fprintf(f, "step");
+  for (int j = 1; j <= NU; j++) fprintf(f, ",u_Q%d", j);
+  const char *names[NY] = {"sx_a", "sy_a", "sx_b", "sy_b", "sx_c", "sy_c", "sx_d", "sy_d"};
+  for (int i = 0; i < NY; i++) fprintf(f, ",%s_mm", names[i]);
+  fprintf(f, ",sigma_x,sigma_px,sigma_y,sigma_py,theta_rel_error,mpc_loss,estimation_loss,time_ms\n");
+  for (int t = 0; t < steps; t++) {
+    fprintf(f, "%d", t);
+    for (int j = 0; j < NU; j++) fprintf(f, ",%.17g", r->u[t][j]);
+    for (int i = 0; i < NY; i++) fprintf(f, ",%.17g", r->y_mm[t][i]);
+    for (int i = 0; i < NTHETA; i++) fprintf(f, ",%.17g", r->theta[t][i]);
+    fprintf(f, ",%.6e,%.6e,%.6e,%.4f\n", r->theta_error[t], r->mpc_loss[t], r->estimation_loss[t],
+            r->time_ms[t]);
+  }
+  fclose(f);
+}
+
+static void write_figures(const char *dir, const Variant *v, const Run *r, int steps) {
+  static double x[MAX_STEPS], u_series[NU][MAX_STEPS], y_series[NY][MAX_STEPS], it[MAX_HISTORY];
+  static char labels[NU + NY][16];
+  for (int t = 0; t < steps; t++) x[t] = t;
+  for (int k = 0; k < MAX_HISTORY; k++) it[k] = k;
+  SvgPanel panels[2] = {{0}, {0}};
+  panels[0] = (SvgPanel){.title = "Quadrupole setpoints", .xlabel = "step", .ylabel = "k1 [1/m^2]"};
+  for (int j = 0; j < NU; j++) {
+    for (int t = 0; t < steps; t++) u_series[j][t] = r->u[t][j];
+    snprintf(labels[j], sizeof labels[j], "Q%d", j + 1);
+    panels[0].series[panels[0].nseries++] = (SvgSeries){labels[j], x, u_series[j], (size_t)steps, 0};
+  }
+  panels[1] = (SvgPanel){.title = "Beam sizes", .xlabel = "step", .ylabel = "size [mm]"};
+  const char *names[NY] = {"sx A", "sy A", "sx B", "sy B", "sx C", "sy C", "sx D", "sy D"};
+  for (int i = 0; i < NY; i++) {
+    for (int t = 0; t < steps; t++) y_series[i][t] = r->y_mm[t][i];
+    panels[1].series[panels[1].nseries++] = (SvgSeries){names[i], x, y_series[i], (size_t)steps, i >= 6 ? 0 : 1};
+  }
+  panels[1].lines[panels[1].nlines++] = (SvgLine){"14 mm limit", LIMIT_MM};
+  panels[1].lines[panels[1].nlines++] = (SvgLine){"10 mm target", TARGET_MM};
+  char path[1024];
+  snprintf(path, sizeof path, "%s/ipf_%s_setpoints_sizes.svg", dir, v->name);
+  if (svg_write(path, panels, 2) != 0) perror(path);
+
+  SvgPanel losses[2] = {{0}, {0}};
+  losses[0] = (SvgPanel){.title = "MPC loss, first 5 steps", .xlabel = "iteration", .ylabel = "J", .log_y = 1};
+  losses[1] = (SvgPanel){.title = "Estimation loss, first 5 steps", .xlabel = "iteration", .ylabel = "loss", .log_y = 1};
+  for (int t = 0; t < steps && t < 5; t++) {
+    snprintf(labels[NU + t], sizeof labels[0], "step %d", t);
+    losses[0].series[losses[0].nseries++] = (SvgSeries){labels[NU + t], it, r->mpc_history[t], r->mpc_history_len[t], 0};
+    losses[1].series[losses[1].nseries++] = (SvgSeries){labels[NU + t], it, r->estimation_history[t], r->estimation_history_len[t], 0};
+  }
+  snprintf(path, sizeof path, "%s/ipf_%s_losses.svg", dir, v->name);
+  if (svg_write(path, losses, 2) != 0) perror(path);
+}
+
+int main(int argc, char **argv) {
+  const char *out = ".";
+  int steps = 11, check = 0, quiet = 0;
+  for (int i = 1; i < argc; i++) {
+    if (strcmp(argv[i], "--out") == 0 && i + 1 < argc) out = argv[++i];
+    else if (strcmp(argv[i], "--steps") == 0 && i + 1 < argc) steps = atoi(argv[++i]);
+    else if (strcmp(argv[i], "--check") == 0) check = 1;
+    else if (strcmp(argv[i], "--quiet") == 0) quiet = 1;
+    else {
+      fprintf(stderr, "usage: %s [--out DIR] [--steps N] [--check] [--quiet]\n", argv[0]);
+      return 2;
+    }
+  }
+  if (steps < 1 || steps > MAX_STEPS) {
+    fprintf(stderr, "--steps must be in 1..%d\n", MAX_STEPS);
+    return 2;
+  }
+  static Run runs[2];
+  for (int k = 0; k < 2; k++) {
+    run_loop(&VARIANTS[k], steps, &runs[k]);
+    if (!quiet) print_run(&VARIANTS[k], &runs[k], steps);
+    write_csv(out, &VARIANTS[k], &runs[k], steps);
+    write_figures(out, &VARIANTS[k], &runs[k], steps);
+  }
+  printf("\n%-34s %12s %12s\n", "", "paper", "diffmpc");
+  printf("%-34s %12d %12d\n", "first step with all sizes < 14 mm", first_feasible_step(&runs[0], steps),
+         first_feasible_step(&runs[1], steps));
+  printf("%-34s %12.4f %12.4f\n", "final max |sigma_d - 10 mm| [mm]", terminal_error_mm(&runs[0], steps),
+         terminal_error_mm(&runs[1], steps));
+  for (int t = 0; t < steps; t++) {
+    char label[64];
+    snprintf(label, sizeof label, "theta-hat rel. error after step %d", t);
+    printf("%-34s %12.2e %12.2e\n", label, runs[0].theta_error[t], runs[1].theta_error[t]);
+  }
+  printf("\nCSV and SVG figures written to %s\n", out);
+  if (check) {
+    int ok = 1;
+    int f0 = first_feasible_step(&runs[0], steps);
+    /* The paper: all 8 sizes below 14 mm from step 3 on, terminal sizes within 0.5 mm of 10 mm. */
+    if (f0 < 0 || f0 > 3) ok = 0, fprintf(stderr, "check: paper run feasible only from step %d\n", f0);
+    if (steps >= 11 && terminal_error_mm(&runs[0], steps) > 0.5)
+      ok = 0, fprintf(stderr, "check: paper run ends %.3f mm from target\n", terminal_error_mm(&runs[0], steps));
+    if (runs[1].theta_error[0] > 0.01)
+      ok = 0, fprintf(stderr, "check: diffmpc theta error after the first update %.3g\n", runs[1].theta_error[0]);
+    if (!ok) return EXIT_FAILURE;
+    printf("check: the paper's result holds\n");
+  }
+  return EXIT_SUCCESS;
+}
