@@ -10,6 +10,7 @@
  *   --out DIR   write ipf_<variant>.csv and the two figures (SVG) into DIR (default: .)
  *   --check     exit non-zero unless the paper's result holds (used by CTest)
  */
+#define _POSIX_C_SOURCE 200809L /* clock_gettime */
 #include <math.h>
 #include <string.h>
 #include <time.h>
