@@ -19,3 +19,10 @@ foreach(example linear_example hostile_caller threads)
   add_test(NAME ${example} COMMAND ${example})
 endforeach()
 target_link_libraries(threads PRIVATE Threads::Threads)
+
+# The paper's accelerator loop (Sec. VI): asserts the paper's result and writes CSV and the two
+# figures (SVG) into the build tree.
+add_executable(ipf_mpc ipf_mpc.c)
+target_compile_options(ipf_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
+target_link_libraries(ipf_mpc PRIVATE diffmpc::diffmpc m)
+add_test(NAME ipf_mpc COMMAND ipf_mpc --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
