@@ -80,6 +80,8 @@ static int svg_write(const char *path, const SvgPanel *panels, size_t npanels) {
     for (int t = 0; t <= 5; t++) {
       double xv = xmin + t * (xmax - xmin) / 5, yv = ymin + t * (ymax - ymin) / 5;
       double label = panel->log_y ? pow(10, yv) : yv;
+      /* Whole numbers on a step or iteration axis. */
+      if (xmax - xmin >= 5) xv = round(xv);
       fprintf(f, "<text x='%g' y='%g' text-anchor='middle'>%.3g</text>\n", SX(xv),
               y0 + top + ph + 16, xv);
       fprintf(f, "<text x='%g' y='%g' text-anchor='end'>%.3g</text>\n", left - 6,
@@ -93,7 +95,8 @@ static int svg_write(const char *path, const SvgPanel *panels, size_t npanels) {
       double y = SY(panel->lines[l].y);
       fprintf(f, "<line x1='%g' y1='%g' x2='%g' y2='%g' stroke='black' stroke-dasharray='6,4'/>\n",
               left, y, left + pw, y);
-      fprintf(f, "<text x='%g' y='%g'>%s</text>\n", left + pw + 6, y + 4, panel->lines[l].label);
+      fprintf(f, "<text x='%g' y='%g' font-style='italic'>%s</text>\n", left + 6, y - 4,
+              panel->lines[l].label);
     }
     for (size_t s = 0; s < panel->nseries; s++) {
       const SvgSeries *series = &panel->series[s];

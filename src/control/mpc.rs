@@ -476,6 +476,10 @@ impl Mpc {
             previous_violation = violation;
         }
         self.objective.set_augmented_lagrangian(&[], 0.0);
+        // Report J itself, not the augmented terms (huge when the horizon cannot be made feasible).
+        if final_loss.is_finite() {
+            final_loss = self.evaluate(p, &plan, None)?;
+        }
         Ok((plan, outcome_status, iterations, final_loss, violation))
     }
 
