@@ -54,6 +54,10 @@ typedef enum DmpcEstimatorSolver {
    * Gauss–Newton with Marquardt damping, the Jacobian assembled exactly from VJPs or JVPs.
    */
   DMPC_ESTIMATOR_LEVENBERG_MARQUARDT = 1,
+  /**
+   * Plain projected gradient steps θ ← Π(θ − learning_rate ∇L) (the paper's swimmer estimator).
+   */
+  DMPC_ESTIMATOR_GRADIENT_DESCENT = 2,
 } DmpcEstimatorSolver;
 
 /**

@@ -47,7 +47,7 @@ globals().update({name: code for code, name in STATUS.items()})
 
 SOLVE_STATUS = {0: "converged", 1: "max_iterations", 2: "non_finite", 3: "stalled"}
 MPC_SOLVERS = {"projected_adam": 0, "adam_backtracking": 1, "projected_quasi_newton": 2}
-ESTIMATOR_SOLVERS = {"adam": 0, "levenberg_marquardt": 1}
+ESTIMATOR_SOLVERS = {"adam": 0, "levenberg_marquardt": 1, "gradient_descent": 2}
 REPARAM = {"identity": 0, "scale": 1, "log": 2}
 SIZE_MAX = ctypes.c_size_t(-1).value
 

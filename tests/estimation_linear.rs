@@ -240,3 +240,31 @@ fn bad_estimator_inputs_are_typed_errors() {
     let e = est.estimate(&mut [-0.1, 0.1, 0.1]).unwrap_err();
     assert!(e.to_string().contains("must be > 0 under a log"), "{e}");
 }
+
+#[test]
+fn gradient_descent_takes_plain_gradient_steps() {
+    // One step of rate r from θ0 moves by exactly −r ∇L(θ0): compare with the gradient read off
+    // two LM-free evaluations by central differences of the cost.
+    let mut est = estimator(EstimatorSolver::GradientDescent, 1, 1e-2, 0.0, 12, 1);
+    let theta0 = vec![0.1, 0.1, -0.2];
+    let mut theta = theta0.clone();
+    est.estimate(&mut theta).unwrap();
+    let cost = |th: &[f64]| {
+        let mut e = estimator(EstimatorSolver::GradientDescent, 1, 1e-12, 0.0, 12, 1);
+        let mut t = th.to_vec();
+        e.estimate(&mut t).unwrap();
+        e.loss_history()[0]
+    };
+    for i in 0..3 {
+        let (mut p, mut m) = (theta0.clone(), theta0.clone());
+        p[i] += 1e-6;
+        m[i] -= 1e-6;
+        let g = (cost(&p) - cost(&m)) / 2e-6;
+        let expected = theta0[i] - 1e-2 * g;
+        assert!(
+            (theta[i] - expected).abs() < 1e-9,
+            "θ{i}: {} vs {expected}",
+            theta[i]
+        );
+    }
+}

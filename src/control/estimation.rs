@@ -7,7 +7,8 @@
 //! per-output weights (R = diag w). The search runs in φ with θ = T(φ) per component (identity,
 //! θ = c φ, or θ = e^φ for positive parameters), the box mapped into φ.
 //!
-//! Solvers: `Adam` (the paper: a fixed number of Adam steps, each projected onto the box) and
+//! Solvers: `Adam` (the paper's accelerator: a fixed number of Adam steps, each projected onto the
+//! box), `GradientDescent` (the paper's swimmer: plain projected gradient steps) and
 //! `LevenbergMarquardt` (Gauss–Newton with Marquardt damping on the stacked residuals, the
 //! Jacobian assembled exactly from one VJP per output or one JVP per parameter, whichever is fewer).
 
@@ -26,6 +27,8 @@ use crate::optim::dense::{all_finite, norm_inf};
 pub enum EstimatorSolver {
     Adam,
     LevenbergMarquardt,
+    /// Plain projected gradient steps in φ (the paper's swimmer: one step of a large rate).
+    GradientDescent,
 }
 
 impl EstimatorSolver {
@@ -33,8 +36,10 @@ impl EstimatorSolver {
         match name {
             "adam" => Ok(EstimatorSolver::Adam),
             "levenberg_marquardt" => Ok(EstimatorSolver::LevenbergMarquardt),
+            "gradient_descent" => Ok(EstimatorSolver::GradientDescent),
             other => Err(Error::InvalidArgument(format!(
-                "unknown estimator solver \"{other}\" (known: adam, levenberg_marquardt)"
+                "unknown estimator solver \"{other}\" (known: adam, levenberg_marquardt, \
+                 gradient_descent)"
             ))),
         }
     }
@@ -507,7 +512,8 @@ impl Estimator {
             .map(|(i, (t, r))| r.to_phi(*t).clamp(lo[i], hi[i]))
             .collect();
         let (status, iterations, final_loss, optimality) = match self.options.solver {
-            EstimatorSolver::Adam => self.adam(&mut phi, &lo, &hi)?,
+            EstimatorSolver::Adam => self.first_order(&mut phi, &lo, &hi, true)?,
+            EstimatorSolver::GradientDescent => self.first_order(&mut phi, &lo, &hi, false)?,
             EstimatorSolver::LevenbergMarquardt => self.levenberg_marquardt(&mut phi, &lo, &hi)?,
         };
         theta.copy_from_slice(&self.theta_of(&phi));
@@ -522,12 +528,14 @@ impl Estimator {
         })
     }
 
-    /// The paper's estimator: Adam steps in φ, each projected onto the box.
-    fn adam(
+    /// The paper's estimators: Adam steps (accelerator) or plain gradient steps (swimmer) in φ,
+    /// each projected onto the box.
+    fn first_order(
         &mut self,
         phi: &mut [f64],
         lo: &[f64],
         hi: &[f64],
+        adam_steps: bool,
     ) -> Result<(SolveStatus, usize, f64, f64)> {
         let n = phi.len();
         let mut adam = Adam::new(n, AdamParameters::default());
@@ -550,7 +558,13 @@ impl Estimator {
             for i in 0..n {
                 grad_phi[i] = grad_theta[i] * self.reparameterization[i].derivative(phi[i]);
             }
-            adam.direction(&grad_phi, &rates, &mut step);
+            if adam_steps {
+                adam.direction(&grad_phi, &rates, &mut step);
+            } else {
+                for i in 0..n {
+                    step[i] = -rates[i] * grad_phi[i];
+                }
+            }
             moved = 0.0;
             for i in 0..n {
                 let next = (phi[i] + step[i]).clamp(lo[i], hi[i]);

@@ -21,6 +21,8 @@ pub enum DmpcEstimatorSolver {
     DMPC_ESTIMATOR_ADAM = 0,
     /// Gauss–Newton with Marquardt damping, the Jacobian assembled exactly from VJPs or JVPs.
     DMPC_ESTIMATOR_LEVENBERG_MARQUARDT = 1,
+    /// Plain projected gradient steps θ ← Π(θ − learning_rate ∇L) (the paper's swimmer estimator).
+    DMPC_ESTIMATOR_GRADIENT_DESCENT = 2,
 }
 
 /// How one component of theta is searched (values of the `kinds` array of
@@ -71,6 +73,9 @@ impl From<&EstimatorOptions> for DmpcEstimatorOptions {
                 EstimatorSolver::LevenbergMarquardt => {
                     DmpcEstimatorSolver::DMPC_ESTIMATOR_LEVENBERG_MARQUARDT
                 }
+                EstimatorSolver::GradientDescent => {
+                    DmpcEstimatorSolver::DMPC_ESTIMATOR_GRADIENT_DESCENT
+                }
             }) as u32,
             max_iterations: o.max_iterations,
             learning_rate: o.learning_rate,
@@ -88,9 +93,10 @@ impl DmpcEstimatorOptions {
             solver: match self.solver {
                 0 => EstimatorSolver::Adam,
                 1 => EstimatorSolver::LevenbergMarquardt,
+                2 => EstimatorSolver::GradientDescent,
                 other => {
                     return Err(Failure::invalid(format!(
-                        "options.solver = {other} is not a DmpcEstimatorSolver (0 or 1)"
+                        "options.solver = {other} is not a DmpcEstimatorSolver (0, 1 or 2)"
                     )))
                 }
             },
