@@ -26,3 +26,13 @@ add_executable(ipf_mpc ipf_mpc.c)
 target_compile_options(ipf_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
 target_link_libraries(ipf_mpc PRIVATE diffmpc::diffmpc m)
 add_test(NAME ipf_mpc COMMAND ipf_mpc --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
+
+# The paper's fluid loop (Sec. V), shortened for CTest: 3 cycles on swimmer-small (64²) with one
+# gait step per cycle and diffmpc's solvers (quasi-Newton gait, Levenberg-Marquardt on log eta
+# after every cycle); asserts eta-hat within 1% and the residual below 1e-3 of P_osc, and writes
+# CSV and the figure (SVG) into the build tree. The full experiment: swimmer_mpc --cycles 30.
+add_executable(swimmer_mpc swimmer_mpc.c)
+target_compile_options(swimmer_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
+target_link_libraries(swimmer_mpc PRIVATE diffmpc::diffmpc m)
+add_test(NAME swimmer_mpc COMMAND swimmer_mpc --plant swimmer-small --cycles 3 --variant diffmpc
+         --gait-steps 1 --estimate-every 1 --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
