@@ -75,7 +75,7 @@ fn parse_args() -> Args {
         variant: "paper-adam".into(),
         csv: None,
         offline: 0,
-        eta_rate: 20.0,
+        eta_rate: 2.0,
         estimate_every: 5,
         window: 5,
         pitch_rate: 2e-2,

@@ -20,7 +20,7 @@ def test_swimmer_loop_identifies_the_viscosity(tmp_path):
         assert np.isfinite(r["E"]) and r["P_osc"] > 0
     # The model started at 2 eta_true; one Gauss-Newton step per update brings eta-hat within 1%
     # (the Rust test checks the same with 10 cycles; here two updates are enough).
-    assert rows[0]["eta_used"] == 2 * swimmer_mpc.ETA_TRUE
+    assert abs(rows[0]["eta_used"] / (2 * swimmer_mpc.ETA_TRUE) - 1) < 1e-12
     assert abs(rows[-1]["eta_hat"] / swimmer_mpc.ETA_TRUE - 1) < 0.01
     # The last cycle was planned with the converged estimate: its prediction matches the
     # measurement to below 1e-3 of P_osc, and better than the first cycle's (planned at 2 eta).
