@@ -273,7 +273,7 @@ int main(int argc, char **argv) {
   CHECK(dmpc_plant_nominal_input(truth, u, d.nu));
 
   if (offline > 0) {
-    DmpcMpc *reference = make_mpc(model, DMPC_MPC_ADAM_BACKTRACKING, (size_t)offline);
+    DmpcMpc *reference = make_mpc(model, DMPC_MPC_PROJECTED_ADAM, (size_t)offline);
     double start = now_s();
     CHECK(dmpc_mpc_solve(reference, x, d.nx, &theta_true, 1, u, d.nu, u_next, d.nu, NULL));
     static double history[4096];

@@ -54,6 +54,10 @@ struct Args {
     profile: bool,
     estimator: Option<String>,
     eta_iterations: usize,
+    /// Box bounds |a_m|, |b_m| ≤ pitch_bound (rad) and |α_m|, |β_m| ≤ heave_bound (m); none by
+    /// default (the paper states none).
+    pitch_bound: f64,
+    heave_bound: f64,
 }
 
 fn usage() -> ! {
@@ -62,7 +66,8 @@ fn usage() -> ! {
          [--cycles N] [--variant paper-adam|paper-backtracking|diffmpc] [--csv FILE] \
          [--offline K] [--eta-rate R] [--estimate-every M] [--window W] [--pitch-rate R] \
          [--heave-rate R] [--gait-steps S] [--decay-after C] [--threads T] [--profile] \
-         [--estimator gradient_descent|adam|levenberg_marquardt] [--eta-iterations K]"
+         [--estimator gradient_descent|adam|levenberg_marquardt] [--eta-iterations K] \
+         [--pitch-bound RAD] [--heave-bound M]"
     );
     std::process::exit(2)
 }
@@ -86,6 +91,8 @@ fn parse_args() -> Args {
         profile: false,
         estimator: None,
         eta_iterations: 1,
+        pitch_bound: f64::INFINITY,
+        heave_bound: f64::INFINITY,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -109,6 +116,8 @@ fn parse_args() -> Args {
             "--profile" => a.profile = true,
             "--estimator" => a.estimator = Some(value()),
             "--eta-iterations" => a.eta_iterations = number(value()) as usize,
+            "--pitch-bound" => a.pitch_bound = number(value()),
+            "--heave-bound" => a.heave_bound = number(value()),
             _ => usage(),
         }
     }
@@ -149,6 +158,11 @@ fn build_mpc(args: &Args, plant: Box<dyn Plant>, solver: MpcSolver, steps: usize
     };
     let objective = Objective::from_json(EFFICIENCY, dims.ny, dims.nu)?;
     let mut mpc = Mpc::new(plant, options, objective)?;
+    if args.pitch_bound.is_finite() || args.heave_bound.is_finite() {
+        let upper = gait_rates(dims.nu, args.pitch_bound, args.heave_bound);
+        let lower: Vec<f64> = upper.iter().map(|b| -b).collect();
+        mpc.set_bounds(&lower, &upper, &vec![f64::INFINITY; dims.nu])?;
+    }
     if solver != MpcSolver::ProjectedQuasiNewton {
         mpc.set_learning_rates(&gait_rates(dims.nu, args.pitch_rate, args.heave_rate))?;
     }
@@ -364,7 +378,9 @@ fn offline_reference(
     x0: &[f64],
     u0: &[f64],
 ) -> Result<(f64, f64)> {
-    let mut mpc = build_mpc(args, plant, MpcSolver::AdamBacktracking, args.offline)?;
+    // The paper's own optimiser (projected Adam, its rates), for many more steps; the best
+    // iterate counts (Adam is not monotone).
+    let mut mpc = build_mpc(args, plant, MpcSolver::ProjectedAdam, args.offline)?;
     mpc.solve(x0, &[ETA_TRUE.ln()], u0)?;
     let history = mpc.loss_history();
     let first = -history.first().copied().unwrap_or(f64::NAN);
