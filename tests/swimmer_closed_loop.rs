@@ -4,7 +4,8 @@
 //!
 //! Reductions against the paper, so that the loop runs in CI on two cores:
 //! - the 64² `swimmer-small` grid, with dt = 4 ms instead of 2 ms (1000 solver steps per cycle;
-//!   the advective Courant number stays below 0.2, the diffusion number below 1e-3);
+//!   the plant checks the advective Courant and diffusion numbers before every step and would
+//!   fail the test with `Error::Numerical` if the gait made them unstable);
 //! - the estimator runs after every cycle (M = 1) over the last W = 5 cycles, instead of every
 //!   5th, so that 10 estimator updates fit in 10 cycles; each update is one Levenberg–Marquardt
 //!   (Gauss–Newton) step, which needs no learning rate tuned to the power scale.
@@ -12,6 +13,7 @@
 //! What is asserted is the paper's qualitative result: η̂ within 1% of η_true within 10
 //! estimator updates (and staying there), the power-prediction residual below 1e-3 of P̄_osc
 //! once η̂ has converged, and a clearly higher efficiency at the end than at the start.
+//! Both tests together: ≈ 3.5 min CPU (≈ 2 min wall on two idle cores).
 
 use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions, StepRecord};
 use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
