@@ -8,10 +8,19 @@
 //! - `forward_then_vjp`: a forward and then the VJP at the same point (the VJP reuses the frame):
 //!   what one optimiser iteration costs per horizon stage;
 //! - `jacobian_8x11`: the full Jacobian (one forward, one reverse sweep per output);
-//! - `jvp`: one cold forward-mode directional derivative.
+//! - `jvp`: one cold forward-mode directional derivative;
+//! - `paper_mpc_step`: one receding-horizon solve as in the paper (projected Adam, 50 iterations,
+//!   horizon 5, losses in mm), from a cold plan;
+//! - `paper_estimation_window_11`: one estimation as in the paper (Adam, 50 iterations, θ/θ_guess,
+//!   11 records).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::beam::BeamlinePlant;
+use diffmpc::control::estimation::{
+    Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
+};
+use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
+use diffmpc::control::objective::Objective;
 use diffmpc::core::config::parse_json;
 use diffmpc::Plant;
 
@@ -117,5 +126,73 @@ fn bench(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench);
+fn bench_paper_loop(c: &mut Criterion) {
+    let objective = Objective::from_json(
+        r#"{"output_scale": 1000.0, "terms": [
+            {"type": "track", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 1.0},
+            {"type": "smooth", "weight": 1e-4},
+            {"type": "soft_upper", "outputs": "all", "bound": 14.0, "weight": 1.0}]}"#,
+        8,
+        7,
+    )
+    .unwrap();
+    let options = MpcOptions {
+        horizon: 5,
+        solver: MpcSolver::ProjectedAdam,
+        max_iterations: 50,
+        learning_rate: 1e-2,
+        ..MpcOptions::default()
+    };
+    let mut mpc = Mpc::new(Box::new(ipf()), options, objective).unwrap();
+    mpc.set_bounds(&[-4.0; 7], &[4.0; 7], &[0.1; 7]).unwrap();
+    let u0 = [2.8, -2.0, 2.0, -1.7, 2.4, -2.1, 1.5];
+    let theta_guess = [0.0065, 0.0007, 0.003375, 0.00126];
+    c.bench_function("beam/paper_mpc_step_adam50_horizon5", |b| {
+        b.iter(|| {
+            mpc.reset();
+            black_box(
+                mpc.solve(&[], black_box(&theta_guess), &u0)
+                    .unwrap()
+                    .u_apply[0],
+            )
+        })
+    });
+
+    let mut truth = ipf();
+    let theta_true = [0.005, 0.001, 0.0045, 0.0009];
+    let mut estimator = Estimator::new(
+        Box::new(ipf()),
+        EstimatorOptions {
+            window: 0,
+            solver: EstimatorSolver::Adam,
+            max_iterations: 50,
+            learning_rate: 1e-3,
+            output_scale: 1000.0,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    estimator
+        .set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])
+        .unwrap();
+    let scale: Vec<Reparameterization> = theta_guess
+        .iter()
+        .map(|&g| Reparameterization::Scale(g))
+        .collect();
+    estimator.set_reparameterization(&scale).unwrap();
+    let mut y = [0.0; 8];
+    for u in inputs().iter().take(11) {
+        truth.step(&[], u, &theta_true, &mut [], &mut y).unwrap();
+        estimator.push(&[], u, &y).unwrap();
+    }
+    c.bench_function("beam/paper_estimation_adam50_window11", |b| {
+        b.iter(|| {
+            let mut theta = theta_guess;
+            estimator.estimate(&mut theta).unwrap();
+            black_box(theta[0])
+        })
+    });
+}
+
+criterion_group!(benches, bench, bench_paper_loop);
 criterion_main!(benches);

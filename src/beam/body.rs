@@ -17,13 +17,19 @@ use super::Map7;
 /// c_k = 1/k! − z c_{k+2}, which is stable there), closed forms beyond.
 pub fn stumpff(z: f64) -> [f64; 6] {
     if z.abs() < 1.0 {
-        // Terms (−z)^n/(2n+k)! with n ≤ 9 leave < 1/22! ≈ 9e-22 relative.
-        let mut c4 = 0.0;
-        let mut c5 = 0.0;
-        for n in (0..10).rev() {
-            c4 = c4 * -z + INVERSE_FACTORIAL[2 * n + 4];
-            c5 = c5 * -z + INVERSE_FACTORIAL[2 * n + 5];
+        // Terms (−z)^n/(2n+k)! with n ≤ 9 leave < 1/24! ≈ 2e-24 relative. Split into even and
+        // odd n (Horner in z²) so the four chains run in parallel: this sits in every variable
+        // quadrupole's map and derivative, on the hot path of each MPC iteration.
+        let w = z * z;
+        let (mut e4, mut o4, mut e5, mut o5) = (0.0, 0.0, 0.0, 0.0);
+        for m in (0..5).rev() {
+            e4 = e4 * w + INVERSE_FACTORIAL[4 * m + 4];
+            o4 = o4 * w + INVERSE_FACTORIAL[4 * m + 6];
+            e5 = e5 * w + INVERSE_FACTORIAL[4 * m + 5];
+            o5 = o5 * w + INVERSE_FACTORIAL[4 * m + 7];
         }
+        let c4 = e4 - z * o4;
+        let c5 = e5 - z * o5;
         let c3 = 1.0 / 6.0 - z * c5;
         let c2 = 0.5 - z * c4;
         let c1 = 1.0 - z * c3;
@@ -55,7 +61,7 @@ pub fn stumpff_derivative(c: &[f64; 6]) -> [f64; 4] {
     ]
 }
 
-/// 1/n! for n = 0..=23, as `1.0 / (n! as f64)` (Python-printed, round-trip exact).
+/// 1/n! for n = 0..=23 (the series reads up to 4·4 + 7 = 23), as `1.0 / (n! as f64)` (Python-printed, round-trip exact).
 const INVERSE_FACTORIAL: [f64; 24] = [
     1.0,
     1.0,

@@ -14,6 +14,8 @@
 //!     reverse   Ā += 2 C̄' A C + μ̄' μᵀ,  b̄ += μ̄',  μ̄ = Aᵀ μ̄',  C̄ = Aᵀ C̄' A   (C̄ symmetric)
 //!     tangent   μ̇' = A μ̇ + Ȧ μ + ḃ,       Ċ' = A Ċ Aᵀ + Ȧ C Aᵀ + A C Ȧᵀ
 //!
+//! When no measurement is a centroid, mu is not propagated at all (the covariance never sees it).
+//!
 //! The forward states of the last [`FRAMES`] distinct (u, θ) are kept, keyed by their exact bits:
 //! an optimiser evaluates h at the N plans of a horizon and then asks for the N VJPs at the same
 //! points, and with the frames the VJP is the reverse sweep alone. A hit returns bit-identical
@@ -152,31 +154,48 @@ impl<const N: usize> Plane<N> {
         &self.states[frame * self.width + s]
     }
 
-    fn forward(&mut self, frame: usize, stages: &[Stage]) {
+    fn forward(&mut self, frame: usize, stages: &[Stage], track_mu: bool) {
         let base = frame * self.width;
         for (s, &stage) in stages.iter().enumerate() {
-            let m = *self.map(frame, stage);
-            let input = self.states[base + s];
-            self.states[base + s + 1] = Moments {
-                mu: m.a * input.mu + m.b,
-                cov: m.a * input.cov * m.a.transpose(),
+            let m = self.map(frame, stage);
+            let input = &self.states[base + s];
+            let cov = m.a * input.cov * m.a.transpose();
+            let mu = if track_mu {
+                m.a * input.mu + m.b
+            } else {
+                SVector::zeros()
             };
+            self.states[base + s + 1] = Moments { mu, cov };
         }
     }
 
     /// One reverse stage: for a variable stage, accumulates the map cotangent (Ā, b̄) of its
     /// slot; then pulls `bar` back through the stage.
-    fn backward_stage(&mut self, frame: usize, s: usize, stage: Stage, bar: &mut Moments<N>) {
+    fn backward_stage(
+        &mut self,
+        frame: usize,
+        s: usize,
+        stage: Stage,
+        bar: &mut Moments<N>,
+        track_mu: bool,
+    ) {
         let m = *self.map(frame, stage);
+        // C̄ A, shared by the map cotangent and the pull-back.
+        let bar_a = bar.cov * m.a;
         if let Stage::Variable(slot) = stage {
             let input = self.state(frame, s);
-            let a_bar = (bar.cov * m.a * input.cov) * 2.0 + bar.mu * input.mu.transpose();
+            let mut a_bar = (bar_a * input.cov) * 2.0;
+            if track_mu {
+                a_bar += bar.mu * input.mu.transpose();
+            }
             let slot_bar = &mut self.slot_bars[slot];
             slot_bar.a += a_bar;
             slot_bar.b += bar.mu;
         }
-        bar.mu = m.a.transpose() * bar.mu;
-        bar.cov = m.a.transpose() * bar.cov * m.a;
+        if track_mu {
+            bar.mu = m.a.transpose() * bar.mu;
+        }
+        bar.cov = m.a.transpose() * bar_a;
     }
 
     /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
@@ -237,6 +256,9 @@ pub struct Engine<const NA: usize, const NB: usize> {
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
     frames: FrameKeys,
+    /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
+    /// order the covariance never sees the mean, so no output depends on it.
+    track_mu: bool,
 }
 
 impl<const NA: usize, const NB: usize> Engine<NA, NB> {
@@ -263,6 +285,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 valid: [false; FRAMES],
                 next: 0,
             },
+            track_mu: lattice
+                .measurements
+                .iter()
+                .any(|m| matches!(m.quantity, Quantity::Mu(_))),
         };
         let last_read = lattice
             .measurements
@@ -411,8 +437,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     }
 
     pub fn forward(&mut self, frame: usize) {
-        self.a.forward(frame, &self.stages);
-        self.b.forward(frame, &self.stages);
+        self.a.forward(frame, &self.stages, self.track_mu);
+        self.b.forward(frame, &self.stages, self.track_mu);
     }
 
     fn value(&self, frame: usize, r: &Readout) -> f64 {
@@ -476,8 +502,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 continue;
             }
             let stage = self.stages[s - 1];
-            self.a.backward_stage(frame, s - 1, stage, &mut bar_a);
-            self.b.backward_stage(frame, s - 1, stage, &mut bar_b);
+            self.a
+                .backward_stage(frame, s - 1, stage, &mut bar_a, self.track_mu);
+            self.b
+                .backward_stage(frame, s - 1, stage, &mut bar_b, self.track_mu);
         }
         let mut beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);

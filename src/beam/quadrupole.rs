@@ -40,12 +40,13 @@ impl Quadrupole {
 
 /// The quadrupole map.
 pub fn quadrupole_map(q: &Quadrupole, rel: &Relativistic) -> Map7 {
-    let body = body_map(q.length, q.k1, 0.0, rel);
     let [dx, dy] = q.misalignment;
+    // The plain case as a tail expression, so the 7×7 result is built in place (no copy).
     if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
-        return body;
+        body_map(q.length, q.k1, 0.0, rel)
+    } else {
+        misaligned(&tilted(&body_map(q.length, q.k1, 0.0, rel), q.tilt), dx, dy)
     }
-    misaligned(&tilted(&body, q.tilt), dx, dy)
 }
 
 /// d(quadrupole_map)/d(key).
@@ -58,11 +59,12 @@ pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -
             } else {
                 (0.0, 1.0)
             };
-            let d_body = body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0);
             if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
-                return d_body;
+                body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0)
+            } else {
+                let d_body = body_map_jvp(q.length, q.k1, 0.0, rel, d_length, d_k1, 0.0);
+                misaligned_jvp(&tilted_jvp(&d_body, q.tilt), dx, dy)
             }
-            misaligned_jvp(&tilted_jvp(&d_body, q.tilt), dx, dy)
         }
         Key::Tilt => {
             let body = body_map(q.length, q.k1, 0.0, rel);
