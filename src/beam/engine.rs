@@ -118,11 +118,15 @@ struct Plane<const N: usize> {
     dots: Vec<Moments<N>>,
     /// Per-slot map cotangents of the last reverse sweep.
     slot_bars: Vec<Affine<N>>,
+    /// The last component is p, which every first-order map leaves unchanged: the last row of
+    /// every A is e_last exactly, and the kernels skip its products.
+    invariant_last: bool,
 }
 
 impl<const N: usize> Plane<N> {
     fn new(idx: [usize; N]) -> Self {
         Plane {
+            invariant_last: idx.last() == Some(&5),
             idx,
             fixed: vec![],
             variable: vec![],
@@ -159,7 +163,7 @@ impl<const N: usize> Plane<N> {
         for (s, &stage) in stages.iter().enumerate() {
             let m = self.map(frame, stage);
             let input = &self.states[base + s];
-            let cov = m.a * input.cov * m.a.transpose();
+            let cov = congruence(&m.a, &input.cov, self.invariant_last);
             let mu = if track_mu {
                 m.a * input.mu + m.b
             } else {
@@ -180,11 +184,23 @@ impl<const N: usize> Plane<N> {
         track_mu: bool,
     ) {
         let m = *self.map(frame, stage);
+        let last = self.invariant_last;
         // C̄ A, shared by the map cotangent and the pull-back.
-        let bar_a = bar.cov * m.a;
+        let bar_a = times_map(&bar.cov, &m.a, last);
         if let Stage::Variable(slot) = stage {
             let input = self.state(frame, s);
-            let mut a_bar = (bar_a * input.cov) * 2.0;
+            // Ā = 2 C̄ A C; an invariant last row has no cotangent (its derivative is zero).
+            let rows = if last { N - 1 } else { N };
+            let mut a_bar = SMatrix::<f64, N, N>::zeros();
+            for i in 0..rows {
+                for j in 0..N {
+                    let mut v = 0.0;
+                    for k in 0..N {
+                        v += bar_a[(i, k)] * input.cov[(k, j)];
+                    }
+                    a_bar[(i, j)] = 2.0 * v;
+                }
+            }
             if track_mu {
                 a_bar += bar.mu * input.mu.transpose();
             }
@@ -195,7 +211,7 @@ impl<const N: usize> Plane<N> {
         if track_mu {
             bar.mu = m.a.transpose() * bar.mu;
         }
-        bar.cov = m.a.transpose() * bar_a;
+        bar.cov = transpose_times(&m.a, &bar_a, last);
     }
 
     /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
@@ -227,6 +243,95 @@ impl<const N: usize> Plane<N> {
         }
         self.dots[s + 1] = Moments { mu, cov };
     }
+}
+
+/// A C Aᵀ for a symmetric C, computing the upper triangle only; with `invariant_last` the last
+/// row of A is e_last (then the last row of A C is that of C, and (A C Aᵀ)_{i,last} = (A C)_{i,last}).
+fn congruence<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    c: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let rows = if invariant_last { N - 1 } else { N };
+    let mut t = SMatrix::<f64, N, N>::zeros();
+    for i in 0..rows {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..N {
+                v += a[(i, k)] * c[(k, j)];
+            }
+            t[(i, j)] = v;
+        }
+    }
+    if invariant_last {
+        for j in 0..N {
+            t[(N - 1, j)] = c[(N - 1, j)];
+        }
+    }
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let v = if invariant_last && j == N - 1 {
+                t[(i, N - 1)]
+            } else {
+                let mut v = 0.0;
+                for k in 0..N {
+                    v += t[(i, k)] * a[(j, k)];
+                }
+                v
+            };
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
+/// C̄ A (C̄ symmetric, A with an invariant last row when `invariant_last`).
+fn times_map<const N: usize>(
+    c_bar: &SMatrix<f64, N, N>,
+    a: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += c_bar[(i, k)] * a[(k, j)];
+            }
+            if invariant_last && j == N - 1 {
+                v += c_bar[(i, N - 1)];
+            }
+            out[(i, j)] = v;
+        }
+    }
+    out
+}
+
+/// Aᵀ B where Aᵀ B is known to be symmetric (B = C̄ A): the upper triangle, mirrored.
+fn transpose_times<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += a[(k, i)] * b[(k, j)];
+            }
+            if invariant_last && i == N - 1 {
+                v += b[(N - 1, j)];
+            }
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
 }
 
 /// Where a measurement reads: state index, plane 0 or 1, local indices.
@@ -349,6 +454,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
 
     fn flush(&mut self, pending: &mut Option<Map7>) {
         if let Some(r) = pending.take() {
+            debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
             self.a.fixed.push(Affine::extract(&r, &self.a.idx));
             self.b.fixed.push(Affine::extract(&r, &self.b.idx));
             self.stages.push(Stage::Fixed(self.a.fixed.len() - 1));
@@ -431,6 +537,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     }
 
     pub fn load_variable(&mut self, frame: usize, slot: usize, r: &Map7) {
+        debug_assert!(p_is_invariant(r), "a first-order map changed p: {r}");
         let (sa, sb) = (self.a.slots, self.b.slots);
         self.a.variable[frame * sa + slot] = Affine::extract(r, &self.a.idx);
         self.b.variable[frame * sb + slot] = Affine::extract(r, &self.b.idx);
@@ -550,6 +657,11 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             };
         }
     }
+}
+
+/// Whether the p row of a map is e_p (what the `invariant_last` kernels rely on).
+fn p_is_invariant(r: &Map7) -> bool {
+    (0..7).all(|j| r[(5, j)] == if j == 5 { 1.0 } else { 0.0 })
 }
 
 /// A quantity of one plane's moments; for `Sigma` the variance (the caller takes the root).
