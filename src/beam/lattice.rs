@@ -171,7 +171,7 @@ impl Lattice {
             let at = format!("measurements[{i}]");
             lattice
                 .measurements
-                .push(parse_measurement(&at, text, &by_name, &lattice.elements)?);
+                .push(parse_measurement(&at, text, &by_name)?);
         }
         if lattice.measurements.is_empty() {
             return Err(top.error("measurements", "a plant needs at least one measurement"));
@@ -257,11 +257,13 @@ impl Lattice {
 
     /// Writes u and θ into the lattice.
     pub fn load(&mut self, u: &[f64], theta: &[f64]) {
-        for (path, &v) in self.inputs.clone().iter().zip(u) {
-            self.set(path, v);
+        for (i, &v) in u.iter().enumerate().take(self.inputs.len()) {
+            let path = self.inputs[i];
+            self.set(&path, v);
         }
-        for (path, &v) in self.parameters.clone().iter().zip(theta) {
-            self.set(path, v);
+        for (i, &v) in theta.iter().enumerate().take(self.parameters.len()) {
+            let path = self.parameters[i];
+            self.set(&path, v);
         }
     }
 
@@ -302,7 +304,6 @@ fn parse_measurement(
     at: &str,
     text: &str,
     by_name: &HashMap<String, usize>,
-    elements: &[NamedElement],
 ) -> Result<Measurement> {
     let (owner, quantity) = text.split_once('.').ok_or_else(|| {
         Error::Config(format!(
@@ -312,7 +313,6 @@ fn parse_measurement(
     let element = *by_name
         .get(owner)
         .ok_or_else(|| Error::Config(format!("{at}: \"{text}\": no element named \"{owner}\"")))?;
-    let _ = &elements[element];
     let quantity = QUANTITIES
         .iter()
         .find(|(name, _)| *name == quantity)
