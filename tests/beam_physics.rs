@@ -271,3 +271,38 @@ fn species_and_energy_set_beta_and_gamma() {
     let (_, rel) = map_of(json!({"type": "drift", "name": "D", "length": 1.0}));
     assert_eq!(rel.energy_ev, 1e8 + PROTON_MASS_EV);
 }
+
+#[test]
+fn an_rbend_is_the_sector_bend_with_half_the_angle_added_to_each_face() {
+    let (angle, e1, e2) = (0.3, 0.05, -0.02);
+    let (rbend, _) = map_of(
+        json!({"type": "rbend", "name": "R", "length": 1.2, "angle": angle,
+                                   "e1": e1, "e2": e2, "fint": 0.4, "gap": 0.03}),
+    );
+    let (sbend, _) = map_of(
+        json!({"type": "dipole", "name": "R", "length": 1.2, "angle": angle,
+                                   "e1": e1 + angle / 2.0, "e2": e2 + angle / 2.0,
+                                   "fint": 0.4, "gap": 0.03}),
+    );
+    assert_eq!(rbend, sbend);
+}
+
+#[test]
+fn fint_exit_defaults_to_fint() {
+    let base = json!({"type": "dipole", "name": "B", "length": 1.5, "angle": -0.35,
+                      "e1": -0.175, "e2": -0.175, "fint": 0.5, "gap": 0.05});
+    let mut explicit = base.clone();
+    explicit["fint_exit"] = json!(0.5);
+    let mut different = base.clone();
+    different["fint_exit"] = json!(0.2);
+    let (a, _) = map_of(base);
+    let (b, _) = map_of(explicit);
+    let (c, _) = map_of(different);
+    assert_eq!(a, b);
+    // The exit fringe only changes the vertical edge focusing: the x rows stay, py moves.
+    for j in 0..7 {
+        assert_eq!(a[(0, j)], c[(0, j)]);
+        assert_eq!(a[(1, j)], c[(1, j)]);
+    }
+    assert_ne!(a[(3, 2)], c[(3, 2)]);
+}
