@@ -133,7 +133,15 @@ impl Relativistic {
                 ("kinetic_energy_ev", k + species.mass_ev)
             }
         };
-        Relativistic::new(energy_ev, species).map_err(|e| top.error(key, e.to_string()))
+        Relativistic::new(energy_ev, species).map_err(|_| {
+            top.error(
+                key,
+                format!(
+                    "total energy {energy_ev} eV is not above the rest energy {} eV",
+                    species.mass_ev
+                ),
+            )
+        })
     }
 
     /// β²γ², the factor of the drift's R56 = −L/(β²γ²).
