@@ -5,7 +5,7 @@ mod common;
 
 use common::{add_scaled, dot, random_linear, rel_err, Rng};
 use diffmpc::core::checkpoint::MemoryBudget;
-use diffmpc::core::rollout::{rollout, rollout_jvp, rollout_vjp};
+use diffmpc::core::rollout::{rollout, rollout_jvp, rollout_vjp, RolloutGradient};
 use diffmpc::Plant;
 
 /// A scalar functional of the whole rollout: L = ȳ·y + x̄_n·x_n.
@@ -28,6 +28,22 @@ struct Case {
     theta: Vec<f64>,
     y_bar: Vec<f64>,
     x_bar: Vec<f64>,
+}
+
+impl Case {
+    /// The VJP of the rollout with both cotangents (ȳ and x̄_n) under `budget`.
+    fn vjp(&mut self, budget: MemoryBudget) -> RolloutGradient {
+        rollout_vjp(
+            self.plant.as_mut(),
+            &self.x0,
+            &self.u,
+            &self.theta,
+            &self.y_bar,
+            Some(&self.x_bar),
+            budget,
+        )
+        .unwrap()
+    }
 }
 
 fn case(seed: u64, steps: usize) -> Case {
@@ -54,16 +70,7 @@ fn case(seed: u64, steps: usize) -> Case {
 #[test]
 fn rollout_vjp_matches_central_differences_in_every_argument() {
     let mut c = case(11, 12);
-    let g = rollout_vjp(
-        c.plant.as_mut(),
-        &c.x0,
-        &c.u,
-        &c.theta,
-        &c.y_bar,
-        Some(&c.x_bar),
-        MemoryBudget::StoreAll,
-    )
-    .unwrap();
+    let g = c.vjp(MemoryBudget::StoreAll);
     let h = 1e-6;
     let (yb, xb) = (c.y_bar.clone(), c.x_bar.clone());
     let mut f =
@@ -114,16 +121,7 @@ fn taylor_remainder_of_the_rollout_shrinks_at_second_order() {
     let du = rng.vector(c.u.len(), -1.0, 1.0);
     let dth = rng.vector(c.theta.len(), -1.0, 1.0);
     let dx = rng.vector(c.x0.len(), -1.0, 1.0);
-    let g = rollout_vjp(
-        c.plant.as_mut(),
-        &c.x0,
-        &c.u,
-        &c.theta,
-        &c.y_bar,
-        Some(&c.x_bar),
-        MemoryBudget::StoreAll,
-    )
-    .unwrap();
+    let g = c.vjp(MemoryBudget::StoreAll);
     let slope = dot(&g.u_bar, &du) + dot(&g.theta_bar, &dth) + dot(&g.x0_bar, &dx);
     let f0 = functional(c.plant.as_mut(), &c.x0, &c.u, &c.theta, &c.y_bar, &c.x_bar);
     let mut remainders = vec![];
@@ -154,16 +152,7 @@ fn vjp_and_jvp_satisfy_the_dot_product_identity() {
     let dth = rng.vector(c.theta.len(), -1.0, 1.0);
     let dx = rng.vector(c.x0.len(), -1.0, 1.0);
     let tangent = rollout_jvp(c.plant.as_mut(), &c.x0, &c.u, &c.theta, &dx, &du, &dth).unwrap();
-    let g = rollout_vjp(
-        c.plant.as_mut(),
-        &c.x0,
-        &c.u,
-        &c.theta,
-        &c.y_bar,
-        Some(&c.x_bar),
-        MemoryBudget::StoreAll,
-    )
-    .unwrap();
+    let g = c.vjp(MemoryBudget::StoreAll);
     let lhs = dot(&c.y_bar, &tangent.y) + dot(&c.x_bar, &tangent.x_final);
     let rhs = dot(&g.u_bar, &du) + dot(&g.theta_bar, &dth) + dot(&g.x0_bar, &dx);
     assert!(
@@ -175,31 +164,13 @@ fn vjp_and_jvp_satisfy_the_dot_product_identity() {
 #[test]
 fn checkpointing_gives_the_same_gradient_as_storing_every_state() {
     let mut c = case(14, 333);
-    let full = rollout_vjp(
-        c.plant.as_mut(),
-        &c.x0,
-        &c.u,
-        &c.theta,
-        &c.y_bar,
-        Some(&c.x_bar),
-        MemoryBudget::StoreAll,
-    )
-    .unwrap();
+    let full = c.vjp(MemoryBudget::StoreAll);
     for budget in [
         MemoryBudget::Auto,
         MemoryBudget::States(5),
         MemoryBudget::States(40),
     ] {
-        let g = rollout_vjp(
-            c.plant.as_mut(),
-            &c.x0,
-            &c.u,
-            &c.theta,
-            &c.y_bar,
-            Some(&c.x_bar),
-            budget,
-        )
-        .unwrap();
+        let g = c.vjp(budget);
         for (a, b) in g
             .u_bar
             .iter()

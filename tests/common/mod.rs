@@ -1,18 +1,18 @@
 //! Shared test helpers: a deterministic generator and random linear plants.
 #![allow(dead_code)]
 
+use diffmpc::control::closed_loop::SplitMix64;
 use diffmpc::linear::LinearPlant;
 
-/// SplitMix64: deterministic, dependency-free random numbers for tests.
+/// Deterministic, dependency-free random numbers for tests (the library's own SplitMix64).
 pub struct Rng(pub u64);
 
 impl Rng {
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        let mut g = SplitMix64(self.0);
+        let v = g.next_u64();
+        self.0 = g.0;
+        v
     }
     /// Uniform in [lo, hi).
     pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
