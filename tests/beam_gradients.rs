@@ -658,3 +658,34 @@ fn a_vjp_served_from_a_kept_frame_equals_a_fresh_one() {
     assert_eq!(a_t, b_t);
     assert_eq!(y_warm, eval(&mut cold, &u, &theta));
 }
+
+#[test]
+fn magnet_maps_reused_across_theta_give_the_results_of_a_fresh_plant() {
+    // The estimator pattern: the same inputs at a new θ every time. The element maps and their
+    // derivatives come from the per-element memo; outputs and gradients must equal those of a
+    // plant that never saw the earlier points, bit for bit.
+    let case = random_case(51, false);
+    let mut reused = BeamlinePlant::from_config(&case.config).unwrap();
+    let dims = reused.dims();
+    let u = reused.nominal_input();
+    let theta0 = reused.nominal_theta();
+    let y_bar: Vec<f64> = (0..dims.ny).map(|i| (i as f64 * 0.71).cos()).collect();
+    for k in 0..40 {
+        let theta: Vec<f64> = theta0
+            .iter()
+            .map(|t| t * (1.0 + 1e-3 * (k % 23) as f64))
+            .collect();
+        let y = eval(&mut reused, &u, &theta);
+        let (mut a_u, mut a_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+        reused
+            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut a_u, &mut a_t)
+            .unwrap();
+        let mut fresh = BeamlinePlant::from_config(&case.config).unwrap();
+        assert_eq!(y, eval(&mut fresh, &u, &theta), "k = {k}");
+        let (mut b_u, mut b_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+        fresh
+            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut b_u, &mut b_t)
+            .unwrap();
+        assert_eq!((a_u, a_t), (b_u, b_t), "k = {k}");
+    }
+}

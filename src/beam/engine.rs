@@ -19,7 +19,9 @@
 //! The forward states of the last [`FRAMES`] distinct (u, θ) are kept, keyed by their exact bits:
 //! an optimiser evaluates h at the N plans of a horizon and then asks for the N VJPs at the same
 //! points, and with the frames the VJP is the reverse sweep alone. A hit returns bit-identical
-//! results to a recomputation (the same code on the same numbers produced the frame).
+//! results to a recomputation (the same code on the same numbers produced the frame). Likewise
+//! each variable element keeps its map and derivative blocks for its last [`MEMO`] distinct
+//! values, so an estimator that revisits the same inputs at a new θ only propagates the beam.
 
 use nalgebra::{SMatrix, SVector};
 
@@ -214,6 +216,20 @@ impl<const N: usize> Plane<N> {
         bar.cov = transpose_times(&m.a, &bar_a, last);
     }
 
+    /// ⟨(Ā, b̄) of `slot`, a derivative already in this plane's blocks⟩.
+    fn slot_dot_blocks(&self, slot: usize, d: &Affine<N>) -> f64 {
+        let bar = &self.slot_bars[slot];
+        let mut acc = 0.0;
+        for i in 0..N {
+            let mut row = bar.b[i] * d.b[i];
+            for j in 0..N {
+                row += bar.a[(i, j)] * d.a[(i, j)];
+            }
+            acc += row;
+        }
+        acc
+    }
+
     /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
     fn slot_dot(&self, slot: usize, d: &Map7) -> f64 {
         let bar = &self.slot_bars[slot];
@@ -351,6 +367,56 @@ struct FrameKeys {
     next: usize,
 }
 
+/// How many distinct value sets of one variable element have their map blocks kept.
+pub const MEMO: usize = 16;
+
+/// A variable element's map blocks (and, once a VJP asked for them, its derivative blocks) for
+/// the last [`MEMO`] distinct values of its varied keys, keyed by their exact bits. An estimator
+/// re-evaluates the same records (same u) at a new θ every iteration: the magnet maps are then
+/// reused and only the beam is propagated again.
+#[derive(Debug, Clone)]
+struct SlotMemo<const NA: usize, const NB: usize> {
+    keys: usize,
+    /// The bits of each entry's first value, scanned first (contiguous, cheap to compare).
+    first: [u64; MEMO],
+    bits: Vec<u64>,
+    valid: [bool; MEMO],
+    maps: Vec<(Affine<NA>, Affine<NB>)>,
+    /// MEMO × keys.
+    derivatives: Vec<(Affine<NA>, Affine<NB>)>,
+    has_derivatives: [bool; MEMO],
+    next: usize,
+}
+
+impl<const NA: usize, const NB: usize> SlotMemo<NA, NB> {
+    fn new(keys: usize) -> Self {
+        SlotMemo {
+            keys,
+            first: [0; MEMO],
+            bits: vec![0; MEMO * keys],
+            valid: [false; MEMO],
+            maps: vec![(Affine::zeros(), Affine::zeros()); MEMO],
+            derivatives: vec![(Affine::zeros(), Affine::zeros()); MEMO * keys],
+            has_derivatives: [false; MEMO],
+            next: 0,
+        }
+    }
+
+    fn holds(&self, e: usize, values: &[f64]) -> bool {
+        let n = self.keys;
+        self.valid[e]
+            && self.bits[e * n..(e + 1) * n]
+                .iter()
+                .zip(values)
+                .all(|(b, v)| *b == v.to_bits())
+    }
+
+    fn find(&self, values: &[f64]) -> Option<usize> {
+        let first = values[0].to_bits();
+        (0..MEMO).find(|&e| self.first[e] == first && self.holds(e, values))
+    }
+}
+
 /// The stage list and its two planes (NB = 0 when the planes are coupled into one).
 #[derive(Debug, Clone)]
 pub struct Engine<const NA: usize, const NB: usize> {
@@ -361,6 +427,9 @@ pub struct Engine<const NA: usize, const NB: usize> {
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
     frames: FrameKeys,
+    memos: Vec<SlotMemo<NA, NB>>,
+    /// The memo entry each frame's variable maps came from (frame-major).
+    frame_entries: Vec<usize>,
     /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
     /// order the covariance never sees the mean, so no output depends on it.
     track_mu: bool,
@@ -373,11 +442,12 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     pub fn new(
         lattice: &Lattice,
         slot_of: &[Option<usize>],
-        slots: usize,
+        slot_keys: &[usize],
         key_len: usize,
         idx_a: [usize; NA],
         idx_b: [usize; NB],
     ) -> Result<Self> {
+        let slots = slot_keys.len();
         let mut engine = Engine {
             stages: vec![],
             a: Plane::new(idx_a),
@@ -390,6 +460,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 valid: [false; FRAMES],
                 next: 0,
             },
+            memos: slot_keys.iter().map(|&k| SlotMemo::new(k)).collect(),
+            frame_entries: vec![0; FRAMES * slots],
             track_mu: lattice
                 .measurements
                 .iter()
@@ -533,6 +605,89 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     pub fn load_beam_everywhere(&mut self, mu7: &Vec7, cov7: &Map7) {
         for f in 0..FRAMES {
             self.load_beam(f, mu7, cov7);
+        }
+    }
+
+    /// Loads `slot`'s map for `values` (its varied keys) into `frame`, from the memo or, on a
+    /// miss, from `build()` (then kept). Returns the memo entry.
+    pub fn load_variable_memo(
+        &mut self,
+        frame: usize,
+        slot: usize,
+        values: &[f64],
+        build: impl FnOnce() -> Map7,
+    ) -> usize {
+        let memo = &mut self.memos[slot];
+        let entry = match memo.find(values) {
+            Some(e) => e,
+            None => {
+                let e = memo.next;
+                memo.next = (e + 1) % MEMO;
+                let r = build();
+                debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
+                memo.maps[e] = (
+                    Affine::extract(&r, &self.a.idx),
+                    Affine::extract(&r, &self.b.idx),
+                );
+                let n = memo.keys;
+                for (b, v) in memo.bits[e * n..(e + 1) * n].iter_mut().zip(values) {
+                    *b = v.to_bits();
+                }
+                memo.first[e] = values[0].to_bits();
+                memo.valid[e] = true;
+                memo.has_derivatives[e] = false;
+                e
+            }
+        };
+        let (ma, mb) = memo.maps[entry];
+        let (sa, sb) = (self.a.slots, self.b.slots);
+        self.a.variable[frame * sa + slot] = ma;
+        self.b.variable[frame * sb + slot] = mb;
+        self.frame_entries[frame * sa + slot] = entry;
+        entry
+    }
+
+    /// After [`Engine::backward`]: each key̅ of `slot` at `values` into `out` (one per varied
+    /// key), from the memo's derivative blocks, or from `derivative(k)` (the 7×7 dR/d(key k)),
+    /// which are then kept.
+    pub fn slot_vjp_memo(
+        &mut self,
+        frame: usize,
+        slot: usize,
+        values: &[f64],
+        mut derivative: impl FnMut(usize) -> Map7,
+        out: &mut [f64],
+    ) {
+        // The entry this frame's map came from, if it still holds these values.
+        let hint = self.frame_entries[frame * self.a.slots + slot];
+        let memo_entry = if self.memos[slot].holds(hint, values) {
+            Some(hint)
+        } else {
+            self.memos[slot].find(values)
+        };
+        if let Some(e) = memo_entry {
+            if !self.memos[slot].has_derivatives[e] {
+                let n = self.memos[slot].keys;
+                for k in 0..n {
+                    let d = derivative(k);
+                    self.memos[slot].derivatives[e * n + k] = (
+                        Affine::extract(&d, &self.a.idx),
+                        Affine::extract(&d, &self.b.idx),
+                    );
+                }
+                self.memos[slot].has_derivatives[e] = true;
+            }
+            let memo = &self.memos[slot];
+            let n = memo.keys;
+            for (k, o) in out.iter_mut().enumerate().take(n) {
+                let (da, db) = &memo.derivatives[e * n + k];
+                *o = self.a.slot_dot_blocks(slot, da) + self.b.slot_dot_blocks(slot, db);
+            }
+        } else {
+            for (k, o) in out.iter_mut().enumerate() {
+                let d = derivative(k);
+                *o = self.slot_vjp(slot, &d);
+            }
         }
     }
 

@@ -83,6 +83,9 @@ pub struct BeamlinePlant {
     propagation: Propagation,
     // Scratch, sized once.
     key: Vec<f64>,
+    /// One slot's varied values; one slot's key bars.
+    values: Vec<f64>,
+    bars: Vec<f64>,
     r_dots: Vec<Option<Map7>>,
     derivatives: Vec<Map7>,
     unit: Vec<f64>,
@@ -133,12 +136,13 @@ impl BeamlinePlant {
             named.element.optics().couples_planes(&varied)
         });
         let n = slots.len();
+        let slot_keys: Vec<usize> = slots.iter().map(|s| s.keys.len()).collect();
         let key_len = lattice.inputs.len() + lattice.parameters.len();
         let mut propagation = if coupled {
             Propagation::Coupled(Engine::new(
                 &lattice,
                 &slot_of,
-                n,
+                &slot_keys,
                 key_len,
                 [0, 1, 2, 3, 5],
                 [],
@@ -147,7 +151,7 @@ impl BeamlinePlant {
             Propagation::Planes(Engine::new(
                 &lattice,
                 &slot_of,
-                n,
+                &slot_keys,
                 key_len,
                 [0, 1, 5],
                 [2, 3],
@@ -176,6 +180,8 @@ impl BeamlinePlant {
             nominal_theta,
             beam_check,
             key: Vec::with_capacity(key_len),
+            values: Vec::with_capacity(slot_keys.iter().copied().max().unwrap_or(0)),
+            bars: vec![0.0; slot_keys.iter().copied().max().unwrap_or(0)],
             r_dots: vec![None; n],
             derivatives: vec![Map7::zeros(); pairs],
             unit: vec![0.0; lattice.measurements.len()],
@@ -251,8 +257,13 @@ impl BeamlinePlant {
                     key.name()
                 )));
             }
-            let r = optics.map(&self.lattice.rel);
-            with_engine!(&mut self.propagation, e => e.load_variable(frame, s, &r));
+            self.values.clear();
+            self.values
+                .extend(slot.keys.iter().map(|&(_, source)| source.read(u, theta)));
+            let rel = &self.lattice.rel;
+            with_engine!(&mut self.propagation, e => {
+                e.load_variable_memo(frame, s, &self.values, || optics.map(rel));
+            });
         }
         if !self.beam_keys.is_empty() {
             for &(key, source) in &self.beam_keys {
@@ -298,16 +309,31 @@ impl BeamlinePlant {
         let mut pair = 0;
         for (s, slot) in self.slots.iter().enumerate() {
             let optics = self.lattice.elements[slot.element].element.optics();
-            for &(key, source) in &slot.keys {
-                let bar = if precomputed {
-                    with_engine!(&self.propagation, e => e.slot_vjp(s, &self.derivatives[pair]))
-                } else {
-                    let d = optics.map_derivative(&rel, key);
-                    with_engine!(&self.propagation, e => e.slot_vjp(s, &d))
-                };
-                pair += 1;
-                write(source, bar, u_bar, theta_bar);
+            let n = slot.keys.len();
+            if precomputed {
+                for (k, &(_, source)) in slot.keys.iter().enumerate() {
+                    let d = &self.derivatives[pair + k];
+                    let bar = with_engine!(&self.propagation, e => e.slot_vjp(s, d));
+                    write(source, bar, u_bar, theta_bar);
+                }
+            } else {
+                // The element's values are those of this call (written by `prepare`).
+                self.values.clear();
+                self.values
+                    .extend(slot.keys.iter().map(|&(key, _)| optics.get(key)));
+                let keys = &slot.keys;
+                with_engine!(&mut self.propagation, e => e.slot_vjp_memo(
+                    frame,
+                    s,
+                    &self.values,
+                    |k| optics.map_derivative(&rel, keys[k].0),
+                    &mut self.bars[..n],
+                ));
+                for (k, &(_, source)) in slot.keys.iter().enumerate() {
+                    write(source, self.bars[k], u_bar, theta_bar);
+                }
             }
+            pair += n;
         }
         for &(key, source) in &self.beam_keys {
             let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
