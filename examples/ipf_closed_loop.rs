@@ -212,7 +212,7 @@ fn main() -> Result<()> {
             .map(|s| format!("{:.1e}", s.theta_error))
             .collect();
         println!(
-            "{:<8} | {:>22} | {:>22.4} mm | {}",
+            "{:<8} | {:>22} | {:>22.3e} mm | {}",
             variant.name(),
             first_feasible_step(run).map_or("never".into(), |t| t.to_string()),
             terminal_error_mm(run),
