@@ -364,10 +364,7 @@ pub unsafe extern "C" fn dmpc_rollout(
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
         let steps = steps_of(dims, u_seq)?;
-        y_seq.expect(
-            steps * dims.ny,
-            &format!("{steps} steps × ny = {}", dims.ny),
-        )?;
+        y_seq.expect(steps * dims.ny, "steps × ny")?;
         if let Some(x_final) = &x_final {
             x_final.expect(dims.nx, "nx of the plant")?;
         }
