@@ -332,8 +332,8 @@ typedef struct DmpcMpcOptions {
  * `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
  * length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
  * by the term's weight. Return 0 on success; any other value fails the solve with
- * `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; must not call back
- * into that controller.
+ * `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; a call from it back
+ * into that controller fails with `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking).
  */
 typedef int (*DmpcCustomTermFn)(const double *y, size_t ny, const double *u, size_t nu, size_t horizon, double *y_bar, double *u_bar, double *loss, void *user_data);
 
@@ -766,7 +766,8 @@ enum DmpcStatus dmpc_gradient(const struct DmpcPlant *p, const double *x0, size_
 /**
  * Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long plant
  * operations (a fluid control step, a warm-up). It is called from the thread running the plant,
- * never concurrently for one plant, and must not call back into this plant. Controllers and
+ * never concurrently for one plant; a call from it back into the same handle fails with
+ * `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking). Controllers and
  * estimators created afterwards from this plant inherit it (they copy the plant). `user_data`
  * is passed back unchanged and must stay valid while any of them may call it.
  *

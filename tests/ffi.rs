@@ -1246,3 +1246,67 @@ fn a_panic_inside_a_controller_poisons_the_controller_but_not_its_plant() {
         dmpc_plant_free(p);
     }
 }
+
+struct Reentry {
+    plant: *const DmpcPlant,
+    inner: Option<DmpcStatus>,
+    message: String,
+}
+
+unsafe extern "C" fn call_back_into_the_plant(_fraction: f64, user_data: *mut c_void) -> c_int {
+    let reentry = unsafe { &mut *(user_data as *mut Reentry) };
+    let mut dims = DmpcDims::default();
+    reentry.inner = Some(unsafe { dmpc_plant_dims(reentry.plant, &mut dims) });
+    reentry.message = last_error();
+    1
+}
+
+#[test]
+fn a_callback_calling_back_into_its_own_handle_is_refused_not_deadlocked() {
+    let p = DmpcPlant::into_raw(Box::new(Hostile { progress: None }));
+    let mut reentry = Reentry {
+        plant: p,
+        inner: None,
+        message: String::new(),
+    };
+    let user_data = &mut reentry as *mut Reentry as *mut c_void;
+    assert_eq!(
+        unsafe { dmpc_plant_set_progress(p, Some(call_back_into_the_plant), user_data) },
+        DMPC_OK
+    );
+    let mut u_bar = [0.0];
+    let status = unsafe {
+        dmpc_gradient(
+            p,
+            null(),
+            0,
+            [-1.0].as_ptr(),
+            1,
+            [1.0].as_ptr(),
+            1,
+            [1.0].as_ptr(),
+            1,
+            null(),
+            0,
+            u_bar.as_mut_ptr(),
+            1,
+            null_mut(),
+            0,
+            null_mut(),
+            0,
+        )
+    };
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    assert_eq!(reentry.inner, Some(DMPC_ERROR_INVALID_ARGUMENT));
+    assert!(
+        reentry
+            .message
+            .contains("re-entrant call: the plant handle is busy"),
+        "{}",
+        reentry.message
+    );
+    // After the outer call the handle is free again, from this thread and others.
+    let mut dims = DmpcDims::default();
+    assert_eq!(unsafe { dmpc_plant_dims(p, &mut dims) }, DMPC_OK);
+    unsafe { dmpc_plant_free(p) };
+}

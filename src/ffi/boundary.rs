@@ -11,6 +11,7 @@
 use std::cell::{Cell, RefCell};
 use std::ffi::{c_char, CStr};
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use crate::error::Error;
@@ -59,6 +60,12 @@ thread_local! {
     static LAST_ERROR: RefCell<String> = const { RefCell::new(String::new()) };
     /// The entry point running on this thread, named in poisoned-handle messages.
     static CURRENT_CALL: Cell<&'static str> = const { Cell::new("") };
+    /// Its address identifies the thread (non-zero, unique among live threads).
+    static THREAD_MARKER: u8 = const { 0 };
+}
+
+fn thread_marker() -> usize {
+    THREAD_MARKER.with(|m| m as *const u8 as usize)
 }
 
 fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
@@ -126,12 +133,16 @@ pub struct Handle<T> {
     poisoned_by: OnceLock<&'static str>,
     /// `"plant"`, `"mpc"`, `"estimator"`: names the handle in messages.
     kind: &'static str,
+    /// The thread holding the lock (0 if none): a callback calling back into the handle it was
+    /// called from would deadlock on the mutex, so that is refused instead.
+    owner: AtomicUsize,
 }
 
 /// A locked handle; records which call poisoned it if a panic unwinds through it.
 pub struct Locked<'a, T> {
     guard: MutexGuard<'a, T>,
     poisoned_by: &'a OnceLock<&'static str>,
+    owner: &'a AtomicUsize,
 }
 
 impl<T> Drop for Locked<'_, T> {
@@ -139,6 +150,7 @@ impl<T> Drop for Locked<'_, T> {
         if std::thread::panicking() {
             let _ = self.poisoned_by.set(CURRENT_CALL.with(|c| c.get()));
         }
+        self.owner.store(0, Ordering::Release);
     }
 }
 
@@ -161,16 +173,29 @@ impl<T> Handle<T> {
             inner: Mutex::new(value),
             poisoned_by: OnceLock::new(),
             kind,
+            owner: AtomicUsize::new(0),
         }
     }
 
     /// Exclusive access for the duration of one call (callers on other threads wait).
     pub fn lock(&self) -> FfiResult<Locked<'_, T>> {
+        let me = thread_marker();
+        if self.owner.load(Ordering::Acquire) == me {
+            return Err(Failure::invalid(format!(
+                "re-entrant call: the {} handle is busy in a call on this thread (a callback \
+                 must not call back into the handle that invoked it)",
+                self.kind
+            )));
+        }
         match self.inner.lock() {
-            Ok(guard) => Ok(Locked {
-                guard,
-                poisoned_by: &self.poisoned_by,
-            }),
+            Ok(guard) => {
+                self.owner.store(me, Ordering::Release);
+                Ok(Locked {
+                    guard,
+                    poisoned_by: &self.poisoned_by,
+                    owner: &self.owner,
+                })
+            }
             Err(_) => Err(Failure::new(
                 DmpcStatus::DMPC_ERROR_POISONED,
                 format!(

@@ -144,8 +144,8 @@ impl DmpcMpcOptions {
 /// `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
 /// length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
 /// by the term's weight. Return 0 on success; any other value fails the solve with
-/// `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; must not call back
-/// into that controller.
+/// `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; a call from it back
+/// into that controller fails with `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking).
 pub type DmpcCustomTermFn = Option<
     unsafe extern "C" fn(
         y: *const f64,

@@ -459,7 +459,8 @@ pub unsafe extern "C" fn dmpc_gradient(
 
 /// Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long plant
 /// operations (a fluid control step, a warm-up). It is called from the thread running the plant,
-/// never concurrently for one plant, and must not call back into this plant. Controllers and
+/// never concurrently for one plant; a call from it back into the same handle fails with
+/// `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking). Controllers and
 /// estimators created afterwards from this plant inherit it (they copy the plant). `user_data`
 /// is passed back unchanged and must stay valid while any of them may call it.
 ///
