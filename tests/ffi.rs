@@ -1310,3 +1310,85 @@ fn a_callback_calling_back_into_its_own_handle_is_refused_not_deadlocked() {
     assert_eq!(unsafe { dmpc_plant_dims(p, &mut dims) }, DMPC_OK);
     unsafe { dmpc_plant_free(p) };
 }
+
+struct Fractions {
+    seen: Vec<f64>,
+    stop_after: usize,
+}
+
+unsafe extern "C" fn record_fraction(fraction: f64, user_data: *mut c_void) -> c_int {
+    let fractions = unsafe { &mut *(user_data as *mut Fractions) };
+    fractions.seen.push(fraction);
+    (fractions.seen.len() < fractions.stop_after) as c_int
+}
+
+/// The progress callback reaches a real long-running plant: the swimmer's warm-up reports its
+/// progress through the C function pointer, and a 0 return cancels it.
+#[test]
+fn the_swimmer_warm_up_reports_progress_and_can_be_cancelled_through_the_abi() {
+    let name = CString::new("swimmer-small").unwrap();
+    let mut p = null_mut();
+    let status = unsafe { dmpc_plant_create_default(name.as_ptr(), &mut p) };
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    let mut dims = DmpcDims::default();
+    assert_eq!(unsafe { dmpc_plant_dims(p, &mut dims) }, DMPC_OK);
+    assert!(dims.nx > 0);
+    let mut layout_len = 0usize;
+    assert_eq!(
+        unsafe { dmpc_plant_state_layout(p, null_mut(), 0, &mut layout_len) },
+        DMPC_OK
+    );
+    assert!(layout_len > 0);
+
+    let mut cancel = Fractions {
+        seen: vec![],
+        stop_after: 1,
+    };
+    let user_data = &mut cancel as *mut Fractions as *mut c_void;
+    assert_eq!(
+        unsafe { dmpc_plant_set_progress(p, Some(record_fraction), user_data) },
+        DMPC_OK
+    );
+    let mut x = vec![0.0; dims.nx];
+    let status = unsafe { dmpc_plant_get_state(p, x.as_mut_ptr(), dims.nx) };
+    expect_error(status, DMPC_ERROR_CANCELLED, "dmpc_plant_get_state");
+    assert_eq!(
+        cancel.seen.len(),
+        1,
+        "the plant stopped at the first report"
+    );
+
+    let mut run = Fractions {
+        seen: vec![],
+        stop_after: usize::MAX,
+    };
+    let user_data = &mut run as *mut Fractions as *mut c_void;
+    assert_eq!(
+        unsafe { dmpc_plant_set_progress(p, Some(record_fraction), user_data) },
+        DMPC_OK
+    );
+    let status = unsafe { dmpc_plant_get_state(p, x.as_mut_ptr(), dims.nx) };
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    assert!(!run.seen.is_empty());
+    assert!(
+        run.seen.windows(2).all(|w| w[0] <= w[1]),
+        "fractions are monotone"
+    );
+    assert!(run.seen.iter().all(|f| (0.0..=1.0).contains(f)));
+    // The state round-trips exactly.
+    assert_eq!(
+        unsafe { dmpc_plant_set_state(p, x.as_ptr(), dims.nx) },
+        DMPC_OK
+    );
+    let mut back = vec![0.0; dims.nx];
+    assert_eq!(
+        unsafe { dmpc_plant_get_state(p, back.as_mut_ptr(), dims.nx) },
+        DMPC_OK
+    );
+    assert_eq!(back, x);
+    assert_eq!(
+        unsafe { dmpc_plant_set_progress(p, None, null_mut()) },
+        DMPC_OK
+    );
+    unsafe { dmpc_plant_free(p) };
+}

@@ -131,3 +131,19 @@ def test_estimator_reparameterisation_prior_and_standard_errors(plant):
 def test_version_and_abi():
     assert diffmpc.version().count(".") == 2
     assert diffmpc.abi_version() == 0
+
+
+def test_a_python_progress_callback_sees_and_can_cancel_the_swimmer_warm_up():
+    swimmer = diffmpc.Plant.default("swimmer-small")
+    seen = []
+    swimmer.set_progress(lambda fraction: seen.append(fraction) or False)  # stop at once
+    with pytest.raises(diffmpc.DiffmpcError) as e:
+        swimmer.state
+    assert e.value.status == diffmpc.DMPC_ERROR_CANCELLED
+    assert len(seen) == 1 and 0.0 <= seen[0] <= 1.0
+    # An exception inside the callback cancels too (it cannot cross the C frames).
+    swimmer.set_progress(lambda fraction: 1 / 0)
+    with pytest.raises(diffmpc.DiffmpcError, match="cancel"):
+        swimmer.state
+    swimmer.set_progress(None)
+    swimmer.close()
