@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use diffmpc::fluid::advection::{advect, advect_vjp, Scheme};
+use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use diffmpc::fluid::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use diffmpc::fluid::gait::{Gait, Kinematics};
 use diffmpc::fluid::grid::Grid;
@@ -65,11 +65,11 @@ fn advection_adjoint_satisfies_the_dot_product_identity_for_every_scheme() {
         let (dx, dy) = (dual(&ux, &vx), dual(&uy, &vy));
         let mut ox = vec![Dual::default(); g.cells()];
         let mut oy = vec![Dual::default(); g.cells()];
-        advect(&g, scheme, dt, &dx, &dy, scale, &mut ox, &mut oy);
+        advect(&g, scheme, dt, &dx, &dy, scale, &mut ox, &mut oy, &mut AdvectionScratch::new(&g));
         let lhs = dot(&wx, &tangent(&ox)) + dot(&wy, &tangent(&oy));
         let mut bx = vec![0.0; g.cells()];
         let mut by = vec![0.0; g.cells()];
-        advect_vjp(&g, scheme, dt, &ux, &uy, scale, &wx, &wy, &mut bx, &mut by);
+        advect_vjp(&g, scheme, dt, &ux, &uy, scale, &wx, &wy, &mut bx, &mut by, &mut AdvectionScratch::new(&g));
         assert_identity(&format!("advection {scheme:?}"), lhs, dot(&bx, &vx) + dot(&by, &vy));
     }
 }
@@ -82,12 +82,12 @@ fn central_advection_adjoint_matches_central_differences() {
     let objective = |ux: &[f64], uy: &[f64]| {
         let mut ox = vec![0.0; g.cells()];
         let mut oy = vec![0.0; g.cells()];
-        advect(&g, Scheme::Central, 0.01, ux, uy, 1.0, &mut ox, &mut oy);
+        advect(&g, Scheme::Central, 0.01, ux, uy, 1.0, &mut ox, &mut oy, &mut AdvectionScratch::new(&g));
         dot(&wx, &ox) + dot(&wy, &oy)
     };
     let mut bx = vec![0.0; g.cells()];
     let mut by = vec![0.0; g.cells()];
-    advect_vjp(&g, Scheme::Central, 0.01, &ux, &uy, 1.0, &wx, &wy, &mut bx, &mut by);
+    advect_vjp(&g, Scheme::Central, 0.01, &ux, &uy, 1.0, &wx, &wy, &mut bx, &mut by, &mut AdvectionScratch::new(&g));
     // Central advection is quadratic, so central differences are exact up to round-off.
     let eps = 1e-4;
     for k in [0, 17, 45, 160, 319] {

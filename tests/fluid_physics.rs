@@ -199,7 +199,7 @@ fn predictor_field(solver: &mut Solver<f64>, s: &SolverState<f64>, controls: &St
             uy[i * n + j] = s.uy[i * n + j] - (s.p[i * n + g.jp(j)] - c) / g.h;
         }
     }
-    diffmpc::fluid::advection::advect(&g, solver.config.advection, dt, &s.ux, &s.uy, dt, &mut ux, &mut uy);
+    diffmpc::fluid::advection::advect(&g, solver.config.advection, dt, &s.ux, &s.uy, dt, &mut ux, &mut uy, &mut diffmpc::fluid::advection::AdvectionScratch::new(&g));
     let mut scratch = diffmpc::fluid::rheology::ViscousScratch::new(&g, &controls.rheology);
     diffmpc::fluid::rheology::viscous(&g, &controls.rheology, &s.ux, &s.uy, dt, &mut ux, &mut uy, &mut scratch);
     (ux, uy)

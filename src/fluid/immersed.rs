@@ -31,6 +31,10 @@ pub struct Stencil<T> {
     /// Displacements x_i − X, y_j − Y (values; for the cut-off and the adjoint).
     pub dx: [f64; STENCIL],
     pub dy: [f64; STENCIL],
+    /// For each a, the points b in lo[a]..hi[a] lie inside the cut-off disc (dy is monotone in b,
+    /// so they are contiguous).
+    pub lo: [u8; STENCIL],
+    pub hi: [u8; STENCIL],
 }
 
 impl<T: Real> Default for Stencil<T> {
@@ -42,6 +46,8 @@ impl<T: Real> Default for Stencil<T> {
             wy: [T::default(); STENCIL],
             dx: [0.0; STENCIL],
             dy: [0.0; STENCIL],
+            lo: [0; STENCIL],
+            hi: [0; STENCIL],
         }
     }
 }
@@ -49,12 +55,8 @@ impl<T: Real> Default for Stencil<T> {
 /// Staggering offsets (in cells) of u_x and u_y.
 pub const OFFSETS: [(f64, f64); 2] = [(1.0, 0.5), (0.5, 1.0)];
 
-/// The Gaussian of width h.
-#[inline(always)]
-fn gaussian<T: Real>(d: T, h: f64) -> T {
-    let r = d / h;
-    (r * r * -0.5).exp() * (1.0 / (h * (2.0 * std::f64::consts::PI).sqrt()))
-}
+/// e^{-1}, the ratio of successive Gaussian recurrence factors.
+const INV_E: f64 = 0.36787944117144233;
 
 /// One axis of the stencil: indices, weights and displacements for a marker coordinate.
 #[inline(always)]
@@ -70,12 +72,19 @@ fn axis<T: Real>(
 ) {
     let wrapped = coordinate - length * (coordinate.value() / length).floor();
     let first = (wrapped.value() / h - offset).floor() as isize - (STENCIL as isize / 2 - 1);
+    // φ at equally spaced points by recurrence (two exponentials instead of sixteen):
+    // with r_a = d_a/h, φ_{a+1} = φ_a·q_a, q_a = exp(−r_a − ½), q_{a+1} = q_a/e.
+    let r0 = (wrapped * -1.0 + (first as f64 + offset) * h) / h;
+    let mut w = (r0 * r0 * -0.5).exp() * (1.0 / (h * (2.0 * std::f64::consts::PI).sqrt()));
+    let mut q = (r0 * -1.0 - 0.5).exp();
+    let mut ii = first.rem_euclid(cells as isize) as usize;
     for a in 0..STENCIL {
-        let ii = first + a as isize;
-        let d = wrapped * -1.0 + (ii as f64 + offset) * h;
-        index[a] = ii.rem_euclid(cells as isize) as usize;
-        weight[a] = gaussian(d, h);
-        displacement[a] = d.value();
+        index[a] = ii;
+        ii = if ii + 1 == cells { 0 } else { ii + 1 };
+        weight[a] = w;
+        displacement[a] = (r0.value() + a as f64) * h;
+        w *= q;
+        q = q * INV_E;
     }
 }
 
@@ -85,7 +94,27 @@ impl<T: Real> Stencil<T> {
         let mut s = Stencil::default();
         axis(x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx);
         axis(y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy);
+        let radius2 = (CUTOFF_CELLS * grid.h) * (CUTOFF_CELLS * grid.h);
+        for a in 0..STENCIL {
+            let room = radius2 - s.dx[a] * s.dx[a];
+            let mut lo = STENCIL;
+            let mut hi = 0;
+            for b in 0..STENCIL {
+                if s.dy[b] * s.dy[b] <= room {
+                    lo = lo.min(b);
+                    hi = b + 1;
+                }
+            }
+            s.lo[a] = lo.min(hi) as u8;
+            s.hi[a] = hi as u8;
+        }
         s
+    }
+
+    /// The points b of row a inside the cut-off.
+    #[inline(always)]
+    pub fn range(&self, a: usize) -> std::ops::Range<usize> {
+        self.lo[a] as usize..self.hi[a] as usize
     }
 
     /// Whether point (a, b) is inside the cut-off radius.
@@ -173,15 +202,13 @@ impl<T: Real> ForcingWork<T> {
 
 /// ũ at one marker from a stencil.
 #[inline(always)]
-fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64, radius2: f64) -> T {
+fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64) -> T {
     let mut acc = T::cst(0.0);
     for a in 0..STENCIL {
         let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
         let mut line = T::cst(0.0);
-        for b in 0..STENCIL {
-            if s.inside(a, b, radius2) {
-                line += row[s.j[b]] * s.wy[b];
-            }
+        for b in s.range(a) {
+            line += row[s.j[b]] * s.wy[b];
         }
         acc += line * s.wx[a];
     }
@@ -190,14 +217,12 @@ fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64, rad
 
 /// field += coefficient · φ(x − X)φ(y − Y) over the stencil.
 #[inline(always)]
-fn spread_one<T: Real>(field: &mut [T], s: &Stencil<T>, ny: usize, coefficient: T, radius2: f64) {
+fn spread_one<T: Real>(field: &mut [T], s: &Stencil<T>, ny: usize, coefficient: T) {
     for a in 0..STENCIL {
         let wa = s.wx[a] * coefficient;
         let row = &mut field[s.i[a] * ny..(s.i[a] + 1) * ny];
-        for b in 0..STENCIL {
-            if s.inside(a, b, radius2) {
-                row[s.j[b]] += wa * s.wy[b];
-            }
+        for b in s.range(a) {
+            row[s.j[b]] += wa * s.wy[b];
         }
     }
 }
@@ -212,11 +237,10 @@ fn interpolate_component<T: Real>(
     work: &mut ComponentWork<T>,
 ) {
     let h = grid.h;
-    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
     let velocity = markers.velocity(component);
     for l in 0..markers.len() {
         let s = Stencil::new(grid, component, markers.x[l], markers.y[l]);
-        let u = interpolate_one(field, &s, grid.ny, h * h, radius2);
+        let u = interpolate_one(field, &s, grid.ny, h * h);
         work.stencils[l] = s;
         work.interpolated[l] = u;
         work.force[l] = (velocity[l] - u) / dt;
@@ -232,12 +256,11 @@ fn spread_component<T: Real>(
     work: &ComponentWork<T>,
 ) {
     let h = grid.h;
-    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
     // The radial 1-D-normalised kernel is h√(2π) times the separable 2-D one.
     let spread_scale = dt * h * (2.0 * std::f64::consts::PI).sqrt();
     for l in 0..markers.len() {
         let coefficient = work.force[l] * (markers.ds[l] * spread_scale);
-        spread_one(field, &work.stencils[l], grid.ny, coefficient, radius2);
+        spread_one(field, &work.stencils[l], grid.ny, coefficient);
     }
 }
 
@@ -356,7 +379,6 @@ fn force_component_vjp(
     let h = grid.h;
     let ny = grid.ny;
     let inv_h2 = 1.0 / (h * h);
-    let radius2 = (CUTOFF_CELLS * h) * (CUTOFF_CELLS * h);
     let spread_scale = dt * h * (2.0 * std::f64::consts::PI).sqrt();
     let velocity = markers.velocity(component);
     let (f_bar, p_osc_bar) = forces_bar;
@@ -369,12 +391,10 @@ fn force_component_vjp(
         for a in 0..STENCIL {
             let row = &field_bar[s.i[a] * ny..(s.i[a] + 1) * ny];
             let (mut line, mut line_dy) = (0.0, 0.0);
-            for b in 0..STENCIL {
-                if s.inside(a, b, radius2) {
-                    let v = row[s.j[b]] * s.wy[b];
-                    line += v;
-                    line_dy += v * s.dy[b];
-                }
+            for b in s.range(a) {
+                let v = row[s.j[b]] * s.wy[b];
+                line += v;
+                line_dy += v * s.dy[b];
             }
             sum += line * s.wx[a];
             sum_dx += line * s.wx[a] * s.dx[a];
@@ -400,13 +420,11 @@ fn force_component_vjp(
             let row_bar = &mut field_bar[s.i[a] * ny..(s.i[a] + 1) * ny];
             let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
             let (mut line, mut line_dy) = (0.0, 0.0);
-            for b in 0..STENCIL {
-                if s.inside(a, b, radius2) {
-                    row_bar[s.j[b]] += wa * s.wy[b];
-                    let v = row[s.j[b]] * s.wy[b];
-                    line += v;
-                    line_dy += v * s.dy[b];
-                }
+            for b in s.range(a) {
+                row_bar[s.j[b]] += wa * s.wy[b];
+                let v = row[s.j[b]] * s.wy[b];
+                line += v;
+                line_dy += v * s.dy[b];
             }
             sum_dx += line * s.wx[a] * s.dx[a];
             sum_dy += line_dy * s.wx[a];

@@ -66,8 +66,64 @@ pub fn run<T: Real>(
     Ok(means)
 }
 
+/// u* of recently run steps, keyed by step index, so a step's adjoint need not recompute its
+/// explicit terms. It keeps the highest indices (the reverse sweep consumes from the top) and
+/// drops an entry once used; recomputed steps are bitwise identical, so any entry is exact.
+struct PredictorCache {
+    entries: Vec<(usize, Vec<f64>, Vec<f64>)>,
+    spare: Vec<(Vec<f64>, Vec<f64>)>,
+    capacity: usize,
+}
+
+impl PredictorCache {
+    fn new(capacity: usize) -> Self {
+        PredictorCache {
+            entries: Vec::with_capacity(capacity),
+            spare: Vec::new(),
+            capacity,
+        }
+    }
+
+    /// A buffer pair for step `index`, or None if every held entry is more urgent.
+    fn slot(&mut self, index: usize, cells: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+        if let Some(k) = self.entries.iter().position(|e| e.0 == index) {
+            let (_, x, y) = self.entries.swap_remove(k);
+            return Some((x, y));
+        }
+        if self.entries.len() >= self.capacity {
+            let (k, lowest) = self
+                .entries
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, e)| e.0)
+                .map(|(k, e)| (k, e.0))?;
+            if lowest > index {
+                return None;
+            }
+            let (_, x, y) = self.entries.swap_remove(k);
+            return Some((x, y));
+        }
+        Some(self.spare.pop().unwrap_or_else(|| (vec![0.0; cells], vec![0.0; cells])))
+    }
+
+    fn store(&mut self, index: usize, buffers: (Vec<f64>, Vec<f64>)) {
+        self.entries.push((index, buffers.0, buffers.1));
+    }
+
+    fn take(&mut self, index: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+        let k = self.entries.iter().position(|e| e.0 == index)?;
+        let (_, x, y) = self.entries.swap_remove(k);
+        Some((x, y))
+    }
+
+    fn release(&mut self, buffers: (Vec<f64>, Vec<f64>)) {
+        self.spare.push(buffers);
+    }
+}
+
 /// The reverse sweep's chain: forward is one solver step, backward one step's adjoint.
 struct Chain<'a> {
+    cache: PredictorCache,
     solver: &'a mut Solver<f64>,
     controls: &'a StepControls<f64>,
     plan: RunPlan,
@@ -87,9 +143,18 @@ impl Chain<'_> {
 }
 
 impl ReverseSweep<SolverState<f64>> for Chain<'_> {
-    fn forward(&mut self, _index: usize, state: &SolverState<f64>, next: &mut SolverState<f64>) -> Result<()> {
+    fn forward(&mut self, index: usize, state: &SolverState<f64>, next: &mut SolverState<f64>) -> Result<()> {
         self.tick()?;
-        self.solver.step(state, self.controls, next).map(|_| ())
+        match self.cache.slot(index, state.ux.len()) {
+            Some((mut x, mut y)) => {
+                let r = self
+                    .solver
+                    .step_keeping_predictor(state, self.controls, next, Some((&mut x, &mut y)));
+                self.cache.store(index, (x, y));
+                r.map(|_| ())
+            }
+            None => self.solver.step(state, self.controls, next).map(|_| ()),
+        }
     }
 
     fn backward(&mut self, index: usize, state: &SolverState<f64>) -> Result<()> {
@@ -99,8 +164,23 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
         } else {
             Forces::default()
         };
-        self.solver
-            .step_vjp(state, self.controls, forces_bar, &mut self.adjoint, &mut self.controls_bar)
+        match self.cache.take(index) {
+            Some(buffers) => {
+                let r = self.solver.step_vjp_with_predictor(
+                    state,
+                    self.controls,
+                    Some((&buffers.0, &buffers.1)),
+                    forces_bar,
+                    &mut self.adjoint,
+                    &mut self.controls_bar,
+                );
+                self.cache.release(buffers);
+                r
+            }
+            None => self
+                .solver
+                .step_vjp(state, self.controls, forces_bar, &mut self.adjoint, &mut self.controls_bar),
+        }
     }
 }
 
@@ -118,7 +198,10 @@ pub fn run_vjp(
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     let weight = 1.0 / plan.window_len().max(1) as f64;
+    // About one checkpoint segment of u* fields: ≈ √steps entries of two fields each.
+    let capacity = (plan.steps as f64).sqrt().ceil() as usize + 2;
     let mut chain = Chain {
+        cache: PredictorCache::new(capacity),
         solver,
         controls,
         plan,

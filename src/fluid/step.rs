@@ -9,7 +9,7 @@
 
 use std::sync::Arc;
 
-use super::advection::{advect, advect_vjp, Scheme};
+use super::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use super::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use super::gait::{Gait, Kinematics};
 use super::grid::{divergence_part, par_rows2, row_sums, Grid};
@@ -144,6 +144,7 @@ pub struct Solver<T: Real> {
     pub config: Arc<SolverConfig>,
     projection: Projection,
     viscous: ViscousScratch<T>,
+    advection: AdvectionScratch<T>,
     forcing: ForcingWork<T>,
     markers: Markers<T>,
     rows: Vec<[f64; 5]>,
@@ -158,6 +159,7 @@ struct AdjointScratch {
     bar_x: Vec<f64>,
     bar_y: Vec<f64>,
     divergence: Vec<f64>,
+    advection: AdvectionScratch<f64>,
     forcing_bar: ForcingBarWork,
     markers_bar: MarkersBar,
     viscous: ViscousScratch<f64>,
@@ -170,6 +172,7 @@ impl<T: Real> Solver<T> {
         Solver {
             projection: Projection::new(&grid),
             viscous: ViscousScratch::new(&grid, rheology),
+            advection: AdvectionScratch::new(&grid),
             forcing: ForcingWork::new(count),
             markers: Markers::new(count),
             rows: vec![[0.0; 5]; grid.nx],
@@ -230,7 +233,7 @@ impl<T: Real> Solver<T> {
                 oy[j] = uy[i * n + j] - (p[i * n + g.jp(j)] - c) * inv_h;
             }
         });
-        advect(&g, config.advection, dt, ux, uy, dt, out_x, out_y);
+        advect(&g, config.advection, dt, ux, uy, dt, out_x, out_y, &mut self.advection);
         viscous(&g, rheology, ux, uy, dt, out_x, out_y, &mut self.viscous);
     }
 
@@ -241,11 +244,27 @@ impl<T: Real> Solver<T> {
         controls: &StepControls<T>,
         next: &mut SolverState<T>,
     ) -> Result<StepRecord<T>> {
+        self.step_keeping_predictor(state, controls, next, None)
+    }
+
+    /// [`Solver::step`], also copying u* (the input of the forcing) into `predictor`, which lets
+    /// the adjoint of this step skip recomputing it.
+    pub fn step_keeping_predictor(
+        &mut self,
+        state: &SolverState<T>,
+        controls: &StepControls<T>,
+        next: &mut SolverState<T>,
+        predictor: Option<(&mut [T], &mut [T])>,
+    ) -> Result<StepRecord<T>> {
         let config = Arc::clone(&self.config);
         let g = config.grid;
         let dt = config.dt;
         let SolverState { ux, uy, p, .. } = next;
         self.predictor(state, &controls.rheology, ux, uy);
+        if let Some((px, py)) = predictor {
+            px.copy_from_slice(ux);
+            py.copy_from_slice(uy);
+        }
         let (pose, _) = self.pose(state, controls);
         let forces = match &config.body {
             Some(body) => {
@@ -358,6 +377,20 @@ impl Solver<f64> {
         adjoint: &mut SolverState<f64>,
         controls_bar: &mut ControlsBar,
     ) -> Result<()> {
+        self.step_vjp_with_predictor(state, controls, None, forces_bar, adjoint, controls_bar)
+    }
+
+    /// [`Solver::step_vjp`] with u* of this step supplied (from
+    /// [`Solver::step_keeping_predictor`]) instead of recomputed.
+    pub fn step_vjp_with_predictor(
+        &mut self,
+        state: &SolverState<f64>,
+        controls: &StepControls<f64>,
+        predictor: Option<(&[f64], &[f64])>,
+        forces_bar: Forces<f64>,
+        adjoint: &mut SolverState<f64>,
+        controls_bar: &mut ControlsBar,
+    ) -> Result<()> {
         let config = Arc::clone(&self.config);
         let g = config.grid;
         let n = g.ny;
@@ -368,16 +401,23 @@ impl Solver<f64> {
             bar_x: vec![0.0; g.cells()],
             bar_y: vec![0.0; g.cells()],
             divergence: vec![0.0; g.cells()],
+            advection: AdvectionScratch::new(&g),
             forcing_bar: ForcingBarWork::new(self.markers.len()),
             markers_bar: MarkersBar::new(self.markers.len()),
             viscous: ViscousScratch::new(&g, &controls.rheology),
         });
         // Forward recomputation up to the forcing's interpolation.
-        self.predictor(state, &controls.rheology, &mut scratch.ustar_x, &mut scratch.ustar_y);
+        let (ustar_x, ustar_y): (&[f64], &[f64]) = match predictor {
+            Some(p) => p,
+            None => {
+                self.predictor(state, &controls.rheology, &mut scratch.ustar_x, &mut scratch.ustar_y);
+                (&scratch.ustar_x, &scratch.ustar_y)
+            }
+        };
         let (pose, _) = self.pose(state, controls);
         if let Some(body) = &config.body {
             place_markers(body, &pose, &mut self.markers);
-            interpolate_markers(&g, &self.markers, dt, &scratch.ustar_x, &scratch.ustar_y, &mut self.forcing);
+            interpolate_markers(&g, &self.markers, dt, ustar_x, ustar_y, &mut self.forcing);
         }
 
         // Station keeping: ū_x ← ū_x − ⟨ū_x⟩.
@@ -408,8 +448,8 @@ impl Solver<f64> {
                 &g,
                 &self.markers,
                 dt,
-                &scratch.ustar_x,
-                &scratch.ustar_y,
+                ustar_x,
+                ustar_y,
                 &self.forcing,
                 forces_bar,
                 &mut adjoint.ux,
@@ -447,6 +487,7 @@ impl Solver<f64> {
             &scratch.bar_y,
             &mut adjoint.ux,
             &mut adjoint.uy,
+            &mut scratch.advection,
         );
         viscous_vjp(
             &g,

@@ -1,0 +1,88 @@
+//! Timing of the swimmer at the paper's 256² resolution: one solver step (forward, adjoint),
+//! a whole 4000-step control step forward, and its gradient with the checkpointed sweep, with
+//! the process's peak memory. `cargo run --release --example swimmer_bench [steps]`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use diffmpc::fluid::immersed::Forces;
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState};
+use diffmpc::fluid::SwimmerPlant;
+use diffmpc::plants::default_config;
+use diffmpc::Plant;
+
+fn peak_rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let control_steps: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let mut config: serde_json::Value = serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
+    config["warmup_periods"] = serde_json::json!(0);
+    let mut plant = SwimmerPlant::from_config(&config).unwrap();
+    let c = plant.config().clone();
+    let grid = c.solver.grid;
+    println!("grid {}x{}, {} markers, {} solver steps per control step, threads {}", grid.nx, grid.ny,
+        c.solver.body.as_ref().unwrap().len(), plant.solver_steps(), rayon::current_num_threads());
+
+    // One solver step, forward and adjoint, from a developed state (200 steps in).
+    let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
+    let u = plant.nominal_input();
+    let controls = diffmpc::fluid::step::StepControls { gait: u.clone(), pitch_continuity: 0.0, rheology: c.rheology };
+    let mut s = SolverState::at_rest(&grid, 1.0, c.centre);
+    let mut next = s.clone();
+    for _ in 0..200 {
+        solver.step(&s, &controls, &mut next).unwrap();
+        std::mem::swap(&mut s, &mut next);
+    }
+    let mut fwd = vec![];
+    for _ in 0..300 {
+        let t = Instant::now();
+        solver.step(&s, &controls, &mut next).unwrap();
+        fwd.push(t.elapsed().as_secs_f64());
+    }
+    let mut adjoint = SolverState::zeros(&grid);
+    let mut cb = ControlsBar::new(u.len());
+    let mut bwd = vec![];
+    for _ in 0..100 {
+        let t = Instant::now();
+        solver.step_vjp(&s, &controls, Forces { fx: 1.0, fy: 0.0, p_osc: 1.0 }, &mut adjoint, &mut cb).unwrap();
+        bwd.push(t.elapsed().as_secs_f64());
+    }
+    println!("solver step forward: median {:.3} ms; adjoint step (incl. its recomputation): median {:.3} ms",
+        1e3 * median(fwd), 1e3 * median(bwd));
+
+    if control_steps == 0 {
+        return;
+    }
+    let x = plant.initial_state().unwrap();
+    let d = plant.dims();
+    let theta = plant.nominal_theta();
+    let mut x_next = vec![0.0; d.nx];
+    let mut y = [0.0; 2];
+    let t = Instant::now();
+    plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
+    let forward = t.elapsed().as_secs_f64();
+    println!("control step forward ({} solver steps): {:.2} s, y = {y:?}; peak RSS {:.0} MiB", plant.solver_steps(), forward, peak_rss_mib());
+    let mut xb = vec![0.0; d.nx];
+    let mut ub = vec![0.0; d.nu];
+    let mut tb = vec![0.0; d.ntheta];
+    let t = Instant::now();
+    plant.step_vjp(&x, &u, &theta, &vec![0.0; d.nx], &[1.0, 0.0], &mut xb, &mut ub, &mut tb).unwrap();
+    let gradient = t.elapsed().as_secs_f64();
+    let stats = plant.last_sweep();
+    println!("control step gradient: {:.2} s = {:.2}x forward; {} states held at peak ({} forward steps); peak RSS {:.0} MiB",
+        gradient, gradient / forward, stats.peak_states, stats.forward_steps, peak_rss_mib());
+}
