@@ -29,18 +29,29 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let control_steps: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
-    let mut config: serde_json::Value = serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
+    let mut config: serde_json::Value =
+        serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
     config["warmup_periods"] = serde_json::json!(0);
     let mut plant = SwimmerPlant::from_config(&config).unwrap();
     let c = plant.config().clone();
     let grid = c.solver.grid;
-    println!("grid {}x{}, {} markers, {} solver steps per control step, threads {}", grid.nx, grid.ny,
-        c.solver.body.as_ref().unwrap().len(), plant.solver_steps(), rayon::current_num_threads());
+    println!(
+        "grid {}x{}, {} markers, {} solver steps per control step, threads {}",
+        grid.nx,
+        grid.ny,
+        c.solver.body.as_ref().unwrap().len(),
+        plant.solver_steps(),
+        rayon::current_num_threads()
+    );
 
     // One solver step, forward and adjoint, from a developed state (200 steps in).
     let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
     let u = plant.nominal_input();
-    let controls = diffmpc::fluid::step::StepControls { gait: u.clone(), pitch_continuity: 0.0, rheology: c.rheology };
+    let controls = diffmpc::fluid::step::StepControls {
+        gait: u.clone(),
+        pitch_continuity: 0.0,
+        rheology: c.rheology,
+    };
     let mut s = SolverState::at_rest(&grid, 1.0, c.centre);
     let mut next = s.clone();
     for _ in 0..200 {
@@ -58,7 +69,19 @@ fn main() {
     let mut bwd = vec![];
     for _ in 0..100 {
         let t = Instant::now();
-        solver.step_vjp(&s, &controls, Forces { fx: 1.0, fy: 0.0, p_osc: 1.0 }, &mut adjoint, &mut cb).unwrap();
+        solver
+            .step_vjp(
+                &s,
+                &controls,
+                Forces {
+                    fx: 1.0,
+                    fy: 0.0,
+                    p_osc: 1.0,
+                },
+                &mut adjoint,
+                &mut cb,
+            )
+            .unwrap();
         bwd.push(t.elapsed().as_secs_f64());
     }
     println!("solver step forward: median {:.3} ms; adjoint step (incl. its recomputation): median {:.3} ms",
@@ -75,12 +98,28 @@ fn main() {
     let t = Instant::now();
     plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
     let forward = t.elapsed().as_secs_f64();
-    println!("control step forward ({} solver steps): {:.2} s, y = {y:?}; peak RSS {:.0} MiB", plant.solver_steps(), forward, peak_rss_mib());
+    println!(
+        "control step forward ({} solver steps): {:.2} s, y = {y:?}; peak RSS {:.0} MiB",
+        plant.solver_steps(),
+        forward,
+        peak_rss_mib()
+    );
     let mut xb = vec![0.0; d.nx];
     let mut ub = vec![0.0; d.nu];
     let mut tb = vec![0.0; d.ntheta];
     let t = Instant::now();
-    plant.step_vjp(&x, &u, &theta, &vec![0.0; d.nx], &[1.0, 0.0], &mut xb, &mut ub, &mut tb).unwrap();
+    plant
+        .step_vjp(
+            &x,
+            &u,
+            &theta,
+            &vec![0.0; d.nx],
+            &[1.0, 0.0],
+            &mut xb,
+            &mut ub,
+            &mut tb,
+        )
+        .unwrap();
     let gradient = t.elapsed().as_secs_f64();
     let stats = plant.last_sweep();
     println!("control step gradient: {:.2} s = {:.2}x forward; {} states held at peak ({} forward steps); peak RSS {:.0} MiB",

@@ -2,6 +2,8 @@
 //! central differences with the smooth central scheme, the VJP/JVP dot-product identity on every
 //! scheme, the Taylor remainder, and checkpointed vs stored sweeps.
 
+#![allow(clippy::needless_range_loop)]
+
 use diffmpc::core::checkpoint::MemoryBudget;
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
@@ -14,7 +16,7 @@ fn config(advection: &str, parameters: Value) -> Value {
         "grid": {"nx": 32, "ny": 32, "lx": 3.2, "ly": 3.2}, "dt": 2e-3,
         "background_velocity": 1.0, "rheology": {"model": "newtonian", "viscosity": 2e-3},
         "body": {"semi_major": 0.5, "semi_minor": 0.06, "center": [1.2, 1.6], "markers": 32},
-        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": 1.5707963267948966, "pitch_offset": 0.05,
+        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": std::f64::consts::FRAC_PI_2, "pitch_offset": 0.05,
                  "initial": {"pitch_sin": [0.1, 0.02], "pitch_cos": [0.03], "heave_sin": [0.08], "heave_cos": [0.01, 0.005]}},
         "periods_per_step": 2, "measure_periods": 1, "warmup_periods": 1,
         "advection": advection, "parameters": parameters})
@@ -22,10 +24,14 @@ fn config(advection: &str, parameters: Value) -> Value {
 
 /// Deterministic pseudo-random numbers in [-1, 1).
 fn random(n: usize, seed: u64) -> Vec<f64> {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         })
         .collect()
@@ -91,13 +97,23 @@ fn vjp(c: &mut Case, y_bar: [f64; 2], x_next_bar: &[f64]) -> Vjp {
     };
     let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
     c.plant
-        .step_vjp(&x, &u, &theta, x_next_bar, &y_bar, &mut r.x_bar, &mut r.u_bar, &mut r.theta_bar)
+        .step_vjp(
+            &x,
+            &u,
+            &theta,
+            x_next_bar,
+            &y_bar,
+            &mut r.x_bar,
+            &mut r.u_bar,
+            &mut r.theta_bar,
+        )
         .unwrap();
     r
 }
 
 #[test]
-fn central_scheme_gradient_matches_central_differences_for_every_input_theta_and_a_state_direction() {
+fn central_scheme_gradient_matches_central_differences_for_every_input_theta_and_a_state_direction()
+{
     let mut c = case("central", json!(["rheology.log_viscosity"]));
     let d = c.plant.dims();
     let y_bar = [0.7, -1.3];
@@ -110,7 +126,9 @@ fn central_scheme_gradient_matches_central_differences_for_every_input_theta_and
     // Fourth-order central differences with ε = 1e-4 on O(0.1) coefficients: truncation ~ε⁴,
     // round-off ~1e-16·|J|/ε ≈ 1e-11 relative.
     let eps = 1e-4;
-    let fd4 = |f: &mut dyn FnMut(f64) -> f64| (-f(2.0 * eps) + 8.0 * f(eps) - 8.0 * f(-eps) + f(-2.0 * eps)) / (12.0 * eps);
+    let fd4 = |f: &mut dyn FnMut(f64) -> f64| {
+        (-f(2.0 * eps) + 8.0 * f(eps) - 8.0 * f(-eps) + f(-2.0 * eps)) / (12.0 * eps)
+    };
     let mut worst = 0.0f64;
     for k in 0..d.nu {
         let fd = fd4(&mut |e| {
@@ -121,18 +139,29 @@ fn central_scheme_gradient_matches_central_differences_for_every_input_theta_and
         let scale = g.u_bar.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let rel = (fd - g.u_bar[k]).abs() / scale;
         worst = worst.max(rel);
-        assert!(rel <= 1e-8, "u[{k}]: fd {fd} vs adjoint {} (rel {rel:e})", g.u_bar[k]);
+        assert!(
+            rel <= 1e-8,
+            "u[{k}]: fd {fd} vs adjoint {} (rel {rel:e})",
+            g.u_bar[k]
+        );
     }
     let fd = fd4(&mut |e| objective(&mut c, &x, &u, &[theta[0] + e]));
     let rel_theta = (fd - g.theta_bar[0]).abs() / g.theta_bar[0].abs();
-    assert!(rel_theta <= 1e-8, "log nu: fd {fd} vs adjoint {} ({rel_theta:e})", g.theta_bar[0]);
+    assert!(
+        rel_theta <= 1e-8,
+        "log nu: fd {fd} vs adjoint {} ({rel_theta:e})",
+        g.theta_bar[0]
+    );
     let v = state_direction(&c, 3);
     let shifted = |s: f64| x.iter().zip(&v).map(|(a, b)| a + s * b).collect::<Vec<_>>();
     let fd = fd4(&mut |e| objective(&mut c, &shifted(e), &u, &theta));
     let ad = dot(&g.x_bar, &v);
     let rel_x = (fd - ad).abs() / ad.abs();
     eprintln!("central FD: worst u {worst:e}, log nu {rel_theta:e}, state direction {rel_x:e}");
-    assert!(rel_x <= 1e-8, "state direction: fd {fd} vs adjoint {ad} ({rel_x:e})");
+    assert!(
+        rel_x <= 1e-8,
+        "state direction: fd {fd} vs adjoint {ad} ({rel_x:e})"
+    );
 }
 
 #[test]
@@ -215,7 +244,10 @@ fn van_leer_log_viscosity_derivative_matches_central_differences() {
     let (ym, _) = output(&mut c, &x, &u, &[theta[0] - eps]);
     let fd = (yp[0] - ym[0]) / (2.0 * eps);
     let rel = (fd - g.theta_bar[0]).abs() / g.theta_bar[0].abs();
-    eprintln!("van Leer d P_thrust / d log nu: adjoint {}, fd {fd}, rel {rel:e}", g.theta_bar[0]);
+    eprintln!(
+        "van Leer d P_thrust / d log nu: adjoint {}, fd {fd}, rel {rel:e}",
+        g.theta_bar[0]
+    );
     assert!(rel <= 1e-6, "{rel:e}");
 }
 
@@ -231,10 +263,16 @@ fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
         c.plant.set_memory_budget(budget);
         let g = vjp(&mut c, [0.3, 0.8], &x_next_bar);
         let stats = c.plant.last_sweep();
-        eprintln!("{budget:?}: peak {} states (stored: {stored_peak}), {} forward steps", stats.peak_states, stats.forward_steps);
+        eprintln!(
+            "{budget:?}: peak {} states (stored: {stored_peak}), {} forward steps",
+            stats.peak_states, stats.forward_steps
+        );
         let diff = |a: &[f64], b: &[f64]| {
             let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            a.iter().zip(b).fold(0.0f64, |m, (p, q)| m.max((p - q).abs())) / scale
+            a.iter()
+                .zip(b)
+                .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+                / scale
         };
         // The same arithmetic in the same order: recomputed states are bitwise the stored ones.
         assert!(diff(&g.u_bar, &stored.u_bar) <= 1e-12);

@@ -3,13 +3,18 @@
 //! round-off), and against central differences where the operator is smooth.
 //! The grid is 20 × 16 (square cells, nx ≠ ny) so an i/j mix-up cannot cancel.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use diffmpc::fluid::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use diffmpc::fluid::gait::{Gait, Kinematics};
 use diffmpc::fluid::grid::Grid;
-use diffmpc::fluid::immersed::{immersed_boundary, immersed_boundary_vjp, interpolate_markers, ForcingBarWork, ForcingWork, Forces, Markers, MarkersBar};
+use diffmpc::fluid::immersed::{
+    immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
+    ForcingWork, Markers, MarkersBar,
+};
 use diffmpc::fluid::pressure::Projection;
 use diffmpc::fluid::real::{Dual, Real};
 use diffmpc::fluid::rheology::{viscous, viscous_vjp, Rheology, ViscousScratch};
@@ -20,10 +25,14 @@ fn grid() -> Grid {
 }
 
 fn random(n: usize, seed: u64) -> Vec<f64> {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         })
         .collect()
@@ -49,8 +58,14 @@ fn assert_identity(what: &str, lhs: f64, rhs: f64) {
 
 /// A velocity field with a mean stream and O(0.3) random structure.
 fn velocity(g: &Grid, seed: u64) -> (Vec<f64>, Vec<f64>) {
-    let ux = random(g.cells(), seed).iter().map(|v| 0.8 + 0.3 * v).collect();
-    let uy = random(g.cells(), seed + 1).iter().map(|v| 0.3 * v).collect();
+    let ux = random(g.cells(), seed)
+        .iter()
+        .map(|v| 0.8 + 0.3 * v)
+        .collect();
+    let uy = random(g.cells(), seed + 1)
+        .iter()
+        .map(|v| 0.3 * v)
+        .collect();
     (ux, uy)
 }
 
@@ -65,12 +80,38 @@ fn advection_adjoint_satisfies_the_dot_product_identity_for_every_scheme() {
         let (dx, dy) = (dual(&ux, &vx), dual(&uy, &vy));
         let mut ox = vec![Dual::default(); g.cells()];
         let mut oy = vec![Dual::default(); g.cells()];
-        advect(&g, scheme, dt, &dx, &dy, scale, &mut ox, &mut oy, &mut AdvectionScratch::new(&g));
+        advect(
+            &g,
+            scheme,
+            dt,
+            &dx,
+            &dy,
+            scale,
+            &mut ox,
+            &mut oy,
+            &mut AdvectionScratch::new(&g),
+        );
         let lhs = dot(&wx, &tangent(&ox)) + dot(&wy, &tangent(&oy));
         let mut bx = vec![0.0; g.cells()];
         let mut by = vec![0.0; g.cells()];
-        advect_vjp(&g, scheme, dt, &ux, &uy, scale, &wx, &wy, &mut bx, &mut by, &mut AdvectionScratch::new(&g));
-        assert_identity(&format!("advection {scheme:?}"), lhs, dot(&bx, &vx) + dot(&by, &vy));
+        advect_vjp(
+            &g,
+            scheme,
+            dt,
+            &ux,
+            &uy,
+            scale,
+            &wx,
+            &wy,
+            &mut bx,
+            &mut by,
+            &mut AdvectionScratch::new(&g),
+        );
+        assert_identity(
+            &format!("advection {scheme:?}"),
+            lhs,
+            dot(&bx, &vx) + dot(&by, &vy),
+        );
     }
 }
 
@@ -82,12 +123,34 @@ fn central_advection_adjoint_matches_central_differences() {
     let objective = |ux: &[f64], uy: &[f64]| {
         let mut ox = vec![0.0; g.cells()];
         let mut oy = vec![0.0; g.cells()];
-        advect(&g, Scheme::Central, 0.01, ux, uy, 1.0, &mut ox, &mut oy, &mut AdvectionScratch::new(&g));
+        advect(
+            &g,
+            Scheme::Central,
+            0.01,
+            ux,
+            uy,
+            1.0,
+            &mut ox,
+            &mut oy,
+            &mut AdvectionScratch::new(&g),
+        );
         dot(&wx, &ox) + dot(&wy, &oy)
     };
     let mut bx = vec![0.0; g.cells()];
     let mut by = vec![0.0; g.cells()];
-    advect_vjp(&g, Scheme::Central, 0.01, &ux, &uy, 1.0, &wx, &wy, &mut bx, &mut by, &mut AdvectionScratch::new(&g));
+    advect_vjp(
+        &g,
+        Scheme::Central,
+        0.01,
+        &ux,
+        &uy,
+        1.0,
+        &wx,
+        &wy,
+        &mut bx,
+        &mut by,
+        &mut AdvectionScratch::new(&g),
+    );
     // Central advection is quadratic, so central differences are exact up to round-off.
     let eps = 1e-4;
     for k in [0, 17, 45, 160, 319] {
@@ -102,7 +165,10 @@ fn central_advection_adjoint_matches_central_differences() {
             }
             let fd = (objective(&p.0, &p.1) - objective(&m.0, &m.1)) / (2.0 * eps);
             let ad = if comp == 0 { bx[k] } else { by[k] };
-            assert!((fd - ad).abs() <= 1e-8 * ad.abs().max(1.0), "cell {k} comp {comp}: fd {fd} vs {ad}");
+            assert!(
+                (fd - ad).abs() <= 1e-8 * ad.abs().max(1.0),
+                "cell {k} comp {comp}: fd {fd} vs {ad}"
+            );
         }
     }
 }
@@ -144,12 +210,18 @@ fn viscous_stress_adjoint_satisfies_the_dot_product_identity_in_velocity_and_par
         let mut by = vec![0.0; g.cells()];
         let mut pb = [0.0; 5];
         let mut s64 = ViscousScratch::<f64>::new(&g, &rheology);
-        viscous_vjp(&g, &rheology, &ux, &uy, 0.3, &wx, &wy, &mut bx, &mut by, &mut pb, &mut s64);
+        viscous_vjp(
+            &g, &rheology, &ux, &uy, 0.3, &wx, &wy, &mut bx, &mut by, &mut pb, &mut s64,
+        );
         let mut rhs = dot(&bx, &vx) + dot(&by, &vy);
         for k in 0..count {
             rhs += pb[k] * vp[k] * rheology.parameters()[k];
         }
-        assert_identity(&format!("viscous {:?}", rheology.parameter_names()), lhs, rhs);
+        assert_identity(
+            &format!("viscous {:?}", rheology.parameter_names()),
+            lhs,
+            rhs,
+        );
     }
 }
 
@@ -170,7 +242,9 @@ fn carreau_yasuda_parameter_gradients_match_central_differences() {
     let mut by = vec![0.0; g.cells()];
     let mut pb = [0.0; 5];
     let mut s64 = ViscousScratch::<f64>::new(&g, &base);
-    viscous_vjp(&g, &base, &ux, &uy, 1.0, &wx, &wy, &mut bx, &mut by, &mut pb, &mut s64);
+    viscous_vjp(
+        &g, &base, &ux, &uy, 1.0, &wx, &wy, &mut bx, &mut by, &mut pb, &mut s64,
+    );
     for k in 0..5 {
         let p = base.parameters()[k];
         let eps = 1e-5 * p;
@@ -180,7 +254,11 @@ fn carreau_yasuda_parameter_gradients_match_central_differences() {
         let fd = (objective(&up) - objective(&down)) / (2.0 * eps);
         // ε = 1e-5 relative: truncation ~1e-10, round-off ~1e-16/1e-5.
         let rel = (fd - pb[k]).abs() / pb[k].abs();
-        eprintln!("CY {}: fd {fd} vs adjoint {} (rel {rel:e})", base.parameter_names()[k], pb[k]);
+        eprintln!(
+            "CY {}: fd {fd} vs adjoint {} (rel {rel:e})",
+            base.parameter_names()[k],
+            pb[k]
+        );
         assert!(rel <= 1e-7, "{}: {rel:e}", base.parameter_names()[k]);
     }
 }
@@ -244,14 +322,35 @@ fn immersed_boundary_adjoint_satisfies_the_dot_product_identity_in_field_and_mar
     let (mut dx, mut dy) = (dual(&ux, &vx), dual(&uy, &vy));
     let mut work = ForcingWork::<Dual>::new(m);
     let f = immersed_boundary(&g, &dm, dt, &mut dx, &mut dy, &mut work);
-    let lhs = dot(&wx, &tangent(&dx)) + dot(&wy, &tangent(&dy)) + wf.fx * f.fx.d + wf.fy * f.fy.d + wf.p_osc * f.p_osc.d;
+    let lhs = dot(&wx, &tangent(&dx))
+        + dot(&wy, &tangent(&dy))
+        + wf.fx * f.fx.d
+        + wf.fy * f.fy.d
+        + wf.p_osc * f.p_osc.d;
     let mut work64 = ForcingWork::<f64>::new(m);
     interpolate_markers(&g, &markers, dt, &ux, &uy, &mut work64);
     let (mut bx, mut by) = (wx.clone(), wy.clone());
     let mut bar = MarkersBar::new(m);
     let mut bar_work = ForcingBarWork::new(m);
-    immersed_boundary_vjp(&g, &markers, dt, &ux, &uy, &work64, wf, &mut bx, &mut by, &mut bar_work, &mut bar);
-    let rhs = dot(&bx, &vx) + dot(&by, &vy) + dot(&bar.x, &vm[0]) + dot(&bar.y, &vm[1]) + dot(&bar.velocity_x, &vm[2]) + dot(&bar.velocity_y, &vm[3]);
+    immersed_boundary_vjp(
+        &g,
+        &markers,
+        dt,
+        &ux,
+        &uy,
+        &work64,
+        wf,
+        &mut bx,
+        &mut by,
+        &mut bar_work,
+        &mut bar,
+    );
+    let rhs = dot(&bx, &vx)
+        + dot(&by, &vy)
+        + dot(&bar.x, &vm[0])
+        + dot(&bar.y, &vm[1])
+        + dot(&bar.velocity_x, &vm[2])
+        + dot(&bar.velocity_y, &vm[3]);
     assert_identity("immersed boundary", lhs, rhs);
 }
 
@@ -277,7 +376,10 @@ fn marker_placement_and_gait_adjoints_satisfy_the_dot_product_identity() {
     place_markers(&body, &dpose, &mut m);
     let n = body.len();
     let w: Vec<Vec<f64>> = (0..4).map(|k| random(n, 90 + k)).collect();
-    let lhs = dot(&w[0], &tangent(&m.x)) + dot(&w[1], &tangent(&m.y)) + dot(&w[2], &tangent(&m.velocity_x)) + dot(&w[3], &tangent(&m.velocity_y));
+    let lhs = dot(&w[0], &tangent(&m.x))
+        + dot(&w[1], &tangent(&m.y))
+        + dot(&w[2], &tangent(&m.velocity_x))
+        + dot(&w[3], &tangent(&m.velocity_y));
     let bar = MarkersBar {
         x: w[0].clone(),
         y: w[1].clone(),
@@ -285,7 +387,11 @@ fn marker_placement_and_gait_adjoints_satisfy_the_dot_product_identity() {
         velocity_y: w[3].clone(),
     };
     let pb = place_markers_vjp(&body, &pose, &bar);
-    let rhs = pb.pitch * v[0] + pb.pitch_rate * v[1] + pb.heave_rate * v[2] + pb.centre_x * v[3] + pb.centre_y * v[4];
+    let rhs = pb.pitch * v[0]
+        + pb.pitch_rate * v[1]
+        + pb.heave_rate * v[2]
+        + pb.centre_x * v[3]
+        + pb.centre_y * v[4];
     assert_identity("marker placement", lhs, rhs);
 
     let gait = Gait {
@@ -297,16 +403,25 @@ fn marker_placement_and_gait_adjoints_satisfy_the_dot_product_identity() {
     let u = random(12, 101);
     let du = random(12, 102);
     let (t, dt_dir, offset, doff) = (1.37, 0.4, 0.02, -0.9);
-    let k = gait.kinematics(&dual(&u, &du), Dual::new(offset, doff), Dual::new(t, dt_dir));
+    let k = gait.kinematics(
+        &dual(&u, &du),
+        Dual::new(offset, doff),
+        Dual::new(t, dt_dir),
+    );
     let wk = Kinematics {
         pitch: 0.3,
         pitch_rate: -1.2,
         heave_rate: 0.8,
     };
-    let lhs = wk.pitch * k.pitch.d + wk.pitch_rate * k.pitch_rate.d + wk.heave_rate * k.heave_rate.d;
+    let lhs =
+        wk.pitch * k.pitch.d + wk.pitch_rate * k.pitch_rate.d + wk.heave_rate * k.heave_rate.d;
     let mut ub = vec![0.0; 12];
     let (offset_bar, t_bar) = gait.kinematics_vjp(&u, t, &wk, &mut ub);
-    assert_identity("gait", lhs, dot(&ub, &du) + offset_bar * doff + t_bar * dt_dir);
+    assert_identity(
+        "gait",
+        lhs,
+        dot(&ub, &du) + offset_bar * doff + t_bar * dt_dir,
+    );
 }
 
 #[test]
@@ -397,7 +512,9 @@ fn solver_step_adjoint_satisfies_the_dot_product_identity_for_every_scheme_and_r
                 centre_y: w_scalars[2],
             };
             let mut cb = ControlsBar::new(8);
-            solver.step_vjp(&state, &controls, wf, &mut adjoint, &mut cb).unwrap();
+            solver
+                .step_vjp(&state, &controls, wf, &mut adjoint, &mut cb)
+                .unwrap();
             let mut rhs = dot(&adjoint.ux, &v_fields[0])
                 + dot(&adjoint.uy, &v_fields[1])
                 + dot(&adjoint.p, &v_fields[2])
@@ -409,7 +526,11 @@ fn solver_step_adjoint_satisfies_the_dot_product_identity_for_every_scheme_and_r
             for k in 0..count {
                 rhs += cb.rheology[k] * v_params[k] * rheology.parameters()[k];
             }
-            assert_identity(&format!("step {scheme:?} {:?}", rheology.parameter_names()), lhs, rhs);
+            assert_identity(
+                &format!("step {scheme:?} {:?}", rheology.parameter_names()),
+                lhs,
+                rhs,
+            );
         }
     }
 }

@@ -1,6 +1,8 @@
 //! Physics checks of the solver: Taylor–Green decay, the immersed boundary on a fixed foil,
 //! and the Carreau–Yasuda law (Newtonian limit, Kolmogorov-forced shear flow).
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use diffmpc::fluid::advection::Scheme;
@@ -22,7 +24,15 @@ fn still_gait() -> Gait {
     }
 }
 
-fn solver(grid: Grid, dt: f64, u: f64, scheme: Scheme, body: Option<Ellipse>, rheology: Rheology<f64>, force: Option<BodyForce>) -> (Solver<f64>, StepControls<f64>) {
+fn solver(
+    grid: Grid,
+    dt: f64,
+    u: f64,
+    scheme: Scheme,
+    body: Option<Ellipse>,
+    rheology: Rheology<f64>,
+    force: Option<BodyForce>,
+) -> (Solver<f64>, StepControls<f64>) {
     let config = SolverConfig {
         grid,
         dt,
@@ -61,7 +71,12 @@ fn taylor_green(grid: &Grid) -> (Vec<f64>, Vec<f64>) {
 }
 
 fn amplitude(s: &SolverState<f64>, mode: &(Vec<f64>, Vec<f64>)) -> f64 {
-    let dot: f64 = s.ux.iter().zip(&mode.0).chain(s.uy.iter().zip(&mode.1)).map(|(a, b)| a * b).sum();
+    let dot: f64 =
+        s.ux.iter()
+            .zip(&mode.0)
+            .chain(s.uy.iter().zip(&mode.1))
+            .map(|(a, b)| a * b)
+            .sum();
     let norm: f64 = mode.0.iter().chain(&mode.1).map(|a| a * a).sum();
     dot / norm
 }
@@ -69,7 +84,15 @@ fn amplitude(s: &SolverState<f64>, mode: &(Vec<f64>, Vec<f64>)) -> f64 {
 /// Runs the Taylor–Green vortex of amplitude `a0` for `steps` steps; returns the final amplitude.
 fn run_taylor_green(n: usize, nu: f64, dt: f64, steps: usize, a0: f64, scheme: Scheme) -> f64 {
     let grid = Grid::new(n, n, TAU, TAU);
-    let (mut solver, controls) = solver(grid, dt, 0.0, scheme, None, Rheology::Newtonian { viscosity: nu }, None);
+    let (mut solver, controls) = solver(
+        grid,
+        dt,
+        0.0,
+        scheme,
+        None,
+        Rheology::Newtonian { viscosity: nu },
+        None,
+    );
     let mode = taylor_green(&grid);
     let mut s = SolverState::zeros(&grid);
     for k in 0..grid.cells() {
@@ -105,7 +128,11 @@ fn taylor_green_decays_at_the_rate_of_the_discrete_operator() {
         let rel = (a - predicted).abs() / predicted;
         eprintln!("{scheme:?}: amplitude ratio {a}, predicted {predicted}, rel {rel:e}");
         // Van Leer's limiter adds O(a0) dissipation on this smooth mode; only central is exact.
-        let tolerance = if scheme == Scheme::Central { 1e-10 } else { 1e-3 };
+        let tolerance = if scheme == Scheme::Central {
+            1e-10
+        } else {
+            1e-3
+        };
         assert!(rel <= tolerance, "{scheme:?}: {rel:e}");
     }
 }
@@ -135,7 +162,15 @@ fn taylor_green_error_against_the_analytic_decay_falls_at_second_order() {
 fn fixed_foil(n: usize) -> (Solver<f64>, StepControls<f64>, SolverState<f64>, Grid) {
     let grid = Grid::new(n, n, 4.0, 4.0);
     let body = Ellipse::new(0.5, 0.06, (n as f64 * 1.3) as usize);
-    let (mut solver, mut controls) = solver(grid, 1e-3, 1.0, Scheme::VanLeer, Some(body), Rheology::Newtonian { viscosity: 0.05 }, None);
+    let (mut solver, mut controls) = solver(
+        grid,
+        1e-3,
+        1.0,
+        Scheme::VanLeer,
+        Some(body),
+        Rheology::Newtonian { viscosity: 0.05 },
+        None,
+    );
     controls.pitch_continuity = 10f64.to_radians();
     let state = SolverState::at_rest(&grid, 1.0, [1.5, 2.0]);
     let _ = &mut solver;
@@ -166,7 +201,9 @@ fn forcing_reduces_the_marker_slip_and_holds_it_at_a_few_percent_of_the_stream()
                 let mut work = ForcingWork::new(body.len());
                 interpolate_markers(&grid, &markers, dt, &ux, &uy, &mut work);
                 let before = rms_slip(&work, &markers);
-                diffmpc::fluid::immersed::immersed_boundary(&grid, &markers, dt, &mut ux, &mut uy, &mut work);
+                diffmpc::fluid::immersed::immersed_boundary(
+                    &grid, &markers, dt, &mut ux, &mut uy, &mut work,
+                );
                 let mut after_work = ForcingWork::new(body.len());
                 interpolate_markers(&grid, &markers, dt, &ux, &uy, &mut after_work);
                 let after = rms_slip(&after_work, &markers);
@@ -184,7 +221,11 @@ fn forcing_reduces_the_marker_slip_and_holds_it_at_a_few_percent_of_the_stream()
     }
 }
 
-fn predictor_field(solver: &mut Solver<f64>, s: &SolverState<f64>, controls: &StepControls<f64>) -> (Vec<f64>, Vec<f64>) {
+fn predictor_field(
+    solver: &mut Solver<f64>,
+    s: &SolverState<f64>,
+    controls: &StepControls<f64>,
+) -> (Vec<f64>, Vec<f64>) {
     // u* = u − ∇P + Δt(A + νL)u is the step up to the forcing; run a step with the body removed
     // would change the projection, so compute it from the public operators directly.
     let g = *solver.grid();
@@ -199,9 +240,28 @@ fn predictor_field(solver: &mut Solver<f64>, s: &SolverState<f64>, controls: &St
             uy[i * n + j] = s.uy[i * n + j] - (s.p[i * n + g.jp(j)] - c) / g.h;
         }
     }
-    diffmpc::fluid::advection::advect(&g, solver.config.advection, dt, &s.ux, &s.uy, dt, &mut ux, &mut uy, &mut diffmpc::fluid::advection::AdvectionScratch::new(&g));
+    diffmpc::fluid::advection::advect(
+        &g,
+        solver.config.advection,
+        dt,
+        &s.ux,
+        &s.uy,
+        dt,
+        &mut ux,
+        &mut uy,
+        &mut diffmpc::fluid::advection::AdvectionScratch::new(&g),
+    );
     let mut scratch = diffmpc::fluid::rheology::ViscousScratch::new(&g, &controls.rheology);
-    diffmpc::fluid::rheology::viscous(&g, &controls.rheology, &s.ux, &s.uy, dt, &mut ux, &mut uy, &mut scratch);
+    diffmpc::fluid::rheology::viscous(
+        &g,
+        &controls.rheology,
+        &s.ux,
+        &s.uy,
+        dt,
+        &mut ux,
+        &mut uy,
+        &mut scratch,
+    );
     (ux, uy)
 }
 
@@ -287,10 +347,21 @@ fn carreau_yasuda_with_equal_viscosities_reproduces_the_newtonian_run() {
         n: 0.5,
         a: 2.0,
     });
-    let du = newton.ux.iter().zip(&cy.ux).chain(newton.uy.iter().zip(&cy.uy)).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
-    let df = f_newton.iter().zip(&f_cy).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    let du = newton
+        .ux
+        .iter()
+        .zip(&cy.ux)
+        .chain(newton.uy.iter().zip(&cy.uy))
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    let df = f_newton
+        .iter()
+        .zip(&f_cy)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
     let fmax = f_newton.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    eprintln!("Newtonian limit after 200 steps: max |Δu| {du:e}, max |ΔF_x|/max|F_x| {:e}", df / fmax);
+    eprintln!(
+        "Newtonian limit after 200 steps: max |Δu| {du:e}, max |ΔF_x|/max|F_x| {:e}",
+        df / fmax
+    );
     // With η ≡ ν the stress divergence is ν(∇²u + ∇ div u); div u is ~1e-14, so the runs differ by
     // round-off only.
     assert!(du <= 1e-12, "{du:e}");
@@ -338,7 +409,9 @@ fn kolmogorov_profile(f: f64, k: f64, eta: impl Fn(f64) -> f64, ys: &[f64]) -> V
 #[test]
 fn carreau_yasuda_kolmogorov_flow_matches_the_independent_1d_profile() {
     let (eta_0, eta_inf, lambda, n_cy, a_cy) = (0.2, 0.02, 1.0, 0.5, 2.0);
-    let eta = |g: f64| eta_inf + (eta_0 - eta_inf) * (1.0 + (lambda * g).powf(a_cy)).powf((n_cy - 1.0) / a_cy);
+    let eta = |g: f64| {
+        eta_inf + (eta_0 - eta_inf) * (1.0 + (lambda * g).powf(a_cy)).powf((n_cy - 1.0) / a_cy)
+    };
     let force = 0.5;
     let mut errors = vec![];
     for ny in [32, 64] {
@@ -352,7 +425,18 @@ fn carreau_yasuda_kolmogorov_flow_matches_the_independent_1d_profile() {
             n: n_cy,
             a: a_cy,
         };
-        let (mut solver, controls) = solver(grid, dt, 0.0, Scheme::Central, None, rheology, Some(BodyForce { amplitude: force, wavenumber: 1 }));
+        let (mut solver, controls) = solver(
+            grid,
+            dt,
+            0.0,
+            Scheme::Central,
+            None,
+            rheology,
+            Some(BodyForce {
+                amplitude: force,
+                wavenumber: 1,
+            }),
+        );
         let mut s = SolverState::zeros(&grid);
         let mut next = s.clone();
         // Steady after ≫ 1/(η_min k²) = 50 s.

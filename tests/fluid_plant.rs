@@ -1,6 +1,8 @@
 //! The swimmer plant's contract: config validation, embedded defaults, state round trip,
 //! progress and cancellation, stability guards and blow-up detection.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
@@ -39,26 +41,64 @@ fn config_error(config: Value) -> String {
 fn bad_configs_are_config_errors_with_the_reason() {
     let cases: Vec<(Value, &str)> = vec![
         (with(small(), &["grid", "ly"], json!(3.0)), "square"),
-        (with(small(), &["body", "markers"], json!(2)), "at least 3 markers"),
-        (with(small(), &["body", "center"], json!([0.2, 1.6])), "inside the box"),
-        (with(small(), &["rheology", "viscosity"], json!(-1e-3)), "negative"),
-        (with(small(), &["rheology", "viscosity"], json!(3.0)), "explicit diffusion"),
-        (with(with(small(), &["dt"], json!(0.025)), &["rheology", "viscosity"], json!(1e-4)), "Courant"),
+        (
+            with(small(), &["body", "markers"], json!(2)),
+            "at least 3 markers",
+        ),
+        (
+            with(small(), &["body", "center"], json!([0.2, 1.6])),
+            "inside the box",
+        ),
+        (
+            with(small(), &["rheology", "viscosity"], json!(-1e-3)),
+            "negative",
+        ),
+        (
+            with(small(), &["rheology", "viscosity"], json!(3.0)),
+            "explicit diffusion",
+        ),
+        (
+            with(
+                with(small(), &["dt"], json!(0.025)),
+                &["rheology", "viscosity"],
+                json!(1e-4),
+            ),
+            "Courant",
+        ),
         (with(small(), &["gait", "modes"], json!(0)), "modes"),
-        (with(small(), &["advection"], json!("quick")), "unknown scheme"),
-        (with(small(), &["parameters"], json!(["rheology.eta_0"])), "unknown path"),
-        (with(small(), &["dt"], json!(3e-3)), "whole number of solver steps"),
-        (with(small(), &["measure_periods"], json!(3)), "measure_periods"),
+        (
+            with(small(), &["advection"], json!("quick")),
+            "unknown scheme",
+        ),
+        (
+            with(small(), &["parameters"], json!(["rheology.eta_0"])),
+            "unknown path",
+        ),
+        (
+            with(small(), &["dt"], json!(3e-3)),
+            "whole number of solver steps",
+        ),
+        (
+            with(small(), &["measure_periods"], json!(3)),
+            "measure_periods",
+        ),
         (with(small(), &["colour"], json!("red")), "unknown key"),
         (with(small(), &["grid", "nx"], json!(8)), "at least 16"),
         (
-            with(small(), &["rheology"], json!({"model": "carreau_yasuda", "eta_0": 1e-3, "eta_inf": -1e-4, "lambda": 1.0, "n": 0.5, "a": 2.0})),
+            with(
+                small(),
+                &["rheology"],
+                json!({"model": "carreau_yasuda", "eta_0": 1e-3, "eta_inf": -1e-4, "lambda": 1.0, "n": 0.5, "a": 2.0}),
+            ),
             "negative",
         ),
     ];
     for (config, reason) in cases {
         let message = config_error(config);
-        assert!(message.contains(reason), "\"{message}\" should mention \"{reason}\"");
+        assert!(
+            message.contains(reason),
+            "\"{message}\" should mention \"{reason}\""
+        );
     }
 }
 
@@ -85,7 +125,11 @@ fn swimmer_small_runs_a_control_step_with_sane_outputs() {
     let mut y = [0.0; 2];
     let start = std::time::Instant::now();
     plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
-    eprintln!("swimmer-small control step: {:?}, y = {y:?}, efficiency {}", start.elapsed(), y[0] / y[1]);
+    eprintln!(
+        "swimmer-small control step: {:?}, y = {y:?}, efficiency {}",
+        start.elapsed(),
+        y[0] / y[1]
+    );
     assert!(y.iter().all(|v| v.is_finite()));
     // The heaving, pitching foil does work on the fluid: P_osc > 0.
     assert!(y[1] > 0.0, "P_osc = {}", y[1]);
@@ -136,7 +180,11 @@ fn gait_switch_keeps_the_pitch_continuous() {
     let mut x2 = vec![0.0; d.nx];
     plant.step(&x1, &u, &theta, &mut x2, &mut y).unwrap();
     // Over two whole periods the gait returns to its phase: ψ_end is unchanged by the switch.
-    assert!((x2[d.nx - 1] - psi_end).abs() < 1e-9, "{} vs {psi_end}", x2[d.nx - 1]);
+    assert!(
+        (x2[d.nx - 1] - psi_end).abs() < 1e-9,
+        "{} vs {psi_end}",
+        x2[d.nx - 1]
+    );
 }
 
 #[test]
@@ -164,7 +212,16 @@ fn progress_is_reported_and_cancel_stops_with_cancelled() {
     let mut xb = vec![0.0; d.nx];
     let mut ub = vec![0.0; d.nu];
     let mut tb = vec![0.0; d.ntheta];
-    let r = plant.step_vjp(&x, &u, &theta, &vec![0.0; d.nx], &[1.0, 0.0], &mut xb, &mut ub, &mut tb);
+    let r = plant.step_vjp(
+        &x,
+        &u,
+        &theta,
+        &vec![0.0; d.nx],
+        &[1.0, 0.0],
+        &mut xb,
+        &mut ub,
+        &mut tb,
+    );
     assert!(matches!(r, Err(Error::Cancelled(_))));
 }
 
@@ -183,18 +240,27 @@ fn stability_guards_refuse_a_too_fast_gait_and_blow_up_is_a_numerical_error() {
         other => panic!("expected a numerical error, got {other:?}"),
     }
     // Theta pushing the viscosity past the explicit-diffusion bound is refused before stepping.
-    match plant.step(&x, &plant.nominal_input(), &[(2.0f64).ln()], &mut x_next, &mut y) {
+    match plant.step(
+        &x,
+        &plant.nominal_input(),
+        &[(2.0f64).ln()],
+        &mut x_next,
+        &mut y,
+    ) {
         Err(Error::Numerical(m)) => assert!(m.contains("diffusion"), "{m}"),
         other => panic!("expected a numerical error, got {other:?}"),
     }
     // Noise of ±10 m/s passes the Courant guard (≈ 0.45) but the central scheme with forward
     // Euler amplifies it every step: the blow-up is caught and reported, not returned as NaN.
-    let mut central = SwimmerPlant::from_config(&with(small(), &["advection"], json!("central"))).unwrap();
+    let mut central =
+        SwimmerPlant::from_config(&with(small(), &["advection"], json!("central"))).unwrap();
     let mut bad = central.initial_state().unwrap();
     let n = 32 * 32;
     let mut seed = 12345u64;
     for v in bad[..2 * n].iter_mut() {
-        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         *v += 10.0 * (((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0);
     }
     match central.step(&bad, &central.nominal_input(), &theta, &mut x_next, &mut y) {

@@ -1,6 +1,8 @@
 //! The forward solver against jax_ib's own float64 output for the same scheme
 //! (`../shared/data/swimmer/reference_128.json`, REFERENCE_SCHEME.md): 128², 600 steps, upwind.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use diffmpc::fluid::advection::Scheme;
@@ -14,12 +16,17 @@ use serde_json::Value;
 const DATA: &str = "../shared/data/swimmer";
 
 fn reference() -> Value {
-    let text = std::fs::read_to_string(format!("{DATA}/reference_128.json")).expect("reference data");
+    let text =
+        std::fs::read_to_string(format!("{DATA}/reference_128.json")).expect("reference data");
     serde_json::from_str(&text).unwrap()
 }
 
 fn series(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
 }
 
 /// Parses a little-endian f64 .npy file (header, then raw data).
@@ -93,7 +100,12 @@ fn markers_match_the_reference_layout() {
         assert!((body.y0[l] - y0[l]).abs() <= 1e-16, "Y0[{l}]");
         // The reference takes ΔS from rotated positions: equal to the body-frame length up to
         // the rotation's round-off.
-        assert!((body.ds[l] - ds[l]).abs() <= 1e-15, "dS[{l}]: {} vs {}", body.ds[l], ds[l]);
+        assert!(
+            (body.ds[l] - ds[l]).abs() <= 1e-15,
+            "dS[{l}]: {} vs {}",
+            body.ds[l],
+            ds[l]
+        );
     }
 }
 
@@ -113,7 +125,10 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
     let mut next = state.clone();
     let mut worst_trunc = [0.0f64; 3];
     let mut worst_dense = [0.0f64; 3];
-    let scale: Vec<f64> = dense.iter().map(|s| s.iter().fold(0.0f64, |m, v| m.max(v.abs()))).collect();
+    let scale: Vec<f64> = dense
+        .iter()
+        .map(|s| s.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+        .collect();
     let mut window = [0.0; 2];
     for s in 0..600 {
         let record = solver.step(&state, &controls, &mut next).unwrap();
@@ -127,8 +142,16 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
             window[0] += record.forces.fx / 300.0;
             window[1] += record.forces.p_osc / 300.0;
         }
-        assert!((record.pose.centre_y - yc[s]).abs() <= 1e-13, "step {}: yc", s + 1);
-        assert!((record.pose.pitch - psi[s]).abs() <= 1e-14, "step {}: psi", s + 1);
+        assert!(
+            (record.pose.centre_y - yc[s]).abs() <= 1e-13,
+            "step {}: yc",
+            s + 1
+        );
+        assert!(
+            (record.pose.pitch - psi[s]).abs() <= 1e-14,
+            "step {}: psi",
+            s + 1
+        );
         assert!(
             (record.mean_ux_before_station_keeping - mean_before[s]).abs() <= 1e-10,
             "step {}: mean before station keeping {} vs {}",
@@ -141,7 +164,11 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
         assert!(div <= 1e-12, "step {}: max |div| = {div:e}", s + 1);
         // Measured with compensated summation, so the check sees the field, not the sum.
         let mean = kahan_sum(&state.ux) / grid.cells() as f64;
-        assert!((mean - 1.0).abs() <= 1e-15, "step {}: mean u_x = {mean}", s + 1);
+        assert!(
+            (mean - 1.0).abs() <= 1e-15,
+            "step {}: mean u_x = {mean}",
+            s + 1
+        );
         if [200, 400, 600].contains(&(s + 1)) {
             let field = read_npy(&format!("{DATA}/reference_128_fields_step{}.npy", s + 1));
             let n = grid.cells();
@@ -157,13 +184,31 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
     eprintln!("window means: {window:?}");
     // Same truncated kernel as the reference's truncated run: only summation order differs.
     for k in 0..3 {
-        assert!(worst_trunc[k] <= 1e-12, "{}: {:e}", names[k], worst_trunc[k]);
+        assert!(
+            worst_trunc[k] <= 1e-12,
+            "{}: {:e}",
+            names[k],
+            worst_trunc[k]
+        );
         // Dense vs truncated is 2.3e-11 in the reference itself.
-        assert!(worst_dense[k] <= 1e-10, "{}: {:e}", names[k], worst_dense[k]);
+        assert!(
+            worst_dense[k] <= 1e-10,
+            "{}: {:e}",
+            names[k],
+            worst_dense[k]
+        );
     }
     let j = series(&r["gradient"]["J"]);
-    assert!((window[0] - j[0]).abs() <= 1e-9 * j[0].abs(), "mean Fx {}", window[0]);
-    assert!((window[1] - j[1]).abs() <= 1e-9 * j[1].abs(), "mean P_osc {}", window[1]);
+    assert!(
+        (window[0] - j[0]).abs() <= 1e-9 * j[0].abs(),
+        "mean Fx {}",
+        window[0]
+    );
+    assert!(
+        (window[1] - j[1]).abs() <= 1e-9 * j[1].abs(),
+        "mean P_osc {}",
+        window[1]
+    );
 }
 
 #[test]
@@ -235,6 +280,9 @@ fn gradients_match_jax_ib_reverse_mode_through_600_steps() {
         let rel_nu = (d_log_nu - expected).abs() / expected.abs();
         eprintln!("{name}: max rel diff of d/du {worst:e}, d/dlog nu {rel_nu:e}");
         // The reference's own truncated-vs-dense gradient gap is 1.8e-11.
-        assert!(rel_nu <= 1e-9, "d {name}/d log nu: {d_log_nu} vs {expected}");
+        assert!(
+            rel_nu <= 1e-9,
+            "d {name}/d log nu: {d_log_nu} vs {expected}"
+        );
     }
 }

@@ -198,12 +198,38 @@ fn x_face_fluxes<T: Real>(
     yx: &mut [T],
 ) {
     let ny = g.ny;
-    let (xm1, x0, xp1, xp2) = (row_at(ux, g, m, -1), row_at(ux, g, m, 0), row_at(ux, g, m, 1), row_at(ux, g, m, 2));
-    let (ym1, y0, yp1, yp2) = (row_at(uy, g, m, -1), row_at(uy, g, m, 0), row_at(uy, g, m, 1), row_at(uy, g, m, 2));
+    let (xm1, x0, xp1, xp2) = (
+        row_at(ux, g, m, -1),
+        row_at(ux, g, m, 0),
+        row_at(ux, g, m, 1),
+        row_at(ux, g, m, 2),
+    );
+    let (ym1, y0, yp1, yp2) = (
+        row_at(uy, g, m, -1),
+        row_at(uy, g, m, 0),
+        row_at(uy, g, m, 1),
+        row_at(uy, g, m, 2),
+    );
     for j in 0..ny {
         let jp = col(j, 1, ny);
-        xx[j] = face_flux(scheme, courant, xm1[j], x0[j], xp1[j], xp2[j], (x0[j] + xp1[j]) * 0.5);
-        yx[j] = face_flux(scheme, courant, ym1[j], y0[j], yp1[j], yp2[j], (x0[j] + x0[jp]) * 0.5);
+        xx[j] = face_flux(
+            scheme,
+            courant,
+            xm1[j],
+            x0[j],
+            xp1[j],
+            xp2[j],
+            (x0[j] + xp1[j]) * 0.5,
+        );
+        yx[j] = face_flux(
+            scheme,
+            courant,
+            ym1[j],
+            y0[j],
+            yp1[j],
+            yp2[j],
+            (x0[j] + x0[jp]) * 0.5,
+        );
     }
 }
 
@@ -252,20 +278,46 @@ fn advect_with<T: Real, const S: u8>(
         .enumerate()
         .for_each(|(task, ((bx, by), rows))| {
             let first = task * block / ny;
-            let TaskRows { flux_xx, flux_yx, .. } = rows;
+            let TaskRows {
+                flux_xx, flux_yx, ..
+            } = rows;
             // Faces of row first − 1, then roll.
             x_face_fluxes(&g, scheme, courant, ux, uy, g.im(first), flux_xx, flux_yx);
             for (r, (ox, oy)) in bx.chunks_mut(ny).zip(by.chunks_mut(ny)).enumerate() {
                 let i = first + r;
-                let (x0, y0, yp1) = (row_at(ux, &g, i, 0), row_at(uy, &g, i, 0), row_at(uy, &g, i, 1));
-                let (xm1, xp1, xp2) = (row_at(ux, &g, i, -1), row_at(ux, &g, i, 1), row_at(ux, &g, i, 2));
+                let (x0, y0, yp1) = (
+                    row_at(ux, &g, i, 0),
+                    row_at(uy, &g, i, 0),
+                    row_at(uy, &g, i, 1),
+                );
+                let (xm1, xp1, xp2) = (
+                    row_at(ux, &g, i, -1),
+                    row_at(ux, &g, i, 1),
+                    row_at(ux, &g, i, 2),
+                );
                 let (ym1, yp2) = (row_at(uy, &g, i, -1), row_at(uy, &g, i, 2));
                 // (x, y) and (y, y) faces of this row, rolled along j.
                 let y_faces = |j: usize| {
                     let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
                     (
-                        face_flux(scheme, courant, x0[jm1], x0[j], x0[jp1], x0[jp2], (y0[j] + yp1[j]) * 0.5),
-                        face_flux(scheme, courant, y0[jm1], y0[j], y0[jp1], y0[jp2], (y0[j] + y0[jp1]) * 0.5),
+                        face_flux(
+                            scheme,
+                            courant,
+                            x0[jm1],
+                            x0[j],
+                            x0[jp1],
+                            x0[jp2],
+                            (y0[j] + yp1[j]) * 0.5,
+                        ),
+                        face_flux(
+                            scheme,
+                            courant,
+                            y0[jm1],
+                            y0[j],
+                            y0[jp1],
+                            y0[jp2],
+                            (y0[j] + y0[jp1]) * 0.5,
+                        ),
                     )
                 };
                 let (mut fxy_m, mut fyy_m) = y_faces(ny - 1);
@@ -274,7 +326,15 @@ fn advect_with<T: Real, const S: u8>(
                     let (ym1_, yp2_) = (ym1[j], yp2[j]);
                     let jp = col(j, 1, ny);
                     let fxx = face_flux(scheme, courant, xm1_, x0_, xp1_, xp2_, (x0_ + xp1_) * 0.5);
-                    let fyx = face_flux(scheme, courant, ym1_, y0[j], yp1[j], yp2_, (x0_ + x0[jp]) * 0.5);
+                    let fyx = face_flux(
+                        scheme,
+                        courant,
+                        ym1_,
+                        y0[j],
+                        yp1[j],
+                        yp2_,
+                        (x0_ + x0[jp]) * 0.5,
+                    );
                     let (fxy, fyy) = y_faces(j);
                     ox[j] -= (fxx - flux_xx[j] + fxy - fxy_m) * c;
                     oy[j] -= (fyx - flux_yx[j] + fyy - fyy_m) * c;
@@ -304,18 +364,56 @@ fn x_face_partials(
     yx: &mut [[f64; 5]],
 ) {
     let ny = g.ny;
-    let (xm1, x0, xp1, xp2) = (row_at(ux, g, m, -1), row_at(ux, g, m, 0), row_at(ux, g, m, 1), row_at(ux, g, m, 2));
-    let (ym1, y0, yp1, yp2) = (row_at(uy, g, m, -1), row_at(uy, g, m, 0), row_at(uy, g, m, 1), row_at(uy, g, m, 2));
+    let (xm1, x0, xp1, xp2) = (
+        row_at(ux, g, m, -1),
+        row_at(ux, g, m, 0),
+        row_at(ux, g, m, 1),
+        row_at(ux, g, m, 2),
+    );
+    let (ym1, y0, yp1, yp2) = (
+        row_at(uy, g, m, -1),
+        row_at(uy, g, m, 0),
+        row_at(uy, g, m, 1),
+        row_at(uy, g, m, 2),
+    );
     let (ox0, oxp) = (row_at(obx, g, m, 0), row_at(obx, g, m, 1));
     let (oy0, oyp) = (row_at(oby, g, m, 0), row_at(oby, g, m, 1));
     for j in 0..ny {
         let jp = col(j, 1, ny);
         let phi_bar = c * (oxp[j] - ox0[j]);
-        let (d, da) = face_flux_partials(scheme, courant, xm1[j], x0[j], xp1[j], xp2[j], 0.5 * (x0[j] + xp1[j]));
-        xx[j] = [phi_bar * d[0], phi_bar * d[1], phi_bar * d[2], phi_bar * d[3], phi_bar * da];
+        let (d, da) = face_flux_partials(
+            scheme,
+            courant,
+            xm1[j],
+            x0[j],
+            xp1[j],
+            xp2[j],
+            0.5 * (x0[j] + xp1[j]),
+        );
+        xx[j] = [
+            phi_bar * d[0],
+            phi_bar * d[1],
+            phi_bar * d[2],
+            phi_bar * d[3],
+            phi_bar * da,
+        ];
         let phi_bar = c * (oyp[j] - oy0[j]);
-        let (d, da) = face_flux_partials(scheme, courant, ym1[j], y0[j], yp1[j], yp2[j], 0.5 * (x0[j] + x0[jp]));
-        yx[j] = [phi_bar * d[0], phi_bar * d[1], phi_bar * d[2], phi_bar * d[3], phi_bar * da];
+        let (d, da) = face_flux_partials(
+            scheme,
+            courant,
+            ym1[j],
+            y0[j],
+            yp1[j],
+            yp2[j],
+            0.5 * (x0[j] + x0[jp]),
+        );
+        yx[j] = [
+            phi_bar * d[0],
+            phi_bar * d[1],
+            phi_bar * d[2],
+            phi_bar * d[3],
+            phi_bar * da,
+        ];
     }
 }
 
@@ -334,12 +432,31 @@ fn xy_face_partials(
     xy: &mut [[f64; 5]],
 ) {
     let ny = g.ny;
-    let (x0, y0, yp1, ox0) = (row_at(ux, g, m, 0), row_at(uy, g, m, 0), row_at(uy, g, m, 1), row_at(obx, g, m, 0));
+    let (x0, y0, yp1, ox0) = (
+        row_at(ux, g, m, 0),
+        row_at(uy, g, m, 0),
+        row_at(uy, g, m, 1),
+        row_at(obx, g, m, 0),
+    );
     for j in 0..ny {
         let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
         let phi_bar = c * (ox0[jp1] - ox0[j]);
-        let (d, da) = face_flux_partials(scheme, courant, x0[jm1], x0[j], x0[jp1], x0[jp2], 0.5 * (y0[j] + yp1[j]));
-        xy[j] = [phi_bar * d[0], phi_bar * d[1], phi_bar * d[2], phi_bar * d[3], phi_bar * da];
+        let (d, da) = face_flux_partials(
+            scheme,
+            courant,
+            x0[jm1],
+            x0[j],
+            x0[jp1],
+            x0[jp2],
+            0.5 * (y0[j] + yp1[j]),
+        );
+        xy[j] = [
+            phi_bar * d[0],
+            phi_bar * d[1],
+            phi_bar * d[2],
+            phi_bar * d[3],
+            phi_bar * da,
+        ];
     }
 }
 
@@ -363,9 +480,15 @@ pub fn advect_vjp(
     scratch: &mut AdvectionScratch<f64>,
 ) {
     match scheme {
-        Scheme::Upwind => advect_vjp_with::<0>(grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch),
-        Scheme::VanLeer => advect_vjp_with::<1>(grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch),
-        Scheme::Central => advect_vjp_with::<2>(grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch),
+        Scheme::Upwind => advect_vjp_with::<0>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
+        Scheme::VanLeer => advect_vjp_with::<1>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
+        Scheme::Central => advect_vjp_with::<2>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
     }
 }
 
@@ -403,25 +526,87 @@ fn advect_vjp_with<const S: u8>(
             for s in -2isize..=0 {
                 let (a, b) = (ring(first as isize + s), ring(first as isize + s) + ny);
                 let m = g.wrap_i(first, s);
-                x_face_partials(&g, scheme, courant, c, ux, uy, out_bar_x, out_bar_y, m, &mut xx[a..b], &mut yx[a..b]);
+                x_face_partials(
+                    &g,
+                    scheme,
+                    courant,
+                    c,
+                    ux,
+                    uy,
+                    out_bar_x,
+                    out_bar_y,
+                    m,
+                    &mut xx[a..b],
+                    &mut yx[a..b],
+                );
             }
             let a = ring_xy(first as isize - 1);
-            xy_face_partials(&g, scheme, courant, c, ux, uy, out_bar_x, g.im(first), &mut xy[a..a + ny]);
-            for (r, (bx, by)) in bx_block.chunks_mut(ny).zip(by_block.chunks_mut(ny)).enumerate() {
+            xy_face_partials(
+                &g,
+                scheme,
+                courant,
+                c,
+                ux,
+                uy,
+                out_bar_x,
+                g.im(first),
+                &mut xy[a..a + ny],
+            );
+            for (r, (bx, by)) in bx_block
+                .chunks_mut(ny)
+                .zip(by_block.chunks_mut(ny))
+                .enumerate()
+            {
                 let i = first + r;
                 let t = i as isize;
                 let (a, b) = (ring(t + 1), ring(t + 1) + ny);
-                x_face_partials(&g, scheme, courant, c, ux, uy, out_bar_x, out_bar_y, g.ip(i), &mut xx[a..b], &mut yx[a..b]);
+                x_face_partials(
+                    &g,
+                    scheme,
+                    courant,
+                    c,
+                    ux,
+                    uy,
+                    out_bar_x,
+                    out_bar_y,
+                    g.ip(i),
+                    &mut xx[a..b],
+                    &mut yx[a..b],
+                );
                 let a = ring_xy(t);
-                xy_face_partials(&g, scheme, courant, c, ux, uy, out_bar_x, i, &mut xy[a..a + ny]);
+                xy_face_partials(
+                    &g,
+                    scheme,
+                    courant,
+                    c,
+                    ux,
+                    uy,
+                    out_bar_x,
+                    i,
+                    &mut xy[a..a + ny],
+                );
                 // (y, y) faces of row i.
                 {
                     let (y0, oy0) = (row_at(uy, &g, i, 0), row_at(out_bar_y, &g, i, 0));
                     for j in 0..ny {
                         let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
                         let phi_bar = c * (oy0[jp1] - oy0[j]);
-                        let (d, da) = face_flux_partials(scheme, courant, y0[jm1], y0[j], y0[jp1], y0[jp2], 0.5 * (y0[j] + y0[jp1]));
-                        yy[j] = [phi_bar * d[0], phi_bar * d[1], phi_bar * d[2], phi_bar * d[3], phi_bar * da];
+                        let (d, da) = face_flux_partials(
+                            scheme,
+                            courant,
+                            y0[jm1],
+                            y0[j],
+                            y0[jp1],
+                            y0[jp2],
+                            0.5 * (y0[j] + y0[jp1]),
+                        );
+                        yy[j] = [
+                            phi_bar * d[0],
+                            phi_bar * d[1],
+                            phi_bar * d[2],
+                            phi_bar * d[3],
+                            phi_bar * da,
+                        ];
                     }
                 }
                 let (xm2, xm1, x0, xp1) = (ring(t - 2), ring(t - 1), ring(t), ring(t + 1));
@@ -429,12 +614,24 @@ fn advect_vjp_with<const S: u8>(
                 for j in 0..ny {
                     let (jm2, jm1, jp1) = (col(j, -2, ny), col(j, -1, ny), col(j, 1, ny));
                     // Transported: faces p − k e_d give ∂/∂c_k, k = −1..2 ↔ offsets +1..−2.
-                    let gx = xx[xp1 + j][0] + xx[x0 + j][1] + xx[xm1 + j][2] + xx[xm2 + j][3]
-                        + xy[xy0 + jp1][0] + xy[xy0 + j][1] + xy[xy0 + jm1][2] + xy[xy0 + jm2][3]
+                    let gx = xx[xp1 + j][0]
+                        + xx[x0 + j][1]
+                        + xx[xm1 + j][2]
+                        + xx[xm2 + j][3]
+                        + xy[xy0 + jp1][0]
+                        + xy[xy0 + j][1]
+                        + xy[xy0 + jm1][2]
+                        + xy[xy0 + jm2][3]
                         + 0.5 * (xx[x0 + j][4] + xx[xm1 + j][4])
                         + 0.5 * (yx[x0 + j][4] + yx[x0 + jm1][4]);
-                    let gy = yx[xp1 + j][0] + yx[x0 + j][1] + yx[xm1 + j][2] + yx[xm2 + j][3]
-                        + yy[jp1][0] + yy[j][1] + yy[jm1][2] + yy[jm2][3]
+                    let gy = yx[xp1 + j][0]
+                        + yx[x0 + j][1]
+                        + yx[xm1 + j][2]
+                        + yx[xm2 + j][3]
+                        + yy[jp1][0]
+                        + yy[j][1]
+                        + yy[jm1][2]
+                        + yy[jm2][3]
                         + 0.5 * (xy[xy0 + j][4] + xy[xym + j][4])
                         + 0.5 * (yy[j][4] + yy[jm1][4]);
                     bx[j] += gx;

@@ -105,7 +105,10 @@ impl SwimmerConfig {
                     "newtonian" => {
                         let viscosity = r.f64_or("viscosity", 1e-3)?;
                         if viscosity < 0.0 {
-                            return Err(r.error("viscosity", format!("must not be negative, got {viscosity}")));
+                            return Err(r.error(
+                                "viscosity",
+                                format!("must not be negative, got {viscosity}"),
+                            ));
                         }
                         Rheology::Newtonian { viscosity }
                     }
@@ -158,12 +161,17 @@ impl SwimmerConfig {
                 let bb = positive(&b, "semi_minor", bb)?;
                 let centre = match b.f64_array("center")? {
                     Some(c) if c.len() == 2 => [c[0], c[1]],
-                    Some(c) => return Err(b.error("center", format!("expected 2 values, got {}", c.len()))),
+                    Some(c) => {
+                        return Err(b.error("center", format!("expected 2 values, got {}", c.len())))
+                    }
                     None => [3.0, 5.0],
                 };
                 let markers = b.usize_or("markers", 298)?;
                 if markers < 3 {
-                    return Err(b.error("markers", format!("a closed body needs at least 3 markers, got {markers}")));
+                    return Err(b.error(
+                        "markers",
+                        format!("a closed body needs at least 3 markers, got {markers}"),
+                    ));
                 }
                 b.finish()?;
                 (a, bb, centre, markers)
@@ -171,7 +179,11 @@ impl SwimmerConfig {
             None => (0.5, 0.06, [3.0, 5.0], 298),
         };
         let reach = semi_major.max(semi_minor);
-        if centre[0] - reach < 0.0 || centre[0] + reach > lx || centre[1] - reach < 0.0 || centre[1] + reach > ly {
+        if centre[0] - reach < 0.0
+            || centre[0] + reach > lx
+            || centre[1] - reach < 0.0
+            || centre[1] + reach > ly
+        {
             return Err(Error::Config(format!(
                 "body.center: the body (radius {reach} m around ({}, {})) must lie inside the box [0, {lx}] × [0, {ly}]",
                 centre[0], centre[1]
@@ -197,10 +209,16 @@ impl SwimmerConfig {
             gait.pitch_offset = g.f64_or("pitch_offset", gait.pitch_offset)?;
             if let Some(mut i) = g.object("initial")? {
                 initial = [vec![], vec![], vec![], vec![]];
-                for (k, key) in ["pitch_cos", "pitch_sin", "heave_cos", "heave_sin"].into_iter().enumerate() {
+                for (k, key) in ["pitch_cos", "pitch_sin", "heave_cos", "heave_sin"]
+                    .into_iter()
+                    .enumerate()
+                {
                     if let Some(v) = i.f64_array(key)? {
                         if v.len() > gait.modes {
-                            return Err(i.error(key, format!("has {} coefficients, but modes = {}", v.len(), gait.modes)));
+                            return Err(i.error(
+                                key,
+                                format!("has {} coefficients, but modes = {}", v.len(), gait.modes),
+                            ));
                         }
                         initial[k] = v;
                     }
@@ -213,13 +231,16 @@ impl SwimmerConfig {
         let mut initial_gait = vec![0.0; 4 * m];
         for (k, coefficients) in initial.iter().enumerate() {
             if coefficients.len() > m {
-                return Err(Error::Config(format!("gait.initial: more coefficients than modes = {m}")));
+                return Err(Error::Config(format!(
+                    "gait.initial: more coefficients than modes = {m}"
+                )));
             }
             initial_gait[k * m..k * m + coefficients.len()].copy_from_slice(coefficients);
         }
         let per_period = 1.0 / (gait.frequency * dt);
         let steps_per_period = per_period.round() as usize;
-        if steps_per_period == 0 || (per_period - steps_per_period as f64).abs() > 1e-9 * per_period {
+        if steps_per_period == 0 || (per_period - steps_per_period as f64).abs() > 1e-9 * per_period
+        {
             return Err(Error::Config(format!(
                 "dt: a flapping period (1/f = {} s) must be a whole number of solver steps, got {per_period}",
                 1.0 / gait.frequency
@@ -241,12 +262,18 @@ impl SwimmerConfig {
         let advection = match top.str("advection")? {
             None => Scheme::VanLeer,
             Some(name) => Scheme::parse(name).ok_or_else(|| {
-                top.error("advection", format!("unknown scheme \"{name}\" (upwind, van_leer, central)"))
+                top.error(
+                    "advection",
+                    format!("unknown scheme \"{name}\" (upwind, van_leer, central)"),
+                )
             })?,
         };
         if let Some(inputs) = top.str("inputs")? {
             if inputs != "gait" {
-                return Err(top.error("inputs", format!("only \"gait\" is supported, got \"{inputs}\"")));
+                return Err(top.error(
+                    "inputs",
+                    format!("only \"gait\" is supported, got \"{inputs}\""),
+                ));
             }
         }
         let names: Vec<String> = match top.str_array("parameters")? {
@@ -257,7 +284,9 @@ impl SwimmerConfig {
         for name in &names {
             let path = parse_theta_path(&rheology, name)?;
             if parameters.iter().any(|p: &ThetaPath| p.index == path.index) {
-                return Err(Error::Config(format!("parameters: \"{name}\" names a parameter already listed")));
+                return Err(Error::Config(format!(
+                    "parameters: \"{name}\" names a parameter already listed"
+                )));
             }
             if path.log && rheology.parameters()[path.index] <= 0.0 {
                 return Err(Error::Config(format!(
@@ -275,14 +304,18 @@ impl SwimmerConfig {
                     return Err(f.error("wavenumber", "must be at least 1"));
                 }
                 f.finish()?;
-                Some(BodyForce { amplitude, wavenumber })
+                Some(BodyForce {
+                    amplitude,
+                    wavenumber,
+                })
             }
             None => None,
         };
         let threads = top.usize_or("threads", 0)?;
         top.finish()?;
 
-        let courant = (background_velocity.abs() + gait.speed_bound(&initial_gait, semi_major)) * dt / h;
+        let courant =
+            (background_velocity.abs() + gait.speed_bound(&initial_gait, semi_major)) * dt / h;
         if courant >= ADVECTIVE_CONFIG_LIMIT {
             return Err(Error::Config(format!(
                 "dt: advective Courant number (|U| + max body speed)·dt/h = {courant:.3e} must stay below \
@@ -323,14 +356,20 @@ fn parse_theta_path(rheology: &Rheology<f64>, name: &str) -> Result<ThetaPath> {
             .join(", ")
     };
     let rest = name.strip_prefix("rheology.").ok_or_else(|| {
-        Error::Config(format!("parameters: unknown path \"{name}\" (known: {})", list()))
+        Error::Config(format!(
+            "parameters: unknown path \"{name}\" (known: {})",
+            list()
+        ))
     })?;
     let (log, base) = match rest.strip_prefix("log_") {
         Some(b) => (true, b),
         None => (false, rest),
     };
     let index = known.iter().position(|k| *k == base).ok_or_else(|| {
-        Error::Config(format!("parameters: unknown path \"{name}\" for this model (known: {})", list()))
+        Error::Config(format!(
+            "parameters: unknown path \"{name}\" for this model (known: {})",
+            list()
+        ))
     })?;
     Ok(ThetaPath { index, log })
 }

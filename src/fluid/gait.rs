@@ -80,7 +80,13 @@ impl Gait {
     }
 
     /// Adjoint of [`Gait::kinematics`]: ū += ∂/∂u, returns (δψ̄, t̄).
-    pub fn kinematics_vjp(&self, u: &[f64], t: f64, bar: &Kinematics<f64>, u_bar: &mut [f64]) -> (f64, f64) {
+    pub fn kinematics_vjp(
+        &self,
+        u: &[f64],
+        t: f64,
+        bar: &Kinematics<f64>,
+        u_bar: &mut [f64],
+    ) -> (f64, f64) {
         let m_count = self.modes;
         let mut t_bar = 0.0;
         for m in 0..m_count {
@@ -88,7 +94,8 @@ impl Gait {
             let phase = t * w;
             let (sp, cp) = (phase + self.phase_lag).sin_cos();
             let (sh, ch) = phase.sin_cos();
-            let (a, b, alpha, beta) = (u[m], u[m_count + m], u[2 * m_count + m], u[3 * m_count + m]);
+            let (a, b, alpha, beta) =
+                (u[m], u[m_count + m], u[2 * m_count + m], u[3 * m_count + m]);
             u_bar[m] += bar.pitch * cp - bar.pitch_rate * w * sp;
             u_bar[m_count + m] += bar.pitch * sp + bar.pitch_rate * w * cp;
             u_bar[2 * m_count + m] += -bar.heave_rate * w * sh;

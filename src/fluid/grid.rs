@@ -160,14 +160,20 @@ pub fn max_abs_divergence(grid: &Grid, vx: &[f64], vy: &[f64]) -> f64 {
 pub fn laplacian_at<T: Real>(grid: &Grid, g: &[T], i: usize, j: usize) -> T {
     let n = grid.ny;
     let c = g[i * n + j];
-    let s = g[grid.im(i) * n + j] + g[grid.ip(i) * n + j] + g[i * n + grid.jm(j)] + g[i * n + grid.jp(j)]
+    let s = g[grid.im(i) * n + j]
+        + g[grid.ip(i) * n + j]
+        + g[i * n + grid.jm(j)]
+        + g[i * n + grid.jp(j)]
         - c * 4.0;
     s / (grid.h * grid.h)
 }
 
 /// Σ_i f(i) over rows in parallel with a fixed summation order (per-row partials in `rows`,
 /// then a serial sum), so repeated runs are bitwise identical whatever the scheduling.
-pub fn row_sums<const K: usize>(rows: &mut [[f64; K]], f: impl Fn(usize) -> [f64; K] + Sync) -> [f64; K] {
+pub fn row_sums<const K: usize>(
+    rows: &mut [[f64; K]],
+    f: impl Fn(usize) -> [f64; K] + Sync,
+) -> [f64; K] {
     rows.par_iter_mut()
         .enumerate()
         .with_min_len(MIN_ROWS_PER_TASK)

@@ -60,6 +60,7 @@ const INV_E: f64 = 0.36787944117144233;
 
 /// One axis of the stencil: indices, weights and displacements for a marker coordinate.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn axis<T: Real>(
     coordinate: T,
     length: f64,
@@ -92,8 +93,12 @@ impl<T: Real> Stencil<T> {
     pub fn new(grid: &Grid, component: usize, x: T, y: T) -> Self {
         let (ox, oy) = OFFSETS[component];
         let mut s = Stencil::default();
-        axis(x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx);
-        axis(y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy);
+        axis(
+            x, grid.lx, grid.nx, grid.h, ox, &mut s.i, &mut s.wx, &mut s.dx,
+        );
+        axis(
+            y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy,
+        );
         let radius2 = (CUTOFF_CELLS * grid.h) * (CUTOFF_CELLS * grid.h);
         for a in 0..STENCIL {
             let room = radius2 - s.dx[a] * s.dx[a];

@@ -14,6 +14,9 @@
 //! - [`step`]: one solver step and its adjoint;
 //! - [`real`]: the scalar type (f64, or a dual number for forward mode).
 
+// Parallel arrays indexed by cell or marker are clearer with an index than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod advection;
 pub mod body;
 pub mod config;

@@ -139,7 +139,11 @@ impl SwimmerPlant {
     }
 
     fn controls<T: Real>(&self, u: &[T], theta: &[T], psi_end: T, time: T) -> StepControls<T> {
-        let raw = self.solver_config.gait.kinematics(u, T::cst(0.0), time).pitch;
+        let raw = self
+            .solver_config
+            .gait
+            .kinematics(u, T::cst(0.0), time)
+            .pitch;
         StepControls {
             gait: u.to_vec(),
             pitch_continuity: psi_end - raw,
@@ -157,7 +161,11 @@ impl SwimmerPlant {
         for (k, name) in rheology.parameter_names().iter().enumerate() {
             // Viscosities may be zero (inviscid); λ, n and a must be positive.
             let viscosity_like = matches!(*name, "viscosity" | "eta_0" | "eta_inf");
-            let ok = if viscosity_like { values[k] >= 0.0 } else { values[k] > 0.0 };
+            let ok = if viscosity_like {
+                values[k] >= 0.0
+            } else {
+                values[k] > 0.0
+            };
             if !ok {
                 return Err(Error::InvalidArgument(format!(
                     "swimmer: theta puts rheology.{name} at {}, outside its physical range",
@@ -179,8 +187,13 @@ impl SwimmerPlant {
         }
         let n = self.cells();
         let max_abs = |f: &[f64]| f.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let body = self.solver_config.body.as_ref().map_or(0.0, |b| b.semi_major);
-        let speed = max_abs(&x[..n]) + max_abs(&x[n..2 * n]) + self.solver_config.gait.speed_bound(u, body);
+        let body = self
+            .solver_config
+            .body
+            .as_ref()
+            .map_or(0.0, |b| b.semi_major);
+        let speed =
+            max_abs(&x[..n]) + max_abs(&x[n..2 * n]) + self.solver_config.gait.speed_bound(u, body);
         let courant = speed * dt / g.h;
         if courant >= 1.0 {
             return Err(Error::Numerical(format!(
@@ -234,7 +247,13 @@ impl Plant for SwimmerPlant {
         self.config
             .parameters
             .iter()
-            .map(|path| if path.log { p[path.index].ln() } else { p[path.index] })
+            .map(|path| {
+                if path.log {
+                    p[path.index].ln()
+                } else {
+                    p[path.index]
+                }
+            })
             .collect()
     }
 
@@ -242,7 +261,11 @@ impl Plant for SwimmerPlant {
         let grid = self.solver_config.grid;
         let u = self.nominal_input();
         let theta = self.nominal_theta();
-        let mut state = SolverState::at_rest(&grid, self.solver_config.background_velocity, self.config.centre);
+        let mut state = SolverState::at_rest(
+            &grid,
+            self.solver_config.background_velocity,
+            self.config.centre,
+        );
         let psi0 = self.solver_config.gait.kinematics(&u, 0.0, 0.0).pitch;
         let mut x = vec![0.0; self.dims().nx];
         self.pack(&state, psi0, &mut x);
@@ -266,7 +289,14 @@ impl Plant for SwimmerPlant {
         Ok(x)
     }
 
-    fn step(&mut self, x: &[f64], u: &[f64], theta: &[f64], x_next: &mut [f64], y: &mut [f64]) -> Result<()> {
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
         self.check_inputs(x, u, theta)?;
         let mut state = std::mem::replace(&mut self.state, SolverState::empty());
         let psi_end = self.unpack(x, &mut state);
@@ -324,9 +354,11 @@ impl Plant for SwimmerPlant {
         };
         let plan = self.plan();
         let (solver, budget, progress) = (&mut self.solver, self.budget, &self.progress);
-        let (mut adjoint0, controls_bar, stats) = self
-            .pool
-            .install(|| run_vjp(solver, &state0, &controls, plan, means_bar, final_bar, budget, progress))?;
+        let (mut adjoint0, controls_bar, stats) = self.pool.install(|| {
+            run_vjp(
+                solver, &state0, &controls, plan, means_bar, final_bar, budget, progress,
+            )
+        })?;
         self.last_sweep = stats;
         let offset_bar = controls_bar.pitch_continuity + psi_end_bar;
         for k in 0..d.nu {
@@ -364,7 +396,9 @@ impl Plant for SwimmerPlant {
         check_vector("swimmer: u_dot", u_dot, d.nu)?;
         check_vector("swimmer: theta_dot", theta_dot, d.ntheta)?;
         let grid = self.solver_config.grid;
-        let dual = |v: &[f64], dv: &[f64]| -> Vec<Dual> { v.iter().zip(dv).map(|(&a, &b)| Dual::new(a, b)).collect() };
+        let dual = |v: &[f64], dv: &[f64]| -> Vec<Dual> {
+            v.iter().zip(dv).map(|(&a, &b)| Dual::new(a, b)).collect()
+        };
         let (xd, ud, thd) = (dual(x, x_dot), dual(u, u_dot), dual(theta, theta_dot));
         let mut state = SolverState::<Dual>::zeros(&grid);
         let psi_end = self.unpack(&xd, &mut state);
@@ -377,8 +411,20 @@ impl Plant for SwimmerPlant {
             .dual_solver
             .get_or_insert_with(|| pool.install(|| Solver::new(config, &rheology)));
         let mut scratch = SolverState::<Dual>::zeros(&grid);
-        let means = pool.install(|| run(solver, &mut state, &mut scratch, &controls, plan, &self.progress))?;
-        let y = [means.fx * self.solver_config.background_velocity, means.p_osc];
+        let means = pool.install(|| {
+            run(
+                solver,
+                &mut state,
+                &mut scratch,
+                &controls,
+                plan,
+                &self.progress,
+            )
+        })?;
+        let y = [
+            means.fx * self.solver_config.background_velocity,
+            means.p_osc,
+        ];
         y_dot[0] = y[0].d;
         y_dot[1] = y[1].d;
         let psi = self

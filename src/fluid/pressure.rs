@@ -200,7 +200,13 @@ impl Projection {
     }
 
     /// The adjoint of [`Projection::project`], in place: ū ← ū − ∇L⁺(div ū + P̄); P̄ unchanged.
-    pub fn project_vjp(&mut self, grid: &Grid, ux_bar: &mut [f64], uy_bar: &mut [f64], p_bar: &[f64]) {
+    pub fn project_vjp(
+        &mut self,
+        grid: &Grid,
+        ux_bar: &mut [f64],
+        uy_bar: &mut [f64],
+        p_bar: &[f64],
+    ) {
         divergence_part(grid, ux_bar, uy_bar, 0, &mut self.rhs);
         for (r, pb) in self.rhs.iter_mut().zip(p_bar) {
             *r += *pb;

@@ -149,7 +149,9 @@ impl<T: Real> ViscousScratch<T> {
             Rheology::CarreauYasuda { .. } => 8,
         };
         ViscousScratch {
-            fields: (0..count).map(|_| vec![T::default(); grid.cells()]).collect(),
+            fields: (0..count)
+                .map(|_| vec![T::default(); grid.cells()])
+                .collect(),
             rows: vec![[0.0; 5]; grid.nx],
         }
     }
@@ -259,8 +261,10 @@ pub fn viscous<T: Real>(
                 let (ip, im) = (g.ip(i), g.im(i));
                 for j in 0..n {
                     let (jp, jm) = (g.jp(j), g.jm(j));
-                    ox[j] += (txx[ip * n + j] - txx[i * n + j] + txy[i * n + j] - txy[i * n + jm]) * c;
-                    oy[j] += (txy[i * n + j] - txy[im * n + j] + tyy[i * n + jp] - tyy[i * n + j]) * c;
+                    ox[j] +=
+                        (txx[ip * n + j] - txx[i * n + j] + txy[i * n + j] - txy[i * n + jm]) * c;
+                    oy[j] +=
+                        (txy[i * n + j] - txy[im * n + j] + tyy[i * n + jp] - tyy[i * n + j]) * c;
                 }
             });
         }
@@ -320,8 +324,10 @@ pub fn viscous_vjp(
             };
             let c = scale / g.h;
             // Cotangents of the stresses from ō (the transposed divergence).
-            let txx_bar = |i: usize, j: usize| (out_bar_x[g.im(i) * n + j] - out_bar_x[i * n + j]) * c;
-            let tyy_bar = |i: usize, j: usize| (out_bar_y[i * n + g.jm(j)] - out_bar_y[i * n + j]) * c;
+            let txx_bar =
+                |i: usize, j: usize| (out_bar_x[g.im(i) * n + j] - out_bar_x[i * n + j]) * c;
+            let tyy_bar =
+                |i: usize, j: usize| (out_bar_y[i * n + g.jm(j)] - out_bar_y[i * n + j]) * c;
             let txy_bar = |i: usize, j: usize| {
                 (out_bar_x[i * n + j] - out_bar_x[i * n + g.jp(j)] + out_bar_y[i * n + j]
                     - out_bar_y[g.ip(i) * n + j])
@@ -365,7 +371,9 @@ pub fn viscous_vjp(
                         let gamma = shear_rate(dxx, dyy, dxyc);
                         let (e, de_dgamma, _) = carreau_yasuda_partials(params, gamma);
                         let (tbx, tby) = (txx_bar(i, j), tyy_bar(i, j));
-                        let eb = 2.0 * dxx * tbx + 2.0 * dyy * tby + corners_to_centre(&g, eta_n_bar, i, j);
+                        let eb = 2.0 * dxx * tbx
+                            + 2.0 * dyy * tby
+                            + corners_to_centre(&g, eta_n_bar, i, j);
                         let gb = eb * de_dgamma;
                         be[j] = eb;
                         bxx[j] = 2.0 * e * tbx + gb * 2.0 * dxx / gamma;
@@ -373,18 +381,19 @@ pub fn viscous_vjp(
                         bxy[j] = gb * 4.0 * dxyc / gamma;
                     }
                 });
-            let (dxx_bar, dyy_bar, dxyc_bar, eta_c_bar) = (&*dxx_bar, &*dyy_bar, &*dxyc_bar, &*eta_c_bar);
+            let (dxx_bar, dyy_bar, dxyc_bar, eta_c_bar) =
+                (&*dxx_bar, &*dyy_bar, &*dxyc_bar, &*eta_c_bar);
             let sums = row_sums(&mut scratch.rows, |i| {
-                    let mut s = [0.0; 5];
-                    for j in 0..n {
-                        let (dxx, dyy) = strain_diagonal(&g, ux, uy, i, j);
-                        let gamma = shear_rate(dxx, dyy, corners_to_centre(&g, dxy, i, j));
-                        let (_, _, dp) = carreau_yasuda_partials(params, gamma);
-                        for k in 0..5 {
-                            s[k] += eta_c_bar[i * n + j] * dp[k];
-                        }
+                let mut s = [0.0; 5];
+                for j in 0..n {
+                    let (dxx, dyy) = strain_diagonal(&g, ux, uy, i, j);
+                    let gamma = shear_rate(dxx, dyy, corners_to_centre(&g, dxy, i, j));
+                    let (_, _, dp) = carreau_yasuda_partials(params, gamma);
+                    for k in 0..5 {
+                        s[k] += eta_c_bar[i * n + j] * dp[k];
                     }
-                    s
+                }
+                s
             });
             for k in 0..5 {
                 rheology_bar[k] += sums[k];

@@ -103,7 +103,11 @@ impl PredictorCache {
             let (_, x, y) = self.entries.swap_remove(k);
             return Some((x, y));
         }
-        Some(self.spare.pop().unwrap_or_else(|| (vec![0.0; cells], vec![0.0; cells])))
+        Some(
+            self.spare
+                .pop()
+                .unwrap_or_else(|| (vec![0.0; cells], vec![0.0; cells])),
+        )
     }
 
     fn store(&mut self, index: usize, buffers: (Vec<f64>, Vec<f64>)) {
@@ -143,13 +147,21 @@ impl Chain<'_> {
 }
 
 impl ReverseSweep<SolverState<f64>> for Chain<'_> {
-    fn forward(&mut self, index: usize, state: &SolverState<f64>, next: &mut SolverState<f64>) -> Result<()> {
+    fn forward(
+        &mut self,
+        index: usize,
+        state: &SolverState<f64>,
+        next: &mut SolverState<f64>,
+    ) -> Result<()> {
         self.tick()?;
         match self.cache.slot(index, state.ux.len()) {
             Some((mut x, mut y)) => {
-                let r = self
-                    .solver
-                    .step_keeping_predictor(state, self.controls, next, Some((&mut x, &mut y)));
+                let r = self.solver.step_keeping_predictor(
+                    state,
+                    self.controls,
+                    next,
+                    Some((&mut x, &mut y)),
+                );
                 self.cache.store(index, (x, y));
                 r.map(|_| ())
             }
@@ -177,9 +189,13 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
                 self.cache.release(buffers);
                 r
             }
-            None => self
-                .solver
-                .step_vjp(state, self.controls, forces_bar, &mut self.adjoint, &mut self.controls_bar),
+            None => self.solver.step_vjp(
+                state,
+                self.controls,
+                forces_bar,
+                &mut self.adjoint,
+                &mut self.controls_bar,
+            ),
         }
     }
 }

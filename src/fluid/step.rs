@@ -186,7 +186,11 @@ impl<T: Real> Solver<T> {
     }
 
     /// The body pose at the start of a step (what its forcing uses).
-    pub fn pose(&self, state: &SolverState<T>, controls: &StepControls<T>) -> (Pose<T>, Kinematics<T>) {
+    pub fn pose(
+        &self,
+        state: &SolverState<T>,
+        controls: &StepControls<T>,
+    ) -> (Pose<T>, Kinematics<T>) {
         let k = self
             .config
             .gait
@@ -223,7 +227,8 @@ impl<T: Real> Solver<T> {
             let y_force = |j: usize| match force {
                 Some(f) => {
                     let y = (j as f64 + 0.5) * g.h;
-                    dt * f.amplitude * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
+                    dt * f.amplitude
+                        * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
                 }
                 None => 0.0,
             };
@@ -233,7 +238,17 @@ impl<T: Real> Solver<T> {
                 oy[j] = uy[i * n + j] - (p[i * n + g.jp(j)] - c) * inv_h;
             }
         });
-        advect(&g, config.advection, dt, ux, uy, dt, out_x, out_y, &mut self.advection);
+        advect(
+            &g,
+            config.advection,
+            dt,
+            ux,
+            uy,
+            dt,
+            out_x,
+            out_y,
+            &mut self.advection,
+        );
         viscous(&g, rheology, ux, uy, dt, out_x, out_y, &mut self.viscous);
     }
 
@@ -282,7 +297,7 @@ impl<T: Real> Solver<T> {
             .kinematics(&controls.gait, controls.pitch_continuity, next.time);
         next.centre_y = state.centre_y + k_new.heave_rate * dt;
         let (mean, courant) = self.station_keeping(&mut next.ux, &next.uy);
-        if !(courant <= 1.0) {
+        if courant.is_nan() || courant > 1.0 {
             return Err(Error::Numerical(format!(
                 "swimmer solver: the flow blew up at t = {:.6} s (advective Courant number {courant:.3e} \
                  after the step, limit 1)",
@@ -333,7 +348,10 @@ impl<T: Real> Solver<T> {
         sums[0] += c0;
         sums[1] += c1;
         let cells = g.cells() as f64;
-        let maxima = self.rows.iter().fold([0.0f64; 2], |m, r| [m[0].max(r[2]), m[1].max(r[3])]);
+        let maxima = self
+            .rows
+            .iter()
+            .fold([0.0f64; 2], |m, r| [m[0].max(r[2]), m[1].max(r[3])]);
         let mut shift = T::cst(self.config.background_velocity - sums[0] / cells);
         if T::PARTS > 1 {
             shift.set_part(1, -sums[1] / cells);
@@ -410,7 +428,12 @@ impl Solver<f64> {
         let (ustar_x, ustar_y): (&[f64], &[f64]) = match predictor {
             Some(p) => p,
             None => {
-                self.predictor(state, &controls.rheology, &mut scratch.ustar_x, &mut scratch.ustar_y);
+                self.predictor(
+                    state,
+                    &controls.rheology,
+                    &mut scratch.ustar_x,
+                    &mut scratch.ustar_y,
+                );
                 (&scratch.ustar_x, &scratch.ustar_y)
             }
         };
@@ -421,7 +444,15 @@ impl Solver<f64> {
         }
 
         // Station keeping: ū_x ← ū_x − ⟨ū_x⟩.
-        let [sum, ..] = row_sums(&mut self.rows, |i| [adjoint.ux[i * n..(i + 1) * n].iter().sum(), 0.0, 0.0, 0.0, 0.0]);
+        let [sum, ..] = row_sums(&mut self.rows, |i| {
+            [
+                adjoint.ux[i * n..(i + 1) * n].iter().sum(),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]
+        });
         let mean = sum / g.cells() as f64;
         for v in adjoint.ux.iter_mut() {
             *v -= mean;
@@ -441,7 +472,8 @@ impl Solver<f64> {
         );
         time_bar += t_bar;
         // Projection.
-        self.projection.project_vjp(&g, &mut adjoint.ux, &mut adjoint.uy, &adjoint.p);
+        self.projection
+            .project_vjp(&g, &mut adjoint.ux, &mut adjoint.uy, &adjoint.p);
         // Forcing: ū** → ū*.
         if let Some(body) = &config.body {
             immersed_boundary_vjp(
@@ -502,7 +534,13 @@ impl Solver<f64> {
             &mut controls_bar.rheology,
             &mut scratch.viscous,
         );
-        divergence_part(&g, &scratch.bar_x, &scratch.bar_y, 0, &mut scratch.divergence);
+        divergence_part(
+            &g,
+            &scratch.bar_x,
+            &scratch.bar_y,
+            0,
+            &mut scratch.divergence,
+        );
         for (p, d) in adjoint.p.iter_mut().zip(&scratch.divergence) {
             *p += *d;
         }

@@ -1,0 +1,142 @@
+//! Criterion benchmarks of the swimmer's hot paths at the paper's 256² resolution: one solver
+//! step (van Leer, 298 markers), its adjoint, the operators that make it up, and a whole
+//! swimmer-small control step with its gradient. The 4000-step 256² control-step gradient and
+//! its peak memory are measured by `examples/swimmer_bench.rs` (one run takes a minute).
+
+use std::sync::Arc;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
+use diffmpc::fluid::immersed::Forces;
+use diffmpc::fluid::pressure::Projection;
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls};
+use diffmpc::fluid::SwimmerPlant;
+use diffmpc::plants::{default_config, default_plant};
+use diffmpc::Plant;
+
+fn paper_solver() -> (Solver<f64>, StepControls<f64>, SolverState<f64>) {
+    let mut config: serde_json::Value =
+        serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
+    config["warmup_periods"] = serde_json::json!(0);
+    let plant = SwimmerPlant::from_config(&config).unwrap();
+    let c = plant.config().clone();
+    let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
+    let controls = StepControls {
+        gait: plant.nominal_input(),
+        pitch_continuity: 0.0,
+        rheology: c.rheology,
+    };
+    let grid = c.solver.grid;
+    let mut s = SolverState::at_rest(&grid, 1.0, c.centre);
+    let mut next = s.clone();
+    // A developed wake, not the impulsive start.
+    for _ in 0..200 {
+        solver.step(&s, &controls, &mut next).unwrap();
+        std::mem::swap(&mut s, &mut next);
+    }
+    (solver, controls, s)
+}
+
+fn solver_step(c: &mut Criterion) {
+    let (mut solver, controls, s) = paper_solver();
+    let grid = *solver.grid();
+    let mut next = s.clone();
+    let mut group = c.benchmark_group("swimmer_256");
+    group.sample_size(50);
+    group.bench_function("solver_step", |b| {
+        b.iter(|| solver.step(&s, &controls, &mut next).unwrap())
+    });
+    let mut adjoint = SolverState::zeros(&grid);
+    let mut bar = ControlsBar::new(controls.gait.len());
+    let forces_bar = Forces {
+        fx: 1.0,
+        fy: 0.0,
+        p_osc: 1.0,
+    };
+    group.bench_function("solver_step_adjoint_with_recomputation", |b| {
+        b.iter(|| {
+            solver
+                .step_vjp(&s, &controls, forces_bar, &mut adjoint, &mut bar)
+                .unwrap()
+        })
+    });
+    let (mut ox, mut oy) = (vec![0.0; grid.cells()], vec![0.0; grid.cells()]);
+    let mut scratch = AdvectionScratch::new(&grid);
+    for scheme in [Scheme::Upwind, Scheme::VanLeer] {
+        group.bench_function(format!("advect_{scheme:?}"), |b| {
+            b.iter(|| {
+                advect(
+                    &grid,
+                    scheme,
+                    1e-3,
+                    &s.ux,
+                    &s.uy,
+                    1e-3,
+                    &mut ox,
+                    &mut oy,
+                    &mut scratch,
+                )
+            })
+        });
+        let (wx, wy) = (s.ux.clone(), s.uy.clone());
+        group.bench_function(format!("advect_vjp_{scheme:?}"), |b| {
+            b.iter(|| {
+                advect_vjp(
+                    &grid,
+                    scheme,
+                    1e-3,
+                    &s.ux,
+                    &s.uy,
+                    1e-3,
+                    &wx,
+                    &wy,
+                    &mut ox,
+                    &mut oy,
+                    &mut scratch,
+                )
+            })
+        });
+    }
+    let mut projection = Projection::new(&grid);
+    let (mut ux, mut uy, mut p) = (s.ux.clone(), s.uy.clone(), s.p.clone());
+    group.bench_function("projection", |b| {
+        b.iter(|| projection.project(&grid, &mut ux, &mut uy, &mut p))
+    });
+    group.finish();
+}
+
+fn small_control_step(c: &mut Criterion) {
+    let mut plant = default_plant("swimmer-small").unwrap();
+    let x = plant.initial_state().unwrap();
+    let d = plant.dims();
+    let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
+    let mut x_next = vec![0.0; d.nx];
+    let mut y = [0.0; 2];
+    let mut group = c.benchmark_group("swimmer_small");
+    group.sample_size(10);
+    group.bench_function("control_step", |b| {
+        b.iter(|| plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap())
+    });
+    let (mut xb, mut ub, mut tb) = (vec![0.0; d.nx], vec![0.0; d.nu], vec![0.0; d.ntheta]);
+    let zero = vec![0.0; d.nx];
+    group.bench_function("control_step_gradient", |b| {
+        b.iter(|| {
+            plant
+                .step_vjp(
+                    &x,
+                    &u,
+                    &theta,
+                    &zero,
+                    &[1.0, 0.0],
+                    &mut xb,
+                    &mut ub,
+                    &mut tb,
+                )
+                .unwrap()
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, solver_step, small_control_step);
+criterion_main!(benches);
