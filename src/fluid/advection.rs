@@ -137,6 +137,17 @@ fn col(j: usize, k: isize, ny: usize) -> usize {
     }
 }
 
+/// (j, j−1, j+1, j+2) wrapped, for every column: the interior first (plain offsets, so the
+/// compiler can drop the bounds checks), then the three columns that wrap.
+#[inline(always)]
+fn columns(ny: usize) -> impl Iterator<Item = (usize, usize, usize, usize)> {
+    (1..ny - 2).map(|j| (j, j - 1, j + 1, j + 2)).chain(
+        [0, ny - 2, ny - 1]
+            .into_iter()
+            .map(move |j| (j, col(j, -1, ny), col(j, 1, ny), col(j, 2, ny))),
+    )
+}
+
 /// Per-task row buffers of the advection operators (fluxes of the previous row on the way
 /// forward, Φ̄-weighted face partials of a few rows on the way back), so every face is evaluated
 /// once and rows still run in parallel. Owned by the solver: nothing is allocated per step.
@@ -187,9 +198,8 @@ impl<T: Real> AdvectionScratch<T> {
 /// Φ^{x,x} and Φ^{y,x} (the x-faces) of row m into the two buffers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn x_face_fluxes<T: Real>(
+fn x_face_fluxes<T: Real, const S: u8>(
     g: &Grid,
-    scheme: Scheme,
     courant: f64,
     ux: &[T],
     uy: &[T],
@@ -213,7 +223,7 @@ fn x_face_fluxes<T: Real>(
     for j in 0..ny {
         let jp = col(j, 1, ny);
         xx[j] = face_flux(
-            scheme,
+            Scheme::from_code(S),
             courant,
             xm1[j],
             x0[j],
@@ -222,7 +232,7 @@ fn x_face_fluxes<T: Real>(
             (x0[j] + xp1[j]) * 0.5,
         );
         yx[j] = face_flux(
-            scheme,
+            Scheme::from_code(S),
             courant,
             ym1[j],
             y0[j],
@@ -265,7 +275,6 @@ fn advect_with<T: Real, const S: u8>(
     out_y: &mut [T],
     scratch: &mut AdvectionScratch<T>,
 ) {
-    let scheme = Scheme::from_code(S);
     let g = *grid;
     let ny = g.ny;
     let courant = dt / g.h;
@@ -282,7 +291,7 @@ fn advect_with<T: Real, const S: u8>(
                 flux_xx, flux_yx, ..
             } = rows;
             // Faces of row first − 1, then roll.
-            x_face_fluxes(&g, scheme, courant, ux, uy, g.im(first), flux_xx, flux_yx);
+            x_face_fluxes::<T, S>(&g, courant, ux, uy, g.im(first), flux_xx, flux_yx);
             for (r, (ox, oy)) in bx.chunks_mut(ny).zip(by.chunks_mut(ny)).enumerate() {
                 let i = first + r;
                 let (x0, y0, yp1) = (
@@ -301,7 +310,7 @@ fn advect_with<T: Real, const S: u8>(
                     let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
                     (
                         face_flux(
-                            scheme,
+                            Scheme::from_code(S),
                             courant,
                             x0[jm1],
                             x0[j],
@@ -310,7 +319,7 @@ fn advect_with<T: Real, const S: u8>(
                             (y0[j] + yp1[j]) * 0.5,
                         ),
                         face_flux(
-                            scheme,
+                            Scheme::from_code(S),
                             courant,
                             y0[jm1],
                             y0[j],
@@ -325,9 +334,17 @@ fn advect_with<T: Real, const S: u8>(
                     let (xm1_, x0_, xp1_, xp2_) = (xm1[j], x0[j], xp1[j], xp2[j]);
                     let (ym1_, yp2_) = (ym1[j], yp2[j]);
                     let jp = col(j, 1, ny);
-                    let fxx = face_flux(scheme, courant, xm1_, x0_, xp1_, xp2_, (x0_ + xp1_) * 0.5);
+                    let fxx = face_flux(
+                        Scheme::from_code(S),
+                        courant,
+                        xm1_,
+                        x0_,
+                        xp1_,
+                        xp2_,
+                        (x0_ + xp1_) * 0.5,
+                    );
                     let fyx = face_flux(
-                        scheme,
+                        Scheme::from_code(S),
                         courant,
                         ym1_,
                         y0[j],
@@ -350,9 +367,8 @@ fn advect_with<T: Real, const S: u8>(
 /// Φ̄-weighted partials of the x-faces ((x, x) and (y, x)) of row m.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn x_face_partials(
+fn x_face_partials<const S: u8>(
     g: &Grid,
-    scheme: Scheme,
     courant: f64,
     c: f64,
     ux: &[f64],
@@ -378,11 +394,10 @@ fn x_face_partials(
     );
     let (ox0, oxp) = (row_at(obx, g, m, 0), row_at(obx, g, m, 1));
     let (oy0, oyp) = (row_at(oby, g, m, 0), row_at(oby, g, m, 1));
-    for j in 0..ny {
-        let jp = col(j, 1, ny);
+    for (j, _, jp, _) in columns(ny) {
         let phi_bar = c * (oxp[j] - ox0[j]);
         let (d, da) = face_flux_partials(
-            scheme,
+            Scheme::from_code(S),
             courant,
             xm1[j],
             x0[j],
@@ -399,7 +414,7 @@ fn x_face_partials(
         ];
         let phi_bar = c * (oyp[j] - oy0[j]);
         let (d, da) = face_flux_partials(
-            scheme,
+            Scheme::from_code(S),
             courant,
             ym1[j],
             y0[j],
@@ -420,9 +435,8 @@ fn x_face_partials(
 /// Φ̄-weighted partials of the (x, y) faces of row m.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn xy_face_partials(
+fn xy_face_partials<const S: u8>(
     g: &Grid,
-    scheme: Scheme,
     courant: f64,
     c: f64,
     ux: &[f64],
@@ -438,11 +452,10 @@ fn xy_face_partials(
         row_at(uy, g, m, 1),
         row_at(obx, g, m, 0),
     );
-    for j in 0..ny {
-        let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
+    for (j, jm1, jp1, jp2) in columns(ny) {
         let phi_bar = c * (ox0[jp1] - ox0[j]);
         let (d, da) = face_flux_partials(
-            scheme,
+            Scheme::from_code(S),
             courant,
             x0[jm1],
             x0[j],
@@ -457,6 +470,49 @@ fn xy_face_partials(
             phi_bar * d[3],
             phi_bar * da,
         ];
+    }
+}
+
+/// The rows of face partials a cell row gathers from: x-families at rows i−2..=i+1, (x, y) at
+/// rows i−1 and i, (y, y) at row i.
+struct GatherRows<'a> {
+    xx: [&'a [[f64; 5]]; 4],
+    yx: [&'a [[f64; 5]]; 4],
+    xy: [&'a [[f64; 5]]; 2],
+    yy: &'a [[f64; 5]],
+}
+
+impl GatherRows<'_> {
+    /// (ū_x, ū_y) contributions of cell (i, j): transported entries from faces p − k·e_d
+    /// (∂/∂c_k, k = −1..2 ↔ face offsets +1..−2), advecting ones from the two faces whose
+    /// velocity average contains the cell.
+    #[inline(always)]
+    fn gather(&self, j: usize, jm2: usize, jm1: usize, jp1: usize) -> (f64, f64) {
+        let [xm2, xm1, x0, xp1] = self.xx;
+        let [ym2, ym1, y0, yp1] = self.yx;
+        let [xym, xy0] = self.xy;
+        let yy = self.yy;
+        let gx = xp1[j][0]
+            + x0[j][1]
+            + xm1[j][2]
+            + xm2[j][3]
+            + xy0[jp1][0]
+            + xy0[j][1]
+            + xy0[jm1][2]
+            + xy0[jm2][3]
+            + 0.5 * (x0[j][4] + xm1[j][4])
+            + 0.5 * (y0[j][4] + y0[jm1][4]);
+        let gy = yp1[j][0]
+            + y0[j][1]
+            + ym1[j][2]
+            + ym2[j][3]
+            + yy[jp1][0]
+            + yy[j][1]
+            + yy[jm1][2]
+            + yy[jm2][3]
+            + 0.5 * (xy0[j][4] + xym[j][4])
+            + 0.5 * (yy[j][4] + yy[jm1][4]);
+        (gx, gy)
     }
 }
 
@@ -505,7 +561,6 @@ fn advect_vjp_with<const S: u8>(
     uy_bar: &mut [f64],
     scratch: &mut AdvectionScratch<f64>,
 ) {
-    let scheme = Scheme::from_code(S);
     let g = *grid;
     let ny = g.ny;
     let courant = dt / g.h;
@@ -526,9 +581,8 @@ fn advect_vjp_with<const S: u8>(
             for s in -2isize..=0 {
                 let (a, b) = (ring(first as isize + s), ring(first as isize + s) + ny);
                 let m = g.wrap_i(first, s);
-                x_face_partials(
+                x_face_partials::<S>(
                     &g,
-                    scheme,
                     courant,
                     c,
                     ux,
@@ -541,9 +595,8 @@ fn advect_vjp_with<const S: u8>(
                 );
             }
             let a = ring_xy(first as isize - 1);
-            xy_face_partials(
+            xy_face_partials::<S>(
                 &g,
-                scheme,
                 courant,
                 c,
                 ux,
@@ -560,9 +613,8 @@ fn advect_vjp_with<const S: u8>(
                 let i = first + r;
                 let t = i as isize;
                 let (a, b) = (ring(t + 1), ring(t + 1) + ny);
-                x_face_partials(
+                x_face_partials::<S>(
                     &g,
-                    scheme,
                     courant,
                     c,
                     ux,
@@ -574,25 +626,14 @@ fn advect_vjp_with<const S: u8>(
                     &mut yx[a..b],
                 );
                 let a = ring_xy(t);
-                xy_face_partials(
-                    &g,
-                    scheme,
-                    courant,
-                    c,
-                    ux,
-                    uy,
-                    out_bar_x,
-                    i,
-                    &mut xy[a..a + ny],
-                );
+                xy_face_partials::<S>(&g, courant, c, ux, uy, out_bar_x, i, &mut xy[a..a + ny]);
                 // (y, y) faces of row i.
                 {
                     let (y0, oy0) = (row_at(uy, &g, i, 0), row_at(out_bar_y, &g, i, 0));
-                    for j in 0..ny {
-                        let (jm1, jp1, jp2) = (col(j, -1, ny), col(j, 1, ny), col(j, 2, ny));
+                    for (j, jm1, jp1, jp2) in columns(ny) {
                         let phi_bar = c * (oy0[jp1] - oy0[j]);
                         let (d, da) = face_flux_partials(
-                            scheme,
+                            Scheme::from_code(S),
                             courant,
                             y0[jm1],
                             y0[j],
@@ -609,31 +650,21 @@ fn advect_vjp_with<const S: u8>(
                         ];
                     }
                 }
-                let (xm2, xm1, x0, xp1) = (ring(t - 2), ring(t - 1), ring(t), ring(t + 1));
-                let (xy0, xym) = (ring_xy(t), ring_xy(t - 1));
-                for j in 0..ny {
-                    let (jm2, jm1, jp1) = (col(j, -2, ny), col(j, -1, ny), col(j, 1, ny));
-                    // Transported: faces p − k e_d give ∂/∂c_k, k = −1..2 ↔ offsets +1..−2.
-                    let gx = xx[xp1 + j][0]
-                        + xx[x0 + j][1]
-                        + xx[xm1 + j][2]
-                        + xx[xm2 + j][3]
-                        + xy[xy0 + jp1][0]
-                        + xy[xy0 + j][1]
-                        + xy[xy0 + jm1][2]
-                        + xy[xy0 + jm2][3]
-                        + 0.5 * (xx[x0 + j][4] + xx[xm1 + j][4])
-                        + 0.5 * (yx[x0 + j][4] + yx[x0 + jm1][4]);
-                    let gy = yx[xp1 + j][0]
-                        + yx[x0 + j][1]
-                        + yx[xm1 + j][2]
-                        + yx[xm2 + j][3]
-                        + yy[jp1][0]
-                        + yy[j][1]
-                        + yy[jm1][2]
-                        + yy[jm2][3]
-                        + 0.5 * (xy[xy0 + j][4] + xy[xym + j][4])
-                        + 0.5 * (yy[j][4] + yy[jm1][4]);
+                let rows = GatherRows {
+                    xx: [ring(t - 2), ring(t - 1), ring(t), ring(t + 1)].map(|o| &xx[o..o + ny]),
+                    yx: [ring(t - 2), ring(t - 1), ring(t), ring(t + 1)].map(|o| &yx[o..o + ny]),
+                    xy: [ring_xy(t - 1), ring_xy(t)].map(|o| &xy[o..o + ny]),
+                    yy: &yy[..ny],
+                };
+                // Interior columns without wrap-around (lets the bounds checks go), then the
+                // two wrapped ones at each end.
+                for j in 2..ny - 1 {
+                    let (gx, gy) = rows.gather(j, j - 2, j - 1, j + 1);
+                    bx[j] += gx;
+                    by[j] += gy;
+                }
+                for j in [0, 1, ny - 1] {
+                    let (gx, gy) = rows.gather(j, col(j, -2, ny), col(j, -1, ny), col(j, 1, ny));
                     bx[j] += gx;
                     by[j] += gy;
                 }
