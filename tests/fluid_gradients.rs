@@ -2,6 +2,8 @@
 //! central differences with the smooth central scheme, the VJP/JVP dot-product identity on every
 //! scheme, the Taylor remainder, and checkpointed vs stored sweeps.
 
+#![allow(clippy::needless_range_loop)]
+
 use diffmpc::core::checkpoint::MemoryBudget;
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
@@ -14,7 +16,7 @@ fn config(advection: &str, parameters: Value) -> Value {
         "grid": {"nx": 32, "ny": 32, "lx": 3.2, "ly": 3.2}, "dt": 2e-3,
         "background_velocity": 1.0, "rheology": {"model": "newtonian", "viscosity": 2e-3},
         "body": {"semi_major": 0.5, "semi_minor": 0.06, "center": [1.2, 1.6], "markers": 32},
-        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": 1.5707963267948966, "pitch_offset": 0.05,
+        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": std::f64::consts::FRAC_PI_2, "pitch_offset": 0.05,
                  "initial": {"pitch_sin": [0.1, 0.02], "pitch_cos": [0.03], "heave_sin": [0.08], "heave_cos": [0.01, 0.005]}},
         "periods_per_step": 2, "measure_periods": 1, "warmup_periods": 1,
         "advection": advection, "parameters": parameters})

@@ -1,6 +1,8 @@
 //! Physics checks of the solver: Taylor–Green decay, the immersed boundary on a fixed foil,
 //! and the Carreau–Yasuda law (Newtonian limit, Kolmogorov-forced shear flow).
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use diffmpc::fluid::advection::Scheme;
@@ -247,6 +249,7 @@ fn predictor_field(
         dt,
         &mut ux,
         &mut uy,
+        &mut diffmpc::fluid::advection::AdvectionScratch::new(&g),
     );
     let mut scratch = diffmpc::fluid::rheology::ViscousScratch::new(&g, &controls.rheology);
     diffmpc::fluid::rheology::viscous(

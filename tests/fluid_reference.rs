@@ -1,6 +1,8 @@
 //! The forward solver against jax_ib's own float64 output for the same scheme
 //! (`../shared/data/swimmer/reference_128.json`, REFERENCE_SCHEME.md): 128², 600 steps, upwind.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::Arc;
 
 use diffmpc::fluid::advection::Scheme;
