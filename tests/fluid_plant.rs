@@ -1,6 +1,8 @@
 //! The swimmer plant's contract: config validation, embedded defaults, state round trip,
 //! progress and cancellation, stability guards and blow-up detection.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
