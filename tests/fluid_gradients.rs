@@ -282,3 +282,37 @@ fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
         let _ = d;
     }
 }
+
+#[test]
+fn framework_rollout_gradient_over_two_control_steps_satisfies_the_dot_product_identity() {
+    // Two control steps with different gaits through the framework's rollout VJP/JVP: the state
+    // cotangent crosses a gait switch (the ψ_end continuity offset) between them.
+    use diffmpc::core::checkpoint::MemoryBudget;
+    use diffmpc::core::rollout::{rollout_jvp, rollout_vjp};
+    let mut c = case("van_leer", json!(["rheology.log_viscosity"]));
+    let d = c.plant.dims();
+    let (x, theta) = (c.x.clone(), c.theta.clone());
+    let mut u_seq = c.u.clone();
+    u_seq.extend(c.u.iter().zip(random(d.nu, 41)).map(|(u, r)| u + 0.02 * r));
+    let du = random(2 * d.nu, 42);
+    let dx = state_direction(&c, 43);
+    let dth = [0.2];
+    let jvp = rollout_jvp(&mut c.plant, &x, &u_seq, &theta, &dx, &du, &dth).unwrap();
+    let y_bar = [0.5, -0.2, 0.8, 0.3];
+    let xf_bar = state_direction(&c, 44);
+    let g = rollout_vjp(
+        &mut c.plant,
+        &x,
+        &u_seq,
+        &theta,
+        &y_bar,
+        Some(&xf_bar),
+        MemoryBudget::Auto,
+    )
+    .unwrap();
+    let lhs = dot(&y_bar, &jvp.y) + dot(&xf_bar, &jvp.x_final);
+    let rhs = dot(&g.u_bar, &du) + dot(&g.x0_bar, &dx) + g.theta_bar[0] * dth[0];
+    let rel = (lhs - rhs).abs() / lhs.abs().max(rhs.abs());
+    eprintln!("two-step rollout: {lhs} vs {rhs} (rel {rel:e})");
+    assert!(rel <= 1e-10, "{lhs} vs {rhs} ({rel:e})");
+}
