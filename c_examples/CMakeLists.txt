@@ -12,17 +12,15 @@ set(CMAKE_C_STANDARD_REQUIRED ON)
 set(CMAKE_C_EXTENSIONS OFF)
 
 enable_testing()
-foreach(example linear_example hostile_caller threads)
+foreach(example linear_example hostile_caller threads ipf_mpc)
   add_executable(${example} ${example}.c)
   target_compile_options(${example} PRIVATE -Wall -Wextra -Wpedantic -Werror)
   target_link_libraries(${example} PRIVATE diffmpc::diffmpc m)
+endforeach()
+foreach(example linear_example hostile_caller threads)
   add_test(NAME ${example} COMMAND ${example})
 endforeach()
 target_link_libraries(threads PRIVATE Threads::Threads)
-
-# The paper's accelerator loop (Sec. VI): asserts the paper's result and writes CSV and the two
-# figures (SVG) into the build tree.
-add_executable(ipf_mpc ipf_mpc.c)
-target_compile_options(ipf_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
-target_link_libraries(ipf_mpc PRIVATE diffmpc::diffmpc m)
+# The paper's accelerator experiment (11 closed-loop steps on the IPF beamline), checked against
+# the paper's result; its CSV and SVG figures land in the build directory.
 add_test(NAME ipf_mpc COMMAND ipf_mpc --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})

@@ -14,6 +14,8 @@
 //!     reverse   Ā += 2 C̄' A C + μ̄' μᵀ,  b̄ += μ̄',  μ̄ = Aᵀ μ̄',  C̄ = Aᵀ C̄' A   (C̄ symmetric)
 //!     tangent   μ̇' = A μ̇ + Ȧ μ + ḃ,       Ċ' = A Ċ Aᵀ + Ȧ C Aᵀ + A C Ȧᵀ
 //!
+//! When no measurement is a centroid, mu is not propagated at all (the covariance never sees it).
+//!
 //! The forward states of the last [`FRAMES`] distinct (u, θ) are kept, keyed by their exact bits:
 //! an optimiser evaluates h at the N plans of a horizon and then asks for the N VJPs at the same
 //! points, and with the frames the VJP is the reverse sweep alone. A hit returns bit-identical
@@ -116,11 +118,15 @@ struct Plane<const N: usize> {
     dots: Vec<Moments<N>>,
     /// Per-slot map cotangents of the last reverse sweep.
     slot_bars: Vec<Affine<N>>,
+    /// The last component is p, which every first-order map leaves unchanged: the last row of
+    /// every A is e_last exactly, and the kernels skip its products.
+    invariant_last: bool,
 }
 
 impl<const N: usize> Plane<N> {
     fn new(idx: [usize; N]) -> Self {
         Plane {
+            invariant_last: idx.last() == Some(&5),
             idx,
             fixed: vec![],
             variable: vec![],
@@ -152,31 +158,60 @@ impl<const N: usize> Plane<N> {
         &self.states[frame * self.width + s]
     }
 
-    fn forward(&mut self, frame: usize, stages: &[Stage]) {
+    fn forward(&mut self, frame: usize, stages: &[Stage], track_mu: bool) {
         let base = frame * self.width;
         for (s, &stage) in stages.iter().enumerate() {
-            let m = *self.map(frame, stage);
-            let input = self.states[base + s];
-            self.states[base + s + 1] = Moments {
-                mu: m.a * input.mu + m.b,
-                cov: m.a * input.cov * m.a.transpose(),
+            let m = self.map(frame, stage);
+            let input = &self.states[base + s];
+            let cov = congruence(&m.a, &input.cov, self.invariant_last);
+            let mu = if track_mu {
+                m.a * input.mu + m.b
+            } else {
+                SVector::zeros()
             };
+            self.states[base + s + 1] = Moments { mu, cov };
         }
     }
 
     /// One reverse stage: for a variable stage, accumulates the map cotangent (Ā, b̄) of its
     /// slot; then pulls `bar` back through the stage.
-    fn backward_stage(&mut self, frame: usize, s: usize, stage: Stage, bar: &mut Moments<N>) {
+    fn backward_stage(
+        &mut self,
+        frame: usize,
+        s: usize,
+        stage: Stage,
+        bar: &mut Moments<N>,
+        track_mu: bool,
+    ) {
         let m = *self.map(frame, stage);
+        let last = self.invariant_last;
+        // C̄ A, shared by the map cotangent and the pull-back.
+        let bar_a = times_map(&bar.cov, &m.a, last);
         if let Stage::Variable(slot) = stage {
             let input = self.state(frame, s);
-            let a_bar = (bar.cov * m.a * input.cov) * 2.0 + bar.mu * input.mu.transpose();
+            // Ā = 2 C̄ A C; an invariant last row has no cotangent (its derivative is zero).
+            let rows = if last { N - 1 } else { N };
+            let mut a_bar = SMatrix::<f64, N, N>::zeros();
+            for i in 0..rows {
+                for j in 0..N {
+                    let mut v = 0.0;
+                    for k in 0..N {
+                        v += bar_a[(i, k)] * input.cov[(k, j)];
+                    }
+                    a_bar[(i, j)] = 2.0 * v;
+                }
+            }
+            if track_mu {
+                a_bar += bar.mu * input.mu.transpose();
+            }
             let slot_bar = &mut self.slot_bars[slot];
             slot_bar.a += a_bar;
             slot_bar.b += bar.mu;
         }
-        bar.mu = m.a.transpose() * bar.mu;
-        bar.cov = m.a.transpose() * bar.cov * m.a;
+        if track_mu {
+            bar.mu = m.a.transpose() * bar.mu;
+        }
+        bar.cov = transpose_times(&m.a, &bar_a, last);
     }
 
     /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
@@ -210,6 +245,95 @@ impl<const N: usize> Plane<N> {
     }
 }
 
+/// A C Aᵀ for a symmetric C, computing the upper triangle only; with `invariant_last` the last
+/// row of A is e_last (then the last row of A C is that of C, and (A C Aᵀ)_{i,last} = (A C)_{i,last}).
+fn congruence<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    c: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let rows = if invariant_last { N - 1 } else { N };
+    let mut t = SMatrix::<f64, N, N>::zeros();
+    for i in 0..rows {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..N {
+                v += a[(i, k)] * c[(k, j)];
+            }
+            t[(i, j)] = v;
+        }
+    }
+    if invariant_last {
+        for j in 0..N {
+            t[(N - 1, j)] = c[(N - 1, j)];
+        }
+    }
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let v = if invariant_last && j == N - 1 {
+                t[(i, N - 1)]
+            } else {
+                let mut v = 0.0;
+                for k in 0..N {
+                    v += t[(i, k)] * a[(j, k)];
+                }
+                v
+            };
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
+/// C̄ A (C̄ symmetric, A with an invariant last row when `invariant_last`).
+fn times_map<const N: usize>(
+    c_bar: &SMatrix<f64, N, N>,
+    a: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += c_bar[(i, k)] * a[(k, j)];
+            }
+            if invariant_last && j == N - 1 {
+                v += c_bar[(i, N - 1)];
+            }
+            out[(i, j)] = v;
+        }
+    }
+    out
+}
+
+/// Aᵀ B where Aᵀ B is known to be symmetric (B = C̄ A): the upper triangle, mirrored.
+fn transpose_times<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += a[(k, i)] * b[(k, j)];
+            }
+            if invariant_last && i == N - 1 {
+                v += b[(N - 1, j)];
+            }
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
 /// Where a measurement reads: state index, plane 0 or 1, local indices.
 #[derive(Debug, Clone, Copy)]
 struct Readout {
@@ -237,6 +361,9 @@ pub struct Engine<const NA: usize, const NB: usize> {
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
     frames: FrameKeys,
+    /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
+    /// order the covariance never sees the mean, so no output depends on it.
+    track_mu: bool,
 }
 
 impl<const NA: usize, const NB: usize> Engine<NA, NB> {
@@ -263,6 +390,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 valid: [false; FRAMES],
                 next: 0,
             },
+            track_mu: lattice
+                .measurements
+                .iter()
+                .any(|m| matches!(m.quantity, Quantity::Mu(_))),
         };
         let last_read = lattice
             .measurements
@@ -323,6 +454,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
 
     fn flush(&mut self, pending: &mut Option<Map7>) {
         if let Some(r) = pending.take() {
+            debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
             self.a.fixed.push(Affine::extract(&r, &self.a.idx));
             self.b.fixed.push(Affine::extract(&r, &self.b.idx));
             self.stages.push(Stage::Fixed(self.a.fixed.len() - 1));
@@ -405,14 +537,15 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     }
 
     pub fn load_variable(&mut self, frame: usize, slot: usize, r: &Map7) {
+        debug_assert!(p_is_invariant(r), "a first-order map changed p: {r}");
         let (sa, sb) = (self.a.slots, self.b.slots);
         self.a.variable[frame * sa + slot] = Affine::extract(r, &self.a.idx);
         self.b.variable[frame * sb + slot] = Affine::extract(r, &self.b.idx);
     }
 
     pub fn forward(&mut self, frame: usize) {
-        self.a.forward(frame, &self.stages);
-        self.b.forward(frame, &self.stages);
+        self.a.forward(frame, &self.stages, self.track_mu);
+        self.b.forward(frame, &self.stages, self.track_mu);
     }
 
     fn value(&self, frame: usize, r: &Readout) -> f64 {
@@ -476,8 +609,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 continue;
             }
             let stage = self.stages[s - 1];
-            self.a.backward_stage(frame, s - 1, stage, &mut bar_a);
-            self.b.backward_stage(frame, s - 1, stage, &mut bar_b);
+            self.a
+                .backward_stage(frame, s - 1, stage, &mut bar_a, self.track_mu);
+            self.b
+                .backward_stage(frame, s - 1, stage, &mut bar_b, self.track_mu);
         }
         let mut beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
@@ -522,6 +657,11 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             };
         }
     }
+}
+
+/// Whether the p row of a map is e_p (what the `invariant_last` kernels rely on).
+fn p_is_invariant(r: &Map7) -> bool {
+    (0..7).all(|j| r[(5, j)] == if j == 5 { 1.0 } else { 0.0 })
 }
 
 /// A quantity of one plane's moments; for `Sigma` the variance (the caller takes the root).
