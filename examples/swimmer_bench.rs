@@ -21,6 +21,20 @@ fn peak_rss_mib() -> f64 {
         .map_or(f64::NAN, |kib| kib / 1024.0)
 }
 
+/// CPU seconds of the whole process (all threads): on a shared machine wall clock includes time
+/// the scheduler gave to other processes, CPU time does not.
+fn cpu_seconds() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into the valid pointer we pass.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
@@ -59,16 +73,19 @@ fn main() {
         std::mem::swap(&mut s, &mut next);
     }
     let mut fwd = vec![];
+    let mut fwd_cpu = vec![];
     for _ in 0..300 {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_seconds());
         solver.step(&s, &controls, &mut next).unwrap();
         fwd.push(t.elapsed().as_secs_f64());
+        fwd_cpu.push(cpu_seconds() - c);
     }
     let mut adjoint = SolverState::zeros(&grid);
     let mut cb = ControlsBar::new(u.len());
     let mut bwd = vec![];
+    let mut bwd_cpu = vec![];
     for _ in 0..100 {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_seconds());
         solver
             .step_vjp(
                 &s,
@@ -83,9 +100,16 @@ fn main() {
             )
             .unwrap();
         bwd.push(t.elapsed().as_secs_f64());
+        bwd_cpu.push(cpu_seconds() - c);
     }
-    println!("solver step forward: median {:.3} ms; adjoint step (incl. its recomputation): median {:.3} ms",
-        1e3 * median(fwd), 1e3 * median(bwd));
+    println!(
+        "solver step forward: median wall {:.3} ms, CPU (all threads) {:.3} ms; adjoint step (incl. its \
+         recomputation): median wall {:.3} ms, CPU {:.3} ms",
+        1e3 * median(fwd),
+        1e3 * median(fwd_cpu),
+        1e3 * median(bwd),
+        1e3 * median(bwd_cpu)
+    );
 
     if control_steps == 0 {
         return;
@@ -95,9 +119,10 @@ fn main() {
     let theta = plant.nominal_theta();
     let mut x_next = vec![0.0; d.nx];
     let mut y = [0.0; 2];
-    let t = Instant::now();
+    let (t, c) = (Instant::now(), cpu_seconds());
     plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
     let forward = t.elapsed().as_secs_f64();
+    let forward_cpu = cpu_seconds() - c;
     println!(
         "control step forward ({} solver steps): {:.2} s, y = {y:?}; peak RSS {:.0} MiB",
         plant.solver_steps(),
@@ -121,6 +146,11 @@ fn main() {
         )
         .unwrap();
     let gradient = t.elapsed().as_secs_f64();
+    let gradient_cpu = cpu_seconds() - c;
+    println!(
+        "CPU time: forward {forward_cpu:.2} s, gradient {gradient_cpu:.2} s = {:.2}x",
+        gradient_cpu / forward_cpu
+    );
     let stats = plant.last_sweep();
     println!("control step gradient: {:.2} s = {:.2}x forward; {} states held at peak ({} forward steps); peak RSS {:.0} MiB",
         gradient, gradient / forward, stats.peak_states, stats.forward_steps, peak_rss_mib());
