@@ -2,6 +2,8 @@
 //! central differences with the smooth central scheme, the VJP/JVP dot-product identity on every
 //! scheme, the Taylor remainder, and checkpointed vs stored sweeps.
 
+#![allow(clippy::needless_range_loop)]
+
 use diffmpc::core::checkpoint::MemoryBudget;
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
@@ -14,7 +16,7 @@ fn config(advection: &str, parameters: Value) -> Value {
         "grid": {"nx": 32, "ny": 32, "lx": 3.2, "ly": 3.2}, "dt": 2e-3,
         "background_velocity": 1.0, "rheology": {"model": "newtonian", "viscosity": 2e-3},
         "body": {"semi_major": 0.5, "semi_minor": 0.06, "center": [1.2, 1.6], "markers": 32},
-        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": 1.5707963267948966, "pitch_offset": 0.05,
+        "gait": {"frequency": 2.0, "modes": 2, "phase_lag": std::f64::consts::FRAC_PI_2, "pitch_offset": 0.05,
                  "initial": {"pitch_sin": [0.1, 0.02], "pitch_cos": [0.03], "heave_sin": [0.08], "heave_cos": [0.01, 0.005]}},
         "periods_per_step": 2, "measure_periods": 1, "warmup_periods": 1,
         "advection": advection, "parameters": parameters})
@@ -279,4 +281,38 @@ fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
         assert!(stats.peak_states < stored_peak);
         let _ = d;
     }
+}
+
+#[test]
+fn framework_rollout_gradient_over_two_control_steps_satisfies_the_dot_product_identity() {
+    // Two control steps with different gaits through the framework's rollout VJP/JVP: the state
+    // cotangent crosses a gait switch (the ψ_end continuity offset) between them.
+    use diffmpc::core::checkpoint::MemoryBudget;
+    use diffmpc::core::rollout::{rollout_jvp, rollout_vjp};
+    let mut c = case("van_leer", json!(["rheology.log_viscosity"]));
+    let d = c.plant.dims();
+    let (x, theta) = (c.x.clone(), c.theta.clone());
+    let mut u_seq = c.u.clone();
+    u_seq.extend(c.u.iter().zip(random(d.nu, 41)).map(|(u, r)| u + 0.02 * r));
+    let du = random(2 * d.nu, 42);
+    let dx = state_direction(&c, 43);
+    let dth = [0.2];
+    let jvp = rollout_jvp(&mut c.plant, &x, &u_seq, &theta, &dx, &du, &dth).unwrap();
+    let y_bar = [0.5, -0.2, 0.8, 0.3];
+    let xf_bar = state_direction(&c, 44);
+    let g = rollout_vjp(
+        &mut c.plant,
+        &x,
+        &u_seq,
+        &theta,
+        &y_bar,
+        Some(&xf_bar),
+        MemoryBudget::Auto,
+    )
+    .unwrap();
+    let lhs = dot(&y_bar, &jvp.y) + dot(&xf_bar, &jvp.x_final);
+    let rhs = dot(&g.u_bar, &du) + dot(&g.x0_bar, &dx) + g.theta_bar[0] * dth[0];
+    let rel = (lhs - rhs).abs() / lhs.abs().max(rhs.abs());
+    eprintln!("two-step rollout: {lhs} vs {rhs} (rel {rel:e})");
+    assert!(rel <= 1e-10, "{lhs} vs {rhs} ({rel:e})");
 }

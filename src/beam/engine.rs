@@ -14,10 +14,14 @@
 //!     reverse   Ā += 2 C̄' A C + μ̄' μᵀ,  b̄ += μ̄',  μ̄ = Aᵀ μ̄',  C̄ = Aᵀ C̄' A   (C̄ symmetric)
 //!     tangent   μ̇' = A μ̇ + Ȧ μ + ḃ,       Ċ' = A Ċ Aᵀ + Ȧ C Aᵀ + A C Ȧᵀ
 //!
+//! When no measurement is a centroid, mu is not propagated at all (the covariance never sees it).
+//!
 //! The forward states of the last [`FRAMES`] distinct (u, θ) are kept, keyed by their exact bits:
 //! an optimiser evaluates h at the N plans of a horizon and then asks for the N VJPs at the same
 //! points, and with the frames the VJP is the reverse sweep alone. A hit returns bit-identical
-//! results to a recomputation (the same code on the same numbers produced the frame).
+//! results to a recomputation (the same code on the same numbers produced the frame). Likewise
+//! each variable element keeps its map and derivative blocks for its last [`MEMO`] distinct
+//! values, so an estimator that revisits the same inputs at a new θ only propagates the beam.
 
 use nalgebra::{SMatrix, SVector};
 
@@ -116,11 +120,15 @@ struct Plane<const N: usize> {
     dots: Vec<Moments<N>>,
     /// Per-slot map cotangents of the last reverse sweep.
     slot_bars: Vec<Affine<N>>,
+    /// The last component is p, which every first-order map leaves unchanged: the last row of
+    /// every A is e_last exactly, and the kernels skip its products.
+    invariant_last: bool,
 }
 
 impl<const N: usize> Plane<N> {
     fn new(idx: [usize; N]) -> Self {
         Plane {
+            invariant_last: idx.last() == Some(&5),
             idx,
             fixed: vec![],
             variable: vec![],
@@ -152,31 +160,74 @@ impl<const N: usize> Plane<N> {
         &self.states[frame * self.width + s]
     }
 
-    fn forward(&mut self, frame: usize, stages: &[Stage]) {
+    fn forward(&mut self, frame: usize, stages: &[Stage], track_mu: bool) {
         let base = frame * self.width;
         for (s, &stage) in stages.iter().enumerate() {
-            let m = *self.map(frame, stage);
-            let input = self.states[base + s];
-            self.states[base + s + 1] = Moments {
-                mu: m.a * input.mu + m.b,
-                cov: m.a * input.cov * m.a.transpose(),
+            let m = self.map(frame, stage);
+            let input = &self.states[base + s];
+            let cov = congruence(&m.a, &input.cov, self.invariant_last);
+            let mu = if track_mu {
+                m.a * input.mu + m.b
+            } else {
+                SVector::zeros()
             };
+            self.states[base + s + 1] = Moments { mu, cov };
         }
     }
 
     /// One reverse stage: for a variable stage, accumulates the map cotangent (Ā, b̄) of its
     /// slot; then pulls `bar` back through the stage.
-    fn backward_stage(&mut self, frame: usize, s: usize, stage: Stage, bar: &mut Moments<N>) {
+    fn backward_stage(
+        &mut self,
+        frame: usize,
+        s: usize,
+        stage: Stage,
+        bar: &mut Moments<N>,
+        track_mu: bool,
+    ) {
         let m = *self.map(frame, stage);
+        let last = self.invariant_last;
+        // C̄ A, shared by the map cotangent and the pull-back.
+        let bar_a = times_map(&bar.cov, &m.a, last);
         if let Stage::Variable(slot) = stage {
             let input = self.state(frame, s);
-            let a_bar = (bar.cov * m.a * input.cov) * 2.0 + bar.mu * input.mu.transpose();
+            // Ā = 2 C̄ A C; an invariant last row has no cotangent (its derivative is zero).
+            let rows = if last { N - 1 } else { N };
+            let mut a_bar = SMatrix::<f64, N, N>::zeros();
+            for i in 0..rows {
+                for j in 0..N {
+                    let mut v = 0.0;
+                    for k in 0..N {
+                        v += bar_a[(i, k)] * input.cov[(k, j)];
+                    }
+                    a_bar[(i, j)] = 2.0 * v;
+                }
+            }
+            if track_mu {
+                a_bar += bar.mu * input.mu.transpose();
+            }
             let slot_bar = &mut self.slot_bars[slot];
             slot_bar.a += a_bar;
             slot_bar.b += bar.mu;
         }
-        bar.mu = m.a.transpose() * bar.mu;
-        bar.cov = m.a.transpose() * bar.cov * m.a;
+        if track_mu {
+            bar.mu = m.a.transpose() * bar.mu;
+        }
+        bar.cov = transpose_times(&m.a, &bar_a, last);
+    }
+
+    /// ⟨(Ā, b̄) of `slot`, a derivative already in this plane's blocks⟩.
+    fn slot_dot_blocks(&self, slot: usize, d: &Affine<N>) -> f64 {
+        let bar = &self.slot_bars[slot];
+        let mut acc = 0.0;
+        for i in 0..N {
+            let mut row = bar.b[i] * d.b[i];
+            for j in 0..N {
+                row += bar.a[(i, j)] * d.a[(i, j)];
+            }
+            acc += row;
+        }
+        acc
     }
 
     /// ⟨(Ā, b̄) of `slot`, the plane's block of a 7×7 map derivative⟩.
@@ -210,6 +261,95 @@ impl<const N: usize> Plane<N> {
     }
 }
 
+/// A C Aᵀ for a symmetric C, computing the upper triangle only; with `invariant_last` the last
+/// row of A is e_last (then the last row of A C is that of C, and (A C Aᵀ)_{i,last} = (A C)_{i,last}).
+fn congruence<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    c: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let rows = if invariant_last { N - 1 } else { N };
+    let mut t = SMatrix::<f64, N, N>::zeros();
+    for i in 0..rows {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..N {
+                v += a[(i, k)] * c[(k, j)];
+            }
+            t[(i, j)] = v;
+        }
+    }
+    if invariant_last {
+        for j in 0..N {
+            t[(N - 1, j)] = c[(N - 1, j)];
+        }
+    }
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let v = if invariant_last && j == N - 1 {
+                t[(i, N - 1)]
+            } else {
+                let mut v = 0.0;
+                for k in 0..N {
+                    v += t[(i, k)] * a[(j, k)];
+                }
+                v
+            };
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
+/// C̄ A (C̄ symmetric, A with an invariant last row when `invariant_last`).
+fn times_map<const N: usize>(
+    c_bar: &SMatrix<f64, N, N>,
+    a: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in 0..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += c_bar[(i, k)] * a[(k, j)];
+            }
+            if invariant_last && j == N - 1 {
+                v += c_bar[(i, N - 1)];
+            }
+            out[(i, j)] = v;
+        }
+    }
+    out
+}
+
+/// Aᵀ B where Aᵀ B is known to be symmetric (B = C̄ A): the upper triangle, mirrored.
+fn transpose_times<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+    b: &SMatrix<f64, N, N>,
+    invariant_last: bool,
+) -> SMatrix<f64, N, N> {
+    let inner = if invariant_last { N - 1 } else { N };
+    let mut out = SMatrix::<f64, N, N>::zeros();
+    for i in 0..N {
+        for j in i..N {
+            let mut v = 0.0;
+            for k in 0..inner {
+                v += a[(k, i)] * b[(k, j)];
+            }
+            if invariant_last && i == N - 1 {
+                v += b[(N - 1, j)];
+            }
+            out[(i, j)] = v;
+            out[(j, i)] = v;
+        }
+    }
+    out
+}
+
 /// Where a measurement reads: state index, plane 0 or 1, local indices.
 #[derive(Debug, Clone, Copy)]
 struct Readout {
@@ -227,6 +367,56 @@ struct FrameKeys {
     next: usize,
 }
 
+/// How many distinct value sets of one variable element have their map blocks kept.
+pub const MEMO: usize = 16;
+
+/// A variable element's map blocks (and, once a VJP asked for them, its derivative blocks) for
+/// the last [`MEMO`] distinct values of its varied keys, keyed by their exact bits. An estimator
+/// re-evaluates the same records (same u) at a new θ every iteration: the magnet maps are then
+/// reused and only the beam is propagated again.
+#[derive(Debug, Clone)]
+struct SlotMemo<const NA: usize, const NB: usize> {
+    keys: usize,
+    /// The bits of each entry's first value, scanned first (contiguous, cheap to compare).
+    first: [u64; MEMO],
+    bits: Vec<u64>,
+    valid: [bool; MEMO],
+    maps: Vec<(Affine<NA>, Affine<NB>)>,
+    /// MEMO × keys.
+    derivatives: Vec<(Affine<NA>, Affine<NB>)>,
+    has_derivatives: [bool; MEMO],
+    next: usize,
+}
+
+impl<const NA: usize, const NB: usize> SlotMemo<NA, NB> {
+    fn new(keys: usize) -> Self {
+        SlotMemo {
+            keys,
+            first: [0; MEMO],
+            bits: vec![0; MEMO * keys],
+            valid: [false; MEMO],
+            maps: vec![(Affine::zeros(), Affine::zeros()); MEMO],
+            derivatives: vec![(Affine::zeros(), Affine::zeros()); MEMO * keys],
+            has_derivatives: [false; MEMO],
+            next: 0,
+        }
+    }
+
+    fn holds(&self, e: usize, values: &[f64]) -> bool {
+        let n = self.keys;
+        self.valid[e]
+            && self.bits[e * n..(e + 1) * n]
+                .iter()
+                .zip(values)
+                .all(|(b, v)| *b == v.to_bits())
+    }
+
+    fn find(&self, values: &[f64]) -> Option<usize> {
+        let first = values[0].to_bits();
+        (0..MEMO).find(|&e| self.first[e] == first && self.holds(e, values))
+    }
+}
+
 /// The stage list and its two planes (NB = 0 when the planes are coupled into one).
 #[derive(Debug, Clone)]
 pub struct Engine<const NA: usize, const NB: usize> {
@@ -237,6 +427,12 @@ pub struct Engine<const NA: usize, const NB: usize> {
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
     frames: FrameKeys,
+    memos: Vec<SlotMemo<NA, NB>>,
+    /// The memo entry each frame's variable maps came from (frame-major).
+    frame_entries: Vec<usize>,
+    /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
+    /// order the covariance never sees the mean, so no output depends on it.
+    track_mu: bool,
 }
 
 impl<const NA: usize, const NB: usize> Engine<NA, NB> {
@@ -246,11 +442,12 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     pub fn new(
         lattice: &Lattice,
         slot_of: &[Option<usize>],
-        slots: usize,
+        slot_keys: &[usize],
         key_len: usize,
         idx_a: [usize; NA],
         idx_b: [usize; NB],
     ) -> Result<Self> {
+        let slots = slot_keys.len();
         let mut engine = Engine {
             stages: vec![],
             a: Plane::new(idx_a),
@@ -263,6 +460,12 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 valid: [false; FRAMES],
                 next: 0,
             },
+            memos: slot_keys.iter().map(|&k| SlotMemo::new(k)).collect(),
+            frame_entries: vec![0; FRAMES * slots],
+            track_mu: lattice
+                .measurements
+                .iter()
+                .any(|m| matches!(m.quantity, Quantity::Mu(_))),
         };
         let last_read = lattice
             .measurements
@@ -323,6 +526,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
 
     fn flush(&mut self, pending: &mut Option<Map7>) {
         if let Some(r) = pending.take() {
+            debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
             self.a.fixed.push(Affine::extract(&r, &self.a.idx));
             self.b.fixed.push(Affine::extract(&r, &self.b.idx));
             self.stages.push(Stage::Fixed(self.a.fixed.len() - 1));
@@ -404,15 +608,99 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         }
     }
 
+    /// Loads `slot`'s map for `values` (its varied keys) into `frame`, from the memo or, on a
+    /// miss, from `build()` (then kept). Returns the memo entry.
+    pub fn load_variable_memo(
+        &mut self,
+        frame: usize,
+        slot: usize,
+        values: &[f64],
+        build: impl FnOnce() -> Map7,
+    ) -> usize {
+        let memo = &mut self.memos[slot];
+        let entry = match memo.find(values) {
+            Some(e) => e,
+            None => {
+                let e = memo.next;
+                memo.next = (e + 1) % MEMO;
+                let r = build();
+                debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
+                memo.maps[e] = (
+                    Affine::extract(&r, &self.a.idx),
+                    Affine::extract(&r, &self.b.idx),
+                );
+                let n = memo.keys;
+                for (b, v) in memo.bits[e * n..(e + 1) * n].iter_mut().zip(values) {
+                    *b = v.to_bits();
+                }
+                memo.first[e] = values[0].to_bits();
+                memo.valid[e] = true;
+                memo.has_derivatives[e] = false;
+                e
+            }
+        };
+        let (ma, mb) = memo.maps[entry];
+        let (sa, sb) = (self.a.slots, self.b.slots);
+        self.a.variable[frame * sa + slot] = ma;
+        self.b.variable[frame * sb + slot] = mb;
+        self.frame_entries[frame * sa + slot] = entry;
+        entry
+    }
+
+    /// After [`Engine::backward`]: each key̅ of `slot` at `values` into `out` (one per varied
+    /// key), from the memo's derivative blocks, or from `derivative(k)` (the 7×7 dR/d(key k)),
+    /// which are then kept.
+    pub fn slot_vjp_memo(
+        &mut self,
+        frame: usize,
+        slot: usize,
+        values: &[f64],
+        mut derivative: impl FnMut(usize) -> Map7,
+        out: &mut [f64],
+    ) {
+        // The entry this frame's map came from, if it still holds these values.
+        let hint = self.frame_entries[frame * self.a.slots + slot];
+        let memo_entry = if self.memos[slot].holds(hint, values) {
+            Some(hint)
+        } else {
+            self.memos[slot].find(values)
+        };
+        if let Some(e) = memo_entry {
+            if !self.memos[slot].has_derivatives[e] {
+                let n = self.memos[slot].keys;
+                for k in 0..n {
+                    let d = derivative(k);
+                    self.memos[slot].derivatives[e * n + k] = (
+                        Affine::extract(&d, &self.a.idx),
+                        Affine::extract(&d, &self.b.idx),
+                    );
+                }
+                self.memos[slot].has_derivatives[e] = true;
+            }
+            let memo = &self.memos[slot];
+            let n = memo.keys;
+            for (k, o) in out.iter_mut().enumerate().take(n) {
+                let (da, db) = &memo.derivatives[e * n + k];
+                *o = self.a.slot_dot_blocks(slot, da) + self.b.slot_dot_blocks(slot, db);
+            }
+        } else {
+            for (k, o) in out.iter_mut().enumerate() {
+                let d = derivative(k);
+                *o = self.slot_vjp(slot, &d);
+            }
+        }
+    }
+
     pub fn load_variable(&mut self, frame: usize, slot: usize, r: &Map7) {
+        debug_assert!(p_is_invariant(r), "a first-order map changed p: {r}");
         let (sa, sb) = (self.a.slots, self.b.slots);
         self.a.variable[frame * sa + slot] = Affine::extract(r, &self.a.idx);
         self.b.variable[frame * sb + slot] = Affine::extract(r, &self.b.idx);
     }
 
     pub fn forward(&mut self, frame: usize) {
-        self.a.forward(frame, &self.stages);
-        self.b.forward(frame, &self.stages);
+        self.a.forward(frame, &self.stages, self.track_mu);
+        self.b.forward(frame, &self.stages, self.track_mu);
     }
 
     fn value(&self, frame: usize, r: &Readout) -> f64 {
@@ -476,8 +764,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
                 continue;
             }
             let stage = self.stages[s - 1];
-            self.a.backward_stage(frame, s - 1, stage, &mut bar_a);
-            self.b.backward_stage(frame, s - 1, stage, &mut bar_b);
+            self.a
+                .backward_stage(frame, s - 1, stage, &mut bar_a, self.track_mu);
+            self.b
+                .backward_stage(frame, s - 1, stage, &mut bar_b, self.track_mu);
         }
         let mut beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
@@ -522,6 +812,11 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             };
         }
     }
+}
+
+/// Whether the p row of a map is e_p (what the `invariant_last` kernels rely on).
+fn p_is_invariant(r: &Map7) -> bool {
+    (0..7).all(|j| r[(5, j)] == if j == 5 { 1.0 } else { 0.0 })
 }
 
 /// A quantity of one plane's moments; for `Sigma` the variance (the caller takes the root).
