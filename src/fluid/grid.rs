@@ -133,17 +133,22 @@ pub fn par_rows3<T: Send>(
 /// div(v)[i,j] = D⁻_x v_x + D⁻_y v_y at cell centres, written as part `k` of the values into `out`.
 pub fn divergence_part<T: Real>(grid: &Grid, vx: &[T], vy: &[T], k: usize, out: &mut [f64]) {
     let g = *grid;
+    let n = g.ny;
     let inv_h = 1.0 / g.h;
     par_rows(grid, out, |i, row| {
-        let im = g.im(i);
         let (x, xm, y) = (
-            &vx[i * g.ny..(i + 1) * g.ny],
-            &vx[im * g.ny..(im + 1) * g.ny],
-            &vy[i * g.ny..(i + 1) * g.ny],
+            row_at(vx, &g, i, 0),
+            row_at(vx, &g, i, -1),
+            row_at(vy, &g, i, 0),
         );
-        for j in 0..g.ny {
-            let jm = g.jm(j);
-            row[j] = ((x[j].part(k) - xm[j].part(k)) + (y[j].part(k) - y[jm].part(k))) * inv_h;
+        row[0] = ((x[0].part(k) - xm[0].part(k)) + (y[0].part(k) - y[n - 1].part(k))) * inv_h;
+        // Zipped slices (no wrapped index inside) so that LLVM vectorises the interior.
+        let interior = row[1..n]
+            .iter_mut()
+            .zip(x[1..].iter().zip(&xm[1..]))
+            .zip(y[1..].iter().zip(&y[..n - 1]));
+        for ((r, (a, b)), (c, d)) in interior {
+            *r = ((a.part(k) - b.part(k)) + (c.part(k) - d.part(k))) * inv_h;
         }
     });
 }
@@ -166,6 +171,37 @@ pub fn laplacian_at<T: Real>(grid: &Grid, g: &[T], i: usize, j: usize) -> T {
         + g[i * n + grid.jp(j)]
         - c * 4.0;
     s / (grid.h * grid.h)
+}
+
+/// out[j] += c · (L g)[i, j] over row i: the arithmetic of [`laplacian_at`], written over zipped
+/// row slices (the interior without wrapped indices) so that LLVM vectorises it.
+#[inline(always)]
+pub fn add_laplacian_row<T: Real>(grid: &Grid, g: &[T], i: usize, c: T, out: &mut [T]) {
+    let n = grid.ny;
+    let h2 = grid.h * grid.h;
+    let (centre, below, above) = (
+        row_at(g, grid, i, 0),
+        row_at(g, grid, i, -1),
+        row_at(g, grid, i, 1),
+    );
+    let at = |j: usize, jm: usize, jp: usize| {
+        (below[j] + above[j] + centre[jm] + centre[jp] - centre[j] * 4.0) / h2 * c
+    };
+    let interior = out[1..n - 1]
+        .iter_mut()
+        .zip(&below[1..n - 1])
+        .zip(&above[1..n - 1])
+        .zip(
+            centre[..n - 2]
+                .iter()
+                .zip(&centre[2..])
+                .zip(&centre[1..n - 1]),
+        );
+    for (((o, &b), &a), ((&l, &r), &m)) in interior {
+        *o += (b + a + l + r - m * 4.0) / h2 * c;
+    }
+    out[0] += at(0, n - 1, 1);
+    out[n - 1] += at(n - 1, n - 2, 0);
 }
 
 /// Σ_i f(i) over rows in parallel with a fixed summation order (per-row partials in `rows`,

@@ -13,8 +13,11 @@ use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
-use super::grid::{divergence_part, par_rows3, Grid};
+use super::grid::{divergence_part, par_rows3, row_at, Grid};
 use super::real::Real;
+
+/// Edge of the square tiles the transposes move (8 complex numbers = two cache lines).
+const TILE: usize = 8;
 
 /// Per-task FFT scratch, so rows can be transformed in parallel without allocating.
 struct TaskScratch {
@@ -129,10 +132,16 @@ impl PoissonSolver {
             .enumerate()
             .for_each(|(task, (cols, t))| {
                 let k0 = task * columns_per_task;
-                for (c, col) in cols.chunks_mut(nx).enumerate() {
-                    let k2 = k0 + c;
-                    for (i, v) in col.iter_mut().enumerate() {
-                        *v = rows[i * half + k2];
+                let width = cols.len() / nx;
+                // Tiled gather: a tile's source rows are contiguous runs of TILE bins.
+                for i0 in (0..nx).step_by(TILE) {
+                    for c0 in (0..width).step_by(TILE) {
+                        for i in i0..(i0 + TILE).min(nx) {
+                            let source = &rows[i * half + k0 + c0..];
+                            for c in c0..(c0 + TILE).min(width) {
+                                cols[c * nx + i] = source[c - c0];
+                            }
+                        }
                     }
                 }
                 forward.process_with_scratch(cols, &mut t.fft);
@@ -144,12 +153,19 @@ impl PoissonSolver {
             });
         let columns = &self.columns;
         self.rows
-            .par_chunks_mut(half)
+            .par_chunks_mut(TILE * half)
             .enumerate()
-            .with_min_len(8)
-            .for_each(|(i, row)| {
-                for (k2, v) in row.iter_mut().enumerate() {
-                    *v = columns[k2 * nx + i];
+            .for_each(|(tile, block)| {
+                // Tiled gather back: each column contributes a contiguous run of TILE rows.
+                let i0 = tile * TILE;
+                let height = block.len() / half;
+                for k0 in (0..half).step_by(TILE) {
+                    for k2 in k0..(k0 + TILE).min(half) {
+                        let source = &columns[k2 * nx + i0..k2 * nx + i0 + height];
+                        for (r, &v) in source.iter().enumerate() {
+                            block[r * half + k2] = v;
+                        }
+                    }
                 }
             });
         // Rows: inverse real FFT along y.
@@ -228,19 +244,22 @@ fn subtract_gradient_part<T: Real>(
     let g = *grid;
     let n = g.ny;
     let inv_h = 1.0 / g.h;
+    // Zipped row slices (the wrapped column last) so that LLVM vectorises the loops.
     let update = |i: usize, rx: &mut [T], ry: &mut [T]| {
-        let ip = g.ip(i);
-        for j in 0..n {
-            let c = q[i * n + j];
-            rx[j].set_part(k, rx[j].part(k) - (q[ip * n + j] - c) * inv_h);
-            ry[j].set_part(k, ry[j].part(k) - (q[i * n + g.jp(j)] - c) * inv_h);
+        let (centre, above) = (row_at(q, &g, i, 0), row_at(q, &g, i, 1));
+        for ((r, &a), &c) in rx.iter_mut().zip(above).zip(centre) {
+            r.set_part(k, r.part(k) - (a - c) * inv_h);
         }
+        for ((r, &next), &c) in ry[..n - 1].iter_mut().zip(&centre[1..]).zip(centre) {
+            r.set_part(k, r.part(k) - (next - c) * inv_h);
+        }
+        ry[n - 1].set_part(k, ry[n - 1].part(k) - (centre[0] - centre[n - 1]) * inv_h);
     };
     match p {
         Some(p) => par_rows3(grid, ux, uy, p, |i, rx, ry, rp| {
             update(i, rx, ry);
-            for j in 0..n {
-                rp[j].set_part(k, rp[j].part(k) + q[i * n + j]);
+            for (r, &v) in rp.iter_mut().zip(row_at(q, &g, i, 0)) {
+                r.set_part(k, r.part(k) + v);
             }
         }),
         None => super::grid::par_rows2(grid, ux, uy, |i, rx, ry| update(i, rx, ry)),

@@ -14,7 +14,7 @@
 
 use rayon::prelude::*;
 
-use super::grid::{laplacian_at, par_rows, par_rows2, row_sums, Grid};
+use super::grid::{add_laplacian_row, laplacian_at, par_rows, par_rows2, row_sums, Grid};
 use super::real::Real;
 
 /// The γ̇ regulariser of jax_rheology, 1/s.
@@ -214,10 +214,8 @@ pub fn viscous<T: Real>(
         Rheology::Newtonian { viscosity } => {
             let c = viscosity * scale;
             par_rows2(grid, out_x, out_y, |i, ox, oy| {
-                for j in 0..n {
-                    ox[j] += laplacian_at(&g, ux, i, j) * c;
-                    oy[j] += laplacian_at(&g, uy, i, j) * c;
-                }
+                add_laplacian_row(&g, ux, i, c, ox);
+                add_laplacian_row(&g, uy, i, c, oy);
             });
         }
         Rheology::CarreauYasuda {
@@ -294,10 +292,8 @@ pub fn viscous_vjp(
             // L is symmetric: ū += scale·ν L ō; ν̄ += scale Σ ō·L u.
             let c = viscosity * scale;
             par_rows2(grid, ux_bar, uy_bar, |i, bx, by| {
-                for j in 0..n {
-                    bx[j] += laplacian_at(&g, out_bar_x, i, j) * c;
-                    by[j] += laplacian_at(&g, out_bar_y, i, j) * c;
-                }
+                add_laplacian_row(&g, out_bar_x, i, c, bx);
+                add_laplacian_row(&g, out_bar_y, i, c, by);
             });
             let [dot, ..] = row_sums(&mut scratch.rows, |i| {
                 let mut s = 0.0;

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use super::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use super::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use super::gait::{Gait, Kinematics};
-use super::grid::{divergence_part, par_rows2, row_sums, Grid};
+use super::grid::{divergence_part, par_rows2, row_at, row_sums, Grid};
 use super::immersed::{
     immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
     ForcingWork, Markers, MarkersBar,
@@ -148,6 +148,8 @@ pub struct Solver<T: Real> {
     forcing: ForcingWork<T>,
     markers: Markers<T>,
     rows: Vec<[f64; 5]>,
+    /// Δt·f_x(y) of the body force per column (zeros without one).
+    body_force: Vec<f64>,
     /// Adjoint-only scratch (empty for a forward-mode solver until first used).
     adjoint: Option<AdjointScratch>,
 }
@@ -176,6 +178,17 @@ impl<T: Real> Solver<T> {
             forcing: ForcingWork::new(count),
             markers: Markers::new(count),
             rows: vec![[0.0; 5]; grid.nx],
+            body_force: (0..grid.ny)
+                .map(|j| match config.body_force {
+                    Some(f) => {
+                        let y = (j as f64 + 0.5) * grid.h;
+                        config.dt
+                            * f.amplitude
+                            * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / grid.ly).sin()
+                    }
+                    None => 0.0,
+                })
+                .collect(),
             adjoint: None,
             config,
         }
@@ -221,22 +234,22 @@ impl<T: Real> Solver<T> {
         let dt = config.dt;
         let inv_h = 1.0 / g.h;
         let (ux, uy, p) = (&state.ux, &state.uy, &state.p);
-        let force = config.body_force;
+        let force = &self.body_force;
         par_rows2(&g, out_x, out_y, |i, ox, oy| {
-            let ip = g.ip(i);
-            let y_force = |j: usize| match force {
-                Some(f) => {
-                    let y = (j as f64 + 0.5) * g.h;
-                    dt * f.amplitude
-                        * (2.0 * std::f64::consts::PI * f.wavenumber as f64 * y / g.ly).sin()
-                }
-                None => 0.0,
-            };
-            for j in 0..n {
-                let c = p[i * n + j];
-                ox[j] = ux[i * n + j] - (p[ip * n + j] - c) * inv_h + y_force(j);
-                oy[j] = uy[i * n + j] - (p[i * n + g.jp(j)] - c) * inv_h;
+            let (pc, pa) = (row_at(p, &g, i, 0), row_at(p, &g, i, 1));
+            let (vx, vy) = (row_at(ux, &g, i, 0), row_at(uy, &g, i, 0));
+            // Zipped row slices (the wrapped column last) so that LLVM vectorises the loops.
+            for ((((o, &u), &a), &c), &f) in ox.iter_mut().zip(vx).zip(pa).zip(pc).zip(force) {
+                *o = u - (a - c) * inv_h + f;
             }
+            let interior = oy[..n - 1]
+                .iter_mut()
+                .zip(&vy[..n - 1])
+                .zip(pc[1..].iter().zip(&pc[..n - 1]));
+            for ((o, &u), (&next, &c)) in interior {
+                *o = u - (next - c) * inv_h;
+            }
+            oy[n - 1] = vy[n - 1] - (pc[0] - pc[n - 1]) * inv_h;
         });
         advect(
             &g,
@@ -315,28 +328,17 @@ impl<T: Real> Solver<T> {
     /// u_x += U − ⟨u_x⟩ (each part), returning the value mean before and the Courant number.
     fn station_keeping(&mut self, ux: &mut [T], uy: &[T]) -> (f64, f64) {
         let g = self.config.grid;
-        let n = g.ny;
-        // Compensated (Neumaier) sums: the mean must be held at U to round-off of the field, not
-        // of a 65536-term naive sum (which drifts by ~1e-14).
+        // Compensated sums: the mean must be held at U to round-off of the field, not of a
+        // 65536-term naive sum (which drifts by ~1e-14).
         row_sums(&mut self.rows, |i| {
-            let mut s = [0.0; 5];
-            let (mut c0, mut c1) = (0.0, 0.0);
-            for j in 0..n {
-                let (x, y) = (ux[i * n + j], uy[i * n + j]);
-                neumaier(&mut s[0], &mut c0, x.part(0));
-                if T::PARTS > 1 {
-                    neumaier(&mut s[1], &mut c1, x.part(1));
-                }
-                s[2] = s[2].max(x.value().abs());
-                s[3] = s[3].max(y.value().abs());
-                // NaN does not survive max(): count it separately.
-                if !(x.value().is_finite() && y.value().is_finite()) {
-                    s[4] += 1.0;
-                }
-            }
-            s[0] += c0;
-            s[1] += c1;
-            s
+            let (x, y) = (row_at(ux, &g, i, 0), row_at(uy, &g, i, 0));
+            let value = row_stats(x, y);
+            let (tangent, carry) = if T::PARTS > 1 {
+                lane_sum::<T, 1>(x)
+            } else {
+                (0.0, 0.0)
+            };
+            [value[0], tangent + carry, value[1], value[2], value[3]]
         });
         let mut sums = [0.0; 5];
         let (mut c0, mut c1) = (0.0, 0.0);
@@ -381,6 +383,78 @@ fn neumaier(sum: &mut f64, carry: &mut f64, v: f64) {
         *carry += (v - t) + *sum;
     }
     *sum = t;
+}
+
+/// One step of Knuth's TwoSum: as exact as Neumaier's step, without its data-dependent branch.
+#[inline(always)]
+fn two_sum(sum: &mut f64, carry: &mut f64, v: f64) {
+    let t = *sum + v;
+    let back = t - *sum;
+    *carry += (*sum - (t - back)) + (v - back);
+    *sum = t;
+}
+
+/// The compensated sum of part K of a row, in four independent lanes (so LLVM vectorises it):
+/// (sum, carry).
+#[inline(always)]
+fn lane_sum<T: Real, const K: usize>(row: &[T]) -> (f64, f64) {
+    let (mut s, mut c) = ([0.0; 4], [0.0; 4]);
+    let chunks = row.chunks_exact(4);
+    for (l, v) in chunks.remainder().iter().enumerate() {
+        two_sum(&mut s[l], &mut c[l], v.part(K));
+    }
+    for chunk in chunks {
+        for l in 0..4 {
+            two_sum(&mut s[l], &mut c[l], chunk[l].part(K));
+        }
+    }
+    let (mut total, mut carry) = (0.0, 0.0);
+    for l in 0..4 {
+        two_sum(&mut total, &mut carry, s[l]);
+        carry += c[l];
+    }
+    (total, carry)
+}
+
+/// Over a row of (u_x, u_y): [Σ u_x (compensated), max |u_x|, max |u_y|, 1 if any value is not
+/// finite else 0].
+#[inline(always)]
+fn row_stats<T: Real>(x: &[T], y: &[T]) -> [f64; 4] {
+    let (sum, carry) = lane_sum::<T, 0>(x);
+    let (mut max_x, mut max_y, mut poison) = ([0.0f64; 4], [0.0f64; 4], [0.0f64; 4]);
+    let (cx, cy) = (x.chunks_exact(4), y.chunks_exact(4));
+    let tail = cx.remainder().iter().zip(cy.remainder());
+    for (a, b) in cx.zip(cy) {
+        for l in 0..4 {
+            let (u, v) = (a[l].value(), b[l].value());
+            max_x[l] = if u.abs() > max_x[l] {
+                u.abs()
+            } else {
+                max_x[l]
+            };
+            max_y[l] = if v.abs() > max_y[l] {
+                v.abs()
+            } else {
+                max_y[l]
+            };
+            // 0·u is 0 for a finite u and NaN for ±∞ or NaN (which the maxima would skip).
+            poison[l] += u * 0.0 + v * 0.0;
+        }
+    }
+    for (l, (a, b)) in tail.enumerate() {
+        let (u, v) = (a.value(), b.value());
+        max_x[l] = max_x[l].max(u.abs());
+        max_y[l] = max_y[l].max(v.abs());
+        poison[l] += u * 0.0 + v * 0.0;
+    }
+    let fold = |m: [f64; 4]| m.iter().fold(0.0f64, |a, &b| a.max(b));
+    let bad = poison.iter().any(|p| p.is_nan());
+    [
+        sum + carry,
+        fold(max_x),
+        fold(max_y),
+        if bad { 1.0 } else { 0.0 },
+    ]
 }
 
 impl Solver<f64> {
