@@ -7,6 +7,8 @@ use std::time::Instant;
 
 use diffmpc::fluid::immersed::Forces;
 use diffmpc::fluid::step::{ControlsBar, Solver, SolverState};
+use diffmpc::fluid::config::SwimmerConfig;
+use diffmpc::fluid::grid::Grid;
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::default_config;
 use diffmpc::Plant;
@@ -58,11 +60,22 @@ fn main() {
         rayon::current_num_threads()
     );
 
-    // One solver step, forward and adjoint, from a developed state (200 steps in).
-    let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
+    // One solver step, forward and adjoint, from a developed state (200 steps in), run inside a
+    // worker pool as the plant runs it (a call from outside a pool pays a thread hand-off for
+    // every parallel region).
     let u = plant.nominal_input();
+    let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
+    pool.install(|| single_steps(&c, &grid, &u));
+    if control_steps > 0 {
+        control_step(&mut plant, &u);
+    }
+}
+
+fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
+    let grid = *grid;
+    let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
     let controls = diffmpc::fluid::step::StepControls {
-        gait: u.clone(),
+        gait: u.to_vec(),
         pitch_continuity: 0.0,
         rheology: c.rheology,
     };
@@ -111,20 +124,20 @@ fn main() {
         1e3 * median(bwd_cpu)
     );
 
-    if control_steps == 0 {
-        return;
-    }
+}
+
+fn control_step(plant: &mut SwimmerPlant, u: &[f64]) {
     let x = plant.initial_state().unwrap();
     let d = plant.dims();
     let theta = plant.nominal_theta();
     let mut x_next = vec![0.0; d.nx];
     let mut y = [0.0; 2];
     let (t, c) = (Instant::now(), cpu_seconds());
-    plant.step(&x, &u, &theta, &mut x_next, &mut y).unwrap();
+    plant.step(&x, u, &theta, &mut x_next, &mut y).unwrap();
     let forward = t.elapsed().as_secs_f64();
     let forward_cpu = cpu_seconds() - c;
     println!(
-        "control step forward ({} solver steps): {:.2} s, y = {y:?}; peak RSS {:.0} MiB",
+        "control step forward ({} solver steps): {:.2} s wall, {forward_cpu:.2} s CPU, y = {y:?}; peak RSS {:.0} MiB",
         plant.solver_steps(),
         forward,
         peak_rss_mib()
@@ -132,26 +145,33 @@ fn main() {
     let mut xb = vec![0.0; d.nx];
     let mut ub = vec![0.0; d.nu];
     let mut tb = vec![0.0; d.ntheta];
-    let t = Instant::now();
-    plant
-        .step_vjp(
-            &x,
-            &u,
-            &theta,
-            &vec![0.0; d.nx],
-            &[1.0, 0.0],
-            &mut xb,
-            &mut ub,
-            &mut tb,
-        )
-        .unwrap();
-    let gradient = t.elapsed().as_secs_f64();
-    let gradient_cpu = cpu_seconds() - c;
-    println!(
-        "CPU time: forward {forward_cpu:.2} s, gradient {gradient_cpu:.2} s = {:.2}x",
-        gradient_cpu / forward_cpu
-    );
-    let stats = plant.last_sweep();
-    println!("control step gradient: {:.2} s = {:.2}x forward; {} states held at peak ({} forward steps); peak RSS {:.0} MiB",
-        gradient, gradient / forward, stats.peak_states, stats.forward_steps, peak_rss_mib());
+    // First right after the forward step (how every optimiser asks for it: the forward's
+    // checkpoints are reused), then again at the same point without them.
+    for label in ["after the forward step", "cold (own first pass)"] {
+        let (t, c) = (Instant::now(), cpu_seconds());
+        plant
+            .step_vjp(
+                &x,
+                u,
+                &theta,
+                &vec![0.0; d.nx],
+                &[1.0, 0.0],
+                &mut xb,
+                &mut ub,
+                &mut tb,
+            )
+            .unwrap();
+        let gradient = t.elapsed().as_secs_f64();
+        let gradient_cpu = cpu_seconds() - c;
+        let stats = plant.last_sweep();
+        println!(
+            "control step gradient, {label}: {gradient:.2} s wall = {:.2}x forward, CPU {gradient_cpu:.2} s = {:.2}x; \
+             {} states held at peak, {} forward steps inside; peak RSS {:.0} MiB",
+            gradient / forward,
+            gradient_cpu / forward_cpu,
+            stats.peak_states,
+            stats.forward_steps,
+            peak_rss_mib()
+        );
+    }
 }

@@ -284,6 +284,39 @@ fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
 }
 
 #[test]
+fn a_gradient_right_after_the_forward_step_reuses_its_checkpoints_and_is_bitwise_the_same() {
+    let mut c = case("van_leer", json!(["rheology.log_viscosity"]));
+    let x_next_bar = state_direction(&c, 37);
+    for budget in [MemoryBudget::Auto, MemoryBudget::States(5)] {
+        c.plant.set_memory_budget(budget);
+        let cold = vjp(&mut c, [0.4, -0.6], &x_next_bar);
+        let cold_stats = c.plant.last_sweep();
+        let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
+        output(&mut c, &x, &u, &theta);
+        let warm = vjp(&mut c, [0.4, -0.6], &x_next_bar);
+        let warm_stats = c.plant.last_sweep();
+        eprintln!(
+            "{budget:?}: forward steps inside the gradient {} cold, {} after the step",
+            cold_stats.forward_steps, warm_stats.forward_steps
+        );
+        assert!(warm_stats.forward_steps < cold_stats.forward_steps);
+        assert_eq!(warm.u_bar, cold.u_bar, "{budget:?}");
+        assert_eq!(warm.theta_bar, cold.theta_bar, "{budget:?}");
+        assert_eq!(warm.x_bar, cold.x_bar, "{budget:?}");
+        // The memo is spent (and a step elsewhere would invalidate it): cold again.
+        let again = vjp(&mut c, [0.4, -0.6], &x_next_bar);
+        assert_eq!(c.plant.last_sweep().forward_steps, cold_stats.forward_steps);
+        assert_eq!(again.u_bar, cold.u_bar);
+        // A step at another gait leaves no checkpoints for this point.
+        let mut other = u.clone();
+        other[0] += 1e-3;
+        output(&mut c, &x, &other, &theta);
+        vjp(&mut c, [0.4, -0.6], &x_next_bar);
+        assert_eq!(c.plant.last_sweep().forward_steps, cold_stats.forward_steps);
+    }
+}
+
+#[test]
 fn framework_rollout_gradient_over_two_control_steps_satisfies_the_dot_product_identity() {
     // Two control steps with different gaits through the framework's rollout VJP/JVP: the state
     // cotangent crosses a gait switch (the ψ_end continuity offset) between them.

@@ -256,6 +256,7 @@ fn gradients_match_jax_ib_reverse_mode_through_600_steps() {
             bar,
             SolverState::zeros(&grid),
             MemoryBudget::Auto,
+            None,
             &None,
         )
         .unwrap();

@@ -48,7 +48,73 @@ pub fn reverse_sweep<S: Clone>(
     if n == 0 {
         return Ok(SweepStats::default());
     }
-    let limit = match budget {
+    let limit = state_limit(n, budget)?;
+    let mut sweeper = Sweeper::new(chain);
+    let first = sweeper.take(s0);
+    sweeper.segment(0, n, first, limit - 1)?;
+    Ok(sweeper.stats)
+}
+
+/// The indices i whose states s_i the first forward pass of [`reverse_sweep`] keeps as its
+/// top-level checkpoints (always starting with 0). A caller that has just run the chain forward
+/// (to evaluate a loss) can keep exactly these states and hand them to
+/// [`reverse_sweep_from_checkpoints`], which then skips that pass.
+pub fn first_pass_checkpoints(n: usize, budget: MemoryBudget) -> Result<Vec<usize>> {
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let extra = state_limit(n, budget)? - 1;
+    Ok(match top_level(n, extra) {
+        TopLevel::Segments(starts) => starts,
+        TopLevel::StoreAll | TopLevel::Peel => vec![0],
+    })
+}
+
+/// [`reverse_sweep`] given the states at [`first_pass_checkpoints`]`(n, budget)`, in that
+/// order, from an earlier forward run of the same chain: the same backward calls on the same
+/// states (so the same adjoint, bit for bit, when the chain is deterministic), one forward pass
+/// fewer.
+pub fn reverse_sweep_from_checkpoints<S: Clone>(
+    chain: &mut dyn ReverseSweep<S>,
+    n: usize,
+    checkpoints: Vec<S>,
+    budget: MemoryBudget,
+) -> Result<SweepStats> {
+    let expected = first_pass_checkpoints(n, budget)?;
+    if checkpoints.len() != expected.len() {
+        return Err(Error::InvalidArgument(format!(
+            "reverse sweep of {n} steps: {} checkpoints given, the budget's first pass keeps {}",
+            checkpoints.len(),
+            expected.len()
+        )));
+    }
+    if n == 0 {
+        return Ok(SweepStats::default());
+    }
+    let extra = state_limit(n, budget)? - 1;
+    let mut sweeper = Sweeper::new(chain);
+    let mut held: Vec<S> = Vec::with_capacity(checkpoints.len());
+    for state in checkpoints {
+        sweeper.adopt();
+        held.push(state);
+    }
+    match top_level(n, extra) {
+        TopLevel::Segments(starts) => sweeper.reverse_segments(&starts, n, held, extra)?,
+        TopLevel::StoreAll => {
+            let first = held.pop().expect("one checkpoint");
+            sweeper.store_all(0, n, first)?
+        }
+        TopLevel::Peel => {
+            let first = held.pop().expect("one checkpoint");
+            sweeper.peel(0, n, first, extra)?
+        }
+    }
+    Ok(sweeper.stats)
+}
+
+/// The most states a sweep of n steps may hold under `budget`.
+fn state_limit(n: usize, budget: MemoryBudget) -> Result<usize> {
+    Ok(match budget {
         MemoryBudget::StoreAll => n,
         MemoryBudget::Auto => {
             let m = (n as f64).sqrt().ceil() as usize;
@@ -62,16 +128,28 @@ pub fn reverse_sweep<S: Clone>(
             }
             k
         }
-    };
-    let mut sweeper = Sweeper {
-        chain,
-        pool: Vec::new(),
-        live: 0,
-        stats: SweepStats::default(),
-    };
-    let first = sweeper.take(s0);
-    sweeper.segment(0, n, first, limit - 1)?;
-    Ok(sweeper.stats)
+    })
+}
+
+/// How a range of n steps with `extra` spare states is reversed.
+enum TopLevel {
+    StoreAll,
+    Peel,
+    /// Segment starts (the first is the range's start, relative index 0).
+    Segments(Vec<usize>),
+}
+
+fn top_level(n: usize, extra: usize) -> TopLevel {
+    if n <= extra + 1 {
+        return TopLevel::StoreAll;
+    }
+    match segment_count(n, extra) {
+        None => TopLevel::Peel,
+        Some(m) => {
+            let length = n.div_ceil(m);
+            TopLevel::Segments((0..m).map(|j| j * length).filter(|&c| c < n).collect())
+        }
+    }
 }
 
 struct Sweeper<'c, S> {
@@ -82,11 +160,26 @@ struct Sweeper<'c, S> {
     stats: SweepStats,
 }
 
-impl<S: Clone> Sweeper<'_, S> {
+impl<'c, S: Clone> Sweeper<'c, S> {
+    fn new(chain: &'c mut dyn ReverseSweep<S>) -> Self {
+        Sweeper {
+            chain,
+            pool: Vec::new(),
+            live: 0,
+            stats: SweepStats::default(),
+        }
+    }
+
     fn take(&mut self, like: &S) -> S {
         self.live += 1;
         self.stats.peak_states = self.stats.peak_states.max(self.live);
         self.pool.pop().unwrap_or_else(|| like.clone())
+    }
+
+    /// Counts a state handed in from outside as live.
+    fn adopt(&mut self) {
+        self.live += 1;
+        self.stats.peak_states = self.stats.peak_states.max(self.live);
     }
 
     fn give(&mut self, state: S) {
@@ -104,16 +197,11 @@ impl<S: Clone> Sweeper<'_, S> {
     /// Reverses steps [a, b) given s_a (owned, counted live), with at most `extra` more states
     /// alive at once.
     fn segment(&mut self, a: usize, b: usize, s_a: S, extra: usize) -> Result<()> {
-        let n = b - a;
-        if n <= extra + 1 {
-            return self.store_all(a, b, s_a);
-        }
-        let Some(m) = segment_count(n, extra) else {
-            return self.peel(a, b, s_a, extra);
+        let starts = match top_level(b - a, extra) {
+            TopLevel::StoreAll => return self.store_all(a, b, s_a),
+            TopLevel::Peel => return self.peel(a, b, s_a, extra),
+            TopLevel::Segments(starts) => starts.into_iter().map(|c| a + c).collect::<Vec<_>>(),
         };
-        let length = n.div_ceil(m);
-        let starts: Vec<usize> = (0..m).map(|j| a + j * length).filter(|&c| c < b).collect();
-
         let mut checkpoints: Vec<S> = vec![s_a];
         let mut scratch: Option<S> = None;
         let last_start = *starts.last().expect("at least one segment");
@@ -133,6 +221,18 @@ impl<S: Clone> Sweeper<'_, S> {
                 self.give(old);
             }
         }
+        self.reverse_segments(&starts, b, checkpoints, extra)
+    }
+
+    /// The reverse half of [`Sweeper::segment`]: segment j runs from `starts[j]` to the next
+    /// start (the last to `b`) and begins at `checkpoints[j]`.
+    fn reverse_segments(
+        &mut self,
+        starts: &[usize],
+        b: usize,
+        mut checkpoints: Vec<S>,
+        extra: usize,
+    ) -> Result<()> {
         for (j, &start) in starts.iter().enumerate().rev() {
             let end = starts.get(j + 1).copied().unwrap_or(b);
             let base = checkpoints.pop().expect("one checkpoint per segment");
@@ -268,5 +368,51 @@ mod tests {
             "forward {}",
             stats.forward_steps
         );
+    }
+
+    #[test]
+    fn a_sweep_from_the_forward_runs_checkpoints_gives_the_same_adjoint_with_one_pass_less() {
+        for (n, budget) in [
+            (137, MemoryBudget::Auto),
+            (137, MemoryBudget::States(7)),
+            (137, MemoryBudget::States(3)),
+            (137, MemoryBudget::StoreAll),
+            (1, MemoryBudget::Auto),
+            (4000, MemoryBudget::Auto),
+        ] {
+            let (reference, full, visited_full) = run(n, budget);
+            let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
+            let keep = first_pass_checkpoints(n, budget).unwrap();
+            assert_eq!(keep[0], 0);
+            let (mut s, mut states) = (0.7, vec![]);
+            for i in 0..n {
+                if keep.contains(&i) {
+                    states.push(s);
+                }
+                s = f64::sin(s) + c[i];
+            }
+            let mut chain = SineChain {
+                c,
+                adjoint: 1.0,
+                visited: vec![],
+            };
+            let stats = reverse_sweep_from_checkpoints(&mut chain, n, states, budget).unwrap();
+            assert_eq!(chain.visited, visited_full, "{n} {budget:?}");
+            assert_eq!(chain.adjoint, reference, "{n} {budget:?}");
+            let first_pass = keep.last().copied().unwrap_or(0);
+            assert_eq!(
+                stats.forward_steps + first_pass,
+                full.forward_steps,
+                "{n} {budget:?}"
+            );
+            assert!(stats.peak_states <= full.peak_states, "{n} {budget:?}");
+        }
+        let mut chain = SineChain {
+            c: vec![0.0; 10],
+            adjoint: 1.0,
+            visited: vec![],
+        };
+        let err = reverse_sweep_from_checkpoints(&mut chain, 10, vec![], MemoryBudget::Auto);
+        assert!(matches!(err, Err(Error::InvalidArgument(_))));
     }
 }

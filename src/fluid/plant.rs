@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use serde_json::Value;
 
-use crate::core::checkpoint::{MemoryBudget, SweepStats};
+use crate::core::checkpoint::{first_pass_checkpoints, MemoryBudget, SweepStats};
 use crate::core::plant::{Dims, Plant, Progress};
 use crate::error::{check_vector, Error, Result};
 
@@ -23,7 +23,7 @@ use super::config::SwimmerConfig;
 use super::immersed::Forces;
 use super::real::{Dual, Real};
 use super::rheology::Rheology;
-use super::rollout::{run, run_vjp, RunPlan};
+use super::rollout::{run, run_keeping, run_vjp, RunPlan};
 use super::step::{Solver, SolverConfig, SolverState, StepControls};
 
 /// Values of the state after the three fields.
@@ -41,6 +41,42 @@ pub struct SwimmerPlant {
     progress: Option<Progress>,
     budget: MemoryBudget,
     last_sweep: SweepStats,
+    /// The checkpoints of the last forward control step, for a gradient at the same point.
+    memo: ForwardMemo,
+}
+
+/// The first-pass checkpoints of the last [`Plant::step`] and the point they belong to. Every
+/// optimiser asks for the gradient right after evaluating the loss at the same (x, u, θ); the
+/// gradient then starts from these states instead of re-running the forward pass (≈ 1/4 of its
+/// cost). A step at any other point, or a changed budget, makes it stale; a gradient at a
+/// different point just runs its own first pass.
+#[derive(Default)]
+struct ForwardMemo {
+    point: Option<(Vec<f64>, Vec<f64>, Vec<f64>, MemoryBudget)>,
+    states: Vec<SolverState<f64>>,
+}
+
+impl ForwardMemo {
+    fn matches(&self, x: &[f64], u: &[f64], theta: &[f64], budget: MemoryBudget) -> bool {
+        // Bitwise: the checkpoints are only exact for exactly this point.
+        let same = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
+        };
+        matches!(&self.point, Some((px, pu, pt, pb))
+            if *pb == budget && same(px, x) && same(pu, u) && same(pt, theta))
+    }
+
+    fn set_point(&mut self, x: &[f64], u: &[f64], theta: &[f64], budget: MemoryBudget) {
+        let (mut px, mut pu, mut pt) = match self.point.take() {
+            Some((px, pu, pt, _)) => (px, pu, pt),
+            None => Default::default(),
+        };
+        for (target, source) in [(&mut px, x), (&mut pu, u), (&mut pt, theta)] {
+            target.clear();
+            target.extend_from_slice(source);
+        }
+        self.point = Some((px, pu, pt, budget));
+    }
 }
 
 impl SwimmerPlant {
@@ -68,6 +104,7 @@ impl SwimmerPlant {
             progress: None,
             budget: MemoryBudget::Auto,
             last_sweep: SweepStats::default(),
+            memo: ForwardMemo::default(),
             config,
             solver_config,
             pool,
@@ -302,10 +339,18 @@ impl Plant for SwimmerPlant {
         let psi_end = self.unpack(x, &mut state);
         let controls = self.controls(u, theta, psi_end, state.time);
         let plan = self.plan();
+        let keep = first_pass_checkpoints(plan.steps, self.budget)?;
+        self.memo.point = None;
         let (solver, scratch, progress) = (&mut self.solver, &mut self.scratch, &self.progress);
-        let means = self
-            .pool
-            .install(|| run(solver, &mut state, scratch, &controls, plan, progress));
+        let kept = &mut self.memo.states;
+        let means = self.pool.install(|| {
+            run_keeping(
+                solver, &mut state, scratch, &controls, plan, progress, &keep, kept,
+            )
+        });
+        if means.is_ok() {
+            self.memo.set_point(x, u, theta, self.budget);
+        }
         let result = means.map(|means| {
             y[0] = self.solver_config.background_velocity * means.fx;
             y[1] = means.p_osc;
@@ -353,10 +398,24 @@ impl Plant for SwimmerPlant {
             p_osc: y_bar[1],
         };
         let plan = self.plan();
+        let checkpoints = if self.memo.matches(x, u, theta, self.budget) {
+            self.memo.point = None;
+            Some(std::mem::take(&mut self.memo.states))
+        } else {
+            None
+        };
         let (solver, budget, progress) = (&mut self.solver, self.budget, &self.progress);
         let (mut adjoint0, controls_bar, stats) = self.pool.install(|| {
             run_vjp(
-                solver, &state0, &controls, plan, means_bar, final_bar, budget, progress,
+                solver,
+                &state0,
+                &controls,
+                plan,
+                means_bar,
+                final_bar,
+                budget,
+                checkpoints,
+                progress,
             )
         })?;
         self.last_sweep = stats;

@@ -1,8 +1,12 @@
 //! A run of many solver steps with the controls held, the window means of the forces it
 //! measures, and the run's exact adjoint by a checkpointed reverse sweep
-//! ([`crate::core::checkpoint::reverse_sweep`]): O(√steps) stored states, one extra forward pass.
+//! ([`crate::core::checkpoint::reverse_sweep`]): O(√steps) stored states, one extra forward pass
+//! (none when the forward run that evaluated the loss kept its checkpoints).
 
-use crate::core::checkpoint::{reverse_sweep, MemoryBudget, ReverseSweep, SweepStats};
+use crate::core::checkpoint::{
+    first_pass_checkpoints, reverse_sweep, reverse_sweep_from_checkpoints, MemoryBudget,
+    ReverseSweep, SweepStats,
+};
 use crate::core::plant::Progress;
 use crate::error::{Error, Result};
 
@@ -47,6 +51,44 @@ pub fn run<T: Real>(
     plan: RunPlan,
     progress: &Option<Progress>,
 ) -> Result<Forces<T>> {
+    run_visiting(solver, state, scratch, controls, plan, progress, |_, _| {})
+}
+
+/// [`run`], also copying the states s_i at `indices` (ascending) into `kept` (whose buffers are
+/// reused): the checkpoints a later [`run_vjp`] at the same point can start from.
+#[allow(clippy::too_many_arguments)]
+pub fn run_keeping(
+    solver: &mut Solver<f64>,
+    state: &mut SolverState<f64>,
+    scratch: &mut SolverState<f64>,
+    controls: &StepControls<f64>,
+    plan: RunPlan,
+    progress: &Option<Progress>,
+    indices: &[usize],
+    kept: &mut Vec<SolverState<f64>>,
+) -> Result<Forces<f64>> {
+    kept.truncate(indices.len());
+    let mut next = 0;
+    run_visiting(solver, state, scratch, controls, plan, progress, |i, s| {
+        if indices.get(next) == Some(&i) {
+            match kept.get_mut(next) {
+                Some(buffer) => buffer.clone_from(s),
+                None => kept.push(s.clone()),
+            }
+            next += 1;
+        }
+    })
+}
+
+fn run_visiting<T: Real>(
+    solver: &mut Solver<T>,
+    state: &mut SolverState<T>,
+    scratch: &mut SolverState<T>,
+    controls: &StepControls<T>,
+    plan: RunPlan,
+    progress: &Option<Progress>,
+    mut visit: impl FnMut(usize, &SolverState<T>),
+) -> Result<Forces<T>> {
     let mut means = Forces {
         fx: T::cst(0.0),
         fy: T::cst(0.0),
@@ -55,6 +97,7 @@ pub fn run<T: Real>(
     let weight = 1.0 / plan.window_len().max(1) as f64;
     for i in 0..plan.steps {
         report(progress, i, plan.steps)?;
+        visit(i, state);
         let record = solver.step(state, controls, scratch)?;
         std::mem::swap(state, scratch);
         if i >= plan.window_start {
@@ -201,7 +244,9 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
 }
 
 /// The adjoint of [`run`] at (state0, controls): from the cotangents of the window means and of
-/// the final state, the cotangents of state0 and of the controls.
+/// the final state, the cotangents of state0 and of the controls. `checkpoints`, when given, are
+/// the states at [`first_pass_checkpoints`]`(plan.steps, budget)` of a forward run at this very
+/// point ([`run_keeping`]): the sweep then skips its own first forward pass.
 #[allow(clippy::too_many_arguments)]
 pub fn run_vjp(
     solver: &mut Solver<f64>,
@@ -211,11 +256,18 @@ pub fn run_vjp(
     means_bar: Forces<f64>,
     final_bar: SolverState<f64>,
     budget: MemoryBudget,
+    checkpoints: Option<Vec<SolverState<f64>>>,
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     let weight = 1.0 / plan.window_len().max(1) as f64;
-    // About one checkpoint segment of u* fields: ≈ √steps entries of two fields each.
-    let capacity = (plan.steps as f64).sqrt().ceil() as usize + 2;
+    // u* of one checkpoint segment (≈ √steps fields), so no reverse step recomputes its own.
+    let starts = first_pass_checkpoints(plan.steps, budget)?;
+    let segment = match starts.get(1) {
+        Some(&length) => length,
+        None => plan.steps,
+    };
+    let capacity = segment.min((plan.steps as f64).sqrt().ceil() as usize * 2) + 2;
+    let passes = if checkpoints.is_some() { 2 } else { 3 };
     let mut chain = Chain {
         cache: PredictorCache::new(capacity),
         solver,
@@ -230,9 +282,13 @@ pub fn run_vjp(
         controls_bar: ControlsBar::new(controls.gait.len()),
         progress,
         calls: 0,
-        // One forward pass plus its recomputation, and the backward pass.
-        total_calls: 3 * plan.steps,
+        // The forward passes (the first one unless checkpoints are given, and the
+        // recomputation) and the backward pass.
+        total_calls: passes * plan.steps,
     };
-    let stats = reverse_sweep(&mut chain, plan.steps, state0, budget)?;
+    let stats = match checkpoints {
+        Some(states) => reverse_sweep_from_checkpoints(&mut chain, plan.steps, states, budget)?,
+        None => reverse_sweep(&mut chain, plan.steps, state0, budget)?,
+    };
     Ok((chain.adjoint, chain.controls_bar, stats))
 }
