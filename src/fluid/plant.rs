@@ -52,9 +52,12 @@ pub struct SwimmerPlant {
 /// different point just runs its own first pass.
 #[derive(Default)]
 struct ForwardMemo {
-    point: Option<(Vec<f64>, Vec<f64>, Vec<f64>, MemoryBudget)>,
+    point: Option<MemoPoint>,
     states: Vec<SolverState<f64>>,
 }
+
+/// (x, u, θ, budget) of the memo's forward step.
+type MemoPoint = (Vec<f64>, Vec<f64>, Vec<f64>, MemoryBudget);
 
 impl ForwardMemo {
     fn matches(&self, x: &[f64], u: &[f64], theta: &[f64], budget: MemoryBudget) -> bool {
