@@ -7,7 +7,8 @@ use std::sync::Arc;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
-use diffmpc::fluid::immersed::Forces;
+use diffmpc::fluid::body::place_markers;
+use diffmpc::fluid::immersed::{immersed_boundary, Forces, ForcingWork, Markers};
 use diffmpc::fluid::pressure::Projection;
 use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls};
 use diffmpc::fluid::SwimmerPlant;
@@ -97,6 +98,19 @@ fn solver_step(c: &mut Criterion) {
             })
         });
     }
+    let body = solver.config.body.clone().unwrap();
+    let (pose, _) = solver.pose(&s, &controls);
+    let mut markers = Markers::new(body.len());
+    place_markers(&body, &pose, &mut markers);
+    let mut forcing = ForcingWork::new(body.len());
+    let (mut fx, mut fy) = (s.ux.clone(), s.uy.clone());
+    group.bench_function("immersed_boundary", |b| {
+        b.iter(|| {
+            fx.copy_from_slice(&s.ux);
+            fy.copy_from_slice(&s.uy);
+            immersed_boundary(&grid, &markers, 1e-3, &mut fx, &mut fy, &mut forcing)
+        })
+    });
     let mut projection = Projection::new(&grid);
     let (mut ux, mut uy, mut p) = (s.ux.clone(), s.uy.clone(), s.p.clone());
     group.bench_function("projection", |b| {

@@ -5,10 +5,10 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use diffmpc::fluid::immersed::Forces;
-use diffmpc::fluid::step::{ControlsBar, Solver, SolverState};
 use diffmpc::fluid::config::SwimmerConfig;
 use diffmpc::fluid::grid::Grid;
+use diffmpc::fluid::immersed::Forces;
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::default_config;
 use diffmpc::Plant;
@@ -123,7 +123,6 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
         1e3 * median(bwd),
         1e3 * median(bwd_cpu)
     );
-
 }
 
 fn control_step(plant: &mut SwimmerPlant, u: &[f64]) {

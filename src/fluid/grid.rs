@@ -204,6 +204,38 @@ pub fn add_laplacian_row<T: Real>(grid: &Grid, g: &[T], i: usize, c: T, out: &mu
     out[n - 1] += at(n - 1, n - 2, 0);
 }
 
+/// Σ_j w[j]·(L g)[i, j] over row i (the Laplacian as in [`add_laplacian_row`]), accumulated in
+/// four interleaved partial sums so the additions do not wait on each other.
+#[inline(always)]
+pub fn laplacian_dot_row(grid: &Grid, g: &[f64], i: usize, w: &[f64]) -> f64 {
+    let n = grid.ny;
+    let h2 = grid.h * grid.h;
+    let (centre, below, above) = (
+        row_at(g, grid, i, 0),
+        row_at(g, grid, i, -1),
+        row_at(g, grid, i, 1),
+    );
+    let w = &w[..n];
+    let mut acc = [0.0; 4];
+    let interior = w[1..n - 1]
+        .iter()
+        .zip(&below[1..n - 1])
+        .zip(&above[1..n - 1])
+        .zip(
+            centre[..n - 2]
+                .iter()
+                .zip(&centre[2..])
+                .zip(&centre[1..n - 1]),
+        );
+    for (j, (((&wj, &b), &a), ((&l, &r), &m))) in interior.enumerate() {
+        acc[j & 3] += wj * ((b + a + l + r - m * 4.0) / h2);
+    }
+    let end = |j: usize, jm: usize, jp: usize| {
+        w[j] * ((below[j] + above[j] + centre[jm] + centre[jp] - centre[j] * 4.0) / h2)
+    };
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + end(0, n - 1, 1) + end(n - 1, n - 2, 0)
+}
+
 /// Σ_i f(i) over rows in parallel with a fixed summation order (per-row partials in `rows`,
 /// then a serial sum), so repeated runs are bitwise identical whatever the scheduling.
 pub fn row_sums<const K: usize>(

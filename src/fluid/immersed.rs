@@ -102,15 +102,16 @@ impl<T: Real> Stencil<T> {
         let radius2 = (CUTOFF_CELLS * grid.h) * (CUTOFF_CELLS * grid.h);
         for a in 0..STENCIL {
             let room = radius2 - s.dx[a] * s.dx[a];
-            let mut lo = STENCIL;
-            let mut hi = 0;
-            for b in 0..STENCIL {
-                if s.dy[b] * s.dy[b] <= room {
-                    lo = lo.min(b);
-                    hi = b + 1;
-                }
-            }
-            s.lo[a] = lo.min(hi) as u8;
+            // dy grows with b, so the points inside form one run: find its two ends.
+            let inside = |b: usize| s.dy[b] * s.dy[b] <= room;
+            let (lo, hi) = match (0..STENCIL).find(|&b| inside(b)) {
+                Some(lo) => (
+                    lo,
+                    (lo..STENCIL).rev().find(|&b| inside(b)).unwrap_or(lo) + 1,
+                ),
+                None => (0, 0),
+            };
+            s.lo[a] = lo as u8;
             s.hi[a] = hi as u8;
         }
         s

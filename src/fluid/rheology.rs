@@ -14,7 +14,9 @@
 
 use rayon::prelude::*;
 
-use super::grid::{add_laplacian_row, laplacian_at, par_rows, par_rows2, row_sums, Grid};
+use super::grid::{
+    add_laplacian_row, laplacian_dot_row, par_rows, par_rows2, row_at, row_sums, Grid,
+};
 use super::real::Real;
 
 /// The γ̇ regulariser of jax_rheology, 1/s.
@@ -296,11 +298,8 @@ pub fn viscous_vjp(
                 add_laplacian_row(&g, out_bar_y, i, c, by);
             });
             let [dot, ..] = row_sums(&mut scratch.rows, |i| {
-                let mut s = 0.0;
-                for j in 0..n {
-                    s += out_bar_x[i * n + j] * laplacian_at(&g, ux, i, j)
-                        + out_bar_y[i * n + j] * laplacian_at(&g, uy, i, j);
-                }
+                let (wx, wy) = (row_at(out_bar_x, &g, i, 0), row_at(out_bar_y, &g, i, 0));
+                let s = laplacian_dot_row(&g, ux, i, wx) + laplacian_dot_row(&g, uy, i, wy);
                 [s, 0.0, 0.0, 0.0, 0.0]
             });
             rheology_bar[0] += scale * dot;
