@@ -534,3 +534,275 @@ fn solver_step_adjoint_satisfies_the_dot_product_identity_for_every_scheme_and_r
         }
     }
 }
+
+/// The advection operators written cell by cell straight from their definition (every face
+/// evaluated where it is used, plain wrapped indices), in the floating-point order the fast
+/// kernels promise: they must agree bit for bit, not just to round-off.
+mod advection_reference {
+    use diffmpc::fluid::advection::{face_flux, face_flux_partials, Scheme};
+    use diffmpc::fluid::grid::Grid;
+    use diffmpc::fluid::real::Real;
+
+    fn at<X: Copy>(f: &[X], g: &Grid, i: isize, j: isize) -> X {
+        let i = i.rem_euclid(g.nx as isize) as usize;
+        let j = j.rem_euclid(g.ny as isize) as usize;
+        f[i * g.ny + j]
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn advect<T: Real>(
+        g: &Grid,
+        scheme: Scheme,
+        dt: f64,
+        ux: &[T],
+        uy: &[T],
+        scale: f64,
+        out_x: &mut [T],
+        out_y: &mut [T],
+    ) {
+        let courant = dt / g.h;
+        let c = scale / g.h;
+        let x = |i: isize, j: isize| at(ux, g, i, j);
+        let y = |i: isize, j: isize| at(uy, g, i, j);
+        let flux = |s: [T; 4], a: T| face_flux(scheme, courant, s[0], s[1], s[2], s[3], a);
+        let fxx = |i, j| {
+            flux(
+                [-1, 0, 1, 2].map(|k| x(i + k, j)),
+                (x(i, j) + x(i + 1, j)) * 0.5,
+            )
+        };
+        let fyx = |i, j| {
+            flux(
+                [-1, 0, 1, 2].map(|k| y(i + k, j)),
+                (x(i, j) + x(i, j + 1)) * 0.5,
+            )
+        };
+        let fxy = |i, j| {
+            flux(
+                [-1, 0, 1, 2].map(|k| x(i, j + k)),
+                (y(i, j) + y(i + 1, j)) * 0.5,
+            )
+        };
+        let fyy = |i, j| {
+            flux(
+                [-1, 0, 1, 2].map(|k| y(i, j + k)),
+                (y(i, j) + y(i, j + 1)) * 0.5,
+            )
+        };
+        for i in 0..g.nx as isize {
+            for j in 0..g.ny as isize {
+                let k = i as usize * g.ny + j as usize;
+                out_x[k] -= (fxx(i, j) - fxx(i - 1, j) + fxy(i, j) - fxy(i, j - 1)) * c;
+                out_y[k] -= (fyx(i, j) - fyx(i - 1, j) + fyy(i, j) - fyy(i, j - 1)) * c;
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn advect_vjp(
+        g: &Grid,
+        scheme: Scheme,
+        dt: f64,
+        ux: &[f64],
+        uy: &[f64],
+        scale: f64,
+        out_bar_x: &[f64],
+        out_bar_y: &[f64],
+        ux_bar: &mut [f64],
+        uy_bar: &mut [f64],
+    ) {
+        let courant = dt / g.h;
+        let c = scale / g.h;
+        let x = |i: isize, j: isize| at(ux, g, i, j);
+        let y = |i: isize, j: isize| at(uy, g, i, j);
+        let ox = |i: isize, j: isize| at(out_bar_x, g, i, j);
+        let oy = |i: isize, j: isize| at(out_bar_y, g, i, j);
+        // Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) at one face.
+        let weighted = |s: [f64; 4], a: f64, phi_bar: f64| {
+            let (d, da) = face_flux_partials(scheme, courant, s[0], s[1], s[2], s[3], a);
+            [d[0], d[1], d[2], d[3], da].map(|v| phi_bar * v)
+        };
+        let pxx = |i, j| {
+            let s = [-1, 0, 1, 2].map(|k| x(i + k, j));
+            weighted(
+                s,
+                0.5 * (x(i, j) + x(i + 1, j)),
+                c * (ox(i + 1, j) - ox(i, j)),
+            )
+        };
+        let pyx = |i, j| {
+            let s = [-1, 0, 1, 2].map(|k| y(i + k, j));
+            weighted(
+                s,
+                0.5 * (x(i, j) + x(i, j + 1)),
+                c * (oy(i + 1, j) - oy(i, j)),
+            )
+        };
+        let pxy = |i, j| {
+            let s = [-1, 0, 1, 2].map(|k| x(i, j + k));
+            weighted(
+                s,
+                0.5 * (y(i, j) + y(i + 1, j)),
+                c * (ox(i, j + 1) - ox(i, j)),
+            )
+        };
+        let pyy = |i, j| {
+            let s = [-1, 0, 1, 2].map(|k| y(i, j + k));
+            weighted(
+                s,
+                0.5 * (y(i, j) + y(i, j + 1)),
+                c * (oy(i, j + 1) - oy(i, j)),
+            )
+        };
+        for i in 0..g.nx as isize {
+            for j in 0..g.ny as isize {
+                let k = i as usize * g.ny + j as usize;
+                ux_bar[k] += pxx(i + 1, j)[0]
+                    + pxx(i, j)[1]
+                    + pxx(i - 1, j)[2]
+                    + pxx(i - 2, j)[3]
+                    + pxy(i, j + 1)[0]
+                    + pxy(i, j)[1]
+                    + pxy(i, j - 1)[2]
+                    + pxy(i, j - 2)[3]
+                    + 0.5 * (pxx(i, j)[4] + pxx(i - 1, j)[4])
+                    + 0.5 * (pyx(i, j)[4] + pyx(i, j - 1)[4]);
+                uy_bar[k] += pyx(i + 1, j)[0]
+                    + pyx(i, j)[1]
+                    + pyx(i - 1, j)[2]
+                    + pyx(i - 2, j)[3]
+                    + pyy(i, j + 1)[0]
+                    + pyy(i, j)[1]
+                    + pyy(i, j - 1)[2]
+                    + pyy(i, j - 2)[3]
+                    + 0.5 * (pxy(i, j)[4] + pxy(i - 1, j)[4])
+                    + 0.5 * (pyy(i, j)[4] + pyy(i, j - 1)[4]);
+            }
+        }
+    }
+}
+
+/// Values on a coarse lattice as well as generic ones, so that exact ties (a = 0, pq = 0,
+/// p + q = 0) hit every select of the schemes.
+fn advection_field(g: &Grid, seed: u64, coarse: bool) -> Vec<f64> {
+    random(g.cells(), seed)
+        .into_iter()
+        .map(|v| if coarse { (v * 2.0).round() * 0.5 } else { v })
+        .collect()
+}
+
+fn assert_bitwise(what: &str, fast: &[f64], reference: &[f64]) {
+    for (k, (a, b)) in fast.iter().zip(reference).enumerate() {
+        assert!(
+            a.to_bits() == b.to_bits(),
+            "{what}: entry {k}: {a:e} vs reference {b:e}"
+        );
+    }
+}
+
+#[test]
+fn advection_kernels_match_the_cell_by_cell_reference_bit_for_bit() {
+    // Small grids wrap in every column and row; 3 tasks split the rows unevenly.
+    let sizes = [(4, 4), (8, 6), (5, 7), (64, 48), (256, 256)];
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            for (n, &(nx, ny)) in sizes.iter().enumerate() {
+                if threads != 2 && nx * ny > 64 * 48 {
+                    continue;
+                }
+                let g = Grid::new(nx, ny, 0.1 * nx as f64, 0.1 * ny as f64);
+                for coarse in [false, true] {
+                    let seed = 100 * n as u64 + 10 * coarse as u64;
+                    let (ux, uy) = (
+                        advection_field(&g, seed, coarse),
+                        advection_field(&g, seed + 1, coarse),
+                    );
+                    let (vx, vy) = (random(g.cells(), seed + 2), random(g.cells(), seed + 3));
+                    let (wx, wy) = (
+                        advection_field(&g, seed + 4, coarse),
+                        advection_field(&g, seed + 5, coarse),
+                    );
+                    let (bx0, by0) = (random(g.cells(), seed + 6), random(g.cells(), seed + 7));
+                    // Δt/h = 0.3: the van Leer prefactor 1 − |a|Δt/h changes sign inside the range.
+                    let (dt, scale) = (0.03, 0.7);
+                    for scheme in [Scheme::Upwind, Scheme::VanLeer, Scheme::Central] {
+                        let what =
+                            format!("{nx}x{ny} {threads} threads {scheme:?} coarse {coarse}");
+                        let mut scratch = AdvectionScratch::<f64>::new(&g);
+                        let (mut fx, mut fy) = (bx0.clone(), by0.clone());
+                        let (mut rx, mut ry) = (bx0.clone(), by0.clone());
+                        advect(
+                            &g,
+                            scheme,
+                            dt,
+                            &ux,
+                            &uy,
+                            scale,
+                            &mut fx,
+                            &mut fy,
+                            &mut scratch,
+                        );
+                        advection_reference::advect(
+                            &g, scheme, dt, &ux, &uy, scale, &mut rx, &mut ry,
+                        );
+                        assert_bitwise(&format!("advect x {what}"), &fx, &rx);
+                        assert_bitwise(&format!("advect y {what}"), &fy, &ry);
+
+                        let (dx, dy) = (dual(&ux, &vx), dual(&uy, &vy));
+                        let start = dual(&bx0, &by0);
+                        let mut scratch_d = AdvectionScratch::<Dual>::new(&g);
+                        let (mut fx, mut fy) = (start.clone(), start.clone());
+                        let (mut rx, mut ry) = (start.clone(), start.clone());
+                        advect(
+                            &g,
+                            scheme,
+                            dt,
+                            &dx,
+                            &dy,
+                            scale,
+                            &mut fx,
+                            &mut fy,
+                            &mut scratch_d,
+                        );
+                        advection_reference::advect(
+                            &g, scheme, dt, &dx, &dy, scale, &mut rx, &mut ry,
+                        );
+                        for (f, r, c) in [(&fx, &rx, "x"), (&fy, &ry, "y")] {
+                            let parts = |v: &[Dual]| {
+                                (v.iter().map(|d| d.v).collect::<Vec<_>>(), tangent(v))
+                            };
+                            let ((fv, fd), (rv, rd)) = (parts(f), parts(r));
+                            assert_bitwise(&format!("dual advect {c} value {what}"), &fv, &rv);
+                            assert_bitwise(&format!("dual advect {c} tangent {what}"), &fd, &rd);
+                        }
+
+                        let (mut fx, mut fy) = (bx0.clone(), by0.clone());
+                        let (mut rx, mut ry) = (bx0.clone(), by0.clone());
+                        advect_vjp(
+                            &g,
+                            scheme,
+                            dt,
+                            &ux,
+                            &uy,
+                            scale,
+                            &wx,
+                            &wy,
+                            &mut fx,
+                            &mut fy,
+                            &mut scratch,
+                        );
+                        advection_reference::advect_vjp(
+                            &g, scheme, dt, &ux, &uy, scale, &wx, &wy, &mut rx, &mut ry,
+                        );
+                        assert_bitwise(&format!("advect_vjp x {what}"), &fx, &rx);
+                        assert_bitwise(&format!("advect_vjp y {what}"), &fy, &ry);
+                    }
+                }
+            }
+        });
+    }
+}
