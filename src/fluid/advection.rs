@@ -131,15 +131,20 @@ const HALO: usize = 2;
 fn pad_row<X: Copy>(src: &[X], dst: &mut [X]) {
     let ny = src.len();
     dst[HALO..HALO + ny].copy_from_slice(src);
-    dst[..HALO].copy_from_slice(&src[ny - HALO..]);
-    dst[HALO + ny..HALO + ny + HALO].copy_from_slice(&src[..HALO]);
+    // Element by element: a library call per two-element copy costs more than the copy.
+    for k in 0..HALO {
+        dst[k] = src[ny - HALO + k];
+        dst[HALO + ny + k] = src[k];
+    }
 }
 
 /// Fills the halo of a padded row whose interior `HALO .. HALO + ny` is already written.
 #[inline(always)]
 fn wrap_halo(row: &mut [f64], ny: usize) {
-    row.copy_within(ny..ny + HALO, 0);
-    row.copy_within(HALO..2 * HALO, ny + HALO);
+    for k in 0..HALO {
+        row[k] = row[ny + k];
+        row[ny + HALO + k] = row[HALO + k];
+    }
 }
 
 /// The stencil rows (c₋₁, c₀, c₁, c₂) of the y-faces of a padded row, aligned at column 0.
@@ -180,17 +185,17 @@ struct TaskRows<T> {
     /// Forward: padded u_x and u_y rows.
     pad_x: Vec<T>,
     pad_y: Vec<T>,
-    /// Adjoint: rings of padded face rows, struct of arrays: row `slot`, entry k of
-    /// [g₀..g₃, g_a] = Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) starts at (5·slot + k)·(ny + 2·HALO).
-    xx: Vec<f64>,
-    yx: Vec<f64>,
-    xy: Vec<f64>,
+    /// Adjoint: face rows, oldest first, rotated as the rows advance. Each is struct of arrays:
+    /// entry k of [g₀..g₃, g_a] = Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) is the padded row at k·(ny + 2·HALO).
+    xx: [Vec<f64>; RING_X],
+    yx: [Vec<f64>; RING_X],
+    xy: [Vec<f64>; RING_XY],
     yy: Vec<f64>,
     /// Adjoint: padded rows of u_x, u_y, ō_x, ō_y.
     bar_pads: [Vec<f64>; 4],
 }
 
-/// Rows kept by the adjoint's rings: x-families need faces i−2..i+1, (x, y) needs i−1 and i.
+/// Face rows kept by the adjoint: x-families need faces i−2..i+1, (x, y) needs i−1 and i.
 const RING_X: usize = 4;
 const RING_XY: usize = 2;
 
@@ -208,9 +213,9 @@ impl<T: Real> AdvectionScratch<T> {
                     flux_yy: vec![T::default(); ny + 1],
                     pad_x: vec![T::default(); w],
                     pad_y: vec![T::default(); w],
-                    xx: vec![0.0; RING_X * 5 * w],
-                    yx: vec![0.0; RING_X * 5 * w],
-                    xy: vec![0.0; RING_XY * 5 * w],
+                    xx: std::array::from_fn(|_| vec![0.0; 5 * w]),
+                    yx: std::array::from_fn(|_| vec![0.0; 5 * w]),
+                    xy: std::array::from_fn(|_| vec![0.0; 5 * w]),
                     yy: vec![0.0; 5 * w],
                     bar_pads: std::array::from_fn(|_| vec![0.0; w]),
                 })
@@ -242,6 +247,17 @@ fn flux_row<T: Real, const S: u8>(courant: f64, c: [&[T]; 4], a: [&[T]; 2], out:
     }
 }
 
+/// Rows m − 1 ..= m + 2 of a field: the x-face stencil of row m.
+#[inline(always)]
+fn stencil_rows<'a, X>(f: &'a [X], g: &Grid, m: usize) -> [&'a [X]; 4] {
+    [
+        row_at(f, g, m, -1),
+        row_at(f, g, m, 0),
+        row_at(f, g, m, 1),
+        row_at(f, g, m, 2),
+    ]
+}
+
 /// Φ^{x,x} and Φ^{y,x} (the x-faces) of row m into the two buffers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -255,8 +271,8 @@ fn x_face_fluxes<T: Real, const S: u8>(
     xx: &mut [T],
     yx: &mut [T],
 ) {
-    let [xm1, x0, xp1, xp2] = [-1, 0, 1, 2].map(|k| row_at(ux, g, m, k));
-    let ys = [-1, 0, 1, 2].map(|k| row_at(uy, g, m, k));
+    let [xm1, x0, xp1, xp2] = stencil_rows(ux, g, m);
+    let ys = stencil_rows(uy, g, m);
     pad_row(x0, pad_x);
     flux_row::<T, S>(courant, [xm1, x0, xp1, xp2], [x0, xp1], xx);
     flux_row::<T, S>(courant, ys, [x0, shifted(pad_x, 1)], yx);
@@ -374,8 +390,8 @@ fn forward_block<T: Real, const S: u8>(
     x_face_fluxes::<T, S>(&g, courant, ux, uy, g.im(first), pad_x, flux_xx, flux_yx);
     for (r, (ox, oy)) in bx.chunks_mut(ny).zip(by.chunks_mut(ny)).enumerate() {
         let i = first + r;
-        let [xm1, x0, xp1, xp2] = [-1, 0, 1, 2].map(|k| row_at(ux, &g, i, k));
-        let [ym1, y0, yp1, yp2] = [-1, 0, 1, 2].map(|k| row_at(uy, &g, i, k));
+        let [xm1, x0, xp1, xp2] = stencil_rows(ux, &g, i);
+        let [ym1, y0, yp1, yp2] = stencil_rows(uy, &g, i);
         pad_row(x0, pad_x);
         pad_row(y0, pad_y);
         // The y-faces of the row first, so the loop below sees faces j − 1 and j unwrapped.
@@ -421,14 +437,21 @@ fn forward_block<T: Real, const S: u8>(
     }
 }
 
-/// The five entry rows of face-row `slot` in a ring of padded face rows of width `w`.
+/// The five padded entry rows of a face row of width `w`.
 #[inline(always)]
-fn face_row(ring: &mut [f64], slot: usize, w: usize) -> [&mut [f64]; 5] {
-    let (g0, rest) = ring[5 * slot * w..5 * (slot + 1) * w].split_at_mut(w);
+fn entries(face_row: &mut [f64], w: usize) -> [&mut [f64]; 5] {
+    let (g0, rest) = face_row[..5 * w].split_at_mut(w);
     let (g1, rest) = rest.split_at_mut(w);
     let (g2, rest) = rest.split_at_mut(w);
     let (g3, ga) = rest.split_at_mut(w);
     [g0, g1, g2, g3, ga]
+}
+
+/// Entry k of a face row from column `dj` on (ny values).
+#[inline(always)]
+fn entry(face_row: &[f64], w: usize, ny: usize, k: usize, dj: isize) -> &[f64] {
+    let start = ((k * w + HALO) as isize + dj) as usize;
+    &face_row[start..start + ny]
 }
 
 /// Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) at the ny faces of a row, into the padded rows `out` (halo
@@ -571,30 +594,51 @@ unsafe fn adjoint_block_avx2<const S: u8>(
     adjoint_block::<S>(b, first, bx, by, rows)
 }
 
-/// Φ̄-weighted partials of the x-faces ((x, x) and (y, x)) of row m into ring slot `slot`.
+/// Φ̄-weighted partials of the x-faces ((x, x) and (y, x)) of row m.
 #[inline(always)]
 fn x_face_partials<const S: u8>(
     b: &Adjoint,
     m: usize,
-    slot: usize,
     pad_x: &mut [f64],
     xx: &mut [f64],
     yx: &mut [f64],
 ) {
     let g = &b.g;
     let (ny, w) = (g.ny, g.ny + 2 * HALO);
-    let [xm1, x0, xp1, xp2] = [-1, 0, 1, 2].map(|k| row_at(b.ux, g, m, k));
-    let ys = [-1, 0, 1, 2].map(|k| row_at(b.uy, g, m, k));
-    let ox = [0, 1].map(|k| row_at(b.obx, g, m, k));
-    let oy = [0, 1].map(|k| row_at(b.oby, g, m, k));
+    let [xm1, x0, xp1, xp2] = stencil_rows(b.ux, g, m);
+    let ys = stencil_rows(b.uy, g, m);
+    let ox = [row_at(b.obx, g, m, 0), row_at(b.obx, g, m, 1)];
+    let oy = [row_at(b.oby, g, m, 0), row_at(b.oby, g, m, 1)];
     pad_row(x0, pad_x);
-    let out = face_row(xx, slot, w);
+    let out = entries(xx, w);
     partials_row::<S>(b.courant, b.c, [xm1, x0, xp1, xp2], [x0, xp1], ox, ny, out);
-    let out = face_row(yx, slot, w);
+    let out = entries(yx, w);
     partials_row::<S>(b.courant, b.c, ys, [x0, shifted(pad_x, 1)], oy, ny, out);
 }
 
+/// Φ̄-weighted partials of the (x, y) faces of row m.
+#[inline(always)]
+fn xy_face_partials<const S: u8>(
+    b: &Adjoint,
+    m: usize,
+    pad_x: &mut [f64],
+    pad_ox: &mut [f64],
+    xy: &mut [f64],
+) {
+    let g = &b.g;
+    let (ny, w) = (g.ny, g.ny + 2 * HALO);
+    pad_row(row_at(b.ux, g, m, 0), pad_x);
+    pad_row(row_at(b.obx, g, m, 0), pad_ox);
+    let a = [row_at(b.uy, g, m, 0), row_at(b.uy, g, m, 1)];
+    let o = [shifted(pad_ox, 0), shifted(pad_ox, 1)];
+    partials_row::<S>(b.courant, b.c, y_stencil(pad_x), a, o, ny, entries(xy, w));
+}
+
 /// The rows `first ..` of ū (`bx`, `by` hold whole rows).
+///
+/// Cell row i gathers the x-families' entries 0..3 from face rows i+1, i, i−1, i−2 and their
+/// entry a from rows i and i−1, so the x-face rows i+1 are computed together with the gather of
+/// row i: entry 0 goes straight into the sum and only entries 1..4 are kept for later rows.
 #[inline(always)]
 fn adjoint_block<const S: u8>(
     b: &Adjoint,
@@ -614,121 +658,152 @@ fn adjoint_block<const S: u8>(
         ..
     } = rows;
     let [pad_x, pad_y, pad_ox, pad_oy] = bar_pads;
-    // Ring slots follow the unwrapped row number, so wrapping never aliases two rows.
-    let ring = |t: isize| t.rem_euclid(RING_X as isize) as usize;
-    let ring_xy = |t: isize| t.rem_euclid(RING_XY as isize) as usize;
-    // (x, y) partials of row m into slot `slot` of the xy ring (pads u_x, ō_x of row m).
-    let xy_partials =
-        |m: usize, slot: usize, xy: &mut [f64], pad_x: &mut [f64], pad_ox: &mut [f64]| {
-            pad_row(row_at(b.ux, &g, m, 0), pad_x);
-            pad_row(row_at(b.obx, &g, m, 0), pad_ox);
-            let a = [row_at(b.uy, &g, m, 0), row_at(b.uy, &g, m, 1)];
-            let o = [shifted(pad_ox, 0), shifted(pad_ox, 1)];
-            let out = face_row(xy, slot, w);
-            partials_row::<S>(b.courant, b.c, y_stencil(pad_x), a, o, ny, out);
-        };
     // Warm up: x-faces of rows first−2, first−1, first; (x, y) faces of row first−1.
-    for s in -2isize..=0 {
-        let slot = ring(first as isize + s);
-        x_face_partials::<S>(b, g.wrap_i(first, s), slot, pad_x, xx, yx);
+    for s in 0..3 {
+        let m = g.wrap_i(first, s as isize - 2);
+        x_face_partials::<S>(b, m, pad_x, &mut xx[s], &mut yx[s]);
     }
-    xy_partials(g.im(first), ring_xy(first as isize - 1), xy, pad_x, pad_ox);
+    xy_face_partials::<S>(b, g.im(first), pad_x, pad_ox, &mut xy[0]);
     for (r, (bx, by)) in bx_block
         .chunks_mut(ny)
         .zip(by_block.chunks_mut(ny))
         .enumerate()
     {
+        // Here xx, yx hold face rows i−2, i−1, i and a free one; xy holds i−1 and a free one.
         let i = first + r;
-        let t = i as isize;
-        x_face_partials::<S>(b, g.ip(i), ring(t + 1), pad_x, xx, yx);
-        xy_partials(i, ring_xy(t), xy, pad_x, pad_ox);
-        // (y, y) faces of row i.
+        let m = g.ip(i);
+        xy_face_partials::<S>(b, i, pad_x, pad_ox, &mut xy[1]);
         pad_row(row_at(b.uy, &g, i, 0), pad_y);
         pad_row(row_at(b.oby, &g, i, 0), pad_oy);
         let a = [shifted(pad_y, 0), shifted(pad_y, 1)];
         let o = [shifted(pad_oy, 0), shifted(pad_oy, 1)];
-        partials_row::<S>(
-            b.courant,
-            b.c,
-            y_stencil(pad_y),
-            a,
-            o,
-            ny,
-            face_row(yy, 0, w),
-        );
+        partials_row::<S>(b.courant, b.c, y_stencil(pad_y), a, o, ny, entries(yy, w));
 
-        let (xx, yx, xy, yy) = (&xx[..], &yx[..], &xy[..], &yy[..]);
-        // Transported entries from faces p − k·e_d (∂/∂c_k, k = −1..2 ↔ face offsets +1..−2),
-        // advecting ones from the two faces whose velocity average contains the cell.
+        let [xm1, x0, xp1, xp2] = stencil_rows(b.ux, &g, m);
+        let ys = stencil_rows(b.uy, &g, m);
+        pad_row(x0, pad_x);
+        let [xy_m, xy_0] = [&xy[0][..], &xy[1][..]];
+        let yy = &yy[..];
         {
-            let (xp1, x0, xm1, xm2) = (ring(t + 1), ring(t), ring(t - 1), ring(t - 2));
-            let (xy0, y0) = (ring_xy(t), ring(t));
-            let terms = [
-                ring_entry(xx, w, ny, xp1, 0, 0),
-                ring_entry(xx, w, ny, x0, 1, 0),
-                ring_entry(xx, w, ny, xm1, 2, 0),
-                ring_entry(xx, w, ny, xm2, 3, 0),
-                ring_entry(xy, w, ny, xy0, 0, 1),
-                ring_entry(xy, w, ny, xy0, 1, 0),
-                ring_entry(xy, w, ny, xy0, 2, -1),
-                ring_entry(xy, w, ny, xy0, 3, -2),
-            ];
-            let advecting = [
-                ring_entry(xx, w, ny, x0, 4, 0),
-                ring_entry(xx, w, ny, xm1, 4, 0),
-                ring_entry(yx, w, ny, y0, 4, 0),
-                ring_entry(yx, w, ny, y0, 4, -1),
-            ];
-            gather_row(&terms, &advecting, &mut bx[..ny]);
+            let [xx_m2, xx_m1, xx_0, xx_p1] = &mut *xx;
+            let [_, g1, g2, g3, ga] = entries(xx_p1, w);
+            partials_and_gather::<S>(
+                b.courant,
+                b.c,
+                [xm1, x0, xp1, xp2],
+                [x0, xp1],
+                [row_at(b.obx, &g, m, 0), row_at(b.obx, &g, m, 1)],
+                [g1, g2, g3, ga],
+                [
+                    entry(xx_0, w, ny, 1, 0),
+                    entry(xx_m1, w, ny, 2, 0),
+                    entry(xx_m2, w, ny, 3, 0),
+                    entry(xy_0, w, ny, 0, 1),
+                    entry(xy_0, w, ny, 1, 0),
+                    entry(xy_0, w, ny, 2, -1),
+                    entry(xy_0, w, ny, 3, -2),
+                ],
+                [
+                    entry(xx_0, w, ny, 4, 0),
+                    entry(xx_m1, w, ny, 4, 0),
+                    entry(&yx[2], w, ny, 4, 0),
+                    entry(&yx[2], w, ny, 4, -1),
+                ],
+                &mut bx[..ny],
+            );
         }
         {
-            let (yp1, y0, ym1, ym2) = (ring(t + 1), ring(t), ring(t - 1), ring(t - 2));
-            let (xy0, xym) = (ring_xy(t), ring_xy(t - 1));
-            let terms = [
-                ring_entry(yx, w, ny, yp1, 0, 0),
-                ring_entry(yx, w, ny, y0, 1, 0),
-                ring_entry(yx, w, ny, ym1, 2, 0),
-                ring_entry(yx, w, ny, ym2, 3, 0),
-                ring_entry(yy, w, ny, 0, 0, 1),
-                ring_entry(yy, w, ny, 0, 1, 0),
-                ring_entry(yy, w, ny, 0, 2, -1),
-                ring_entry(yy, w, ny, 0, 3, -2),
-            ];
-            let advecting = [
-                ring_entry(xy, w, ny, xy0, 4, 0),
-                ring_entry(xy, w, ny, xym, 4, 0),
-                ring_entry(yy, w, ny, 0, 4, 0),
-                ring_entry(yy, w, ny, 0, 4, -1),
-            ];
-            gather_row(&terms, &advecting, &mut by[..ny]);
+            let [yx_m2, yx_m1, yx_0, yx_p1] = &mut *yx;
+            let [_, g1, g2, g3, ga] = entries(yx_p1, w);
+            partials_and_gather::<S>(
+                b.courant,
+                b.c,
+                ys,
+                [x0, shifted(pad_x, 1)],
+                [row_at(b.oby, &g, m, 0), row_at(b.oby, &g, m, 1)],
+                [g1, g2, g3, ga],
+                [
+                    entry(yx_0, w, ny, 1, 0),
+                    entry(yx_m1, w, ny, 2, 0),
+                    entry(yx_m2, w, ny, 3, 0),
+                    entry(yy, w, ny, 0, 1),
+                    entry(yy, w, ny, 1, 0),
+                    entry(yy, w, ny, 2, -1),
+                    entry(yy, w, ny, 3, -2),
+                ],
+                [
+                    entry(xy_0, w, ny, 4, 0),
+                    entry(xy_m, w, ny, 4, 0),
+                    entry(yy, w, ny, 4, 0),
+                    entry(yy, w, ny, 4, -1),
+                ],
+                &mut by[..ny],
+            );
+            // Row i + 1 gathers yx entry a at column j − 1.
+            wrap_halo(&mut yx_p1[4 * w..5 * w], ny);
         }
+        xx.rotate_left(1);
+        yx.rotate_left(1);
+        xy.rotate_left(1);
     }
 }
 
-/// Entry k of face row `slot` of a ring of padded rows of width `w`, shifted by `dj` columns,
-/// from column 0.
+/// Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) at the x-faces of one family in row i + 1 as in
+/// [`partials_row`], entries 1..4 into `next` (padded rows, halo not filled), and the gather
+/// of cell row i, summed left to right:
+/// out[j] += g₀[j] + t₀[j] + … + t₆[j] + ½(a₀ + a₁)[j] + ½(a₂ + a₃)[j].
 #[inline(always)]
-fn ring_entry(ring: &[f64], w: usize, ny: usize, slot: usize, k: usize, dj: isize) -> &[f64] {
-    let start = ((5 * slot + k) * w + HALO) as isize + dj;
-    &ring[start as usize..][..ny]
-}
-
-/// out[j] += t₀ + … + t₇ + ½(a₀ + a₁) + ½(a₂ + a₃), summed left to right.
-#[inline(always)]
-fn gather_row(terms: &[&[f64]; 8], advecting: &[&[f64]; 4], out: &mut [f64]) {
-    let n = out.len();
-    let [t0, t1, t2, t3, t4, t5, t6, t7] = terms.map(|t| &t[..n]);
-    let [a0, a1, a2, a3] = advecting.map(|a| &a[..n]);
-    for j in 0..n {
-        out[j] += t0[j]
+#[allow(clippy::too_many_arguments)]
+fn partials_and_gather<const S: u8>(
+    courant: f64,
+    scale: f64,
+    c: [&[f64]; 4],
+    a: [&[f64]; 2],
+    o: [&[f64]; 2],
+    next: [&mut [f64]; 4],
+    terms: [&[f64]; 7],
+    advecting: [&[f64]; 4],
+    out: &mut [f64],
+) {
+    let ny = out.len();
+    let (cm1, c0, c1, c2) = (&c[0][..ny], &c[1][..ny], &c[2][..ny], &c[3][..ny]);
+    let (a0, a1, o0, o1) = (&a[0][..ny], &a[1][..ny], &o[0][..ny], &o[1][..ny]);
+    let [g1, g2, g3, ga] = next;
+    let (g1, g2) = (&mut g1[HALO..HALO + ny], &mut g2[HALO..HALO + ny]);
+    let (g3, ga) = (&mut g3[HALO..HALO + ny], &mut ga[HALO..HALO + ny]);
+    let (t0, t1, t2) = (&terms[0][..ny], &terms[1][..ny], &terms[2][..ny]);
+    let (t3, t4, t5, t6) = (
+        &terms[3][..ny],
+        &terms[4][..ny],
+        &terms[5][..ny],
+        &terms[6][..ny],
+    );
+    let (v0, v1) = (&advecting[0][..ny], &advecting[1][..ny]);
+    let (v2, v3) = (&advecting[2][..ny], &advecting[3][..ny]);
+    for j in 0..ny {
+        let phi_bar = scale * (o1[j] - o0[j]);
+        let (d, da) = face_flux_partials(
+            Scheme::from_code(S),
+            courant,
+            cm1[j],
+            c0[j],
+            c1[j],
+            c2[j],
+            0.5 * (a0[j] + a1[j]),
+        );
+        g1[j] = phi_bar * d[1];
+        g2[j] = phi_bar * d[2];
+        g3[j] = phi_bar * d[3];
+        ga[j] = phi_bar * da;
+        out[j] += phi_bar * d[0]
+            + t0[j]
             + t1[j]
             + t2[j]
             + t3[j]
             + t4[j]
             + t5[j]
             + t6[j]
-            + t7[j]
-            + 0.5 * (a0[j] + a1[j])
-            + 0.5 * (a2[j] + a3[j]);
+            + 0.5 * (v0[j] + v1[j])
+            + 0.5 * (v2[j] + v3[j]);
     }
 }
