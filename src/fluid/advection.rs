@@ -808,7 +808,8 @@ fn partials_and_gather<const S: u8>(
     }
 }
 
-#[cfg(test)]
+// Both compilations only exist on x86-64.
+#[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use super::*;
     use crate::fluid::real::Dual;
@@ -833,7 +834,6 @@ mod tests {
 
     /// The integration tests check the kernels against a reference on whatever path this CPU
     /// dispatches to; here both compilations of each block are run side by side.
-    #[cfg(target_arch = "x86_64")]
     fn forward_paths_agree<T: Real, const S: u8>(g: &Grid, ux: &[T], uy: &[T]) {
         let f = Forward {
             g: *g,
@@ -853,7 +853,6 @@ mod tests {
         assert_eq!(bits(&gy), bits(&wy));
     }
 
-    #[cfg(target_arch = "x86_64")]
     fn adjoint_paths_agree<const S: u8>(b: &Adjoint) {
         let mut rows = AdvectionScratch::<f64>::new(&b.g).tasks.swap_remove(0);
         let start = random(b.g.cells(), 7);
@@ -866,7 +865,6 @@ mod tests {
         assert_eq!(bits(&gy), bits(&wy));
     }
 
-    #[cfg(target_arch = "x86_64")]
     #[test]
     fn generic_and_avx2_blocks_agree_bit_for_bit() {
         if !is_x86_feature_detected!("avx2") {
