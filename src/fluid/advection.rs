@@ -187,17 +187,17 @@ struct TaskRows<T> {
     pad_y: Vec<T>,
     /// Adjoint: face rows, oldest first, rotated as the rows advance. Each is struct of arrays:
     /// entry k of [g₀..g₃, g_a] = Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) is the padded row at k·(ny + 2·HALO).
-    xx: [Vec<f64>; RING_X],
-    yx: [Vec<f64>; RING_X],
-    xy: [Vec<f64>; RING_XY],
+    xx: [Vec<f64>; X_FACE_ROWS],
+    yx: [Vec<f64>; X_FACE_ROWS],
+    xy: [Vec<f64>; XY_FACE_ROWS],
     yy: Vec<f64>,
     /// Adjoint: padded rows of u_x, u_y, ō_x, ō_y.
     bar_pads: [Vec<f64>; 4],
 }
 
 /// Face rows kept by the adjoint: x-families need faces i−2..i+1, (x, y) needs i−1 and i.
-const RING_X: usize = 4;
-const RING_XY: usize = 2;
+const X_FACE_ROWS: usize = 4;
+const XY_FACE_ROWS: usize = 2;
 
 impl<T: Real> AdvectionScratch<T> {
     pub fn new(grid: &Grid) -> Self {
