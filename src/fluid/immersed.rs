@@ -123,6 +123,12 @@ impl<T: Real> Stencil<T> {
         self.lo[a] as usize..self.hi[a] as usize
     }
 
+    /// Whether the stencil's columns run without wrapping (j[b] = j[0] + b).
+    #[inline(always)]
+    pub fn contiguous(&self, ny: usize) -> bool {
+        self.j[0] + STENCIL <= ny
+    }
+
     /// Whether point (a, b) is inside the cut-off radius.
     #[inline(always)]
     pub fn inside(&self, a: usize, b: usize, radius2: f64) -> bool {
@@ -210,11 +216,21 @@ impl<T: Real> ForcingWork<T> {
 #[inline(always)]
 fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64) -> T {
     let mut acc = T::cst(0.0);
+    let first = s.j[0];
     for a in 0..STENCIL {
         let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
         let mut line = T::cst(0.0);
-        for b in s.range(a) {
-            line += row[s.j[b]] * s.wy[b];
+        let range = s.range(a);
+        if s.contiguous(ny) {
+            // The same sum over a plain slice: no index loads, no bounds check per point.
+            let values = &row[first + range.start..first + range.end];
+            for (&v, &w) in values.iter().zip(&s.wy[range]) {
+                line += v * w;
+            }
+        } else {
+            for b in range {
+                line += row[s.j[b]] * s.wy[b];
+            }
         }
         acc += line * s.wx[a];
     }
@@ -224,11 +240,22 @@ fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64) -> 
 /// field += coefficient · φ(x − X)φ(y − Y) over the stencil.
 #[inline(always)]
 fn spread_one<T: Real>(field: &mut [T], s: &Stencil<T>, ny: usize, coefficient: T) {
+    let first = s.j[0];
+    let contiguous = s.contiguous(ny);
     for a in 0..STENCIL {
         let wa = s.wx[a] * coefficient;
         let row = &mut field[s.i[a] * ny..(s.i[a] + 1) * ny];
-        for b in s.range(a) {
-            row[s.j[b]] += wa * s.wy[b];
+        let range = s.range(a);
+        if contiguous {
+            // Independent updates of a plain slice: LLVM vectorises this loop.
+            let targets = &mut row[first + range.start..first + range.end];
+            for (v, &w) in targets.iter_mut().zip(&s.wy[range]) {
+                *v += wa * w;
+            }
+        } else {
+            for b in range {
+                row[s.j[b]] += wa * s.wy[b];
+            }
         }
     }
 }
