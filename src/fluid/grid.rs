@@ -85,11 +85,6 @@ impl Grid {
     pub fn wrap_i(&self, i: usize, k: isize) -> usize {
         (i as isize + k).rem_euclid(self.nx as isize) as usize
     }
-
-    #[inline(always)]
-    pub fn wrap_j(&self, j: usize, k: isize) -> usize {
-        (j as isize + k).rem_euclid(self.ny as isize) as usize
-    }
 }
 
 /// Runs `f(i, row)` over the rows of `out` in parallel.
@@ -160,21 +155,8 @@ pub fn max_abs_divergence(grid: &Grid, vx: &[f64], vy: &[f64]) -> f64 {
     d.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
 
-/// The 5-point Laplacian L g of a field on its own points.
-#[inline(always)]
-pub fn laplacian_at<T: Real>(grid: &Grid, g: &[T], i: usize, j: usize) -> T {
-    let n = grid.ny;
-    let c = g[i * n + j];
-    let s = g[grid.im(i) * n + j]
-        + g[grid.ip(i) * n + j]
-        + g[i * n + grid.jm(j)]
-        + g[i * n + grid.jp(j)]
-        - c * 4.0;
-    s / (grid.h * grid.h)
-}
-
-/// out[j] += c · (L g)[i, j] over row i: the arithmetic of [`laplacian_at`], written over zipped
-/// row slices (the interior without wrapped indices) so that LLVM vectorises it.
+/// out[j] += c · (L g)[i, j] over row i, L the 5-point Laplacian of a field on its own points,
+/// written over zipped row slices (the interior without wrapped indices) so that LLVM vectorises it.
 #[inline(always)]
 pub fn add_laplacian_row<T: Real>(grid: &Grid, g: &[T], i: usize, c: T, out: &mut [T]) {
     let n = grid.ny;
@@ -260,10 +242,4 @@ pub fn row_sums<const K: usize>(
 pub fn row_at<'a, X>(f: &'a [X], g: &Grid, i: usize, k: isize) -> &'a [X] {
     let r = g.wrap_i(i, k);
     &f[r * g.ny..(r + 1) * g.ny]
-}
-
-/// Rows i − 3 ..= i + 3 of a field (index k + 3 is row i + k).
-#[inline(always)]
-pub fn rows_around<'a, X>(f: &'a [X], g: &Grid, i: usize) -> [&'a [X]; 7] {
-    std::array::from_fn(|k| row_at(f, g, i, k as isize - 3))
 }

@@ -443,8 +443,16 @@ fn row_stats<T: Real>(x: &[T], y: &[T]) -> [f64; 4] {
     }
     for (l, (a, b)) in tail.enumerate() {
         let (u, v) = (a.value(), b.value());
-        max_x[l] = max_x[l].max(u.abs());
-        max_y[l] = max_y[l].max(v.abs());
+        max_x[l] = if u.abs() > max_x[l] {
+            u.abs()
+        } else {
+            max_x[l]
+        };
+        max_y[l] = if v.abs() > max_y[l] {
+            v.abs()
+        } else {
+            max_y[l]
+        };
         poison[l] += u * 0.0 + v * 0.0;
     }
     let fold = |m: [f64; 4]| m.iter().fold(0.0f64, |a, &b| a.max(b));
