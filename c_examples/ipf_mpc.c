@@ -35,18 +35,18 @@ static const double LIMIT_MM = 14.0, TARGET_MM = 10.0;
 /* Losses in mm (output_scale 1e3): the paper's eq. (20)-(22) with lambda_smooth = 1e-4. */
 static const char *OBJECTIVE =
     "{\"output_scale\": 1000.0, \"terms\": ["
-    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [10.0, 10.0], \"weight\": 1.0},"
+    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [0.01, 0.01], \"weight\": 1.0},"
     "{\"type\": \"smooth\", \"weight\": 1e-4},"
-    "{\"type\": \"soft_upper\", \"outputs\": \"all\", \"bound\": 14.0, \"weight\": 1.0}]}";
+    "{\"type\": \"soft_upper\", \"outputs\": \"all\", \"bound\": 0.014, \"weight\": 1.0}]}";
 
 /* diffmpc's variant enforces the 14 mm limit as a hard constraint (augmented Lagrangian) with a
  * 0.1 mm margin, instead of the paper's soft hinge that the exact optimiser is free to trade
  * against tracking. */
 static const char *OBJECTIVE_HARD =
     "{\"output_scale\": 1000.0, \"terms\": ["
-    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [10.0, 10.0], \"weight\": 1.0},"
+    "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [0.01, 0.01], \"weight\": 1.0},"
     "{\"type\": \"smooth\", \"weight\": 1e-4},"
-    "{\"type\": \"hard_upper\", \"outputs\": \"all\", \"bound\": 13.9}]}";
+    "{\"type\": \"hard_upper\", \"outputs\": \"all\", \"bound\": 0.0139}]}";
 
 typedef struct {
   const char *name;

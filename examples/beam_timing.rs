@@ -104,9 +104,9 @@ fn main() -> Result<()> {
 
     let objective = Objective::from_json(
         r#"{"output_scale": 1000.0, "terms": [
-            {"type": "track", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 1.0},
+            {"type": "track", "outputs": [6, 7], "reference": [0.01, 0.01], "weight": 1.0},
             {"type": "smooth", "weight": 1e-4},
-            {"type": "soft_upper", "outputs": "all", "bound": 14.0, "weight": 1.0}]}"#,
+            {"type": "soft_upper", "outputs": "all", "bound": 0.014, "weight": 1.0}]}"#,
         8,
         7,
     )?;

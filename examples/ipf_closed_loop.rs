@@ -29,15 +29,15 @@ pub const TARGET_MM: f64 = 10.0;
 
 /// The paper's cost (eqs. 20–22, λ_smooth = 1e-4) on outputs in mm.
 const OBJECTIVE_SOFT: &str = r#"{"output_scale": 1000.0, "terms": [
-    {"type": "track", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 1.0},
+    {"type": "track", "outputs": [6, 7], "reference": [0.01, 0.01], "weight": 1.0},
     {"type": "smooth", "weight": 1e-4},
-    {"type": "soft_upper", "outputs": "all", "bound": 14.0, "weight": 1.0}]}"#;
+    {"type": "soft_upper", "outputs": "all", "bound": 0.014, "weight": 1.0}]}"#;
 
 /// diffmpc's variant: the limit as a hard constraint with a 0.1 mm margin.
 const OBJECTIVE_HARD: &str = r#"{"output_scale": 1000.0, "terms": [
-    {"type": "track", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 1.0},
+    {"type": "track", "outputs": [6, 7], "reference": [0.01, 0.01], "weight": 1.0},
     {"type": "smooth", "weight": 1e-4},
-    {"type": "hard_upper", "outputs": "all", "bound": 13.9}]}"#;
+    {"type": "hard_upper", "outputs": "all", "bound": 0.0139}]}"#;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Variant {

@@ -22,8 +22,9 @@ fn objectives() -> Vec<(&'static str, String)> {
         ("ratio", r#"{"terms":[{"type":"ratio","num":0,"den":3,"maximize":true}]}"#.into()),
         (
             "combined, scaled",
-            r#"{"output_scale":[1000,1000,2,0.5],"terms":[{"type":"track","outputs":[3],"reference":[0.1]},
-               {"type":"smooth","weight":1e-2},{"type":"soft_upper","outputs":"all","bound":0.2}]}"#
+            // References and bounds in plant units: scaled, they are 0.1 and 0.2 on every output.
+            r#"{"output_scale":[1000,1000,2,0.5],"terms":[{"type":"track","outputs":[3],"reference":[0.2]},
+               {"type":"smooth","weight":1e-2},{"type":"soft_upper","outputs":"all","bound":[0.2e-3,0.2e-3,0.1,0.4]}]}"#
                 .into(),
         ),
     ]
@@ -222,4 +223,56 @@ fn objective_config_errors_name_the_key() {
         assert!(err.contains(needle), "{json}: {err}");
         assert!(err.starts_with("bad config"), "{err}");
     }
+}
+
+/// SPEC §2: `reference` and `bound` are in the plant's output units whatever `output_scale` is;
+/// the scale only conditions the loss (every term's value is multiplied by s²), so the optimum
+/// (the set point, the limit) does not move.
+#[test]
+fn output_scale_conditions_the_loss_but_never_moves_the_reference_or_bound() {
+    let terms = r#"[{"type":"track","outputs":[0,1],"reference":[0.01,0.012]},
+        {"type":"terminal","outputs":[2],"reference":0.011},
+        {"type":"soft_upper","outputs":"all","bound":0.014},
+        {"type":"soft_lower","outputs":[3],"bound":0.009}]"#;
+    let plain = format!(r#"{{"terms":{terms}}}"#);
+    let in_mm = format!(r#"{{"output_scale":1000,"terms":{terms}}}"#);
+    let mut plain = Objective::from_json(&plain, NY, NU).unwrap();
+    let mut in_mm = Objective::from_json(&in_mm, NY, NU).unwrap();
+    let mut rng = Rng(11);
+    let u = rng.vector(N * NU, -1.0, 1.0);
+    let u_prev = rng.vector(NU, -1.0, 1.0);
+    // Outputs around 10-14 mm, in metres, so every hinge is active somewhere and idle elsewhere.
+    let y = rng.vector(N * NY, 0.008, 0.016);
+    let (mut yb, mut ub) = (vec![0.0; y.len()], vec![0.0; u.len()]);
+    let a = plain.evaluate(&y, &u, &u_prev, &mut yb, &mut ub).unwrap();
+    let (mut yb_mm, mut ub_mm) = (vec![0.0; y.len()], vec![0.0; u.len()]);
+    let b = in_mm
+        .evaluate(&y, &u, &u_prev, &mut yb_mm, &mut ub_mm)
+        .unwrap();
+    assert!(a.loss > 0.0);
+    // s² = 1e6 exactly; the scaled references differ from 1000·r by at most an ulp.
+    assert!(
+        rel_err(b.loss, 1e6 * a.loss, 0.0) < 1e-12,
+        "{} vs {}",
+        b.loss,
+        a.loss
+    );
+    for (g, g_mm) in yb.iter().zip(&yb_mm) {
+        assert!(
+            (g_mm - 1e6 * g).abs() <= 1e-9 * (1.0 + g_mm.abs()),
+            "{g_mm} vs {g}"
+        );
+    }
+    // At the reference, with every output inside its band, the scaled loss is zero too.
+    let mut at_reference = vec![0.0; N * NY];
+    for k in 0..N {
+        at_reference[k * NY..(k + 1) * NY].copy_from_slice(&[0.01, 0.012, 0.011, 0.0095]);
+    }
+    let json = r#"{"output_scale":1000,"terms":[{"type":"track","outputs":[0,1],"reference":[0.01,0.012]},
+        {"type":"soft_upper","outputs":"all","bound":0.014}]}"#;
+    let mut obj = Objective::from_json(json, NY, NU).unwrap();
+    let e = obj
+        .evaluate(&at_reference, &u, &u_prev, &mut yb, &mut ub)
+        .unwrap();
+    assert!(e.loss.abs() < 1e-20, "loss at the reference {}", e.loss);
 }

@@ -27,10 +27,11 @@ LIMIT_MM, TARGET_MM = 14.0, 10.0
 
 
 def objective(hard: bool) -> dict:
-    limit = ({"type": "hard_upper", "outputs": "all", "bound": 13.9} if hard else
-             {"type": "soft_upper", "outputs": "all", "bound": LIMIT_MM, "weight": 1.0})
+    # References and bounds are in the plant's units (m); output_scale only makes the loss read in mm.
+    limit = ({"type": "hard_upper", "outputs": "all", "bound": 13.9e-3} if hard else
+             {"type": "soft_upper", "outputs": "all", "bound": LIMIT_MM * 1e-3, "weight": 1.0})
     return {"output_scale": 1000.0, "terms": [
-        {"type": "track", "outputs": [6, 7], "reference": [TARGET_MM, TARGET_MM], "weight": 1.0},
+        {"type": "track", "outputs": [6, 7], "reference": [TARGET_MM * 1e-3] * 2, "weight": 1.0},
         {"type": "smooth", "weight": 1e-4}, limit]}
 
 

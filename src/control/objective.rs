@@ -1,6 +1,9 @@
 //! The MPC objective J(y_{0..N-1}, u_{0..N-1}; u_prev) as a weighted sum of terms (SPEC §1,
 //! paper eqs. 20–22 and 25). Outputs are first multiplied by `output_scale` (the IPF experiment
 //! works in mm while the plant speaks metres); every term sees the scaled outputs ỹ = s ∘ y.
+//! References and bounds are written in the plant's own output units (SPEC §2) and scaled the
+//! same way when the objective is parsed (r = s ∘ r_plant, b = s ∘ b_plant), so `output_scale`
+//! only conditions the loss: it never moves the set point or the limit.
 //!
 //! - `track`:    (1/N) Σ_k ‖ỹ_k[o] − r‖²            (eq. 20)
 //! - `terminal`: ‖ỹ_{N−1}[o] − r‖²
@@ -138,6 +141,33 @@ fn per_output(obj: &mut ConfigObject, key: &'static str, count: usize) -> Result
     Ok(values)
 }
 
+/// A per-output `reference`/`bound` written in the plant's output units, converted to the scaled
+/// units the terms compare against: the listed output `outputs[j]`'s value times its scale.
+fn per_output_scaled(
+    obj: &mut ConfigObject,
+    key: &'static str,
+    outputs: &[usize],
+    output_scale: &[f64],
+) -> Result<Vec<f64>> {
+    let values = per_output(obj, key, outputs.len())?;
+    let path = obj.key_path(key);
+    values
+        .iter()
+        .zip(outputs)
+        .map(|(&v, &o)| {
+            let scaled = v * output_scale[o];
+            if v.is_finite() && !scaled.is_finite() {
+                Err(Error::Config(format!(
+                    "{path}: {v} times output_scale {} overflows",
+                    output_scale[o]
+                )))
+            } else {
+                Ok(scaled)
+            }
+        })
+        .collect()
+}
+
 fn output_index(obj: &mut ConfigObject, key: &'static str, ny: usize) -> Result<usize> {
     let path = obj.key_path(key);
     let x = obj.required_f64(key)?;
@@ -245,7 +275,12 @@ impl Objective {
             let term = match kind {
                 "track" | "terminal" => {
                     let outputs = outputs_list(&mut obj, ny)?;
-                    let reference = per_output(&mut obj, "reference", outputs.len())?;
+                    let reference = per_output_scaled(
+                        &mut obj,
+                        "reference",
+                        &outputs,
+                        &objective.output_scale,
+                    )?;
                     if kind == "track" {
                         Term::Track { outputs, reference }
                     } else {
@@ -255,7 +290,8 @@ impl Objective {
                 "smooth" => Term::Smooth,
                 "soft_upper" | "soft_lower" => {
                     let outputs = outputs_list(&mut obj, ny)?;
-                    let bound = per_output(&mut obj, "bound", outputs.len())?;
+                    let bound =
+                        per_output_scaled(&mut obj, "bound", &outputs, &objective.output_scale)?;
                     if kind == "soft_upper" {
                         Term::SoftUpper { outputs, bound }
                     } else {
@@ -264,7 +300,8 @@ impl Objective {
                 }
                 "hard_upper" | "hard_lower" => {
                     let outputs = outputs_list(&mut obj, ny)?;
-                    let bound = per_output(&mut obj, "bound", outputs.len())?;
+                    let bound =
+                        per_output_scaled(&mut obj, "bound", &outputs, &objective.output_scale)?;
                     let sign = if kind == "hard_upper" { 1.0 } else { -1.0 };
                     obj.finish()?;
                     objective.constraints.push(HardConstraint {
