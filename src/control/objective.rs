@@ -67,6 +67,14 @@ struct HardConstraint {
     sign: f64,
 }
 
+/// Where term number i of the objective lives: hard constraints are kept apart from the
+/// weighted terms, so the JSON position needs this map.
+#[derive(Debug, Clone, Copy)]
+enum Entry {
+    Term(usize),
+    Constraint(usize),
+}
+
 /// The weighted sum of terms.
 pub struct Objective {
     ny: usize,
@@ -74,6 +82,9 @@ pub struct Objective {
     output_scale: Vec<f64>,
     terms: Vec<(f64, Term)>,
     constraints: Vec<HardConstraint>,
+    /// What each term index names, in the order of the JSON `terms` array, custom terms after:
+    /// the index operators use to move a set point or a weight at run time.
+    entries: Vec<Entry>,
     /// Augmented-Lagrangian multipliers, one per (constraint, stage, output), and the penalty ρ.
     multipliers: Vec<f64>,
     penalty: f64,
@@ -213,6 +224,7 @@ impl Objective {
             output_scale: vec![1.0; ny],
             terms: Vec::new(),
             constraints: Vec::new(),
+            entries: Vec::new(),
             multipliers: Vec::new(),
             penalty: 0.0,
             y_scaled: Vec::new(),
@@ -304,6 +316,9 @@ impl Objective {
                         per_output_scaled(&mut obj, "bound", &outputs, &objective.output_scale)?;
                     let sign = if kind == "hard_upper" { 1.0 } else { -1.0 };
                     obj.finish()?;
+                    objective
+                        .entries
+                        .push(Entry::Constraint(objective.constraints.len()));
                     objective.constraints.push(HardConstraint {
                         outputs,
                         bound,
@@ -328,6 +343,7 @@ impl Objective {
                 }
             };
             obj.finish()?;
+            objective.entries.push(Entry::Term(objective.terms.len()));
             objective.terms.push((weight, term));
         }
         top.finish()?;
@@ -370,8 +386,108 @@ impl Objective {
                 "custom term weight must be finite and ≥ 0, got {weight}"
             )));
         }
+        self.entries.push(Entry::Term(self.terms.len()));
         self.terms.push((weight, Term::Custom(term)));
         Ok(())
+    }
+
+    /// The number of terms that [`Objective::set_reference`] and friends index: the JSON `terms`
+    /// (hard constraints included) in order, then the custom terms in the order they were added.
+    pub fn term_count(&self) -> usize {
+        self.entries.len()
+    }
+
+    fn entry(&self, term: usize) -> Result<Entry> {
+        self.entries.get(term).copied().ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "objective term {term} does not exist (the objective has {} terms)",
+                self.entries.len()
+            ))
+        })
+    }
+
+    /// Moves the set point of a `track` or `terminal` term at run time (paper eq. 4), in the
+    /// plant's output units like the JSON `reference`: either one value per listed output, or
+    /// a trajectory r_{t..t+N−1} of `horizon` × outputs values, stage by stage (a `terminal`
+    /// term reads its last stage). Nothing else about the objective changes.
+    pub fn set_reference(&mut self, term: usize, values: &[f64], horizon: usize) -> Result<()> {
+        let Entry::Term(j) = self.entry(term)? else {
+            return Err(Error::InvalidArgument(format!(
+                "objective term {term} is a hard constraint: it has a bound, not a reference"
+            )));
+        };
+        let (outputs, reference) = match &mut self.terms[j].1 {
+            Term::Track { outputs, reference } | Term::Terminal { outputs, reference } => {
+                (outputs, reference)
+            }
+            _ => {
+                return Err(Error::InvalidArgument(format!(
+                    "objective term {term} is not a track or terminal term: it has no reference"
+                )))
+            }
+        };
+        let count = outputs.len();
+        let trajectory = horizon.checked_mul(count);
+        if values.len() != count && Some(values.len()) != trajectory {
+            return Err(Error::LengthMismatch(format!(
+                "reference of objective term {term}: has {} values, expected {count} (one per \
+                 output) or {} (horizon {horizon} × {count} outputs)",
+                values.len(),
+                trajectory.map_or("more than addressable".into(), |n| n.to_string())
+            )));
+        }
+        let scaled = scale_values(values, outputs, &self.output_scale, "reference")?;
+        *reference = scaled;
+        Ok(())
+    }
+
+    /// Moves the bound of a `soft_upper`/`soft_lower` term or a hard constraint at run time: one
+    /// value per listed output, in the plant's output units like the JSON `bound`.
+    pub fn set_bound(&mut self, term: usize, values: &[f64]) -> Result<()> {
+        let output_scale = &self.output_scale;
+        let (outputs, bound) = match self.entry(term)? {
+            Entry::Constraint(j) => {
+                let c = &mut self.constraints[j];
+                (&c.outputs, &mut c.bound)
+            }
+            Entry::Term(j) => match &mut self.terms[j].1 {
+                Term::SoftUpper { outputs, bound } | Term::SoftLower { outputs, bound } => {
+                    (&*outputs, bound)
+                }
+                _ => {
+                    return Err(Error::InvalidArgument(format!(
+                        "objective term {term} is not a soft or hard output bound"
+                    )))
+                }
+            },
+        };
+        if values.len() != outputs.len() {
+            return Err(Error::LengthMismatch(format!(
+                "bound of objective term {term}: has {} values, expected {} (one per output)",
+                values.len(),
+                outputs.len()
+            )));
+        }
+        *bound = scale_values(values, outputs, output_scale, "bound")?;
+        Ok(())
+    }
+
+    /// Changes the weight of a weighted term at run time (finite, ≥ 0; 0 switches it off).
+    pub fn set_term_weight(&mut self, term: usize, weight: f64) -> Result<()> {
+        if !(weight.is_finite() && weight >= 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "weight of objective term {term} must be finite and ≥ 0, got {weight}"
+            )));
+        }
+        match self.entry(term)? {
+            Entry::Term(j) => {
+                self.terms[j].0 = weight;
+                Ok(())
+            }
+            Entry::Constraint(_) => Err(Error::InvalidArgument(format!(
+                "objective term {term} is a hard constraint: it takes no weight"
+            ))),
+        }
     }
 
     /// J and its gradients: `y_bar` (N × ny, w.r.t. the unscaled plant outputs) and `u_bar`
@@ -404,8 +520,10 @@ impl Objective {
             let mut loss = 0.0;
             match term {
                 Term::Track { outputs, reference } => {
+                    check_reference_length(reference.len(), outputs.len(), horizon)?;
                     for k in 0..horizon {
-                        for (&o, &r) in outputs.iter().zip(reference.iter()) {
+                        let r_k = stage_reference(reference, outputs.len(), k);
+                        for (&o, &r) in outputs.iter().zip(r_k) {
                             let e = ys[k * ny + o] - r;
                             loss += inv_n * e * e;
                             gs[k * ny + o] += w * 2.0 * inv_n * e;
@@ -413,8 +531,10 @@ impl Objective {
                     }
                 }
                 Term::Terminal { outputs, reference } => {
+                    check_reference_length(reference.len(), outputs.len(), horizon)?;
                     let k = horizon - 1;
-                    for (&o, &r) in outputs.iter().zip(reference.iter()) {
+                    let r_k = stage_reference(reference, outputs.len(), k);
+                    for (&o, &r) in outputs.iter().zip(r_k) {
                         let e = ys[k * ny + o] - r;
                         loss += e * e;
                         gs[k * ny + o] += w * 2.0 * e;
@@ -512,5 +632,50 @@ impl Objective {
             terms: term_losses,
             constraint_values,
         })
+    }
+}
+
+/// Plant-unit values for the listed outputs, in the scaled units the terms compare against.
+fn scale_values(
+    values: &[f64],
+    outputs: &[usize],
+    output_scale: &[f64],
+    what: &str,
+) -> Result<Vec<f64>> {
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let o = outputs[i % outputs.len()];
+            let scaled = v * output_scale[o];
+            if !scaled.is_finite() {
+                return Err(Error::NonFinite(format!(
+                    "{what}[{i}] = {v} (times output_scale {}) is not finite",
+                    output_scale[o]
+                )));
+            }
+            Ok(scaled)
+        })
+        .collect()
+}
+
+/// A reference is one value per output, or one row per stage of the horizon.
+fn check_reference_length(len: usize, outputs: usize, horizon: usize) -> Result<()> {
+    if len == outputs || Some(len) == horizon.checked_mul(outputs) {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "a reference trajectory of {} stages was set, but the horizon is {horizon}",
+            len / outputs.max(1)
+        )))
+    }
+}
+
+/// The reference values of stage k (the same every stage for a constant reference).
+fn stage_reference(reference: &[f64], outputs: usize, k: usize) -> &[f64] {
+    if reference.len() == outputs {
+        reference
+    } else {
+        &reference[k * outputs..(k + 1) * outputs]
     }
 }
