@@ -104,6 +104,11 @@ pub trait Plant: Send {
     fn state_layout(&self) -> String {
         format!("{} opaque state values", self.dims().nx)
     }
+
+    /// A short description of the outputs for users: their names in order, with units.
+    fn output_layout(&self) -> String {
+        format!("{} outputs", self.dims().ny)
+    }
 }
 
 impl Clone for Box<dyn Plant> {

@@ -3,7 +3,7 @@
 
 use serde_json::Value;
 
-use crate::core::config::ConfigObject;
+use crate::core::config::{f64_array, ConfigObject};
 use crate::error::{Error, Result};
 
 use super::advection::Scheme;
@@ -11,6 +11,7 @@ use super::body::Ellipse;
 use super::gait::Gait;
 use super::grid::Grid;
 use super::immersed::STENCIL;
+use super::probes::ProbeConfig;
 use super::rheology::Rheology;
 use super::step::{BodyForce, SolverConfig};
 
@@ -43,6 +44,8 @@ pub struct SwimmerConfig {
     pub warmup_periods: usize,
     /// Worker threads (0: one per core).
     pub threads: usize,
+    /// Velocity and pressure probes read at the end of each control step (after y's powers).
+    pub probes: ProbeConfig,
 }
 
 fn positive(obj: &ConfigObject, key: &str, v: f64) -> Result<f64> {
@@ -311,6 +314,10 @@ impl SwimmerConfig {
             }
             None => None,
         };
+        let probes = ProbeConfig {
+            velocity: probe_points(&mut top, "probes", lx, ly)?,
+            pressure: probe_points(&mut top, "pressure_probes", lx, ly)?,
+        };
         let threads = top.usize_or("threads", 0)?;
         top.finish()?;
 
@@ -342,8 +349,55 @@ impl SwimmerConfig {
             measure_periods,
             warmup_periods,
             threads,
+            probes,
         })
     }
+}
+
+/// The most probes of one kind: far more sensors than any flow experiment has, small enough that
+/// their readings can never exhaust memory.
+pub const MAX_PROBES: usize = 100_000;
+
+/// `"probes"` / `"pressure_probes"`: a list of [x, y] points in metres inside the box
+/// [0, lx) × [0, ly).
+fn probe_points(
+    top: &mut ConfigObject,
+    key: &'static str,
+    lx: f64,
+    ly: f64,
+) -> Result<Vec<[f64; 2]>> {
+    let path = top.key_path(key);
+    let Some(value) = top.value(key) else {
+        return Ok(Vec::new());
+    };
+    let list = value.as_array().ok_or_else(|| {
+        Error::Config(format!(
+            "{path}: expected an array of [x, y] points in metres"
+        ))
+    })?;
+    if list.len() > MAX_PROBES {
+        return Err(Error::Config(format!(
+            "{path}: {} points, at most {MAX_PROBES} are allowed",
+            list.len()
+        )));
+    }
+    list.iter()
+        .enumerate()
+        .map(|(k, point)| {
+            let at = format!("{path}[{k}]");
+            let xy = f64_array(&at, point)?;
+            match xy[..] {
+                [x, y] if (0.0..lx).contains(&x) && (0.0..ly).contains(&y) => Ok([x, y]),
+                [x, y] => Err(Error::Config(format!(
+                    "{at}: ({x}, {y}) m lies outside the box [0, {lx}) × [0, {ly})"
+                ))),
+                _ => Err(Error::Config(format!(
+                    "{at}: expected [x, y], got {} values",
+                    xy.len()
+                ))),
+            }
+        })
+        .collect()
 }
 
 fn parse_theta_path(rheology: &Rheology<f64>, name: &str) -> Result<ThetaPath> {

@@ -11,6 +11,7 @@
 //! - [`immersed`]: truncated Gaussian kernel, interpolation, spreading, marker forces;
 //! - [`body`]: the ellipse's markers and rigid kinematics;
 //! - [`gait`]: Fourier heave and pitch;
+//! - [`probes`]: point sensors of velocity and pressure (bilinear on the MAC grid) and their adjoint;
 //! - [`step`]: one solver step and its adjoint;
 //! - [`real`]: the scalar type (f64, or a dual number for forward mode).
 
@@ -25,6 +26,7 @@ pub mod grid;
 pub mod immersed;
 pub mod plant;
 pub mod pressure;
+pub mod probes;
 pub mod real;
 pub mod rheology;
 pub mod rollout;

@@ -21,6 +21,7 @@ use crate::error::{check_vector, Error, Result};
 
 use super::config::SwimmerConfig;
 use super::immersed::Forces;
+use super::probes::Probes;
 use super::real::{Dual, Real};
 use super::rheology::Rheology;
 use super::rollout::{run, run_keeping, run_vjp, RunPlan};
@@ -28,6 +29,9 @@ use super::step::{Solver, SolverConfig, SolverState, StepControls};
 
 /// Values of the state after the three fields.
 pub const STATE_SCALARS: usize = 4;
+
+/// Outputs before the probe readings: [P̄_thrust, P̄_osc].
+pub const POWERS: usize = 2;
 
 /// The swimmer plant.
 pub struct SwimmerPlant {
@@ -43,6 +47,8 @@ pub struct SwimmerPlant {
     last_sweep: SweepStats,
     /// The checkpoints of the last forward control step, for a gradient at the same point.
     memo: ForwardMemo,
+    /// Point sensors read from x_{t+1}, appended to y after the two powers.
+    probes: Arc<Probes>,
 }
 
 /// The first-pass checkpoints of the last [`Plant::step`] and the point they belong to. Every
@@ -99,7 +105,9 @@ impl SwimmerPlant {
         let solver_config = Arc::new(config.solver.clone());
         let grid = solver_config.grid;
         let solver = pool.install(|| Solver::new(Arc::clone(&solver_config), &config.rheology));
+        let probes = Arc::new(Probes::new(&grid, &config.probes));
         SwimmerPlant {
+            probes,
             solver,
             dual_solver: None,
             state: SolverState::zeros(&grid),
@@ -258,6 +266,7 @@ impl SwimmerPlant {
 impl Clone for SwimmerPlant {
     fn clone(&self) -> Self {
         let mut p = SwimmerPlant::with_pool(Arc::clone(&self.config), Arc::clone(&self.pool));
+        p.probes = Arc::clone(&self.probes);
         p.progress = self.progress.clone();
         p.budget = self.budget;
         p
@@ -273,7 +282,7 @@ impl Plant for SwimmerPlant {
         Dims {
             nx: 3 * self.cells() + STATE_SCALARS,
             nu: self.solver_config.gait.inputs(),
-            ny: 2,
+            ny: POWERS + self.probes.len(),
             ntheta: self.config.parameters.len(),
         }
     }
@@ -363,6 +372,7 @@ impl Plant for SwimmerPlant {
                 .kinematics(u, controls.pitch_continuity, state.time)
                 .pitch;
             self.pack(&state, psi, x_next);
+            self.probes.sample(x_next, &mut y[POWERS..]);
         });
         self.state = state;
         result
@@ -389,6 +399,16 @@ impl Plant for SwimmerPlant {
         let psi_end = self.unpack(x, &mut state0);
         let controls = self.controls(u, theta, psi_end, state0.time);
         let mut final_bar = SolverState::zeros(&grid);
+        // The probes read x_{t+1}: their cotangents join x̄_{t+1} before the sweep starts.
+        let with_probes;
+        let x_next_bar = if self.probes.is_empty() {
+            x_next_bar
+        } else {
+            let mut total = x_next_bar.to_vec();
+            self.probes.sample_vjp(&y_bar[POWERS..], &mut total);
+            with_probes = total;
+            &with_probes[..]
+        };
         let psi_end_bar = self.unpack(x_next_bar, &mut final_bar);
         // ψ_end' = ψ_u(t_end) + δψ.
         let t_end = self.end_time(state0.time);
@@ -499,6 +519,7 @@ impl Plant for SwimmerPlant {
         for (o, v) in x_next_dot.iter_mut().zip(&xn) {
             *o = v.d;
         }
+        self.probes.sample(x_next_dot, &mut y_dot[POWERS..]);
         Ok(())
     }
 
@@ -508,6 +529,18 @@ impl Plant for SwimmerPlant {
 
     fn set_progress(&mut self, progress: Option<Progress>) {
         self.progress = progress;
+    }
+
+    fn output_layout(&self) -> String {
+        let mut names = vec!["thrust_power".to_string(), "oscillation_power".to_string()];
+        names.extend(self.probes.names().iter().cloned());
+        format!(
+            "swimmer outputs ({}): {} — the powers are time means over the last measure_periods \
+             (W per unit depth), the probes read the state at the end of the control step \
+             (velocities in m/s, the accumulated pressure P in m²/s)",
+            names.len(),
+            names.join(", ")
+        )
     }
 
     fn state_layout(&self) -> String {
