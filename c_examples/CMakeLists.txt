@@ -34,3 +34,18 @@ target_compile_options(swimmer_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
 target_link_libraries(swimmer_mpc PRIVATE diffmpc::diffmpc m)
 add_test(NAME swimmer_mpc COMMAND swimmer_mpc --plant swimmer-small --cycles 3 --variant diffmpc
          --gait-steps 1 --estimate-every 1 --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
+
+# The EPICS Channel Access example (c_examples/epics): only where a Python with the epicscorelibs
+# and softioc wheels is found (pip install -r c_examples/epics/requirements.txt), else skipped.
+find_package(Python3 COMPONENTS Interpreter)
+set(EPICS_PYTHON "${Python3_EXECUTABLE}" CACHE FILEPATH "Python with epicscorelibs and softioc")
+if(EPICS_PYTHON)
+  execute_process(COMMAND "${EPICS_PYTHON}" -c "import epicscorelibs.path, softioc, numpy"
+                  RESULT_VARIABLE epics_import OUTPUT_QUIET ERROR_QUIET)
+endif()
+if(EPICS_PYTHON AND epics_import EQUAL 0)
+  add_subdirectory(epics)
+else()
+  message(STATUS "EPICS example skipped: no Python with epicscorelibs, softioc and numpy "
+                 "(pip install -r c_examples/epics/requirements.txt, or set -DEPICS_PYTHON=...)")
+endif()
