@@ -11,7 +11,8 @@
  * Every wait has a deadline; the controller never hangs on a dead IOC. Exit codes:
  *   0 loop done (and --check held)      1 --check failed, or a library call failed
  *   2 usage                             3 IOC not reachable (PVs did not connect)
- *   4 IOC lost mid-run (disconnect)     5 IOC connected but no new reading in time
+ *   4 IOC lost mid-run (disconnect)     5 IOC connected but no new reading in time, or it
+ *                                         refused a put or a read
  *
  * Usage: ipf_ca_controller [--prefix P] [--variant paper|diffmpc] [--steps N]
  *          [--connect-timeout S] [--reading-timeout S] [--csv PATH] [--check]
@@ -101,16 +102,21 @@ static chid *readback_pv(int j) { return &link_state.pv[NU + j]; }
 static chid *size_pv(int i) { return &link_state.pv[2 * NU + i]; }
 static chid *counter_pv(void) { return &link_state.pv[2 * NU + NY]; }
 
+/* Called with the lock held. */
+static void mark_lost(chid channel) {
+  if (link_state.all_connected && !link_state.lost) {
+    link_state.lost = 1;
+    snprintf(link_state.lost_name, sizeof link_state.lost_name, "%s", ca_name(channel));
+  }
+}
+
 static void on_connection(struct connection_handler_args args) {
   epicsMutexMustLock(link_state.lock);
   if (args.op == CA_OP_CONN_UP) {
     if (++link_state.connected == NPV) link_state.all_connected = 1;
   } else {
     link_state.connected--;
-    if (link_state.all_connected && !link_state.lost) {
-      link_state.lost = 1;
-      snprintf(link_state.lost_name, sizeof link_state.lost_name, "%s", ca_name(args.chid));
-    }
+    mark_lost(args.chid);
   }
   epicsMutexUnlock(link_state.lock);
   epicsEventSignal(link_state.wake);
@@ -128,7 +134,8 @@ static void on_counter(struct event_handler_args args) {
 static void on_put(struct event_handler_args args) {
   epicsMutexMustLock(link_state.lock);
   link_state.puts_done++;
-  if (args.status != ECA_NORMAL) link_state.put_failures++;
+  if (args.status == ECA_DISCONN) mark_lost(args.chid);
+  else if (args.status != ECA_NORMAL) link_state.put_failures++;
   epicsMutexUnlock(link_state.lock);
   epicsEventSignal(link_state.wake);
 }
@@ -138,6 +145,8 @@ static void on_get(struct event_handler_args args) {
   epicsMutexMustLock(link_state.lock);
   if (args.status == ECA_NORMAL && args.dbr != NULL && args.type == DBR_DOUBLE)
     *(double *)args.usr = *(const double *)args.dbr;
+  else if (args.status == ECA_DISCONN)
+    mark_lost(args.chid);
   else
     link_state.get_failures++;
   link_state.gets_done++;
@@ -179,12 +188,16 @@ static int wait_for(Predicate done, long arg, double deadline) {
 static int all_up(const Link *l, long unused) { return (void)unused, l->all_connected; }
 static int puts_finished(const Link *l, long n) { return l->puts_done >= n; }
 static int gets_finished(const Link *l, long n) { return l->gets_done >= n; }
+static int counter_seen(const Link *l, long unused) { return (void)unused, l->counter_seen; }
 static int counter_beyond(const Link *l, long c) { return l->counter_seen && l->counter > c; }
 
+/* A request libca refuses once the loop runs means the circuit is gone (ECA_DISCONN), even when
+ * the disconnect callback has not arrived yet. */
 static void ca_check(int status, const char *what, const char *pv) {
   if (status == ECA_NORMAL) return;
   if (link_state.lost) die_lost();
-  fprintf(stderr, "ipf_ca_controller: %s %s failed: %s\n", what, pv, ca_message(status));
+  fprintf(stderr, "ipf_ca_controller: lost the IOC mid-run: %s %s failed: %s (exit %d)\n", what, pv,
+          ca_message(status), EXIT_IOC_LOST);
   exit(EXIT_IOC_LOST);
 }
 
@@ -226,6 +239,12 @@ static void connect_all(const char *prefix, double timeout_s) {
   ca_check(ca_create_subscription(DBR_LONG, 1, *counter_pv(), DBE_VALUE, on_counter, NULL, NULL),
            "subscribe", names[2 * NU + NY]);
   ca_flush_io();
+  /* The first update carries the current count: the first step must wait for a later one. */
+  if (!wait_for(counter_seen, 0, now_s() + timeout_s)) {
+    fprintf(stderr, "ipf_ca_controller: %s sent no value within %.1f s (exit %d)\n", names[2 * NU + NY],
+            timeout_s, EXIT_NO_READING);
+    exit(EXIT_NO_READING);
+  }
 }
 
 /* Reads the latest readbacks and sizes (one batch of gets). */
@@ -243,8 +262,9 @@ static void read_machine(double rb[NU], double y[NY], double deadline) {
     exit(EXIT_NO_READING);
   }
   if (link_state.get_failures) {
-    fprintf(stderr, "ipf_ca_controller: %d reads failed (exit %d)\n", link_state.get_failures, EXIT_IOC_LOST);
-    exit(EXIT_IOC_LOST);
+    fprintf(stderr, "ipf_ca_controller: the IOC refused %d reads (exit %d)\n", link_state.get_failures,
+            EXIT_NO_READING);
+    exit(EXIT_NO_READING);
   }
 }
 
@@ -267,9 +287,9 @@ static void apply_and_measure(const double u[NU], double y[NY], double timeout_s
     exit(EXIT_NO_READING);
   }
   if (link_state.put_failures) {
-    fprintf(stderr, "ipf_ca_controller: %d setpoint puts were refused (exit %d)\n", link_state.put_failures,
-            EXIT_IOC_LOST);
-    exit(EXIT_IOC_LOST);
+    fprintf(stderr, "ipf_ca_controller: the IOC refused %d setpoint puts (exit %d)\n", link_state.put_failures,
+            EXIT_NO_READING);
+    exit(EXIT_NO_READING);
   }
   for (;;) {
     if (!wait_for(counter_beyond, before, deadline)) {
