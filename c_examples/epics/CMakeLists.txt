@@ -31,7 +31,7 @@ set(beam 0.75,1.3,1.25,0.8)
 # 10 mm set point and theta-hat the true beam (tolerances: README.md).
 add_test(NAME epics_loop
          COMMAND "${driver}" --mode loop --port 15064 ${common} --
-                 --variant diffmpc --check --check-beam ${beam} --target-tol-mm 0.5 --theta-tol 0.02
+                 --variant diffmpc --check --check-beam ${beam} --target-tol-mm 0.5 --theta-tol 0.05 --theta-sigmas 4
                  --csv "${CMAKE_CURRENT_BINARY_DIR}/epics_loop_diffmpc.csv")
 # No IOC on the port: a clear message and exit code 3 within seconds.
 add_test(NAME epics_no_ioc COMMAND "${driver}" --mode no-ioc --port 15074 ${common} -- --variant diffmpc)

@@ -16,7 +16,7 @@
  *
  * Usage: ipf_ca_controller [--prefix P] [--variant paper|diffmpc] [--steps N]
  *          [--connect-timeout S] [--reading-timeout S] [--csv PATH] [--check]
- *          [--check-beam f1,f2,f3,f4] [--theta-tol REL] [--target-tol-mm MM]
+ *          [--check-beam f1,f2,f3,f4] [--theta-tol REL] [--theta-sigmas K] [--target-tol-mm MM]
  *   --check-beam  the machine's true beam as factors of the nominal one (only to report and
  *                 check the estimate's error; the controller does not use it)
  */
@@ -339,13 +339,14 @@ typedef struct {
   double ms_library[MAX_STEPS];  /* estimator push + estimate + MPC solve */
   double ms_machine[MAX_STEPS];  /* puts, IOC reading, gets */
   double theta_se[NTHETA];       /* standard errors at the final estimate */
+  double theta_true[NTHETA];     /* the machine's beam, from --check-beam (else nominal) */
 } Run;
 
 typedef struct {
   const char *prefix, *csv;
   const Variant *variant;
   int steps, check, have_beam;
-  double connect_timeout_s, reading_timeout_s, theta_tol, target_tol_mm;
+  double connect_timeout_s, reading_timeout_s, theta_tol, theta_sigmas, target_tol_mm;
   double beam_factors[NTHETA];
 } Options;
 
@@ -362,6 +363,7 @@ static void run_loop(const Options *o, Run *run) {
   double theta_nominal[NTHETA], theta_true[NTHETA];
   CHECK(dmpc_plant_nominal_theta(model, theta_nominal, NTHETA));
   for (int i = 0; i < NTHETA; i++) theta_true[i] = theta_nominal[i] * o->beam_factors[i];
+  memcpy(run->theta_true, theta_true, sizeof theta_true);
 
   DmpcMpcOptions mpc_options;
   CHECK(dmpc_mpc_options_default(&mpc_options));
@@ -457,6 +459,12 @@ static void print_table(const Options *o, const Run *r) {
   const double *th = r->theta[o->steps - 1];
   printf("final theta_hat = [%.6g, %.6g, %.6g, %.6g] +- [%.2g, %.2g, %.2g, %.2g] (1 sigma, Gauss-Newton)\n", th[0],
          th[1], th[2], th[3], r->theta_se[0], r->theta_se[1], r->theta_se[2], r->theta_se[3]);
+  if (o->have_beam) {
+    printf("true beam       = [%.6g, %.6g, %.6g, %.6g]; theta_hat - true in standard errors:", r->theta_true[0],
+           r->theta_true[1], r->theta_true[2], r->theta_true[3]);
+    for (int i = 0; i < NTHETA; i++) printf(" %+.1f", (th[i] - r->theta_true[i]) / r->theta_se[i]);
+    printf("\n");
+  }
 }
 
 static void write_csv(const Options *o, const Run *r) {
@@ -490,9 +498,16 @@ static int check_run(const Options *o, const Run *r) {
   if (o->have_beam && r->theta_error[last] > o->theta_tol)
     ok = 0, fprintf(stderr, "check: theta-hat %.2f %% off the true beam (tolerance %.2f %%)\n",
                     100 * r->theta_error[last], 100 * o->theta_tol);
+  /* And consistent with its own error bars: each component within K standard errors. */
+  for (int i = 0; o->have_beam && i < NTHETA; i++) {
+    double z = fabs(r->theta[last][i] - r->theta_true[i]) / r->theta_se[i];
+    if (!(z <= o->theta_sigmas))
+      ok = 0, fprintf(stderr, "check: theta-hat[%d] is %.1f standard errors off the true beam (tolerance %.1f)\n",
+                      i, z, o->theta_sigmas);
+  }
   if (ok)
     printf("check: sigma_d within %.2f mm of %.0f mm%s\n", o->target_tol_mm, TARGET_MM,
-           o->have_beam ? ", theta-hat within tolerance of the true beam" : "");
+           o->have_beam ? ", theta-hat within tolerance (relative and in standard errors) of the true beam" : "");
   return ok;
 }
 
@@ -500,14 +515,14 @@ static void usage(const char *argv0) {
   fprintf(stderr,
           "usage: %s [--prefix P] [--variant paper|diffmpc] [--steps N] [--connect-timeout S]\n"
           "          [--reading-timeout S] [--csv PATH] [--check] [--check-beam f1,f2,f3,f4]\n"
-          "          [--theta-tol REL] [--target-tol-mm MM]\n",
+          "          [--theta-tol REL] [--theta-sigmas K] [--target-tol-mm MM]\n",
           argv0);
   exit(EXIT_USAGE);
 }
 
 static Options parse(int argc, char **argv) {
   Options o = {.prefix = "IPF", .variant = &VARIANTS[1], .steps = 11, .connect_timeout_s = 3.0,
-               .reading_timeout_s = 5.0, .theta_tol = 0.02, .target_tol_mm = 0.5,
+               .reading_timeout_s = 5.0, .theta_tol = 0.05, .theta_sigmas = 4.0, .target_tol_mm = 0.5,
                .beam_factors = {1, 1, 1, 1}};
   for (int i = 1; i < argc; i++) {
     const char *a = argv[i], *next = i + 1 < argc ? argv[i + 1] : NULL;
@@ -523,6 +538,7 @@ static Options parse(int argc, char **argv) {
     else if (strcmp(a, "--csv") == 0) o.csv = argv[++i];
     else if (strcmp(a, "--check") == 0) o.check = 1;
     else if (strcmp(a, "--theta-tol") == 0) o.theta_tol = atof(argv[++i]);
+    else if (strcmp(a, "--theta-sigmas") == 0) o.theta_sigmas = atof(argv[++i]);
     else if (strcmp(a, "--target-tol-mm") == 0) o.target_tol_mm = atof(argv[++i]);
     else if (strcmp(a, "--check-beam") == 0) {
       double *f = o.beam_factors;

@@ -33,8 +33,6 @@ done
 export EPICS_CA_SERVER_PORT="$port" EPICS_CAS_SERVER_PORT="$port"
 export EPICS_CA_REPEATER_PORT=$((port + 1))
 export EPICS_CA_ADDR_LIST=127.0.0.1 EPICS_CA_AUTO_ADDR_LIST=NO
-export EPICS_CAS_INTF_ADDR_LIST=127.0.0.1
-export EPICS_CAS_BEACON_ADDR_LIST=127.0.0.1 EPICS_CAS_AUTO_BEACON_ADDR_LIST=NO
 export DIFFMPC_LIB="$lib"
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/diffmpc_epics.XXXXXX")"
@@ -58,7 +56,9 @@ trap 'exit 130' INT TERM
 
 start_ioc() {
   [ -x "$python" ] || { echo "run_loop.sh: --python $python is not executable" >&2; exit 2; }
-  "$python" "$here/ipf_ioc.py" --max-lifetime-s 300 >"$ioc_log" 2>&1 &
+  # The server's settings go to the IOC only (libca would read the beacon list as addresses).
+  EPICS_CAS_INTF_ADDR_LIST=127.0.0.1 EPICS_CAS_BEACON_ADDR_LIST=127.0.0.1 EPICS_CAS_AUTO_BEACON_ADDR_LIST=NO \
+    "$python" "$here/ipf_ioc.py" --max-lifetime-s 300 >"$ioc_log" 2>&1 &
   ioc_pid=$!
   for _ in $(seq 300); do  # up to 30 s: the first import of softioc can be slow on a busy machine
     grep -q '^READY' "$ioc_log" && { sed 's/^/ioc: /' "$ioc_log"; return 0; }
