@@ -5,14 +5,14 @@
 # parent (PR_SET_PDEATHSIG) and after --max-lifetime-s.
 #
 # usage: run_loop.sh --mode loop|no-ioc|kill-mid-run --controller PATH --python PATH --lib PATH
-#                    [--port N] [--kill-after-reading N] [--log DIR] [-- CONTROLLER ARGS...]
+#                    [--port N] [--seed N] [--kill-after-reading N] [--log DIR] [-- CONTROLLER ARGS...]
 #   loop          the closed loop; exits with the controller's status
 #   no-ioc        no IOC at all: the controller must fail with exit 3 and say so, quickly
 #   kill-mid-run  SIGKILL the IOC after reading N (default 4): the controller must exit 4 and say so
 set -u
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-mode="" controller="" python="" lib="" port=15064 kill_after=4 log_dir=""
+mode="" controller="" python="" lib="" port=15064 seed=17 kill_after=4 log_dir=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --mode) mode="$2"; shift 2 ;;
@@ -20,6 +20,7 @@ while [ $# -gt 0 ]; do
     --python) python="$2"; shift 2 ;;
     --lib) lib="$2"; shift 2 ;;
     --port) port="$2"; shift 2 ;;
+    --seed) seed="$2"; shift 2 ;;  # the IOC's measurement noise
     --kill-after-reading) kill_after="$2"; shift 2 ;;
     --log) log_dir="$2"; shift 2 ;;
     --) shift; break ;;
@@ -58,7 +59,7 @@ start_ioc() {
   [ -x "$python" ] || { echo "run_loop.sh: --python $python is not executable" >&2; exit 2; }
   # The server's settings go to the IOC only (libca would read the beacon list as addresses).
   EPICS_CAS_INTF_ADDR_LIST=127.0.0.1 EPICS_CAS_BEACON_ADDR_LIST=127.0.0.1 EPICS_CAS_AUTO_BEACON_ADDR_LIST=NO \
-    "$python" "$here/ipf_ioc.py" --max-lifetime-s 300 >"$ioc_log" 2>&1 &
+    "$python" "$here/ipf_ioc.py" --seed "$seed" --max-lifetime-s 300 >"$ioc_log" 2>&1 &
   ioc_pid=$!
   for _ in $(seq 300); do  # up to 30 s: the first import of softioc can be slow on a busy machine
     grep -q '^READY' "$ioc_log" && { sed 's/^/ioc: /' "$ioc_log"; return 0; }
