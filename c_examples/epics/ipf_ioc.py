@@ -3,8 +3,8 @@
 The machine is diffmpc's own embedded "ipf" plant, evaluated at a TRUE incoming beam that differs
 from the nominal one (``--beam-factors``, default 0.75, 1.3, 1.25, 0.8 x nominal sigma_x,
 sigma_px, sigma_y, sigma_py), with multiplicative Gaussian measurement noise
-(``--noise``, default 1 %, seeded). The controller never sees the true beam; it is printed at start
-so a test can compare the estimate with it.
+(``--noise``, default 1 %, reproducible from ``--seed``). The controller never sees the true
+beam; it is printed at start so a test can compare the estimate with it.
 
 PVs (prefix ``--prefix``, default ``IPF``), all SI:
   {P}:Q1:SP .. {P}:Q7:SP    quadrupole k1 setpoints [1/m^2], DRVL/DRVH = the drive limits
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import ctypes
+import hashlib
 import os
 import pathlib
 import signal
@@ -74,12 +75,23 @@ class Machine:
         self.theta_true = self.plant.nominal_theta() * factors
         self.applied = self.plant.nominal_input()
         self.noise = args.noise
-        self.rng = np.random.default_rng(args.seed)
+        self.seed = args.seed
+        self.readings_at = {}  # how often each exact setpoint vector was measured
         self.limit = args.drive_limit
 
     def measure(self) -> np.ndarray:
         y = self.plant.step(self.applied, self.theta_true)
-        return y * (1.0 + self.noise * self.rng.standard_normal(y.size))
+        # The noise of a reading is a function of (seed, setpoints, how often these setpoints were
+        # measured before), not of the reading's place in a stream: an extra reading taken while
+        # only some of a burst of puts had landed (a loaded machine stretches the burst past the
+        # settle time) does not shift the noise of the readings the controller uses, so a seeded
+        # run is reproducible however the timing falls.
+        key = self.applied.tobytes()
+        repeat = self.readings_at.get(key, 0)
+        self.readings_at[key] = repeat + 1
+        digest = np.frombuffer(hashlib.sha256(key).digest(), dtype=np.uint32)
+        rng = np.random.default_rng([self.seed, repeat, *digest])
+        return y * (1.0 + self.noise * rng.standard_normal(y.size))
 
 
 def build_records(args, machine, schedule_reading):
