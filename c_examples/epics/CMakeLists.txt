@@ -38,4 +38,9 @@ add_test(NAME epics_no_ioc COMMAND "${driver}" --mode no-ioc --port 15074 ${comm
 # The IOC SIGKILLed after its 4th reading: a clear message and exit code 4.
 add_test(NAME epics_ioc_killed
          COMMAND "${driver}" --mode kill-mid-run --port 15084 --kill-after-reading 4 ${common} -- --variant diffmpc)
-set_tests_properties(epics_loop epics_no_ioc epics_ioc_killed PROPERTIES TIMEOUT 360)
+# The IOC SIGSTOPped after its 4th reading (connected, silent): exit code 5 on the 2 s reading
+# timeout, never a hang.
+add_test(NAME epics_ioc_frozen
+         COMMAND "${driver}" --mode freeze-mid-run --port 15094 --kill-after-reading 4 ${common} --
+                 --variant diffmpc --reading-timeout 2)
+set_tests_properties(epics_loop epics_no_ioc epics_ioc_killed epics_ioc_frozen PROPERTIES TIMEOUT 360)

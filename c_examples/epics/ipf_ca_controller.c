@@ -258,7 +258,7 @@ static void read_machine(double rb[NU], double y[NY], double deadline) {
     ca_check(ca_array_get_callback(DBR_DOUBLE, 1, *size_pv(i), on_get, &y[i]), "get", ca_name(*size_pv(i)));
   ca_flush_io();
   if (!wait_for(gets_finished, NU + NY, deadline)) {
-    fprintf(stderr, "ipf_ca_controller: the IOC did not answer the reads in time (exit %d)\n", EXIT_NO_READING);
+    fprintf(stderr, "ipf_ca_controller: the IOC stopped answering: no reply to the reads in time (exit %d)\n", EXIT_NO_READING);
     exit(EXIT_NO_READING);
   }
   if (link_state.get_failures) {
@@ -282,7 +282,7 @@ static void apply_and_measure(const double u[NU], double y[NY], double timeout_s
   }
   ca_flush_io();
   if (!wait_for(puts_finished, NU, deadline)) {
-    fprintf(stderr, "ipf_ca_controller: the IOC did not complete the setpoint puts in %.1f s (exit %d)\n",
+    fprintf(stderr, "ipf_ca_controller: the IOC stopped answering: the setpoint puts did not complete in %.1f s (exit %d)\n",
             timeout_s, EXIT_NO_READING);
     exit(EXIT_NO_READING);
   }
@@ -294,8 +294,8 @@ static void apply_and_measure(const double u[NU], double y[NY], double timeout_s
   for (;;) {
     if (!wait_for(counter_beyond, before, deadline)) {
       fprintf(stderr,
-              "ipf_ca_controller: %s did not tick within %.1f s after the setpoints were put; the IOC "
-              "is connected but takes no readings (exit %d)\n",
+              "ipf_ca_controller: the IOC stopped answering: %s did not tick within %.1f s after the "
+              "setpoints were put (exit %d)\n",
               ca_name(*counter_pv()), timeout_s, EXIT_NO_READING);
       exit(EXIT_NO_READING);
     }

@@ -4,11 +4,13 @@
 # The IOC never outlives this script: an EXIT trap kills it, and the IOC itself dies with its
 # parent (PR_SET_PDEATHSIG) and after --max-lifetime-s.
 #
-# usage: run_loop.sh --mode loop|no-ioc|kill-mid-run --controller PATH --python PATH --lib PATH
+# usage: run_loop.sh --mode loop|no-ioc|kill-mid-run|freeze-mid-run --controller PATH --python PATH --lib PATH
 #                    [--port N] [--seed N] [--kill-after-reading N] [--log DIR] [-- CONTROLLER ARGS...]
 #   loop          the closed loop; exits with the controller's status
 #   no-ioc        no IOC at all: the controller must fail with exit 3 and say so, quickly
 #   kill-mid-run  SIGKILL the IOC after reading N (default 4): the controller must exit 4 and say so
+#   freeze-mid-run  SIGSTOP the IOC after reading N: its sockets stay open but nothing answers, so
+#                 the controller must give up on its reading timeout with exit 5 and say so
 set -u
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -44,6 +46,7 @@ ioc_pid=""
 
 stop_ioc() {
   if [ -n "$ioc_pid" ] && kill -0 "$ioc_pid" 2>/dev/null; then
+    kill -CONT "$ioc_pid" 2>/dev/null  # a frozen IOC cannot act on TERM
     kill -TERM "$ioc_pid" 2>/dev/null
     for _ in $(seq 50); do kill -0 "$ioc_pid" 2>/dev/null || break; sleep 0.1; done
     kill -KILL "$ioc_pid" 2>/dev/null
@@ -104,15 +107,21 @@ case "$mode" in
     elapsed=$(( $(date +%s) - start ))
     [ "$elapsed" -le 10 ] || { echo "run_loop.sh: giving up took $elapsed s" >&2; exit 1; }
     ;;
-  kill-mid-run)
+  kill-mid-run|freeze-mid-run)
     start_ioc
     timeout --kill-after=5 120 "$controller" "$@" >"$work/out" 2>"$work/err" &
     controller_pid=$!
     killed=0
     for _ in $(seq 1200); do
       if grep -q "^reading $kill_after\$" "$ioc_log"; then
-        kill -KILL "$ioc_pid"; wait "$ioc_pid" 2>/dev/null; ioc_pid=""; killed=1
-        echo "run_loop.sh: killed the IOC after reading $kill_after"
+        if [ "$mode" = kill-mid-run ]; then
+          echo "run_loop.sh: SIGKILL to the IOC (pid $ioc_pid) after reading $kill_after"
+          kill -KILL "$ioc_pid"; wait "$ioc_pid" 2>/dev/null; ioc_pid=""
+        else
+          echo "run_loop.sh: SIGSTOP to the IOC (pid $ioc_pid) after reading $kill_after"
+          kill -STOP "$ioc_pid"
+        fi
+        killed=1
         break
       fi
       kill -0 "$controller_pid" 2>/dev/null || break
@@ -123,7 +132,11 @@ case "$mode" in
     cat "$work/out"
     sed 's/^/controller stderr: /' "$work/err"
     [ "$killed" -eq 1 ] || { echo "run_loop.sh: the controller ended before reading $kill_after" >&2; exit 1; }
-    expect "$status" 4 "lost the IOC mid-run" "IOC killed mid-run" || exit 1
+    if [ "$mode" = kill-mid-run ]; then
+      expect "$status" 4 "lost the IOC mid-run" "IOC killed mid-run" || exit 1
+    else
+      expect "$status" 5 "the IOC stopped answering" "IOC frozen mid-run" || exit 1
+    fi
     ;;
-  *) echo "run_loop.sh: --mode must be loop, no-ioc or kill-mid-run" >&2; exit 2 ;;
+  *) echo "run_loop.sh: --mode must be loop, no-ioc, kill-mid-run or freeze-mid-run" >&2; exit 2 ;;
 esac
