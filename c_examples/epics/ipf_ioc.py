@@ -12,8 +12,8 @@ PVs (prefix ``--prefix``, default ``IPF``), all SI:
   {P}:SX_A, SY_A, .. SY_D   the 8 screen beam sizes of the latest reading [m]
   {P}:COUNTER              ticks once per new reading, after all readbacks and sizes are posted
 
-A reading is taken ``--settle-ms`` after the last setpoint write (magnets settle; a burst of 7 puts
-gives one reading) and once at start. Stop it with SIGTERM/SIGINT; it also dies with its parent
+A reading is taken ``--settle-ms`` after a write completes a set of all 7 setpoints (magnets
+settle; a burst of 7 puts gives one reading), ``--idle-ms`` after a lone write, and once at start. Stop it with SIGTERM/SIGINT; it also dies with its parent
 (PR_SET_PDEATHSIG) and after ``--max-lifetime-s``, so it cannot outlive a test that forgot it.
 """
 
@@ -49,7 +49,10 @@ def parse_args(argv=None):
     parser.add_argument("--noise", type=float, default=0.01,
                         help="relative standard deviation of the multiplicative noise")
     parser.add_argument("--seed", type=int, default=17)
-    parser.add_argument("--settle-ms", type=float, default=5.0)
+    parser.add_argument("--settle-ms", type=float, default=5.0,
+                        help="delay of a reading after all 7 setpoints were written")
+    parser.add_argument("--idle-ms", type=float, default=500.0,
+                        help="delay of a reading after a write that leaves some setpoints unwritten")
     parser.add_argument("--drive-limit", type=float, default=4.0, help="|k1| drive limit [1/m^2]")
     parser.add_argument("--max-lifetime-s", type=float, default=600.0)
     return parser.parse_args(argv)
@@ -102,7 +105,7 @@ def build_records(args, machine, schedule_reading):
             # aoRecord has already clamped VAL to DRVL/DRVH; clamp again so the simulation
             # cannot be driven outside the limits by any path.
             machine.applied[j] = min(max(float(value), -machine.limit), machine.limit)
-            schedule_reading()
+            schedule_reading(j)
         return on_update
 
     nominal = machine.applied.copy()
@@ -124,10 +127,11 @@ def main(argv=None):
 
     machine = Machine(args)
     dispatcher = asyncio_dispatcher.AsyncioDispatcher()
-    state = {"pending": None, "count": 0}
+    state = {"pending": None, "count": 0, "written": set()}
 
     def take_reading():
         state["pending"] = None
+        state["written"].clear()
         y = machine.measure()
         for record, value in zip(readbacks, machine.applied):
             record.set(float(value))
@@ -137,12 +141,18 @@ def main(argv=None):
         counter.set(state["count"])  # last: a client that sees the tick sees the whole reading
         print(f"reading {state['count']}", flush=True)
 
-    def schedule_reading():
-        # Runs on the dispatcher's event loop: restart the settle timer on every write.
+    def schedule_reading(j):
+        # Runs on the dispatcher's event loop; restarts the timer on every write. A reading comes
+        # settle_ms after a write that completes a set of all 7 magnets, so a controller's burst of
+        # puts gives exactly one reading however far apart a loaded machine spreads the puts (no
+        # reading ever mixes two setpoint vectors); a lone write (an operator moving one magnet)
+        # is read after --idle-ms.
+        state["written"].add(j)
         loop = asyncio.get_running_loop()
         if state["pending"] is not None:
             state["pending"].cancel()
-        state["pending"] = loop.call_later(args.settle_ms * 1e-3, take_reading)
+        delay_ms = args.settle_ms if len(state["written"]) == NU else args.idle_ms
+        state["pending"] = loop.call_later(delay_ms * 1e-3, take_reading)
 
     setpoints, readbacks, sizes, counter = build_records(args, machine, schedule_reading)
     builder.LoadDatabase()
