@@ -558,6 +558,9 @@ int main(int argc, char **argv) {
   print_table(&o, &run);
   if (o.csv != NULL) write_csv(&o, &run);
   int ok = !o.check || check_run(&o, &run);
+  for (int k = 0; k < NPV; k++) ca_clear_channel(link_state.pv[k]); /* also ends the subscription */
   ca_context_destroy();
+  epicsEventDestroy(link_state.wake);
+  epicsMutexDestroy(link_state.lock);
   return ok ? EXIT_SUCCESS : EXIT_CHECK;
 }
