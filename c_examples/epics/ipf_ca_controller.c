@@ -304,8 +304,9 @@ static void apply_and_measure(const double u[NU], double y[NY], double timeout_s
     epicsMutexUnlock(link_state.lock);
     double rb[NU];
     read_machine(rb, y, deadline);
-    /* A reading taken while only some of the 7 puts had landed does not count: wait for the
-     * next. DBR_DOUBLE carries the setpoint exactly, so equality is the test. */
+    /* A reading of other setpoints (another client wrote meanwhile, or an IOC that reads before
+     * all 7 puts landed) does not count: wait for the next. DBR_DOUBLE carries the setpoint
+     * exactly, so equality is the test. */
     int applied = 1;
     for (int j = 0; j < NU; j++) applied &= rb[j] == u[j];
     if (applied) return;
