@@ -2,8 +2,12 @@
 //! differentiable physics simulator (see ARCHITECTURE.md for the map).
 //!
 //! - [`core`]: the plant contract, rollouts and their checkpointed reverse sweeps (no physics).
-//! - [`optim`]: Adam, projections, quasi-Newton and least-squares solvers on plain vectors.
-//! - [`control`]: objectives, MPC, parameter estimation and the closed-loop driver (the paper's problems).
+//! - [`optim`]: the solver layer on plain vectors, behind one problem interface: projected Adam
+//!   and gradient descent, Adam with backtracking, projected quasi-Newton (SQP with BFGS),
+//!   projected L-BFGS, the augmented Lagrangian, Levenberg–Marquardt, one Armijo line search,
+//!   deadlines.
+//! - [`control`]: the paper's problems formulated for `optim`: objectives, MPC, parameter
+//!   estimation and the closed-loop driver.
 //! - [`linear`], [`beam`], [`fluid`]: plants.
 //! - [`plants`]: building a plant from its JSON config or an embedded default.
 //! - `ffi`: the C ABI.

@@ -15,13 +15,19 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DMatrix;
 
-use crate::control::{SolveInfo, SolveStatus};
+use crate::control::SolveInfo;
 use crate::core::plant::{Dims, Plant};
 use crate::error::{check_vector, Error, Result};
-use crate::optim::adam::{Adam, AdamParameters};
-use crate::optim::dense::{all_finite, norm_inf};
+use crate::optim::adam::AdamParameters;
+use crate::optim::first_order::{
+    projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
+};
+use crate::optim::levenberg_marquardt::{
+    levenberg_marquardt, sum_of_squares, LeastSquares, LevenbergMarquardtOptions,
+};
+use crate::optim::problem::{validate_time_limit, BoxBounds, Deadline, Problem};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EstimatorSolver {
@@ -107,6 +113,8 @@ pub struct EstimatorOptions {
     pub tolerance: f64,
     /// s: outputs and measurements are multiplied by it before the mismatch (e.g. 1e3 for mm).
     pub output_scale: f64,
+    /// Wall-clock limit of one solve in seconds; None = no limit.
+    pub time_limit_s: Option<f64>,
 }
 
 impl Default for EstimatorOptions {
@@ -119,6 +127,7 @@ impl Default for EstimatorOptions {
             learning_rate: 1e-3,
             tolerance: 1e-12,
             output_scale: 1.0,
+            time_limit_s: None,
         }
     }
 }
@@ -177,6 +186,7 @@ impl Estimator {
                 options.output_scale
             ));
         }
+        validate_time_limit("estimator options", options.time_limit_s)?;
         let dims = plant.dims();
         if dims.ntheta == 0 {
             return Err(Error::InvalidArgument(
@@ -377,7 +387,10 @@ impl Estimator {
                 .map_err(|e| e.context(&format!("estimator record {k}")))?;
             for o in 0..ny {
                 let e = s * (y_hat[o] - record.y[o]);
-                cost += self.weights[o] * e * e;
+                // The cost as Σ r² of the same residuals LM sees, so every solver reports the
+                // same number at the same θ.
+                let r = self.weights[o].sqrt() * s * (y_hat[o] - record.y[o]);
+                cost += r * r;
                 y_bar[o] = 2.0 * self.weights[o] * s * e;
             }
             self.plant.step_vjp(
@@ -397,10 +410,14 @@ impl Estimator {
             }
         }
         if let Some((theta_bar, lambda)) = &self.prior {
-            for i in 0..ntheta {
-                let d = theta[i] - theta_bar[i];
-                cost += lambda * d * d;
-                grad[i] += 2.0 * lambda * d;
+            if *lambda > 0.0 {
+                let sl = lambda.sqrt();
+                for i in 0..ntheta {
+                    let d = theta[i] - theta_bar[i];
+                    let r = sl * d;
+                    cost += r * r;
+                    grad[i] += 2.0 * lambda * d;
+                }
             }
         }
         Ok(cost)
@@ -484,9 +501,22 @@ impl Estimator {
         Ok(jac)
     }
 
+    /// The fitted loss at θ: Σ r² of [`Estimator::residuals`] over the window (the number every
+    /// solver reports as `final_loss`).
+    pub fn loss(&mut self, theta: &[f64]) -> Result<f64> {
+        check_vector("estimator loss: theta", theta, self.dims.ntheta)?;
+        if self.records.is_empty() {
+            return Err(Error::InvalidArgument(
+                "estimator loss: the window is empty (push records first)".into(),
+            ));
+        }
+        Ok(sum_of_squares(&self.residuals(theta)?))
+    }
+
     /// Runs the configured solver from `theta` (the starting guess) and writes the estimate back.
     pub fn estimate(&mut self, theta: &mut [f64]) -> Result<SolveInfo> {
         let start = Instant::now();
+        let deadline = Deadline::after(start, self.options.time_limit_s);
         check_vector("estimate: theta", theta, self.dims.ntheta)?;
         if self.records.is_empty() {
             return Err(Error::InvalidArgument(
@@ -505,171 +535,61 @@ impl Estimator {
         self.evaluations = 0;
         self.gradients = 0;
         let (lo, hi) = self.phi_box();
-        let mut phi: Vec<f64> = theta
+        let phi: Vec<f64> = theta
             .iter()
             .zip(&self.reparameterization)
             .enumerate()
             .map(|(i, (t, r))| r.to_phi(*t).clamp(lo[i], hi[i]))
             .collect();
-        let (status, iterations, final_loss, optimality) = match self.options.solver {
-            EstimatorSolver::Adam => self.first_order(&mut phi, &lo, &hi, true)?,
-            EstimatorSolver::GradientDescent => self.first_order(&mut phi, &lo, &hi, false)?,
-            EstimatorSolver::LevenbergMarquardt => self.levenberg_marquardt(&mut phi, &lo, &hi)?,
+        let n = phi.len();
+        let max_iterations = self.options.max_iterations;
+        let tolerance = self.options.tolerance;
+        let rates = vec![self.options.learning_rate; n];
+        let solution = {
+            let mut fit = PhiFit { estimator: self };
+            match fit.estimator.options.solver {
+                // The paper's estimators: Adam steps (accelerator) or plain gradient steps
+                // (swimmer) in φ, each projected onto the box.
+                EstimatorSolver::Adam | EstimatorSolver::GradientDescent => {
+                    let step = if fit.estimator.options.solver == EstimatorSolver::Adam {
+                        StepRule::Adam(AdamParameters::default())
+                    } else {
+                        StepRule::Gradient
+                    };
+                    let options = FirstOrderOptions {
+                        step,
+                        mode: ProjectionMode::Iterate,
+                        rates,
+                        max_iterations,
+                        tolerance,
+                        deadline,
+                    };
+                    let mut bounds = BoxBounds::new(lo, hi);
+                    projected_first_order(&mut fit, &mut bounds, phi, &options)?
+                }
+                EstimatorSolver::LevenbergMarquardt => {
+                    let options = LevenbergMarquardtOptions {
+                        lower: lo,
+                        upper: hi,
+                        max_iterations,
+                        tolerance,
+                        deadline,
+                    };
+                    levenberg_marquardt(&mut fit, &phi, &options)?
+                }
+            }
         };
-        theta.copy_from_slice(&self.theta_of(&phi));
+        self.loss_history = solution.history;
+        theta.copy_from_slice(&self.theta_of(&solution.x));
         Ok(SolveInfo {
-            status,
-            iterations,
+            status: solution.termination.into(),
+            iterations: solution.iterations,
             loss_evaluations: self.evaluations,
             gradient_evaluations: self.gradients,
-            final_loss,
-            optimality,
+            final_loss: solution.loss,
+            optimality: solution.optimality,
             solve_time_s: start.elapsed().as_secs_f64(),
         })
-    }
-
-    /// The paper's estimators: Adam steps (accelerator) or plain gradient steps (swimmer) in φ,
-    /// each projected onto the box.
-    fn first_order(
-        &mut self,
-        phi: &mut [f64],
-        lo: &[f64],
-        hi: &[f64],
-        adam_steps: bool,
-    ) -> Result<(SolveStatus, usize, f64, f64)> {
-        let n = phi.len();
-        let mut adam = Adam::new(n, AdamParameters::default());
-        let rates = vec![self.options.learning_rate; n];
-        let (mut grad_theta, mut grad_phi, mut step) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        let mut status = SolveStatus::MaxIterations;
-        let mut loss = f64::NAN;
-        let mut iterations = 0;
-        let mut moved = f64::NAN;
-        for _ in 0..self.options.max_iterations {
-            let theta = self.theta_of(phi);
-            let cost = self.cost_and_gradient(&theta, &mut grad_theta)?;
-            iterations += 1;
-            self.loss_history.push(cost);
-            if !cost.is_finite() || !all_finite(&grad_theta) {
-                status = SolveStatus::NonFinite;
-                break;
-            }
-            loss = cost;
-            for i in 0..n {
-                grad_phi[i] = grad_theta[i] * self.reparameterization[i].derivative(phi[i]);
-            }
-            if adam_steps {
-                adam.direction(&grad_phi, &rates, &mut step);
-            } else {
-                for i in 0..n {
-                    step[i] = -rates[i] * grad_phi[i];
-                }
-            }
-            moved = 0.0;
-            for i in 0..n {
-                let next = (phi[i] + step[i]).clamp(lo[i], hi[i]);
-                moved = f64::max(moved, (next - phi[i]).abs());
-                phi[i] = next;
-            }
-            if moved <= self.options.tolerance * (1.0 + norm_inf(phi)) {
-                status = SolveStatus::Converged;
-                break;
-            }
-        }
-        Ok((status, iterations, loss, moved))
-    }
-
-    /// Box-projected Levenberg–Marquardt on the stacked residuals in φ.
-    fn levenberg_marquardt(
-        &mut self,
-        phi: &mut [f64],
-        lo: &[f64],
-        hi: &[f64],
-    ) -> Result<(SolveStatus, usize, f64, f64)> {
-        let n = phi.len();
-        let mut theta = self.theta_of(phi);
-        let mut r = self.residuals(&theta)?;
-        let mut cost: f64 = r.iter().map(|v| v * v).sum();
-        self.loss_history.push(cost);
-        if !cost.is_finite() {
-            return Ok((SolveStatus::NonFinite, 0, cost, f64::NAN));
-        }
-        let mut mu = 1e-3;
-        let mut status = SolveStatus::MaxIterations;
-        let mut iterations = 0;
-        let mut last_step = f64::NAN;
-        while iterations < self.options.max_iterations {
-            iterations += 1;
-            let mut jac = self.jacobian(&theta)?;
-            for i in 0..n {
-                let d = self.reparameterization[i].derivative(phi[i]);
-                jac.column_mut(i).scale_mut(d);
-            }
-            let rv = DVector::from_column_slice(&r);
-            let jtj = jac.transpose() * &jac;
-            let jtr = jac.transpose() * rv;
-            if jtr.amax() == 0.0 {
-                status = SolveStatus::Converged;
-                break;
-            }
-            let mut accepted = false;
-            for _ in 0..30 {
-                let mut a = jtj.clone();
-                for i in 0..n {
-                    // Marquardt's scaling, with a floor so a flat direction stays solvable.
-                    a[(i, i)] += mu * (jtj[(i, i)] + 1e-12 * (1.0 + jtj.diagonal().amax()));
-                }
-                let Some(delta) = a.cholesky().map(|c| c.solve(&(-&jtr))) else {
-                    mu *= 4.0;
-                    continue;
-                };
-                let trial: Vec<f64> = (0..n)
-                    .map(|i| (phi[i] + delta[i]).clamp(lo[i], hi[i]))
-                    .collect();
-                let trial_theta = self.theta_of(&trial);
-                let trial_r = match self.residuals(&trial_theta) {
-                    Ok(r) => r,
-                    Err(Error::Numerical(_)) => {
-                        mu *= 4.0;
-                        continue;
-                    }
-                    Err(e) => return Err(e),
-                };
-                let trial_cost: f64 = trial_r.iter().map(|v| v * v).sum();
-                if trial_cost.is_finite() && trial_cost <= cost {
-                    last_step = (0..n).fold(0.0, |m, i| f64::max(m, (trial[i] - phi[i]).abs()));
-                    let decrease = cost - trial_cost;
-                    phi.copy_from_slice(&trial);
-                    theta = trial_theta;
-                    r = trial_r;
-                    let previous = cost;
-                    cost = trial_cost;
-                    mu = (mu / 3.0).max(1e-15);
-                    accepted = true;
-                    self.loss_history.push(cost);
-                    if decrease <= self.options.tolerance * previous
-                        || last_step <= self.options.tolerance * (1.0 + norm_inf(phi))
-                    {
-                        status = SolveStatus::Converged;
-                    }
-                    break;
-                }
-                mu *= 4.0;
-            }
-            if !accepted {
-                // No damping decreases the cost: at the float64 floor of a minimum.
-                status = if cost == 0.0 || mu > 1e10 {
-                    SolveStatus::Converged
-                } else {
-                    SolveStatus::Stalled
-                };
-                break;
-            }
-            if status == SolveStatus::Converged {
-                break;
-            }
-        }
-        Ok((status, iterations, cost, last_step))
     }
 
     /// Asymptotic standard errors of θ at `theta` (Gauss–Newton covariance σ² (JᵀJ)⁻¹ of the data
@@ -686,7 +606,7 @@ impl Estimator {
                     "standard errors need more residuals ({m}) than parameters ({p})"
                 )));
             }
-            let sigma2 = r.iter().map(|v| v * v).sum::<f64>() / (m - p) as f64;
+            let sigma2 = sum_of_squares(&r) / (m - p) as f64;
             let inv = (jac.transpose() * &jac)
                 .try_inverse()
                 .ok_or_else(|| Error::Numerical("standard errors: JᵀJ is singular".into()))?;
@@ -694,5 +614,46 @@ impl Estimator {
         })();
         self.prior = saved;
         result
+    }
+}
+
+/// Windowed estimation as `optim` sees it: the loss over φ (θ = T(φ)), with its gradient by one
+/// VJP per record and its stacked residuals for Levenberg–Marquardt.
+struct PhiFit<'a> {
+    estimator: &'a mut Estimator,
+}
+
+impl Problem for PhiFit<'_> {
+    fn loss(&mut self, phi: &[f64]) -> Result<f64> {
+        let theta = self.estimator.theta_of(phi);
+        Ok(sum_of_squares(&self.estimator.residuals(&theta)?))
+    }
+
+    fn loss_and_gradient(&mut self, phi: &[f64], gradient: &mut [f64]) -> Result<f64> {
+        let theta = self.estimator.theta_of(phi);
+        let mut grad_theta = vec![0.0; phi.len()];
+        let cost = self.estimator.cost_and_gradient(&theta, &mut grad_theta)?;
+        for i in 0..phi.len() {
+            gradient[i] = grad_theta[i] * self.estimator.reparameterization[i].derivative(phi[i]);
+        }
+        Ok(cost)
+    }
+}
+
+impl LeastSquares for PhiFit<'_> {
+    fn residuals(&mut self, phi: &[f64]) -> Result<Vec<f64>> {
+        let theta = self.estimator.theta_of(phi);
+        self.estimator.residuals(&theta)
+    }
+
+    fn jacobian(&mut self, phi: &[f64]) -> Result<DMatrix<f64>> {
+        let theta = self.estimator.theta_of(phi);
+        let mut jac = self.estimator.jacobian(&theta)?;
+        // Chain rule into φ: column i times dθ_i/dφ_i.
+        for i in 0..phi.len() {
+            let d = self.estimator.reparameterization[i].derivative(phi[i]);
+            jac.column_mut(i).scale_mut(d);
+        }
+        Ok(jac)
     }
 }

@@ -1,6 +1,9 @@
 //! The paper's problems on top of the plant contract: the MPC objective (SPEC §1 terms), the
 //! receding-horizon controller (eqs. 5–6), parameter estimation (eqs. 10, 17) and the decoupled
-//! closed loop of §III-F.
+//! closed loop of §III-F. These files formulate problems (loss, gradient, feasible set) and hand
+//! them to the solvers of [`crate::optim`].
+
+use crate::optim::problem::Termination;
 
 pub mod closed_loop;
 pub mod estimation;
@@ -18,6 +21,20 @@ pub enum SolveStatus {
     NonFinite,
     /// The line search could not decrease the loss any further (at the solver's precision).
     Stalled,
+    /// The solve's time limit ran out; the best feasible iterate found so far is returned.
+    TimeLimit,
+}
+
+impl From<Termination> for SolveStatus {
+    fn from(t: Termination) -> Self {
+        match t {
+            Termination::Converged => SolveStatus::Converged,
+            Termination::MaxIterations => SolveStatus::MaxIterations,
+            Termination::NonFinite => SolveStatus::NonFinite,
+            Termination::Stalled => SolveStatus::Stalled,
+            Termination::TimeLimit => SolveStatus::TimeLimit,
+        }
+    }
 }
 
 /// What a solve did.

@@ -2,32 +2,43 @@
 //! u_{t..t+N−1} subject to the box and rate limits of [`PlanBounds`], apply only the first input,
 //! and warm-start the next solve with the plan shifted by one (last input repeated).
 //!
-//! Three solvers:
+//! This file formulates the problem (the plan's loss J(v) and its gradient through the simulator,
+//! the feasible set, the hard output constraints); the loops are `optim`'s. Three solvers:
 //! - `ProjectedAdam`, exactly the paper: Adam on a free plan z; the objective is evaluated on the
-//!   sequentially clamped plan v = P(z), and the gradient flows back through P.
+//!   sequentially clamped plan v = P(z), and the gradient flows back through P
+//!   ([`crate::optim::first_order`], composite mode).
 //! - `AdamBacktracking`, the paper's fluid variant: the Adam step, projected, with Armijo
-//!   backtracking, so every iterate is feasible and the loss never rises.
-//! - `ProjectedQuasiNewton`: sequential quadratic programming with a BFGS model. Each
-//!   direction solves min gᵀd + ½dᵀBd over the exact polytope (box ∩ rate) with the active-set
-//!   QP, then an Armijo line search along the segment, which stays feasible by convexity. This is
-//!   the "principled constrained solver" the paper names as future work: feasible iterates,
-//!   superlinear convergence, a KKT-based stopping test. The model is kept as the inverse
-//!   Hessian (BFGS inverse update), which is what the range-space QP needs.
+//!   backtracking, so every iterate is feasible and the loss never rises
+//!   ([`crate::optim::backtracking`]).
+//! - `ProjectedQuasiNewton`: sequential quadratic programming with a BFGS model over the exact
+//!   polytope (box ∩ rate) ([`crate::optim::sqp`]), the "principled constrained solver" the paper
+//!   names as future work.
+//!
+//! Hard output constraints wrap the chosen solver in [`crate::optim::augmented_lagrangian`].
 
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector};
-
 use crate::control::objective::Objective;
-use crate::control::{SolveInfo, SolveStatus};
+use crate::control::SolveInfo;
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
 use crate::core::rollout::{rollout, rollout_vjp};
 use crate::error::{check_vector, Error, Result};
-use crate::optim::adam::{Adam, AdamParameters};
-use crate::optim::dense::{all_finite, dot, norm_inf};
+use crate::optim::adam::AdamParameters;
+use crate::optim::augmented_lagrangian::{
+    augmented_lagrangian, AugmentedLagrangianOptions, Constrained,
+};
+use crate::optim::backtracking::{adam_backtracking, BacktrackingOptions};
+use crate::optim::dense::all_finite;
+use crate::optim::first_order::{
+    projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
+};
+use crate::optim::line_search::Armijo;
+use crate::optim::problem::{
+    validate_time_limit, Deadline, Problem as OptimProblem, Projection, Solution,
+};
 use crate::optim::projection::{Clamp, PlanBounds};
-use crate::optim::qp::{solve_qp, Constraint};
+use crate::optim::sqp::{euclidean_projection, quasi_newton, QuasiNewtonOptions};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MpcSolver {
@@ -83,6 +94,8 @@ pub struct MpcOptions {
     /// The first penalty ρ of the augmented Lagrangian (multiplied by 10 when the violation
     /// does not shrink fourfold in an outer iteration).
     pub penalty: f64,
+    /// Wall-clock limit of one solve in seconds; None = no limit.
+    pub time_limit_s: Option<f64>,
 }
 
 impl Default for MpcOptions {
@@ -104,6 +117,7 @@ impl Default for MpcOptions {
             constraint_tolerance: 1e-6,
             max_outer_iterations: 20,
             penalty: 10.0,
+            time_limit_s: None,
         }
     }
 }
@@ -159,6 +173,7 @@ impl MpcOptions {
         if !(self.penalty.is_finite() && self.penalty > 0.0) {
             return bad(format!("penalty must be > 0, got {}", self.penalty));
         }
+        validate_time_limit("mpc options", self.time_limit_s)?;
         if let MemoryBudget::States(k) = self.memory_budget {
             if k < 3 {
                 return bad(format!("memory budget of {k} states is below 3"));
@@ -197,7 +212,7 @@ pub struct Mpc {
 }
 
 /// The fixed data of one solve: where the plan starts from.
-struct Problem<'a> {
+struct Origin<'a> {
     x_hat: &'a [f64],
     theta_hat: &'a [f64],
     u_prev: &'a [f64],
@@ -307,7 +322,7 @@ impl Mpc {
         v: &[f64],
         gradient: &mut [f64],
     ) -> Result<f64> {
-        let problem = Problem {
+        let problem = Origin {
             x_hat,
             theta_hat,
             u_prev,
@@ -315,7 +330,7 @@ impl Mpc {
         self.evaluate(&problem, v, Some(gradient))
     }
 
-    fn evaluate(&mut self, p: &Problem, v: &[f64], gradient: Option<&mut [f64]>) -> Result<f64> {
+    fn evaluate(&mut self, p: &Origin, v: &[f64], gradient: Option<&mut [f64]>) -> Result<f64> {
         let trajectory = rollout(self.plant.as_mut(), p.x_hat, v, p.theta_hat)?;
         self.loss_evaluations += 1;
         let evaluation = self.objective.evaluate(
@@ -348,20 +363,6 @@ impl Mpc {
         Ok(evaluation.loss)
     }
 
-    /// A trial evaluation in a line search: a numerical failure of the plant (a blow-up at a wild
-    /// trial plan) counts as an infinite loss, so the search just shrinks the step.
-    fn trial_loss(&mut self, p: &Problem, v: &[f64]) -> Result<f64> {
-        match self.evaluate(p, v, None) {
-            Ok(loss) => Ok(if loss.is_finite() {
-                loss
-            } else {
-                f64::INFINITY
-            }),
-            Err(Error::Numerical(_)) => Ok(f64::INFINITY),
-            Err(e) => Err(e),
-        }
-    }
-
     /// One receding-horizon solve at (x̂_t, θ̂_t) given the last applied input u_{t−1}.
     /// `x_hat` is empty for a static plant.
     pub fn solve(
@@ -371,6 +372,7 @@ impl Mpc {
         u_prev: &[f64],
     ) -> Result<MpcSolution> {
         let start = Instant::now();
+        let deadline = Deadline::after(start, self.options.time_limit_s);
         let Dims { nx, nu, ntheta, .. } = self.dims;
         check_vector("mpc solve: x_hat", x_hat, nx)?;
         check_vector("mpc solve: theta_hat", theta_hat, ntheta)?;
@@ -390,97 +392,45 @@ impl Mpc {
         self.loss_history.clear();
         self.loss_evaluations = 0;
         self.gradient_evaluations = 0;
-        let problem = Problem {
+        let problem = Origin {
             x_hat,
             theta_hat,
             u_prev,
         };
-        let (plan, status, iterations, final_loss, optimality) =
-            if self.objective.has_hard_constraints() {
-                self.augmented_lagrangian(&problem, initial)?
-            } else {
-                self.run_solver(&problem, initial)?
+        let solution = {
+            let mut plan_loss = PlanLoss {
+                mpc: self,
+                problem: &problem,
             };
-        self.plan = plan;
+            if plan_loss.mpc.objective.has_hard_constraints() {
+                let options = AugmentedLagrangianOptions {
+                    max_outer_iterations: plan_loss.mpc.options.max_outer_iterations,
+                    penalty: plan_loss.mpc.options.penalty,
+                    constraint_tolerance: plan_loss.mpc.options.constraint_tolerance,
+                    deadline,
+                };
+                augmented_lagrangian(&mut plan_loss, initial, &options, |p, x| {
+                    run_solver(p, x, deadline)
+                })?
+            } else {
+                run_solver(&mut plan_loss, initial, deadline)?
+            }
+        };
+        self.loss_history = solution.history;
+        self.plan = solution.x;
         self.has_plan = true;
         Ok(MpcSolution {
             u_apply: self.plan[..nu].to_vec(),
             info: SolveInfo {
-                status,
-                iterations,
+                status: solution.termination.into(),
+                iterations: solution.iterations,
                 loss_evaluations: self.loss_evaluations,
                 gradient_evaluations: self.gradient_evaluations,
-                final_loss,
-                optimality,
+                final_loss: solution.loss,
+                optimality: solution.optimality,
                 solve_time_s: start.elapsed().as_secs_f64(),
             },
         })
-    }
-
-    fn run_solver(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
-        match self.options.solver {
-            MpcSolver::ProjectedAdam => self.projected_adam(p, initial),
-            MpcSolver::AdamBacktracking => self.adam_backtracking(p, initial),
-            MpcSolver::ProjectedQuasiNewton => self.quasi_newton(p, initial),
-        }
-    }
-
-    /// Hard output constraints g(y) ≤ 0 by the method of multipliers: each outer iteration runs the
-    /// chosen solver on J + Σ (ρ/2)[max(0, g + λ/ρ)² − (λ/ρ)²] from the previous plan, then
-    /// λ ← max(0, λ + ρ g), and ρ grows tenfold whenever the violation did not shrink fourfold.
-    /// Box and rate limits stay exact throughout (the inner solvers keep them); the output
-    /// constraints hold to `constraint_tolerance` on convergence. The optimality measure reported is
-    /// the final violation.
-    fn augmented_lagrangian(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
-        let count = self.objective.constraint_count(self.options.horizon);
-        let mut multipliers = vec![0.0; count];
-        let mut penalty = self.options.penalty;
-        let mut plan = initial;
-        let mut iterations = 0;
-        let mut previous_violation = f64::INFINITY;
-        let mut outcome_status = SolveStatus::MaxIterations;
-        let mut final_loss = f64::NAN;
-        let mut violation = f64::INFINITY;
-        for _ in 0..self.options.max_outer_iterations {
-            self.objective
-                .set_augmented_lagrangian(&multipliers, penalty);
-            let (next, status, inner, loss, _) = self.run_solver(p, plan)?;
-            plan = next;
-            iterations += inner;
-            final_loss = loss;
-            if status == SolveStatus::NonFinite {
-                outcome_status = status;
-                break;
-            }
-            // g at the returned plan (the inner solvers end on an evaluated or projected plan).
-            self.evaluate(p, &plan, None)?;
-            violation = self.constraint_values.iter().fold(0.0f64, |m, g| m.max(*g));
-            for (lambda, g) in multipliers.iter_mut().zip(&self.constraint_values) {
-                *lambda = (*lambda + penalty * g).max(0.0);
-            }
-            if violation <= self.options.constraint_tolerance {
-                outcome_status = if status == SolveStatus::MaxIterations {
-                    SolveStatus::MaxIterations
-                } else {
-                    SolveStatus::Converged
-                };
-                if outcome_status == SolveStatus::Converged {
-                    break;
-                }
-            }
-            // ρ is capped: an infeasible horizon (the rate limit cannot reach the set in time)
-            // would otherwise grow it without bound; the multipliers still push the violation down.
-            if violation > 0.25 * previous_violation && penalty < 1e6 * self.options.penalty {
-                penalty *= 10.0;
-            }
-            previous_violation = violation;
-        }
-        self.objective.set_augmented_lagrangian(&[], 0.0);
-        // Report J itself, not the augmented terms (huge when the horizon cannot be made feasible).
-        if final_loss.is_finite() {
-            final_loss = self.evaluate(p, &plan, None)?;
-        }
-        Ok((plan, outcome_status, iterations, final_loss, violation))
     }
 
     fn rates_over_plan(&self) -> Vec<f64> {
@@ -489,239 +439,128 @@ impl Mpc {
             .collect()
     }
 
-    fn adam(&self, len: usize) -> Adam {
-        Adam::new(
-            len,
-            AdamParameters {
-                beta1: self.options.beta1,
-                beta2: self.options.beta2,
-                epsilon: self.options.epsilon,
-            },
-        )
+    fn adam_parameters(&self) -> AdamParameters {
+        AdamParameters {
+            beta1: self.options.beta1,
+            beta2: self.options.beta2,
+            epsilon: self.options.epsilon,
+        }
     }
 
-    fn converged(&self, step: &[f64], v: &[f64]) -> bool {
-        norm_inf(step) <= self.options.tolerance * (1.0 + norm_inf(v))
-    }
-
-    /// The paper's solver (§VI-D): Adam on a free plan, J evaluated on its projection.
-    fn projected_adam(&mut self, p: &Problem, mut z: Vec<f64>) -> Result<SolverOutcome> {
-        let len = z.len();
-        let rates = self.rates_over_plan();
-        let mut adam = self.adam(len);
-        let mut v = vec![0.0; len];
-        let mut active = vec![Clamp::Free; len];
-        let (mut g_v, mut g_z, mut step) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
-        let mut status = SolveStatus::MaxIterations;
-        let mut last_loss = f64::NAN;
-        let mut last_finite = None;
-        let mut iterations = 0;
-        for _ in 0..self.options.max_iterations {
-            self.bounds
-                .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
-            let loss = self.evaluate(p, &v, Some(&mut g_v))?;
-            iterations += 1;
-            self.loss_history.push(loss);
-            if !loss.is_finite() || !all_finite(&g_v) {
-                status = SolveStatus::NonFinite;
-                break;
-            }
-            last_loss = loss;
-            last_finite = Some(z.clone());
-            self.bounds.sequential_clamp_vjp(&active, &g_v, &mut g_z);
-            adam.direction(&g_z, &rates, &mut step);
-            for (zi, si) in z.iter_mut().zip(&step) {
-                *zi += si;
-            }
-            if self.converged(&step, &z) {
-                status = SolveStatus::Converged;
-                break;
-            }
+    fn armijo(&self) -> Armijo {
+        Armijo {
+            c: self.options.armijo_c,
+            shrink: self.options.backtrack_factor,
+            max_backtracks: self.options.max_backtracks,
         }
-        if status == SolveStatus::NonFinite {
-            z = last_finite.unwrap_or(z);
-        }
-        self.bounds
-            .sequential_clamp(&z, p.u_prev, &mut v, &mut active);
-        let step_size = norm_inf(&step);
-        Ok((v, status, iterations, last_loss, step_size))
-    }
-
-    /// Adam directions with Armijo backtracking on the projected plan (the paper's fluid variant).
-    fn adam_backtracking(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
-        let len = initial.len();
-        let rates = self.rates_over_plan();
-        let mut adam = self.adam(len);
-        let mut active = vec![Clamp::Free; len];
-        let mut v = vec![0.0; len];
-        self.bounds
-            .sequential_clamp(&initial, p.u_prev, &mut v, &mut active);
-        let mut g = vec![0.0; len];
-        let mut loss = self.evaluate(p, &v, Some(&mut g))?;
-        self.loss_history.push(loss);
-        if !loss.is_finite() || !all_finite(&g) {
-            return Ok((v, SolveStatus::NonFinite, 1, loss, f64::NAN));
-        }
-        let (mut step, mut trial, mut z) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
-        let mut status = SolveStatus::MaxIterations;
-        let mut iterations = 1;
-        let mut last_move = f64::NAN;
-        while iterations < self.options.max_iterations {
-            iterations += 1;
-            adam.direction(&g, &rates, &mut step);
-            let mut alpha = 1.0;
-            let mut accepted = false;
-            for _ in 0..=self.options.max_backtracks {
-                for i in 0..len {
-                    z[i] = v[i] + alpha * step[i];
-                }
-                self.bounds
-                    .sequential_clamp(&z, p.u_prev, &mut trial, &mut active);
-                let moved: Vec<f64> = trial.iter().zip(&v).map(|(a, b)| a - b).collect();
-                let decrease = dot(&g, &moved).min(0.0);
-                let trial_loss = self.trial_loss(p, &trial)?;
-                if trial_loss <= loss + self.options.armijo_c * decrease && trial_loss < loss {
-                    accepted = true;
-                    last_move = norm_inf(&moved);
-                    break;
-                }
-                alpha *= self.options.backtrack_factor;
-            }
-            if !accepted {
-                status = SolveStatus::Stalled;
-                break;
-            }
-            std::mem::swap(&mut v, &mut trial);
-            loss = self.evaluate(p, &v, Some(&mut g))?;
-            self.loss_history.push(loss);
-            if !all_finite(&g) {
-                status = SolveStatus::NonFinite;
-                break;
-            }
-            if last_move <= self.options.tolerance * (1.0 + norm_inf(&v)) {
-                status = SolveStatus::Converged;
-                break;
-            }
-        }
-        Ok((v, status, iterations, loss, last_move))
-    }
-
-    /// SQP with a BFGS Hessian model over the exact box ∩ rate polytope.
-    fn quasi_newton(&mut self, p: &Problem, initial: Vec<f64>) -> Result<SolverOutcome> {
-        let len = initial.len();
-        let horizon = self.options.horizon;
-        let constraints = self.bounds.constraints(horizon, p.u_prev);
-        let mut v = self.project_exact(&initial, p.u_prev, &constraints)?;
-        let mut g = vec![0.0; len];
-        let mut loss = self.evaluate(p, &v, Some(&mut g))?;
-        self.loss_history.push(loss);
-        if !loss.is_finite() || !all_finite(&g) {
-            return Ok((v, SolveStatus::NonFinite, 1, loss, f64::NAN));
-        }
-        let rates = self.rates_over_plan();
-        // The inverse-Hessian model H ≈ ∇²J⁻¹, first diag(learning rates): a gradient step of
-        // those sizes.
-        let mut h = DMatrix::<f64>::from_diagonal(&DVector::from_column_slice(&rates));
-        let mut first_update = true;
-        let mut status = SolveStatus::MaxIterations;
-        let mut iterations = 1;
-        let mut optimality = f64::INFINITY;
-        let mut shifted: Vec<Constraint> = constraints.clone();
-        let mut working: Vec<usize> = Vec::new();
-        let mut g_new = vec![0.0; len];
-        while iterations <= self.options.max_iterations {
-            // Constraints on the step d: a(v + d) ≥ b ⇔ a d ≥ b − a v.
-            for (s, c) in shifted.iter_mut().zip(&constraints) {
-                s.rhs = (c.rhs - c.dot(&v)).min(0.0);
-            }
-            let mut d = vec![0.0; len];
-            solve_qp(&h, &g, &shifted, &mut d, &mut working)?;
-            optimality = norm_inf(&d);
-            if optimality <= self.options.tolerance * (1.0 + norm_inf(&v)) {
-                status = SolveStatus::Converged;
-                break;
-            }
-            if iterations == self.options.max_iterations {
-                break;
-            }
-            iterations += 1;
-            let slope = dot(&g, &d);
-            let mut alpha = 1.0;
-            let mut accepted = None;
-            for _ in 0..=self.options.max_backtracks {
-                let trial: Vec<f64> = v.iter().zip(&d).map(|(vi, di)| vi + alpha * di).collect();
-                let trial_loss = self.trial_loss(p, &trial)?;
-                if trial_loss <= loss + self.options.armijo_c * alpha * slope {
-                    accepted = Some(trial);
-                    break;
-                }
-                alpha *= self.options.backtrack_factor;
-            }
-            let Some(trial) = accepted else {
-                // No decrease along a tiny direction means the loss is flat to round-off there.
-                status = if optimality <= 1e-8 * (1.0 + norm_inf(&v)) {
-                    SolveStatus::Converged
-                } else {
-                    SolveStatus::Stalled
-                };
-                break;
-            };
-            let new_loss = self.evaluate(p, &trial, Some(&mut g_new))?;
-            self.loss_history.push(new_loss);
-            if !new_loss.is_finite() || !all_finite(&g_new) {
-                status = SolveStatus::NonFinite;
-                break;
-            }
-            let s = DVector::from_iterator(len, trial.iter().zip(&v).map(|(a, b)| a - b));
-            let y = DVector::from_iterator(len, g_new.iter().zip(&g).map(|(a, b)| a - b));
-            let sy = s.dot(&y);
-            if first_update && sy > 0.0 {
-                // Shanno–Phua scaling: start the curvature model at the observed scale.
-                h = DMatrix::identity(len, len) * (sy / y.dot(&y));
-                first_update = false;
-            }
-            bfgs_inverse_update(&mut h, &s, &y);
-            v = trial;
-            std::mem::swap(&mut g, &mut g_new);
-            loss = new_loss;
-        }
-        Ok((v, status, iterations, loss, optimality))
-    }
-
-    /// The Euclidean projection onto the feasible polytope, started from the sequential clamp
-    /// (which is feasible).
-    fn project_exact(
-        &self,
-        z: &[f64],
-        u_prev: &[f64],
-        constraints: &[Constraint],
-    ) -> Result<Vec<f64>> {
-        let len = z.len();
-        let mut v = vec![0.0; len];
-        let mut active = vec![Clamp::Free; len];
-        self.bounds.sequential_clamp(z, u_prev, &mut v, &mut active);
-        let identity = DMatrix::<f64>::identity(len, len);
-        let linear: Vec<f64> = z.iter().map(|x| -x).collect();
-        solve_qp(&identity, &linear, constraints, &mut v, &mut Vec::new())?;
-        Ok(v)
     }
 }
 
-/// (plan, status, iterations, final loss, optimality measure)
-type SolverOutcome = (Vec<f64>, SolveStatus, usize, f64, f64);
+/// The MPC problem as `optim` sees it: J(v) over the plan v of one solve (paper: roll the horizon
+/// out, evaluate J, differentiate through the simulator), with the hard output constraints.
+struct PlanLoss<'a, 'p> {
+    mpc: &'a mut Mpc,
+    problem: &'a Origin<'p>,
+}
 
-/// The BFGS update of the inverse Hessian, H⁺ = (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ with
-/// ρ = 1/(sᵀy), skipped when the curvature sᵀy is not clearly positive (an Armijo step on a
-/// non-convex loss does not guarantee it), which keeps H positive definite.
-fn bfgs_inverse_update(h: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
-    let sy = s.dot(y);
-    if sy.is_nan() || sy <= 1e-12 * s.norm() * y.norm() {
-        return;
+impl OptimProblem for PlanLoss<'_, '_> {
+    fn loss(&mut self, v: &[f64]) -> Result<f64> {
+        self.mpc.evaluate(self.problem, v, None)
     }
-    let rho = 1.0 / sy;
-    let hy = &*h * y;
-    let yhy = y.dot(&hy);
-    // Expanded form: H − ρ (H y sᵀ + s yᵀ H) + (ρ² yᵀHy + ρ) s sᵀ (H symmetric).
-    *h -= (&hy * s.transpose() + s * hy.transpose()) * rho;
-    *h += s * s.transpose() * (rho * rho * yhy + rho);
+
+    fn loss_and_gradient(&mut self, v: &[f64], gradient: &mut [f64]) -> Result<f64> {
+        self.mpc.evaluate(self.problem, v, Some(gradient))
+    }
+}
+
+impl Constrained for PlanLoss<'_, '_> {
+    fn constraint_count(&self) -> usize {
+        self.mpc
+            .objective
+            .constraint_count(self.mpc.options.horizon)
+    }
+
+    fn set_augmented_lagrangian(&mut self, multipliers: &[f64], penalty: f64) {
+        self.mpc
+            .objective
+            .set_augmented_lagrangian(multipliers, penalty);
+    }
+
+    fn constraint_values(&mut self, v: &[f64]) -> Result<Vec<f64>> {
+        self.mpc.evaluate(self.problem, v, None)?;
+        Ok(self.mpc.constraint_values.clone())
+    }
+}
+
+/// The paper's projection of a plan (the sequential clamp of [`PlanBounds`]) as `optim` sees it.
+struct PlanProjection<'a> {
+    bounds: PlanBounds,
+    u_prev: &'a [f64],
+    active: Vec<Clamp>,
+}
+
+impl Projection for PlanProjection<'_> {
+    fn project(&mut self, z: &[f64], v: &mut [f64]) {
+        self.bounds
+            .sequential_clamp(z, self.u_prev, v, &mut self.active);
+    }
+
+    fn project_vjp(&self, v_bar: &[f64], z_bar: &mut [f64]) {
+        self.bounds.sequential_clamp_vjp(&self.active, v_bar, z_bar);
+    }
+}
+
+/// Runs the configured solver from `initial` (any plan; each solver makes it feasible first).
+fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result<Solution> {
+    let mpc = &*p.mpc;
+    let rates = mpc.rates_over_plan();
+    let options = &mpc.options;
+    let mut projection = PlanProjection {
+        bounds: mpc.bounds.clone(),
+        u_prev: p.problem.u_prev,
+        active: vec![Clamp::Free; initial.len()],
+    };
+    match options.solver {
+        // The paper's solver (§VI-D): Adam on a free plan, J evaluated on its projection.
+        MpcSolver::ProjectedAdam => {
+            let options = FirstOrderOptions {
+                step: StepRule::Adam(mpc.adam_parameters()),
+                mode: ProjectionMode::Composite,
+                rates,
+                max_iterations: options.max_iterations,
+                tolerance: options.tolerance,
+                deadline,
+            };
+            projected_first_order(p, &mut projection, initial, &options)
+        }
+        MpcSolver::AdamBacktracking => {
+            let options = BacktrackingOptions {
+                adam: mpc.adam_parameters(),
+                rates,
+                max_iterations: options.max_iterations,
+                tolerance: options.tolerance,
+                armijo: mpc.armijo(),
+                deadline,
+            };
+            adam_backtracking(p, &mut projection, &initial, &options)
+        }
+        MpcSolver::ProjectedQuasiNewton => {
+            let constraints = projection
+                .bounds
+                .constraints(options.horizon, p.problem.u_prev);
+            let options = QuasiNewtonOptions {
+                rates,
+                max_iterations: options.max_iterations,
+                tolerance: options.tolerance,
+                armijo: mpc.armijo(),
+                deadline,
+            };
+            // The Euclidean projection onto the polytope, started from the sequential clamp
+            // (which is feasible).
+            let mut clamped = vec![0.0; initial.len()];
+            projection.project(&initial, &mut clamped);
+            let start = euclidean_projection(&initial, clamped, &constraints)?;
+            quasi_newton(p, &constraints, start, &options)
+        }
+    }
 }

@@ -104,6 +104,8 @@ impl DmpcEstimatorOptions {
             learning_rate: self.learning_rate,
             tolerance: self.tolerance,
             output_scale: self.output_scale,
+            // TODO(merge): the ffi branch maps the C field time_limit_s here.
+            time_limit_s: None,
         })
     }
 }

@@ -150,6 +150,8 @@ impl DmpcMpcOptions {
             constraint_tolerance: self.constraint_tolerance,
             max_outer_iterations: self.max_outer_iterations,
             penalty: self.penalty,
+            // TODO(merge): the ffi branch maps the C field time_limit_s here.
+            time_limit_s: None,
         })
     }
 }

@@ -151,6 +151,8 @@ impl From<&SolveInfo> for DmpcSolveInfo {
                 SolveStatus::MaxIterations => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
                 SolveStatus::NonFinite => DmpcSolveStatus::DMPC_SOLVE_NON_FINITE,
                 SolveStatus::Stalled => DmpcSolveStatus::DMPC_SOLVE_STALLED,
+                // TODO(merge): DMPC_SOLVE_TIME_LIMIT arrives with the ffi branch.
+                SolveStatus::TimeLimit => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
             },
             iterations: info.iterations,
             loss_evaluations: info.loss_evaluations,

@@ -1,0 +1,150 @@
+//! Box-projected Levenberg–Marquardt on a least-squares problem min ‖r(x)‖², l ≤ x ≤ u: the
+//! Gauss–Newton normal equations (JᵀJ + μ (diag JᵀJ + ε I)) δ = −Jᵀr with Marquardt's scaling,
+//! the trial clamped into the box and accepted when it does not raise the cost; μ shrinks threefold
+//! after a success and grows fourfold after a failure.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::error::{Error, Result};
+use crate::optim::dense::norm_inf;
+use crate::optim::problem::{Deadline, Solution, Termination};
+
+/// Stacked residuals r(x) and their Jacobian.
+pub trait LeastSquares {
+    fn residuals(&mut self, x: &[f64]) -> Result<Vec<f64>>;
+
+    /// J = ∂r/∂x at x (residuals × x.len()).
+    fn jacobian(&mut self, x: &[f64]) -> Result<DMatrix<f64>>;
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LevenbergMarquardtOptions {
+    pub lower: Vec<f64>,
+    pub upper: Vec<f64>,
+    pub max_iterations: usize,
+    /// Stop when the relative cost decrease or the step (relative to 1 + ‖x‖∞) is below this.
+    pub tolerance: f64,
+    pub deadline: Deadline,
+}
+
+/// ‖r‖², the cost LM minimises (and reports).
+pub fn sum_of_squares(r: &[f64]) -> f64 {
+    r.iter().map(|v| v * v).sum()
+}
+
+/// Solves the damped normal equations for δ; None when the Cholesky factorisation fails.
+pub fn damped_step(jtj: &DMatrix<f64>, jtr: &DVector<f64>, mu: f64) -> Option<DVector<f64>> {
+    let n = jtj.nrows();
+    let largest = jtj.diagonal().amax();
+    let mut a = jtj.clone();
+    for i in 0..n {
+        // Marquardt's scaling, with a floor so a flat direction stays solvable.
+        a[(i, i)] += mu * (jtj[(i, i)] + 1e-12 * (1.0 + largest));
+    }
+    a.cholesky().map(|c| c.solve(&(-jtr)))
+}
+
+/// JᵀJ and Jᵀr.
+pub fn normal_equations(jac: &DMatrix<f64>, r: &[f64]) -> (DMatrix<f64>, DVector<f64>) {
+    let rv = DVector::from_column_slice(r);
+    let jtj = jac.transpose() * jac;
+    let jtr = jac.transpose() * rv;
+    (jtj, jtr)
+}
+
+/// Runs from x (inside the box).
+pub fn levenberg_marquardt(
+    problem: &mut dyn LeastSquares,
+    x: &[f64],
+    options: &LevenbergMarquardtOptions,
+) -> Result<Solution> {
+    let n = x.len();
+    let mut x = x.to_vec();
+    let mut r = problem.residuals(&x)?;
+    let mut cost = sum_of_squares(&r);
+    let mut history = vec![cost];
+    let finish = |x, termination, iterations, loss, optimality, history| {
+        Ok(Solution {
+            x,
+            termination,
+            iterations,
+            loss,
+            optimality,
+            history,
+        })
+    };
+    if !cost.is_finite() {
+        return finish(x, Termination::NonFinite, 0, cost, f64::NAN, history);
+    }
+    let mut mu = 1e-3;
+    let mut termination = Termination::MaxIterations;
+    let mut iterations = 0;
+    let mut last_step = f64::NAN;
+    'outer: while iterations < options.max_iterations {
+        if options.deadline.expired() {
+            termination = Termination::TimeLimit;
+            break;
+        }
+        iterations += 1;
+        let jac = problem.jacobian(&x)?;
+        let (jtj, jtr) = normal_equations(&jac, &r);
+        if jtr.amax() == 0.0 {
+            termination = Termination::Converged;
+            break;
+        }
+        let mut accepted = false;
+        for _ in 0..30 {
+            if options.deadline.expired() {
+                termination = Termination::TimeLimit;
+                break 'outer;
+            }
+            let Some(delta) = damped_step(&jtj, &jtr, mu) else {
+                mu *= 4.0;
+                continue;
+            };
+            let trial: Vec<f64> = (0..n)
+                .map(|i| (x[i] + delta[i]).clamp(options.lower[i], options.upper[i]))
+                .collect();
+            let trial_r = match problem.residuals(&trial) {
+                Ok(r) => r,
+                Err(Error::Numerical(_)) => {
+                    mu *= 4.0;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            let trial_cost = sum_of_squares(&trial_r);
+            if trial_cost.is_finite() && trial_cost <= cost {
+                last_step = (0..n).fold(0.0, |m, i| f64::max(m, (trial[i] - x[i]).abs()));
+                let decrease = cost - trial_cost;
+                x = trial;
+                r = trial_r;
+                let previous = cost;
+                cost = trial_cost;
+                mu = (mu / 3.0).max(1e-15);
+                accepted = true;
+                history.push(cost);
+                if decrease <= options.tolerance * previous
+                    || last_step <= options.tolerance * (1.0 + norm_inf(&x))
+                {
+                    termination = Termination::Converged;
+                }
+                break;
+            }
+            mu *= 4.0;
+        }
+        if !accepted {
+            // No damping decreases the cost: at the float64 floor of a minimum.
+            termination = if cost == 0.0 || mu > 1e10 {
+                Termination::Converged
+            } else {
+                Termination::Stalled
+            };
+            break;
+        }
+        if termination == Termination::Converged {
+            break;
+        }
+    }
+    finish(x, termination, iterations, cost, last_step, history)
+}

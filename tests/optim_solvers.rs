@@ -1,0 +1,542 @@
+//! The solvers of `optim` on analytic problems with known answers: Rosenbrock (unconstrained and
+//! boxed), a convex QP whose solution is built in, least squares for Levenberg–Marquardt, an
+//! inequality-constrained problem for the augmented Lagrangian. Each also checks that the reported
+//! loss is the loss of the returned iterate, re-evaluated (bit for bit).
+
+use diffmpc::optim::adam::AdamParameters;
+use diffmpc::optim::augmented_lagrangian::{
+    augmented_lagrangian, AugmentedLagrangianOptions, Constrained,
+};
+use diffmpc::optim::backtracking::{adam_backtracking, BacktrackingOptions};
+use diffmpc::optim::dense::dot;
+use diffmpc::optim::first_order::{
+    projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
+};
+use diffmpc::optim::lbfgsb::{lbfgsb, LbfgsbOptions};
+use diffmpc::optim::levenberg_marquardt::{
+    levenberg_marquardt, sum_of_squares, LeastSquares, LevenbergMarquardtOptions,
+};
+use diffmpc::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
+use diffmpc::optim::problem::{BoxBounds, Deadline, Problem, Solution, Termination};
+use diffmpc::optim::qp::Constraint;
+use diffmpc::optim::sqp::{quasi_newton, QuasiNewtonOptions};
+use diffmpc::Result;
+use nalgebra::DMatrix;
+
+const ARMIJO: Armijo = Armijo {
+    c: 1e-4,
+    shrink: 0.5,
+    max_backtracks: 40,
+};
+
+/// f(x, y) = (1 − x)² + 100 (y − x²)².
+struct Rosenbrock;
+
+impl Problem for Rosenbrock {
+    fn loss(&mut self, v: &[f64]) -> Result<f64> {
+        let (x, y) = (v[0], v[1]);
+        Ok((1.0 - x).powi(2) + 100.0 * (y - x * x).powi(2))
+    }
+    fn loss_and_gradient(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        let (x, y) = (v[0], v[1]);
+        g[0] = -2.0 * (1.0 - x) - 400.0 * x * (y - x * x);
+        g[1] = 200.0 * (y - x * x);
+        self.loss(v)
+    }
+}
+
+/// f(x) = ½ xᵀQx + qᵀx with a dense SPD Q (tridiagonal plus a rank-one term), over the box
+/// [−1, 1]ⁿ, built so that x* is known: x*_i = 1 with multiplier 1 for i ≡ 0 (mod 3), x*_i = −1
+/// with multiplier 2 for i ≡ 1, and free x*_i = 0.3 sin i otherwise; q = −Q x* + g*, where g* is
+/// the gradient at x* (−1 where the upper bound holds, +2 at the lower, 0 where free).
+struct BoxQp {
+    q_matrix: Vec<Vec<f64>>,
+    q: Vec<f64>,
+    solution: Vec<f64>,
+}
+
+impl BoxQp {
+    fn new(n: usize) -> BoxQp {
+        let mut q_matrix = vec![vec![0.0; n]; n];
+        for i in 0..n {
+            q_matrix[i][i] = 4.0;
+            if i + 1 < n {
+                q_matrix[i][i + 1] = -1.0;
+                q_matrix[i + 1][i] = -1.0;
+            }
+        }
+        let w: Vec<f64> = (0..n).map(|i| 0.1 * (i as f64 * 0.7).cos()).collect();
+        for i in 0..n {
+            for j in 0..n {
+                q_matrix[i][j] += w[i] * w[j];
+            }
+        }
+        let solution: Vec<f64> = (0..n)
+            .map(|i| match i % 3 {
+                0 => 1.0,
+                1 => -1.0,
+                _ => 0.3 * (i as f64).sin(),
+            })
+            .collect();
+        let gradient_at_solution: Vec<f64> = (0..n)
+            .map(|i| match i % 3 {
+                0 => -1.0,
+                1 => 2.0,
+                _ => 0.0,
+            })
+            .collect();
+        let q = (0..n)
+            .map(|i| {
+                let qx: f64 = (0..n).map(|j| q_matrix[i][j] * solution[j]).sum();
+                gradient_at_solution[i] - qx
+            })
+            .collect();
+        BoxQp {
+            q_matrix,
+            q,
+            solution,
+        }
+    }
+
+    fn bounds(&self) -> BoxBounds {
+        let n = self.q.len();
+        BoxBounds::new(vec![-1.0; n], vec![1.0; n])
+    }
+
+    fn constraints(&self) -> Vec<Constraint> {
+        (0..self.q.len())
+            .flat_map(|i| {
+                [
+                    Constraint::single(i, 1.0, -1.0),
+                    Constraint::single(i, -1.0, -1.0),
+                ]
+            })
+            .collect()
+    }
+}
+
+impl Problem for BoxQp {
+    fn loss(&mut self, x: &[f64]) -> Result<f64> {
+        let mut g = vec![0.0; x.len()];
+        self.loss_and_gradient(x, &mut g)
+    }
+    fn loss_and_gradient(&mut self, x: &[f64], g: &mut [f64]) -> Result<f64> {
+        let n = x.len();
+        let mut f = 0.0;
+        for i in 0..n {
+            let qx: f64 = (0..n).map(|j| self.q_matrix[i][j] * x[j]).sum();
+            g[i] = qx + self.q[i];
+            f += x[i] * (0.5 * qx + self.q[i]);
+        }
+        Ok(f)
+    }
+}
+
+fn max_error(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .fold(0.0, |m: f64, (x, y)| m.max((x - y).abs()))
+}
+
+/// The reported loss is f at the returned iterate, bit for bit.
+fn assert_loss_is_own(problem: &mut dyn Problem, solution: &Solution) {
+    let again = problem.loss(&solution.x).unwrap();
+    assert_eq!(
+        solution.loss.to_bits(),
+        again.to_bits(),
+        "reported {} but f(x) = {again}",
+        solution.loss
+    );
+}
+
+fn sqp_options(max_iterations: usize) -> QuasiNewtonOptions {
+    QuasiNewtonOptions {
+        rates: vec![1e-3; 2],
+        max_iterations,
+        tolerance: 1e-12,
+        armijo: ARMIJO,
+        deadline: Deadline::none(),
+    }
+}
+
+#[test]
+fn quasi_newton_solves_rosenbrock_unconstrained_and_boxed() {
+    let start = vec![-1.2, 1.0];
+    let free = quasi_newton(&mut Rosenbrock, &[], start.clone(), &sqp_options(200)).unwrap();
+    assert_eq!(free.termination, Termination::Converged, "{free:?}");
+    assert!(max_error(&free.x, &[1.0, 1.0]) < 1e-8, "{:?}", free.x);
+    assert_loss_is_own(&mut Rosenbrock, &free);
+    // x ≤ 0.5: on y = x² the loss is (1 − x)², so the solution is (0.5, 0.25) with the bound active.
+    let boxed = [
+        Constraint::single(0, -1.0, -0.5),
+        Constraint::single(0, 1.0, -2.0),
+    ];
+    let solution = quasi_newton(&mut Rosenbrock, &boxed, start, &sqp_options(200)).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        max_error(&solution.x, &[0.5, 0.25]) < 1e-8,
+        "{:?}",
+        solution.x
+    );
+    assert_loss_is_own(&mut Rosenbrock, &solution);
+}
+
+#[test]
+fn projected_lbfgs_solves_rosenbrock_unconstrained_and_boxed() {
+    let options = LbfgsbOptions {
+        gradient_tolerance: 1e-10,
+        ..LbfgsbOptions::default()
+    };
+    let mut free = BoxBounds::unbounded(2);
+    let solution = lbfgsb(&mut Rosenbrock, &mut free, &[-1.2, 1.0], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        max_error(&solution.x, &[1.0, 1.0]) < 1e-8,
+        "{:?}",
+        solution.x
+    );
+    assert!(solution.iterations < 100, "{solution:?}");
+    assert_loss_is_own(&mut Rosenbrock, &solution);
+    let mut boxed = BoxBounds::new(vec![-2.0, -2.0], vec![0.5, 2.0]);
+    let solution = lbfgsb(&mut Rosenbrock, &mut boxed, &[-1.2, 1.0], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        max_error(&solution.x, &[0.5, 0.25]) < 1e-8,
+        "{:?}",
+        solution.x
+    );
+    assert_loss_is_own(&mut Rosenbrock, &solution);
+}
+
+#[test]
+fn projected_lbfgs_finds_the_known_solution_of_a_large_box_qp() {
+    // 600 variables, two thirds of them at a bound: the size class of a moving-horizon state.
+    let mut qp = BoxQp::new(600);
+    let mut bounds = qp.bounds();
+    let options = LbfgsbOptions {
+        gradient_tolerance: 1e-11,
+        ..LbfgsbOptions::default()
+    };
+    let start = vec![0.0; 600];
+    let solution = lbfgsb(&mut qp, &mut bounds, &start, &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(solution.iterations < 60, "{}", solution.iterations);
+    // Error ≈ projected gradient / smallest eigenvalue of Q (≈ 2).
+    assert!(max_error(&solution.x, &qp.solution) < 1e-8);
+    assert_loss_is_own(&mut qp, &solution);
+}
+
+#[test]
+fn quasi_newton_finds_the_known_solution_of_a_box_qp() {
+    let mut qp = BoxQp::new(30);
+    let constraints = qp.constraints();
+    // f ≈ −81: a step below ~1e-9 changes f by less than its rounding, so that is the
+    // attainable stopping tolerance here.
+    let options = QuasiNewtonOptions {
+        rates: vec![0.1; 30],
+        tolerance: 1e-8,
+        ..sqp_options(200)
+    };
+    let solution = quasi_newton(&mut qp, &constraints, vec![0.0; 30], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(solution.iterations < 50, "{solution:?}");
+    assert!(max_error(&solution.x, &qp.solution) < 1e-8);
+    assert_loss_is_own(&mut qp, &solution);
+}
+
+#[test]
+fn projected_gradient_descent_and_adam_reach_the_box_qp_solution() {
+    let mut qp = BoxQp::new(30);
+    // Projected gradient with rate 1/L (L ≤ 6.3 for this Q) converges linearly.
+    let gradient = FirstOrderOptions {
+        step: StepRule::Gradient,
+        mode: ProjectionMode::Iterate,
+        rates: vec![0.15; 30],
+        max_iterations: 2000,
+        tolerance: 1e-14,
+        deadline: Deadline::none(),
+    };
+    let mut bounds = qp.bounds();
+    let solution = projected_first_order(&mut qp, &mut bounds, vec![0.0; 30], &gradient).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(max_error(&solution.x, &qp.solution) < 1e-10);
+    assert_loss_is_own(&mut qp, &solution);
+    // The paper's composite form: Adam on a free z, f evaluated at P(z). Adam's fixed rate
+    // leaves an oscillation of the order of the rate.
+    let adam = FirstOrderOptions {
+        step: StepRule::Adam(AdamParameters::default()),
+        mode: ProjectionMode::Composite,
+        rates: vec![1e-3; 30],
+        max_iterations: 3000,
+        tolerance: 0.0,
+        deadline: Deadline::none(),
+    };
+    let solution = projected_first_order(&mut qp, &mut bounds, vec![0.0; 30], &adam).unwrap();
+    assert_eq!(solution.termination, Termination::MaxIterations);
+    assert!(
+        max_error(&solution.x, &qp.solution) < 1e-2,
+        "{:?}",
+        solution.x
+    );
+    assert_loss_is_own(&mut qp, &solution);
+}
+
+#[test]
+fn adam_backtracking_decreases_monotonically_to_the_box_qp_solution() {
+    let mut qp = BoxQp::new(30);
+    let options = BacktrackingOptions {
+        adam: AdamParameters::default(),
+        rates: vec![0.05; 30],
+        max_iterations: 3000,
+        tolerance: 1e-13,
+        armijo: ARMIJO,
+        deadline: Deadline::none(),
+    };
+    let mut bounds = qp.bounds();
+    let solution = adam_backtracking(&mut qp, &mut bounds, &[0.0; 30], &options).unwrap();
+    assert!(
+        solution.history.windows(2).all(|w| w[1] < w[0]),
+        "loss rose"
+    );
+    assert!(solution.x.iter().all(|v| v.abs() <= 1.0), "infeasible");
+    // Adam's momentum eventually points off the descent cone of the arc and the search stalls
+    // near the minimum (the method is a heuristic; the paper uses it for a few iterations).
+    let best = qp.loss(&qp.solution.clone()).unwrap();
+    assert!(
+        solution.loss >= best && solution.loss - best < 1e-3 * best.abs(),
+        "{} vs f* = {best}",
+        solution.loss
+    );
+    assert_loss_is_own(&mut qp, &solution);
+}
+
+/// y_k = a e^{b t_k} sampled without noise at t = 0, 0.1, …, 1.9.
+struct ExponentialFit {
+    t: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl LeastSquares for ExponentialFit {
+    fn residuals(&mut self, x: &[f64]) -> Result<Vec<f64>> {
+        Ok(self
+            .t
+            .iter()
+            .zip(&self.y)
+            .map(|(t, y)| x[0] * (x[1] * t).exp() - y)
+            .collect())
+    }
+    fn jacobian(&mut self, x: &[f64]) -> Result<DMatrix<f64>> {
+        Ok(DMatrix::from_fn(self.t.len(), 2, |k, j| {
+            let e = (x[1] * self.t[k]).exp();
+            if j == 0 {
+                e
+            } else {
+                x[0] * self.t[k] * e
+            }
+        }))
+    }
+}
+
+#[test]
+fn levenberg_marquardt_recovers_an_exponential_exactly_and_respects_a_box() {
+    let t: Vec<f64> = (0..20).map(|k| 0.1 * k as f64).collect();
+    let y = t.iter().map(|t| 2.5 * (-1.3 * t).exp()).collect();
+    let mut fit = ExponentialFit { t, y };
+    let mut options = LevenbergMarquardtOptions {
+        lower: vec![f64::NEG_INFINITY; 2],
+        upper: vec![f64::INFINITY; 2],
+        max_iterations: 100,
+        tolerance: 1e-15,
+        deadline: Deadline::none(),
+    };
+    let solution = levenberg_marquardt(&mut fit, &[1.0, 0.0], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        max_error(&solution.x, &[2.5, -1.3]) < 1e-10,
+        "{:?}",
+        solution.x
+    );
+    assert!(solution.iterations < 30, "{solution:?}");
+    let again = sum_of_squares(&fit.residuals(&solution.x).unwrap());
+    assert_eq!(solution.loss.to_bits(), again.to_bits());
+    // With a ≤ 2 the fit ends on the bound.
+    options.upper[0] = 2.0;
+    let solution = levenberg_marquardt(&mut fit, &[1.0, 0.0], &options).unwrap();
+    assert_eq!(solution.x[0], 2.0, "{solution:?}");
+    let again = sum_of_squares(&fit.residuals(&solution.x).unwrap());
+    assert_eq!(solution.loss.to_bits(), again.to_bits());
+}
+
+/// min (x − 2)² + (y − 1)² subject to x + y ≤ 1: the projection of (2, 1) onto the half-plane,
+/// (1, 0), with multiplier 2.
+struct HalfPlane {
+    multipliers: Vec<f64>,
+    penalty: f64,
+}
+
+impl HalfPlane {
+    fn objective(v: &[f64]) -> f64 {
+        (v[0] - 2.0).powi(2) + (v[1] - 1.0).powi(2)
+    }
+}
+
+impl Problem for HalfPlane {
+    fn loss(&mut self, v: &[f64]) -> Result<f64> {
+        let mut g = [0.0; 2];
+        self.loss_and_gradient(v, &mut g)
+    }
+    fn loss_and_gradient(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        g[0] = 2.0 * (v[0] - 2.0);
+        g[1] = 2.0 * (v[1] - 1.0);
+        let mut f = HalfPlane::objective(v);
+        if self.penalty > 0.0 {
+            let (lambda, rho) = (self.multipliers[0], self.penalty);
+            let c = v[0] + v[1] - 1.0;
+            let shifted = (c + lambda / rho).max(0.0);
+            f += 0.5 * rho * (shifted * shifted - (lambda / rho).powi(2));
+            g[0] += rho * shifted;
+            g[1] += rho * shifted;
+        }
+        Ok(f)
+    }
+}
+
+impl Constrained for HalfPlane {
+    fn constraint_count(&self) -> usize {
+        1
+    }
+    fn set_augmented_lagrangian(&mut self, multipliers: &[f64], penalty: f64) {
+        self.multipliers = multipliers.to_vec();
+        self.penalty = penalty;
+    }
+    fn constraint_values(&mut self, v: &[f64]) -> Result<Vec<f64>> {
+        Ok(vec![v[0] + v[1] - 1.0])
+    }
+}
+
+#[test]
+fn augmented_lagrangian_around_lbfgs_meets_the_constraint_and_reports_the_plain_loss() {
+    let mut problem = HalfPlane {
+        multipliers: vec![],
+        penalty: 0.0,
+    };
+    let options = AugmentedLagrangianOptions {
+        max_outer_iterations: 30,
+        penalty: 10.0,
+        constraint_tolerance: 1e-9,
+        deadline: Deadline::none(),
+    };
+    let inner = LbfgsbOptions {
+        gradient_tolerance: 1e-12,
+        ..LbfgsbOptions::default()
+    };
+    let solution = augmented_lagrangian(&mut problem, vec![0.0, 0.0], &options, |p, x| {
+        lbfgsb(p, &mut BoxBounds::unbounded(2), &x, &inner)
+    })
+    .unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        max_error(&solution.x, &[1.0, 0.0]) < 1e-8,
+        "{:?}",
+        solution.x
+    );
+    assert!(solution.optimality <= 1e-9);
+    assert_eq!(problem.multipliers, Vec::<f64>::new(), "terms removed");
+    assert_eq!(
+        solution.loss.to_bits(),
+        HalfPlane::objective(&solution.x).to_bits()
+    );
+}
+
+#[test]
+fn an_expired_deadline_returns_the_start_as_time_limit() {
+    let past = Deadline::after(std::time::Instant::now(), Some(1e-9));
+    std::thread::sleep(std::time::Duration::from_millis(2));
+    let options = LbfgsbOptions {
+        deadline: past,
+        ..LbfgsbOptions::default()
+    };
+    let solution = lbfgsb(
+        &mut Rosenbrock,
+        &mut BoxBounds::unbounded(2),
+        &[-1.2, 1.0],
+        &options,
+    )
+    .unwrap();
+    assert_eq!(solution.termination, Termination::TimeLimit);
+    assert_eq!(solution.x, vec![-1.2, 1.0]);
+    assert_loss_is_own(&mut Rosenbrock, &solution);
+    let sqp = QuasiNewtonOptions {
+        deadline: past,
+        ..sqp_options(100)
+    };
+    let solution = quasi_newton(&mut Rosenbrock, &[], vec![-1.2, 1.0], &sqp).unwrap();
+    assert_eq!(solution.termination, Termination::TimeLimit);
+    assert_eq!(solution.iterations, 1);
+}
+
+/// f(x) = ½‖x‖², counting evaluations.
+struct Bowl(usize);
+
+impl Problem for Bowl {
+    fn loss(&mut self, x: &[f64]) -> Result<f64> {
+        self.0 += 1;
+        Ok(0.5 * dot(x, x))
+    }
+    fn loss_and_gradient(&mut self, x: &[f64], g: &mut [f64]) -> Result<f64> {
+        g.copy_from_slice(x);
+        self.loss(x)
+    }
+}
+
+#[test]
+fn a_too_long_step_is_halved_until_the_armijo_test_holds() {
+    // From x = 1 along d = −4 (slope −4): α = 1 gives f = 4.5 > 0.5, α = ½ gives f = 0.5 (not
+    // below 0.5 − 2c), α = ¼ gives f = 0, accepted on the third trial.
+    let mut bowl = Bowl(0);
+    let armijo_rule = Armijo {
+        c: 1e-4,
+        shrink: 0.5,
+        max_backtracks: 10,
+    };
+    let path = SearchPath::Segment {
+        direction: &[-4.0],
+        slope: -4.0,
+    };
+    let outcome = armijo(&mut bowl, &[1.0], 0.5, path, armijo_rule, Deadline::none()).unwrap();
+    assert_eq!(
+        outcome,
+        LineSearch::Accepted {
+            point: vec![0.0],
+            loss: 0.0,
+            moved: 1.0
+        }
+    );
+    assert_eq!(bowl.0, 3);
+}
+
+#[test]
+fn an_ascent_direction_fails_and_an_expired_deadline_evaluates_nothing() {
+    let mut bowl = Bowl(0);
+    let rule = Armijo {
+        c: 1e-4,
+        shrink: 0.5,
+        max_backtracks: 3,
+    };
+    let up = SearchPath::Segment {
+        direction: &[1.0],
+        slope: 1.0,
+    };
+    let outcome = armijo(&mut bowl, &[1.0], 0.5, up, rule, Deadline::none()).unwrap();
+    assert_eq!(outcome, LineSearch::Failed);
+    assert_eq!(bowl.0, 4);
+    let past = Deadline::after(std::time::Instant::now(), Some(1e-9));
+    std::thread::sleep(std::time::Duration::from_millis(1));
+    let down = SearchPath::Segment {
+        direction: &[-1.0],
+        slope: -1.0,
+    };
+    let outcome = armijo(&mut bowl, &[1.0], 0.5, down, rule, past).unwrap();
+    assert_eq!(outcome, LineSearch::TimeLimit);
+    assert_eq!(bowl.0, 4);
+}
