@@ -1,10 +1,14 @@
-//! The decoupled closed loop of paper §III-F: at every step solve the MPC at (x̂_t, θ̂_t) with the
-//! state known (x̂_t = x_t, as in both of the paper's experiments), apply u_t to the true plant,
-//! record the (optionally noisy) measurement, and every M steps re-estimate θ over the window.
+//! The closed loop of paper §III-F: at every step solve the MPC at (x̂_t, θ̂_t), apply u_t to the
+//! true plant, record the (optionally noisy) measurement, and every M steps re-estimate θ over the
+//! window (the decoupled scheme). The state is either known (x̂_t = x_t, as in both of the paper's
+//! experiments) or estimated from the measurements by a moving-horizon estimator
+//! ([`ClosedLoop::with_state_estimator`]); an MHE with `estimate_theta` estimates (x, θ) together
+//! (the fully coupled scheme), and then the parameter estimator is not needed (M = 0).
 
 use std::time::Instant;
 
 use crate::control::estimation::Estimator;
+use crate::control::mhe::Mhe;
 use crate::control::mpc::Mpc;
 use crate::control::SolveInfo;
 use crate::core::plant::Plant;
@@ -46,6 +50,13 @@ pub struct StepRecord {
     pub mpc_loss_history: Vec<f64>,
     pub estimation: Option<SolveInfo>,
     pub estimation_loss_history: Vec<f64>,
+    /// The state the MPC planned from: x_t itself, or the MHE's x̂_{t|t−1}.
+    pub x_used: Vec<f64>,
+    /// The true state x_t (the same as `x_used` when the state is known).
+    pub x_true: Vec<f64>,
+    /// How this step's state-estimation solve ended (None when the state is known).
+    pub state_estimation: Option<SolveInfo>,
+    pub time_state_estimation_s: f64,
     pub time_mpc_s: f64,
     pub time_plant_s: f64,
     pub time_estimation_s: f64,
@@ -63,6 +74,8 @@ pub struct ClosedLoop {
     options: ClosedLoopOptions,
     rng: SplitMix64,
     t: usize,
+    /// The moving-horizon estimator and its current estimate x̂, when the state is not known.
+    state_estimator: Option<(Mhe, Vec<f64>)>,
 }
 
 impl ClosedLoop {
@@ -100,7 +113,34 @@ impl ClosedLoop {
             rng: SplitMix64(options.seed),
             options,
             t: 0,
+            state_estimator: None,
         })
+    }
+
+    /// Runs the loop on an estimated state: the MPC plans from the MHE's x̂, which starts at the
+    /// MHE's arrival prior and is updated from every measurement; the parameter estimator's
+    /// records start from x̂ too. The true plant's state is never read by the controller.
+    pub fn with_state_estimator(mut self, mhe: Mhe) -> Result<ClosedLoop> {
+        if mhe.dims() != self.true_plant.dims() {
+            return Err(Error::InvalidArgument(
+                "closed loop: the MHE and the true plant have different dimensions".into(),
+            ));
+        }
+        let x_hat = mhe.arrival_prior().to_vec();
+        self.state_estimator = Some((mhe, x_hat));
+        Ok(self)
+    }
+
+    pub fn state_estimator(&self) -> Option<&Mhe> {
+        self.state_estimator.as_ref().map(|(m, _)| m)
+    }
+
+    /// The state the next MPC solve plans from.
+    pub fn state_used(&self) -> &[f64] {
+        match &self.state_estimator {
+            Some((_, x_hat)) => x_hat,
+            None => &self.x,
+        }
     }
 
     pub fn mpc(&self) -> &Mpc {
@@ -139,7 +179,8 @@ impl ClosedLoop {
     pub fn step(&mut self) -> Result<StepRecord> {
         let dims = self.true_plant.dims();
         let started = Instant::now();
-        let solution = self.mpc.solve(&self.x, &self.theta_hat, &self.u_prev)?;
+        let x_used = self.state_used().to_vec();
+        let solution = self.mpc.solve(&x_used, &self.theta_hat, &self.u_prev)?;
         let time_mpc_s = started.elapsed().as_secs_f64();
         let mpc_loss_history = self.mpc.loss_history().to_vec();
 
@@ -159,9 +200,21 @@ impl ClosedLoop {
             *y += s * self.rng.gaussian();
         }
         self.estimator
-            .push(&self.x, &solution.u_apply, &y_measured)?;
+            .push(&x_used, &solution.u_apply, &y_measured)?;
 
         let theta_used = self.theta_hat.clone();
+        let started = Instant::now();
+        let state_estimation = match &mut self.state_estimator {
+            Some((mhe, x_hat)) => {
+                mhe.push(&solution.u_apply, &y_measured, None)?;
+                let info = mhe.estimate(&mut self.theta_hat)?;
+                x_hat.clear();
+                x_hat.extend_from_slice(mhe.state_estimate());
+                Some(info)
+            }
+            None => None,
+        };
+        let time_state_estimation_s = started.elapsed().as_secs_f64();
         let started = Instant::now();
         let m = self.options.estimate_every;
         let (estimation, estimation_loss_history) = if m > 0 && (self.t + 1) % m == 0 {
@@ -172,7 +225,7 @@ impl ClosedLoop {
         };
         let time_estimation_s = started.elapsed().as_secs_f64();
 
-        self.x = x_next;
+        let x_true = std::mem::replace(&mut self.x, x_next);
         self.u_prev.clone_from(&solution.u_apply);
         let record = StepRecord {
             step: self.t,
@@ -185,6 +238,10 @@ impl ClosedLoop {
             mpc_loss_history,
             estimation,
             estimation_loss_history,
+            x_used,
+            x_true,
+            state_estimation,
+            time_state_estimation_s,
             time_mpc_s,
             time_plant_s,
             time_estimation_s,

@@ -7,6 +7,7 @@ use crate::optim::problem::Termination;
 
 pub mod closed_loop;
 pub mod estimation;
+pub mod mhe;
 pub mod mpc;
 pub mod objective;
 

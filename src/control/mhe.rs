@@ -1,0 +1,692 @@
+//! Moving-horizon state estimation (paper eq. 8). Over the last L records (u_k, y_k) of the plant,
+//! find the state z at the window's start (and, fully coupled, θ) minimising
+//!
+//!     J(z, θ) = ‖z − x̄‖²_P + Σ_{k=t−L}^{t−1} ‖y_k − ŷ_k(z, θ)‖²_R  [+ λ ‖θ − θ̄‖²]
+//!
+//! by single shooting: ŷ_k are the outputs of the plant's rollout from z through the recorded
+//! inputs, so ∂J/∂z is the rollout's exact VJP with respect to x0. The estimate returned is
+//! x̂_{t|t} = z_t, the rollout's final state. P and R are diagonal (a 256² field needs that);
+//! masked outputs of a record (a retracted screen, a dead probe) contribute nothing.
+//!
+//! The arrival prior moves with the window in the standard way: when the window slides past a
+//! record, the prior x̄ of the new first state is the best estimate of it available — the last
+//! solve's trajectory through that record, x̄_{t−L+1} = f(ẑ_{t−L}, u_{t−L}; θ̂) — while P stays the
+//! weight the user set (no covariance recursion: P is a tuning choice, as in most MHE codes).
+//!
+//! Solvers: Levenberg–Marquardt (Gauss–Newton with the Jacobian assembled exactly from JVPs or
+//! VJPs) for small states, a matrix-free projected L-BFGS with the state's box bounds for field
+//! states, both from [`crate::optim`].
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+
+use crate::control::{SolveInfo, SolveStatus};
+use crate::core::checkpoint::MemoryBudget;
+use crate::core::plant::{Dims, Plant};
+use crate::core::rollout::{rollout, rollout_jvp, rollout_vjp};
+use crate::error::{check_len, check_vector, Error, Result};
+use crate::optim::lbfgsb::{lbfgsb, LbfgsbOptions};
+use crate::optim::levenberg_marquardt::{
+    levenberg_marquardt, LeastSquares, LevenbergMarquardtOptions,
+};
+use crate::optim::problem::{validate_time_limit, BoxBounds, Deadline, Problem, Solution};
+
+/// The largest window accepted: far beyond any real-time use, small enough that its records can
+/// never exhaust memory.
+pub const MAX_WINDOW: usize = 100_000;
+
+/// How the window problem is solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MheSolver {
+    /// Gauss–Newton with Marquardt damping: a handful of iterations for states of up to a few
+    /// hundred entries (its Jacobian costs one JVP per unknown or one VJP per reading).
+    LevenbergMarquardt,
+    /// Matrix-free projected L-BFGS: one rollout and one VJP per iteration, for field states.
+    Lbfgsb,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MheOptions {
+    /// L, the records in the window (≥ 1).
+    pub window: usize,
+    pub solver: MheSolver,
+    pub max_iterations: usize,
+    /// LM: relative cost decrease / step; L-BFGS: projected-gradient norm.
+    pub tolerance: f64,
+    /// P = arrival_weight · I until `set_arrival_prior` gives a diagonal.
+    pub arrival_weight: f64,
+    /// Fully coupled estimation (§III-F): θ is a decision variable of the window problem too.
+    pub estimate_theta: bool,
+    /// λ of the coupled problem's prior ‖θ − θ̄‖² (θ̄ = the θ passed to `estimate`).
+    pub theta_weight: f64,
+    /// States the gradient of a long rollout may hold at once.
+    pub memory_budget: MemoryBudget,
+    /// Wall-clock limit of one solve in seconds; None = no limit.
+    pub time_limit_s: Option<f64>,
+}
+
+impl Default for MheOptions {
+    fn default() -> Self {
+        MheOptions {
+            window: 10,
+            solver: MheSolver::LevenbergMarquardt,
+            max_iterations: 20,
+            tolerance: 1e-12,
+            arrival_weight: 1.0,
+            estimate_theta: false,
+            theta_weight: 0.0,
+            memory_budget: MemoryBudget::Auto,
+            time_limit_s: None,
+        }
+    }
+}
+
+/// One control step as the sensors saw it: the input applied and the outputs read (masked ones
+/// stored as 0 and ignored).
+#[derive(Debug, Clone, PartialEq)]
+struct Record {
+    u: Vec<f64>,
+    y: Vec<f64>,
+    valid: Vec<bool>,
+}
+
+/// The moving-horizon estimator.
+pub struct Mhe {
+    plant: Box<dyn Plant>,
+    dims: Dims,
+    options: MheOptions,
+    records: VecDeque<Record>,
+    /// x̄, the prior of the window's first state, and P's diagonal.
+    prior: Vec<f64>,
+    arrival_weights: Vec<f64>,
+    /// R's diagonal.
+    output_weights: Vec<f64>,
+    state_lower: Vec<f64>,
+    state_upper: Vec<f64>,
+    theta_lower: Vec<f64>,
+    theta_upper: Vec<f64>,
+    /// ẑ, the last solve's window-start state (x̄ before any solve).
+    start_estimate: Vec<f64>,
+    /// x̂_{t|t} and θ̂ of the last solve.
+    estimate: Vec<f64>,
+    theta_estimate: Vec<f64>,
+    history: Vec<f64>,
+    info: Option<SolveInfo>,
+}
+
+impl Mhe {
+    /// An estimator on its own copy of the plant; the prior starts as the plant's initial state.
+    pub fn new(mut plant: Box<dyn Plant>, options: MheOptions) -> Result<Mhe> {
+        let dims = plant.dims();
+        if dims.nx == 0 {
+            return Err(Error::InvalidArgument(format!(
+                "MHE: the {} plant is static (nx = 0): it has no state to estimate",
+                plant.kind()
+            )));
+        }
+        check_options(&options, dims)?;
+        let prior = plant.initial_state()?;
+        let arrival_weights = vec![options.arrival_weight; dims.nx];
+        Ok(Mhe {
+            dims,
+            records: VecDeque::new(),
+            start_estimate: prior.clone(),
+            estimate: prior.clone(),
+            prior,
+            arrival_weights,
+            output_weights: vec![1.0; dims.ny],
+            state_lower: vec![f64::NEG_INFINITY; dims.nx],
+            state_upper: vec![f64::INFINITY; dims.nx],
+            theta_lower: vec![f64::NEG_INFINITY; dims.ntheta],
+            theta_upper: vec![f64::INFINITY; dims.ntheta],
+            theta_estimate: plant.nominal_theta(),
+            history: Vec::new(),
+            info: None,
+            options,
+            plant,
+        })
+    }
+
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    pub fn options(&self) -> &MheOptions {
+        &self.options
+    }
+
+    /// Records held (≤ the window once a solve has slid it).
+    pub fn record_count(&self) -> usize {
+        self.records.len()
+    }
+
+    /// Sets the prior x̄ of the current window's first state and P: one weight for every state
+    /// (`weights.len() == 1`) or one per state. Weights are finite and ≥ 0.
+    pub fn set_arrival_prior(&mut self, state: &[f64], weights: &[f64]) -> Result<()> {
+        let nx = self.dims.nx;
+        check_vector("MHE arrival prior: state", state, nx)?;
+        let weights = broadcast("MHE arrival prior: weights", weights, nx)?;
+        self.prior = state.to_vec();
+        self.start_estimate = state.to_vec();
+        self.arrival_weights = weights;
+        Ok(())
+    }
+
+    /// R: one weight per output (finite, ≥ 0), or one for all.
+    pub fn set_output_weights(&mut self, weights: &[f64]) -> Result<()> {
+        self.output_weights = broadcast("MHE output weights", weights, self.dims.ny)?;
+        Ok(())
+    }
+
+    /// Box bounds on the window's first state (±∞ for none); the L-BFGS solver keeps them and LM
+    /// clamps its trial points into them.
+    pub fn set_state_bounds(&mut self, lower: &[f64], upper: &[f64]) -> Result<()> {
+        let (lower, upper) = check_bounds("MHE state bounds", lower, upper, self.dims.nx)?;
+        self.state_lower = lower;
+        self.state_upper = upper;
+        Ok(())
+    }
+
+    /// Box bounds on θ for the coupled problem.
+    pub fn set_theta_bounds(&mut self, lower: &[f64], upper: &[f64]) -> Result<()> {
+        let (lower, upper) = check_bounds("MHE theta bounds", lower, upper, self.dims.ntheta)?;
+        self.theta_lower = lower;
+        self.theta_upper = upper;
+        Ok(())
+    }
+
+    /// Adds one control step's record: the input applied and what was measured. `valid` (one flag
+    /// per output, or None for all valid) masks readings that are missing; a valid reading must be
+    /// finite, a masked one is ignored whatever it holds.
+    pub fn push(&mut self, u: &[f64], y: &[f64], valid: Option<&[bool]>) -> Result<()> {
+        let Dims { nu, ny, .. } = self.dims;
+        check_vector("MHE record: u", u, nu)?;
+        check_len("MHE record: y", y, ny)?;
+        let valid = match valid {
+            None => vec![true; ny],
+            Some(mask) if mask.len() == ny => mask.to_vec(),
+            Some(mask) => {
+                return Err(Error::LengthMismatch(format!(
+                    "MHE record: the mask has {} flags, expected ny = {ny}",
+                    mask.len()
+                )))
+            }
+        };
+        if let Some(j) = (0..ny).find(|&j| valid[j] && !y[j].is_finite()) {
+            return Err(Error::NonFinite(format!(
+                "MHE record: y[{j}] is {} (mask a missing reading instead)",
+                y[j]
+            )));
+        }
+        let y = y
+            .iter()
+            .zip(&valid)
+            .map(|(&v, &ok)| if ok { v } else { 0.0 })
+            .collect();
+        if self.records.len() >= MAX_WINDOW + 1 {
+            return Err(Error::InvalidArgument(format!(
+                "MHE: {} records are waiting: call estimate to slide the window",
+                self.records.len()
+            )));
+        }
+        self.records.push_back(Record {
+            u: u.to_vec(),
+            y,
+            valid,
+        });
+        Ok(())
+    }
+
+    /// Slides the window to the last L records, moving the arrival prior through every record
+    /// dropped (x̄ ← f(ẑ, u_dropped; θ)).
+    fn slide(&mut self, theta: &[f64]) -> Result<()> {
+        let (nx, ny) = (self.dims.nx, self.dims.ny);
+        let mut x_next = vec![0.0; nx];
+        let mut y = vec![0.0; ny];
+        while self.records.len() > self.options.window {
+            let dropped = self
+                .records
+                .pop_front()
+                .expect("more records than the window");
+            self.plant
+                .step(&self.start_estimate, &dropped.u, theta, &mut x_next, &mut y)
+                .map_err(|e| e.context("MHE: moving the arrival prior"))?;
+            std::mem::swap(&mut self.start_estimate, &mut x_next);
+            self.prior.clone_from(&self.start_estimate);
+        }
+        Ok(())
+    }
+
+    /// Solves the window problem. `theta` is the parameter vector the model runs with (and, in the
+    /// coupled mode, θ̄ and the starting guess; the estimate is written back into it). Returns how
+    /// the solve ended; the state estimate is [`Mhe::state_estimate`].
+    pub fn estimate(&mut self, theta: &mut [f64]) -> Result<SolveInfo> {
+        let start = Instant::now();
+        let Dims { nx, ntheta, .. } = self.dims;
+        check_vector("MHE: theta", theta, ntheta)?;
+        if self.records.is_empty() {
+            return Err(Error::InvalidArgument(
+                "MHE: no records yet: push at least one before estimating".into(),
+            ));
+        }
+        self.slide(theta)?;
+        let coupled = self.options.estimate_theta && ntheta > 0;
+        let mut start_point = self.start_estimate.clone();
+        clamp_into(&mut start_point, &self.state_lower, &self.state_upper);
+        let (mut lower, mut upper) = (self.state_lower.clone(), self.state_upper.clone());
+        if coupled {
+            start_point.extend_from_slice(theta);
+            let n = start_point.len();
+            lower.extend_from_slice(&self.theta_lower);
+            upper.extend_from_slice(&self.theta_upper);
+            clamp_into(
+                &mut start_point[nx..n],
+                &self.theta_lower,
+                &self.theta_upper,
+            );
+        }
+        let deadline = Deadline::after(start, self.options.time_limit_s);
+        let u_seq: Vec<f64> = self.records.iter().flat_map(|r| r.u.clone()).collect();
+        let (solver, max_iterations, tolerance) = (
+            self.options.solver,
+            self.options.max_iterations,
+            self.options.tolerance,
+        );
+        let mut problem = WindowProblem {
+            mhe: self,
+            u_seq,
+            theta_bar: theta.to_vec(),
+            coupled,
+            loss_evaluations: 0,
+            gradient_evaluations: 0,
+            has_jvp: None,
+        };
+        let solution: Solution = match solver {
+            MheSolver::LevenbergMarquardt => levenberg_marquardt(
+                &mut problem,
+                &start_point,
+                &LevenbergMarquardtOptions {
+                    lower,
+                    upper,
+                    max_iterations,
+                    tolerance,
+                    deadline,
+                },
+            )?,
+            MheSolver::Lbfgsb => {
+                let options = LbfgsbOptions {
+                    max_iterations,
+                    gradient_tolerance: tolerance,
+                    deadline,
+                    ..LbfgsbOptions::default()
+                };
+                lbfgsb(
+                    &mut problem,
+                    &mut BoxBounds::new(lower, upper),
+                    &start_point,
+                    &options,
+                )?
+            }
+        };
+        let (loss_evaluations, gradient_evaluations) =
+            (problem.loss_evaluations, problem.gradient_evaluations);
+        let u_seq = std::mem::take(&mut problem.u_seq);
+        let z = &solution.x[..nx];
+        let theta_hat: Vec<f64> = if coupled {
+            solution.x[nx..].to_vec()
+        } else {
+            theta.to_vec()
+        };
+        let trajectory = rollout(self.plant.as_mut(), z, &u_seq, &theta_hat)
+            .map_err(|e| e.context("MHE: the estimate's rollout"))?;
+        if let Some(i) = trajectory.x_final.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Numerical(format!(
+                "MHE: the estimated state x̂[{i}] is {}",
+                trajectory.x_final[i]
+            )));
+        }
+        self.start_estimate = z.to_vec();
+        self.estimate = trajectory.x_final;
+        theta.copy_from_slice(&theta_hat);
+        self.theta_estimate = theta_hat;
+        self.history = solution.history;
+        let info = SolveInfo {
+            status: SolveStatus::from(solution.termination),
+            iterations: solution.iterations,
+            loss_evaluations,
+            gradient_evaluations,
+            final_loss: solution.loss,
+            optimality: solution.optimality,
+            solve_time_s: start.elapsed().as_secs_f64(),
+        };
+        self.info = Some(info.clone());
+        Ok(info)
+    }
+
+    /// x̂_{t|t}: the state after the last record, from the last solve (the prior before any).
+    pub fn state_estimate(&self) -> &[f64] {
+        &self.estimate
+    }
+
+    /// ẑ: the estimate of the window's first state.
+    pub fn window_start_estimate(&self) -> &[f64] {
+        &self.start_estimate
+    }
+
+    /// The prior x̄ of the current window's first state.
+    pub fn arrival_prior(&self) -> &[f64] {
+        &self.prior
+    }
+
+    /// θ̂ of the last solve (the θ it ran with, when not coupled).
+    pub fn theta_estimate(&self) -> &[f64] {
+        &self.theta_estimate
+    }
+
+    /// J at every iteration of the last solve.
+    pub fn loss_history(&self) -> &[f64] {
+        &self.history
+    }
+
+    pub fn last_info(&self) -> Option<&SolveInfo> {
+        self.info.as_ref()
+    }
+}
+
+fn check_options(options: &MheOptions, dims: Dims) -> Result<()> {
+    if options.window == 0 || options.window > MAX_WINDOW {
+        return Err(Error::InvalidArgument(format!(
+            "MHE: window must be between 1 and {MAX_WINDOW} records, got {}",
+            options.window
+        )));
+    }
+    if options.max_iterations == 0 {
+        return Err(Error::InvalidArgument(
+            "MHE: max_iterations must be at least 1".into(),
+        ));
+    }
+    for (name, v) in [
+        ("tolerance", options.tolerance),
+        ("arrival_weight", options.arrival_weight),
+        ("theta_weight", options.theta_weight),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "MHE: {name} must be finite and ≥ 0, got {v}"
+            )));
+        }
+    }
+    if options.estimate_theta && dims.ntheta == 0 {
+        return Err(Error::InvalidArgument(
+            "MHE: estimate_theta needs a plant with parameters (ntheta = 0)".into(),
+        ));
+    }
+    validate_time_limit("MHE", options.time_limit_s)
+}
+
+/// One weight for all, or one per entry; each finite and ≥ 0.
+fn broadcast(what: &str, weights: &[f64], n: usize) -> Result<Vec<f64>> {
+    let weights = match weights.len() {
+        1 => vec![weights[0]; n],
+        len if len == n => weights.to_vec(),
+        len => {
+            return Err(Error::LengthMismatch(format!(
+                "{what}: has {len} values, expected 1 or {n}"
+            )))
+        }
+    };
+    if let Some(i) = weights.iter().position(|w| !(w.is_finite() && *w >= 0.0)) {
+        return Err(Error::InvalidArgument(format!(
+            "{what}[{i}] must be finite and ≥ 0, got {}",
+            weights[i]
+        )));
+    }
+    Ok(weights)
+}
+
+fn check_bounds(
+    what: &str,
+    lower: &[f64],
+    upper: &[f64],
+    n: usize,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    check_len(&format!("{what}: lower"), lower, n)?;
+    check_len(&format!("{what}: upper"), upper, n)?;
+    for i in 0..n {
+        if lower[i].is_nan() || upper[i].is_nan() || lower[i] > upper[i] {
+            return Err(Error::InvalidArgument(format!(
+                "{what}: entry {i} has lower {} > upper {} (or NaN)",
+                lower[i], upper[i]
+            )));
+        }
+    }
+    Ok((lower.to_vec(), upper.to_vec()))
+}
+
+fn clamp_into(x: &mut [f64], lower: &[f64], upper: &[f64]) {
+    for ((v, &l), &u) in x.iter_mut().zip(lower).zip(upper) {
+        *v = v.clamp(l, u);
+    }
+}
+
+/// The window problem over the decision vector [z (nx) | θ (ntheta), coupled only].
+struct WindowProblem<'a> {
+    mhe: &'a mut Mhe,
+    u_seq: Vec<f64>,
+    theta_bar: Vec<f64>,
+    coupled: bool,
+    loss_evaluations: usize,
+    gradient_evaluations: usize,
+    /// Whether the plant has a forward-mode rule (found out on first use).
+    has_jvp: Option<bool>,
+}
+
+impl WindowProblem<'_> {
+    fn split<'v>(&'v self, v: &'v [f64]) -> (&'v [f64], &'v [f64]) {
+        let nx = self.mhe.dims.nx;
+        if self.coupled {
+            (&v[..nx], &v[nx..])
+        } else {
+            (v, &self.theta_bar)
+        }
+    }
+
+    /// ŷ over the window from (z, θ).
+    fn predict(&mut self, v: &[f64]) -> Result<Vec<f64>> {
+        let (z, theta) = self.split(v);
+        let (z, theta) = (z.to_vec(), theta.to_vec());
+        self.loss_evaluations += 1;
+        let trajectory = rollout(self.mhe.plant.as_mut(), &z, &self.u_seq, &theta)?;
+        Ok(trajectory.y)
+    }
+
+    /// Weighted residuals [√P (z − x̄) | √R (ŷ − y) for valid readings | √λ (θ − θ̄)].
+    fn residuals_of(&self, v: &[f64], y_hat: &[f64]) -> Vec<f64> {
+        let mhe = &*self.mhe;
+        let (z, theta) = self.split(v);
+        let ny = mhe.dims.ny;
+        let mut r = Vec::with_capacity(z.len() + y_hat.len() + theta.len());
+        for i in 0..z.len() {
+            r.push(mhe.arrival_weights[i].sqrt() * (z[i] - mhe.prior[i]));
+        }
+        for (k, record) in mhe.records.iter().enumerate() {
+            for j in 0..ny {
+                r.push(if record.valid[j] {
+                    mhe.output_weights[j].sqrt() * (y_hat[k * ny + j] - record.y[j])
+                } else {
+                    0.0
+                });
+            }
+        }
+        if self.coupled {
+            let s = mhe.options.theta_weight.sqrt();
+            for (t, b) in theta.iter().zip(&self.theta_bar) {
+                r.push(s * (t - b));
+            }
+        }
+        r
+    }
+
+    /// √R_j for a valid reading (k, j), 0 for a masked one.
+    fn reading_weight(&self, k: usize, j: usize) -> f64 {
+        if self.mhe.records[k].valid[j] {
+            self.mhe.output_weights[j].sqrt()
+        } else {
+            0.0
+        }
+    }
+}
+
+impl LeastSquares for WindowProblem<'_> {
+    fn residuals(&mut self, v: &[f64]) -> Result<Vec<f64>> {
+        let y_hat = self.predict(v)?;
+        Ok(self.residuals_of(v, &y_hat))
+    }
+
+    /// J = ∂r/∂v: the prior rows are diagonal; the reading rows are ∂ŷ/∂(z, θ), assembled column
+    /// by column from JVPs when the decision vector is shorter than the readings (and the plant
+    /// has a forward rule), row by row from VJPs otherwise.
+    fn jacobian(&mut self, v: &[f64]) -> Result<DMatrix<f64>> {
+        let Dims { nx, ny, .. } = self.mhe.dims;
+        let records = self.mhe.records.len();
+        let readings = records * ny;
+        let n = v.len();
+        let theta_rows = if self.coupled { n - nx } else { 0 };
+        let mut jac = DMatrix::<f64>::zeros(nx + readings + theta_rows, n);
+        for i in 0..nx {
+            jac[(i, i)] = self.mhe.arrival_weights[i].sqrt();
+        }
+        if self.coupled {
+            let s = self.mhe.options.theta_weight.sqrt();
+            for i in 0..theta_rows {
+                jac[(nx + readings + i, nx + i)] = s;
+            }
+        }
+        let (z, theta) = self.split(v);
+        let (z, theta) = (z.to_vec(), theta.to_vec());
+        let plant = self.mhe.plant.as_mut();
+        let ntheta = theta.len();
+        let mut columns_done = false;
+        if n <= readings && self.has_jvp != Some(false) {
+            let zeros_u = vec![0.0; self.u_seq.len()];
+            for c in 0..n {
+                let (mut z_dot, mut theta_dot) = (vec![0.0; nx], vec![0.0; ntheta]);
+                if c < nx {
+                    z_dot[c] = 1.0;
+                } else {
+                    theta_dot[c - nx] = 1.0;
+                }
+                match rollout_jvp(plant, &z, &self.u_seq, &theta, &z_dot, &zeros_u, &theta_dot) {
+                    Ok(t) => {
+                        self.has_jvp = Some(true);
+                        for k in 0..records {
+                            for j in 0..ny {
+                                jac[(nx + k * ny + j, c)] = t.y[k * ny + j];
+                            }
+                        }
+                    }
+                    Err(Error::Unsupported(_)) if c == 0 => {
+                        self.has_jvp = Some(false);
+                        break;
+                    }
+                    Err(e) => return Err(e),
+                }
+                if c + 1 == n {
+                    columns_done = true;
+                }
+            }
+        }
+        if columns_done {
+            for k in 0..records {
+                for j in 0..ny {
+                    let w = self.reading_weight(k, j);
+                    for c in 0..n {
+                        jac[(nx + k * ny + j, c)] *= w;
+                    }
+                }
+            }
+        } else {
+            let mut y_bar = vec![0.0; readings];
+            for k in 0..records {
+                for j in 0..ny {
+                    let w = self.reading_weight(k, j);
+                    if w == 0.0 {
+                        continue;
+                    }
+                    y_bar.fill(0.0);
+                    y_bar[k * ny + j] = 1.0;
+                    let plant = self.mhe.plant.as_mut();
+                    // Outputs before record k do not depend on later inputs: rolling out k + 1
+                    // steps is enough for this row.
+                    let steps = (k + 1) * self.mhe.dims.nu;
+                    let g = rollout_vjp(
+                        plant,
+                        &z,
+                        &self.u_seq[..steps],
+                        &theta,
+                        &y_bar[..(k + 1) * ny],
+                        None,
+                        self.mhe.options.memory_budget,
+                    )?;
+                    self.gradient_evaluations += 1;
+                    for c in 0..nx {
+                        jac[(nx + k * ny + j, c)] = w * g.x0_bar[c];
+                    }
+                    if self.coupled {
+                        for c in 0..ntheta {
+                            jac[(nx + k * ny + j, nx + c)] = w * g.theta_bar[c];
+                        }
+                    }
+                }
+            }
+        }
+        Ok(jac)
+    }
+}
+
+impl Problem for WindowProblem<'_> {
+    fn loss(&mut self, v: &[f64]) -> Result<f64> {
+        let r = LeastSquares::residuals(self, v)?;
+        Ok(r.iter().map(|x| x * x).sum())
+    }
+
+    /// ∇J = 2 Jᵀ r, with the reading part from one VJP of the window's rollout.
+    fn loss_and_gradient(&mut self, v: &[f64], gradient: &mut [f64]) -> Result<f64> {
+        let y_hat = self.predict(v)?;
+        let r = self.residuals_of(v, &y_hat);
+        let Dims { nx, ny, .. } = self.mhe.dims;
+        let records = self.mhe.records.len();
+        let mut y_bar = vec![0.0; records * ny];
+        for k in 0..records {
+            for j in 0..ny {
+                let w = self.reading_weight(k, j);
+                y_bar[k * ny + j] = 2.0 * w * r[nx + k * ny + j];
+            }
+        }
+        let (z, theta) = self.split(v);
+        let (z, theta) = (z.to_vec(), theta.to_vec());
+        let g = rollout_vjp(
+            self.mhe.plant.as_mut(),
+            &z,
+            &self.u_seq,
+            &theta,
+            &y_bar,
+            None,
+            self.mhe.options.memory_budget,
+        )?;
+        self.gradient_evaluations += 1;
+        for i in 0..nx {
+            gradient[i] = 2.0 * self.mhe.arrival_weights[i].sqrt() * r[i] + g.x0_bar[i];
+        }
+        if self.coupled {
+            let s = self.mhe.options.theta_weight.sqrt();
+            let offset = nx + records * ny;
+            for i in 0..theta.len() {
+                gradient[nx + i] = 2.0 * s * r[offset + i] + g.theta_bar[i];
+            }
+        }
+        Ok(r.iter().map(|x| x * x).sum())
+    }
+}
