@@ -27,6 +27,7 @@ use nalgebra::{SMatrix, SVector};
 
 use super::lattice::{Lattice, Quantity};
 use super::{Map7, Vec7};
+use crate::core::point_cache::PointCache;
 use crate::error::{Error, Result};
 
 /// An affine map on one plane.
@@ -358,63 +359,29 @@ struct Readout {
     quantity: Quantity,
 }
 
-/// Which (u, θ) each frame holds.
-#[derive(Debug, Clone)]
-struct FrameKeys {
-    len: usize,
-    bits: Vec<u64>,
-    valid: [bool; FRAMES],
-    next: usize,
-}
-
 /// How many distinct value sets of one variable element have their map blocks kept.
 pub const MEMO: usize = 16;
 
-/// A variable element's map blocks (and, once a VJP asked for them, its derivative blocks) for
-/// the last [`MEMO`] distinct values of its varied keys, keyed by their exact bits. An estimator
-/// re-evaluates the same records (same u) at a new θ every iteration: the magnet maps are then
-/// reused and only the beam is propagated again.
+/// A variable element's map blocks and, once a VJP asked for them, its derivative blocks (one
+/// per varied key), for one value set of its varied keys.
 #[derive(Debug, Clone)]
-struct SlotMemo<const NA: usize, const NB: usize> {
-    keys: usize,
-    /// The bits of each entry's first value, scanned first (contiguous, cheap to compare).
-    first: [u64; MEMO],
-    bits: Vec<u64>,
-    valid: [bool; MEMO],
-    maps: Vec<(Affine<NA>, Affine<NB>)>,
-    /// MEMO × keys.
+struct SlotMaps<const NA: usize, const NB: usize> {
+    map: (Affine<NA>, Affine<NB>),
     derivatives: Vec<(Affine<NA>, Affine<NB>)>,
-    has_derivatives: [bool; MEMO],
-    next: usize,
+    has_derivatives: bool,
 }
 
-impl<const NA: usize, const NB: usize> SlotMemo<NA, NB> {
-    fn new(keys: usize) -> Self {
-        SlotMemo {
-            keys,
-            first: [0; MEMO],
-            bits: vec![0; MEMO * keys],
-            valid: [false; MEMO],
-            maps: vec![(Affine::zeros(), Affine::zeros()); MEMO],
-            derivatives: vec![(Affine::zeros(), Affine::zeros()); MEMO * keys],
-            has_derivatives: [false; MEMO],
-            next: 0,
-        }
-    }
+/// The last [`MEMO`] distinct value sets of one variable element, keyed by their exact bits. An
+/// estimator re-evaluates the same records (same u) at a new θ every iteration: the magnet maps
+/// are then reused and only the beam is propagated again.
+type SlotMemo<const NA: usize, const NB: usize> = PointCache<SlotMaps<NA, NB>>;
 
-    fn holds(&self, e: usize, values: &[f64]) -> bool {
-        let n = self.keys;
-        self.valid[e]
-            && self.bits[e * n..(e + 1) * n]
-                .iter()
-                .zip(values)
-                .all(|(b, v)| *b == v.to_bits())
-    }
-
-    fn find(&self, values: &[f64]) -> Option<usize> {
-        let first = values[0].to_bits();
-        (0..MEMO).find(|&e| self.first[e] == first && self.holds(e, values))
-    }
+fn slot_memo<const NA: usize, const NB: usize>(keys: usize) -> SlotMemo<NA, NB> {
+    PointCache::new(MEMO, keys, || SlotMaps {
+        map: (Affine::zeros(), Affine::zeros()),
+        derivatives: vec![(Affine::zeros(), Affine::zeros()); keys],
+        has_derivatives: false,
+    })
 }
 
 /// The stage list and its two planes (NB = 0 when the planes are coupled into one).
@@ -426,7 +393,8 @@ pub struct Engine<const NA: usize, const NB: usize> {
     readouts: Vec<Readout>,
     /// Measurement indices read at each state.
     reads_at: Vec<Vec<usize>>,
-    frames: FrameKeys,
+    /// Which (u, θ) each frame holds (the frame's states live in the planes).
+    frames: PointCache<()>,
     memos: Vec<SlotMemo<NA, NB>>,
     /// The memo entry each frame's variable maps came from (frame-major).
     frame_entries: Vec<usize>,
@@ -454,13 +422,8 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             b: Plane::new(idx_b),
             readouts: vec![],
             reads_at: vec![],
-            frames: FrameKeys {
-                len: key_len,
-                bits: vec![0; FRAMES * key_len],
-                valid: [false; FRAMES],
-                next: 0,
-            },
-            memos: slot_keys.iter().map(|&k| SlotMemo::new(k)).collect(),
+            frames: PointCache::new(FRAMES, key_len, || ()),
+            memos: slot_keys.iter().map(|&k| slot_memo(k)).collect(),
             frame_entries: vec![0; FRAMES * slots],
             track_mu: lattice
                 .measurements
@@ -565,34 +528,17 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
 
     /// The frame holding exactly this (u, θ), if any.
     pub fn find(&self, key: &[f64]) -> Option<usize> {
-        let len = self.frames.len;
-        (0..FRAMES).find(|&f| {
-            self.frames.valid[f]
-                && self.frames.bits[f * len..(f + 1) * len]
-                    .iter()
-                    .zip(key)
-                    .all(|(b, k)| *b == k.to_bits())
-        })
+        self.frames.find(&[key])
     }
 
     /// The next frame to fill (round robin); invalid until [`Engine::commit`].
     pub fn claim(&mut self) -> usize {
-        let f = self.frames.next;
-        self.frames.next = (f + 1) % FRAMES;
-        self.frames.valid[f] = false;
-        f
+        self.frames.claim()
     }
 
     /// Marks `frame` as holding the forward pass at `key`.
     pub fn commit(&mut self, frame: usize, key: &[f64]) {
-        let len = self.frames.len;
-        for (b, k) in self.frames.bits[frame * len..(frame + 1) * len]
-            .iter_mut()
-            .zip(key)
-        {
-            *b = k.to_bits();
-        }
-        self.frames.valid[frame] = true;
+        self.frames.commit(frame, &[key]);
     }
 
     pub fn load_beam(&mut self, frame: usize, mu7: &Vec7, cov7: &Map7) {
@@ -618,28 +564,23 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         build: impl FnOnce() -> Map7,
     ) -> usize {
         let memo = &mut self.memos[slot];
-        let entry = match memo.find(values) {
+        let entry = match memo.find(&[values]) {
             Some(e) => e,
             None => {
-                let e = memo.next;
-                memo.next = (e + 1) % MEMO;
+                let e = memo.claim();
                 let r = build();
                 debug_assert!(p_is_invariant(&r), "a first-order map changed p: {r}");
-                memo.maps[e] = (
+                let maps = memo.value_mut(e);
+                maps.map = (
                     Affine::extract(&r, &self.a.idx),
                     Affine::extract(&r, &self.b.idx),
                 );
-                let n = memo.keys;
-                for (b, v) in memo.bits[e * n..(e + 1) * n].iter_mut().zip(values) {
-                    *b = v.to_bits();
-                }
-                memo.first[e] = values[0].to_bits();
-                memo.valid[e] = true;
-                memo.has_derivatives[e] = false;
+                maps.has_derivatives = false;
+                memo.commit(e, &[values]);
                 e
             }
         };
-        let (ma, mb) = memo.maps[entry];
+        let (ma, mb) = memo.value(entry).map;
         let (sa, sb) = (self.a.slots, self.b.slots);
         self.a.variable[frame * sa + slot] = ma;
         self.b.variable[frame * sb + slot] = mb;
@@ -660,27 +601,23 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     ) {
         // The entry this frame's map came from, if it still holds these values.
         let hint = self.frame_entries[frame * self.a.slots + slot];
-        let memo_entry = if self.memos[slot].holds(hint, values) {
+        let memo = &mut self.memos[slot];
+        let memo_entry = if memo.holds(hint, &[values]) {
             Some(hint)
         } else {
-            self.memos[slot].find(values)
+            memo.find(&[values])
         };
         if let Some(e) = memo_entry {
-            if !self.memos[slot].has_derivatives[e] {
-                let n = self.memos[slot].keys;
-                for k in 0..n {
+            let (idx_a, idx_b) = (&self.a.idx, &self.b.idx);
+            let maps = memo.value_mut(e);
+            if !maps.has_derivatives {
+                for (k, blocks) in maps.derivatives.iter_mut().enumerate() {
                     let d = derivative(k);
-                    self.memos[slot].derivatives[e * n + k] = (
-                        Affine::extract(&d, &self.a.idx),
-                        Affine::extract(&d, &self.b.idx),
-                    );
+                    *blocks = (Affine::extract(&d, idx_a), Affine::extract(&d, idx_b));
                 }
-                self.memos[slot].has_derivatives[e] = true;
+                maps.has_derivatives = true;
             }
-            let memo = &self.memos[slot];
-            let n = memo.keys;
-            for (k, o) in out.iter_mut().enumerate().take(n) {
-                let (da, db) = &memo.derivatives[e * n + k];
+            for (o, (da, db)) in out.iter_mut().zip(&maps.derivatives) {
                 *o = self.a.slot_dot_blocks(slot, da) + self.b.slot_dot_blocks(slot, db);
             }
         } else {

@@ -4,4 +4,5 @@
 pub mod checkpoint;
 pub mod config;
 pub mod plant;
+pub mod point_cache;
 pub mod rollout;

@@ -17,6 +17,7 @@ use serde_json::Value;
 
 use crate::core::checkpoint::{first_pass_checkpoints, MemoryBudget, SweepStats};
 use crate::core::plant::{Dims, Plant, Progress};
+use crate::core::point_cache::PointCache;
 use crate::error::{check_vector, Error, Result};
 
 use super::config::SwimmerConfig;
@@ -45,42 +46,12 @@ pub struct SwimmerPlant {
     memo: ForwardMemo,
 }
 
-/// The first-pass checkpoints of the last [`Plant::step`] and the point they belong to. Every
-/// optimiser asks for the gradient right after evaluating the loss at the same (x, u, θ); the
-/// gradient then starts from these states instead of re-running the forward pass (≈ 1/4 of its
-/// cost). A step at any other point, or a changed budget, makes it stale; a gradient at a
-/// different point just runs its own first pass.
-#[derive(Default)]
-struct ForwardMemo {
-    point: Option<MemoPoint>,
-    states: Vec<SolverState<f64>>,
-}
-
-/// (x, u, θ, budget) of the memo's forward step.
-type MemoPoint = (Vec<f64>, Vec<f64>, Vec<f64>, MemoryBudget);
-
-impl ForwardMemo {
-    fn matches(&self, x: &[f64], u: &[f64], theta: &[f64], budget: MemoryBudget) -> bool {
-        // Bitwise: the checkpoints are only exact for exactly this point.
-        let same = |a: &[f64], b: &[f64]| {
-            a.len() == b.len() && a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits())
-        };
-        matches!(&self.point, Some((px, pu, pt, pb))
-            if *pb == budget && same(px, x) && same(pu, u) && same(pt, theta))
-    }
-
-    fn set_point(&mut self, x: &[f64], u: &[f64], theta: &[f64], budget: MemoryBudget) {
-        let (mut px, mut pu, mut pt) = match self.point.take() {
-            Some((px, pu, pt, _)) => (px, pu, pt),
-            None => Default::default(),
-        };
-        for (target, source) in [(&mut px, x), (&mut pu, u), (&mut pt, theta)] {
-            target.clear();
-            target.extend_from_slice(source);
-        }
-        self.point = Some((px, pu, pt, budget));
-    }
-}
+/// The first-pass checkpoints of the last [`Plant::step`], keyed by its exact (x, u, θ). Every
+/// optimiser asks for the gradient right after evaluating the loss at the same point; the gradient
+/// then starts from these states instead of re-running the forward pass (≈ 1/4 of its cost). A
+/// step at any other point, or a changed budget, makes it stale; a gradient at a different point
+/// just runs its own first pass. One entry: a 256² state is megabytes.
+type ForwardMemo = PointCache<Vec<SolverState<f64>>>;
 
 impl SwimmerPlant {
     pub fn from_config(value: &Value) -> Result<SwimmerPlant> {
@@ -98,6 +69,11 @@ impl SwimmerPlant {
     fn with_pool(config: Arc<SwimmerConfig>, pool: Arc<rayon::ThreadPool>) -> SwimmerPlant {
         let solver_config = Arc::new(config.solver.clone());
         let grid = solver_config.grid;
+        // The memo's key is (x, u, θ): nx + nu + ntheta values (see `dims`).
+        let memo_key_len = 3 * grid.cells()
+            + STATE_SCALARS
+            + solver_config.gait.inputs()
+            + config.parameters.len();
         let solver = pool.install(|| Solver::new(Arc::clone(&solver_config), &config.rheology));
         SwimmerPlant {
             solver,
@@ -107,7 +83,7 @@ impl SwimmerPlant {
             progress: None,
             budget: MemoryBudget::Auto,
             last_sweep: SweepStats::default(),
-            memo: ForwardMemo::default(),
+            memo: ForwardMemo::new(1, memo_key_len, Vec::new),
             config,
             solver_config,
             pool,
@@ -133,6 +109,10 @@ impl SwimmerPlant {
 
     /// How many solver states the internal reverse sweep may hold (default: ≈ 2√steps).
     pub fn set_memory_budget(&mut self, budget: MemoryBudget) {
+        // The kept checkpoints were placed for the old budget.
+        if budget != self.budget {
+            self.memo.clear();
+        }
         self.budget = budget;
     }
 
@@ -343,16 +323,16 @@ impl Plant for SwimmerPlant {
         let controls = self.controls(u, theta, psi_end, state.time);
         let plan = self.plan();
         let keep = first_pass_checkpoints(plan.steps, self.budget)?;
-        self.memo.point = None;
+        let entry = self.memo.claim();
         let (solver, scratch, progress) = (&mut self.solver, &mut self.scratch, &self.progress);
-        let kept = &mut self.memo.states;
+        let kept = self.memo.value_mut(entry);
         let means = self.pool.install(|| {
             run_keeping(
                 solver, &mut state, scratch, &controls, plan, progress, &keep, kept,
             )
         });
         if means.is_ok() {
-            self.memo.set_point(x, u, theta, self.budget);
+            self.memo.commit(entry, &[x, u, theta]);
         }
         let result = means.map(|means| {
             y[0] = self.solver_config.background_velocity * means.fx;
@@ -401,12 +381,10 @@ impl Plant for SwimmerPlant {
             p_osc: y_bar[1],
         };
         let plan = self.plan();
-        let checkpoints = if self.memo.matches(x, u, theta, self.budget) {
-            self.memo.point = None;
-            Some(std::mem::take(&mut self.memo.states))
-        } else {
-            None
-        };
+        let checkpoints = self.memo.find(&[x, u, theta]).map(|entry| {
+            self.memo.invalidate(entry);
+            std::mem::take(self.memo.value_mut(entry))
+        });
         let (solver, budget, progress) = (&mut self.solver, self.budget, &self.progress);
         let (mut adjoint0, controls_bar, stats) = self.pool.install(|| {
             run_vjp(
