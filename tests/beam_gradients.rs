@@ -661,9 +661,10 @@ fn a_vjp_served_from_a_kept_frame_equals_a_fresh_one() {
 
 #[test]
 fn magnet_maps_reused_across_theta_give_the_results_of_a_fresh_plant() {
-    // The estimator pattern: the same inputs at a new θ every time. The element maps and their
-    // derivatives come from the per-element memo; outputs and gradients must equal those of a
-    // plant that never saw the earlier points, bit for bit.
+    // The estimator pattern: the same inputs at a new θ every time. The second θ's propagation
+    // reuses the element maps from the per-element memo and, the inputs being seen again, keeps
+    // the record's linearisation; from then on the plant evaluates that, equal to a fresh
+    // plant's propagation to rounding (see `linearised_records_match_the_propagation`).
     let case = random_case(51, false);
     let mut reused = BeamlinePlant::from_config(&case.config).unwrap();
     let dims = reused.dims();
@@ -681,11 +682,134 @@ fn magnet_maps_reused_across_theta_give_the_results_of_a_fresh_plant() {
             .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut a_u, &mut a_t)
             .unwrap();
         let mut fresh = BeamlinePlant::from_config(&case.config).unwrap();
-        assert_eq!(y, eval(&mut fresh, &u, &theta), "k = {k}");
         let (mut b_u, mut b_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+        let y_fresh = eval(&mut fresh, &u, &theta);
         fresh
             .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut b_u, &mut b_t)
             .unwrap();
-        assert_eq!((a_u, a_t), (b_u, b_t), "k = {k}");
+        if k == 0 {
+            assert_eq!(reused.linearised_records(), 0, "k = {k}");
+            assert_eq!(y, y_fresh, "k = {k}");
+            assert_eq!((&a_u, &a_t), (&b_u, &b_t), "k = {k}");
+        } else {
+            assert_eq!(reused.linearised_records(), 1, "k = {k}");
+            assert_close(&y, &y_fresh, &format!("k = {k}: y"));
+            assert_close(&a_u, &b_u, &format!("k = {k}: u_bar"));
+            assert_close(&a_t, &b_t, &format!("k = {k}: theta_bar"));
+        }
+    }
+}
+
+/// Relative agreement of two results computed with differently associated products: 1e-13 of
+/// the largest entry (a few hundred roundings of the ≈ 30 stages' products, with margin).
+fn assert_close(a: &[f64], b: &[f64], what: &str) {
+    let scale = max_abs(b).max(f64::MIN_POSITIVE);
+    let worst = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() / scale)
+        .fold(0.0f64, f64::max);
+    assert!(
+        worst <= 1e-13,
+        "{what}: relative difference {worst:.3e}\n{a:?}\n{b:?}"
+    );
+}
+
+/// The case with some element keys moved to θ and some beam keys to u (inputs and parameters
+/// mixed), and the positions in u and θ of the beam keys.
+fn mixed(case: &Case) -> (Value, Vec<bool>, Vec<bool>) {
+    let mut config = case.config.clone();
+    let take = |v: &Value| -> Vec<String> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s.as_str().unwrap().to_string())
+            .collect()
+    };
+    let (inputs, parameters) = (take(&config["inputs"]), take(&config["parameters"]));
+    let (mut new_inputs, mut new_parameters) = (vec![], vec![]);
+    for (i, p) in inputs.into_iter().enumerate() {
+        if i % 3 == 1 {
+            new_parameters.push(p);
+        } else {
+            new_inputs.push(p);
+        }
+    }
+    for (i, p) in parameters.into_iter().enumerate() {
+        if i % 3 == 2 {
+            new_inputs.push(p);
+        } else {
+            new_parameters.push(p);
+        }
+    }
+    let is_beam = |list: &[String]| list.iter().map(|p| p.starts_with("beam.")).collect();
+    let (beam_u, beam_theta) = (is_beam(&new_inputs), is_beam(&new_parameters));
+    config["inputs"] = json!(new_inputs);
+    config["parameters"] = json!(new_parameters);
+    (config, beam_u, beam_theta)
+}
+
+#[test]
+fn linearised_records_match_the_propagation() {
+    // Random lattices (decoupled and coupled planes), inputs and parameters mixed: a record seen
+    // with two beams is linearised, and at further beams its outputs and VJP (every element and
+    // beam key) equal a fresh plant's propagation to rounding. Moving an element key in θ is a
+    // different record: served by the propagation, and equal to it.
+    for seed in 0..8u64 {
+        for coupled in [false, true] {
+            let case = random_case(300 + seed, coupled);
+            let (config, beam_u, beam_theta) = mixed(&case);
+            let mut plant = BeamlinePlant::from_config(&config).unwrap();
+            let dims = plant.dims();
+            let u0 = plant.nominal_input();
+            let theta0 = plant.nominal_theta();
+            // Only the beam keys move between the record's evaluations.
+            let at = |k: usize| {
+                let f = 1.0 + 0.01 * k as f64;
+                let u: Vec<f64> = u0
+                    .iter()
+                    .zip(&beam_u)
+                    .map(|(v, b)| if *b { v * f } else { *v })
+                    .collect();
+                let t: Vec<f64> = theta0
+                    .iter()
+                    .zip(&beam_theta)
+                    .map(|(v, b)| if *b { v * f } else { *v })
+                    .collect();
+                (u, t)
+            };
+            let y_bar: Vec<f64> = (0..dims.ny).map(|i| (i as f64 * 0.53).sin()).collect();
+            let label = format!("seed {} coupled {coupled}", 300 + seed);
+            let mut points = vec![];
+            for k in 0..5 {
+                points.push(at(k));
+            }
+            // θ with an element key moved (when θ has one): not the record's element values.
+            if let Some(i) = beam_theta.iter().position(|b| !b) {
+                let (u, mut t) = at(6);
+                t[i] *= 1.0 + 1e-3;
+                points.push((u, t));
+            }
+            for (k, (u, theta)) in points.iter().enumerate() {
+                let y = eval(&mut plant, u, theta);
+                let (mut a_u, mut a_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+                plant
+                    .step_vjp(&[], u, theta, &[], &y_bar, &mut [], &mut a_u, &mut a_t)
+                    .unwrap();
+                if k >= 2 {
+                    assert!(plant.linearised_records() >= 1, "{label}: no record kept");
+                }
+                let mut fresh = BeamlinePlant::from_config(&config).unwrap();
+                let y_fresh = eval(&mut fresh, u, theta);
+                let (mut b_u, mut b_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+                fresh
+                    .step_vjp(&[], u, theta, &[], &y_bar, &mut [], &mut b_u, &mut b_t)
+                    .unwrap();
+                assert_eq!(fresh.linearised_records(), 0);
+                assert_close(&y, &y_fresh, &format!("{label} point {k}: y"));
+                assert_close(&a_u, &b_u, &format!("{label} point {k}: u_bar"));
+                assert_close(&a_t, &b_t, &format!("{label} point {k}: theta_bar"));
+            }
+        }
     }
 }

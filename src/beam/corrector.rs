@@ -3,7 +3,7 @@
 //! is Cheetah's convention. A kick moves mu only.
 
 use super::drift::{drift_map, drift_map_length_derivative};
-use super::element::{read_length, Key, Optics};
+use super::optics::{key_table, read_length, Key, Optics};
 use super::species::Relativistic;
 use super::Map7;
 use crate::core::config::ConfigObject;
@@ -63,23 +63,10 @@ pub fn corrector_map_derivative(c: &Corrector, rel: &Relativistic, key: Key) -> 
 }
 
 impl Optics for Corrector {
-    fn keys(&self) -> &'static [Key] {
-        &[Key::Length, Key::Angle]
-    }
-    fn get(&self, key: Key) -> f64 {
-        match key {
-            Key::Length => self.length,
-            Key::Angle => self.angle,
-            other => unreachable!("a corrector has no key {}", other.name()),
-        }
-    }
-    fn set(&mut self, key: Key, value: f64) {
-        match key {
-            Key::Length => self.length = value,
-            Key::Angle => self.angle = value,
-            other => unreachable!("a corrector has no key {}", other.name()),
-        }
-    }
+    key_table!("corrector" {
+        Length => length,
+        Angle => angle,
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         corrector_map(self, rel)
     }

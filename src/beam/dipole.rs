@@ -8,7 +8,7 @@
 //! e2 + angle/2. `fint_exit`, when not given, *is* `fint` (it follows `fint` when `fint` varies).
 
 use super::body::{body_map, body_map_jvp};
-use super::element::{read_length, Key, Optics};
+use super::optics::{key_table, read_length, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{tilted, tilted_jvp, tilted_tilt_derivative};
 use super::Map7;
@@ -75,6 +75,11 @@ impl Dipole {
 
     fn fint_exit(&self) -> f64 {
         self.fint_exit.unwrap_or(self.fint)
+    }
+
+    /// Once set, `fint_exit` no longer follows `fint`.
+    fn set_fint_exit(&mut self, value: f64) {
+        self.fint_exit = Some(value);
     }
 }
 
@@ -181,47 +186,17 @@ pub fn dipole_map_derivative(d: &Dipole, rel: &Relativistic, key: Key) -> Map7 {
 }
 
 impl Optics for Dipole {
-    fn keys(&self) -> &'static [Key] {
-        &[
-            Key::Length,
-            Key::Angle,
-            Key::K1,
-            Key::E1,
-            Key::E2,
-            Key::Fint,
-            Key::FintExit,
-            Key::Gap,
-            Key::Tilt,
-        ]
-    }
-    fn get(&self, key: Key) -> f64 {
-        match key {
-            Key::Length => self.length,
-            Key::Angle => self.angle,
-            Key::K1 => self.k1,
-            Key::E1 => self.e1,
-            Key::E2 => self.e2,
-            Key::Fint => self.fint,
-            Key::FintExit => self.fint_exit(),
-            Key::Gap => self.gap,
-            Key::Tilt => self.tilt,
-            other => unreachable!("a dipole has no key {}", other.name()),
-        }
-    }
-    fn set(&mut self, key: Key, value: f64) {
-        match key {
-            Key::Length => self.length = value,
-            Key::Angle => self.angle = value,
-            Key::K1 => self.k1 = value,
-            Key::E1 => self.e1 = value,
-            Key::E2 => self.e2 = value,
-            Key::Fint => self.fint = value,
-            Key::FintExit => self.fint_exit = Some(value),
-            Key::Gap => self.gap = value,
-            Key::Tilt => self.tilt = value,
-            other => unreachable!("a dipole has no key {}", other.name()),
-        }
-    }
+    key_table!("dipole" {
+        Length => length,
+        Angle => angle,
+        K1 => k1,
+        E1 => e1,
+        E2 => e2,
+        Fint => fint,
+        FintExit => (fint_exit, set_fint_exit),
+        Gap => gap,
+        Tilt => tilt,
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         dipole_map(self, rel)
     }

@@ -1,6 +1,6 @@
 //! Drift (CONVENTIONS §3.2): x += L px, y += L py, τ += −L/(β²γ²) p.
 
-use super::element::{read_length, Key, Optics};
+use super::optics::{key_table, read_length, Key, Optics};
 use super::species::Relativistic;
 use super::Map7;
 use crate::core::config::ConfigObject;
@@ -39,15 +39,9 @@ pub fn drift_map_length_derivative(rel: &Relativistic) -> Map7 {
 }
 
 impl Optics for Drift {
-    fn keys(&self) -> &'static [Key] {
-        &[Key::Length]
-    }
-    fn get(&self, _key: Key) -> f64 {
-        self.length
-    }
-    fn set(&mut self, _key: Key, value: f64) {
-        self.length = value;
-    }
+    key_table!("drift" {
+        Length => length
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         drift_map(self.length, rel)
     }

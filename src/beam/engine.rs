@@ -23,22 +23,25 @@
 //! each variable element keeps its map and derivative blocks for its last [`MEMO`] distinct
 //! values, so an estimator that revisits the same inputs at a new θ only propagates the beam.
 
+use std::ops::Range;
+
 use nalgebra::{SMatrix, SVector};
 
 use super::lattice::{Lattice, Quantity};
+use super::records::Record;
 use super::{Map7, Vec7};
 use crate::core::point_cache::PointCache;
 use crate::error::{Error, Result};
 
 /// An affine map on one plane.
 #[derive(Debug, Clone, Copy)]
-struct Affine<const N: usize> {
-    a: SMatrix<f64, N, N>,
-    b: SVector<f64, N>,
+pub(super) struct Affine<const N: usize> {
+    pub(super) a: SMatrix<f64, N, N>,
+    pub(super) b: SVector<f64, N>,
 }
 
 impl<const N: usize> Affine<N> {
-    fn zeros() -> Self {
+    pub(super) fn zeros() -> Self {
         Affine {
             a: SMatrix::zeros(),
             b: SVector::zeros(),
@@ -46,7 +49,7 @@ impl<const N: usize> Affine<N> {
     }
 
     /// The plane's block of a 7×7 affine map.
-    fn extract(r: &Map7, idx: &[usize; N]) -> Self {
+    pub(super) fn extract(r: &Map7, idx: &[usize; N]) -> Self {
         let mut m = Affine::zeros();
         for (i, &p) in idx.iter().enumerate() {
             for (j, &q) in idx.iter().enumerate() {
@@ -60,20 +63,20 @@ impl<const N: usize> Affine<N> {
 
 /// Moments (or their cotangents / tangents) on one plane.
 #[derive(Debug, Clone, Copy)]
-struct Moments<const N: usize> {
-    mu: SVector<f64, N>,
-    cov: SMatrix<f64, N, N>,
+pub(super) struct Moments<const N: usize> {
+    pub(super) mu: SVector<f64, N>,
+    pub(super) cov: SMatrix<f64, N, N>,
 }
 
 impl<const N: usize> Moments<N> {
-    fn zeros() -> Self {
+    pub(super) fn zeros() -> Self {
         Moments {
             mu: SVector::zeros(),
             cov: SMatrix::zeros(),
         }
     }
 
-    fn extract(mu7: &Vec7, cov7: &Map7, idx: &[usize; N]) -> Self {
+    pub(super) fn extract(mu7: &Vec7, cov7: &Map7, idx: &[usize; N]) -> Self {
         let mut m = Moments::zeros();
         for (i, &p) in idx.iter().enumerate() {
             m.mu[i] = mu7[p];
@@ -85,7 +88,7 @@ impl<const N: usize> Moments<N> {
     }
 
     /// Adds this plane's part into 7-D (mu, cov).
-    fn scatter(&self, idx: &[usize; N], mu7: &mut Vec7, cov7: &mut Map7) {
+    pub(super) fn scatter(&self, idx: &[usize; N], mu7: &mut Vec7, cov7: &mut Map7) {
         for (i, &p) in idx.iter().enumerate() {
             mu7[p] += self.mu[i];
             for (j, &q) in idx.iter().enumerate() {
@@ -96,7 +99,7 @@ impl<const N: usize> Moments<N> {
 }
 
 #[derive(Debug, Clone, Copy)]
-enum Stage {
+pub(super) enum Stage {
     /// Index into the fixed maps.
     Fixed(usize),
     /// Index of the variable slot.
@@ -106,10 +109,14 @@ enum Stage {
 /// How many forward evaluations are kept (see the module doc).
 pub const FRAMES: usize = 16;
 
+/// How many record linearisations are kept: an estimation window of up to this many records
+/// runs entirely on them.
+pub const RECORDS: usize = 64;
+
 /// One plane's maps and states.
 #[derive(Debug, Clone)]
-struct Plane<const N: usize> {
-    idx: [usize; N],
+pub(super) struct Plane<const N: usize> {
+    pub(super) idx: [usize; N],
     fixed: Vec<Affine<N>>,
     /// Variable maps, frame-major: variable[frame * slots + slot].
     variable: Vec<Affine<N>>,
@@ -150,7 +157,7 @@ impl<const N: usize> Plane<N> {
         self.slot_bars = vec![Affine::zeros(); slots];
     }
 
-    fn map(&self, frame: usize, stage: Stage) -> &Affine<N> {
+    pub(super) fn map(&self, frame: usize, stage: Stage) -> &Affine<N> {
         match stage {
             Stage::Fixed(i) => &self.fixed[i],
             Stage::Variable(slot) => &self.variable[frame * self.slots + slot],
@@ -353,10 +360,10 @@ fn transpose_times<const N: usize>(
 
 /// Where a measurement reads: state index, plane 0 or 1, local indices.
 #[derive(Debug, Clone, Copy)]
-struct Readout {
-    state: usize,
-    plane: usize,
-    quantity: Quantity,
+pub(super) struct Readout {
+    pub(super) state: usize,
+    pub(super) plane: usize,
+    pub(super) quantity: Quantity,
 }
 
 /// How many distinct value sets of one variable element have their map blocks kept.
@@ -398,6 +405,15 @@ pub struct Engine<const NA: usize, const NB: usize> {
     memos: Vec<SlotMemo<NA, NB>>,
     /// The memo entry each frame's variable maps came from (frame-major).
     frame_entries: Vec<usize>,
+    /// Per-record linearisations keyed by the element-key values (see [`super::records`]), and
+    /// the element-key values seen by recent propagations: a value set seen a second time (an
+    /// estimator's record at a new θ) gets a linearisation, a one-off one (an MPC plan) does not.
+    records: PointCache<Record<NA, NB>>,
+    sightings: PointCache<()>,
+    /// The element-key indices of each variable slot (slot order, keys in slot order).
+    slot_pairs: Vec<Range<usize>>,
+    /// The incoming beam of the last [`Engine::load_record_beam`], per plane.
+    record_beam: (Moments<NA>, Moments<NB>),
     /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
     /// order the covariance never sees the mean, so no output depends on it.
     track_mu: bool,
@@ -416,6 +432,12 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         idx_b: [usize; NB],
     ) -> Result<Self> {
         let slots = slot_keys.len();
+        let mut slot_pairs = Vec::with_capacity(slots);
+        let mut pairs = 0;
+        for &n in slot_keys {
+            slot_pairs.push(pairs..pairs + n);
+            pairs += n;
+        }
         let mut engine = Engine {
             stages: vec![],
             a: Plane::new(idx_a),
@@ -425,6 +447,10 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             frames: PointCache::new(FRAMES, key_len, || ()),
             memos: slot_keys.iter().map(|&k| slot_memo(k)).collect(),
             frame_entries: vec![0; FRAMES * slots],
+            records: PointCache::new(RECORDS, pairs, Record::default),
+            sightings: PointCache::new(RECORDS, pairs, || ()),
+            slot_pairs,
+            record_beam: (Moments::zeros(), Moments::zeros()),
             track_mu: lattice
                 .measurements
                 .iter()
@@ -539,6 +565,100 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
     /// Marks `frame` as holding the forward pass at `key`.
     pub fn commit(&mut self, frame: usize, key: &[f64]) {
         self.frames.commit(frame, &[key]);
+    }
+
+    /// The record linearisation for these element-key values, if one is kept.
+    pub fn record(&self, element_values: &[f64]) -> Option<usize> {
+        self.records.find(&[element_values])
+    }
+
+    pub fn records_kept(&self) -> usize {
+        self.records.len()
+    }
+
+    /// Whether these element-key values were seen before; remembers them if not.
+    pub fn sighted(&mut self, element_values: &[f64]) -> bool {
+        if self.sightings.find(&[element_values]).is_some() {
+            return true;
+        }
+        let e = self.sightings.claim();
+        self.sightings.commit(e, &[element_values]);
+        false
+    }
+
+    /// Keeps the linearisation of `frame`'s maps for `element_values`; `derivatives[k]` is the
+    /// 7×7 map derivative of element key k (plant order).
+    pub fn linearise(&mut self, frame: usize, element_values: &[f64], derivatives: &[Map7]) {
+        let blocks_a: Vec<Affine<NA>> = derivatives
+            .iter()
+            .map(|d| Affine::extract(d, &self.a.idx))
+            .collect();
+        let blocks_b: Vec<Affine<NB>> = derivatives
+            .iter()
+            .map(|d| Affine::extract(d, &self.b.idx))
+            .collect();
+        let e = self.records.claim();
+        let record = self.records.value_mut(e);
+        record.a.build(
+            &self.a,
+            0,
+            frame,
+            &self.stages,
+            &self.readouts,
+            &self.reads_at,
+            &self.slot_pairs,
+            &blocks_a,
+        );
+        record.b.build(
+            &self.b,
+            1,
+            frame,
+            &self.stages,
+            &self.readouts,
+            &self.reads_at,
+            &self.slot_pairs,
+            &blocks_b,
+        );
+        self.records.commit(e, &[element_values]);
+    }
+
+    /// The incoming beam for [`Engine::record_outputs`] and [`Engine::record_vjp`].
+    pub fn load_record_beam(&mut self, mu7: &Vec7, cov7: &Map7) {
+        self.record_beam = (
+            Moments::extract(mu7, cov7, &self.a.idx),
+            Moments::extract(mu7, cov7, &self.b.idx),
+        );
+    }
+
+    /// The measurements of record `e` for the loaded beam.
+    pub fn record_outputs(&self, e: usize, y: &mut [f64]) {
+        let record = self.records.value(e);
+        record.a.outputs(&self.record_beam.0, y);
+        record.b.outputs(&self.record_beam.1, y);
+    }
+
+    /// Reverse rule of [`Engine::record_outputs`]: writes each element key's bar into
+    /// `pair_bars` and returns the incoming beam's (mū, cov̄).
+    pub fn record_vjp(
+        &self,
+        e: usize,
+        y_bar: &[f64],
+        pair_bars: &mut [f64],
+    ) -> Result<(Vec7, Map7)> {
+        pair_bars.fill(0.0);
+        let record = self.records.value(e);
+        let mut bar_a = Moments::<NA>::zeros();
+        let mut bar_b = Moments::<NB>::zeros();
+        record
+            .a
+            .vjp(&self.record_beam.0, y_bar, pair_bars, &mut bar_a)?;
+        record
+            .b
+            .vjp(&self.record_beam.1, y_bar, pair_bars, &mut bar_b)?;
+        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+        bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
+        bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
+        Ok(beam_bar)
     }
 
     pub fn load_beam(&mut self, frame: usize, mu7: &Vec7, cov7: &Map7) {

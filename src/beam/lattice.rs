@@ -10,8 +10,9 @@ use std::collections::HashMap;
 
 use serde_json::Value;
 
-use super::element::{unknown_key_message, Element, Key};
+use super::element::{unknown_key_message, Element};
 use super::moments::{beam_moments, Beam, BeamKey};
+use super::optics::Key;
 use super::species::{Relativistic, Species};
 use super::{Map7, Vec7};
 use crate::core::config::ConfigObject;

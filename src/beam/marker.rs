@@ -1,7 +1,7 @@
 //! Marker, screen and BPM (CONVENTIONS §3.5): zero length, identity map. They are read-out points:
 //! a measurement `NAME.sigma_x` reads the beam moments there, raw (no misalignment subtracted).
 
-use super::element::{Key, Optics};
+use super::optics::{key_table, Key, Optics};
 use super::species::Relativistic;
 use super::Map7;
 
@@ -34,15 +34,7 @@ impl Marker {
 }
 
 impl Optics for Marker {
-    fn keys(&self) -> &'static [Key] {
-        &[]
-    }
-    fn get(&self, key: Key) -> f64 {
-        unreachable!("a {} has no key {}", self.kind.type_name(), key.name())
-    }
-    fn set(&mut self, key: Key, _value: f64) {
-        unreachable!("a {} has no key {}", self.kind.type_name(), key.name())
-    }
+    key_table!("read-out point (marker, screen or bpm)" {});
     fn map(&self, _rel: &Relativistic) -> Map7 {
         Map7::identity()
     }

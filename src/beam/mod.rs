@@ -10,11 +10,13 @@
 //!   key: [`drift`], [`quadrupole`], [`dipole`] (sector bend and rbend, edges and fringe),
 //!   [`corrector`], [`solenoid`], [`sextupole`], [`marker`] (marker/screen/bpm), sharing
 //!   [`body`] (Cheetah's `base_rmatrix`) and [`transform`] (tilt, misalignment);
-//! - [`element`]: the element enum, its keys and the common map/derivative/VJP contract;
+//! - [`optics`]: the keys and the map/derivative/VJP contract every element type meets;
+//! - [`element`]: the element enum dispatching to them;
 //! - [`moments`]: the incoming beam (mu, cov) and its derivative;
 //! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
-//!   and its exact VJP/JVP.
+//!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
+//!   the incoming beam while the element keys stay put).
 
 pub mod body;
 pub mod corrector;
@@ -25,8 +27,10 @@ pub mod engine;
 pub mod lattice;
 pub mod marker;
 pub mod moments;
+pub mod optics;
 pub mod plant;
 pub mod quadrupole;
+mod records;
 pub mod sextupole;
 pub mod solenoid;
 pub mod species;

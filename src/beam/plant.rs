@@ -5,10 +5,10 @@
 
 use serde_json::Value;
 
-use super::element::Key;
 use super::engine::Engine;
 use super::lattice::{Lattice, Path};
 use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
+use super::optics::Key;
 use super::{Map7, Vec7};
 use crate::core::plant::{Dims, Plant};
 use crate::error::{Error, Result};
@@ -78,11 +78,16 @@ pub struct BeamlinePlant {
     nominal_input: Vec<f64>,
     nominal_theta: Vec<f64>,
     slots: Vec<Slot>,
+    /// The source of every element key, slot by slot (the order of the engine's element keys).
+    element_sources: Vec<Source>,
     beam_keys: Vec<(BeamKey, Source)>,
     beam_check: BeamCheck,
     propagation: Propagation,
     // Scratch, sized once.
     key: Vec<f64>,
+    /// This call's element-key values; their bars on the linearised path.
+    element_values: Vec<f64>,
+    pair_bars: Vec<f64>,
     /// One slot's varied values; one slot's key bars.
     values: Vec<f64>,
     bars: Vec<f64>,
@@ -180,6 +185,12 @@ impl BeamlinePlant {
             nominal_theta,
             beam_check,
             key: Vec::with_capacity(key_len),
+            element_values: Vec::with_capacity(pairs),
+            pair_bars: vec![0.0; pairs],
+            element_sources: slots
+                .iter()
+                .flat_map(|s| s.keys.iter().map(|&(_, source)| source))
+                .collect(),
             values: Vec::with_capacity(slot_keys.iter().copied().max().unwrap_or(0)),
             bars: vec![0.0; slot_keys.iter().copied().max().unwrap_or(0)],
             r_dots: vec![None; n],
@@ -192,9 +203,16 @@ impl BeamlinePlant {
         })
     }
 
-    /// The lattice at the values of the last call.
+    /// The lattice at the values of the last propagated call (a call served by a record
+    /// linearisation writes only the beam keys).
     pub fn lattice(&self) -> &Lattice {
         &self.lattice
+    }
+
+    /// How many record linearisations are kept (see [`super::records`]); for tests and
+    /// benchmarks.
+    pub fn linearised_records(&self) -> usize {
+        with_engine!(&self.propagation, e => e.records_kept())
     }
 
     /// `"Q1.k1"`, … in input order.
@@ -227,8 +245,55 @@ impl BeamlinePlant {
         self.lattice.path_name(path)
     }
 
+    /// The record linearisation holding this call's element-key values, with this call's beam
+    /// written, checked and loaded into it; `None` when no linearisation holds them (then
+    /// [`BeamlinePlant::prepare`] runs the propagation). The elements themselves are not written:
+    /// nothing on this path reads them.
+    fn linearised(&mut self, u: &[f64], theta: &[f64]) -> Result<Option<usize>> {
+        self.element_values.clear();
+        self.element_values
+            .extend(self.element_sources.iter().map(|s| s.read(u, theta)));
+        let Some(record) = with_engine!(&self.propagation, e => e.record(&self.element_values))
+        else {
+            return Ok(None);
+        };
+        for &(key, source) in &self.beam_keys {
+            self.lattice.beam.set(key, source.read(u, theta));
+        }
+        self.check_beam()?;
+        let (mu, cov) = beam_moments(&self.lattice.beam);
+        with_engine!(&mut self.propagation, e => e.load_record_beam(&mu, &cov));
+        Ok(Some(record))
+    }
+
+    /// The runtime beam's sizes and covariance, when beam keys vary.
+    fn check_beam(&self) -> Result<()> {
+        if self.beam_keys.is_empty() {
+            return Ok(());
+        }
+        for &(key, source) in &self.beam_keys {
+            let value = self.lattice.beam.get(key);
+            if matches!(key, BeamKey::Sigma(_)) && (value.is_nan() || value <= 0.0) {
+                return Err(Error::InvalidArgument(format!(
+                    "beamline: {} ({}) = {value}: a beam size must be > 0",
+                    source.name(),
+                    self.path_of(source)
+                )));
+            }
+        }
+        if self.beam_check == BeamCheck::Cholesky {
+            self.lattice
+                .beam
+                .check_positive_definite()
+                .map_err(|why| Error::InvalidArgument(format!("beamline: beam: {why}")))?;
+        }
+        Ok(())
+    }
+
     /// Writes u and θ into the varied elements and the beam and returns the frame holding the
-    /// forward pass at (u, θ): a kept one, or a new one (maps rebuilt, propagation run).
+    /// forward pass at (u, θ): a kept one, or a new one (maps rebuilt, propagation run). A new
+    /// one whose element-key values were propagated before (with another beam) is also kept as
+    /// a record linearisation.
     fn prepare(&mut self, u: &[f64], theta: &[f64]) -> Result<usize> {
         // The element and beam values are written even on a hit: the derivatives read them.
         for slot in &self.slots {
@@ -266,22 +331,7 @@ impl BeamlinePlant {
             });
         }
         if !self.beam_keys.is_empty() {
-            for &(key, source) in &self.beam_keys {
-                let value = self.lattice.beam.get(key);
-                if matches!(key, BeamKey::Sigma(_)) && (value.is_nan() || value <= 0.0) {
-                    return Err(Error::InvalidArgument(format!(
-                        "beamline: {} ({}) = {value}: a beam size must be > 0",
-                        source.name(),
-                        self.path_of(source)
-                    )));
-                }
-            }
-            if self.beam_check == BeamCheck::Cholesky {
-                self.lattice
-                    .beam
-                    .check_positive_definite()
-                    .map_err(|why| Error::InvalidArgument(format!("beamline: beam: {why}")))?;
-            }
+            self.check_beam()?;
             let (mu, cov) = beam_moments(&self.lattice.beam);
             with_engine!(&mut self.propagation, e => e.load_beam(frame, &mu, &cov));
         }
@@ -289,7 +339,29 @@ impl BeamlinePlant {
             e.forward(frame);
             e.commit(frame, &self.key);
         });
+        self.element_values.clear();
+        self.element_values
+            .extend(self.element_sources.iter().map(|s| s.read(u, theta)));
+        if with_engine!(&mut self.propagation, e => e.sighted(&self.element_values)) {
+            self.fill_derivatives();
+            with_engine!(&mut self.propagation, e => {
+                e.linearise(frame, &self.element_values, &self.derivatives)
+            });
+        }
         Ok(frame)
+    }
+
+    /// `self.derivatives[k]` = dR/d(element key k) at the elements' current values.
+    fn fill_derivatives(&mut self) {
+        let rel = self.lattice.rel;
+        let mut pair = 0;
+        for slot in &self.slots {
+            let optics = self.lattice.elements[slot.element].element.optics();
+            for &(key, _) in &slot.keys {
+                self.derivatives[pair] = optics.map_derivative(&rel, key);
+                pair += 1;
+            }
+        }
     }
 
     /// One reverse sweep of `frame` from ȳ; uses `self.derivatives` when `precomputed`, else
@@ -353,15 +425,7 @@ impl BeamlinePlant {
     ) -> Result<()> {
         let Dims { nu, ny, ntheta, .. } = self.dims;
         let frame = self.prepare(u, theta)?;
-        let rel = self.lattice.rel;
-        let mut pair = 0;
-        for slot in &self.slots {
-            let optics = self.lattice.elements[slot.element].element.optics();
-            for &(key, _) in &slot.keys {
-                self.derivatives[pair] = optics.map_derivative(&rel, key);
-                pair += 1;
-            }
-        }
+        self.fill_derivatives();
         let mut unit = std::mem::take(&mut self.unit);
         for i in 0..ny {
             unit.fill(0.0);
@@ -419,6 +483,10 @@ impl Plant for BeamlinePlant {
         _x_next: &mut [f64],
         y: &mut [f64],
     ) -> Result<()> {
+        if let Some(record) = self.linearised(u, theta)? {
+            with_engine!(&self.propagation, e => e.record_outputs(record, y));
+            return Ok(());
+        }
         let frame = self.prepare(u, theta)?;
         with_engine!(&self.propagation, e => e.outputs(frame, y));
         Ok(())
@@ -435,6 +503,21 @@ impl Plant for BeamlinePlant {
         u_bar: &mut [f64],
         theta_bar: &mut [f64],
     ) -> Result<()> {
+        if let Some(record) = self.linearised(u, theta)? {
+            u_bar.fill(0.0);
+            theta_bar.fill(0.0);
+            let beam_bar = with_engine!(&self.propagation, e => {
+                e.record_vjp(record, y_bar, &mut self.pair_bars)
+            })?;
+            for (&source, &bar) in self.element_sources.iter().zip(&self.pair_bars) {
+                write(source, bar, u_bar, theta_bar);
+            }
+            for &(key, source) in &self.beam_keys {
+                let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
+                write(source, bar, u_bar, theta_bar);
+            }
+            return Ok(());
+        }
         let frame = self.prepare(u, theta)?;
         self.reverse(frame, y_bar, u_bar, theta_bar, false)
     }

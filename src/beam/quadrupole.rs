@@ -5,7 +5,7 @@
 //! k1 > 0 focuses x. tilt = π/4 makes a skew quadrupole.
 
 use super::body::{body_map, body_map_jvp};
-use super::element::{read_length, read_misalignment, Key, Optics};
+use super::optics::{key_table, read_length, read_misalignment, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{
     misaligned, misaligned_jvp, misaligned_offset_derivative, tilted, tilted_jvp,
@@ -79,35 +79,13 @@ pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -
 }
 
 impl Optics for Quadrupole {
-    fn keys(&self) -> &'static [Key] {
-        &[
-            Key::Length,
-            Key::K1,
-            Key::Tilt,
-            Key::MisalignmentX,
-            Key::MisalignmentY,
-        ]
-    }
-    fn get(&self, key: Key) -> f64 {
-        match key {
-            Key::Length => self.length,
-            Key::K1 => self.k1,
-            Key::Tilt => self.tilt,
-            Key::MisalignmentX => self.misalignment[0],
-            Key::MisalignmentY => self.misalignment[1],
-            other => unreachable!("a quadrupole has no key {}", other.name()),
-        }
-    }
-    fn set(&mut self, key: Key, value: f64) {
-        match key {
-            Key::Length => self.length = value,
-            Key::K1 => self.k1 = value,
-            Key::Tilt => self.tilt = value,
-            Key::MisalignmentX => self.misalignment[0] = value,
-            Key::MisalignmentY => self.misalignment[1] = value,
-            other => unreachable!("a quadrupole has no key {}", other.name()),
-        }
-    }
+    key_table!("quadrupole" {
+        Length => length,
+        K1 => k1,
+        Tilt => tilt,
+        MisalignmentX => misalignment[0],
+        MisalignmentY => misalignment[1],
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         quadrupole_map(self, rel)
     }

@@ -2,7 +2,7 @@
 //! only at second order (particle tracking), so their first-order derivatives are exactly zero.
 
 use super::drift::{drift_map, drift_map_length_derivative};
-use super::element::{read_length, read_misalignment, Key, Optics};
+use super::optics::{key_table, read_length, read_misalignment, Key, Optics};
 use super::species::Relativistic;
 use super::Map7;
 use crate::core::config::ConfigObject;
@@ -45,35 +45,13 @@ pub fn sextupole_map_derivative(_s: &Sextupole, rel: &Relativistic, key: Key) ->
 }
 
 impl Optics for Sextupole {
-    fn keys(&self) -> &'static [Key] {
-        &[
-            Key::Length,
-            Key::K2,
-            Key::Tilt,
-            Key::MisalignmentX,
-            Key::MisalignmentY,
-        ]
-    }
-    fn get(&self, key: Key) -> f64 {
-        match key {
-            Key::Length => self.length,
-            Key::K2 => self.k2,
-            Key::Tilt => self.tilt,
-            Key::MisalignmentX => self.misalignment[0],
-            Key::MisalignmentY => self.misalignment[1],
-            other => unreachable!("a sextupole has no key {}", other.name()),
-        }
-    }
-    fn set(&mut self, key: Key, value: f64) {
-        match key {
-            Key::Length => self.length = value,
-            Key::K2 => self.k2 = value,
-            Key::Tilt => self.tilt = value,
-            Key::MisalignmentX => self.misalignment[0] = value,
-            Key::MisalignmentY => self.misalignment[1] = value,
-            other => unreachable!("a sextupole has no key {}", other.name()),
-        }
-    }
+    key_table!("sextupole" {
+        Length => length,
+        K2 => k2,
+        Tilt => tilt,
+        MisalignmentX => misalignment[0],
+        MisalignmentY => misalignment[1],
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         sextupole_map(self, rel)
     }

@@ -3,7 +3,7 @@
 //! R = T(+d) R_body T(−d). s_k = L c1(k²L²) keeps the k → 0 limit (a drift) exact.
 
 use super::body::{stumpff, stumpff_derivative};
-use super::element::{read_length, read_misalignment, Key, Optics};
+use super::optics::{key_table, read_length, read_misalignment, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{misaligned, misaligned_jvp, misaligned_offset_derivative};
 use super::Map7;
@@ -139,27 +139,12 @@ pub fn solenoid_map_derivative(s: &Solenoid, rel: &Relativistic, key: Key) -> Ma
 }
 
 impl Optics for Solenoid {
-    fn keys(&self) -> &'static [Key] {
-        &[Key::Length, Key::K, Key::MisalignmentX, Key::MisalignmentY]
-    }
-    fn get(&self, key: Key) -> f64 {
-        match key {
-            Key::Length => self.length,
-            Key::K => self.k,
-            Key::MisalignmentX => self.misalignment[0],
-            Key::MisalignmentY => self.misalignment[1],
-            other => unreachable!("a solenoid has no key {}", other.name()),
-        }
-    }
-    fn set(&mut self, key: Key, value: f64) {
-        match key {
-            Key::Length => self.length = value,
-            Key::K => self.k = value,
-            Key::MisalignmentX => self.misalignment[0] = value,
-            Key::MisalignmentY => self.misalignment[1] = value,
-            other => unreachable!("a solenoid has no key {}", other.name()),
-        }
-    }
+    key_table!("solenoid" {
+        Length => length,
+        K => k,
+        MisalignmentX => misalignment[0],
+        MisalignmentY => misalignment[1],
+    });
     fn map(&self, rel: &Relativistic) -> Map7 {
         solenoid_map(self, rel)
     }

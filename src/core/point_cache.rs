@@ -38,6 +38,15 @@ impl<V> PointCache<V> {
         self.valid.len()
     }
 
+    /// How many entries hold a point.
+    pub fn len(&self) -> usize {
+        self.valid.iter().filter(|v| **v).count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
     /// Whether entry `e` holds the point whose values are the concatenation of `parts`.
     pub fn holds(&self, e: usize, parts: &[&[f64]]) -> bool {
         if !self.valid[e] {
