@@ -11,8 +11,9 @@
 //! - `jvp`: one cold forward-mode directional derivative;
 //! - `paper_mpc_step`: one receding-horizon solve as in the paper (projected Adam, 50 iterations,
 //!   horizon 5, losses in mm), from a cold plan;
-//! - `paper_estimation_window_11`: one estimation as in the paper (Adam, 50 iterations, θ/θ_guess,
-//!   11 records).
+//! - `paper_estimation_adam50_window11`: one estimation as in the paper (Adam, 50 iterations,
+//!   θ/θ_guess, 11 records: "ipf estimation 50 Adam × 11 records"), on the record linearisations;
+//!   `…_propagation_only` the same with them off (every evaluation propagates the beam).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::beam::BeamlinePlant;
@@ -192,6 +193,40 @@ fn bench_paper_loop(c: &mut Criterion) {
             black_box(theta[0])
         })
     });
+    // The same without record linearisations: every evaluation propagates the beam (the path
+    // before them, bit for bit).
+    let mut plant = ipf();
+    plant.set_record_linearisation(false);
+    let mut propagating = Estimator::new(
+        Box::new(plant),
+        EstimatorOptions {
+            window: 0,
+            solver: EstimatorSolver::Adam,
+            max_iterations: 50,
+            learning_rate: 1e-3,
+            output_scale: 1000.0,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    propagating
+        .set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])
+        .unwrap();
+    propagating.set_reparameterization(&scale).unwrap();
+    for u in inputs().iter().take(11) {
+        truth.step(&[], u, &theta_true, &mut [], &mut y).unwrap();
+        propagating.push(&[], u, &y).unwrap();
+    }
+    c.bench_function(
+        "beam/paper_estimation_adam50_window11_propagation_only",
+        |b| {
+            b.iter(|| {
+                let mut theta = theta_guess;
+                propagating.estimate(&mut theta).unwrap();
+                black_box(theta[0])
+            })
+        },
+    );
 }
 
 criterion_group!(benches, bench, bench_paper_loop);

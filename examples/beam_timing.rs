@@ -148,6 +148,30 @@ fn main() -> Result<()> {
         let mut th = theta_guess;
         estimator.estimate(&mut th).unwrap();
     });
+    // The same estimation with every evaluation propagating the beam (no record linearisations).
+    let mut propagating_plant = plant.clone();
+    propagating_plant.set_record_linearisation(false);
+    let mut propagating = Estimator::new(
+        Box::new(propagating_plant),
+        EstimatorOptions {
+            window: 0,
+            solver: EstimatorSolver::Adam,
+            max_iterations: 50,
+            learning_rate: 1e-3,
+            output_scale: 1000.0,
+            ..EstimatorOptions::default()
+        },
+    )?;
+    propagating.set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])?;
+    propagating.set_reparameterization(&theta_guess.map(Reparameterization::Scale))?;
+    for u in us.iter().take(11) {
+        plant.step(&[], u, &theta_true, &mut [], &mut y)?;
+        propagating.push(&[], u, &y)?;
+    }
+    let propagation_only = time(repeat, 200, |_| {
+        let mut th = theta_guess;
+        propagating.estimate(&mut th).unwrap();
+    });
 
     println!("IPF beamline, CPU time per call (median of {repeat} runs):");
     println!("  forward, 8 sizes                     {forward:9.3} µs");
@@ -156,5 +180,6 @@ fn main() -> Result<()> {
     println!("  Jacobian 8×11                        {jacobian:9.3} µs");
     println!("  paper MPC step (Adam 50, N = 5)      {mpc_step:9.1} µs");
     println!("  paper estimation (Adam 50, W = 11)   {estimation:9.1} µs");
+    println!("    the same, propagation only         {propagation_only:9.1} µs");
     Ok(())
 }

@@ -6,7 +6,10 @@
 //!
 //! Two variants: the paper's solvers (projected Adam 50 iterations lr 1e-2 on losses in mm, Adam
 //! estimation 50 iterations lr 1e-3 on θ/θ_guess) and diffmpc's (projected quasi-Newton with the
-//! 14 mm limit as a hard 13.9 mm constraint, Levenberg–Marquardt estimation).
+//! 14 mm limit as a hard 13.9 mm constraint and a terminal tracking weight, Levenberg–Marquardt
+//! estimation). `main` prints both trajectories of σ_D side by side and their quality: the
+//! integrated |σ_D − 10 mm|, the worst overshoot, the step from which σ_D stays within 0.5 mm,
+//! and the largest size from step 2 on.
 //!
 //!     cargo run --release --example ipf_closed_loop [-- --steps N]
 
@@ -33,9 +36,14 @@ const OBJECTIVE_SOFT: &str = r#"{"output_scale": 1000.0, "terms": [
     {"type": "smooth", "weight": 1e-4},
     {"type": "soft_upper", "outputs": "all", "bound": 14.0, "weight": 1.0}]}"#;
 
-/// diffmpc's variant: the limit as a hard constraint with a 0.1 mm margin.
+/// diffmpc's variant: the limit as a hard constraint with a 0.1 mm margin, and the end of the
+/// horizon weighted as well as every stage. With the stage costs alone the plan spends its first
+/// stages on the constraint and σ_D dips to 3 mm (σx, step 2) and 4 mm (σy, step 3) before it
+/// settles at step 5; the terminal weight makes the plan land σ_D on 10 mm at the first step
+/// and stay there (the `quality` table of `main`).
 const OBJECTIVE_HARD: &str = r#"{"output_scale": 1000.0, "terms": [
     {"type": "track", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 1.0},
+    {"type": "terminal", "outputs": [6, 7], "reference": [10.0, 10.0], "weight": 4.0},
     {"type": "smooth", "weight": 1e-4},
     {"type": "hard_upper", "outputs": "all", "bound": 13.9}]}"#;
 
@@ -70,11 +78,17 @@ pub struct Step {
     pub time_ms: f64,
 }
 
-pub fn run_loop(variant: Variant, steps: usize) -> Result<Vec<Step>> {
-    let mut truth = default_plant("ipf")?;
-    let model = default_plant("ipf")?;
-    let dims = model.dims();
-    let (mpc_options, objective, estimator_options) = match variant {
+/// One variant's controller and estimator settings.
+pub struct Settings {
+    pub mpc: MpcOptions,
+    pub objective: String,
+    pub estimator: EstimatorOptions,
+    /// The most any setpoint may move per step, 1/m².
+    pub rate_limit: f64,
+}
+
+pub fn settings(variant: Variant) -> Settings {
+    let (mpc, objective, estimator) = match variant {
         Variant::Paper => (
             MpcOptions {
                 horizon: 5,
@@ -112,9 +126,26 @@ pub fn run_loop(variant: Variant, steps: usize) -> Result<Vec<Step>> {
             },
         ),
     };
-    let objective = Objective::from_json(objective, dims.ny, dims.nu)?;
+    Settings {
+        mpc,
+        objective: objective.to_string(),
+        estimator,
+        rate_limit: 0.1,
+    }
+}
+
+pub fn run_loop(variant: Variant, steps: usize) -> Result<Vec<Step>> {
+    run_with(&settings(variant), steps)
+}
+
+pub fn run_with(settings: &Settings, steps: usize) -> Result<Vec<Step>> {
+    let mut truth = default_plant("ipf")?;
+    let model = default_plant("ipf")?;
+    let dims = model.dims();
+    let (mpc_options, estimator_options) = (settings.mpc.clone(), settings.estimator.clone());
+    let objective = Objective::from_json(&settings.objective, dims.ny, dims.nu)?;
     let mut mpc = Mpc::new(model.clone(), mpc_options, objective)?;
-    mpc.set_bounds(&[-4.0; 7], &[4.0; 7], &[0.1; 7])?;
+    mpc.set_bounds(&[-4.0; 7], &[4.0; 7], &[settings.rate_limit; 7])?;
     let mut estimator = Estimator::new(model, estimator_options)?;
     estimator.set_bounds(&THETA_MIN, &THETA_MAX)?;
     // The paper's Adam works on θ/θ_guess.
@@ -172,6 +203,50 @@ pub fn terminal_error_mm(run: &[Step]) -> f64 {
     (last[6] - TARGET_MM).abs().max((last[7] - TARGET_MM).abs())
 }
 
+/// How the terminal sizes σ_D = (σx_D, σy_D) travel to the 10 mm target over the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Quality {
+    /// Σ over steps and both sizes of |σ_D − 10 mm|, mm.
+    pub integrated_mm: f64,
+    /// The largest move of σ_D past 10 mm, to the far side from where that size started (a dip
+    /// below 10 mm for a size that started above), mm; 0 if neither crosses.
+    pub worst_overshoot_mm: f64,
+    /// The first step from which both sizes stay within 0.5 mm of 10 mm.
+    pub settle_step: Option<usize>,
+    /// The largest of all 8 sizes from step 2 on, mm.
+    pub max_size_from_step_2_mm: f64,
+}
+
+pub fn quality(run: &[Step]) -> Quality {
+    let mut quality = Quality {
+        integrated_mm: 0.0,
+        worst_overshoot_mm: 0.0,
+        settle_step: None,
+        max_size_from_step_2_mm: 0.0,
+    };
+    for o in [6, 7] {
+        let side = (run[0].y_mm[o] - TARGET_MM).signum();
+        for s in run {
+            let error = s.y_mm[o] - TARGET_MM;
+            quality.integrated_mm += error.abs();
+            if error * side < 0.0 {
+                quality.worst_overshoot_mm = quality.worst_overshoot_mm.max(error.abs());
+            }
+        }
+    }
+    quality.settle_step = (0..run.len()).find(|&t| {
+        run[t..]
+            .iter()
+            .all(|s| (s.y_mm[6] - TARGET_MM).abs() <= 0.5 && (s.y_mm[7] - TARGET_MM).abs() <= 0.5)
+    });
+    quality.max_size_from_step_2_mm = run
+        .iter()
+        .skip(2)
+        .flat_map(|s| s.y_mm.iter().copied())
+        .fold(0.0, f64::max);
+    quality
+}
+
 pub fn print_run(variant: Variant, run: &[Step]) {
     println!("\n== {} solvers ==", variant.name());
     println!(
@@ -200,6 +275,34 @@ fn main() -> Result<()> {
         let run = run_loop(variant, steps)?;
         print_run(variant, &run);
         summary.push((variant, run));
+    }
+    println!("\n== sigma_D = (sx_d, sy_d) per step [mm] ==");
+    print!("step |");
+    for (variant, _) in &summary {
+        print!(" {:>17} |", variant.name());
+    }
+    println!();
+    for t in 0..steps {
+        print!("{t:4} |");
+        for (_, run) in &summary {
+            print!("  {:7.3} {:7.3} |", run[t].y_mm[6], run[t].y_mm[7]);
+        }
+        println!();
+    }
+    println!(
+        "\n{:<8} | integrated |sigma_D - 10| [mm] | worst overshoot [mm] | settled (0.5 mm) from step | max size from step 2 [mm]",
+        "solvers"
+    );
+    for (variant, run) in &summary {
+        let q = quality(run);
+        println!(
+            "{:<8} | {:>30.3} | {:>20.3} | {:>26} | {:>25.3}",
+            variant.name(),
+            q.integrated_mm,
+            q.worst_overshoot_mm,
+            q.settle_step.map_or("never".into(), |t| t.to_string()),
+            q.max_size_from_step_2_mm
+        );
     }
     println!("\n== side by side ==");
     println!(

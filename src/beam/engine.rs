@@ -572,6 +572,11 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         self.records.find(&[element_values])
     }
 
+    pub fn drop_records(&mut self) {
+        self.records.clear();
+        self.sightings.clear();
+    }
+
     pub fn records_kept(&self) -> usize {
         self.records.len()
     }

@@ -83,6 +83,8 @@ pub struct BeamlinePlant {
     beam_keys: Vec<(BeamKey, Source)>,
     beam_check: BeamCheck,
     propagation: Propagation,
+    /// Whether records seen again are linearised (see [`BeamlinePlant::set_record_linearisation`]).
+    linearise: bool,
     // Scratch, sized once.
     key: Vec<f64>,
     /// This call's element-key values; their bars on the linearised path.
@@ -185,6 +187,7 @@ impl BeamlinePlant {
             nominal_theta,
             beam_check,
             key: Vec::with_capacity(key_len),
+            linearise: true,
             element_values: Vec::with_capacity(pairs),
             pair_bars: vec![0.0; pairs],
             element_sources: slots
@@ -207,6 +210,16 @@ impl BeamlinePlant {
     /// linearisation writes only the beam keys).
     pub fn lattice(&self) -> &Lattice {
         &self.lattice
+    }
+
+    /// Whether element-key values propagated a second time are kept as record linearisations
+    /// (on by default). Off, every call runs the propagation, whose results do not depend on
+    /// what was evaluated before, bit for bit; kept linearisations are dropped.
+    pub fn set_record_linearisation(&mut self, on: bool) {
+        self.linearise = on;
+        if !on {
+            with_engine!(&mut self.propagation, e => e.drop_records());
+        }
     }
 
     /// How many record linearisations are kept (see [`super::records`]); for tests and
@@ -342,7 +355,9 @@ impl BeamlinePlant {
         self.element_values.clear();
         self.element_values
             .extend(self.element_sources.iter().map(|s| s.read(u, theta)));
-        if with_engine!(&mut self.propagation, e => e.sighted(&self.element_values)) {
+        if self.linearise
+            && with_engine!(&mut self.propagation, e => e.sighted(&self.element_values))
+        {
             self.fill_derivatives();
             with_engine!(&mut self.propagation, e => {
                 e.linearise(frame, &self.element_values, &self.derivatives)
