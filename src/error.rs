@@ -26,6 +26,10 @@ pub enum Error {
     /// A progress callback asked to stop.
     #[error("cancelled: {0}")]
     Cancelled(String),
+    /// A user callback (a callback plant's step, step_vjp, ...) returned non-zero; the message
+    /// names the callback and carries the callback's own message.
+    #[error("callback failed: {0}")]
+    Callback(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -41,6 +45,7 @@ impl Error {
             Error::Numerical(m) => Error::Numerical(format!("{what}: {m}")),
             Error::Unsupported(m) => Error::Unsupported(format!("{what}: {m}")),
             Error::Cancelled(m) => Error::Cancelled(format!("{what}: {m}")),
+            Error::Callback(m) => Error::Callback(format!("{what}: {m}")),
         }
     }
 }

@@ -6,6 +6,7 @@
 //! - [`control`]: objectives, MPC, parameter estimation and the closed-loop driver (the paper's problems).
 //! - [`linear`], [`beam`], [`fluid`]: plants.
 //! - [`plants`]: building a plant from its JSON config or an embedded default.
+//! - [`user_plant`]: a plant whose step and VJP are the user's C callbacks.
 //! - `ffi`: the C ABI.
 
 // Numerical kernels index several arrays with one loop variable, as the formulas they implement do.
@@ -20,6 +21,7 @@ pub mod fluid;
 pub mod linear;
 pub mod optim;
 pub mod plants;
+pub mod user_plant;
 
 pub use crate::core::plant::{Dims, Plant};
 pub use crate::error::{Error, Result};

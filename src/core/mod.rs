@@ -3,5 +3,6 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod gradient_check;
 pub mod plant;
 pub mod rollout;

@@ -5,6 +5,8 @@
 //! - [`boundary`]: the panic boundary, the thread-local last error, handle locks, array checks.
 //! - [`status`]: `DmpcStatus` (the only place `crate::Error` becomes a C code), solve info.
 //! - [`plant`], [`mpc`], [`estimator`]: the three handles.
+//! - [`user_plant`]: a plant made of the caller's callbacks; [`gradient_check`]: checking any
+//!   plant's VJP against its rollout.
 //!
 //! `include/diffmpc.h` is generated from this module by cbindgen (`cbindgen.toml`); the test
 //! `tests/header.rs` fails when the checked-in header is stale. Only `dmpc_*` symbols leave the
@@ -14,9 +16,11 @@ use std::ffi::c_char;
 
 pub mod boundary;
 pub mod estimator;
+pub mod gradient_check;
 pub mod mpc;
 pub mod plant;
 pub mod status;
+pub mod user_plant;
 
 pub use estimator::DmpcEstimator;
 pub use mpc::DmpcMpc;

@@ -22,7 +22,7 @@ pub(crate) struct PlantState {
 }
 
 impl PlantState {
-    fn current_state(&mut self) -> FfiResult<&mut Vec<f64>> {
+    pub(crate) fn current_state(&mut self) -> FfiResult<&mut Vec<f64>> {
         if self.state.is_none() {
             self.state = Some(
                 self.plant

@@ -40,11 +40,15 @@ pub enum DmpcStatus {
     DMPC_ERROR_PANIC = 9,
     /// The handle was poisoned by an earlier panic; free it and create a new one.
     DMPC_ERROR_POISONED = 10,
+    /// A user callback (a callback plant's `step`, `step_vjp`, `step_jvp`) returned non-zero;
+    /// the message names the callback and the step and carries the text the callback passed to
+    /// `dmpc_callback_error`.
+    DMPC_ERROR_CALLBACK = 12,
 }
 
 impl DmpcStatus {
     /// Every status, in code order (for `dmpc_status_string` and the bindings' tests).
-    pub const ALL: [DmpcStatus; 11] = [
+    pub const ALL: [DmpcStatus; 12] = [
         DmpcStatus::DMPC_OK,
         DmpcStatus::DMPC_ERROR_NULL_POINTER,
         DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT,
@@ -56,6 +60,7 @@ impl DmpcStatus {
         DmpcStatus::DMPC_ERROR_CANCELLED,
         DmpcStatus::DMPC_ERROR_PANIC,
         DmpcStatus::DMPC_ERROR_POISONED,
+        DmpcStatus::DMPC_ERROR_CALLBACK,
     ];
 
     /// The static, NUL-terminated name of the code (`"DMPC_ERROR_CONFIG"`).
@@ -72,6 +77,7 @@ impl DmpcStatus {
             DmpcStatus::DMPC_ERROR_CANCELLED => "DMPC_ERROR_CANCELLED\0",
             DmpcStatus::DMPC_ERROR_PANIC => "DMPC_ERROR_PANIC\0",
             DmpcStatus::DMPC_ERROR_POISONED => "DMPC_ERROR_POISONED\0",
+            DmpcStatus::DMPC_ERROR_CALLBACK => "DMPC_ERROR_CALLBACK\0",
         }
     }
 }
@@ -87,6 +93,7 @@ impl From<&Error> for DmpcStatus {
             Error::Numerical(_) => DmpcStatus::DMPC_ERROR_NUMERICAL,
             Error::Unsupported(_) => DmpcStatus::DMPC_ERROR_UNSUPPORTED,
             Error::Cancelled(_) => DmpcStatus::DMPC_ERROR_CANCELLED,
+            Error::Callback(_) => DmpcStatus::DMPC_ERROR_CALLBACK,
         }
     }
 }
