@@ -2,7 +2,6 @@
 //! its JVP), through [`crate::core::gradient_check`].
 
 use crate::core::gradient_check::{check_gradient, ArgumentCheck, GradientCheckOptions};
-use crate::core::rollout::steps_of;
 use crate::ffi::boundary::{call, check_struct_size, handle_ref, optional_input, Failure};
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::DmpcStatus;
@@ -83,7 +82,7 @@ pub unsafe extern "C" fn dmpc_plant_check_gradient(
         }
         let u_seq = match u_seq {
             Some(u) => {
-                if steps_of(dims, u)? != steps || u.len() != steps * dims.nu {
+                if u.len() != steps.saturating_mul(dims.nu) {
                     return Err(Failure::new(
                         DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
                         format!(
