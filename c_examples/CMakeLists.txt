@@ -34,3 +34,11 @@ target_compile_options(swimmer_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
 target_link_libraries(swimmer_mpc PRIVATE diffmpc::diffmpc m)
 add_test(NAME swimmer_mpc COMMAND swimmer_mpc --plant swimmer-small --cycles 3 --variant diffmpc
          --gait-steps 1 --estimate-every 1 --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
+
+# Bring your own plant (issue 16): a stirred-tank reactor written as C callbacks with a hand-written
+# VJP, checked with dmpc_plant_check_gradient, then under MPC while the estimator learns its
+# heat-transfer coefficient; asserts C_A within 1 % of the set point and UA-hat within 1 %.
+add_executable(user_plant user_plant.c)
+target_compile_options(user_plant PRIVATE -Wall -Wextra -Wpedantic -Werror)
+target_link_libraries(user_plant PRIVATE diffmpc::diffmpc m)
+add_test(NAME user_plant COMMAND user_plant --quiet)

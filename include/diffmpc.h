@@ -173,6 +173,12 @@ typedef enum DmpcStatus {
    * The handle was poisoned by an earlier panic; free it and create a new one.
    */
   DMPC_ERROR_POISONED = 10,
+  /**
+   * A user callback (a callback plant's `step`, `step_vjp`, `step_jvp`) returned non-zero;
+   * the message names the callback and the step and carries the text the callback passed to
+   * `dmpc_callback_error`.
+   */
+  DMPC_ERROR_CALLBACK = 12,
 } DmpcStatus;
 
 /**
@@ -265,6 +271,61 @@ typedef struct DmpcSolveInfo {
    */
   double solve_time_s;
 } DmpcSolveInfo;
+
+/**
+ * What `dmpc_plant_check_gradient` found: the worst relative error, over its random directions,
+ * of the plant's VJP of a rollout against central differences of that rollout (`*_error`) and
+ * against the plant's JVP (`*_jvp_error`, the dot-product identity), per argument. A correct VJP
+ * gives ≲ 1e-8 (the tolerance to use: 1e-7); a wrong one (a transposed block, a missing term)
+ * gives errors of order 0.01–1. An empty argument (nx = 0, ntheta = 0) reports 0. The caller sets
+ * `struct_size = sizeof(DmpcGradientCheck)`; every other field is written on success.
+ */
+typedef struct DmpcGradientCheck {
+  /**
+   * `sizeof(DmpcGradientCheck)`, set by the caller.
+   */
+  size_t struct_size;
+  /**
+   * VJP vs central differences along random directions in the inputs u_0..u_{n-1}.
+   */
+  double u_error;
+  /**
+   * VJP vs central differences along random directions in theta.
+   */
+  double theta_error;
+  /**
+   * VJP vs central differences along random directions in x_0.
+   */
+  double x0_error;
+  /**
+   * 1 if the plant has a JVP and the `*_jvp_error` fields were computed, else 0.
+   */
+  uint32_t has_jvp;
+  /**
+   * VJP vs JVP in u (NaN when `has_jvp` is 0).
+   */
+  double u_jvp_error;
+  /**
+   * VJP vs JVP in theta (NaN when `has_jvp` is 0).
+   */
+  double theta_jvp_error;
+  /**
+   * VJP vs JVP in x_0 (NaN when `has_jvp` is 0).
+   */
+  double x0_jvp_error;
+  /**
+   * The largest of the errors above.
+   */
+  double max_error;
+  /**
+   * Random directions tried per argument.
+   */
+  size_t directions;
+  /**
+   * The finite-difference step, relative to each entry's magnitude (1 for zero entries).
+   */
+  double relative_step;
+} DmpcGradientCheck;
 
 /**
  * Controller settings: fill with `dmpc_mpc_options_default`, then change what you need.
@@ -400,6 +461,154 @@ typedef struct DmpcDims {
  * cancel (the operation then fails with `DMPC_ERROR_CANCELLED`).
  */
 typedef int (*DmpcProgressFn)(double fraction, void *user_data);
+
+/**
+ * One control step of a user plant: from `x` (nx values; not read when nx = 0), `u` (nu) and
+ * `theta` (ntheta), write x_{t+1} to `x_next` (nx) and the measurement y_t to `y` (ny). Every
+ * output entry must be written (the library fills them with NaN before the call and rejects any
+ * non-finite value). Return 0 on success, anything else on failure (optionally after
+ * `dmpc_callback_error`).
+ */
+typedef int (*DmpcPlantStepFn)(const double *x, const double *u, const double *theta, double *x_next, double *y, void *user_data);
+
+/**
+ * The reverse-mode rule (VJP) of the step at (`x`, `u`, `theta`): from the cotangents
+ * `x_next_bar` (nx) and `y_bar` (ny), write x̄ = (∂x_{t+1}/∂x)ᵀ x̄_{t+1} + (∂y/∂x)ᵀ ȳ to `x_bar`
+ * (nx), the same with respect to u to `u_bar` (nu) and to theta to `theta_bar` (ntheta).
+ * Overwrite, never accumulate: the library sums over steps. Exact to the forward step (check it
+ * with `dmpc_plant_check_gradient`). Returns as `DmpcPlantStepFn`.
+ */
+typedef int (*DmpcPlantStepVjpFn)(const double *x, const double *u, const double *theta, const double *x_next_bar, const double *y_bar, double *x_bar, double *u_bar, double *theta_bar, void *user_data);
+
+/**
+ * The forward-mode rule (JVP) of the step, optional: along the tangent (`x_dot`, `u_dot`,
+ * `theta_dot`) write ẋ_{t+1} to `x_next_dot` (nx) and ẏ_t to `y_dot` (ny). Used by the estimator's
+ * Jacobian when ntheta < ny and by the gradient checker's dot-product test. Returns as
+ * `DmpcPlantStepFn`.
+ */
+typedef int (*DmpcPlantStepJvpFn)(const double *x, const double *u, const double *theta, const double *x_dot, const double *u_dot, const double *theta_dot, double *x_next_dot, double *y_dot, void *user_data);
+
+/**
+ * An independent deep copy of `user_data` for a copy of the plant (`dmpc_plant_clone`, and the
+ * copy every controller and estimator makes), or NULL if it cannot be made (that copy's
+ * callbacks then fail with `DMPC_ERROR_CALLBACK`). Called from the thread making the copy,
+ * never while a callback runs on `user_data`.
+ */
+typedef void *(*DmpcCloneUserDataFn)(void *user_data);
+
+/**
+ * Releases a `user_data` when the last plant using it is freed (the original and every copy
+ * made with `clone_user_data` own theirs; copies made without it share the original's).
+ */
+typedef void (*DmpcFreeUserDataFn)(void *user_data);
+
+/**
+ * A user-defined plant: its dimensions, its step and reverse-mode rule as C functions, and
+ * optional defaults and names. Fill it with `dmpc_plant_callbacks_default` (which sets
+ * `struct_size` and leaves every optional field NULL), set the fields, and pass it to
+ * `dmpc_plant_create_callbacks`.
+ *
+ * The callback contract:
+ * - **Thread.** Every callback runs on the thread that called the `dmpc_*` function using the
+ *   plant (or a controller or estimator made from it). One `user_data` is never entered by two
+ *   threads at once: the library serialises calls on it. To run copies in parallel (two
+ *   controllers on two threads), give `clone_user_data`: each copy then has its own.
+ * - **When.** `step` for every simulated step (rollouts, every loss evaluation of a solve,
+ *   `dmpc_plant_step`); `step_vjp` for every step of a reverse sweep (gradients, with states
+ *   recomputed by `step` where checkpointing dropped them); `step_jvp` (if given) for Jacobians
+ *   and checks. The library keeps no tape: each call gets its full primal point.
+ * - **No re-entry.** A callback must not call back into a handle that is running it (the
+ *   plant, or the controller or estimator using a copy of it), nor into a plant that shares its
+ *   `user_data`: such a call fails at once with `DMPC_ERROR_INVALID_ARGUMENT` ("re-entrant
+ *   call"), never deadlocks. Other handles may be used freely.
+ * - **Failure.** Return non-zero; before returning, a callback may call
+ *   `dmpc_callback_error("why")`. The library call fails with `DMPC_ERROR_CALLBACK` and a message
+ *   naming the callback, the step ("rollout step 17: step callback returned 1: why") and the
+ *   call. Nothing is written to the caller's outputs.
+ * - **Values.** A callback that writes NaN or ±Inf, or leaves an entry unwritten, fails the call
+ *   with `DMPC_ERROR_NON_FINITE` naming the output, its index (and name, if given) and the step.
+ * - **Progress.** A progress callback installed with `dmpc_plant_set_progress` is asked (with
+ *   fraction 0) before every callback call; returning 0 cancels with `DMPC_ERROR_CANCELLED`.
+ * - **Lifetime.** On success the plant owns `user_data` (released with `free_user_data`, if
+ *   given, when the last plant using it is freed); on failure the caller still owns it. The
+ *   functions and `user_data` must stay valid while the plant or any copy lives.
+ *
+ * The optional arrays are copied at creation (the caller may free them afterwards).
+ */
+typedef struct DmpcPlantCallbacks {
+  /**
+   * `sizeof(DmpcPlantCallbacks)`, set by `dmpc_plant_callbacks_default`.
+   */
+  size_t struct_size;
+  /**
+   * State dimension; 0 for a static plant (y_t = h(u_t; theta)).
+   */
+  size_t nx;
+  /**
+   * Input dimension (≥ 1).
+   */
+  size_t nu;
+  /**
+   * Measurement dimension (≥ 1).
+   */
+  size_t ny;
+  /**
+   * Unknown-parameter (theta) dimension (may be 0).
+   */
+  size_t ntheta;
+  /**
+   * The step (required).
+   */
+  DmpcPlantStepFn step;
+  /**
+   * Its reverse-mode rule (required).
+   */
+  DmpcPlantStepVjpFn step_vjp;
+  /**
+   * Its forward-mode rule (optional, NULL if none).
+   */
+  DmpcPlantStepJvpFn step_jvp;
+  /**
+   * Deep copy of `user_data` for plant copies (optional; needs `free_user_data`).
+   */
+  DmpcCloneUserDataFn clone_user_data;
+  /**
+   * Releases `user_data` (optional: NULL leaves it to the caller).
+   */
+  DmpcFreeUserDataFn free_user_data;
+  /**
+   * Passed to every callback unchanged.
+   */
+  void *user_data;
+  /**
+   * Default input, nu values (NULL: zeros); `dmpc_plant_nominal_input`.
+   */
+  const double *nominal_input;
+  /**
+   * Default theta, ntheta values (NULL: zeros); `dmpc_plant_nominal_theta`.
+   */
+  const double *nominal_theta;
+  /**
+   * The plant's initial state, nx values (NULL: zeros); `dmpc_plant_get_state` starts here.
+   */
+  const double *initial_state;
+  /**
+   * Names of the nu inputs (NULL: none), used in messages.
+   */
+  const char *const *input_names;
+  /**
+   * Names of the ny outputs (NULL: none), used in messages.
+   */
+  const char *const *output_names;
+  /**
+   * Names of the ntheta parameters (NULL: none), used in messages.
+   */
+  const char *const *parameter_names;
+  /**
+   * Names of the nx state entries (NULL: none): messages and `dmpc_plant_state_layout`.
+   */
+  const char *const *state_names;
+} DmpcPlantCallbacks;
 
 #ifdef __cplusplus
 extern "C" {
@@ -546,6 +755,20 @@ enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const do
  * `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
  */
 enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
+
+/**
+ * Checks the plant's reverse-mode rule over a `steps`-step rollout from `x0` (nx values; NULL:
+ * the plant's current state) with inputs `u_seq` (steps × nu; `(NULL, 0)`: the nominal input at
+ * every step) and `theta` (ntheta; `(NULL, 0)`: the nominal theta). Random output cotangents and
+ * directions come from `seed` (same seed, same check). Works on every plant, built-in or made of
+ * callbacks; costs 12 rollouts and one gradient per direction (3 directions), plus the JVPs.
+ * Fails only if the plant fails (its status and message); the verdict is in `*out`.
+ *
+ * # Safety
+ * `p` NULL or a live plant; arrays NULL or of the given length; `out` NULL or a writable
+ * `DmpcGradientCheck` with `struct_size` set.
+ */
+enum DmpcStatus dmpc_plant_check_gradient(const struct DmpcPlant *p, const double *x0, size_t nx0, const double *u_seq, size_t nu_seq, const double *theta, size_t ntheta, size_t steps, uint64_t seed, struct DmpcGradientCheck *out);
 
 /**
  * Fills `*options` with the defaults (the paper's accelerator experiment: horizon 5, projected
@@ -806,6 +1029,38 @@ enum DmpcStatus dmpc_plant_set_progress(struct DmpcPlant *p, DmpcProgressFn call
  * writable.
  */
 enum DmpcStatus dmpc_plant_state_layout(const struct DmpcPlant *p, char *buf, size_t len, size_t *length);
+
+/**
+ * Fills `*callbacks` with zero dims, NULL pointers and `struct_size`.
+ *
+ * # Safety
+ * `callbacks` must be NULL or writable.
+ */
+enum DmpcStatus dmpc_plant_callbacks_default(struct DmpcPlantCallbacks *callbacks);
+
+/**
+ * Builds a plant from user callbacks (see `DmpcPlantCallbacks` for the contract). The result is
+ * an ordinary plant: rollouts, gradients, controllers, estimators and clones all work on it.
+ * Checks: `struct_size`, `step` and `step_vjp` non-NULL, nu ≥ 1, ny ≥ 1, no dimension above
+ * 2^26, finite defaults, names valid UTF-8, `clone_user_data` only with `free_user_data`. On
+ * success `*out` owns the plant (free with `dmpc_plant_free`) and `user_data`; on failure `*out`
+ * is NULL and the caller keeps `user_data`.
+ *
+ * # Safety
+ * `callbacks` NULL or a `DmpcPlantCallbacks` of at least `struct_size` bytes whose pointers
+ * honour its documentation; `out` NULL or writable.
+ */
+enum DmpcStatus dmpc_plant_create_callbacks(const struct DmpcPlantCallbacks *callbacks, struct DmpcPlant **out);
+
+/**
+ * Called by a user callback before it returns non-zero: `message` (NUL-terminated UTF-8, copied;
+ * NULL clears it) becomes part of the failing call's error message. Affects only the calling
+ * thread, i.e. the call the callback is running in; the last message wins. Never fails.
+ *
+ * # Safety
+ * `message` must be NULL or a NUL-terminated string.
+ */
+void dmpc_callback_error(const char *message);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -155,6 +155,44 @@ FUNCTIONS = {
 }
 
 
+# --- user-defined plants and the gradient checker (issue 16) ---------------------------------
+# Prototypes only; the wrapper is python/callback_plant.py.
+STATUS[12] = "DMPC_ERROR_CALLBACK"
+DMPC_ERROR_CALLBACK = 12
+
+DmpcPlantStepFn = CFUNCTYPE(c_int, _d, _d, _d, _d, _d, c_void_p)
+DmpcPlantStepVjpFn = CFUNCTYPE(c_int, _d, _d, _d, _d, _d, _d, _d, _d, c_void_p)
+DmpcPlantStepJvpFn = CFUNCTYPE(c_int, _d, _d, _d, _d, _d, _d, _d, _d, c_void_p)
+DmpcCloneUserDataFn = CFUNCTYPE(c_void_p, c_void_p)
+DmpcFreeUserDataFn = CFUNCTYPE(None, c_void_p)
+
+
+class DmpcPlantCallbacks(Structure):
+    _fields_ = [("struct_size", c_size_t), ("nx", c_size_t), ("nu", c_size_t), ("ny", c_size_t),
+                ("ntheta", c_size_t), ("step", DmpcPlantStepFn), ("step_vjp", DmpcPlantStepVjpFn),
+                ("step_jvp", DmpcPlantStepJvpFn), ("clone_user_data", DmpcCloneUserDataFn),
+                ("free_user_data", DmpcFreeUserDataFn), ("user_data", c_void_p),
+                ("nominal_input", _d), ("nominal_theta", _d), ("initial_state", _d),
+                ("input_names", POINTER(c_char_p)), ("output_names", POINTER(c_char_p)),
+                ("parameter_names", POINTER(c_char_p)), ("state_names", POINTER(c_char_p))]
+
+
+class DmpcGradientCheck(Structure):
+    _fields_ = [("struct_size", c_size_t), ("u_error", c_double), ("theta_error", c_double),
+                ("x0_error", c_double), ("has_jvp", c_uint32), ("u_jvp_error", c_double),
+                ("theta_jvp_error", c_double), ("x0_jvp_error", c_double),
+                ("max_error", c_double), ("directions", c_size_t), ("relative_step", c_double)]
+
+
+FUNCTIONS.update({
+    "dmpc_plant_callbacks_default": (_s, [POINTER(DmpcPlantCallbacks)]),
+    "dmpc_plant_create_callbacks": (_s, [POINTER(DmpcPlantCallbacks), POINTER(_p)]),
+    "dmpc_callback_error": (None, [c_char_p]),
+    "dmpc_plant_check_gradient": (_s, [_p, _d, _z, _d, _z, _d, _z, _z, ctypes.c_uint64,
+                                       POINTER(DmpcGradientCheck)]),
+})
+# --- end of issue 16 prototypes ----------------------------------------------------------------
+
 def _find_library() -> pathlib.Path:
     explicit = os.environ.get("DIFFMPC_LIB")
     if explicit:

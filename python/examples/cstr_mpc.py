@@ -1,0 +1,159 @@
+"""A continuous stirred-tank reactor as a user-defined plant (issue 16), from Python: the step and
+its hand-written VJP in numpy, checked with the library's gradient checker, then a closed loop in
+which MPC drives the reactor to a set point under input bounds and rate limits while the
+estimator learns the unknown heat-transfer coefficient from noisy measurements.
+
+The same plant as c_examples/user_plant.c. The reactor starts in its steady state at a coolant
+temperature of 290 K (C_A = 941 mol/m^3); the set point, 900 mol/m^3, needs about 295 K, close
+to the fold above which the true reactor ignites (about 299 K) -- and the model believes in a
+better heat exchanger than the true one until the estimator has corrected UA. The classic exothermic A -> B reactor (Seborg et al.),
+in SI units:
+
+    dC_A/dt = q/V (C_Af - C_A) - k(T) C_A
+    dT/dt   = q/V (T_f - T) + (-dH)/(rho c_p) k(T) C_A + UA/(V rho c_p) (T_c - T)
+    k(T)    = k0 exp(-E/(R T))
+
+state x = (C_A [mol/m^3], T [K]), input u = T_c (coolant temperature, K), theta = UA (W/K, the
+heat-transfer coefficient: fouling lowers it), measurement y = x at the end of the step. One
+control step is 6 s, integrated by 10 explicit Euler sub-steps (the VJP reverses those).
+
+    python python/examples/cstr_mpc.py [--steps 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import diffmpc  # noqa: E402
+from callback_plant import CallbackPlant, check_gradient  # noqa: E402
+
+FLOW = 100e-3 / 60.0        # q, m^3/s (100 L/min)
+VOLUME = 0.1                # V, m^3
+FEED_CONCENTRATION = 1000.0  # C_Af, mol/m^3
+FEED_TEMPERATURE = 350.0    # T_f, K
+DENSITY = 1000.0            # rho, kg/m^3
+HEAT_CAPACITY = 239.0       # c_p, J/(kg K)
+REACTION_ENTHALPY = -5.0e4  # dH, J/mol
+ACTIVATION_TEMPERATURE = 8750.0  # E/R, K
+RATE_CONSTANT = 7.2e10 / 60.0    # k0, 1/s
+CONTROL_STEP_S = 6.0
+SUBSTEPS = 10
+
+UA_NOMINAL = 5.0e4 / 60.0   # W/K: the design value the model starts from
+UA_TRUE = 750.0             # W/K: the fouled exchanger the "true" reactor has
+SET_POINT = 900.0           # C_A, mol/m^3 (from the 941 mol/m^3 the reactor starts at)
+
+
+def derivative(x, coolant, ua):
+    """f(x, u; theta) and its partial derivatives (Jacobian in x, d/du, d/dtheta)."""
+    concentration, temperature = x
+    k = RATE_CONSTANT * np.exp(-ACTIVATION_TEMPERATURE / temperature)
+    dk_dt = k * ACTIVATION_TEMPERATURE / temperature**2
+    a = FLOW / VOLUME
+    b = -REACTION_ENTHALPY / (DENSITY * HEAT_CAPACITY)
+    c = 1.0 / (VOLUME * DENSITY * HEAT_CAPACITY)
+    f = np.array([a * (FEED_CONCENTRATION - concentration) - k * concentration,
+                  a * (FEED_TEMPERATURE - temperature) + b * k * concentration
+                  + c * ua * (coolant - temperature)])
+    jacobian = np.array([[-a - k, -dk_dt * concentration],
+                         [b * k, -a + b * dk_dt * concentration - c * ua]])
+    return f, jacobian, np.array([0.0, c * ua]), np.array([0.0, c * (coolant - temperature)])
+
+
+def substates(x, coolant, ua):
+    """The sub-step states x_0 .. x_M of one control step."""
+    h = CONTROL_STEP_S / SUBSTEPS
+    states = [np.asarray(x, dtype=float)]
+    for _ in range(SUBSTEPS):
+        f, *_ = derivative(states[-1], coolant, ua)
+        states.append(states[-1] + h * f)
+    return states
+
+
+def step(x, u, theta):
+    x_next = substates(x, u[0], theta[0])[-1]
+    return x_next, x_next
+
+
+def step_vjp(x, u, theta, x_next_bar, y_bar):
+    """Reverse of the Euler sub-steps x_{j+1} = x_j + h f(x_j): g_j = g_{j+1} + h J_jᵀ g_{j+1}."""
+    h = CONTROL_STEP_S / SUBSTEPS
+    states = substates(x, u[0], theta[0])
+    g = x_next_bar + y_bar  # y is x_next
+    u_bar = 0.0
+    theta_bar = 0.0
+    for state in reversed(states[:-1]):
+        _, jacobian, df_du, df_dtheta = derivative(state, u[0], theta[0])
+        u_bar += h * df_du @ g
+        theta_bar += h * df_dtheta @ g
+        g = g + h * jacobian.T @ g
+    return g, [u_bar], [theta_bar]
+
+
+def make_plant(initial_state=(941.01, 315.09)) -> CallbackPlant:
+    return CallbackPlant(
+        nx=2, nu=1, ny=2, ntheta=1, step=step, step_vjp=step_vjp,
+        nominal_input=[290.0], nominal_theta=[UA_NOMINAL], initial_state=initial_state,
+        input_names=["coolant temperature (K)"],
+        output_names=["concentration (mol/m^3)", "temperature (K)"],
+        parameter_names=["UA (W/K)"],
+        state_names=["concentration C_A (mol/m^3)", "temperature T (K)"])
+
+
+def run(steps: int = 60, seed: int = 3, quiet: bool = False) -> dict:
+    plant = make_plant()
+    check = check_gradient(plant, steps=20)
+    if not quiet:
+        print(f"gradient check (worst relative errors): u {check['u']:.1e}, "
+              f"theta {check['theta']:.1e}, x0 {check['x0']:.1e}")
+    truth = plant.clone()
+    mpc = diffmpc.Mpc(plant, {
+        "output_scale": [0.01, 0.1],
+        "terms": [{"type": "track", "outputs": [0], "reference": [SET_POINT], "weight": 1.0},
+                  {"type": "smooth", "weight": 1e-2}]},
+        {"horizon": 10, "solver": "projected_quasi_newton", "max_iterations": 30})
+    mpc.set_bounds([280.0], [305.0], [1.0])
+    estimator = diffmpc.Estimator(plant, {"solver": "levenberg_marquardt", "window": 0,
+                                          "max_iterations": 20})
+    estimator.set_bounds([300.0], [1500.0])
+    rng = np.random.default_rng(seed)
+    noise = np.array([1.0, 0.05])  # sensor noise, mol/m^3 and K
+    theta_hat = plant.nominal_theta()
+    u_prev = plant.nominal_input()
+    x_hat = truth.state + noise * rng.standard_normal(2)
+    history = []
+    for t in range(steps):
+        u, _info = mpc.solve(x_hat, theta_hat, u_prev)
+        y = truth.step(u, [UA_TRUE]) + noise * rng.standard_normal(2)
+        estimator.push(x_hat, u, y)
+        theta_hat, _ = estimator.estimate(theta_hat)
+        history.append((t, u[0], y[0], y[1], theta_hat[0]))
+        if not quiet and (t % 10 == 0 or t == steps - 1):
+            print(f"t = {t:3d}: T_c = {u[0]:7.2f} K, C_A = {y[0]:7.2f} mol/m^3, "
+                  f"T = {y[1]:6.2f} K, UA-hat = {theta_hat[0]:7.2f} W/K")
+        x_hat, u_prev = y, u
+    return {"check": check, "history": np.array(history), "state": truth.state,
+            "theta_hat": float(theta_hat[0])}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=60)
+    args = parser.parse_args()
+    result = run(args.steps)
+    concentration = result["state"][0]
+    theta_error = abs(result["theta_hat"] - UA_TRUE) / UA_TRUE
+    print(f"final C_A = {concentration:.2f} mol/m^3 (set point {SET_POINT}), "
+          f"UA-hat error {100 * theta_error:.2f} %")
+    ok = (result["check"]["max"] <= 1e-7 and abs(concentration - SET_POINT) < 0.01 * SET_POINT
+          and theta_error < 0.01)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
