@@ -208,10 +208,11 @@ static int check_gradient(const DmpcPlant *plant) {
   return 0;
 }
 
+/* Track C_A (mol/m^3) over the horizon; a coolant move of 1 K costs as much as 1 mol/m^3 of
+ * tracking error. */
 static const char *OBJECTIVE =
-    "{\"output_scale\": [0.01, 0.1],"
-    " \"terms\": [{\"type\": \"track\", \"outputs\": [0], \"reference\": [900.0], \"weight\": 1.0},"
-    "             {\"type\": \"smooth\", \"weight\": 1e-2}]}";
+    "{\"terms\": [{\"type\": \"track\", \"outputs\": [0], \"reference\": [900.0], \"weight\": 1.0},"
+    "           {\"type\": \"smooth\", \"weight\": 1.0}]}";
 
 static int closed_loop(const DmpcPlant *model, int steps, int quiet) {
   DmpcPlant *truth = NULL;

@@ -112,10 +112,11 @@ def run(steps: int = 60, seed: int = 3, quiet: bool = False) -> dict:
         print(f"gradient check (worst relative errors): u {check['u']:.1e}, "
               f"theta {check['theta']:.1e}, x0 {check['x0']:.1e}")
     truth = plant.clone()
+    # Track C_A (mol/m^3) over the horizon; a coolant move of 1 K costs as much as 1 mol/m^3 of
+    # tracking error.
     mpc = diffmpc.Mpc(plant, {
-        "output_scale": [0.01, 0.1],
         "terms": [{"type": "track", "outputs": [0], "reference": [SET_POINT], "weight": 1.0},
-                  {"type": "smooth", "weight": 1e-2}]},
+                  {"type": "smooth", "weight": 1.0}]},
         {"horizon": 10, "solver": "projected_quasi_newton", "max_iterations": 30})
     mpc.set_bounds([280.0], [305.0], [1.0])
     estimator = diffmpc.Estimator(plant, {"solver": "levenberg_marquardt", "window": 0,
