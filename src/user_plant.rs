@@ -301,11 +301,11 @@ impl CallbackPlant {
 
     /// Runs one callback on this plant's user_data: refuses re-entry, asks the progress callback
     /// first, and turns a non-zero return into [`Error::Callback`] with the callback's message.
-    fn invoke(&self, callback: &'static str, run: impl FnOnce(*mut c_void) -> c_int) -> Result<()> {
-        let data = self
-            .user_data
-            .as_ref()
-            .map_err(|why| Error::Callback(format!("{callback} callback: {why}")))?;
+    fn invoke(
+        &mut self,
+        callback: &'static str,
+        run: impl FnOnce(*mut c_void) -> c_int,
+    ) -> Result<()> {
         if let Some(progress) = &self.progress {
             if !progress(0.0) {
                 return Err(Error::Cancelled(format!(
@@ -313,10 +313,22 @@ impl CallbackPlant {
                 )));
             }
         }
-        let _entered = data.enter(callback)?;
+        let data = self
+            .user_data
+            .as_mut()
+            .map_err(|why| Error::Callback(format!("{callback} callback: {why}")))?;
         // A message left by an earlier callback that then succeeded must not be reported here.
         clear_callback_message();
-        let rc = run(data.pointer);
+        let rc = match Arc::get_mut(data) {
+            // No other plant shares this user_data, and none can start to while we hold
+            // `&mut self` (sharing needs a clone of this plant): no lock, no re-entry marker.
+            // Re-entry through this plant's own handle is refused by the handle's lock.
+            Some(unique) => run(unique.pointer),
+            None => {
+                let _entered = data.enter(callback)?;
+                run(data.pointer)
+            }
+        };
         if rc != 0 {
             let message = take_callback_message().map_or_else(String::new, |m| format!(": {m}"));
             return Err(Error::Callback(format!(
