@@ -815,7 +815,7 @@ fn hostile(mode: Mode, fail_at: usize) -> Box<Hostile> {
 }
 
 fn create(cb: &DmpcPlantCallbacks) -> (DmpcStatus, *mut DmpcPlant) {
-    let mut p = 0x1 as *mut DmpcPlant; // garbage: a failed create must reset it to NULL
+    let mut p = std::ptr::dangling_mut::<DmpcPlant>(); // garbage: a failed create resets it
     let status = unsafe { dmpc_plant_create_callbacks(cb, &mut p) };
     (status, p)
 }
