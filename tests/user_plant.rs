@@ -350,7 +350,19 @@ const OBJECTIVE: &str = r#"{"terms": [
 /// A closed loop of `steps` solves on plant `p` (the plant is also the "true" system, stepped
 /// with theta_true), recording every applied input, plan and final loss, then a θ estimate.
 fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u64> {
-    let (nx, nu, ny, nt) = (3, 2, 2, 6);
+    let mut dims = DmpcDims::default();
+    assert_eq!(unsafe { dmpc_plant_dims(p, &mut dims) }, DMPC_OK);
+    let DmpcDims {
+        nx,
+        nu,
+        ny,
+        ntheta: nt,
+    } = dims;
+    assert_eq!(
+        (nx, nu, ny),
+        (3, 2, 2),
+        "OBJECTIVE is written for two outputs"
+    );
     let mut options = DmpcMpcOptions {
         struct_size: 0,
         horizon: 0,
@@ -487,6 +499,74 @@ fn mpc_solvers_and_the_estimator_give_the_linear_plants_results_bit_for_bit() {
             free_plants(&[builtin, callback]);
         }
     }
+}
+
+#[test]
+fn the_estimators_jacobian_through_the_jvp_callback_equals_the_linear_plants() {
+    // ntheta = 1 < ny = 2: Levenberg–Marquardt assembles its Jacobian from step_jvp.
+    let mut rng = Rng(21);
+    let reference = random_linear(&mut rng, 3, 2, 2);
+    let d = reference.dims();
+    let x0 = reference.clone().initial_state().unwrap();
+    let mut a = vec![0.0; 9];
+    let (mut b, mut c) = (vec![0.0; 6], vec![0.0; 6]);
+    let zeros_u = vec![0.0; d.nu];
+    let mut probe = reference.clone();
+    let theta0 = probe.nominal_theta();
+    // Read A, B, C back off the reference's JVP, then rebuild it with a single C entry as theta.
+    for j in 0..3 {
+        let mut e = vec![0.0; 3];
+        e[j] = 1.0;
+        let (mut xn, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+        probe
+            .step_jvp(
+                &x0,
+                &zeros_u,
+                &theta0,
+                &e,
+                &zeros_u,
+                &vec![0.0; d.ntheta],
+                &mut xn,
+                &mut y,
+            )
+            .unwrap();
+        for i in 0..3 {
+            a[i * 3 + j] = xn[i];
+        }
+        for i in 0..2 {
+            c[i * 3 + j] = y[i];
+        }
+    }
+    for j in 0..2 {
+        let mut e = vec![0.0; 2];
+        e[j] = 1.0;
+        let (mut xn, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+        probe
+            .step_jvp(
+                &x0,
+                &zeros_u,
+                &theta0,
+                &[0.0; 3],
+                &e,
+                &vec![0.0; d.ntheta],
+                &mut xn,
+                &mut y,
+            )
+            .unwrap();
+        for i in 0..3 {
+            b[i * 2 + j] = xn[i];
+        }
+    }
+    let plant = LinearPlant::new(a, b, c, vec![0.0; 4], 3, 2, 2, &["C.1.2"])
+        .unwrap()
+        .with_initial_state(x0);
+    let (builtin, callback) = twin_plants(&plant, true, false);
+    let expected = closed_loop(builtin, DmpcMpcSolver::DMPC_MPC_PROJECTED_QUASI_NEWTON, 4);
+    assert_eq!(
+        closed_loop(callback, DmpcMpcSolver::DMPC_MPC_PROJECTED_QUASI_NEWTON, 4),
+        expected
+    );
+    free_plants(&[builtin, callback]);
 }
 
 #[test]
