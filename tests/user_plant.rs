@@ -693,7 +693,7 @@ fn check(p: *const DmpcPlant, steps: usize, seed: u64) -> DmpcGradientCheck {
 #[test]
 fn gradient_checker_passes_correct_plants_with_errors_below_1e_7() {
     let (builtin, callback) = twin_plants(&test_linear(), true, false);
-    let (_, no_jvp) = twin_plants(&test_linear(), false, false);
+    let (builtin_twin, no_jvp) = twin_plants(&test_linear(), false, false);
     for (p, has_jvp) in [(builtin, 1), (callback, 1), (no_jvp, 0)] {
         for seed in 1..4 {
             let c = check(p, 12, seed);
@@ -722,7 +722,7 @@ fn gradient_checker_passes_correct_plants_with_errors_below_1e_7() {
     let c = check(ipf, 2, 5);
     assert!(c.max_error <= 1e-7, "ipf: {c:?}");
     assert_eq!(c.x0_error, 0.0, "a static plant has no x0 to check");
-    free_plants(&[builtin, callback, no_jvp, ipf]);
+    free_plants(&[builtin, callback, builtin_twin, no_jvp, ipf]);
 }
 
 #[test]
