@@ -74,12 +74,17 @@ def _fail(functions: _Functions, error: BaseException) -> int:
 
 def _lookup(user_data) -> _Functions:
     with _LIVE_LOCK:
-        return _LIVE[user_data]
+        functions = _LIVE.get(user_data)
+    if functions is None:  # a library bug: user_data is released only after the last copy
+        lib.dmpc_callback_error(b"callback_plant: unknown user_data")
+    return functions
 
 
 @DmpcPlantStepFn
 def _step(x, u, theta, x_next, y, user_data):
     f = _lookup(user_data)
+    if f is None:
+        return 1
     nx, nu, ny, nt = f.dims
     try:
         x_new, y_new = f.step(_view(x, nx).copy(), _view(u, nu).copy(), _view(theta, nt).copy())
@@ -93,6 +98,8 @@ def _step(x, u, theta, x_next, y, user_data):
 @DmpcPlantStepVjpFn
 def _step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar, user_data):
     f = _lookup(user_data)
+    if f is None:
+        return 1
     nx, nu, ny, nt = f.dims
     try:
         xb, ub, tb = f.step_vjp(_view(x, nx).copy(), _view(u, nu).copy(),
@@ -109,6 +116,8 @@ def _step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar, user_data
 @DmpcPlantStepJvpFn
 def _step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot, user_data):
     f = _lookup(user_data)
+    if f is None:
+        return 1
     nx, nu, ny, nt = f.dims
     try:
         xd, yd = f.step_jvp(_view(x, nx).copy(), _view(u, nu).copy(), _view(theta, nt).copy(),
