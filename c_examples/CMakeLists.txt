@@ -49,3 +49,11 @@ else()
   message(STATUS "EPICS example skipped: no Python with epicscorelibs, softioc and numpy "
                  "(pip install -r c_examples/epics/requirements.txt, or set -DEPICS_PYTHON=...)")
 endif()
+
+# Bring your own plant (issue 16): a stirred-tank reactor written as C callbacks with a hand-written
+# VJP, checked with dmpc_plant_check_gradient, then under MPC while the estimator learns its
+# heat-transfer coefficient; asserts C_A within 1 % of the set point and UA-hat within 1 %.
+add_executable(user_plant user_plant.c)
+target_compile_options(user_plant PRIVATE -Wall -Wextra -Wpedantic -Werror)
+target_link_libraries(user_plant PRIVATE diffmpc::diffmpc m)
+add_test(NAME user_plant COMMAND user_plant --quiet)

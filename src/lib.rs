@@ -10,6 +10,7 @@
 //!   estimation and the closed-loop driver.
 //! - [`linear`], [`beam`], [`fluid`]: plants.
 //! - [`plants`]: building a plant from its JSON config or an embedded default.
+//! - [`user_plant`]: a plant whose step and VJP are the user's C callbacks.
 //! - `ffi`: the C ABI.
 
 // Numerical kernels index several arrays with one loop variable, as the formulas they implement do.
@@ -24,6 +25,7 @@ pub mod fluid;
 pub mod linear;
 pub mod optim;
 pub mod plants;
+pub mod user_plant;
 
 pub use crate::core::plant::{Dims, Plant};
 pub use crate::error::{Error, Result};

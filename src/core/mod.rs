@@ -3,6 +3,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod gradient_check;
 pub mod plant;
 pub mod point_cache;
 pub mod rollout;
