@@ -1,4 +1,4 @@
-//! The beamline plant against Cheetah 0.8.4 (`../shared/data/ipf/cheetah_reference.json`: six
+//! The beamline plant against Cheetah 0.8.4 (`tests/data/ipf/cheetah_reference.json`: six
 //! (u, θ) cases of the IPF lattice with sizes, autograd Jacobians and beam moments, plus every
 //! element's 7×7 map at u_initial). The tolerances are the acceptance bounds; the measured
 //! errors sit well below them (float64 rounding of two different evaluation orders).
@@ -8,17 +8,19 @@ use diffmpc::core::config::parse_json;
 use diffmpc::Plant;
 use serde_json::Value;
 
+/// Reads a JSON file named relative to the repository root (cargo runs tests from anywhere).
 fn read(path: &str) -> Value {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let path = format!("{}/{path}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     parse_json(&text).unwrap()
 }
 
 fn reference() -> Value {
-    read("../shared/data/ipf/cheetah_reference.json")
+    read("tests/data/ipf/cheetah_reference.json")
 }
 
 fn plant_config() -> Value {
-    read("../shared/data/ipf/plant.json")
+    read("data/ipf/plant.json")
 }
 
 fn vector(v: &Value) -> Vec<f64> {
@@ -41,7 +43,7 @@ fn cases() -> Vec<Value> {
 fn every_element_map_matches_cheetah_to_1e_14() {
     let reference = reference();
     let mut lattice = Lattice::from_config(&plant_config()).unwrap();
-    let u_initial = vector(&read("../shared/data/ipf/experiment.json")["u_initial"]);
+    let u_initial = vector(&read("data/ipf/experiment.json")["u_initial"]);
     lattice.load(&u_initial, &[0.005, 0.001, 0.0045, 0.0009]);
     let maps = reference["element_maps_at_u_initial"].as_array().unwrap();
     assert_eq!(maps.len(), lattice.elements.len());
@@ -238,16 +240,18 @@ fn full_beam_moments_at_the_diagnostics_match_cheetah() {
     }
 }
 
+/// `data/ipf/plant.json` is the one copy of the lattice: embedded by `include_str!` and read here
+/// from disk, the two must build the same plant.
 #[test]
-fn the_embedded_ipf_default_is_the_shared_lattice() {
+fn the_embedded_ipf_default_is_the_lattice_file() {
     let mut embedded = diffmpc::plants::default_plant("ipf").unwrap();
-    let mut shared = BeamlinePlant::from_config(&plant_config()).unwrap();
+    let mut from_file = BeamlinePlant::from_config(&plant_config()).unwrap();
     let (u, theta) = (embedded.nominal_input(), embedded.nominal_theta());
     assert_eq!(u, vec![2.8, -2.0, 2.0, -1.7, 2.4, -2.1, 1.5]);
     assert_eq!(theta, vec![0.005, 0.001, 0.0045, 0.0009]);
     let (mut a, mut b) = (vec![0.0; 8], vec![0.0; 8]);
     embedded.step(&[], &u, &theta, &mut [], &mut a).unwrap();
-    shared.step(&[], &u, &theta, &mut [], &mut b).unwrap();
+    from_file.step(&[], &u, &theta, &mut [], &mut b).unwrap();
     assert_eq!(a, b);
     assert_eq!(embedded.kind(), "beamline");
     let _ = Map7::identity();

@@ -1,5 +1,5 @@
 //! The forward solver against jax_ib's own float64 output for the same scheme
-//! (`../shared/data/swimmer/reference_128.json`, REFERENCE_SCHEME.md): 128², 600 steps, upwind.
+//! (`tests/data/swimmer/reference_128.json`, docs/REFERENCE_SCHEME.md): 128², 600 steps, upwind.
 
 #![allow(clippy::needless_range_loop)]
 
@@ -13,7 +13,7 @@ use diffmpc::fluid::rheology::Rheology;
 use diffmpc::fluid::step::{Solver, SolverConfig, SolverState, StepControls};
 use serde_json::Value;
 
-const DATA: &str = "../shared/data/swimmer";
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/swimmer");
 
 fn reference() -> Value {
     let text =

@@ -1,5 +1,5 @@
 //! The beamline plant (paper §VI, SPEC §3): linear optics on beam moments exactly as Cheetah 0.8.4
-//! does it (`data/ipf/CONVENTIONS.md`), with exact derivatives with respect to every element and
+//! does it (`docs/CONVENTIONS.md`), with exact derivatives with respect to every element and
 //! beam key.
 //!
 //! Phase space is 7-D affine (x, px, y, py, τ, p, 1), p = ΔE/(P0 c); an element with map R sends
@@ -45,7 +45,7 @@ pub type Map7 = nalgebra::SMatrix<f64, 7, 7>;
 /// A 7-vector (the beam mean, mu[6] = 1).
 pub type Vec7 = nalgebra::SVector<f64, 7>;
 
-/// The embedded `"ipf"` lattice (a copy of the shared IPF plant, so no file is read at run time).
+/// The embedded `"ipf"` lattice (`data/ipf/plant.json`, the one copy; no file is read at run time).
 pub const IPF_CONFIG: &str = include_str!("../../data/ipf/plant.json");
 
 /// The plant of a `"kind": "beamline"` config.

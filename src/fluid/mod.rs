@@ -1,6 +1,6 @@
 //! The swimmer plant (paper §V, SPEC §4): 2-D incompressible Navier–Stokes on a periodic MAC grid
 //! with an elliptical foil enforced by immersed-boundary direct forcing, in the discretisation of
-//! jax_ib (`../shared/data/swimmer/REFERENCE_SCHEME.md`). Each operator lives in its own module
+//! jax_ib (`docs/REFERENCE_SCHEME.md`). Each operator lives in its own module
 //! with its hand-derived adjoint beside it; [`step`] composes them into one solver step and its
 //! adjoint; [`plant`] turns thousands of solver steps into one control step of the `Plant` trait.
 //!
