@@ -1,6 +1,10 @@
-# Builds libdiffmpc with cargo (offline: run `cargo fetch` once beforehand) and installs the C
-# package: lib/libdiffmpc.so.X.Y.Z (+ .so.ABI and .so links), include/diffmpc.h,
-# lib/cmake/diffmpc/ (find_package(diffmpc CONFIG) -> diffmpc::diffmpc), lib/pkgconfig/diffmpc.pc.
+# Builds libdiffmpc with cargo and installs either
+# - the C package (plain CMake; offline by default: run `cargo fetch` once beforehand):
+#   lib/libdiffmpc.so.X.Y.Z (+ .so.ABI and .so links), include/diffmpc.h,
+#   lib/cmake/diffmpc/ (find_package(diffmpc CONFIG) -> diffmpc::diffmpc), lib/pkgconfig/diffmpc.pc;
+# - or, under scikit-build-core (`pip install .`, pyproject.toml), the Python package's library:
+#   diffmpc/libdiffmpc.so.ABI and diffmpc/include/diffmpc.h beside the Python sources.
+# Either way the installed library is stripped of its debug info (target/release keeps it).
 cmake_minimum_required(VERSION 3.16)
 
 # One version, Cargo.toml's; the ABI number from the generated header (it is also the soname).
@@ -19,7 +23,15 @@ find_program(CARGO cargo HINTS "$ENV{HOME}/.cargo/bin")
 if(NOT CARGO)
   message(FATAL_ERROR "cargo not found: install Rust (https://rustup.rs) or set -DCARGO=/path/to/cargo")
 endif()
-option(DIFFMPC_CARGO_OFFLINE "build without network access (dependencies already fetched)" ON)
+# pip users expect a fresh clone to fetch its dependencies; the scripts fetch first and build
+# offline.
+if(SKBUILD)
+  set(_offline_default OFF)
+else()
+  set(_offline_default ON)
+endif()
+option(DIFFMPC_CARGO_OFFLINE "build without network access (dependencies already fetched)"
+       ${_offline_default})
 set(DIFFMPC_CARGO_TARGET_DIR "${CMAKE_CURRENT_SOURCE_DIR}/target" CACHE PATH "cargo's target directory")
 
 set(_cargo_args build --release --lib --locked)
@@ -37,8 +49,34 @@ add_custom_target(diffmpc_cargo ALL
 
 set(_real "libdiffmpc.so.${PROJECT_VERSION}")
 set(_soname "libdiffmpc.so.${DIFFMPC_ABI_VERSION}")
+
+# Release keeps line tables for profiling (Cargo.toml); the installed copy does not need them
+# (21 MB -> a few MB). `strip --strip-debug` keeps the symbol table, so backtraces still name
+# functions.
+function(diffmpc_install_stripped relative_path)
+  if(CMAKE_STRIP)
+    install(CODE "
+      set(_file \"\$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/${relative_path}\")
+      execute_process(COMMAND \"${CMAKE_STRIP}\" --strip-debug \"\${_file}\" RESULT_VARIABLE _rc)
+      if(NOT _rc EQUAL 0)
+        message(FATAL_ERROR \"strip --strip-debug \${_file} failed\")
+      endif()
+    ")
+  endif()
+endfunction()
+
+if(SKBUILD)
+  # The Python package: the library under its soname (what the loader looks for) and the header.
+  install(FILES "${_built}" DESTINATION diffmpc RENAME "${_soname}"
+          PERMISSIONS OWNER_READ OWNER_WRITE OWNER_EXECUTE GROUP_READ GROUP_EXECUTE WORLD_READ WORLD_EXECUTE)
+  diffmpc_install_stripped("diffmpc/${_soname}")
+  install(FILES include/diffmpc.h DESTINATION diffmpc/include)
+  return()
+endif()
+
 install(FILES "${_built}" DESTINATION lib RENAME "${_real}"
         PERMISSIONS OWNER_READ OWNER_WRITE OWNER_EXECUTE GROUP_READ GROUP_EXECUTE WORLD_READ WORLD_EXECUTE)
+diffmpc_install_stripped("lib/${_real}")
 install(CODE "
   set(_lib \"\$ENV{DESTDIR}\${CMAKE_INSTALL_PREFIX}/lib\")
   file(CREATE_LINK \"${_real}\" \"\${_lib}/${_soname}\" SYMBOLIC)

@@ -22,13 +22,13 @@ foreach(example linear_example hostile_caller threads)
 endforeach()
 target_link_libraries(threads PRIVATE Threads::Threads)
 # The paper's accelerator experiment (11 closed-loop steps on the IPF beamline), checked against
-# the paper's result; its CSV and SVG figures land in the build directory.
+# the paper's result; its CSV files land in the build directory (figures: python -m diffmpc.plots).
 add_test(NAME ipf_mpc COMMAND ipf_mpc --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
 
 # The paper's fluid loop (Sec. V), shortened for CTest: 3 cycles on swimmer-small (64²) with one
 # gait step per cycle and diffmpc's solvers (quasi-Newton gait, Levenberg-Marquardt on log eta
 # after every cycle); asserts eta-hat within 1% and the residual below 1e-3 of P_osc, and writes
-# CSV and the figure (SVG) into the build tree. The full experiment: swimmer_mpc --cycles 30.
+# its CSV into the build tree (figure: python -m diffmpc.plots). The full experiment: swimmer_mpc --cycles 30.
 add_executable(swimmer_mpc swimmer_mpc.c)
 target_compile_options(swimmer_mpc PRIVATE -Wall -Wextra -Wpedantic -Werror)
 target_link_libraries(swimmer_mpc PRIVATE diffmpc::diffmpc m)

@@ -7,7 +7,9 @@
  * re-estimate theta over all records so far, and solve the MPC from u_t for u_{t+1}.
  *
  * Usage: ipf_mpc [--out DIR] [--steps N] [--check] [--quiet]
- *   --out DIR   write ipf_<variant>.csv and the two figures (SVG) into DIR (default: .)
+ *   --out DIR   write ipf_<variant>.csv (one row per step) and ipf_<variant>_loss_history.csv
+ *               (the loss at every solver iteration) into DIR (default: .); the figures are drawn
+ *               from them by `python -m diffmpc.plots DIR`
  *   --check     exit non-zero unless the paper's result holds (used by CTest)
  */
 #define _POSIX_C_SOURCE 200809L /* clock_gettime */
@@ -16,14 +18,16 @@
 #include <time.h>
 
 #include "common.h"
-#include "svg_plot.h"
 
 #define MAX_STEPS 64
 #define NU 7
 #define NY 8
 #define NTHETA 4
 #define HORIZON 5
-#define MAX_HISTORY 256
+/* Losses kept per solve. The hard-constrained variant's augmented Lagrangian runs several inner
+ * solves, so its history (e.g. 384 entries) is longer than max_iterations; what does not fit is
+ * counted, not read (the library reports the full length and copies at most the buffer's). */
+#define MAX_HISTORY 2048
 
 /* experiment.json */
 static const double THETA_TRUE[NTHETA] = {0.005, 0.001, 0.0045, 0.0009};
@@ -73,10 +77,19 @@ typedef struct {
   double estimation_loss[MAX_STEPS];
   double time_ms[MAX_STEPS];
   double mpc_history[MAX_STEPS][MAX_HISTORY];
-  size_t mpc_history_len[MAX_STEPS];
+  size_t mpc_history_len[MAX_STEPS]; /* entries stored: min(full length, MAX_HISTORY) */
   double estimation_history[MAX_STEPS][MAX_HISTORY];
   size_t estimation_history_len[MAX_STEPS];
+  size_t truncated; /* history entries that did not fit, over the whole run */
 } Run;
+
+/* Stores a loss history the library reported as `written` long into a buffer of MAX_HISTORY:
+ * only the stored part may be read back. */
+static size_t stored_length(size_t written, Run *run) {
+  if (written <= MAX_HISTORY) return written;
+  run->truncated += written - MAX_HISTORY;
+  return MAX_HISTORY;
+}
 
 static double now_ms(void) {
   struct timespec ts;
@@ -130,12 +143,14 @@ static void run_loop(const Variant *v, int steps, Run *run) {
     CHECK(dmpc_estimator_push(estimator, NULL, 0, u, NU, y, NY));
     DmpcSolveInfo est_info = {.struct_size = sizeof est_info};
     CHECK(dmpc_estimate_theta(estimator, theta_hat, NTHETA, &est_info));
-    CHECK(dmpc_estimator_loss_history(estimator, run->estimation_history[t], MAX_HISTORY,
-                                      &run->estimation_history_len[t]));
+    size_t written = 0;
+    CHECK(dmpc_estimator_loss_history(estimator, run->estimation_history[t], MAX_HISTORY, &written));
+    run->estimation_history_len[t] = stored_length(written, run);
     DmpcSolveInfo mpc_info = {.struct_size = sizeof mpc_info};
     double u_next[NU];
     CHECK(dmpc_mpc_solve(mpc, NULL, 0, theta_hat, NTHETA, u, NU, u_next, NU, &mpc_info));
-    CHECK(dmpc_mpc_loss_history(mpc, run->mpc_history[t], MAX_HISTORY, &run->mpc_history_len[t]));
+    CHECK(dmpc_mpc_loss_history(mpc, run->mpc_history[t], MAX_HISTORY, &written));
+    run->mpc_history_len[t] = stored_length(written, run);
     run->time_ms[t] = now_ms() - start;
 
     memcpy(run->u[t], u, sizeof u);
@@ -207,40 +222,22 @@ static void write_csv(const char *dir, const Variant *v, const Run *r, int steps
   fclose(f);
 }
 
-static void write_figures(const char *dir, const Variant *v, const Run *r, int steps) {
-  static double x[MAX_STEPS], u_series[NU][MAX_STEPS], y_series[NY][MAX_STEPS], it[MAX_HISTORY];
-  static char labels[NU + NY][16];
-  for (int t = 0; t < steps; t++) x[t] = t;
-  for (int k = 0; k < MAX_HISTORY; k++) it[k] = k;
-  SvgPanel panels[2] = {{0}, {0}};
-  panels[0] = (SvgPanel){.title = "Quadrupole setpoints", .xlabel = "step", .ylabel = "k1 [1/m^2]"};
-  for (int j = 0; j < NU; j++) {
-    for (int t = 0; t < steps; t++) u_series[j][t] = r->u[t][j];
-    snprintf(labels[j], sizeof labels[j], "Q%d", j + 1);
-    panels[0].series[panels[0].nseries++] = (SvgSeries){labels[j], x, u_series[j], (size_t)steps, 0};
-  }
-  panels[1] = (SvgPanel){.title = "Beam sizes", .xlabel = "step", .ylabel = "size [mm]"};
-  const char *names[NY] = {"sx A", "sy A", "sx B", "sy B", "sx C", "sy C", "sx D", "sy D"};
-  for (int i = 0; i < NY; i++) {
-    for (int t = 0; t < steps; t++) y_series[i][t] = r->y_mm[t][i];
-    panels[1].series[panels[1].nseries++] = (SvgSeries){names[i], x, y_series[i], (size_t)steps, i >= 6 ? 0 : 1};
-  }
-  panels[1].lines[panels[1].nlines++] = (SvgLine){"14 mm limit", LIMIT_MM};
-  panels[1].lines[panels[1].nlines++] = (SvgLine){"10 mm target", TARGET_MM};
+/* Long format, one row per solver iteration: problem (mpc | estimation), step, iteration, loss. */
+static void write_history_csv(const char *dir, const Variant *v, const Run *r, int steps) {
   char path[1024];
-  snprintf(path, sizeof path, "%s/ipf_%s_setpoints_sizes.svg", dir, v->name);
-  if (svg_write(path, panels, 2) != 0) perror(path);
-
-  SvgPanel losses[2] = {{0}, {0}};
-  losses[0] = (SvgPanel){.title = "MPC loss, first 5 steps", .xlabel = "iteration", .ylabel = "J", .log_y = 1};
-  losses[1] = (SvgPanel){.title = "Estimation loss, first 5 steps", .xlabel = "iteration", .ylabel = "loss", .log_y = 1};
-  for (int t = 0; t < steps && t < 5; t++) {
-    snprintf(labels[NU + t], sizeof labels[0], "step %d", t);
-    losses[0].series[losses[0].nseries++] = (SvgSeries){labels[NU + t], it, r->mpc_history[t], r->mpc_history_len[t], 0};
-    losses[1].series[losses[1].nseries++] = (SvgSeries){labels[NU + t], it, r->estimation_history[t], r->estimation_history_len[t], 0};
+  snprintf(path, sizeof path, "%s/ipf_%s_loss_history.csv", dir, v->name);
+  FILE *f = fopen(path, "w");
+  if (f == NULL) {
+    perror(path);
+    exit(EXIT_FAILURE);
   }
-  snprintf(path, sizeof path, "%s/ipf_%s_losses.svg", dir, v->name);
-  if (svg_write(path, losses, 2) != 0) perror(path);
+  fprintf(f, "problem,step,iteration,loss\n");
+  for (int t = 0; t < steps; t++) {
+    for (size_t k = 0; k < r->mpc_history_len[t]; k++) fprintf(f, "mpc,%d,%zu,%.17g\n", t, k, r->mpc_history[t][k]);
+    for (size_t k = 0; k < r->estimation_history_len[t]; k++)
+      fprintf(f, "estimation,%d,%zu,%.17g\n", t, k, r->estimation_history[t][k]);
+  }
+  fclose(f);
 }
 
 int main(int argc, char **argv) {
@@ -265,7 +262,10 @@ int main(int argc, char **argv) {
     run_loop(&VARIANTS[k], steps, &runs[k]);
     if (!quiet) print_run(&VARIANTS[k], &runs[k], steps);
     write_csv(out, &VARIANTS[k], &runs[k], steps);
-    write_figures(out, &VARIANTS[k], &runs[k], steps);
+    write_history_csv(out, &VARIANTS[k], &runs[k], steps);
+    if (runs[k].truncated > 0)
+      fprintf(stderr, "%s: %zu loss-history entries beyond %d per solve not kept\n", VARIANTS[k].name,
+              runs[k].truncated, MAX_HISTORY);
   }
   printf("\n%-34s %12s %12s\n", "", "paper", "diffmpc");
   printf("%-34s %12d %12d\n", "first step with all sizes < 14 mm", first_feasible_step(&runs[0], steps),
@@ -277,7 +277,7 @@ int main(int argc, char **argv) {
     snprintf(label, sizeof label, "theta-hat rel. error after step %d", t);
     printf("%-34s %12.2e %12.2e\n", label, runs[0].theta_error[t], runs[1].theta_error[t]);
   }
-  printf("\nCSV and SVG figures written to %s\n", out);
+  printf("\nCSV written to %s (figures: python -m diffmpc.plots %s)\n", out, out);
   if (check) {
     int ok = 1;
     int f0 = first_feasible_step(&runs[0], steps);

@@ -4,20 +4,20 @@
  * takes a few gradient steps on the 4M gait coefficients to maximise E = P_thrust / P_osc over the
  * second of two planned periods, both periods are committed to the true plant, and (state, gait,
  * measured powers) is recorded; every M cycles the estimator steps log eta over the last W
- * records. One line per cycle; progress of the long plant steps on stderr; CSV; the paper's figure
- * as SVG: (a) E per cycle with its 5-point centred moving average and the offline reference,
- * (b) eta-hat and eta_true, (c) the power-prediction residual on a log axis.
+ * records. One line per cycle; progress of the long plant steps on stderr; CSV (after every cycle)
+ * from which `python -m diffmpc.plots DIR` draws the paper's figure: (a) E per cycle with its
+ * 5-point centred moving average and the offline reference, (b) eta-hat and eta_true, (c) the
+ * power-prediction residual on a log axis.
  *
  * Usage: swimmer_mpc [--plant swimmer|swimmer-small | --grid N [--dt DT]] [--cycles N]
  *                    [--variant paper-adam|paper-backtracking|diffmpc] [--gait-steps S]
  *                    [--eta-rate R] [--estimate-every M] [--window W] [--offline K]
  *                    [--out DIR] [--check] [--quiet]
- *        swimmer_mpc --plot-csv FILE.csv [--offline-e E] [--out DIR]
  *   --grid N      the small swimmer on an N x N grid with h = 0.1 m (box N/10 m; 64 = swimmer-small)
- *   --offline K   first run K gradient steps on the gait with eta known (the dashed reference)
+ *   --offline K   first run K gradient steps on the gait with eta known (the dashed reference,
+ *                 written to swimmer_<variant>_offline.csv)
  *   --check       exit non-zero unless eta-hat ends within 1% of eta_true and the last residual
  *                 is below 1e-3 of P_osc (used by CTest)
- *   --plot-csv    only draw the figure of a CSV written by this program or by the Rust example
  */
 #define _POSIX_C_SOURCE 200809L /* clock_gettime */
 #include <math.h>
@@ -25,7 +25,6 @@
 #include <time.h>
 
 #include "common.h"
-#include "svg_plot.h"
 
 #define MAX_CYCLES 512
 #define MAX_NU 64
@@ -105,35 +104,6 @@ static DmpcMpc *make_mpc(const DmpcPlant *model, uint32_t solver, size_t steps) 
   return mpc;
 }
 
-static void moving_average(const double *v, int n, double *out) {
-  for (int t = 0; t < n; t++) {
-    double s = 0;
-    int k = 0;
-    for (int j = t - 2; j <= t + 2; j++)
-      if (j >= 0 && j < n) s += v[j], k++;
-    out[t] = s / k;
-  }
-}
-
-static int write_figure(const char *path, const Run *r, double offline_e) {
-  static double x[MAX_CYCLES], avg[MAX_CYCLES], res[MAX_CYCLES];
-  for (int t = 0; t < r->n; t++) x[t] = t, res[t] = fmax(r->residual[t][0], r->residual[t][1]);
-  moving_average(r->e, r->n, avg);
-  SvgPanel p[3] = {{0}, {0}, {0}};
-  p[0] = (SvgPanel){.title = "(a) Swimming efficiency E = P_thrust / P_osc", .xlabel = "MPC cycle", .ylabel = "E"};
-  p[0].series[p[0].nseries++] = (SvgSeries){"E per cycle", x, r->e, (size_t)r->n, 1};
-  p[0].series[p[0].nseries++] = (SvgSeries){"5-point centred mean", x, avg, (size_t)r->n, 0};
-  if (isfinite(offline_e)) p[0].lines[p[0].nlines++] = (SvgLine){"offline, eta known", offline_e};
-  p[1] = (SvgPanel){.title = "(b) Viscosity estimate", .xlabel = "MPC cycle", .ylabel = "eta-hat [m^2/s]"};
-  p[1].series[p[1].nseries++] = (SvgSeries){"eta-hat", x, r->eta_hat, (size_t)r->n, 0};
-  p[1].lines[p[1].nlines++] = (SvgLine){"eta_true = 1e-3", ETA_TRUE};
-  p[2] = (SvgPanel){.title = "(c) Power-prediction residual max|P_pred - P_meas| / P_osc",
-                    .xlabel = "MPC cycle", .ylabel = "residual", .log_y = 1};
-  p[2].series[p[2].nseries++] = (SvgSeries){"residual", x, res, (size_t)r->n, 0};
-  p[2].lines[p[2].nlines++] = (SvgLine){"1e-3", 1e-3};
-  return svg_write(path, p, 3);
-}
-
 static void write_csv(const char *path, const Run *r) {
   FILE *f = fopen(path, "w");
   if (f == NULL) {
@@ -147,28 +117,8 @@ static void write_csv(const char *path, const Run *r) {
   fclose(f);
 }
 
-/* Reads the first eight columns (cycle .. residual_osc) of either program's CSV. */
-static int read_csv(const char *path, Run *r) {
-  FILE *f = fopen(path, "r");
-  if (f == NULL) return -1;
-  char line[4096];
-  r->n = 0;
-  if (fgets(line, sizeof line, f) == NULL) {
-    fclose(f);
-    return -1;
-  }
-  while (r->n < MAX_CYCLES && fgets(line, sizeof line, f) != NULL) {
-    int t = r->n, cycle;
-    if (sscanf(line, "%d,%lf,%lf,%lf,%lf,%lf,%lf,%lf", &cycle, &r->e[t], &r->p_thrust[t], &r->p_osc[t], &r->eta_hat[t],
-               &r->eta_used[t], &r->residual[t][0], &r->residual[t][1]) == 8)
-      r->n++;
-  }
-  fclose(f);
-  return 0;
-}
-
 int main(int argc, char **argv) {
-  const char *plant_name = "swimmer-small", *variant = "paper-adam", *out = ".", *plot_csv = NULL;
+  const char *plant_name = "swimmer-small", *variant = "paper-adam", *out = ".";
   int grid = 0, cycles = 10, gait_steps = 5, estimate_every = 5, window = 5, offline = 0, check = 0, quiet = 0;
   double dt = 2e-3, eta_rate = 2.0, offline_e = NAN;
   for (int i = 1; i < argc; i++) {
@@ -184,36 +134,20 @@ int main(int argc, char **argv) {
     else if (strcmp(a, "--estimate-every") == 0 && more) estimate_every = atoi(argv[++i]);
     else if (strcmp(a, "--window") == 0 && more) window = atoi(argv[++i]);
     else if (strcmp(a, "--offline") == 0 && more) offline = atoi(argv[++i]);
-    else if (strcmp(a, "--offline-e") == 0 && more) offline_e = atof(argv[++i]);
     else if (strcmp(a, "--out") == 0 && more) out = argv[++i];
-    else if (strcmp(a, "--plot-csv") == 0 && more) plot_csv = argv[++i];
     else if (strcmp(a, "--check") == 0) check = 1;
     else if (strcmp(a, "--quiet") == 0) quiet = 1;
     else {
       fprintf(stderr,
               "usage: %s [--plant NAME | --grid N [--dt DT]] [--cycles N] [--variant paper-adam|paper-backtracking|diffmpc]\n"
               "          [--gait-steps S] [--eta-rate R] [--estimate-every M] [--window W] [--offline K]\n"
-              "          [--out DIR] [--check] [--quiet]\n"
-              "       %s --plot-csv FILE [--offline-e E] [--out DIR]\n",
-              argv[0], argv[0]);
+              "          [--out DIR] [--check] [--quiet]\n",
+              argv[0]);
       return 2;
     }
   }
   static Run run;
   char path[1024];
-  if (plot_csv != NULL) {
-    if (read_csv(plot_csv, &run) != 0 || run.n == 0) {
-      fprintf(stderr, "%s: no cycles read\n", plot_csv);
-      return EXIT_FAILURE;
-    }
-    snprintf(path, sizeof path, "%s/swimmer_figure.svg", out);
-    if (write_figure(path, &run, offline_e) != 0) {
-      perror(path);
-      return EXIT_FAILURE;
-    }
-    printf("%d cycles from %s drawn into %s\n", run.n, plot_csv, path);
-    return EXIT_SUCCESS;
-  }
   if (cycles < 1 || cycles > MAX_CYCLES || gait_steps < 1 || window < 1 || estimate_every < 1) {
     fprintf(stderr, "--cycles must be in 1..%d; --gait-steps, --window, --estimate-every >= 1\n", MAX_CYCLES);
     return 2;
@@ -284,6 +218,14 @@ int main(int argc, char **argv) {
     printf("# offline reference: %d gradient steps with eta known from the warmed-up state: E %.5f -> %.5f (%.1f s)\n",
            offline, len > 0 ? -history[0] : NAN, offline_e, now_s() - start);
     dmpc_mpc_free(reference);
+    snprintf(path, sizeof path, "%s/swimmer_%s_offline.csv", out, variant);
+    FILE *f = fopen(path, "w");
+    if (f == NULL) {
+      perror(path);
+      exit(EXIT_FAILURE);
+    }
+    fprintf(f, "offline_E,gradient_steps\n%.10e,%d\n", offline_e, offline);
+    fclose(f);
   }
 
   printf("%5s %10s %12s %12s %13s %11s %8s\n", "cycle", "E", "P_thrust", "P_osc", "eta-hat", "|dP|/P_osc", "s");
@@ -318,9 +260,7 @@ int main(int argc, char **argv) {
     snprintf(path, sizeof path, "%s/swimmer_%s.csv", out, variant);
     write_csv(path, &run); /* after every cycle, so a long run can be watched and interrupted */
   }
-  snprintf(path, sizeof path, "%s/swimmer_%s.svg", out, variant);
-  if (write_figure(path, &run, offline_e) != 0) perror(path);
-  printf("# total %.1f s; CSV and figure in %s\n", now_s() - t0, out);
+  printf("# total %.1f s; CSV in %s (figure: python -m diffmpc.plots %s)\n", now_s() - t0, out, out);
 
   dmpc_estimator_free(estimator);
   dmpc_mpc_free(mpc);

@@ -4,20 +4,20 @@ Each step t: measure the true IPF beamline's 8 beam sizes at the applied quadrup
 add the record, re-estimate the incoming beam theta = (sigma_x, sigma_px, sigma_y, sigma_py) over all
 records so far, and solve the static-horizon MPC from u_t for u_{t+1}. Run with the paper's solvers
 (projected Adam, Adam estimation) and with diffmpc's (quasi-Newton SQP with a hard 13.9 mm limit,
-Levenberg-Marquardt). Writes CSV and, when matplotlib is installed, the paper's two figures (PNG).
+Levenberg-Marquardt). Writes the same CSV files as c_examples/ipf_mpc.c and, when matplotlib is
+installed, the paper's two figures per variant (PNG and SVG, diffmpc.plots).
 
+    pip install .            # once, from the repository root
     python python/examples/ipf_mpc.py [--steps 11] [--out DIR]
 """
 import argparse
 import csv
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-import diffmpc  # noqa: E402
+import diffmpc
 
 THETA_TRUE = np.array([0.005, 0.001, 0.0045, 0.0009])
 THETA_GUESS = np.array([0.0065, 0.0007, 0.003375, 0.00126])
@@ -68,8 +68,8 @@ def run_loop(variant: str, steps: int = 11) -> dict:
         rows["y_mm"].append(1e3 * y)
         rows["theta"].append(theta.copy())
         rows["theta_error"].append(float(np.max(np.abs(theta / THETA_TRUE - 1))))
-        rows["mpc_loss"].append(mpc_info["final_loss"])
-        rows["estimation_loss"].append(est_info["final_loss"])
+        rows["mpc_loss"].append(mpc_info.final_loss)
+        rows["estimation_loss"].append(est_info.final_loss)
         rows["mpc_history"].append(mpc.loss_history)
         rows["estimation_history"].append(est.loss_history)
         u = u_next
@@ -87,42 +87,35 @@ def first_feasible_step(run: dict) -> int:
     return -1
 
 
-def write_outputs(run: dict, variant: str, out: str) -> None:
-    with open(os.path.join(out, f"ipf_{variant}_python.csv"), "w", newline="") as f:
+SIZE_NAMES = ["sx_a", "sy_a", "sx_b", "sy_b", "sx_c", "sy_c", "sx_d", "sy_d"]
+
+
+def write_outputs(run: dict, variant: str, out: str) -> list:
+    """ipf_<variant>_python.csv and its _loss_history.csv (the columns of c_examples/ipf_mpc.c),
+    and the figures drawn from them when matplotlib is installed (the paths written)."""
+    os.makedirs(out, exist_ok=True)
+    stem = os.path.join(out, f"ipf_{variant}_python")
+    with open(stem + ".csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["step"] + [f"u_Q{j + 1}" for j in range(7)] + [f"y{i}_mm" for i in range(8)]
+        w.writerow(["step"] + [f"u_Q{j + 1}" for j in range(7)] + [f"{n}_mm" for n in SIZE_NAMES]
                    + ["sigma_x", "sigma_px", "sigma_y", "sigma_py", "theta_rel_error",
                       "mpc_loss", "estimation_loss", "time_ms"])
         for t in range(len(run["u"])):
             w.writerow([t, *run["u"][t], *run["y_mm"][t], *run["theta"][t], run["theta_error"][t],
                         run["mpc_loss"][t], run["estimation_loss"][t], run["time_ms"][t]])
+    with open(stem + "_loss_history.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["problem", "step", "iteration", "loss"])
+        for t in range(len(run["u"])):
+            for problem in ("mpc", "estimation"):
+                for k, loss in enumerate(run[f"{problem}_history"][t]):
+                    w.writerow([problem, t, k, repr(float(loss))])
+    written = [stem + ".csv", stem + "_loss_history.csv"]
     try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return
-    steps = np.arange(len(run["u"]))
-    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    a.plot(steps, run["u"])
-    a.set_ylabel("k1 [1/m²]")
-    a.set_title(f"Quadrupole setpoints and beam sizes ({variant} solvers)")
-    b.plot(steps, run["y_mm"])
-    b.axhline(LIMIT_MM, ls="--", c="k", label="14 mm limit")
-    b.axhline(TARGET_MM, ls=":", c="k", label="10 mm target")
-    b.set_xlabel("step")
-    b.set_ylabel("size [mm]")
-    b.legend()
-    fig.savefig(os.path.join(out, f"ipf_{variant}_setpoints_sizes.png"), dpi=120)
-    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 6))
-    for t in range(min(5, len(steps))):
-        a.semilogy(run["mpc_history"][t], label=f"step {t}")
-        b.semilogy(run["estimation_history"][t], label=f"step {t}")
-    a.set_title("MPC loss")
-    b.set_title("estimation loss")
-    b.set_xlabel("iteration")
-    a.legend()
-    fig.savefig(os.path.join(out, f"ipf_{variant}_losses.png"), dpi=120)
+        from diffmpc import plots
+    except ImportError:  # matplotlib missing: CSV only
+        return written
+    return written + [str(p) for p in plots.ipf_figures(stem + ".csv")]
 
 
 def main() -> None:

@@ -21,8 +21,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-import diffmpc  # noqa: E402
+import diffmpc
 
 ETA_TRUE = 1e-3
 EFFICIENCY = {"terms": [{"type": "ratio", "num": 0, "den": 1, "maximize": True}]}
@@ -92,7 +91,7 @@ def run_loop(plant: str = "swimmer-small", cycles: int = 30, variant: str = "pap
         y = truth.step(u, theta_true)
         est.push(x, u, y)
         # The model's one-cycle-ahead prediction at the eta-hat the MPC planned with.
-        y_pred, _ = model.rollout(u, theta_used, x0=x)
+        y_pred, _ = model.rollout(u[np.newaxis, :], theta_used, x0=x)
         estimated = (t + 1) % estimate_every == 0
         if estimated:
             theta_hat, _ = est.estimate(theta_hat)
@@ -120,26 +119,10 @@ def write_outputs(run: dict, out: str) -> None:
         w.writeheader()
         w.writerows(rows)
     try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+        from diffmpc import plots
+    except ImportError:  # matplotlib missing: CSV only
         return
-    c = np.array([r["cycle"] for r in rows])
-    e = np.array([r["E"] for r in rows])
-    avg = np.array([e[max(0, i - 2):i + 3].mean() for i in range(len(e))])
-    fig, ax = plt.subplots(3, 1, figsize=(6, 8), sharex=True)
-    ax[0].plot(c, e, "o", alpha=0.3)
-    ax[0].plot(c, avg)
-    ax[0].set_ylabel("E")
-    ax[1].plot(c, [r["eta_hat"] for r in rows])
-    ax[1].axhline(ETA_TRUE, ls="--", c="k")
-    ax[1].set_ylabel("eta-hat")
-    ax[2].semilogy(c, [max(r["residual_thrust"], r["residual_osc"]) for r in rows])
-    ax[2].set_ylabel("|P_pred - P_meas| / P_osc")
-    ax[2].set_xlabel("MPC cycle")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, f"swimmer_{run['variant']}_python.png"), dpi=120)
+    plots.swimmer_figure(path)
 
 
 def main() -> None:

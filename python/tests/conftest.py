@@ -1,9 +1,6 @@
-import pathlib
-import sys
-
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-import pytest  # noqa: E402
+"""Shared fixtures. The tests import the *installed* package (`pip install .`); nothing puts the
+source tree on sys.path."""
+import pytest
 
 LINEAR = {
     "kind": "linear",

@@ -55,12 +55,22 @@ def test_struct_layouts_agree_with_ctypes(ffi, name):
 
 def test_enum_values_agree_with_the_module(ffi):
     library = ffi.dlopen(str(diffmpc.library_path))
-    for code, name in diffmpc.STATUS.items():
-        assert getattr(library, name) == code
-    assert library.DMPC_MPC_PROJECTED_QUASI_NEWTON == diffmpc.MPC_SOLVERS["projected_quasi_newton"]
-    assert library.DMPC_ESTIMATOR_LEVENBERG_MARQUARDT == diffmpc.ESTIMATOR_SOLVERS["levenberg_marquardt"]
-    assert library.DMPC_REPARAM_LOG == diffmpc.REPARAM["log"]
-    assert library.DMPC_SOLVE_STALLED == 3 and diffmpc.SOLVE_STATUS[3] == "stalled"
+    for status in diffmpc.Status:
+        assert getattr(library, status.c_name) == status
+    for status in diffmpc.SolveStatus:
+        assert getattr(library, status.c_name) == status
+    for prefix, enum in (("DMPC_MPC_", diffmpc.MpcSolver),
+                         ("DMPC_ESTIMATOR_", diffmpc.EstimatorSolver),
+                         ("DMPC_REPARAM_", diffmpc.Reparameterization)):
+        for member in enum:
+            assert getattr(library, prefix + member.name) == member
+    # ... and the module has every enumerator the header declares.
+    declared = set(re.findall(r"^\s+(DMPC_\w+) = \d+,", HEADER.read_text(), re.M))
+    bound = {s.c_name for s in diffmpc.Status} | {s.c_name for s in diffmpc.SolveStatus}
+    bound |= {"DMPC_MPC_" + m.name for m in diffmpc.MpcSolver}
+    bound |= {"DMPC_ESTIMATOR_" + m.name for m in diffmpc.EstimatorSolver}
+    bound |= {"DMPC_REPARAM_" + m.name for m in diffmpc.Reparameterization}
+    assert declared == bound
     assert library.DMPC_ABI_VERSION == diffmpc.abi_version()
     ffi.dlclose(library)
 

@@ -16,7 +16,7 @@ D = ctypes.POINTER(ctypes.c_double)
 
 def raw(status, expected, needle):
     message = diffmpc.last_error_message()
-    assert diffmpc.STATUS[status] == diffmpc.STATUS[expected], message
+    assert diffmpc.Status(status) == expected, message
     assert needle in message, message
 
 
@@ -27,17 +27,17 @@ def arr(*values):
 
 def test_null_handles_and_out_pointers():
     out = c_void_p()
-    raw(lib.dmpc_plant_create(None, byref(out)), diffmpc.DMPC_ERROR_NULL_POINTER, "config_json is NULL")
-    raw(lib.dmpc_plant_create(b"{}", None), diffmpc.DMPC_ERROR_NULL_POINTER, "out is NULL")
-    raw(lib.dmpc_plant_dims(None, None), diffmpc.DMPC_ERROR_NULL_POINTER, "plant handle is NULL")
+    raw(lib.dmpc_plant_create(None, byref(out)), diffmpc.Status.ERROR_NULL_POINTER, "config_json is NULL")
+    raw(lib.dmpc_plant_create(b"{}", None), diffmpc.Status.ERROR_NULL_POINTER, "out is NULL")
+    raw(lib.dmpc_plant_dims(None, None), diffmpc.Status.ERROR_NULL_POINTER, "plant handle is NULL")
     u, nu, _keep = arr(0.1)
     raw(lib.dmpc_rollout(None, None, 0, u, nu, None, 0, None, 0, None, 0),
-        diffmpc.DMPC_ERROR_NULL_POINTER, "plant handle is NULL")
+        diffmpc.Status.ERROR_NULL_POINTER, "plant handle is NULL")
     raw(lib.dmpc_mpc_solve(None, None, 0, None, 0, None, 0, None, 0, None),
-        diffmpc.DMPC_ERROR_NULL_POINTER, "mpc handle is NULL")
+        diffmpc.Status.ERROR_NULL_POINTER, "mpc handle is NULL")
     raw(lib.dmpc_estimate_theta(None, None, 0, None),
-        diffmpc.DMPC_ERROR_NULL_POINTER, "estimator handle is NULL")
-    raw(lib.dmpc_mpc_options_default(None), diffmpc.DMPC_ERROR_NULL_POINTER, "options is NULL")
+        diffmpc.Status.ERROR_NULL_POINTER, "estimator handle is NULL")
+    raw(lib.dmpc_mpc_options_default(None), diffmpc.Status.ERROR_NULL_POINTER, "options is NULL")
     lib.dmpc_plant_free(None)
     lib.dmpc_mpc_free(None)
     lib.dmpc_estimator_free(None)
@@ -47,14 +47,14 @@ def test_null_array_with_a_length_is_a_null_pointer_error(plant):
     theta, nt, _keep = arr(0.3, 0.0)
     y, ny, _keep2 = arr(0.0, 0.0)
     raw(lib.dmpc_rollout(plant._handle, None, 0, None, 2, theta, nt, y, ny, None, 0),
-        diffmpc.DMPC_ERROR_NULL_POINTER, "u_seq is NULL but its length is 2")
-    raw(lib.dmpc_plant_get_state(plant._handle, None, 2), diffmpc.DMPC_ERROR_NULL_POINTER, "x is NULL")
+        diffmpc.Status.ERROR_NULL_POINTER, "u_seq is NULL but its length is 2")
+    raw(lib.dmpc_plant_get_state(plant._handle, None, 2), diffmpc.Status.ERROR_NULL_POINTER, "x is NULL")
 
 
 def test_wrong_lengths_name_the_array(plant):
     with pytest.raises(diffmpc.DiffmpcError) as e:
         plant.rollout([0.1, 0.2], [0.3, 0.0, 1.0])
-    assert e.value.status == diffmpc.DMPC_ERROR_LENGTH_MISMATCH
+    assert e.value.status == diffmpc.Status.ERROR_LENGTH_MISMATCH
     assert "theta has 3 values, expected 2" in e.value.message
     with pytest.raises(diffmpc.DiffmpcError, match="x has 3 values, expected 2"):
         plant.state = [1.0, 2.0, 3.0]
@@ -68,7 +68,7 @@ def test_wrong_lengths_name_the_array(plant):
 def test_non_finite_inputs_are_rejected(plant, bad):
     with pytest.raises(diffmpc.DiffmpcError) as e:
         plant.rollout([0.1, bad], [0.3, 0.0])
-    assert e.value.status == diffmpc.DMPC_ERROR_NON_FINITE
+    assert e.value.status == diffmpc.Status.ERROR_NON_FINITE
     assert "u[1] is" in e.value.message
     with pytest.raises(diffmpc.DiffmpcError, match="theta_hat"):
         diffmpc.Mpc(plant, TRACK).solve([0.0, 0.0], [bad, 0.0], [0.0])
@@ -80,20 +80,20 @@ def test_wrong_struct_size_is_rejected(plant):
     options.struct_size = 16
     out = c_void_p()
     raw(lib.dmpc_mpc_create(plant._handle, byref(options), b'{"terms": [{"type": "smooth"}]}', byref(out)),
-        diffmpc.DMPC_ERROR_INVALID_ARGUMENT, "options.struct_size is 16")
+        diffmpc.Status.ERROR_INVALID_ARGUMENT, "options.struct_size is 16")
     assert not out.value
     est = diffmpc.DmpcEstimatorOptions()
     lib.dmpc_estimator_options_default(byref(est))
     est.struct_size += 8
     raw(lib.dmpc_estimator_create(plant._handle, byref(est), byref(out)),
-        diffmpc.DMPC_ERROR_INVALID_ARGUMENT, "struct_size")
+        diffmpc.Status.ERROR_INVALID_ARGUMENT, "struct_size")
     mpc = diffmpc.Mpc(plant, TRACK)
     info = diffmpc.DmpcSolveInfo()  # struct_size left at 0
     x, nx, _k1 = arr(0.0, 0.0)
     th, nth, _k2 = arr(0.3, 0.0)
     u, nu, _k3 = arr(0.0)
     raw(lib.dmpc_mpc_solve(mpc._handle, x, nx, th, nth, u, nu, u, nu, byref(info)),
-        diffmpc.DMPC_ERROR_INVALID_ARGUMENT, "info.struct_size is 0")
+        diffmpc.Status.ERROR_INVALID_ARGUMENT, "info.struct_size is 0")
 
 
 @pytest.mark.parametrize("config, needle", [
@@ -105,7 +105,7 @@ def test_wrong_struct_size_is_rejected(plant):
 def test_bad_plant_configs_are_config_errors(config, needle):
     with pytest.raises(diffmpc.DiffmpcError) as e:
         diffmpc.Plant(config)
-    assert e.value.status == diffmpc.DMPC_ERROR_CONFIG
+    assert e.value.status == diffmpc.Status.ERROR_CONFIG
     assert needle in e.value.message
 
 
@@ -118,7 +118,7 @@ def test_bad_plant_configs_are_config_errors(config, needle):
 def test_bad_objectives_and_out_of_range_outputs_are_config_errors(plant, objective, needle):
     with pytest.raises(diffmpc.DiffmpcError) as e:
         diffmpc.Mpc(plant, objective)
-    assert e.value.status == diffmpc.DMPC_ERROR_CONFIG
+    assert e.value.status == diffmpc.Status.ERROR_CONFIG
     assert needle in e.value.message
 
 
@@ -134,12 +134,12 @@ def test_unknown_python_option_keys_and_solver_names_are_rejected(plant):
 def test_unknown_default_plant_and_use_after_failed_create():
     with pytest.raises(diffmpc.DiffmpcError) as e:
         diffmpc.Plant.default("tokamak")
-    assert e.value.status == diffmpc.DMPC_ERROR_INVALID_ARGUMENT
+    assert e.value.status == diffmpc.Status.ERROR_INVALID_ARGUMENT
     out = c_void_p(12345)
-    assert lib.dmpc_plant_create(b"{not json", byref(out)) == diffmpc.DMPC_ERROR_CONFIG
+    assert lib.dmpc_plant_create(b"{not json", byref(out)) == diffmpc.Status.ERROR_CONFIG
     assert not out.value  # reset to NULL
     dims = diffmpc.DmpcDims()
-    raw(lib.dmpc_plant_dims(out, byref(dims)), diffmpc.DMPC_ERROR_NULL_POINTER, "a failed create leaves it NULL")
+    raw(lib.dmpc_plant_dims(out, byref(dims)), diffmpc.Status.ERROR_NULL_POINTER, "a failed create leaves it NULL")
 
 
 def test_calls_in_the_wrong_order(plant):
@@ -152,7 +152,7 @@ def test_calls_in_the_wrong_order(plant):
         estimator.estimate([0.3, 0.0])
     with pytest.raises(diffmpc.DiffmpcError, match="inverted bounds"):
         estimator.set_bounds([1.0, 1.0], [0.0, 2.0])
-    with pytest.raises(ValueError, match="unknown reparameterisation"):
+    with pytest.raises(ValueError, match="unknown Reparameterization 'cube'"):
         estimator.set_reparameterization(["log", "cube"])
     with pytest.raises(diffmpc.DiffmpcError, match="scale must be finite and > 0"):
         estimator.set_reparameterization(["log", ("scale", -1.0)])
@@ -184,4 +184,4 @@ def test_last_error_truncates_and_reports_the_full_length(plant):
     plant.rollout([0.1], [0.3, 0.0])
     assert lib.dmpc_last_error_message(None, 0) == 0  # a success clears it
     assert lib.dmpc_status_string(99) == b"DMPC_UNKNOWN_STATUS"
-    assert lib.dmpc_status_string(diffmpc.DMPC_ERROR_PANIC) == b"DMPC_ERROR_PANIC"
+    assert lib.dmpc_status_string(diffmpc.Status.ERROR_PANIC) == b"DMPC_ERROR_PANIC"

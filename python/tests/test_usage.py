@@ -67,7 +67,9 @@ def test_closed_loop_learns_theta_and_tracks_the_set_point(plant):
     for t in range(25):
         x = truth.state
         u, info = mpc.solve(x, theta_hat, u_prev)
-        assert info["status"] in ("converged", "max_iterations", "stalled")
+        assert isinstance(info, diffmpc.SolveInfo)
+        assert info.status in (diffmpc.SolveStatus.CONVERGED, diffmpc.SolveStatus.MAX_ITERATIONS,
+                               diffmpc.SolveStatus.STALLED)
         y = truth.step(u, theta_true)
         estimator.push(x, u, y)
         if t >= 1:
@@ -104,7 +106,7 @@ def test_an_exception_in_a_custom_term_surfaces_as_the_cause(plant):
     mpc = diffmpc.Mpc(plant, None, {"horizon": 3}, custom_terms=[(broken, 1.0)])
     with pytest.raises(diffmpc.DiffmpcError) as caught:
         mpc.solve([0.0, 0.0], [0.3, 0.0], [0.0])
-    assert caught.value.status == diffmpc.DMPC_ERROR_NUMERICAL
+    assert caught.value.status == diffmpc.Status.ERROR_NUMERICAL
     assert "custom term 0: callback returned 1" in caught.value.message
     assert isinstance(caught.value.__cause__, ZeroDivisionError)
 
@@ -121,7 +123,7 @@ def test_estimator_reparameterisation_prior_and_standard_errors(plant):
         estimator.push(x, u, truth.step(u, [0.5, 0.2]))
     theta, info = estimator.estimate([0.3, 0.05])
     np.testing.assert_allclose(theta, [0.5, 0.2], atol=1e-8)
-    assert info["iterations"] >= 1
+    assert info.iterations >= 1
     se = estimator.standard_errors(theta)
     assert se.shape == (2,) and np.all(np.isfinite(se))
     estimator.clear()
@@ -139,7 +141,7 @@ def test_a_python_progress_callback_sees_and_can_cancel_the_swimmer_warm_up():
     swimmer.set_progress(lambda fraction: seen.append(fraction) or False)  # stop at once
     with pytest.raises(diffmpc.DiffmpcError) as e:
         swimmer.state
-    assert e.value.status == diffmpc.DMPC_ERROR_CANCELLED
+    assert e.value.status == diffmpc.Status.ERROR_CANCELLED
     assert len(seen) == 1 and 0.0 <= seen[0] <= 1.0
     # An exception inside the callback cancels too (it cannot cross the C frames).
     swimmer.set_progress(lambda fraction: 1 / 0)
@@ -147,3 +149,35 @@ def test_a_python_progress_callback_sees_and_can_cancel_the_swimmer_warm_up():
         swimmer.state
     swimmer.set_progress(None)
     swimmer.close()
+
+
+def test_sequences_are_checked_against_the_plant_dimensions(plant):
+    # nu = 1: a (10, 2) plan is an error, not 20 steps; (10, 1) and (10,) are 10 steps.
+    with pytest.raises(diffmpc.DiffmpcError) as e:
+        plant.rollout(np.zeros((10, 2)), plant.nominal_theta())
+    assert e.value.status == diffmpc.Status.ERROR_LENGTH_MISMATCH
+    assert "u_seq has shape (10, 2), expected (steps, nu = 1)" in e.value.message
+    assert plant.rollout(np.zeros((10, 1)), plant.nominal_theta())[0].shape == (10, 1)
+    assert plant.rollout(np.zeros(10), plant.nominal_theta())[0].shape == (10, 1)
+    with pytest.raises(diffmpc.DiffmpcError, match=r"y_bar has shape \(10, 3\)"):
+        plant.gradient(np.zeros(10), plant.nominal_theta(), np.zeros((10, 3)))
+    with pytest.raises(diffmpc.DiffmpcError, match=r"theta has shape \(2, 1\), expected a vector"):
+        plant.step([0.1], np.zeros((2, 1)))
+
+
+def test_a_plant_needs_a_config():
+    with pytest.raises(TypeError):
+        diffmpc.Plant()  # noqa: the config is required
+    with pytest.raises(diffmpc.DiffmpcError) as e:
+        diffmpc.Plant("")
+    assert e.value.status == diffmpc.Status.ERROR_CONFIG
+
+
+def test_statuses_and_solvers_are_enums(plant):
+    assert diffmpc.Status.ERROR_CONFIG == 5 and diffmpc.Status(5).c_name == "DMPC_ERROR_CONFIG"
+    mpc = diffmpc.Mpc(plant, TRACK, {"horizon": 4, "solver": diffmpc.MpcSolver.PROJECTED_ADAM})
+    _, info = mpc.solve(plant.state, plant.nominal_theta(), [0.0])
+    assert isinstance(info.status, diffmpc.SolveStatus)
+    assert info.loss_evaluations >= 1 and info.solve_time_s >= 0
+    with pytest.raises(AttributeError):
+        info.iterations = 0  # frozen

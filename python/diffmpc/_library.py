@@ -1,0 +1,164 @@
+"""Loading ``libdiffmpc.so.0`` and the ctypes prototypes of its C ABI (``include/diffmpc.h``).
+
+The library is looked up in this order:
+
+1. ``$DIFFMPC_LIB``: the library file, or a directory holding ``libdiffmpc.so.0`` (or
+   ``libdiffmpc.so``) -- an override for a library built elsewhere;
+2. the copy bundled inside this package (what ``pip install .`` puts there);
+3. a source checkout's cargo target directory (``$CARGO_TARGET_DIR`` or ``target/``, release
+   before debug), for working on the package without installing it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import pathlib
+from ctypes import (CFUNCTYPE, POINTER, Structure, c_char, c_char_p, c_double, c_int, c_size_t,
+                    c_uint32, c_void_p)
+
+SONAME = "libdiffmpc.so.0"
+SIZE_MAX = ctypes.c_size_t(-1).value
+
+
+class DmpcDims(Structure):
+    """``DmpcDims``: the four dimensions of a plant."""
+
+    _fields_ = [("nx", c_size_t), ("nu", c_size_t), ("ny", c_size_t), ("ntheta", c_size_t)]
+
+
+class DmpcSolveInfo(Structure):
+    """``DmpcSolveInfo``: what a solve did (the caller sets ``struct_size``)."""
+
+    _fields_ = [("struct_size", c_size_t), ("status", c_int), ("iterations", c_size_t),
+                ("loss_evaluations", c_size_t), ("gradient_evaluations", c_size_t),
+                ("final_loss", c_double), ("optimality", c_double), ("solve_time_s", c_double)]
+
+
+class DmpcMpcOptions(Structure):
+    """``DmpcMpcOptions``: controller settings (filled by ``dmpc_mpc_options_default``)."""
+
+    _fields_ = [("struct_size", c_size_t), ("horizon", c_size_t), ("solver", c_uint32),
+                ("max_iterations", c_size_t), ("learning_rate", c_double), ("beta1", c_double),
+                ("beta2", c_double), ("epsilon", c_double), ("tolerance", c_double),
+                ("armijo_c", c_double), ("backtrack_factor", c_double),
+                ("max_backtracks", c_size_t), ("warm_start", c_uint32),
+                ("checkpoint_states", c_size_t), ("constraint_tolerance", c_double),
+                ("max_outer_iterations", c_size_t), ("penalty", c_double)]
+
+
+class DmpcEstimatorOptions(Structure):
+    """``DmpcEstimatorOptions``: estimator settings (filled by
+    ``dmpc_estimator_options_default``)."""
+
+    _fields_ = [("struct_size", c_size_t), ("window", c_size_t), ("capacity", c_size_t),
+                ("solver", c_uint32), ("max_iterations", c_size_t), ("learning_rate", c_double),
+                ("tolerance", c_double), ("output_scale", c_double)]
+
+
+DmpcProgressFn = CFUNCTYPE(c_int, c_double, c_void_p)
+DmpcCustomTermFn = CFUNCTYPE(c_int, POINTER(c_double), c_size_t, POINTER(c_double), c_size_t,
+                             c_size_t, POINTER(c_double), POINTER(c_double), POINTER(c_double),
+                             c_void_p)
+
+
+class DmpcCustomTerm(Structure):
+    """``DmpcCustomTerm``: a user objective term (callback, user data, weight)."""
+
+    _fields_ = [("evaluate", DmpcCustomTermFn), ("user_data", c_void_p), ("weight", c_double)]
+
+
+_d = POINTER(c_double)
+_z = c_size_t
+_p = c_void_p  # opaque handles
+_s = c_int  # DmpcStatus
+
+#: Every exported function: name -> (restype, argtypes). tests/test_bindings.py checks this
+#: against the library's exported symbols and the header's declarations.
+FUNCTIONS = {
+    "dmpc_version": (c_char_p, []),
+    "dmpc_abi_version": (c_uint32, []),
+    "dmpc_last_error_message": (c_size_t, [POINTER(c_char), _z]),
+    "dmpc_status_string": (c_char_p, [c_int]),
+    "dmpc_plant_create": (_s, [c_char_p, POINTER(_p)]),
+    "dmpc_plant_create_default": (_s, [c_char_p, POINTER(_p)]),
+    "dmpc_plant_clone": (_s, [_p, POINTER(_p)]),
+    "dmpc_plant_free": (None, [_p]),
+    "dmpc_plant_dims": (_s, [_p, POINTER(DmpcDims)]),
+    "dmpc_plant_nominal_input": (_s, [_p, _d, _z]),
+    "dmpc_plant_nominal_theta": (_s, [_p, _d, _z]),
+    "dmpc_plant_get_state": (_s, [_p, _d, _z]),
+    "dmpc_plant_set_state": (_s, [_p, _d, _z]),
+    "dmpc_plant_reset_state": (_s, [_p]),
+    "dmpc_plant_step": (_s, [_p, _d, _z, _d, _z, _d, _z]),
+    "dmpc_rollout": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, _d, _z]),
+    "dmpc_gradient": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, _d, _z, _d, _z, _d, _z, _d, _z]),
+    "dmpc_plant_set_progress": (_s, [_p, DmpcProgressFn, c_void_p]),
+    "dmpc_plant_state_layout": (_s, [_p, POINTER(c_char), _z, POINTER(_z)]),
+    "dmpc_mpc_options_default": (_s, [POINTER(DmpcMpcOptions)]),
+    "dmpc_mpc_create": (_s, [_p, POINTER(DmpcMpcOptions), c_char_p, POINTER(_p)]),
+    "dmpc_mpc_create_with_terms": (_s, [_p, POINTER(DmpcMpcOptions), c_char_p,
+                                        POINTER(DmpcCustomTerm), _z, POINTER(_p)]),
+    "dmpc_mpc_free": (None, [_p]),
+    "dmpc_mpc_set_bounds": (_s, [_p, _d, _d, _z, _d, _z]),
+    "dmpc_mpc_set_learning_rates": (_s, [_p, _d, _z]),
+    "dmpc_mpc_set_plan": (_s, [_p, _d, _z]),
+    "dmpc_mpc_reset": (_s, [_p]),
+    "dmpc_mpc_solve": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, POINTER(DmpcSolveInfo)]),
+    "dmpc_mpc_plan": (_s, [_p, _d, _z]),
+    "dmpc_mpc_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
+    "dmpc_estimator_options_default": (_s, [POINTER(DmpcEstimatorOptions)]),
+    "dmpc_estimator_create": (_s, [_p, POINTER(DmpcEstimatorOptions), POINTER(_p)]),
+    "dmpc_estimator_free": (None, [_p]),
+    "dmpc_estimator_set_bounds": (_s, [_p, _d, _d, _z]),
+    "dmpc_estimator_set_prior": (_s, [_p, _d, _z, c_double]),
+    "dmpc_estimator_set_output_weights": (_s, [_p, _d, _z]),
+    "dmpc_estimator_set_reparameterization": (_s, [_p, POINTER(c_uint32), _z, _d, _z]),
+    "dmpc_estimator_push": (_s, [_p, _d, _z, _d, _z, _d, _z]),
+    "dmpc_estimator_record_count": (_s, [_p, POINTER(_z)]),
+    "dmpc_estimator_clear": (_s, [_p]),
+    "dmpc_estimate_theta": (_s, [_p, _d, _z, POINTER(DmpcSolveInfo)]),
+    "dmpc_estimator_standard_errors": (_s, [_p, _d, _z, _d, _z]),
+    "dmpc_estimator_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
+}
+
+
+def _in_directory(directory: pathlib.Path) -> pathlib.Path | None:
+    for name in (SONAME, "libdiffmpc.so"):
+        if (directory / name).is_file():
+            return directory / name
+    return None
+
+
+def find_library() -> pathlib.Path:
+    """The path of the library this package loads (see the module docstring for the order)."""
+    explicit = os.environ.get("DIFFMPC_LIB")
+    if explicit:
+        path = pathlib.Path(explicit)
+        if path.is_dir():
+            found = _in_directory(path)
+            if found is None:
+                raise OSError(f"DIFFMPC_LIB={explicit} is a directory without {SONAME}")
+            return found
+        if not path.is_file():
+            raise OSError(f"DIFFMPC_LIB={explicit} does not exist")
+        return path
+    bundled = _in_directory(pathlib.Path(__file__).resolve().parent)
+    if bundled is not None:
+        return bundled
+    repository = pathlib.Path(__file__).resolve().parents[2]
+    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", repository / "target"))
+    for profile in ("release", "debug"):
+        candidate = target / profile / "libdiffmpc.so"
+        if candidate.is_file():
+            return candidate
+    raise OSError(f"{SONAME} not found: install the package (`pip install .`), or set "
+                  f"DIFFMPC_LIB to the library or its directory")
+
+
+library_path = find_library()
+lib = ctypes.CDLL(str(library_path))
+for _name, (_restype, _argtypes) in FUNCTIONS.items():
+    _function = getattr(lib, _name)
+    _function.restype = _restype
+    _function.argtypes = _argtypes

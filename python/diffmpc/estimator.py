@@ -1,0 +1,132 @@
+"""``DmpcEstimator``: windowed estimation of the unknown parameters theta from records."""
+
+from __future__ import annotations
+
+from ctypes import byref, c_size_t, c_uint32, c_void_p
+from enum import IntEnum
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from ._arrays import ArrayLike, optional_vector, pointer, vector
+from ._handle import Handle
+from ._library import DmpcEstimatorOptions, lib
+from ._options import enum_value, fill, history
+from .plant import Plant
+from .status import DiffmpcError, SolveInfo, Status, check, new_c_info
+
+
+class EstimatorSolver(IntEnum):
+    """``DmpcEstimatorSolver``: the solver of each estimate."""
+
+    #: Adam (the paper's accelerator estimator).
+    ADAM = 0
+    #: Levenberg–Marquardt on the window's residuals.
+    LEVENBERG_MARQUARDT = 1
+    #: Plain gradient descent.
+    GRADIENT_DESCENT = 2
+
+
+class Reparameterization(IntEnum):
+    """``DmpcReparameterization``: how a component of theta is searched."""
+
+    #: As itself.
+    IDENTITY = 0
+    #: As theta / c for a scale c.
+    SCALE = 1
+    #: As log theta (starting guess and bounds must be positive).
+    LOG = 2
+
+
+#: One component's reparameterisation: a kind (enum or name) or ``("scale", c)``.
+ReparameterizationSpec = Union[Reparameterization, str, Tuple[Union[Reparameterization, str], float]]
+
+
+class Estimator(Handle):
+    """A windowed estimator of theta on its own copy of ``plant``; ``options`` override the
+    defaults of ``DmpcEstimatorOptions`` by field name (``"solver"`` as an
+    :class:`EstimatorSolver` or its lower-case name). The box is unbounded, there is no prior,
+    every output weighs 1 and every component is searched as itself until changed."""
+
+    _free = lib.dmpc_estimator_free
+
+    def __init__(self, plant: Plant, options: Optional[Mapping[str, Any]] = None):
+        opts = DmpcEstimatorOptions()
+        check(lib.dmpc_estimator_options_default(byref(opts)))
+        fill(opts, options, {"solver": EstimatorSolver}, "estimator options")
+        self.dims = plant.dims
+        self._plant_progress = plant._progress
+        handle = c_void_p()
+        check(lib.dmpc_estimator_create(plant._handle, byref(opts), byref(handle)))
+        super().__init__(handle)
+
+    def set_bounds(self, theta_min: ArrayLike, theta_max: ArrayLike) -> None:
+        """The box ``theta_min <= theta <= theta_max`` (ntheta values each; ±inf = unbounded)."""
+        lo, hi = vector(theta_min, "theta_min"), vector(theta_max, "theta_max")
+        if lo.size != hi.size:
+            raise DiffmpcError(Status.ERROR_LENGTH_MISMATCH,
+                               f"theta_min has {lo.size} values but theta_max has {hi.size}")
+        check(lib.dmpc_estimator_set_bounds(self._handle, pointer(lo)[0], pointer(hi)[0], lo.size))
+
+    def set_prior(self, theta_bar: ArrayLike, weight: float) -> None:
+        """The prior term ``weight * ||theta - theta_bar||²`` (weight finite, >= 0)."""
+        check(lib.dmpc_estimator_set_prior(self._handle, *pointer(vector(theta_bar, "theta_bar")),
+                                           float(weight)))
+
+    def set_output_weights(self, weights: ArrayLike) -> None:
+        """The output weights R = diag(weights): ny non-negative values."""
+        check(lib.dmpc_estimator_set_output_weights(self._handle,
+                                                    *pointer(vector(weights, "weights"))))
+
+    def set_reparameterization(self, kinds: Sequence[ReparameterizationSpec]) -> None:
+        """How each component is searched: one entry per component, a
+        :class:`Reparameterization` (or its name: ``"identity"``, ``"log"``) or
+        ``("scale", c)`` with c finite and > 0."""
+        codes, scales = [], []
+        for kind in kinds:
+            name, scale = kind if isinstance(kind, tuple) else (kind, 1.0)
+            codes.append(enum_value(Reparameterization, name, "set_reparameterization"))
+            scales.append(scale)
+        code_array = (c_uint32 * max(1, len(codes)))(*codes)
+        check(lib.dmpc_estimator_set_reparameterization(
+            self._handle, code_array, len(codes), *pointer(vector(scales, "scales"))))
+
+    def push(self, x_start: Optional[ArrayLike], u: ArrayLike, y: ArrayLike) -> None:
+        """Adds one record of a control step: the state it started from (nx values; None for a
+        static plant), the input applied (nu) and the measurement (ny). At capacity the oldest
+        record is dropped."""
+        check(lib.dmpc_estimator_push(
+            self._handle, *pointer(optional_vector(x_start, "x_start")),
+            *pointer(vector(u, "u")), *pointer(vector(y, "y"))))
+
+    def __len__(self) -> int:
+        """The number of records stored."""
+        n = c_size_t(0)
+        check(lib.dmpc_estimator_record_count(self._handle, byref(n)))
+        return n.value
+
+    def clear(self) -> None:
+        """Drops every stored record."""
+        check(lib.dmpc_estimator_clear(self._handle))
+
+    def estimate(self, theta: ArrayLike) -> Tuple[np.ndarray, SolveInfo]:
+        """Estimates theta over the window from the starting guess ``theta`` (ntheta values):
+        returns the estimate and what the solve did. With no record pushed yet this is a
+        call-order error (``Status.ERROR_INVALID_ARGUMENT``)."""
+        out = vector(theta, "theta").copy()
+        info = new_c_info()
+        check(lib.dmpc_estimate_theta(self._handle, *pointer(out), byref(info)))
+        return out, SolveInfo.from_c(info)
+
+    def standard_errors(self, theta: ArrayLike) -> np.ndarray:
+        """Standard errors of theta at ``theta`` from the Gauss–Newton approximation of the
+        window's cost (ntheta values)."""
+        se = np.empty(self.dims.ntheta)
+        check(lib.dmpc_estimator_standard_errors(self._handle, *pointer(vector(theta, "theta")),
+                                                 *pointer(se)))
+        return se
+
+    @property
+    def loss_history(self) -> np.ndarray:
+        """The loss at every iteration of the last estimate."""
+        return history(lib.dmpc_estimator_loss_history, self._handle)

@@ -1,0 +1,136 @@
+"""``DmpcMpc``: the receding-horizon controller."""
+
+from __future__ import annotations
+
+from ctypes import byref, c_void_p
+from enum import IntEnum
+from typing import Any, Callable, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ._arrays import ArrayLike, Json, json_text, optional_vector, pointer, sequence, vector
+from ._handle import Handle
+from ._library import DmpcCustomTerm, DmpcCustomTermFn, DmpcMpcOptions, lib
+from ._options import fill, history
+from .plant import Plant
+from .status import DiffmpcError, SolveInfo, Status, check, last_error_message, new_c_info
+
+#: ``fn(y (N x ny), u (N x nu)) -> (loss, y_bar (N x ny), u_bar (N x nu))``.
+CustomTerm = Callable[[np.ndarray, np.ndarray], Tuple[float, ArrayLike, ArrayLike]]
+
+
+class MpcSolver(IntEnum):
+    """``DmpcMpcSolver``: the solver of each receding-horizon problem."""
+
+    #: The paper's projected Adam.
+    PROJECTED_ADAM = 0
+    #: Adam directions with an Armijo backtracking line search.
+    ADAM_BACKTRACKING = 1
+    #: Projected quasi-Newton (BFGS in a sequential QP).
+    PROJECTED_QUASI_NEWTON = 2
+
+
+class Mpc(Handle):
+    """A receding-horizon controller on its own copy of ``plant`` (it outlives the plant).
+
+    ``objective``: a mapping or JSON text (SPEC §2: ``{"terms": [...], "output_scale": ...}``),
+    or None when ``custom_terms`` are given; ``options``: overrides of the defaults of
+    ``DmpcMpcOptions`` by field name (``"solver"`` as an :class:`MpcSolver` or its lower-case
+    name, ``"checkpoint_states"`` may be ``"auto"`` or ``"all"``); ``custom_terms``:
+    ``[(fn, weight)]`` added after the objective's terms, each ``fn(y, u) -> (loss, y_bar,
+    u_bar)`` over the horizon."""
+
+    _free = lib.dmpc_mpc_free
+
+    def __init__(self, plant: Plant, objective: Optional[Json],
+                 options: Optional[Mapping[str, Any]] = None,
+                 custom_terms: Sequence[Tuple[CustomTerm, float]] = ()):
+        opts = DmpcMpcOptions()
+        check(lib.dmpc_mpc_options_default(byref(opts)))
+        fill(opts, options, {"solver": MpcSolver}, "mpc options")
+        self.dims = plant.dims
+        self.horizon: int = opts.horizon
+        self._plant_progress = plant._progress  # the copy of the plant calls it too
+        self._errors: List[BaseException] = []
+        self._callbacks = [DmpcCustomTermFn(self._trampoline(fn)) for fn, _ in custom_terms]
+        terms = (DmpcCustomTerm * max(1, len(self._callbacks)))()
+        for i, ((_, weight), callback) in enumerate(zip(custom_terms, self._callbacks)):
+            terms[i] = DmpcCustomTerm(callback, None, weight)
+        text = None if objective is None else json_text(objective)
+        handle = c_void_p()
+        check(lib.dmpc_mpc_create_with_terms(plant._handle, byref(opts), text, terms,
+                                             len(self._callbacks), byref(handle)))
+        super().__init__(handle)
+
+    def _trampoline(self, fn: CustomTerm):
+        def evaluate(y, ny, u, nu, horizon, y_bar, u_bar, loss, _user_data):
+            try:
+                y_arr = np.ctypeslib.as_array(y, (ny,)).reshape(horizon, -1)
+                u_arr = np.ctypeslib.as_array(u, (nu,)).reshape(horizon, -1)
+                value, gy, gu = fn(y_arr.copy(), u_arr.copy())
+                np.ctypeslib.as_array(y_bar, (ny,))[:] = np.asarray(gy, dtype=float).reshape(-1)
+                np.ctypeslib.as_array(u_bar, (nu,))[:] = np.asarray(gu, dtype=float).reshape(-1)
+                loss[0] = float(value)
+                return 0
+            except BaseException as error:  # reported after the solve returns
+                self._errors.append(error)
+                return 1
+        return evaluate
+
+    def set_bounds(self, u_min: ArrayLike, u_max: ArrayLike, du_max: ArrayLike) -> None:
+        """Constraints on every planned input: ``u_min <= u <= u_max`` and
+        ``|u_{t+k} - u_{t+k-1}| <= du_max`` (u_{t-1} = the last applied input), each nu values;
+        ±inf means no limit."""
+        u_min, u_max, du_max = (vector(v, n) for v, n in
+                                ((u_min, "u_min"), (u_max, "u_max"), (du_max, "du_max")))
+        if u_min.size != u_max.size:
+            raise DiffmpcError(Status.ERROR_LENGTH_MISMATCH,
+                               f"u_min has {u_min.size} values but u_max has {u_max.size}")
+        check(lib.dmpc_mpc_set_bounds(self._handle, pointer(u_min)[0], pointer(u_max)[0],
+                                      u_min.size, *pointer(du_max)))
+
+    def set_learning_rates(self, rates: ArrayLike) -> None:
+        """One learning rate per input (nu values, each > 0), replacing
+        ``options["learning_rate"]``."""
+        check(lib.dmpc_mpc_set_learning_rates(self._handle, *pointer(vector(rates, "rates"))))
+
+    def set_plan(self, u_seq: ArrayLike) -> None:
+        """Replaces the warm-start plan (horizon x nu), e.g. to seed the first solve."""
+        check(lib.dmpc_mpc_set_plan(self._handle,
+                                    *pointer(sequence(u_seq, "u_seq", self.dims.nu, "nu"))))
+
+    def reset(self) -> None:
+        """Forgets the warm start: the next solve starts from u_prev repeated."""
+        check(lib.dmpc_mpc_reset(self._handle))
+
+    def solve(self, x_hat: Optional[ArrayLike], theta_hat: ArrayLike,
+              u_prev: ArrayLike) -> Tuple[np.ndarray, SolveInfo]:
+        """One receding-horizon solve at the state estimate ``x_hat`` (nx values; None for a
+        static plant) and parameter estimate ``theta_hat`` (ntheta) given the last applied
+        input ``u_prev`` (nu): returns the input to apply now (nu values) and what the solve
+        did. Hitting the iteration limit is not an error: see ``info.status``. An exception
+        raised by a custom term is the ``__cause__`` of the :class:`DiffmpcError`."""
+        u_apply = np.empty(self.dims.nu)
+        info = new_c_info()
+        self._errors.clear()
+        status = lib.dmpc_mpc_solve(
+            self._handle, *pointer(optional_vector(x_hat, "x_hat")),
+            *pointer(vector(theta_hat, "theta_hat")), *pointer(vector(u_prev, "u_prev")),
+            *pointer(u_apply), byref(info))
+        if status != Status.OK and self._errors:
+            raise DiffmpcError(status, last_error_message()) from self._errors[0]
+        check(status)
+        return u_apply, SolveInfo.from_c(info)
+
+    @property
+    def plan(self) -> np.ndarray:
+        """The plan of the last solve (horizon x nu, feasible). Before the first solve this is
+        a call-order error."""
+        out = np.empty((self.horizon, self.dims.nu))
+        check(lib.dmpc_mpc_plan(self._handle, *pointer(out)))
+        return out
+
+    @property
+    def loss_history(self) -> np.ndarray:
+        """The loss at every iteration of the last solve (empty before the first)."""
+        return history(lib.dmpc_mpc_loss_history, self._handle)

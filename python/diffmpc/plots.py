@@ -1,0 +1,248 @@
+"""The paper's figures, drawn with matplotlib from the CSV files the C and Python examples write.
+
+- IPF beamline (``ipf_<variant>.csv`` and ``ipf_<variant>_loss_history.csv``, from
+  ``c_examples/ipf_mpc.c`` or ``python/examples/ipf_mpc.py``): quadrupole setpoints and beam
+  sizes per closed-loop step with the 14 mm limit and the 10 mm target, and the MPC and
+  estimation losses per iteration of the first steps on log axes.
+- Swimmer (``swimmer_<variant>.csv``, from ``c_examples/swimmer_mpc.c``,
+  ``python/examples/swimmer_mpc.py`` or the Rust example; an optional
+  ``swimmer_<variant>_offline.csv`` holds the offline reference E): the paper's three panels,
+  (a) swimming efficiency with its 5-point centred mean, (b) the viscosity estimate, (c) the
+  power-prediction residual.
+
+Each figure is written as PNG and SVG. From the command line::
+
+    python -m diffmpc.plots build/demo            # every example CSV in the directory
+    python -m diffmpc.plots run/swimmer_diffmpc.csv --offline-e 0.0196 --out figures/
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import pathlib
+import sys
+from typing import Dict, Iterable, List, Optional, Sequence, Union
+
+import numpy as np
+
+PathLike = Union[str, pathlib.Path]
+
+LIMIT_MM = 14.0
+TARGET_MM = 10.0
+ETA_TRUE = 1e-3
+SCREENS = ("A", "B", "C", "D")
+#: The beam-size columns of the IPF CSV: sigma_x and sigma_y at each screen.
+SIZE_COLUMNS = [f"s{plane}_{screen.lower()}_mm" for screen in SCREENS for plane in "xy"]
+FORMATS = ("png", "svg")
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")  # files only; no display needed
+    import matplotlib.pyplot as plt
+    plt.rcParams.update({
+        "font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
+        "axes.grid": True, "grid.alpha": 0.3, "grid.linewidth": 0.6, "lines.linewidth": 1.4,
+        "axes.spines.top": False, "axes.spines.right": False, "savefig.bbox": "tight",
+        "svg.fonttype": "none",
+    })
+    return plt
+
+
+def read_csv(path: PathLike) -> Dict[str, np.ndarray]:
+    """A CSV with a header row as columns of floats (a column that is not numeric is kept as
+    strings)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path}: no rows")
+    columns: Dict[str, np.ndarray] = {}
+    for key in rows[0]:
+        values = [row[key] for row in rows]
+        try:
+            columns[key] = np.array([float(v) for v in values])
+        except ValueError:
+            columns[key] = np.array(values)
+    return columns
+
+
+def _save(fig, stem: pathlib.Path, formats: Sequence[str]) -> List[pathlib.Path]:
+    paths = []
+    for fmt in formats:
+        path = stem.with_name(f"{stem.name}.{fmt}")
+        fig.savefig(path, dpi=200)
+        paths.append(path)
+    return paths
+
+
+def _variant_title(stem: str, prefix: str) -> str:
+    variant = stem[len(prefix):] if stem.startswith(prefix) else stem
+    return variant.replace("_", " ")
+
+
+def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
+                out_dir: Optional[PathLike] = None,
+                formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """The IPF closed loop: ``<stem>_setpoints_sizes`` and (with the loss history)
+    ``<stem>_losses``, where ``<stem>`` is the CSV's name without ``.csv``."""
+    plt = _pyplot()
+    csv_path = pathlib.Path(csv_path)
+    out = pathlib.Path(out_dir) if out_dir is not None else csv_path.parent
+    out.mkdir(parents=True, exist_ok=True)
+    if history_path is None:
+        candidate = csv_path.with_name(csv_path.stem + "_loss_history.csv")
+        history_path = candidate if candidate.exists() else None
+    data = read_csv(csv_path)
+    steps = data["step"]
+    variant = _variant_title(csv_path.stem, "ipf_")
+    written: List[pathlib.Path] = []
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True,
+                                      gridspec_kw={"hspace": 0.12})
+    colors = plt.get_cmap("tab10").colors
+    for j in range(7):
+        top.plot(steps, data[f"u_Q{j + 1}"], marker="o", markersize=3, color=colors[j],
+                 label=f"Q{j + 1}")
+    top.set_ylabel(r"quadrupole strength $k_1$ [m$^{-2}$]")
+    top.set_title(f"IPF closed loop, {variant} solvers")
+    top.legend(ncol=7, loc="upper center", bbox_to_anchor=(0.5, -0.02), frameon=False,
+               handlelength=1.2, columnspacing=1.0)
+    for s, screen in enumerate(SCREENS):
+        for plane, style in (("x", "-"), ("y", ":")):
+            bottom.plot(steps, data[f"s{plane}_{screen.lower()}_mm"], style, marker="o",
+                        markersize=3, color=colors[s],
+                        label=rf"$\sigma_{plane}$ at {screen}")
+    bottom.axhline(LIMIT_MM, color="black", linestyle="--", linewidth=1.2,
+                   label=f"{LIMIT_MM:g} mm limit")
+    bottom.axhline(TARGET_MM, color="0.45", linestyle="-.", linewidth=1.2,
+                   label=f"{TARGET_MM:g} mm target (D)")
+    bottom.set_xlabel("closed-loop step")
+    bottom.set_ylabel("rms beam size [mm]")
+    bottom.set_xticks(steps)
+    bottom.legend(ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    top.tick_params(labelbottom=True)
+    written += _save(fig, out / f"{csv_path.stem}_setpoints_sizes", formats)
+    plt.close(fig)
+
+    if history_path is not None:
+        history = read_csv(history_path)
+        fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.0), gridspec_kw={"wspace": 0.3})
+        for ax, problem, label in ((axes[0], "mpc", "MPC objective $J$"),
+                                   (axes[1], "estimation", "estimation loss")):
+            chosen = history["problem"] == problem
+            for step in np.unique(history["step"][chosen])[:5]:
+                rows = chosen & (history["step"] == step)
+                loss = history["loss"][rows]
+                ax.plot(history["iteration"][rows][loss > 0], loss[loss > 0],
+                        label=f"step {int(step)}")
+            ax.set_yscale("log")
+            ax.set_xlabel("iteration")
+            ax.set_ylabel(label)
+            ax.set_title(f"{label.split(' ')[0]} ({variant})")
+            ax.legend(frameon=False)
+        written += _save(fig, out / f"{csv_path.stem}_losses", formats)
+        plt.close(fig)
+    return written
+
+
+def _centred_mean(values: np.ndarray, half_width: int = 2) -> np.ndarray:
+    return np.array([values[max(0, i - half_width):i + half_width + 1].mean()
+                     for i in range(len(values))])
+
+
+def swimmer_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
+                   offline_e: Optional[float] = None,
+                   formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """The swimmer loop's three panels as ``<stem>.png``/``.svg``. ``offline_e``: the offline
+    reference efficiency (eta known); by default read from ``<stem>_offline.csv`` if present."""
+    plt = _pyplot()
+    csv_path = pathlib.Path(csv_path)
+    out = pathlib.Path(out_dir) if out_dir is not None else csv_path.parent
+    out.mkdir(parents=True, exist_ok=True)
+    if offline_e is None:
+        sidecar = csv_path.with_name(csv_path.stem + "_offline.csv")
+        if sidecar.exists():
+            offline_e = float(read_csv(sidecar)["offline_E"][0])
+    data = read_csv(csv_path)
+    cycle, efficiency = data["cycle"], data["E"]
+    residual = np.maximum(data["residual_thrust"], data["residual_osc"])
+    variant = _variant_title(csv_path.stem, "swimmer_")
+
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(6.0, 7.2), sharex=True,
+                                  gridspec_kw={"hspace": 0.28})
+    a.plot(cycle, efficiency, "o", markersize=3.5, alpha=0.45, color="C0", label="E per cycle")
+    a.plot(cycle, _centred_mean(efficiency), color="C0", label="5-cycle centred mean")
+    if offline_e is not None:
+        a.axhline(offline_e, color="black", linestyle="--", linewidth=1.2,
+                  label=rf"offline optimum, $\eta$ known (E = {offline_e:.3g})")
+    a.set_ylabel(r"$E = P_\mathrm{thrust} / P_\mathrm{osc}$")
+    a.set_title(f"(a) swimming efficiency ({variant})", loc="left")
+    a.legend(frameon=False, loc="lower right")
+
+    b.plot(cycle, data["eta_hat"], marker="o", markersize=3, color="C1", label=r"$\hat\eta$")
+    b.axhline(ETA_TRUE, color="black", linestyle="--", linewidth=1.2,
+              label=rf"$\eta_\mathrm{{true}}$ = {ETA_TRUE:g} m$^2$/s")
+    b.set_ylabel(r"viscosity $\hat\eta$ [m$^2$/s]")
+    b.set_title("(b) viscosity estimate", loc="left")
+    b.ticklabel_format(axis="y", style="sci", scilimits=(-3, -3))
+    b.legend(frameon=False)
+
+    positive = residual > 0
+    c.plot(cycle[positive], residual[positive], marker="o", markersize=3, color="C2",
+           label="model vs. measurement")
+    c.axhline(1e-3, color="black", linestyle=":", linewidth=1.2, label=r"$10^{-3}$")
+    c.set_yscale("log")
+    c.set_ylabel(r"$\max |P_\mathrm{pred} - P_\mathrm{meas}| / P_\mathrm{osc}$")
+    c.set_title("(c) power-prediction residual", loc="left")
+    c.set_xlabel("MPC cycle")
+    c.legend(frameon=False)
+    if len(cycle) <= 12:
+        c.set_xticks(cycle)
+    written = _save(fig, out / csv_path.stem, formats)
+    plt.close(fig)
+    return written
+
+
+def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
+         offline_e: Optional[float] = None,
+         formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """Every figure for the given CSV files or directories of them (``ipf_*.csv``,
+    ``swimmer_*.csv``; the loss-history and offline side files are read with their run)."""
+    files: List[pathlib.Path] = []
+    for path in map(pathlib.Path, paths):
+        files += sorted(path.glob("*.csv")) if path.is_dir() else [path]
+    written: List[pathlib.Path] = []
+    for file in files:
+        name = file.stem
+        if name.endswith("_loss_history") or name.endswith("_offline"):
+            continue
+        if name.startswith("ipf_"):
+            written += ipf_figures(file, out_dir=out_dir, formats=formats)
+        elif name.startswith("swimmer_"):
+            written += swimmer_figure(file, out_dir=out_dir, offline_e=offline_e,
+                                      formats=formats)
+    return written
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m diffmpc.plots",
+                                     description="Draw the paper's figures from example CSVs.")
+    parser.add_argument("paths", nargs="+", help="CSV files or directories holding them")
+    parser.add_argument("--out", help="directory for the figures (default: beside each CSV)")
+    parser.add_argument("--offline-e", type=float,
+                        help="the swimmer's offline reference efficiency (dashed line)")
+    parser.add_argument("--formats", default=",".join(FORMATS),
+                        help="comma-separated output formats (default: png,svg)")
+    args = parser.parse_args(argv)
+    written = draw(args.paths, args.out, args.offline_e, args.formats.split(","))
+    if not written:
+        print("no ipf_*.csv or swimmer_*.csv found", file=sys.stderr)
+        return 1
+    for path in written:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""The package as `pip install .` installs it: outside the source tree, its own stripped copy of
+the library found without environment variables, typed, with DIFFMPC_LIB as an override that
+takes a file or a directory."""
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+import diffmpc
+
+REPOSITORY = pathlib.Path(__file__).resolve().parents[2]
+PACKAGE = pathlib.Path(diffmpc.__file__).resolve().parent
+installed = pytest.mark.skipif(REPOSITORY in PACKAGE.parents,
+                               reason="diffmpc imported from the source tree, not installed")
+
+
+@installed
+def test_the_package_under_test_is_the_installed_one():
+    assert (PACKAGE / "py.typed").is_file()
+    assert (PACKAGE / "include" / "diffmpc.h").is_file()
+    bundled = PACKAGE / "libdiffmpc.so.0"
+    assert bundled.is_file()
+    if "DIFFMPC_LIB" not in os.environ:
+        assert diffmpc.library_path == bundled
+
+
+@installed
+def test_the_bundled_library_is_stripped_of_debug_info():
+    size = (PACKAGE / "libdiffmpc.so.0").stat().st_size
+    assert size < 8 * 2**20, f"{size / 2**20:.1f} MiB: debug info not stripped"
+    sections = subprocess.run(["readelf", "-S", "-W", str(PACKAGE / "libdiffmpc.so.0")],
+                              capture_output=True, text=True, check=True).stdout
+    assert ".debug_info" not in sections
+
+
+def _library_path_with(env_value: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, DIFFMPC_LIB=env_value)
+    return subprocess.run([sys.executable, "-c", "import diffmpc; print(diffmpc.library_path)"],
+                          capture_output=True, text=True, env=env, cwd="/")
+
+
+def test_diffmpc_lib_overrides_with_a_file_or_a_directory():
+    library = diffmpc.library_path
+    as_file = _library_path_with(str(library))
+    assert as_file.returncode == 0, as_file.stderr
+    assert pathlib.Path(as_file.stdout.strip()) == library
+    as_directory = _library_path_with(str(library.parent))
+    assert as_directory.returncode == 0, as_directory.stderr
+    assert pathlib.Path(as_directory.stdout.strip()).parent == library.parent
+    missing = _library_path_with("/nonexistent/libdiffmpc.so.0")
+    assert missing.returncode != 0 and "does not exist" in missing.stderr

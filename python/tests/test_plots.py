@@ -1,0 +1,76 @@
+"""diffmpc.plots draws the paper's figures (PNG and SVG) from the CSV files the examples write:
+the IPF figures from a short run of the Python example, the swimmer's three panels from a CSV in
+the layout of c_examples/swimmer_mpc.c, and the command line over a directory."""
+import csv
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+from diffmpc import plots  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples"))
+import ipf_mpc  # noqa: E402
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def assert_figure(path):
+    assert path.exists(), path
+    data = path.read_bytes()
+    if path.suffix == ".png":
+        assert data.startswith(PNG_SIGNATURE) and len(data) > 20_000, path
+    else:
+        assert b"<svg" in data[:2000] and len(data) > 5_000, path
+
+
+def test_the_ipf_figures_are_drawn_from_the_example_csv(tmp_path):
+    run = ipf_mpc.run_loop("diffmpc", steps=3)
+    written = ipf_mpc.write_outputs(run, "diffmpc", str(tmp_path))
+    for name in ("ipf_diffmpc_python_setpoints_sizes", "ipf_diffmpc_python_losses"):
+        for suffix in (".png", ".svg"):
+            assert str(tmp_path / (name + suffix)) in written
+            assert_figure(tmp_path / (name + suffix))
+    # The long-format loss history holds every iteration the library reported.
+    with open(tmp_path / "ipf_diffmpc_python_loss_history.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert sum(r["problem"] == "mpc" and r["step"] == "0" for r in rows) == len(run["mpc_history"][0])
+
+
+def write_swimmer_csv(path, cycles=12):
+    rng = np.random.default_rng(1)
+    fields = ["cycle", "E", "P_thrust", "P_osc", "eta_hat", "eta_used", "residual_thrust",
+              "residual_osc", "estimated", "time_cycle_s"]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for t in range(cycles):
+            eta = 1e-3 * (1 + np.exp(-t / 2))
+            w.writerow([t, 0.02 - 0.1 * np.exp(-t / 3) + 0.002 * rng.normal(), -1.0, 50.0, eta,
+                        eta, 1e-2 * np.exp(-t), 2e-2 * np.exp(-t), int(t % 5 == 4), 1.0])
+
+
+def test_the_swimmer_figure_has_the_offline_reference_from_its_side_file(tmp_path):
+    write_swimmer_csv(tmp_path / "swimmer_diffmpc.csv")
+    (tmp_path / "swimmer_diffmpc_offline.csv").write_text("offline_E,gradient_steps\n0.0196,40\n")
+    written = plots.swimmer_figure(tmp_path / "swimmer_diffmpc.csv")
+    assert [p.name for p in written] == ["swimmer_diffmpc.png", "swimmer_diffmpc.svg"]
+    for path in written:
+        assert_figure(path)
+    assert b"0.0196" in (tmp_path / "swimmer_diffmpc.svg").read_bytes()  # the legend's value
+
+
+def test_the_command_line_draws_every_csv_of_a_directory(tmp_path):
+    run = ipf_mpc.run_loop("paper", steps=2)
+    ipf_mpc.write_outputs(run, "paper", str(tmp_path / "runs"))
+    write_swimmer_csv(tmp_path / "runs" / "swimmer_paper-adam.csv")
+    out = tmp_path / "figures"
+    done = subprocess.run([sys.executable, "-m", "diffmpc.plots", str(tmp_path / "runs"),
+                           "--out", str(out)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(f"{stem}.{fmt}" for fmt in ("png", "svg") for stem in (
+        "ipf_paper_python_setpoints_sizes", "ipf_paper_python_losses", "swimmer_paper-adam"))
