@@ -106,8 +106,7 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
                  label=f"Q{j + 1}")
     top.set_ylabel(r"quadrupole strength $k_1$ [m$^{-2}$]")
     top.set_title(f"IPF closed loop, {variant} solvers")
-    top.legend(ncol=7, loc="upper center", bbox_to_anchor=(0.5, -0.02), frameon=False,
-               handlelength=1.2, columnspacing=1.0)
+    top.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     for s, screen in enumerate(SCREENS):
         for plane, style in (("x", "-"), ("y", ":")):
             bottom.plot(steps, data[f"s{plane}_{screen.lower()}_mm"], style, marker="o",
@@ -121,7 +120,6 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
     bottom.set_ylabel("rms beam size [mm]")
     bottom.set_xticks(steps)
     bottom.legend(ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
-    top.tick_params(labelbottom=True)
     written += _save(fig, out / f"{csv_path.stem}_setpoints_sizes", formats)
     plt.close(fig)
 
