@@ -137,8 +137,8 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
             ax.set_yscale("log")
             ax.set_xlabel("iteration")
             ax.set_ylabel(label)
-            ax.set_title(f"{label.split(' ')[0]} ({variant})")
-            ax.legend(frameon=False)
+            ax.set_title(f"{label}, first steps ({variant})")
+            ax.legend(frameon=True, framealpha=0.85, edgecolor="none")
         written += _save(fig, out / f"{csv_path.stem}_losses", formats)
         plt.close(fig)
     return written
@@ -167,7 +167,7 @@ def swimmer_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     residual = np.maximum(data["residual_thrust"], data["residual_osc"])
     variant = _variant_title(csv_path.stem, "swimmer_")
 
-    fig, (a, b, c) = plt.subplots(3, 1, figsize=(6.0, 7.2), sharex=True,
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.2), sharex=True,
                                   gridspec_kw={"hspace": 0.28})
     a.plot(cycle, efficiency, "o", markersize=3.5, alpha=0.45, color="C0", label="E per cycle")
     a.plot(cycle, _centred_mean(efficiency), color="C0", label="5-cycle centred mean")
@@ -176,15 +176,16 @@ def swimmer_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
                   label=rf"offline optimum, $\eta$ known (E = {offline_e:.3g})")
     a.set_ylabel(r"$E = P_\mathrm{thrust} / P_\mathrm{osc}$")
     a.set_title(f"(a) swimming efficiency ({variant})", loc="left")
-    a.legend(frameon=False, loc="lower right")
+    outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
+    a.legend(**outside)
 
-    b.plot(cycle, data["eta_hat"], marker="o", markersize=3, color="C1", label=r"$\hat\eta$")
-    b.axhline(ETA_TRUE, color="black", linestyle="--", linewidth=1.2,
-              label=rf"$\eta_\mathrm{{true}}$ = {ETA_TRUE:g} m$^2$/s")
-    b.set_ylabel(r"viscosity $\hat\eta$ [m$^2$/s]")
+    b.plot(cycle, 1e3 * data["eta_hat"], marker="o", markersize=3, color="C1",
+           label=r"$\hat\eta$")
+    b.axhline(1e3 * ETA_TRUE, color="black", linestyle="--", linewidth=1.2,
+              label=r"$\eta_\mathrm{true}$")
+    b.set_ylabel(r"viscosity $\hat\eta$ [$10^{-3}$ m$^2$/s]")
     b.set_title("(b) viscosity estimate", loc="left")
-    b.ticklabel_format(axis="y", style="sci", scilimits=(-3, -3))
-    b.legend(frameon=False)
+    b.legend(**outside)
 
     positive = residual > 0
     c.plot(cycle[positive], residual[positive], marker="o", markersize=3, color="C2",
@@ -194,7 +195,7 @@ def swimmer_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     c.set_ylabel(r"$\max |P_\mathrm{pred} - P_\mathrm{meas}| / P_\mathrm{osc}$")
     c.set_title("(c) power-prediction residual", loc="left")
     c.set_xlabel("MPC cycle")
-    c.legend(frameon=False)
+    c.legend(**outside)
     if len(cycle) <= 12:
         c.set_xticks(cycle)
     written = _save(fig, out / csv_path.stem, formats)

@@ -36,9 +36,10 @@ def test_the_bundled_library_is_stripped_of_debug_info():
 
 
 def _library_path_with(env_value: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, DIFFMPC_LIB=env_value)
+    # The same diffmpc this test imported (installed, or a source tree on PYTHONPATH).
+    env = dict(os.environ, DIFFMPC_LIB=env_value, PYTHONPATH=str(PACKAGE.parent))
     return subprocess.run([sys.executable, "-c", "import diffmpc; print(diffmpc.library_path)"],
-                          capture_output=True, text=True, env=env, cwd="/")
+                          capture_output=True, text=True, env=env)
 
 
 def test_diffmpc_lib_overrides_with_a_file_or_a_directory():

@@ -22,7 +22,7 @@ def blocks(language: str):
 def test_the_readme_has_the_snippets_this_test_runs():
     assert len(blocks("python")) >= 1
     assert len(blocks("c")) == 1
-    assert [b for b in blocks("sh") if "pkg-config" in b]
+    assert [b for b in blocks("sh") if "pkg-config --cflags" in b]
 
 
 @pytest.mark.parametrize("index", range(len(blocks("python"))))
@@ -44,7 +44,7 @@ def test_c_snippet_builds_with_the_pkg_config_line_and_runs(tmp_path):
     (tmp_path / "build").mkdir()
     (tmp_path / "build" / "install").symlink_to(PREFIX.resolve(), target_is_directory=True)
     (tmp_path / "my_controller.c").write_text(blocks("c")[0])
-    shell = next(b for b in blocks("sh") if "pkg-config" in b)
+    shell = next(b for b in blocks("sh") if "pkg-config --cflags" in b)
     env = {k: v for k, v in os.environ.items() if k not in ("PKG_CONFIG_PATH", "LD_LIBRARY_PATH")}
     done = subprocess.run(["bash", "-euo", "pipefail", "-c", shell], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=300)
