@@ -18,8 +18,10 @@ fn forbidden() -> Vec<String> {
 
 /// Build outputs and tool caches are not part of the repository.
 fn skipped(name: &str) -> bool {
-    matches!(name, ".git" | "target" | "build" | "__pycache__" | ".pytest_cache")
-        || name.starts_with(".venv")
+    matches!(
+        name,
+        ".git" | "target" | "build" | "__pycache__" | ".pytest_cache"
+    ) || name.starts_with(".venv")
         || name.ends_with(".egg-info")
 }
 

@@ -12,7 +12,8 @@ import diffmpc
 
 REPOSITORY = pathlib.Path(__file__).resolve().parents[2]
 PACKAGE = pathlib.Path(diffmpc.__file__).resolve().parent
-installed = pytest.mark.skipif(REPOSITORY in PACKAGE.parents,
+# (The venv, and so the installed package, may well live inside the repository: .venv/.)
+installed = pytest.mark.skipif(PACKAGE == REPOSITORY / "python" / "diffmpc",
                                reason="diffmpc imported from the source tree, not installed")
 
 
