@@ -39,21 +39,31 @@ typedef struct {
   int estimated[MAX_CYCLES];
 } Run;
 
+/* The progress line of the long plant operations: which cycle, which phase, and which pass of
+ * the plant within the phase (an MPC gait step is a forward pass and a gradient pass). */
 typedef struct {
   const char *what;
   int last_percent;
   int quiet;
+  int passes; /* plant operations seen in this phase: a new one starts when the fraction drops */
 } Progress;
 
 static int on_progress(double fraction, void *user_data) {
   Progress *p = user_data;
   int percent = (int)(100 * fraction);
-  if (!p->quiet && percent / 10 != p->last_percent / 10) {
-    fprintf(stderr, "\r  %-28s %3d%%", p->what, percent);
+  if (percent < p->last_percent || p->passes == 0) p->passes++;
+  if (!p->quiet && (percent / 10 != p->last_percent / 10 || percent < p->last_percent)) {
+    fprintf(stderr, "\r  %-44s pass %2d %3d%%", p->what, p->passes, percent);
     fflush(stderr);
   }
   p->last_percent = percent;
   return 1; /* never cancel */
+}
+
+static void begin_phase(Progress *p, const char *what) {
+  p->what = what;
+  p->last_percent = -1;
+  p->passes = 0;
 }
 
 static double now_s(void) {
@@ -175,7 +185,7 @@ int main(int argc, char **argv) {
     fprintf(stderr, "not a swimmer with theta = [log eta]: nx %zu nu %zu ny %zu ntheta %zu\n", d.nx, d.nu, d.ny, d.ntheta);
     return EXIT_FAILURE;
   }
-  static Progress truth_progress = {"warm-up", -1, 0}, model_progress = {"model (MPC / estimator)", -1, 0};
+  static Progress truth_progress = {"warm-up", -1, 0, 0}, model_progress = {"model (MPC / estimator)", -1, 0, 0};
   truth_progress.quiet = model_progress.quiet = quiet;
   CHECK(dmpc_plant_set_progress(truth, on_progress, &truth_progress));
   double *x = malloc(d.nx * sizeof *x);
@@ -232,14 +242,22 @@ int main(int argc, char **argv) {
   for (int t = 0; t < cycles; t++) {
     double start = now_s();
     double theta_used = theta_hat;
+    static char phase[3][96];
+    snprintf(phase[0], sizeof phase[0], "cycle %d/%d: MPC, %d gait steps", t + 1, cycles, gait_steps);
+    snprintf(phase[1], sizeof phase[1], "cycle %d/%d: true plant and prediction", t + 1, cycles);
+    snprintf(phase[2], sizeof phase[2], "cycle %d/%d: estimator, %d records", t + 1, cycles, window);
+    begin_phase(&model_progress, phase[0]);
     DmpcSolveInfo info = {.struct_size = sizeof info};
     CHECK(dmpc_mpc_solve(mpc, x, d.nx, &theta_hat, 1, u, d.nu, u_next, d.nu, &info));
+    begin_phase(&truth_progress, phase[1]);
+    begin_phase(&model_progress, phase[1]);
     CHECK(dmpc_plant_step(truth, u_next, d.nu, &theta_true, 1, y, NY));
     CHECK(dmpc_estimator_push(estimator, x, d.nx, u_next, d.nu, y, NY));
     /* The model's one-cycle-ahead prediction at the eta-hat the MPC planned with. */
     CHECK(dmpc_rollout(model, x, d.nx, u_next, d.nu, &theta_used, 1, y_pred, NY, NULL, 0));
     run.estimated[t] = (t + 1) % estimate_every == 0;
     if (run.estimated[t]) {
+      begin_phase(&model_progress, phase[2]);
       DmpcSolveInfo est = {.struct_size = sizeof est};
       CHECK(dmpc_estimate_theta(estimator, &theta_hat, 1, &est));
     }
