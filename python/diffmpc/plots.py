@@ -138,7 +138,8 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
             ax.set_xlabel("iteration")
             ax.set_ylabel(label)
             ax.set_title(f"{label}, first steps ({variant})")
-            ax.legend(frameon=True, framealpha=0.85, edgecolor="none")
+        # The same steps in both panels: one legend, beside them, clear of the curves.
+        axes[1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
         written += _save(fig, out / f"{csv_path.stem}_losses", formats)
         plt.close(fig)
     return written
