@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import diffmpc  # noqa: E402
-from callback_plant import CallbackPlant, check_gradient  # noqa: E402
+from diffmpc import CallbackPlant, check_gradient  # noqa: E402
 
 FLOW = 100e-3 / 60.0        # q, m^3/s (100 L/min)
 VOLUME = 0.1                # V, m^3

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import diffmpc
-import callback_plant
-from callback_plant import CallbackPlant, check_gradient
+from diffmpc import CallbackPlant, check_gradient
+from diffmpc import callback_plant
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples"))
 
@@ -92,7 +92,7 @@ def test_a_python_exception_becomes_dmpc_error_callback_with_its_message():
     plant = linear_plant(step=failing)
     with pytest.raises(diffmpc.DiffmpcError) as info:
         plant.rollout(np.zeros(10), [0.5])
-    assert info.value.status == diffmpc.DMPC_ERROR_CALLBACK
+    assert info.value.status == diffmpc.Status.ERROR_CALLBACK
     assert "rollout step 3: step callback returned 1: ValueError: sensor model undefined" \
         in info.value.message
     assert isinstance(plant.callback_errors[-1], ValueError)
@@ -102,13 +102,13 @@ def test_a_wrong_shape_or_nan_from_python_is_reported_naming_the_output():
     plant = linear_plant(step=lambda x, u, theta: (A @ x, [1.0, 2.0]))
     with pytest.raises(diffmpc.DiffmpcError) as info:
         plant.rollout(np.zeros(3), [0.5])
-    assert info.value.status == diffmpc.DMPC_ERROR_CALLBACK
+    assert info.value.status == diffmpc.Status.ERROR_CALLBACK
     assert "step: y has 2 values, expected 1" in info.value.message
 
     plant = linear_plant(step=lambda x, u, theta: (A @ x, [np.nan]))
     with pytest.raises(diffmpc.DiffmpcError) as info:
         plant.rollout(np.zeros(3), [0.5])
-    assert info.value.status == diffmpc.DMPC_ERROR_NON_FINITE
+    assert info.value.status == diffmpc.Status.ERROR_NON_FINITE
     assert "rollout step 0: step callback: y[0] (position) is NaN" in info.value.message
 
 
@@ -135,7 +135,7 @@ def test_bad_dimensions_are_refused_and_release_the_callables():
     before = len(callback_plant._LIVE)
     with pytest.raises(diffmpc.DiffmpcError) as info:
         CallbackPlant(2, 0, 1, 1, linear_step, linear_vjp)
-    assert info.value.status == diffmpc.DMPC_ERROR_INVALID_ARGUMENT
+    assert info.value.status == diffmpc.Status.ERROR_INVALID_ARGUMENT
     assert "nu is 0" in info.value.message
     assert len(callback_plant._LIVE) == before
 

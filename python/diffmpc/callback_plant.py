@@ -1,7 +1,7 @@
 """Bring your own plant: a diffmpc plant whose step and reverse-mode rule are numpy functions.
 
     import numpy as np
-    from callback_plant import CallbackPlant, check_gradient
+    from diffmpc import CallbackPlant, check_gradient
 
     def step(x, u, theta):                 # -> (x_next (nx), y (ny))
         x_next = 0.9 * x + theta[0] * u
@@ -30,10 +30,12 @@ from ctypes import byref, c_char_p, c_double, c_void_p
 
 import numpy as np
 
-import diffmpc
-from diffmpc import (DmpcCloneUserDataFn, DmpcFreeUserDataFn, DmpcGradientCheck,
-                     DmpcPlantCallbacks, DmpcPlantStepFn, DmpcPlantStepJvpFn, DmpcPlantStepVjpFn,
-                     Plant, lib)
+from ._arrays import optional_vector, pointer
+from ._library import (DmpcCloneUserDataFn, DmpcFreeUserDataFn, DmpcGradientCheck,
+                       DmpcPlantCallbacks, DmpcPlantStepFn, DmpcPlantStepJvpFn,
+                       DmpcPlantStepVjpFn, lib)
+from .plant import Plant
+from .status import Status, check
 
 __all__ = ["CallbackPlant", "check_gradient"]
 
@@ -169,7 +171,7 @@ class CallbackPlant(Plant):
         dims = tuple(int(n) for n in (nx, nu, ny, ntheta))
         functions = _Functions(dims, step, step_vjp, step_jvp)
         callbacks = DmpcPlantCallbacks()
-        diffmpc._check(lib.dmpc_plant_callbacks_default(byref(callbacks)))
+        check(lib.dmpc_plant_callbacks_default(byref(callbacks)))
         callbacks.nx, callbacks.nu, callbacks.ny, callbacks.ntheta = dims
         callbacks.step = _step
         callbacks.step_vjp = _step_vjp
@@ -198,12 +200,12 @@ class CallbackPlant(Plant):
         callbacks.user_data = key
         handle = c_void_p()
         status = lib.dmpc_plant_create_callbacks(byref(callbacks), byref(handle))
-        if status != diffmpc.DMPC_OK:
+        if status != Status.OK:
             with _LIVE_LOCK:  # on failure the library did not take user_data
                 _LIVE.pop(key, None)
-            diffmpc._check(status)
+            check(status)
         self._functions = functions
-        super().__init__(_handle=handle)
+        self._adopt(handle)
 
     @property
     def callback_errors(self) -> list[BaseException]:
@@ -218,10 +220,10 @@ def check_gradient(plant: Plant, steps: int, x0=None, u_seq=None, theta=None, se
     (None: the nominal input) and theta (None: the nominal theta)."""
     out = DmpcGradientCheck()
     out.struct_size = ctypes.sizeof(DmpcGradientCheck)
-    arrays = [None if v is None else diffmpc._array(v, name)
-              for v, name in ((x0, "x0"), (u_seq, "u_seq"), (theta, "theta"))]
-    args = [a for array in arrays for a in diffmpc._ptr(array)]
-    diffmpc._check(lib.dmpc_plant_check_gradient(plant._handle, *args, int(steps), int(seed),
+    arrays = [optional_vector(v, name) for v, name in ((x0, "x0"), (u_seq, "u_seq"),
+                                                         (theta, "theta"))]
+    args = [a for array in arrays for a in pointer(array)]
+    check(lib.dmpc_plant_check_gradient(plant._handle, *args, int(steps), int(seed),
                                                  byref(out)))
     jvp = (lambda v: float(v)) if out.has_jvp else (lambda v: None)
     return {"u": out.u_error, "theta": out.theta_error, "x0": out.x0_error,
