@@ -26,6 +26,9 @@ pub enum Error {
     /// A progress callback asked to stop.
     #[error("cancelled: {0}")]
     Cancelled(String),
+    /// A buffer sized by the caller's numbers could not be allocated (or its size overflows).
+    #[error("out of memory: {0}")]
+    OutOfMemory(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -41,6 +44,7 @@ impl Error {
             Error::Numerical(m) => Error::Numerical(format!("{what}: {m}")),
             Error::Unsupported(m) => Error::Unsupported(format!("{what}: {m}")),
             Error::Cancelled(m) => Error::Cancelled(format!("{what}: {m}")),
+            Error::OutOfMemory(m) => Error::OutOfMemory(format!("{what}: {m}")),
         }
     }
 }

@@ -92,6 +92,9 @@ impl Reparameterization {
     }
 }
 
+/// The most records an estimator keeps (each holds one control step's x_start, u and y).
+pub const MAX_CAPACITY: usize = 10_000_000;
+
 /// Estimator settings. Defaults are the paper's accelerator experiment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimatorOptions {
@@ -150,8 +153,11 @@ pub struct Estimator {
 impl Estimator {
     pub fn new(plant: Box<dyn Plant>, options: EstimatorOptions) -> Result<Estimator> {
         let bad = |m: String| Err(Error::InvalidArgument(format!("estimator options: {m}")));
-        if options.capacity == 0 {
-            return bad("capacity must be ≥ 1".into());
+        if options.capacity == 0 || options.capacity > MAX_CAPACITY {
+            return bad(format!(
+                "capacity must be between 1 and {MAX_CAPACITY}, got {}",
+                options.capacity
+            ));
         }
         if options.window > options.capacity {
             return bad(format!(

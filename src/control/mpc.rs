@@ -20,6 +20,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::control::objective::Objective;
 use crate::control::{SolveInfo, SolveStatus};
+use crate::core::alloc::{checked_size, try_zeros};
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
 use crate::core::rollout::{rollout, rollout_vjp};
@@ -108,11 +109,20 @@ impl Default for MpcOptions {
     }
 }
 
+/// The longest horizon a controller accepts (its buffers are horizon × nu and horizon × ny).
+pub const MAX_HORIZON: usize = 1_000_000;
+
 impl MpcOptions {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::InvalidArgument(format!("mpc options: {m}")));
         if self.horizon == 0 {
             return bad("horizon must be ≥ 1, got 0".into());
+        }
+        if self.horizon > MAX_HORIZON {
+            return bad(format!(
+                "horizon must be ≤ {MAX_HORIZON}, got {}",
+                self.horizon
+            ));
         }
         if self.max_iterations == 0 {
             return bad("max_iterations must be ≥ 1".into());
@@ -216,16 +226,18 @@ impl Mpc {
                 dims.nu
             )));
         }
+        let plan_len = checked_size("mpc: plan (horizon × nu)", options.horizon, dims.nu)?;
+        let outputs_len = checked_size("mpc: outputs (horizon × ny)", options.horizon, dims.ny)?;
         Ok(Mpc {
             learning_rates: vec![options.learning_rate; dims.nu],
             bounds: PlanBounds::unbounded(dims.nu),
-            plan: vec![0.0; options.horizon * dims.nu],
+            plan: try_zeros("mpc: plan (horizon × nu)", plan_len)?,
             has_plan: false,
             loss_history: Vec::new(),
             loss_evaluations: 0,
             gradient_evaluations: 0,
-            y_bar: vec![0.0; options.horizon * dims.ny],
-            u_bar: vec![0.0; options.horizon * dims.nu],
+            y_bar: try_zeros("mpc: outputs (horizon × ny)", outputs_len)?,
+            u_bar: try_zeros("mpc: plan (horizon × nu)", plan_len)?,
             constraint_values: Vec::new(),
             plant,
             dims,

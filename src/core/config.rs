@@ -118,6 +118,23 @@ impl<'a> ConfigObject<'a> {
         Ok(self.usize(key)?.unwrap_or(default))
     }
 
+    /// A count in `[min, max]` (`default` when absent). Counts size buffers, so every one a
+    /// config can set has a documented ceiling: an absurd value is a config error, never an
+    /// allocation that aborts the process.
+    pub fn usize_in(
+        &mut self,
+        key: &'static str,
+        default: usize,
+        min: usize,
+        max: usize,
+    ) -> Result<usize> {
+        let n = self.usize_or(key, default)?;
+        if n < min || n > max {
+            return Err(self.error(key, format!("must be between {min} and {max}, got {n}")));
+        }
+        Ok(n)
+    }
+
     pub fn bool_or(&mut self, key: &'static str, default: bool) -> Result<bool> {
         match self.value(key) {
             None => Ok(default),

@@ -1,6 +1,7 @@
 //! The framework's physics-free heart (paper §III): the plant contract, rollouts over a horizon and
 //! their reverse sweeps with checkpointing, and the strict JSON reader every plant config goes through.
 
+pub mod alloc;
 pub mod checkpoint;
 pub mod config;
 pub mod plant;

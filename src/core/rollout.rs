@@ -3,6 +3,7 @@
 //! (ȳ_{0..n-1}, x̄_n) to (ū_{0..n-1}, θ̄, x̄_0) by composing the plant's `step_vjp` backwards,
 //! with the states recovered by [`crate::core::checkpoint`] under a memory budget.
 
+use crate::core::alloc::{checked_size, try_zeros};
 use crate::core::checkpoint::{reverse_sweep, MemoryBudget, ReverseSweep, SweepStats};
 use crate::core::plant::{Dims, Plant};
 use crate::error::{check_len, check_vector, Error, Result};
@@ -46,6 +47,28 @@ fn check_primal(dims: Dims, x0: &[f64], u_seq: &[f64], theta: &[f64]) -> Result<
     Ok(n)
 }
 
+/// Whether a rollout lets non-finite values through (the optimisers read an infinite loss as
+/// "step too far" and back off) or fails at the first one (the C ABI: never OK with inf/NaN).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Finiteness {
+    Permissive,
+    Required,
+}
+
+/// Fails with [`Error::Numerical`] naming the step and the first non-finite entry of `values`
+/// (`"rollout step 1023: y[0] is inf"`), so that a rollout and the gradient at the same point
+/// report the same failure.
+pub fn check_step_finite(phase: &str, k: usize, what: &str, values: &[f64]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::Numerical(format!(
+            "{phase} step {k}: {what}[{i}] is {} (the computation overflowed or is undefined at \
+             this point)",
+            values[i]
+        ))),
+    }
+}
+
 /// y_{0..n-1} and x_n from x_0 and u_{0..n-1} (paper eq. 4, the prediction rollout).
 pub fn rollout(
     plant: &mut dyn Plant,
@@ -53,21 +76,37 @@ pub fn rollout(
     u_seq: &[f64],
     theta: &[f64],
 ) -> Result<Trajectory> {
+    rollout_with(plant, x0, u_seq, theta, Finiteness::Permissive)
+}
+
+/// [`rollout`], optionally failing at the first step whose state or output is not finite.
+pub fn rollout_with(
+    plant: &mut dyn Plant,
+    x0: &[f64],
+    u_seq: &[f64],
+    theta: &[f64],
+    finiteness: Finiteness,
+) -> Result<Trajectory> {
     let dims = plant.dims();
     let n = check_primal(dims, x0, u_seq, theta)?;
-    let mut y = vec![0.0; n * dims.ny];
+    let mut y = try_zeros("rollout: y", checked_size("rollout: y", n, dims.ny)?)?;
     let mut x = x0.to_vec();
     let mut x_next = vec![0.0; dims.nx];
     for k in 0..n {
+        let y_k = &mut y[k * dims.ny..(k + 1) * dims.ny];
         plant
             .step(
                 &x,
                 &u_seq[k * dims.nu..(k + 1) * dims.nu],
                 theta,
                 &mut x_next,
-                &mut y[k * dims.ny..(k + 1) * dims.ny],
+                y_k,
             )
             .map_err(|e| e.context(&format!("rollout step {k}")))?;
+        if finiteness == Finiteness::Required {
+            check_step_finite("rollout", k, "y", y_k)?;
+            check_step_finite("rollout", k, "x_next", &x_next)?;
+        }
         std::mem::swap(&mut x, &mut x_next);
     }
     Ok(Trajectory { y, x_final: x })
@@ -85,6 +124,7 @@ struct VjpChain<'a> {
     u_bar: Vec<f64>,
     theta_bar: Vec<f64>,
     theta_bar_step: Vec<f64>,
+    finiteness: Finiteness,
 }
 
 impl ReverseSweep<Vec<f64>> for VjpChain<'_> {
@@ -98,7 +138,12 @@ impl ReverseSweep<Vec<f64>> for VjpChain<'_> {
                 x_next,
                 &mut self.y_scratch,
             )
-            .map_err(|e| e.context(&format!("rollout step {k}")))
+            .map_err(|e| e.context(&format!("rollout step {k}")))?;
+        if self.finiteness == Finiteness::Required {
+            check_step_finite("rollout", k, "y", &self.y_scratch)?;
+            check_step_finite("rollout", k, "x_next", x_next)?;
+        }
+        Ok(())
     }
 
     fn backward(&mut self, k: usize, x: &Vec<f64>) -> Result<()> {
@@ -119,6 +164,11 @@ impl ReverseSweep<Vec<f64>> for VjpChain<'_> {
         for (acc, step) in self.theta_bar.iter_mut().zip(&self.theta_bar_step) {
             *acc += step;
         }
+        if self.finiteness == Finiteness::Required {
+            check_step_finite("gradient", k, "u_bar", &self.u_bar[k * nu..(k + 1) * nu])?;
+            check_step_finite("gradient", k, "x_bar", &self.x_bar)?;
+            check_step_finite("gradient", k, "theta_bar", &self.theta_bar)?;
+        }
         Ok(())
     }
 }
@@ -133,9 +183,38 @@ pub fn rollout_vjp(
     x_final_bar: Option<&[f64]>,
     budget: MemoryBudget,
 ) -> Result<RolloutGradient> {
+    rollout_vjp_with(
+        plant,
+        x0,
+        u_seq,
+        theta,
+        y_bar,
+        x_final_bar,
+        budget,
+        Finiteness::Permissive,
+    )
+}
+
+/// [`rollout_vjp`], optionally failing at the first non-finite state or output of its forward
+/// pass (with the same message as [`rollout_with`]) or cotangent of its reverse pass.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_vjp_with(
+    plant: &mut dyn Plant,
+    x0: &[f64],
+    u_seq: &[f64],
+    theta: &[f64],
+    y_bar: &[f64],
+    x_final_bar: Option<&[f64]>,
+    budget: MemoryBudget,
+    finiteness: Finiteness,
+) -> Result<RolloutGradient> {
     let dims = plant.dims();
     let n = check_primal(dims, x0, u_seq, theta)?;
-    check_vector("gradient: y_bar", y_bar, n * dims.ny)?;
+    check_vector(
+        "gradient: y_bar",
+        y_bar,
+        checked_size("gradient: y_bar", n, dims.ny)?,
+    )?;
     let x_bar = match x_final_bar {
         Some(bar) => {
             check_vector("gradient: x_final_bar", bar, dims.nx)?;
@@ -158,9 +237,10 @@ pub fn rollout_vjp(
         y_scratch: vec![0.0; dims.ny],
         x_bar,
         x_bar_prev: vec![0.0; dims.nx],
-        u_bar: vec![0.0; n * dims.nu],
+        u_bar: try_zeros("gradient: u_bar", u_seq.len())?,
         theta_bar: vec![0.0; dims.ntheta],
         theta_bar_step: vec![0.0; dims.ntheta],
+        finiteness,
     };
     let stats = reverse_sweep(&mut chain, n, &x0.to_vec(), budget)?;
     Ok(RolloutGradient {
@@ -192,7 +272,7 @@ pub fn rollout_jvp(
     let mut x_dot = x0_dot.to_vec();
     let mut x_next_dot = vec![0.0; nx];
     let mut y_scratch = vec![0.0; ny];
-    let mut y_dot = vec![0.0; n * ny];
+    let mut y_dot = try_zeros("jvp: y_dot", checked_size("jvp: y_dot", n, ny)?)?;
     for k in 0..n {
         let u = &u_seq[k * nu..(k + 1) * nu];
         plant.step_jvp(

@@ -12,7 +12,7 @@ use std::cell::{Cell, RefCell};
 use std::ffi::{c_char, CStr};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::sync::{Mutex, MutexGuard, OnceLock, TryLockError};
 
 use crate::error::Error;
 use crate::ffi::status::DmpcStatus;
@@ -62,6 +62,29 @@ thread_local! {
     static CURRENT_CALL: Cell<&'static str> = const { Cell::new("") };
     /// Its address identifies the thread (non-zero, unique among live threads).
     static THREAD_MARKER: u8 = const { 0 };
+    /// How many caller callbacks (progress, custom terms) are running on this thread. A callback
+    /// may run on a worker thread of the plant (the swimmer's), where the owner check cannot see
+    /// that the handle it would lock is the one waiting for it.
+    static CALLBACK_DEPTH: Cell<usize> = const { Cell::new(0) };
+}
+
+/// Runs a caller's callback. While it runs, any `dmpc_*` call it makes on a handle that is busy
+/// (the one that invoked it, or one in use on another thread) fails at once instead of waiting,
+/// so a callback can never deadlock the library, whichever thread it runs on.
+pub fn in_callback<R>(callback: impl FnOnce() -> R) -> R {
+    struct Leave;
+    impl Drop for Leave {
+        fn drop(&mut self) {
+            CALLBACK_DEPTH.with(|d| d.set(d.get() - 1));
+        }
+    }
+    CALLBACK_DEPTH.with(|d| d.set(d.get() + 1));
+    let _leave = Leave;
+    callback()
+}
+
+fn inside_callback() -> bool {
+    CALLBACK_DEPTH.with(|d| d.get() > 0)
 }
 
 fn thread_marker() -> usize {
@@ -177,7 +200,8 @@ impl<T> Handle<T> {
         }
     }
 
-    /// Exclusive access for the duration of one call (callers on other threads wait).
+    /// Exclusive access for the duration of one call (callers on other threads wait, except
+    /// from inside a callback: see [`in_callback`]).
     pub fn lock(&self) -> FfiResult<Locked<'_, T>> {
         let me = thread_marker();
         if self.owner.load(Ordering::Acquire) == me {
@@ -187,7 +211,23 @@ impl<T> Handle<T> {
                 self.kind
             )));
         }
-        match self.inner.lock() {
+        let locked = if inside_callback() {
+            match self.inner.try_lock() {
+                Ok(guard) => Ok(guard),
+                Err(TryLockError::Poisoned(e)) => Err(e),
+                Err(TryLockError::WouldBlock) => {
+                    return Err(Failure::invalid(format!(
+                        "re-entrant call: the {} handle is busy (a callback must not call back \
+                         into the handle that invoked it; from inside a callback a busy handle \
+                         is refused instead of waited for)",
+                        self.kind
+                    )))
+                }
+            }
+        } else {
+            self.inner.lock()
+        };
+        match locked {
             Ok(guard) => {
                 self.owner.store(me, Ordering::Release);
                 Ok(Locked {
@@ -370,6 +410,21 @@ impl Output {
             // overlap with an input.
             unsafe { std::ptr::copy(values.as_ptr(), self.ptr, n) };
         }
+    }
+}
+
+/// Refuses to report success with a non-finite output: `DMPC_ERROR_NUMERICAL` naming the output
+/// and the first bad entry. Called on every output before any is written.
+pub fn require_finite(what: &str, values: &[f64]) -> FfiResult<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Failure::new(
+            DmpcStatus::DMPC_ERROR_NUMERICAL,
+            format!(
+                "numerical failure: {what}[{i}] is {} (the result overflowed or is undefined)",
+                values[i]
+            ),
+        )),
     }
 }
 

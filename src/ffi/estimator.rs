@@ -5,8 +5,8 @@ use crate::control::estimation::{
     Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
 };
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, give, handle_ref, input, out_handle, take, write_out,
-    Failure, FfiResult, Handle, Output,
+    call, call_void, check_struct_size, give, handle_ref, input, out_handle, require_finite, take,
+    write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::mpc::check_info;
 use crate::ffi::plant::DmpcPlant;
@@ -372,6 +372,7 @@ pub unsafe extern "C" fn dmpc_estimate_theta(
         check_info(info)?;
         let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
         let result = estimator.estimate(&mut estimate)?;
+        require_finite("theta", &estimate)?;
         out.write(&estimate);
         if !info.is_null() {
             info.write(DmpcSolveInfo::from(&result));
@@ -399,6 +400,7 @@ pub unsafe extern "C" fn dmpc_estimator_standard_errors(
         let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
         se.expect(estimator.dims().ntheta, "ntheta of the plant")?;
         let values = estimator.standard_errors(theta)?;
+        require_finite("se", &values)?;
         se.write(&values);
         Ok(())
     })

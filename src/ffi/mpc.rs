@@ -8,8 +8,8 @@ use crate::control::objective::{CustomTerm, Objective};
 use crate::core::checkpoint::MemoryBudget;
 use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, give, handle_ref, input, out_handle, string, take,
-    write_out, Failure, FfiResult, Handle, Output,
+    call, call_void, check_struct_size, give, handle_ref, in_callback, input, out_handle,
+    require_finite, string, take, write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
@@ -154,12 +154,21 @@ impl DmpcMpcOptions {
     }
 }
 
-/// A custom objective term: from the scaled outputs `y` (horizon × ny, row-major) and the plan
-/// `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
-/// length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
-/// by the term's weight. Return 0 on success; any other value fails the solve with
-/// `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; a call from it back
-/// into that controller fails with `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking).
+/// A custom objective term J_c(y, u), evaluated on the whole plan at once. With H = `horizon`
+/// and the plant's dimensions ny_p, nu_p:
+///
+/// - `y` (in): the scaled outputs of the whole horizon, row-major H × ny_p; `ny` is the TOTAL
+///   length H · ny_p (not the plant's ny).
+/// - `u` (in): the plan, row-major H × nu_p, in the plant's input units; `nu` is the TOTAL
+///   length H · nu_p.
+/// - `horizon` (in): H, so that ny_p = `ny / horizon` and nu_p = `nu / horizon`.
+/// - `y_bar` (out, `ny` values, zeroed on entry): ∂J_c/∂y.
+/// - `u_bar` (out, `nu` values, zeroed on entry): ∂J_c/∂u (direct dependence only).
+/// - `loss` (out): J_c, finite. The library multiplies the loss and gradients by the weight.
+///
+/// Return 0 on success; any other value fails the solve with `DMPC_ERROR_NUMERICAL`. Called on
+/// the thread running `dmpc_mpc_solve`; from inside it, a call on a busy handle (this
+/// controller included) fails with `DMPC_ERROR_INVALID_ARGUMENT` instead of deadlocking.
 pub type DmpcCustomTermFn = Option<
     unsafe extern "C" fn(
         y: *const f64,
@@ -218,7 +227,7 @@ impl CustomTerm for CTerm {
         let mut loss = f64::NAN;
         // SAFETY: the slices are valid for their lengths; the callback's validity is the caller's
         // promise at registration.
-        let rc = unsafe {
+        let rc = in_callback(|| unsafe {
             (self.evaluate)(
                 y.as_ptr(),
                 y.len(),
@@ -230,7 +239,7 @@ impl CustomTerm for CTerm {
                 &mut loss,
                 self.user_data,
             )
-        };
+        });
         let what = format!("custom term {}", self.index);
         if rc != 0 {
             return Err(Error::Numerical(format!("{what}: callback returned {rc}")));
@@ -502,6 +511,8 @@ pub unsafe extern "C" fn dmpc_mpc_solve(
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
         u_apply.expect(state.mpc.dims().nu, "nu of the plant")?;
         let solution = state.mpc.solve(x_hat, theta_hat, u_prev)?;
+        require_finite("u_apply", &solution.u_apply)?;
+        require_finite("plan", state.mpc.plan())?;
         state.solved = true;
         u_apply.write(&solution.u_apply);
         if !info.is_null() {

@@ -3,13 +3,16 @@
 use std::ffi::{c_char, c_int, c_void};
 use std::sync::Arc;
 
+use crate::core::alloc::checked_size;
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Plant, Progress};
-use crate::core::rollout::{rollout, rollout_vjp, steps_of};
+use crate::core::rollout::{
+    check_step_finite, rollout_vjp_with, rollout_with, steps_of, Finiteness,
+};
 use crate::error::check_vector;
 use crate::ffi::boundary::{
-    call, call_void, give, handle_ref, input, optional_input, out_handle, string, take, write_out,
-    write_string, Failure, FfiResult, Handle, Output,
+    call, call_void, give, handle_ref, in_callback, input, optional_input, out_handle, string,
+    take, write_out, write_string, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::status::DmpcStatus;
 use crate::plants::{default_plant, plant_from_json};
@@ -69,7 +72,7 @@ pub struct DmpcDims {
 pub type DmpcProgressFn =
     Option<unsafe extern "C" fn(fraction: f64, user_data: *mut c_void) -> c_int>;
 
-/// A C callback and its user data, called from whichever thread runs the plant.
+/// A C callback and its user data, called from the calling thread or a worker of the plant.
 struct CProgress {
     callback: unsafe extern "C" fn(f64, *mut c_void) -> c_int,
     user_data: *mut c_void,
@@ -84,7 +87,7 @@ unsafe impl Sync for CProgress {}
 impl CProgress {
     fn report(&self, fraction: f64) -> bool {
         // SAFETY: the caller promised a valid function pointer and user data for the plant's life.
-        unsafe { (self.callback)(fraction, self.user_data) != 0 }
+        in_callback(|| unsafe { (self.callback)(fraction, self.user_data) != 0 })
     }
 }
 
@@ -327,6 +330,8 @@ pub unsafe extern "C" fn dmpc_plant_step(
         let mut x_next = vec![0.0; dims.nx];
         let mut y_now = vec![0.0; dims.ny];
         guard.plant.step(&x, u, theta, &mut x_next, &mut y_now)?;
+        check_step_finite("plant", 0, "y", &y_now)?;
+        check_step_finite("plant", 0, "x_next", &x_next)?;
         guard.state = Some(x_next);
         y.write(&y_now);
         Ok(())
@@ -364,7 +369,7 @@ pub unsafe extern "C" fn dmpc_rollout(
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
         let steps = steps_of(dims, u_seq)?;
-        y_seq.expect(steps * dims.ny, "steps × ny")?;
+        y_seq.expect(checked_size("y_seq", steps, dims.ny)?, "steps × ny")?;
         if let Some(x_final) = &x_final {
             x_final.expect(dims.nx, "nx of the plant")?;
         }
@@ -372,7 +377,13 @@ pub unsafe extern "C" fn dmpc_rollout(
             Some(x0) => x0.to_vec(),
             None => guard.current_state()?.clone(),
         };
-        let trajectory = rollout(guard.plant.as_mut(), &x0, u_seq, theta)?;
+        let trajectory = rollout_with(
+            guard.plant.as_mut(),
+            &x0,
+            u_seq,
+            theta,
+            Finiteness::Required,
+        )?;
         y_seq.write(&trajectory.y);
         if let Some(x_final) = x_final {
             x_final.write(&trajectory.x_final);
@@ -421,9 +432,9 @@ pub unsafe extern "C" fn dmpc_gradient(
         let x0_bar = Output::optional("x0_bar", x0_bar, nx0_bar)?;
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
-        let steps = steps_of(dims, u_seq)?;
+        steps_of(dims, u_seq)?;
         for (out, expected, why) in [
-            (&u_bar, steps * dims.nu, "steps × nu"),
+            (&u_bar, u_seq.len(), "steps × nu"),
             (&theta_bar, dims.ntheta, "ntheta of the plant"),
             (&x0_bar, dims.nx, "nx of the plant"),
         ] {
@@ -435,7 +446,7 @@ pub unsafe extern "C" fn dmpc_gradient(
             Some(x0) => x0.to_vec(),
             None => guard.current_state()?.clone(),
         };
-        let gradient = rollout_vjp(
+        let gradient = rollout_vjp_with(
             guard.plant.as_mut(),
             &x0,
             u_seq,
@@ -443,6 +454,7 @@ pub unsafe extern "C" fn dmpc_gradient(
             y_bar,
             x_final_bar,
             MemoryBudget::Auto,
+            Finiteness::Required,
         )?;
         for (out, values) in [
             (u_bar, &gradient.u_bar),
@@ -458,11 +470,18 @@ pub unsafe extern "C" fn dmpc_gradient(
 }
 
 /// Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long plant
-/// operations (a fluid control step, a warm-up). It is called from the thread running the plant,
-/// never concurrently for one plant; a call from it back into the same handle fails with
-/// `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking). Controllers and
-/// estimators created afterwards from this plant inherit it (they copy the plant). `user_data`
-/// is passed back unchanged and must stay valid while any of them may call it.
+/// operations (a fluid control step, a warm-up).
+///
+/// - Thread: it runs on the thread that made the call or, for a plant with worker threads (the
+///   swimmer), on one of the plant's workers; never concurrently for one plant. `user_data` must
+///   be usable from those threads.
+/// - Re-entry: from inside the callback, a `dmpc_*` call on a handle that is busy (the one whose
+///   operation invoked it, or one in use on another thread) fails at once with
+///   `DMPC_ERROR_INVALID_ARGUMENT` instead of waiting, so a callback can never deadlock; calls on
+///   idle handles work as usual.
+/// - Inheritance: controllers and estimators created afterwards from this plant inherit it (they
+///   copy the plant). `user_data` is passed back unchanged and must stay valid while any of them
+///   may call it.
 ///
 /// # Safety
 /// `p` must be NULL or a live plant with no other call running on it; `callback` NULL or a valid

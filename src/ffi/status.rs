@@ -40,11 +40,14 @@ pub enum DmpcStatus {
     DMPC_ERROR_PANIC = 9,
     /// The handle was poisoned by an earlier panic; free it and create a new one.
     DMPC_ERROR_POISONED = 10,
+    /// A buffer sized by the caller's numbers (a horizon, a grid, a sequence length) could not be
+    /// allocated, or its size overflows. Nothing was changed; smaller sizes may succeed.
+    DMPC_ERROR_OUT_OF_MEMORY = 11,
 }
 
 impl DmpcStatus {
     /// Every status, in code order (for `dmpc_status_string` and the bindings' tests).
-    pub const ALL: [DmpcStatus; 11] = [
+    pub const ALL: [DmpcStatus; 12] = [
         DmpcStatus::DMPC_OK,
         DmpcStatus::DMPC_ERROR_NULL_POINTER,
         DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT,
@@ -56,6 +59,7 @@ impl DmpcStatus {
         DmpcStatus::DMPC_ERROR_CANCELLED,
         DmpcStatus::DMPC_ERROR_PANIC,
         DmpcStatus::DMPC_ERROR_POISONED,
+        DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY,
     ];
 
     /// The static, NUL-terminated name of the code (`"DMPC_ERROR_CONFIG"`).
@@ -72,6 +76,7 @@ impl DmpcStatus {
             DmpcStatus::DMPC_ERROR_CANCELLED => "DMPC_ERROR_CANCELLED\0",
             DmpcStatus::DMPC_ERROR_PANIC => "DMPC_ERROR_PANIC\0",
             DmpcStatus::DMPC_ERROR_POISONED => "DMPC_ERROR_POISONED\0",
+            DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY => "DMPC_ERROR_OUT_OF_MEMORY\0",
         }
     }
 }
@@ -87,6 +92,7 @@ impl From<&Error> for DmpcStatus {
             Error::Numerical(_) => DmpcStatus::DMPC_ERROR_NUMERICAL,
             Error::Unsupported(_) => DmpcStatus::DMPC_ERROR_UNSUPPORTED,
             Error::Cancelled(_) => DmpcStatus::DMPC_ERROR_CANCELLED,
+            Error::OutOfMemory(_) => DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY,
         }
     }
 }

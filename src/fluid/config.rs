@@ -21,6 +21,22 @@ pub const DIFFUSION_LIMIT: f64 = 0.25;
 /// number against 1.
 pub const ADVECTIVE_CONFIG_LIMIT: f64 = 0.5;
 
+/// The most cells along one side of the grid.
+pub const MAX_GRID_SIDE: usize = 8192;
+/// The most cells of the grid (4096²: a state of ~400 MB; the paper runs 256²).
+pub const MAX_GRID_CELLS: usize = 1 << 24;
+/// The most immersed-boundary markers on the body (the paper: 298).
+pub const MAX_MARKERS: usize = 100_000;
+/// The most gait modes M (nu = 4M; the paper: 6).
+pub const MAX_MODES: usize = 1000;
+/// The most solver steps in one control step (periods_per_step / (f·dt); the paper: 4000). The
+/// adjoint keeps ~2√n of these states, so this also bounds a gradient's memory.
+pub const MAX_STEPS_PER_CONTROL_STEP: usize = 10_000_000;
+/// The most solver steps of the warm-up.
+pub const MAX_WARMUP_STEPS: usize = 1_000_000_000;
+/// The most worker threads.
+pub const MAX_THREADS: usize = 1024;
+
 /// One theta entry: which rheology parameter, and whether theta is its logarithm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ThetaPath {
@@ -65,8 +81,16 @@ impl SwimmerConfig {
         // Grid.
         let (nx, ny, lx, ly) = match top.object("grid")? {
             Some(mut g) => {
-                let nx = g.usize_or("nx", 256)?;
-                let ny = g.usize_or("ny", 256)?;
+                let nx = g.usize_in("nx", 256, STENCIL, MAX_GRID_SIDE)?;
+                let ny = g.usize_in("ny", 256, STENCIL, MAX_GRID_SIDE)?;
+                if nx * ny > MAX_GRID_CELLS {
+                    return Err(g.error(
+                        "nx",
+                        format!(
+                            "nx × ny = {nx} × {ny} exceeds the limit of {MAX_GRID_CELLS} cells"
+                        ),
+                    ));
+                }
                 let lx = g.f64_or("lx", 10.0)?;
                 let ly = g.f64_or("ly", 10.0)?;
                 let lx = positive(&g, "lx", lx)?;
@@ -173,6 +197,7 @@ impl SwimmerConfig {
                         format!("a closed body needs at least 3 markers, got {markers}"),
                     ));
                 }
+                let markers = b.usize_in("markers", 298, 3, MAX_MARKERS)?;
                 b.finish()?;
                 (a, bb, centre, markers)
             }
@@ -201,10 +226,7 @@ impl SwimmerConfig {
         if let Some(mut g) = top.object("gait")? {
             let f = g.f64_or("frequency", gait.frequency)?;
             gait.frequency = positive(&g, "frequency", f)?;
-            gait.modes = g.usize_or("modes", gait.modes)?;
-            if gait.modes == 0 {
-                return Err(g.error("modes", "must be at least 1"));
-            }
+            gait.modes = g.usize_in("modes", gait.modes, 1, MAX_MODES)?;
             gait.phase_lag = g.f64_or("phase_lag", gait.phase_lag)?;
             gait.pitch_offset = g.f64_or("pitch_offset", gait.pitch_offset)?;
             if let Some(mut i) = g.object("initial")? {
@@ -238,6 +260,12 @@ impl SwimmerConfig {
             initial_gait[k * m..k * m + coefficients.len()].copy_from_slice(coefficients);
         }
         let per_period = 1.0 / (gait.frequency * dt);
+        if !(per_period <= MAX_STEPS_PER_CONTROL_STEP as f64) {
+            return Err(Error::Config(format!(
+                "dt: a flapping period of 1/(f·dt) = {per_period:e} solver steps exceeds the limit \
+                 of {MAX_STEPS_PER_CONTROL_STEP} steps per control step"
+            )));
+        }
         let steps_per_period = per_period.round() as usize;
         if steps_per_period == 0 || (per_period - steps_per_period as f64).abs() > 1e-9 * per_period
         {
@@ -247,10 +275,12 @@ impl SwimmerConfig {
             )));
         }
 
-        let periods_per_step = top.usize_or("periods_per_step", 2)?;
-        if periods_per_step == 0 {
-            return Err(top.error("periods_per_step", "must be at least 1"));
-        }
+        let periods_per_step = top.usize_in(
+            "periods_per_step",
+            2,
+            1,
+            MAX_STEPS_PER_CONTROL_STEP / steps_per_period,
+        )?;
         let measure_periods = top.usize_or("measure_periods", 1)?;
         if measure_periods == 0 || measure_periods > periods_per_step {
             return Err(top.error(
@@ -258,7 +288,8 @@ impl SwimmerConfig {
                 format!("must be between 1 and periods_per_step = {periods_per_step}, got {measure_periods}"),
             ));
         }
-        let warmup_periods = top.usize_or("warmup_periods", 8)?;
+        let warmup_periods =
+            top.usize_in("warmup_periods", 8, 0, MAX_WARMUP_STEPS / steps_per_period)?;
         let advection = match top.str("advection")? {
             None => Scheme::VanLeer,
             Some(name) => Scheme::parse(name).ok_or_else(|| {
@@ -311,7 +342,7 @@ impl SwimmerConfig {
             }
             None => None,
         };
-        let threads = top.usize_or("threads", 0)?;
+        let threads = top.usize_in("threads", 0, 0, MAX_THREADS)?;
         top.finish()?;
 
         let courant =
