@@ -114,6 +114,8 @@ static void null_pointers(void) {
   EXPECT(dmpc_mpc_set_bounds(m, NULL, hi, 1, rate, 1), NULLP, "u_min is NULL");
   EXPECT(dmpc_mpc_set_bounds(m, lo, NULL, 1, rate, 1), NULLP, "u_max is NULL");
   EXPECT(dmpc_mpc_set_bounds(m, lo, hi, 1, NULL, 1), NULLP, "du_max is NULL");
+  /* (NULL, 0) for du_max: no rate limit. */
+  EXPECT(dmpc_mpc_set_bounds(m, lo, hi, 1, NULL, 0), DMPC_OK, NULL);
   EXPECT(dmpc_mpc_set_learning_rates(NULL, rate, 1), NULLP, "mpc handle");
   EXPECT(dmpc_mpc_set_learning_rates(m, NULL, 1), NULLP, "rates is NULL");
   EXPECT(dmpc_mpc_set_plan(NULL, buf, 4), NULLP, "mpc handle");
@@ -240,7 +242,10 @@ static void options_and_configs(void) {
     fprintf(stderr, "FAIL *_options_default did not set struct_size\n");
     ++failures;
   }
-  mo.struct_size = sizeof mo - 8;
+  /* Neither a released layout (v1 = sizeof - 8) nor this header's: refused. */
+  mo.struct_size = sizeof mo - 4;
+  EXPECT(dmpc_mpc_create(p, &mo, OBJECTIVE, &m), INVALID, "no released layout");
+  mo.struct_size = sizeof mo + 8;
   EXPECT(dmpc_mpc_create(p, &mo, OBJECTIVE, &m), INVALID, "options.struct_size is");
   mo.struct_size = sizeof mo;
   mo.solver = 42;

@@ -265,6 +265,7 @@ fn run() -> Result<()> {
                 learning_rate: args.eta_rate,
                 tolerance: 0.0,
                 output_scale: 1.0,
+                ..EstimatorOptions::default()
             },
         )?;
         let predictor = true_plant.clone_box();

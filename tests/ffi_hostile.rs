@@ -772,3 +772,185 @@ fn a_custom_term_calling_back_into_its_controller_gets_an_error_not_a_deadlock()
     assert!(!r.statuses.is_empty());
     assert_refused(&r, r.statuses.len());
 }
+
+// ---------------------------------------------------------------------------------------------
+// Extras: rate limits, panics during a create, options layouts.
+
+#[test]
+fn null_zero_du_max_means_no_rate_limit() {
+    let p = plant(LINEAR);
+    let mut o = mpc_options();
+    o.max_iterations = 200;
+    o.learning_rate = 0.1;
+    let (status, m) = mpc_with(p, &o);
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    let (lo, hi) = ([-10.0], [10.0]);
+    let status = unsafe { dmpc_mpc_set_bounds(m, lo.as_ptr(), hi.as_ptr(), 1, null(), 0) };
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    // A rate limit of 0.01 holds u near u_prev = 0; without one the plan moves far more.
+    let solve = |m: *mut DmpcMpc| {
+        let mut u = [0.0];
+        let status = unsafe {
+            dmpc_mpc_solve(
+                m,
+                [0.0].as_ptr(),
+                1,
+                [0.9].as_ptr(),
+                1,
+                [0.0].as_ptr(),
+                1,
+                u.as_mut_ptr(),
+                1,
+                null_mut(),
+            )
+        };
+        assert_eq!(status, DMPC_OK, "{}", last_error());
+        u[0]
+    };
+    let free = solve(m);
+    assert!(free.abs() > 0.05, "no rate limit: u = {free}");
+    let status = unsafe { dmpc_mpc_set_bounds(m, lo.as_ptr(), hi.as_ptr(), 1, [0.01].as_ptr(), 1) };
+    assert_eq!(status, DMPC_OK);
+    unsafe { dmpc_mpc_reset(m) };
+    let limited = solve(m);
+    assert!(limited.abs() <= 0.01 + 1e-12, "rate-limited: u = {limited}");
+    unsafe {
+        dmpc_mpc_free(m);
+        dmpc_plant_free(p);
+    }
+}
+
+/// A plant whose copy panics (a stand-in for a bug reached during a create).
+struct PanicsWhenCopied;
+
+impl diffmpc::core::plant::Plant for PanicsWhenCopied {
+    fn kind(&self) -> &'static str {
+        "panics-when-copied"
+    }
+    fn dims(&self) -> diffmpc::core::plant::Dims {
+        diffmpc::core::plant::Dims {
+            nx: 0,
+            nu: 1,
+            ny: 1,
+            ntheta: 1,
+        }
+    }
+    fn nominal_input(&self) -> Vec<f64> {
+        vec![0.0]
+    }
+    fn nominal_theta(&self) -> Vec<f64> {
+        vec![0.0]
+    }
+    fn initial_state(&mut self) -> diffmpc::error::Result<Vec<f64>> {
+        Ok(vec![])
+    }
+    fn step(
+        &mut self,
+        _: &[f64],
+        u: &[f64],
+        _: &[f64],
+        _: &mut [f64],
+        y: &mut [f64],
+    ) -> diffmpc::error::Result<()> {
+        y[0] = u[0];
+        Ok(())
+    }
+    fn step_vjp(
+        &mut self,
+        _: &[f64],
+        _: &[f64],
+        _: &[f64],
+        _: &[f64],
+        y_bar: &[f64],
+        _: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> diffmpc::error::Result<()> {
+        u_bar[0] = y_bar[0];
+        theta_bar[0] = 0.0;
+        Ok(())
+    }
+    fn clone_box(&self) -> Box<dyn diffmpc::core::plant::Plant> {
+        panic!("clone_box of a plant that panics when copied")
+    }
+}
+
+#[test]
+fn a_panic_during_a_create_does_not_claim_a_new_handle_is_poisoned() {
+    let p = DmpcPlant::into_raw(Box::new(PanicsWhenCopied));
+    let mut m = null_mut();
+    let objective = CString::new(OBJECTIVE).unwrap();
+    let status = unsafe { dmpc_mpc_create(p, null(), objective.as_ptr(), &mut m) };
+    let message = last_error();
+    assert_eq!(status, DMPC_ERROR_PANIC, "{message}");
+    assert!(m.is_null());
+    assert!(message.contains("no handle was created"), "{message}");
+    assert!(
+        !message.contains("the handle used is now poisoned"),
+        "{message}"
+    );
+    // The plant was locked while it panicked: that handle is poisoned, and says so.
+    let mut dims = DmpcDims::default();
+    expect_error(
+        unsafe { dmpc_plant_dims(p, &mut dims) },
+        DMPC_ERROR_POISONED,
+        "dmpc_mpc_create",
+    );
+    unsafe { dmpc_plant_free(p) };
+}
+
+#[test]
+fn a_v1_options_layout_is_read_with_defaults_for_the_fields_it_lacks() {
+    let p = plant(LINEAR);
+    let v1 = std::mem::offset_of!(DmpcMpcOptions, time_limit_s);
+    assert_eq!(v1 + 8, std::mem::size_of::<DmpcMpcOptions>());
+    // Bytes past a v1 struct are not the caller's: poison them to show they are not read.
+    let mut o = mpc_options();
+    o.struct_size = v1;
+    o.time_limit_s = f64::NAN;
+    let (status, m) = mpc_with(p, &o);
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    unsafe { dmpc_mpc_free(m) };
+    // The same NaN in a v2 struct is read, and refused.
+    o.struct_size = std::mem::size_of::<DmpcMpcOptions>();
+    let (status, _) = mpc_with(p, &o);
+    expect_error(
+        status,
+        DMPC_ERROR_INVALID_ARGUMENT,
+        "options.time_limit_s must be ≥ 0",
+    );
+    o.time_limit_s = -1.0;
+    let (status, _) = mpc_with(p, &o);
+    expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "options.time_limit_s");
+    for ok in [0.0, f64::INFINITY, 0.5] {
+        o.time_limit_s = ok;
+        let (status, m) = mpc_with(p, &o);
+        assert_eq!(status, DMPC_OK, "time_limit_s = {ok}: {}", last_error());
+        unsafe { dmpc_mpc_free(m) };
+    }
+    for bad in [v1 - 8, v1 + 4, std::mem::size_of::<DmpcMpcOptions>() + 8, 0] {
+        o.struct_size = bad;
+        let (status, _) = mpc_with(p, &o);
+        expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "no released layout");
+    }
+
+    let v1 = std::mem::offset_of!(DmpcEstimatorOptions, time_limit_s);
+    let mut e_opts = estimator_options();
+    e_opts.struct_size = v1;
+    e_opts.time_limit_s = -3.0;
+    let mut e = null_mut();
+    assert_eq!(
+        unsafe { dmpc_estimator_create(p, &e_opts, &mut e) },
+        DMPC_OK,
+        "{}",
+        last_error()
+    );
+    unsafe { dmpc_estimator_free(e) };
+    e_opts.struct_size = std::mem::size_of::<DmpcEstimatorOptions>();
+    let status = unsafe { dmpc_estimator_create(p, &e_opts, &mut e) };
+    expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "options.time_limit_s");
+    e_opts.struct_size += 8;
+    let status = unsafe { dmpc_estimator_create(p, &e_opts, &mut e) };
+    expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "no released layout");
+    unsafe { dmpc_plant_free(p) };
+}

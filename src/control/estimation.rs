@@ -110,6 +110,8 @@ pub struct EstimatorOptions {
     pub tolerance: f64,
     /// s: outputs and measurements are multiplied by it before the mismatch (e.g. 1e3 for mm).
     pub output_scale: f64,
+    /// Wall-clock limit of one solve in seconds; None = no limit.
+    pub time_limit_s: Option<f64>,
 }
 
 impl Default for EstimatorOptions {
@@ -122,6 +124,7 @@ impl Default for EstimatorOptions {
             learning_rate: 1e-3,
             tolerance: 1e-12,
             output_scale: 1.0,
+            time_limit_s: None,
         }
     }
 }

@@ -18,6 +18,8 @@ pub enum SolveStatus {
     NonFinite,
     /// The line search could not decrease the loss any further (at the solver's precision).
     Stalled,
+    /// The solve's time limit ran out; the best feasible iterate found so far is returned.
+    TimeLimit,
 }
 
 /// What a solve did.

@@ -84,6 +84,8 @@ pub struct MpcOptions {
     /// The first penalty ρ of the augmented Lagrangian (multiplied by 10 when the violation
     /// does not shrink fourfold in an outer iteration).
     pub penalty: f64,
+    /// Wall-clock limit of one solve in seconds; None = no limit.
+    pub time_limit_s: Option<f64>,
 }
 
 impl Default for MpcOptions {
@@ -105,6 +107,7 @@ impl Default for MpcOptions {
             constraint_tolerance: 1e-6,
             max_outer_iterations: 20,
             penalty: 10.0,
+            time_limit_s: None,
         }
     }
 }

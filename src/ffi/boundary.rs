@@ -104,6 +104,20 @@ fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
 /// The panic boundary every fallible entry point goes through. `name` is the C function's name,
 /// which prefixes every message (`"dmpc_rollout: length mismatch: ..."`).
 pub fn call(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
+    run(name, "the handle used is now poisoned", body)
+}
+
+/// [`call`] for the `*_create*` and `*_clone` entry points: a panic there leaves no new handle
+/// to poison, which its message says.
+pub fn call_create(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
+    run(
+        name,
+        "no handle was created; a handle it was reading from at that moment is now poisoned",
+        body,
+    )
+}
+
+fn run(name: &'static str, after_panic: &str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
     let outer = CURRENT_CALL.with(|c| c.replace(name));
     let outcome = catch_unwind(AssertUnwindSafe(body));
     CURRENT_CALL.with(|c| c.set(outer));
@@ -116,7 +130,7 @@ pub fn call(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcSta
         Err(payload) => Failure::new(
             DmpcStatus::DMPC_ERROR_PANIC,
             format!(
-                "internal panic (a bug in diffmpc; the handle used is now poisoned): {}",
+                "internal panic (a bug in diffmpc; {after_panic}): {}",
                 panic_text(payload.as_ref())
             ),
         ),
@@ -462,7 +476,7 @@ pub unsafe fn write_string(text: &str, buf: *mut c_char, len: usize) -> usize {
     text.len()
 }
 
-/// Checks the `struct_size` of an options struct against this library's layout.
+/// Checks the `struct_size` of a struct the caller fills in full (`DmpcSolveInfo`).
 pub fn check_struct_size(
     what: &str,
     got: usize,
@@ -476,6 +490,56 @@ pub fn check_struct_size(
         )));
     }
     Ok(())
+}
+
+/// Reads an options struct of any released layout (SPEC §2: "fields can be added without
+/// breaking old callers"). `layouts` are the sizes of the released layouts, oldest first, the
+/// last being this header's `sizeof(T)`; a caller built against an older header passes a smaller
+/// `struct_size`, and the fields it does not know keep their values in `defaults`. Any other
+/// size (an unknown, newer or corrupted layout) is refused.
+///
+/// # Safety
+/// `ptr` must be non-NULL and point to at least `struct_size` readable bytes, `struct_size`
+/// being its first field.
+pub unsafe fn read_versioned<T: Copy>(
+    what: &str,
+    ptr: *const T,
+    layouts: &[usize],
+    defaults: T,
+    default_fn: &str,
+) -> FfiResult<T> {
+    // SAFETY: `struct_size` (a usize) is the first field of every layout.
+    let size = unsafe { ptr.cast::<usize>().read_unaligned() };
+    if !layouts.contains(&size) {
+        let known: Vec<String> = layouts
+            .iter()
+            .enumerate()
+            .map(|(v, n)| format!("{n} (v{})", v + 1))
+            .collect();
+        return Err(Failure::invalid(format!(
+            "{what}.struct_size is {size}, which is no released layout of this struct (known: \
+             {}; the last is this library's header): fill the struct with {default_fn} first",
+            known.join(", ")
+        )));
+    }
+    debug_assert_eq!(layouts.last(), Some(&std::mem::size_of::<T>()));
+    let mut value = defaults;
+    // SAFETY: the caller's struct holds `size` ≤ sizeof(T) bytes of the same prefix layout; the
+    // fields are plain data (integers, doubles, enums checked after the read).
+    unsafe {
+        std::ptr::copy_nonoverlapping(ptr.cast::<u8>(), (&mut value as *mut T).cast::<u8>(), size)
+    };
+    Ok(value)
+}
+
+/// A time limit from C: 0 or +INFINITY = none, otherwise finite seconds > 0.
+pub fn time_limit(what: &str, seconds: f64) -> FfiResult<Option<f64>> {
+    if seconds.is_nan() || seconds < 0.0 {
+        return Err(Failure::invalid(format!(
+            "{what} must be ≥ 0 seconds (0 or INFINITY: no limit), got {seconds}"
+        )));
+    }
+    Ok((seconds > 0.0 && seconds.is_finite()).then_some(seconds))
 }
 
 /// Writes a value through an out-pointer argument.

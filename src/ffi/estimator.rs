@@ -5,8 +5,8 @@ use crate::control::estimation::{
     Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
 };
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, give, handle_ref, input, out_handle, require_finite, take,
-    write_out, Failure, FfiResult, Handle, Output,
+    call, call_create, call_void, give, handle_ref, input, out_handle, read_versioned,
+    require_finite, take, time_limit, write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::mpc::check_info;
 use crate::ffi::plant::DmpcPlant;
@@ -47,7 +47,7 @@ pub struct DmpcEstimatorOptions {
     pub struct_size: usize,
     /// W, the number of most recent records fitted; 0 = every record so far (expanding window).
     pub window: usize,
-    /// The most records kept (oldest dropped first; ≥ 1, ≥ window).
+    /// The most records kept (oldest dropped first; 1 ≤ capacity ≤ 10^7, ≥ window).
     pub capacity: usize,
     /// A `DmpcEstimatorSolver` value.
     pub solver: u32,
@@ -60,7 +60,18 @@ pub struct DmpcEstimatorOptions {
     /// Outputs and measurements are multiplied by this before the mismatch (e.g. 1e3 for mm);
     /// finite and non-zero.
     pub output_scale: f64,
+    /// Wall-clock limit of one estimate in seconds (≥ 0; 0 or INFINITY = no limit, the
+    /// default). When it runs out the estimate returns its best iterate with
+    /// `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
+    pub time_limit_s: f64,
 }
+
+/// `sizeof(DmpcEstimatorOptions)` of each released layout, oldest first: v1 ends at
+/// `output_scale`, v2 (this header) adds `time_limit_s`.
+const ESTIMATOR_OPTIONS_LAYOUTS: [usize; 2] = [
+    std::mem::offset_of!(DmpcEstimatorOptions, time_limit_s),
+    std::mem::size_of::<DmpcEstimatorOptions>(),
+];
 
 impl From<&EstimatorOptions> for DmpcEstimatorOptions {
     fn from(o: &EstimatorOptions) -> DmpcEstimatorOptions {
@@ -81,6 +92,7 @@ impl From<&EstimatorOptions> for DmpcEstimatorOptions {
             learning_rate: o.learning_rate,
             tolerance: o.tolerance,
             output_scale: o.output_scale,
+            time_limit_s: o.time_limit_s.unwrap_or(0.0),
         }
     }
 }
@@ -104,6 +116,7 @@ impl DmpcEstimatorOptions {
             learning_rate: self.learning_rate,
             tolerance: self.tolerance,
             output_scale: self.output_scale,
+            time_limit_s: time_limit("options.time_limit_s", self.time_limit_s)?,
         })
     }
 }
@@ -146,19 +159,20 @@ pub unsafe extern "C" fn dmpc_estimator_create(
     options: *const DmpcEstimatorOptions,
     out: *mut *mut DmpcEstimator,
 ) -> DmpcStatus {
-    call("dmpc_estimator_create", || unsafe {
+    call_create("dmpc_estimator_create", || unsafe {
         let out = out_handle(out, "out")?;
         let plant = handle_ref(p, "plant")?;
         let options = if options.is_null() {
             EstimatorOptions::default()
         } else {
-            check_struct_size(
+            read_versioned(
                 "options",
-                (*options).struct_size,
-                std::mem::size_of::<DmpcEstimatorOptions>(),
+                options,
+                &ESTIMATOR_OPTIONS_LAYOUTS,
+                DmpcEstimatorOptions::from(&EstimatorOptions::default()),
                 "dmpc_estimator_options_default",
-            )?;
-            options.read().to_rust()?
+            )?
+            .to_rust()?
         };
         let plant = plant.handle.lock()?.plant.clone_box();
         let estimator = Estimator::new(plant, options)?;

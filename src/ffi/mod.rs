@@ -13,10 +13,14 @@
 use std::ffi::c_char;
 
 pub mod boundary;
-pub mod estimator;
-pub mod mpc;
-pub mod plant;
 pub mod status;
+
+// cbindgen emits in module order: the header reads plant → controller → estimator.
+pub mod plant;
+
+pub mod mpc;
+
+pub mod estimator;
 
 pub use estimator::DmpcEstimator;
 pub use mpc::DmpcMpc;

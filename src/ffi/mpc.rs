@@ -8,8 +8,9 @@ use crate::control::objective::{CustomTerm, Objective};
 use crate::core::checkpoint::MemoryBudget;
 use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, give, handle_ref, in_callback, input, out_handle,
-    require_finite, string, take, write_out, Failure, FfiResult, Handle, Output,
+    call, call_create, call_void, check_struct_size, give, handle_ref, in_callback, input,
+    optional_input, out_handle, read_versioned, require_finite, string, take, time_limit,
+    write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
@@ -33,7 +34,8 @@ pub enum DmpcMpcSolver {
 pub struct DmpcMpcOptions {
     /// `sizeof(DmpcMpcOptions)`; set by `dmpc_mpc_options_default`.
     pub struct_size: usize,
-    /// N, the number of planned stages (≥ 1).
+    /// N, the number of planned stages (1 ≤ N ≤ 10^6; buffers of N·nu and N·ny doubles are
+    /// allocated, `DMPC_ERROR_OUT_OF_MEMORY` if they cannot be).
     pub horizon: usize,
     /// A `DmpcMpcSolver` value.
     pub solver: u32,
@@ -70,7 +72,18 @@ pub struct DmpcMpcOptions {
     /// First augmented-Lagrangian penalty ρ (default 10; grows tenfold while the violation does
     /// not shrink fourfold, up to 1e6 times this).
     pub penalty: f64,
+    /// Wall-clock limit of one solve in seconds (≥ 0; 0 or INFINITY = no limit, the default).
+    /// When it runs out the solve returns its best feasible plan with
+    /// `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
+    pub time_limit_s: f64,
 }
+
+/// `sizeof(DmpcMpcOptions)` of each released layout, oldest first: v1 ends at `penalty`, v2
+/// (this header) adds `time_limit_s`.
+const MPC_OPTIONS_LAYOUTS: [usize; 2] = [
+    std::mem::offset_of!(DmpcMpcOptions, time_limit_s),
+    std::mem::size_of::<DmpcMpcOptions>(),
+];
 
 fn solver_code(solver: MpcSolver) -> u32 {
     (match solver {
@@ -127,6 +140,7 @@ impl From<&MpcOptions> for DmpcMpcOptions {
             constraint_tolerance: o.constraint_tolerance,
             max_outer_iterations: o.max_outer_iterations,
             penalty: o.penalty,
+            time_limit_s: o.time_limit_s.unwrap_or(0.0),
         }
     }
 }
@@ -150,6 +164,7 @@ impl DmpcMpcOptions {
             constraint_tolerance: self.constraint_tolerance,
             max_outer_iterations: self.max_outer_iterations,
             penalty: self.penalty,
+            time_limit_s: time_limit("options.time_limit_s", self.time_limit_s)?,
         })
     }
 }
@@ -284,7 +299,7 @@ pub unsafe extern "C" fn dmpc_mpc_options_default(options: *mut DmpcMpcOptions) 
     })
 }
 
-/// Checks `struct_size` and converts; NULL means the defaults.
+/// Reads any released layout of the options and converts; NULL means the defaults.
 ///
 /// # Safety
 /// `options` must be NULL or point to a `DmpcMpcOptions` of at least `struct_size` bytes.
@@ -292,16 +307,17 @@ unsafe fn read_options(options: *const DmpcMpcOptions) -> FfiResult<MpcOptions> 
     if options.is_null() {
         return Ok(MpcOptions::default());
     }
-    // SAFETY: non-NULL; struct_size is the first field of every version of the struct.
-    let size = unsafe { (*options).struct_size };
-    check_struct_size(
-        "options",
-        size,
-        std::mem::size_of::<DmpcMpcOptions>(),
-        "dmpc_mpc_options_default",
-    )?;
-    // SAFETY: the caller's struct has this library's size; every field is plain data.
-    unsafe { options.read() }.to_rust()
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        read_versioned(
+            "options",
+            options,
+            &MPC_OPTIONS_LAYOUTS,
+            DmpcMpcOptions::from(&MpcOptions::default()),
+            "dmpc_mpc_options_default",
+        )
+    }?
+    .to_rust()
 }
 
 /// Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
@@ -318,7 +334,7 @@ pub unsafe extern "C" fn dmpc_mpc_create(
     objective_json: *const c_char,
     out: *mut *mut DmpcMpc,
 ) -> DmpcStatus {
-    call("dmpc_mpc_create", || unsafe {
+    call_create("dmpc_mpc_create", || unsafe {
         create(p, options, objective_json, &[], out)
     })
 }
@@ -338,7 +354,7 @@ pub unsafe extern "C" fn dmpc_mpc_create_with_terms(
     nterms: usize,
     out: *mut *mut DmpcMpc,
 ) -> DmpcStatus {
-    call("dmpc_mpc_create_with_terms", || unsafe {
+    call_create("dmpc_mpc_create_with_terms", || unsafe {
         let terms = input("terms", terms, nterms)?;
         create(p, options, objective_json, terms, out)
     })
@@ -404,7 +420,7 @@ pub unsafe extern "C" fn dmpc_mpc_free(m: *mut DmpcMpc) {
 
 /// Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
 /// (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
-/// ±INFINITY means no limit. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
+/// ±INFINITY means no limit, and `du_max = (NULL, 0)` means no rate limit on any input. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
 ///
 /// # Safety
 /// `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
@@ -420,8 +436,16 @@ pub unsafe extern "C" fn dmpc_mpc_set_bounds(
     call("dmpc_mpc_set_bounds", || unsafe {
         let u_min = input("u_min", u_min, nu)?;
         let u_max = input("u_max", u_max, nu)?;
-        let du_max = input("du_max", du_max, ndu)?;
+        let du_max = optional_input("du_max", du_max, ndu)?;
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        let unlimited;
+        let du_max = match du_max {
+            Some(du_max) => du_max,
+            None => {
+                unlimited = vec![f64::INFINITY; state.mpc.dims().nu];
+                &unlimited
+            }
+        };
         state.mpc.set_bounds(u_min, u_max, du_max)?;
         Ok(())
     })
@@ -570,7 +594,10 @@ pub unsafe extern "C" fn dmpc_mpc_plan(
 /// Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
 /// stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
 /// `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
-/// a const handle.
+/// a const handle. This is the one output that may hold a non-finite value: it records the loss
+/// of every evaluated iterate as it was, so an entry is INFINITY or NaN exactly where an
+/// iteration's loss was not finite (the solve then says `DMPC_SOLVE_NON_FINITE` and returns the
+/// last finite plan).
 ///
 /// # Safety
 /// `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.

@@ -11,8 +11,8 @@ use crate::core::rollout::{
 };
 use crate::error::check_vector;
 use crate::ffi::boundary::{
-    call, call_void, give, handle_ref, in_callback, input, optional_input, out_handle, string,
-    take, write_out, write_string, Failure, FfiResult, Handle, Output,
+    call, call_create, call_void, give, handle_ref, in_callback, input, optional_input, out_handle,
+    string, take, write_out, write_string, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::status::DmpcStatus;
 use crate::plants::{default_plant, plant_from_json};
@@ -115,6 +115,21 @@ unsafe fn create(
 /// message names the offending key (`DMPC_ERROR_CONFIG`). The plant's own state is initialised
 /// on first use (`dmpc_plant_get_state`, `dmpc_plant_step`, a rollout from its current state).
 ///
+/// Units of u, theta and y by plant kind (SI throughout):
+/// - `"linear"`: the user's own units (x⁺ = A x + B u + w, y = C x + D u).
+/// - `"beamline"`: inputs and parameters in the units of their key (quadrupole `k1` in 1/m²,
+///   lengths and misalignments in m, angles in rad, energies in eV); outputs `sigma_*`, `mu_*`
+///   in m (positions) or rad (angles), `cov_*` in m·rad.
+/// - `"swimmer"`: u = gait coefficients [a_1..a_M, b_1..b_M] pitch in rad, [α_1..α_M,
+///   β_1..β_M] heave in m; y = [P̄_thrust, P̄_osc] in W per metre of span (ρ = 1); theta the
+///   rheology parameters in m²/s (or their natural logarithm for `log_*` paths).
+///
+/// Size limits (larger values are `DMPC_ERROR_CONFIG`, never an abort): swimmer `grid.nx`,
+/// `grid.ny` ≤ 8192 and nx·ny ≤ 2^24 cells; `body.markers` ≤ 100000; `gait.modes` ≤ 1000;
+/// solver steps per control step (periods_per_step / (frequency·dt)) ≤ 10^7; warm-up steps
+/// ≤ 10^9; `threads` ≤ 1024. A buffer that still cannot be allocated is
+/// `DMPC_ERROR_OUT_OF_MEMORY`.
+///
 /// # Safety
 /// `config_json` must be NULL or a NUL-terminated UTF-8 string; `out` NULL or writable.
 #[no_mangle]
@@ -122,7 +137,7 @@ pub unsafe extern "C" fn dmpc_plant_create(
     config_json: *const c_char,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_create", || unsafe {
+    call_create("dmpc_plant_create", || unsafe {
         create(out, || {
             let text = string("config_json", config_json)?;
             Ok(plant_from_json(text)?)
@@ -140,7 +155,7 @@ pub unsafe extern "C" fn dmpc_plant_create_default(
     name: *const c_char,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_create_default", || unsafe {
+    call_create("dmpc_plant_create_default", || unsafe {
         create(out, || {
             let name = string("name", name)?;
             Ok(default_plant(name)?)
@@ -158,7 +173,7 @@ pub unsafe extern "C" fn dmpc_plant_clone(
     p: *const DmpcPlant,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_clone", || unsafe {
+    call_create("dmpc_plant_clone", || unsafe {
         let out = out_handle(out, "out")?;
         let source = handle_ref(p, "plant")?.handle.lock()?;
         let copy = PlantState {

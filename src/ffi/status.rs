@@ -125,6 +125,8 @@ pub enum DmpcSolveStatus {
     DMPC_SOLVE_NON_FINITE = 2,
     /// The line search could not decrease the loss any further.
     DMPC_SOLVE_STALLED = 3,
+    /// The options' `time_limit_s` ran out; the best feasible iterate found so far is returned.
+    DMPC_SOLVE_TIME_LIMIT = 4,
 }
 
 /// What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
@@ -134,15 +136,21 @@ pub enum DmpcSolveStatus {
 pub struct DmpcSolveInfo {
     /// `sizeof(DmpcSolveInfo)`, set by the caller.
     pub struct_size: usize,
+    /// How the solve ended (a `DmpcSolveStatus`); every status but an error still returns a
+    /// usable, finite iterate.
     pub status: DmpcSolveStatus,
+    /// Iterations of the solver performed (for hard output constraints: summed over the
+    /// augmented-Lagrangian outer iterations).
     pub iterations: usize,
     /// Forward rollouts (loss evaluations) performed.
     pub loss_evaluations: usize,
     /// Reverse sweeps (gradients) performed.
     pub gradient_evaluations: usize,
-    /// Loss of the returned iterate.
+    /// Loss of the returned iterate (the objective of SPEC §1 in its scaled units; for the
+    /// estimator, the window's weighted least-squares cost).
     pub final_loss: f64,
-    /// Norm of the projected gradient (or step) at the returned iterate.
+    /// Norm (∞) of the projected gradient, or of the last step, at the returned iterate; NaN
+    /// when the solve ended with `DMPC_SOLVE_NON_FINITE` before one was computed.
     pub optimality: f64,
     /// Wall-clock time of the solve in seconds.
     pub solve_time_s: f64,
@@ -157,6 +165,7 @@ impl From<&SolveInfo> for DmpcSolveInfo {
                 SolveStatus::MaxIterations => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
                 SolveStatus::NonFinite => DmpcSolveStatus::DMPC_SOLVE_NON_FINITE,
                 SolveStatus::Stalled => DmpcSolveStatus::DMPC_SOLVE_STALLED,
+                SolveStatus::TimeLimit => DmpcSolveStatus::DMPC_SOLVE_TIME_LIMIT,
             },
             iterations: info.iterations,
             loss_evaluations: info.loss_evaluations,
