@@ -542,7 +542,7 @@ impl ObjectiveSpec {
                                 term["bound"] = t.value.json();
                             }
                             "ratio" => {
-                                term["num"] = json!(outputs[0]);
+                                term["num"] = json!(outputs.first().copied().unwrap_or(0));
                                 term["den"] = json!(outputs.get(1).copied().unwrap_or(1));
                             }
                             _ => {}
@@ -626,9 +626,21 @@ enum Op {
     StatusString(i32),
 }
 
-#[derive(Arbitrary, Debug)]
+#[derive(Debug)]
 struct Case {
     ops: Vec<Op>,
+}
+
+impl<'a> Arbitrary<'a> for Case {
+    /// 1 to 24 calls. (A derived `Vec` takes its length from the data's size and, on random
+    /// bytes, is mostly one or two calls long.)
+    fn arbitrary(u: &mut Unstructured<'a>) -> arbitrary::Result<Case> {
+        let n = u.int_in_range(1..=24)?;
+        let ops = (0..n)
+            .map(|_| Op::arbitrary(u))
+            .collect::<arbitrary::Result<_>>()?;
+        Ok(Case { ops })
+    }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -1362,6 +1374,7 @@ fn batch(exe: &std::path::Path, seed: u64, first: u64, count: u64, totals: &mut 
             &first.to_string(),
             &count.to_string(),
         ])
+        .env("RUST_BACKTRACE", "0")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -1509,7 +1522,7 @@ fn main() {
         all.crashes.extend(t.crashes);
     }
     println!(
-        "fuzz_abi: seed {seed:#x}, {} cases, {} calls in {:.1} s ({jobs} jobs): {} violations, {} \
+        "fuzz_abi: seed {seed}, {} cases, {} calls in {:.1} s ({jobs} jobs): {} violations, {} \
          crashes/hangs",
         all.cases,
         all.calls,

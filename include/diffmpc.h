@@ -118,6 +118,10 @@ typedef enum DmpcSolveStatus {
    * The line search could not decrease the loss any further.
    */
   DMPC_SOLVE_STALLED = 3,
+  /**
+   * The options' `time_limit_s` ran out; the best feasible iterate found so far is returned.
+   */
+  DMPC_SOLVE_TIME_LIMIT = 4,
 } DmpcSolveStatus;
 
 /**
@@ -173,6 +177,11 @@ typedef enum DmpcStatus {
    * The handle was poisoned by an earlier panic; free it and create a new one.
    */
   DMPC_ERROR_POISONED = 10,
+  /**
+   * A buffer sized by the caller's numbers (a horizon, a grid, a sequence length) could not be
+   * allocated, or its size overflows. Nothing was changed; smaller sizes may succeed.
+   */
+  DMPC_ERROR_OUT_OF_MEMORY = 11,
 } DmpcStatus;
 
 /**
@@ -195,76 +204,32 @@ typedef struct DmpcMpc DmpcMpc;
 typedef struct DmpcPlant DmpcPlant;
 
 /**
- * Estimator settings: fill with `dmpc_estimator_options_default`, then change what you need.
+ * The four dimensions of a plant.
  */
-typedef struct DmpcEstimatorOptions {
+typedef struct DmpcDims {
   /**
-   * `sizeof(DmpcEstimatorOptions)`; set by `dmpc_estimator_options_default`.
+   * State dimension; 0 for a static plant.
    */
-  size_t struct_size;
+  size_t nx;
   /**
-   * W, the number of most recent records fitted; 0 = every record so far (expanding window).
+   * Input dimension.
    */
-  size_t window;
+  size_t nu;
   /**
-   * The most records kept (oldest dropped first; ≥ 1, ≥ window).
+   * Measurement dimension.
    */
-  size_t capacity;
+  size_t ny;
   /**
-   * A `DmpcEstimatorSolver` value.
+   * Unknown-parameter (theta) dimension.
    */
-  uint32_t solver;
-  /**
-   * Iterations per estimate (≥ 1).
-   */
-  size_t max_iterations;
-  /**
-   * Adam's step size in the search variable phi (> 0).
-   */
-  double learning_rate;
-  /**
-   * Levenberg–Marquardt's relative stopping tolerance (≥ 0).
-   */
-  double tolerance;
-  /**
-   * Outputs and measurements are multiplied by this before the mismatch (e.g. 1e3 for mm);
-   * finite and non-zero.
-   */
-  double output_scale;
-} DmpcEstimatorOptions;
+  size_t ntheta;
+} DmpcDims;
 
 /**
- * What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
- * the library fills every other field on success and leaves it untouched on failure.
+ * Progress of a long plant operation: `fraction` in [0, 1]. Return non-zero to continue, 0 to
+ * cancel (the operation then fails with `DMPC_ERROR_CANCELLED`).
  */
-typedef struct DmpcSolveInfo {
-  /**
-   * `sizeof(DmpcSolveInfo)`, set by the caller.
-   */
-  size_t struct_size;
-  enum DmpcSolveStatus status;
-  size_t iterations;
-  /**
-   * Forward rollouts (loss evaluations) performed.
-   */
-  size_t loss_evaluations;
-  /**
-   * Reverse sweeps (gradients) performed.
-   */
-  size_t gradient_evaluations;
-  /**
-   * Loss of the returned iterate.
-   */
-  double final_loss;
-  /**
-   * Norm of the projected gradient (or step) at the returned iterate.
-   */
-  double optimality;
-  /**
-   * Wall-clock time of the solve in seconds.
-   */
-  double solve_time_s;
-} DmpcSolveInfo;
+typedef int (*DmpcProgressFn)(double fraction, void *user_data);
 
 /**
  * Controller settings: fill with `dmpc_mpc_options_default`, then change what you need.
@@ -275,7 +240,8 @@ typedef struct DmpcMpcOptions {
    */
   size_t struct_size;
   /**
-   * N, the number of planned stages (≥ 1).
+   * N, the number of planned stages (1 ≤ N ≤ 10^6; buffers of N·nu and N·ny doubles are
+   * allocated, `DMPC_ERROR_OUT_OF_MEMORY` if they cannot be).
    */
   size_t horizon;
   /**
@@ -343,15 +309,30 @@ typedef struct DmpcMpcOptions {
    * not shrink fourfold, up to 1e6 times this).
    */
   double penalty;
+  /**
+   * Wall-clock limit of one solve in seconds (≥ 0; 0 or INFINITY = no limit, the default).
+   * When it runs out the solve returns its best feasible plan with
+   * `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
+   */
+  double time_limit_s;
 } DmpcMpcOptions;
 
 /**
- * A custom objective term: from the scaled outputs `y` (horizon × ny, row-major) and the plan
- * `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
- * length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
- * by the term's weight. Return 0 on success; any other value fails the solve with
- * `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; a call from it back
- * into that controller fails with `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking).
+ * A custom objective term J_c(y, u), evaluated on the whole plan at once. With H = `horizon`
+ * and the plant's dimensions ny_p, nu_p:
+ *
+ * - `y` (in): the scaled outputs of the whole horizon, row-major H × ny_p; `ny` is the TOTAL
+ *   length H · ny_p (not the plant's ny).
+ * - `u` (in): the plan, row-major H × nu_p, in the plant's input units; `nu` is the TOTAL
+ *   length H · nu_p.
+ * - `horizon` (in): H, so that ny_p = `ny / horizon` and nu_p = `nu / horizon`.
+ * - `y_bar` (out, `ny` values, zeroed on entry): ∂J_c/∂y.
+ * - `u_bar` (out, `nu` values, zeroed on entry): ∂J_c/∂u (direct dependence only).
+ * - `loss` (out): J_c, finite. The library multiplies the loss and gradients by the weight.
+ *
+ * Return 0 on success; any other value fails the solve with `DMPC_ERROR_NUMERICAL`. Called on
+ * the thread running `dmpc_mpc_solve`; from inside it, a call on a busy handle (this
+ * controller included) fails with `DMPC_ERROR_INVALID_ARGUMENT` instead of deadlocking.
  */
 typedef int (*DmpcCustomTermFn)(const double *y, size_t ny, const double *u, size_t nu, size_t horizon, double *y_bar, double *u_bar, double *loss, void *user_data);
 
@@ -374,32 +355,92 @@ typedef struct DmpcCustomTerm {
 } DmpcCustomTerm;
 
 /**
- * The four dimensions of a plant.
+ * What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
+ * the library fills every other field on success and leaves it untouched on failure.
  */
-typedef struct DmpcDims {
+typedef struct DmpcSolveInfo {
   /**
-   * State dimension; 0 for a static plant.
+   * `sizeof(DmpcSolveInfo)`, set by the caller.
    */
-  size_t nx;
+  size_t struct_size;
   /**
-   * Input dimension.
+   * How the solve ended (a `DmpcSolveStatus`); every status but an error still returns a
+   * usable, finite iterate.
    */
-  size_t nu;
+  enum DmpcSolveStatus status;
   /**
-   * Measurement dimension.
+   * Iterations of the solver performed (for hard output constraints: summed over the
+   * augmented-Lagrangian outer iterations).
    */
-  size_t ny;
+  size_t iterations;
   /**
-   * Unknown-parameter (theta) dimension.
+   * Forward rollouts (loss evaluations) performed.
    */
-  size_t ntheta;
-} DmpcDims;
+  size_t loss_evaluations;
+  /**
+   * Reverse sweeps (gradients) performed.
+   */
+  size_t gradient_evaluations;
+  /**
+   * Loss of the returned iterate (the objective of SPEC §1 in its scaled units; for the
+   * estimator, the window's weighted least-squares cost).
+   */
+  double final_loss;
+  /**
+   * Norm (∞) of the projected gradient, or of the last step, at the returned iterate; NaN
+   * when the solve ended with `DMPC_SOLVE_NON_FINITE` before one was computed.
+   */
+  double optimality;
+  /**
+   * Wall-clock time of the solve in seconds.
+   */
+  double solve_time_s;
+} DmpcSolveInfo;
 
 /**
- * Progress of a long plant operation: `fraction` in [0, 1]. Return non-zero to continue, 0 to
- * cancel (the operation then fails with `DMPC_ERROR_CANCELLED`).
+ * Estimator settings: fill with `dmpc_estimator_options_default`, then change what you need.
  */
-typedef int (*DmpcProgressFn)(double fraction, void *user_data);
+typedef struct DmpcEstimatorOptions {
+  /**
+   * `sizeof(DmpcEstimatorOptions)`; set by `dmpc_estimator_options_default`.
+   */
+  size_t struct_size;
+  /**
+   * W, the number of most recent records fitted; 0 = every record so far (expanding window).
+   */
+  size_t window;
+  /**
+   * The most records kept (oldest dropped first; 1 ≤ capacity ≤ 10^7, ≥ window).
+   */
+  size_t capacity;
+  /**
+   * A `DmpcEstimatorSolver` value.
+   */
+  uint32_t solver;
+  /**
+   * Iterations per estimate (≥ 1).
+   */
+  size_t max_iterations;
+  /**
+   * Adam's step size in the search variable phi (> 0).
+   */
+  double learning_rate;
+  /**
+   * Levenberg–Marquardt's relative stopping tolerance (≥ 0).
+   */
+  double tolerance;
+  /**
+   * Outputs and measurements are multiplied by this before the mismatch (e.g. 1e3 for mm);
+   * finite and non-zero.
+   */
+  double output_scale;
+  /**
+   * Wall-clock limit of one estimate in seconds (≥ 0; 0 or INFINITY = no limit, the
+   * default). When it runs out the estimate returns its best iterate with
+   * `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
+   */
+  double time_limit_s;
+} DmpcEstimatorOptions;
 
 #ifdef __cplusplus
 extern "C" {
@@ -429,236 +470,25 @@ uint32_t dmpc_abi_version(void);
 size_t dmpc_last_error_message(char *buf, size_t len);
 
 /**
- * Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
- * learning rate 1e-3, output scale 1) and sets `struct_size`.
- *
- * # Safety
- * `options` must be NULL or writable.
- */
-enum DmpcStatus dmpc_estimator_options_default(struct DmpcEstimatorOptions *options);
-
-/**
- * Creates an estimator of theta for plant `p` (copied) with `options` (NULL = defaults). The
- * box is unbounded, there is no prior, every output weighs 1 and every component is searched
- * as itself until changed. On success `*out` owns it (free with `dmpc_estimator_free`); on
- * failure `*out` is NULL.
- *
- * # Safety
- * `p` NULL or a live plant; `options` NULL or a filled `DmpcEstimatorOptions`; `out` NULL or
- * writable.
- */
-enum DmpcStatus dmpc_estimator_create(const struct DmpcPlant *p, const struct DmpcEstimatorOptions *options, struct DmpcEstimator **out);
-
-/**
- * Frees an estimator. NULL is a no-op; independent of the plant's lifetime.
- *
- * # Safety
- * `e` must be NULL or an estimator not freed before, with no call running on it.
- */
-void dmpc_estimator_free(struct DmpcEstimator *e);
-
-/**
- * The box Θ: `theta_min ≤ theta ≤ theta_max`, both exactly ntheta values (`n` = ntheta);
- * ±INFINITY = unbounded, NaN or inverted bounds are errors.
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; arrays NULL or `n` doubles.
- */
-enum DmpcStatus dmpc_estimator_set_bounds(struct DmpcEstimator *e, const double *theta_min, const double *theta_max, size_t n);
-
-/**
- * The prior term λ‖theta − theta_bar‖² (theta_bar: ntheta values, `n` = ntheta; λ finite ≥ 0).
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; `theta_bar` NULL or `n` doubles.
- */
-enum DmpcStatus dmpc_estimator_set_prior(struct DmpcEstimator *e, const double *theta_bar, size_t n, double lambda);
-
-/**
- * The output weights R = diag(weights): ny non-negative values (`n` = ny).
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; `weights` NULL or `n` doubles.
- */
-enum DmpcStatus dmpc_estimator_set_output_weights(struct DmpcEstimator *e, const double *weights, size_t n);
-
-/**
- * How each component of theta is searched: `kinds` holds ntheta `DmpcReparameterization`
- * values; `scales` holds ntheta values, read only where the kind is `DMPC_REPARAM_SCALE`
- * (finite, > 0), and may be `(NULL, 0)` when no component is scaled. Under `DMPC_REPARAM_LOG`
- * a component's starting guess and bounds must be positive.
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
- */
-enum DmpcStatus dmpc_estimator_set_reparameterization(struct DmpcEstimator *e, const uint32_t *kinds, size_t nkinds, const double *scales, size_t nscales);
-
-/**
- * Adds one record of a control step: the state it started from (`x_start`, nx values;
- * `(NULL, 0)` for a static plant), the input applied (`u`, nu) and the measurement (`y`, ny).
- * At capacity the oldest record is dropped.
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
- */
-enum DmpcStatus dmpc_estimator_push(struct DmpcEstimator *e, const double *x_start, size_t nx, const double *u, size_t nu, const double *y, size_t ny);
-
-/**
- * The number of records stored, in `*count`. Thread-safe on a const handle.
- *
- * # Safety
- * `e` NULL or a live estimator; `count` NULL or writable.
- */
-enum DmpcStatus dmpc_estimator_record_count(const struct DmpcEstimator *e, size_t *count);
-
-/**
- * Drops every stored record.
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call.
- */
-enum DmpcStatus dmpc_estimator_clear(struct DmpcEstimator *e);
-
-/**
- * Estimates theta over the window: `theta` (ntheta values) is the starting guess on entry and
- * the estimate on success (unchanged on failure). `info` as in `dmpc_mpc_solve`. With no record
- * pushed yet this is a call-order error (`DMPC_ERROR_INVALID_ARGUMENT`).
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; `theta` NULL or `ntheta` doubles; `info`
- * NULL or a writable `DmpcSolveInfo`.
- */
-enum DmpcStatus dmpc_estimate_theta(struct DmpcEstimator *e, double *theta, size_t ntheta, struct DmpcSolveInfo *info);
-
-/**
- * Standard errors of theta at `theta` (ntheta values) from the Gauss–Newton approximation of
- * the window's cost, written to `se` (ntheta values).
- *
- * # Safety
- * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
- */
-enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const double *theta, size_t ntheta, double *se, size_t nse);
-
-/**
- * The loss at every iteration of the last estimate; semantics of `dmpc_mpc_loss_history`.
- *
- * # Safety
- * `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
- */
-enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
-
-/**
- * Fills `*options` with the defaults (the paper's accelerator experiment: horizon 5, projected
- * Adam, 50 iterations, learning rate 1e-2) and sets `struct_size`.
- *
- * # Safety
- * `options` must be NULL or writable.
- */
-enum DmpcStatus dmpc_mpc_options_default(struct DmpcMpcOptions *options);
-
-/**
- * Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
- * objective `objective_json` (SPEC §2: `{"terms": [...], "output_scale": ...}`). On success
- * `*out` owns the controller (free with `dmpc_mpc_free`); on failure `*out` is NULL.
- *
- * # Safety
- * `p` NULL or a live plant; `options` NULL or a filled `DmpcMpcOptions`; `objective_json` NULL or
- * a NUL-terminated string; `out` NULL or writable.
- */
-enum DmpcStatus dmpc_mpc_create(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, struct DmpcMpc **out);
-
-/**
- * As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
- * objective after those of `objective_json`. With at least one custom term, `objective_json`
- * may be NULL: the objective is then the custom terms alone (no output scaling).
- *
- * # Safety
- * As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.
- */
-enum DmpcStatus dmpc_mpc_create_with_terms(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, const struct DmpcCustomTerm *terms, size_t nterms, struct DmpcMpc **out);
-
-/**
- * Frees a controller. NULL is a no-op; independent of the plant's lifetime.
- *
- * # Safety
- * `m` must be NULL or a controller not freed before, with no call running on it.
- */
-void dmpc_mpc_free(struct DmpcMpc *m);
-
-/**
- * Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
- * (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
- * ±INFINITY means no limit. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
- *
- * # Safety
- * `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
- */
-enum DmpcStatus dmpc_mpc_set_bounds(struct DmpcMpc *m, const double *u_min, const double *u_max, size_t nu, const double *du_max, size_t ndu);
-
-/**
- * One learning rate per input (nu values, each > 0), replacing `options.learning_rate` (inputs
- * of different scales, e.g. the swimmer's pitch and heave coefficients, need different ones).
- *
- * # Safety
- * `m` NULL or a live controller used by no other call; `rates` NULL or `n` doubles.
- */
-enum DmpcStatus dmpc_mpc_set_learning_rates(struct DmpcMpc *m, const double *rates, size_t n);
-
-/**
- * Replaces the warm-start plan (horizon × nu values), e.g. to seed the first solve.
- *
- * # Safety
- * `m` NULL or a live controller used by no other call; `u_seq` NULL or `len` doubles.
- */
-enum DmpcStatus dmpc_mpc_set_plan(struct DmpcMpc *m, const double *u_seq, size_t len);
-
-/**
- * Forgets the warm start: the next solve starts from u_prev repeated.
- *
- * # Safety
- * `m` NULL or a live controller used by no other call.
- */
-enum DmpcStatus dmpc_mpc_reset(struct DmpcMpc *m);
-
-/**
- * One receding-horizon solve at the state estimate `x_hat` (nx values; `(NULL, 0)` for a static
- * plant) and parameter estimate `theta_hat` (ntheta) given the last applied input `u_prev` (nu).
- * Writes the input to apply now to `u_apply` (`nu_out` = nu) and, if `info` is non-NULL (its
- * `struct_size` set by the caller), what the solve did. Hitting the iteration limit is not an
- * error: see `info->status`.
- *
- * # Safety
- * `m` NULL or a live controller used by no other call; arrays NULL or of the given length;
- * `info` NULL or a writable `DmpcSolveInfo`.
- */
-enum DmpcStatus dmpc_mpc_solve(struct DmpcMpc *m, const double *x_hat, size_t nx, const double *theta_hat, size_t ntheta, const double *u_prev, size_t nu, double *u_apply, size_t nu_out, struct DmpcSolveInfo *info);
-
-/**
- * Copies the plan of the last solve (horizon × nu values, row-major, feasible) to `u_seq`,
- * which must hold exactly that many. Before the first solve this is a call-order error
- * (`DMPC_ERROR_INVALID_ARGUMENT`). Thread-safe on a const handle.
- *
- * # Safety
- * `m` NULL or a live controller; `u_seq` NULL or `len` writable doubles.
- */
-enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len);
-
-/**
- * Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
- * stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
- * `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
- * a const handle.
- *
- * # Safety
- * `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.
- */
-enum DmpcStatus dmpc_mpc_loss_history(const struct DmpcMpc *m, double *buf, size_t len, size_t *written);
-
-/**
  * Builds a plant from a JSON config (SPEC §2–4; `"kind"` picks the plant). On success `*out`
  * owns a new plant (free it with `dmpc_plant_free`); on failure `*out` is set to NULL and the
  * message names the offending key (`DMPC_ERROR_CONFIG`). The plant's own state is initialised
  * on first use (`dmpc_plant_get_state`, `dmpc_plant_step`, a rollout from its current state).
+ *
+ * Units of u, theta and y by plant kind (SI throughout):
+ * - `"linear"`: the user's own units (x⁺ = A x + B u + w, y = C x + D u).
+ * - `"beamline"`: inputs and parameters in the units of their key (quadrupole `k1` in 1/m²,
+ *   lengths and misalignments in m, angles in rad, energies in eV); outputs `sigma_*`, `mu_*`
+ *   in m (positions) or rad (angles), `cov_*` in m·rad.
+ * - `"swimmer"`: u = gait coefficients [a_1..a_M, b_1..b_M] pitch in rad, [α_1..α_M,
+ *   β_1..β_M] heave in m; y = [P̄_thrust, P̄_osc] in W per metre of span (ρ = 1); theta the
+ *   rheology parameters in m²/s (or their natural logarithm for `log_*` paths).
+ *
+ * Size limits (larger values are `DMPC_ERROR_CONFIG`, never an abort): swimmer `grid.nx`,
+ * `grid.ny` ≤ 8192 and nx·ny ≤ 2^24 cells; `body.markers` ≤ 100000; `gait.modes` ≤ 1000;
+ * solver steps per control step (periods_per_step / (frequency·dt)) ≤ 10^7; warm-up steps
+ * ≤ 10^9; `threads` ≤ 1024. A buffer that still cannot be allocated is
+ * `DMPC_ERROR_OUT_OF_MEMORY`.
  *
  * # Safety
  * `config_json` must be NULL or a NUL-terminated UTF-8 string; `out` NULL or writable.
@@ -783,11 +613,18 @@ enum DmpcStatus dmpc_gradient(const struct DmpcPlant *p, const double *x0, size_
 
 /**
  * Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long plant
- * operations (a fluid control step, a warm-up). It is called from the thread running the plant,
- * never concurrently for one plant; a call from it back into the same handle fails with
- * `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking). Controllers and
- * estimators created afterwards from this plant inherit it (they copy the plant). `user_data`
- * is passed back unchanged and must stay valid while any of them may call it.
+ * operations (a fluid control step, a warm-up).
+ *
+ * - Thread: it runs on the thread that made the call or, for a plant with worker threads (the
+ *   swimmer), on one of the plant's workers; never concurrently for one plant. `user_data` must
+ *   be usable from those threads.
+ * - Re-entry: from inside the callback, a `dmpc_*` call on a handle that is busy (the one whose
+ *   operation invoked it, or one in use on another thread) fails at once with
+ *   `DMPC_ERROR_INVALID_ARGUMENT` instead of waiting, so a callback can never deadlock; calls on
+ *   idle handles work as usual.
+ * - Inheritance: controllers and estimators created afterwards from this plant inherit it (they
+ *   copy the plant). `user_data` is passed back unchanged and must stay valid while any of them
+ *   may call it.
  *
  * # Safety
  * `p` must be NULL or a live plant with no other call running on it; `callback` NULL or a valid
@@ -806,6 +643,235 @@ enum DmpcStatus dmpc_plant_set_progress(struct DmpcPlant *p, DmpcProgressFn call
  * writable.
  */
 enum DmpcStatus dmpc_plant_state_layout(const struct DmpcPlant *p, char *buf, size_t len, size_t *length);
+
+/**
+ * Fills `*options` with the defaults (the paper's accelerator experiment: horizon 5, projected
+ * Adam, 50 iterations, learning rate 1e-2) and sets `struct_size`.
+ *
+ * # Safety
+ * `options` must be NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_options_default(struct DmpcMpcOptions *options);
+
+/**
+ * Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
+ * objective `objective_json` (SPEC §2: `{"terms": [...], "output_scale": ...}`). On success
+ * `*out` owns the controller (free with `dmpc_mpc_free`); on failure `*out` is NULL.
+ *
+ * # Safety
+ * `p` NULL or a live plant; `options` NULL or a filled `DmpcMpcOptions`; `objective_json` NULL or
+ * a NUL-terminated string; `out` NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_create(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, struct DmpcMpc **out);
+
+/**
+ * As `dmpc_mpc_create`, adding `nterms` custom terms (`terms` may be `(NULL, 0)`) to the
+ * objective after those of `objective_json`. With at least one custom term, `objective_json`
+ * may be NULL: the objective is then the custom terms alone (no output scaling).
+ *
+ * # Safety
+ * As `dmpc_mpc_create`; `terms` NULL or `nterms` readable `DmpcCustomTerm`.
+ */
+enum DmpcStatus dmpc_mpc_create_with_terms(const struct DmpcPlant *p, const struct DmpcMpcOptions *options, const char *objective_json, const struct DmpcCustomTerm *terms, size_t nterms, struct DmpcMpc **out);
+
+/**
+ * Frees a controller. NULL is a no-op; independent of the plant's lifetime.
+ *
+ * # Safety
+ * `m` must be NULL or a controller not freed before, with no call running on it.
+ */
+void dmpc_mpc_free(struct DmpcMpc *m);
+
+/**
+ * Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
+ * (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
+ * ±INFINITY means no limit, and `du_max = (NULL, 0)` means no rate limit on any input. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_mpc_set_bounds(struct DmpcMpc *m, const double *u_min, const double *u_max, size_t nu, const double *du_max, size_t ndu);
+
+/**
+ * One learning rate per input (nu values, each > 0), replacing `options.learning_rate` (inputs
+ * of different scales, e.g. the swimmer's pitch and heave coefficients, need different ones).
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `rates` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_mpc_set_learning_rates(struct DmpcMpc *m, const double *rates, size_t n);
+
+/**
+ * Replaces the warm-start plan (horizon × nu values), e.g. to seed the first solve.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `u_seq` NULL or `len` doubles.
+ */
+enum DmpcStatus dmpc_mpc_set_plan(struct DmpcMpc *m, const double *u_seq, size_t len);
+
+/**
+ * Forgets the warm start: the next solve starts from u_prev repeated.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call.
+ */
+enum DmpcStatus dmpc_mpc_reset(struct DmpcMpc *m);
+
+/**
+ * One receding-horizon solve at the state estimate `x_hat` (nx values; `(NULL, 0)` for a static
+ * plant) and parameter estimate `theta_hat` (ntheta) given the last applied input `u_prev` (nu).
+ * Writes the input to apply now to `u_apply` (`nu_out` = nu) and, if `info` is non-NULL (its
+ * `struct_size` set by the caller), what the solve did. Hitting the iteration limit is not an
+ * error: see `info->status`.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; arrays NULL or of the given length;
+ * `info` NULL or a writable `DmpcSolveInfo`.
+ */
+enum DmpcStatus dmpc_mpc_solve(struct DmpcMpc *m, const double *x_hat, size_t nx, const double *theta_hat, size_t ntheta, const double *u_prev, size_t nu, double *u_apply, size_t nu_out, struct DmpcSolveInfo *info);
+
+/**
+ * Copies the plan of the last solve (horizon × nu values, row-major, feasible) to `u_seq`,
+ * which must hold exactly that many. Before the first solve this is a call-order error
+ * (`DMPC_ERROR_INVALID_ARGUMENT`). Thread-safe on a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live controller; `u_seq` NULL or `len` writable doubles.
+ */
+enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len);
+
+/**
+ * Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
+ * stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
+ * `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
+ * a const handle. This is the one output that may hold a non-finite value: it records the loss
+ * of every evaluated iterate as it was, so an entry is INFINITY or NaN exactly where an
+ * iteration's loss was not finite (the solve then says `DMPC_SOLVE_NON_FINITE` and returns the
+ * last finite plan).
+ *
+ * # Safety
+ * `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+ */
+enum DmpcStatus dmpc_mpc_loss_history(const struct DmpcMpc *m, double *buf, size_t len, size_t *written);
+
+/**
+ * Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
+ * learning rate 1e-3, output scale 1) and sets `struct_size`.
+ *
+ * # Safety
+ * `options` must be NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_options_default(struct DmpcEstimatorOptions *options);
+
+/**
+ * Creates an estimator of theta for plant `p` (copied) with `options` (NULL = defaults). The
+ * box is unbounded, there is no prior, every output weighs 1 and every component is searched
+ * as itself until changed. On success `*out` owns it (free with `dmpc_estimator_free`); on
+ * failure `*out` is NULL.
+ *
+ * # Safety
+ * `p` NULL or a live plant; `options` NULL or a filled `DmpcEstimatorOptions`; `out` NULL or
+ * writable.
+ */
+enum DmpcStatus dmpc_estimator_create(const struct DmpcPlant *p, const struct DmpcEstimatorOptions *options, struct DmpcEstimator **out);
+
+/**
+ * Frees an estimator. NULL is a no-op; independent of the plant's lifetime.
+ *
+ * # Safety
+ * `e` must be NULL or an estimator not freed before, with no call running on it.
+ */
+void dmpc_estimator_free(struct DmpcEstimator *e);
+
+/**
+ * The box Θ: `theta_min ≤ theta ≤ theta_max`, both exactly ntheta values (`n` = ntheta);
+ * ±INFINITY = unbounded, NaN or inverted bounds are errors.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_bounds(struct DmpcEstimator *e, const double *theta_min, const double *theta_max, size_t n);
+
+/**
+ * The prior term λ‖theta − theta_bar‖² (theta_bar: ntheta values, `n` = ntheta; λ finite ≥ 0).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `theta_bar` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_prior(struct DmpcEstimator *e, const double *theta_bar, size_t n, double lambda);
+
+/**
+ * The output weights R = diag(weights): ny non-negative values (`n` = ny).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `weights` NULL or `n` doubles.
+ */
+enum DmpcStatus dmpc_estimator_set_output_weights(struct DmpcEstimator *e, const double *weights, size_t n);
+
+/**
+ * How each component of theta is searched: `kinds` holds ntheta `DmpcReparameterization`
+ * values; `scales` holds ntheta values, read only where the kind is `DMPC_REPARAM_SCALE`
+ * (finite, > 0), and may be `(NULL, 0)` when no component is scaled. Under `DMPC_REPARAM_LOG`
+ * a component's starting guess and bounds must be positive.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_set_reparameterization(struct DmpcEstimator *e, const uint32_t *kinds, size_t nkinds, const double *scales, size_t nscales);
+
+/**
+ * Adds one record of a control step: the state it started from (`x_start`, nx values;
+ * `(NULL, 0)` for a static plant), the input applied (`u`, nu) and the measurement (`y`, ny).
+ * At capacity the oldest record is dropped.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_push(struct DmpcEstimator *e, const double *x_start, size_t nx, const double *u, size_t nu, const double *y, size_t ny);
+
+/**
+ * The number of records stored, in `*count`. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `e` NULL or a live estimator; `count` NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_record_count(const struct DmpcEstimator *e, size_t *count);
+
+/**
+ * Drops every stored record.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call.
+ */
+enum DmpcStatus dmpc_estimator_clear(struct DmpcEstimator *e);
+
+/**
+ * Estimates theta over the window: `theta` (ntheta values) is the starting guess on entry and
+ * the estimate on success (unchanged on failure). `info` as in `dmpc_mpc_solve`. With no record
+ * pushed yet this is a call-order error (`DMPC_ERROR_INVALID_ARGUMENT`).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `theta` NULL or `ntheta` doubles; `info`
+ * NULL or a writable `DmpcSolveInfo`.
+ */
+enum DmpcStatus dmpc_estimate_theta(struct DmpcEstimator *e, double *theta, size_t ntheta, struct DmpcSolveInfo *info);
+
+/**
+ * Standard errors of theta at `theta` (ntheta values) from the Gauss–Newton approximation of
+ * the window's cost, written to `se` (ntheta values).
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const double *theta, size_t ntheta, double *se, size_t nse);
+
+/**
+ * The loss at every iteration of the last estimate; semantics of `dmpc_mpc_loss_history`.
+ *
+ * # Safety
+ * `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
+ */
+enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -875,7 +875,7 @@ fn mpc_rejects_bad_options_objectives_and_call_order() {
     );
     let (lo, hi) = ([0.5, 0.5], [-0.5, 0.5]);
     expect_error(
-        unsafe { dmpc_mpc_set_bounds(m, lo.as_ptr(), hi.as_ptr(), 2, null(), 0) },
+        unsafe { dmpc_mpc_set_bounds(m, lo.as_ptr(), hi.as_ptr(), 2, [0.1].as_ptr(), 1) },
         DMPC_ERROR_LENGTH_MISMATCH,
         "du_max",
     );

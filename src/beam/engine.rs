@@ -815,8 +815,11 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
 }
 
 /// Whether the p row of a map is e_p (what the `invariant_last` kernels rely on).
+/// A map with a NaN or infinite entry (an absurd element: a 1e308 m drift, a 400 m quadrupole)
+/// is not a broken invariant but a numerical failure, which the rollout reports with the step
+/// and output (`core::rollout::Finiteness`); only a finite map must keep p.
 fn p_is_invariant(r: &Map7) -> bool {
-    (0..7).all(|j| r[(5, j)] == if j == 5 { 1.0 } else { 0.0 })
+    r.iter().any(|v| !v.is_finite()) || (0..7).all(|j| r[(5, j)] == if j == 5 { 1.0 } else { 0.0 })
 }
 
 /// A quantity of one plane's moments; for `Sigma` the variance (the caller takes the root).

@@ -12,7 +12,7 @@ use crate::core::rollout::{
 use crate::error::check_vector;
 use crate::ffi::boundary::{
     call, call_create, call_void, give, handle_ref, in_callback, input, optional_input, out_handle,
-    string, take, write_out, write_string, Failure, FfiResult, Handle, Output,
+    require_finite, string, take, write_out, write_string, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::status::DmpcStatus;
 use crate::plants::{default_plant, plant_from_json};
@@ -278,6 +278,7 @@ pub unsafe extern "C" fn dmpc_plant_get_state(
         let mut plant = handle_ref(p, "plant")?.handle.lock()?;
         x.expect(plant.plant.dims().nx, "nx of the plant")?;
         let state = plant.current_state()?;
+        require_finite("x", state)?;
         x.write(state);
         Ok(())
     })

@@ -81,16 +81,8 @@ impl SwimmerConfig {
         // Grid.
         let (nx, ny, lx, ly) = match top.object("grid")? {
             Some(mut g) => {
-                let nx = g.usize_in("nx", 256, STENCIL, MAX_GRID_SIDE)?;
-                let ny = g.usize_in("ny", 256, STENCIL, MAX_GRID_SIDE)?;
-                if nx * ny > MAX_GRID_CELLS {
-                    return Err(g.error(
-                        "nx",
-                        format!(
-                            "nx × ny = {nx} × {ny} exceeds the limit of {MAX_GRID_CELLS} cells"
-                        ),
-                    ));
-                }
+                let nx = g.usize_or("nx", 256)?;
+                let ny = g.usize_or("ny", 256)?;
                 let lx = g.f64_or("lx", 10.0)?;
                 let ly = g.f64_or("ly", 10.0)?;
                 let lx = positive(&g, "lx", lx)?;
@@ -102,6 +94,16 @@ impl SwimmerConfig {
                             format!("must be at least {STENCIL} (the immersed-boundary stencil), got {n}"),
                         ));
                     }
+                    g.usize_in(key, 256, STENCIL, MAX_GRID_SIDE)?;
+                }
+                // Both sides are at most MAX_GRID_SIDE here, so the product cannot overflow.
+                if nx * ny > MAX_GRID_CELLS {
+                    return Err(g.error(
+                        "nx",
+                        format!(
+                            "nx × ny = {nx} × {ny} exceeds the limit of {MAX_GRID_CELLS} cells"
+                        ),
+                    ));
                 }
                 g.finish()?;
                 (nx, ny, lx, ly)
