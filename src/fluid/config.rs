@@ -262,7 +262,7 @@ impl SwimmerConfig {
             initial_gait[k * m..k * m + coefficients.len()].copy_from_slice(coefficients);
         }
         let per_period = 1.0 / (gait.frequency * dt);
-        if !(per_period <= MAX_STEPS_PER_CONTROL_STEP as f64) {
+        if per_period.is_nan() || per_period > MAX_STEPS_PER_CONTROL_STEP as f64 {
             return Err(Error::Config(format!(
                 "dt: a flapping period of 1/(f·dt) = {per_period:e} solver steps exceeds the limit \
                  of {MAX_STEPS_PER_CONTROL_STEP} steps per control step"
