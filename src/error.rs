@@ -30,6 +30,9 @@ pub enum Error {
     /// names the callback and carries the callback's own message.
     #[error("callback failed: {0}")]
     Callback(String),
+    /// A buffer sized by the caller's numbers could not be allocated (or its size overflows).
+    #[error("out of memory: {0}")]
+    OutOfMemory(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -46,6 +49,7 @@ impl Error {
             Error::Unsupported(m) => Error::Unsupported(format!("{what}: {m}")),
             Error::Cancelled(m) => Error::Cancelled(format!("{what}: {m}")),
             Error::Callback(m) => Error::Callback(format!("{what}: {m}")),
+            Error::OutOfMemory(m) => Error::OutOfMemory(format!("{what}: {m}")),
         }
     }
 }

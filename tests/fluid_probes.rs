@@ -3,6 +3,8 @@
 //! whole control step (500 solver steps on a 32² grid) are exact: central differences on the smooth
 //! central scheme, the VJP/JVP dot-product identity on upwind.
 
+#![allow(clippy::type_complexity)]
+
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
 use serde_json::{json, Value};

@@ -4,6 +4,8 @@
 //! readings, the arrival prior must move with the window, and the coupled (x, θ) problem must
 //! recover both.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use common::{rel_err, Rng};

@@ -381,6 +381,7 @@ fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u6
         constraint_tolerance: 0.0,
         max_outer_iterations: 0,
         penalty: 0.0,
+        time_limit_s: 0.0,
     };
     let mut record = Vec::new();
     unsafe {
@@ -406,6 +407,7 @@ fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u6
             learning_rate: 0.0,
             tolerance: 0.0,
             output_scale: 0.0,
+            time_limit_s: 0.0,
         };
         assert_eq!(dmpc_estimator_options_default(&mut eopts), DMPC_OK);
         eopts.solver = DmpcEstimatorSolver::DMPC_ESTIMATOR_LEVENBERG_MARQUARDT as u32;

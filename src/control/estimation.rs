@@ -98,6 +98,9 @@ impl Reparameterization {
     }
 }
 
+/// The most records an estimator keeps (each holds one control step's x_start, u and y).
+pub const MAX_CAPACITY: usize = 10_000_000;
+
 /// Estimator settings. Defaults are the paper's accelerator experiment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimatorOptions {
@@ -159,8 +162,11 @@ pub struct Estimator {
 impl Estimator {
     pub fn new(plant: Box<dyn Plant>, options: EstimatorOptions) -> Result<Estimator> {
         let bad = |m: String| Err(Error::InvalidArgument(format!("estimator options: {m}")));
-        if options.capacity == 0 {
-            return bad("capacity must be ≥ 1".into());
+        if options.capacity == 0 || options.capacity > MAX_CAPACITY {
+            return bad(format!(
+                "capacity must be between 1 and {MAX_CAPACITY}, got {}",
+                options.capacity
+            ));
         }
         if options.window > options.capacity {
             return bad(format!(
@@ -254,6 +260,19 @@ impl Estimator {
     }
 
     /// R = diag(weights), one non-negative weight per output.
+    /// Changes W at run time (0 = every record kept; ≤ the capacity). Records are kept, so a
+    /// larger window reaches back into older records still held.
+    pub fn set_window(&mut self, window: usize) -> Result<()> {
+        if window > self.options.capacity {
+            return Err(Error::InvalidArgument(format!(
+                "estimator window {window} exceeds the capacity {}",
+                self.options.capacity
+            )));
+        }
+        self.options.window = window;
+        Ok(())
+    }
+
     pub fn set_output_weights(&mut self, weights: &[f64]) -> Result<()> {
         check_vector("estimator output weights", weights, self.dims.ny)?;
         if let Some(i) = weights.iter().position(|w| *w < 0.0) {

@@ -225,7 +225,7 @@ impl Mhe {
             .zip(&valid)
             .map(|(&v, &ok)| if ok { v } else { 0.0 })
             .collect();
-        if self.records.len() >= MAX_WINDOW + 1 {
+        if self.records.len() > MAX_WINDOW {
             return Err(Error::InvalidArgument(format!(
                 "MHE: {} records are waiting: call estimate to slide the window",
                 self.records.len()

@@ -12,7 +12,7 @@ use std::cell::{Cell, RefCell};
 use std::ffi::{c_char, CStr};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::sync::{Mutex, MutexGuard, OnceLock, TryLockError};
 
 use crate::error::Error;
 use crate::ffi::status::DmpcStatus;
@@ -62,6 +62,29 @@ thread_local! {
     static CURRENT_CALL: Cell<&'static str> = const { Cell::new("") };
     /// Its address identifies the thread (non-zero, unique among live threads).
     static THREAD_MARKER: u8 = const { 0 };
+    /// How many caller callbacks (progress, custom terms) are running on this thread. A callback
+    /// may run on a worker thread of the plant (the swimmer's), where the owner check cannot see
+    /// that the handle it would lock is the one waiting for it.
+    static CALLBACK_DEPTH: Cell<usize> = const { Cell::new(0) };
+}
+
+/// Runs a caller's callback. While it runs, any `dmpc_*` call it makes on a handle that is busy
+/// (the one that invoked it, or one in use on another thread) fails at once instead of waiting,
+/// so a callback can never deadlock the library, whichever thread it runs on.
+pub fn in_callback<R>(callback: impl FnOnce() -> R) -> R {
+    struct Leave;
+    impl Drop for Leave {
+        fn drop(&mut self) {
+            CALLBACK_DEPTH.with(|d| d.set(d.get() - 1));
+        }
+    }
+    CALLBACK_DEPTH.with(|d| d.set(d.get() + 1));
+    let _leave = Leave;
+    callback()
+}
+
+fn inside_callback() -> bool {
+    CALLBACK_DEPTH.with(|d| d.get() > 0)
 }
 
 fn thread_marker() -> usize {
@@ -81,6 +104,20 @@ fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
 /// The panic boundary every fallible entry point goes through. `name` is the C function's name,
 /// which prefixes every message (`"dmpc_rollout: length mismatch: ..."`).
 pub fn call(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
+    run(name, "the handle used is now poisoned", body)
+}
+
+/// [`call`] for the `*_create*` and `*_clone` entry points: a panic there leaves no new handle
+/// to poison, which its message says.
+pub fn call_create(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
+    run(
+        name,
+        "no handle was created; a handle it was reading from at that moment is now poisoned",
+        body,
+    )
+}
+
+fn run(name: &'static str, after_panic: &str, body: impl FnOnce() -> FfiResult<()>) -> DmpcStatus {
     let outer = CURRENT_CALL.with(|c| c.replace(name));
     let outcome = catch_unwind(AssertUnwindSafe(body));
     CURRENT_CALL.with(|c| c.set(outer));
@@ -93,7 +130,7 @@ pub fn call(name: &'static str, body: impl FnOnce() -> FfiResult<()>) -> DmpcSta
         Err(payload) => Failure::new(
             DmpcStatus::DMPC_ERROR_PANIC,
             format!(
-                "internal panic (a bug in diffmpc; the handle used is now poisoned): {}",
+                "internal panic (a bug in diffmpc; {after_panic}): {}",
                 panic_text(payload.as_ref())
             ),
         ),
@@ -177,7 +214,8 @@ impl<T> Handle<T> {
         }
     }
 
-    /// Exclusive access for the duration of one call (callers on other threads wait).
+    /// Exclusive access for the duration of one call (callers on other threads wait, except
+    /// from inside a callback: see [`in_callback`]).
     pub fn lock(&self) -> FfiResult<Locked<'_, T>> {
         let me = thread_marker();
         if self.owner.load(Ordering::Acquire) == me {
@@ -187,7 +225,23 @@ impl<T> Handle<T> {
                 self.kind
             )));
         }
-        match self.inner.lock() {
+        let locked = if inside_callback() {
+            match self.inner.try_lock() {
+                Ok(guard) => Ok(guard),
+                Err(TryLockError::Poisoned(e)) => Err(e),
+                Err(TryLockError::WouldBlock) => {
+                    return Err(Failure::invalid(format!(
+                        "re-entrant call: the {} handle is busy (a callback must not call back \
+                         into the handle that invoked it; from inside a callback a busy handle \
+                         is refused instead of waited for)",
+                        self.kind
+                    )))
+                }
+            }
+        } else {
+            self.inner.lock()
+        };
+        match locked {
             Ok(guard) => {
                 self.owner.store(me, Ordering::Release);
                 Ok(Locked {
@@ -373,6 +427,21 @@ impl Output {
     }
 }
 
+/// Refuses to report success with a non-finite output: `DMPC_ERROR_NUMERICAL` naming the output
+/// and the first bad entry. Called on every output before any is written.
+pub fn require_finite(what: &str, values: &[f64]) -> FfiResult<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Failure::new(
+            DmpcStatus::DMPC_ERROR_NUMERICAL,
+            format!(
+                "numerical failure: {what}[{i}] is {} (the result overflowed or is undefined)",
+                values[i]
+            ),
+        )),
+    }
+}
+
 /// A NUL-terminated UTF-8 string argument.
 ///
 /// # Safety
@@ -407,7 +476,7 @@ pub unsafe fn write_string(text: &str, buf: *mut c_char, len: usize) -> usize {
     text.len()
 }
 
-/// Checks the `struct_size` of an options struct against this library's layout.
+/// Checks the `struct_size` of a struct the caller fills in full (`DmpcSolveInfo`).
 pub fn check_struct_size(
     what: &str,
     got: usize,
@@ -421,6 +490,56 @@ pub fn check_struct_size(
         )));
     }
     Ok(())
+}
+
+/// Reads an options struct of any released layout (SPEC §2: "fields can be added without
+/// breaking old callers"). `layouts` are the sizes of the released layouts, oldest first, the
+/// last being this header's `sizeof(T)`; a caller built against an older header passes a smaller
+/// `struct_size`, and the fields it does not know keep their values in `defaults`. Any other
+/// size (an unknown, newer or corrupted layout) is refused.
+///
+/// # Safety
+/// `ptr` must be non-NULL and point to at least `struct_size` readable bytes, `struct_size`
+/// being its first field.
+pub unsafe fn read_versioned<T: Copy>(
+    what: &str,
+    ptr: *const T,
+    layouts: &[usize],
+    defaults: T,
+    default_fn: &str,
+) -> FfiResult<T> {
+    // SAFETY: `struct_size` (a usize) is the first field of every layout.
+    let size = unsafe { ptr.cast::<usize>().read_unaligned() };
+    if !layouts.contains(&size) {
+        let known: Vec<String> = layouts
+            .iter()
+            .enumerate()
+            .map(|(v, n)| format!("{n} (v{})", v + 1))
+            .collect();
+        return Err(Failure::invalid(format!(
+            "{what}.struct_size is {size}, which is no released layout of this struct (known: \
+             {}; the last is this library's header): fill the struct with {default_fn} first",
+            known.join(", ")
+        )));
+    }
+    debug_assert_eq!(layouts.last(), Some(&std::mem::size_of::<T>()));
+    let mut value = defaults;
+    // SAFETY: the caller's struct holds `size` ≤ sizeof(T) bytes of the same prefix layout; the
+    // fields are plain data (integers, doubles, enums checked after the read).
+    unsafe {
+        std::ptr::copy_nonoverlapping(ptr.cast::<u8>(), (&mut value as *mut T).cast::<u8>(), size)
+    };
+    Ok(value)
+}
+
+/// A time limit from C: 0 or +INFINITY = none, otherwise finite seconds > 0.
+pub fn time_limit(what: &str, seconds: f64) -> FfiResult<Option<f64>> {
+    if seconds.is_nan() || seconds < 0.0 {
+        return Err(Failure::invalid(format!(
+            "{what} must be ≥ 0 seconds (0 or INFINITY: no limit), got {seconds}"
+        )));
+    }
+    Ok((seconds > 0.0 && seconds.is_finite()).then_some(seconds))
 }
 
 /// Writes a value through an out-pointer argument.

@@ -4,7 +4,7 @@
 //!
 //! - [`boundary`]: the panic boundary, the thread-local last error, handle locks, array checks.
 //! - [`status`]: `DmpcStatus` (the only place `crate::Error` becomes a C code), solve info.
-//! - [`plant`], [`mpc`], [`estimator`]: the three handles.
+//! - [`plant`], [`mpc`], [`estimator`], [`mhe`]: the four handles.
 //! - [`user_plant`]: a plant made of the caller's callbacks; [`gradient_check`]: checking any
 //!   plant's VJP against its rollout.
 //!
@@ -15,14 +15,24 @@
 use std::ffi::c_char;
 
 pub mod boundary;
-pub mod estimator;
-pub mod gradient_check;
-pub mod mpc;
-pub mod plant;
 pub mod status;
+
+// cbindgen emits in module order: the header reads plant → controller → estimator → state
+// estimator, then user plants and the gradient checker.
+pub mod plant;
+
+pub mod mpc;
+
+pub mod estimator;
+
+pub mod mhe;
+
 pub mod user_plant;
 
+pub mod gradient_check;
+
 pub use estimator::DmpcEstimator;
+pub use mhe::DmpcMhe;
 pub use mpc::DmpcMpc;
 pub use plant::DmpcPlant;
 pub use status::{DmpcSolveInfo, DmpcSolveStatus, DmpcStatus};

@@ -8,7 +8,8 @@ use crate::control::objective::{CustomTerm, Objective};
 use crate::core::checkpoint::MemoryBudget;
 use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, give, handle_ref, input, out_handle, string, take,
+    call, call_create, call_void, check_struct_size, give, handle_ref, in_callback, input,
+    optional_input, out_handle, read_versioned, require_finite, string, take, time_limit,
     write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
@@ -33,7 +34,8 @@ pub enum DmpcMpcSolver {
 pub struct DmpcMpcOptions {
     /// `sizeof(DmpcMpcOptions)`; set by `dmpc_mpc_options_default`.
     pub struct_size: usize,
-    /// N, the number of planned stages (≥ 1).
+    /// N, the number of planned stages (1 ≤ N ≤ 10^6; buffers of N·nu and N·ny doubles are
+    /// allocated, `DMPC_ERROR_OUT_OF_MEMORY` if they cannot be).
     pub horizon: usize,
     /// A `DmpcMpcSolver` value.
     pub solver: u32,
@@ -70,7 +72,18 @@ pub struct DmpcMpcOptions {
     /// First augmented-Lagrangian penalty ρ (default 10; grows tenfold while the violation does
     /// not shrink fourfold, up to 1e6 times this).
     pub penalty: f64,
+    /// Wall-clock limit of one solve in seconds (≥ 0; 0 or INFINITY = no limit, the default).
+    /// When it runs out the solve returns its best feasible plan with
+    /// `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
+    pub time_limit_s: f64,
 }
+
+/// `sizeof(DmpcMpcOptions)` of each released layout, oldest first: v1 ends at `penalty`, v2
+/// (this header) adds `time_limit_s`.
+const MPC_OPTIONS_LAYOUTS: [usize; 2] = [
+    std::mem::offset_of!(DmpcMpcOptions, time_limit_s),
+    std::mem::size_of::<DmpcMpcOptions>(),
+];
 
 fn solver_code(solver: MpcSolver) -> u32 {
     (match solver {
@@ -99,7 +112,7 @@ pub(crate) fn budget_code(budget: MemoryBudget) -> usize {
     }
 }
 
-fn budget_from_code(code: usize) -> MemoryBudget {
+pub(crate) fn budget_from_code(code: usize) -> MemoryBudget {
     match code {
         0 => MemoryBudget::Auto,
         usize::MAX => MemoryBudget::StoreAll,
@@ -127,6 +140,7 @@ impl From<&MpcOptions> for DmpcMpcOptions {
             constraint_tolerance: o.constraint_tolerance,
             max_outer_iterations: o.max_outer_iterations,
             penalty: o.penalty,
+            time_limit_s: o.time_limit_s.unwrap_or(0.0),
         }
     }
 }
@@ -150,18 +164,26 @@ impl DmpcMpcOptions {
             constraint_tolerance: self.constraint_tolerance,
             max_outer_iterations: self.max_outer_iterations,
             penalty: self.penalty,
-            // TODO(merge): the ffi branch maps the C field time_limit_s here.
-            time_limit_s: None,
+            time_limit_s: time_limit("options.time_limit_s", self.time_limit_s)?,
         })
     }
 }
 
-/// A custom objective term: from the scaled outputs `y` (horizon × ny, row-major) and the plan
-/// `u` (horizon × nu), write the term's loss to `*loss` and its gradients to `y_bar` (same
-/// length as `y`) and `u_bar` (same length as `u`), both zeroed on entry. The library multiplies
-/// by the term's weight. Return 0 on success; any other value fails the solve with
-/// `DMPC_ERROR_NUMERICAL`. Called from the thread running `dmpc_mpc_solve`; a call from it back
-/// into that controller fails with `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking).
+/// A custom objective term J_c(y, u), evaluated on the whole plan at once. With H = `horizon`
+/// and the plant's dimensions ny_p, nu_p:
+///
+/// - `y` (in): the scaled outputs of the whole horizon, row-major H × ny_p; `ny` is the TOTAL
+///   length H · ny_p (not the plant's ny).
+/// - `u` (in): the plan, row-major H × nu_p, in the plant's input units; `nu` is the TOTAL
+///   length H · nu_p.
+/// - `horizon` (in): H, so that ny_p = `ny / horizon` and nu_p = `nu / horizon`.
+/// - `y_bar` (out, `ny` values, zeroed on entry): ∂J_c/∂y.
+/// - `u_bar` (out, `nu` values, zeroed on entry): ∂J_c/∂u (direct dependence only).
+/// - `loss` (out): J_c, finite. The library multiplies the loss and gradients by the weight.
+///
+/// Return 0 on success; any other value fails the solve with `DMPC_ERROR_NUMERICAL`. Called on
+/// the thread running `dmpc_mpc_solve`; from inside it, a call on a busy handle (this
+/// controller included) fails with `DMPC_ERROR_INVALID_ARGUMENT` instead of deadlocking.
 pub type DmpcCustomTermFn = Option<
     unsafe extern "C" fn(
         y: *const f64,
@@ -220,7 +242,7 @@ impl CustomTerm for CTerm {
         let mut loss = f64::NAN;
         // SAFETY: the slices are valid for their lengths; the callback's validity is the caller's
         // promise at registration.
-        let rc = unsafe {
+        let rc = in_callback(|| unsafe {
             (self.evaluate)(
                 y.as_ptr(),
                 y.len(),
@@ -232,7 +254,7 @@ impl CustomTerm for CTerm {
                 &mut loss,
                 self.user_data,
             )
-        };
+        });
         let what = format!("custom term {}", self.index);
         if rc != 0 {
             return Err(Error::Numerical(format!("{what}: callback returned {rc}")));
@@ -277,7 +299,7 @@ pub unsafe extern "C" fn dmpc_mpc_options_default(options: *mut DmpcMpcOptions) 
     })
 }
 
-/// Checks `struct_size` and converts; NULL means the defaults.
+/// Reads any released layout of the options and converts; NULL means the defaults.
 ///
 /// # Safety
 /// `options` must be NULL or point to a `DmpcMpcOptions` of at least `struct_size` bytes.
@@ -285,16 +307,17 @@ unsafe fn read_options(options: *const DmpcMpcOptions) -> FfiResult<MpcOptions> 
     if options.is_null() {
         return Ok(MpcOptions::default());
     }
-    // SAFETY: non-NULL; struct_size is the first field of every version of the struct.
-    let size = unsafe { (*options).struct_size };
-    check_struct_size(
-        "options",
-        size,
-        std::mem::size_of::<DmpcMpcOptions>(),
-        "dmpc_mpc_options_default",
-    )?;
-    // SAFETY: the caller's struct has this library's size; every field is plain data.
-    unsafe { options.read() }.to_rust()
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        read_versioned(
+            "options",
+            options,
+            &MPC_OPTIONS_LAYOUTS,
+            DmpcMpcOptions::from(&MpcOptions::default()),
+            "dmpc_mpc_options_default",
+        )
+    }?
+    .to_rust()
 }
 
 /// Creates a controller for plant `p` (copied) with `options` (NULL = defaults) and the
@@ -311,7 +334,7 @@ pub unsafe extern "C" fn dmpc_mpc_create(
     objective_json: *const c_char,
     out: *mut *mut DmpcMpc,
 ) -> DmpcStatus {
-    call("dmpc_mpc_create", || unsafe {
+    call_create("dmpc_mpc_create", || unsafe {
         create(p, options, objective_json, &[], out)
     })
 }
@@ -331,7 +354,7 @@ pub unsafe extern "C" fn dmpc_mpc_create_with_terms(
     nterms: usize,
     out: *mut *mut DmpcMpc,
 ) -> DmpcStatus {
-    call("dmpc_mpc_create_with_terms", || unsafe {
+    call_create("dmpc_mpc_create_with_terms", || unsafe {
         let terms = input("terms", terms, nterms)?;
         create(p, options, objective_json, terms, out)
     })
@@ -397,7 +420,7 @@ pub unsafe extern "C" fn dmpc_mpc_free(m: *mut DmpcMpc) {
 
 /// Constraints on every planned input: `u_min ≤ u ≤ u_max` and `|u_{t+k} − u_{t+k−1}| ≤ du_max`
 /// (u_{t−1} = the last applied input), each array exactly nu values (`nu` and `ndu` both = nu);
-/// ±INFINITY means no limit. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
+/// ±INFINITY means no limit, and `du_max = (NULL, 0)` means no rate limit on any input. Inverted bounds or a negative rate are `DMPC_ERROR_INVALID_ARGUMENT`.
 ///
 /// # Safety
 /// `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
@@ -413,8 +436,16 @@ pub unsafe extern "C" fn dmpc_mpc_set_bounds(
     call("dmpc_mpc_set_bounds", || unsafe {
         let u_min = input("u_min", u_min, nu)?;
         let u_max = input("u_max", u_max, nu)?;
-        let du_max = input("du_max", du_max, ndu)?;
+        let du_max = optional_input("du_max", du_max, ndu)?;
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        let unlimited;
+        let du_max = match du_max {
+            Some(du_max) => du_max,
+            None => {
+                unlimited = vec![f64::INFINITY; state.mpc.dims().nu];
+                &unlimited
+            }
+        };
         state.mpc.set_bounds(u_min, u_max, du_max)?;
         Ok(())
     })
@@ -453,6 +484,73 @@ pub unsafe extern "C" fn dmpc_mpc_set_plan(
         let u_seq = input("u_seq", u_seq, len)?;
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
         state.mpc.set_plan(u_seq)?;
+        Ok(())
+    })
+}
+
+/// Moves the set point of objective term `term` (its index in the objective JSON's `terms`, hard
+/// constraints included; custom terms follow in the order given) at run time: a `track` or
+/// `terminal` term takes either one value per listed output or a trajectory r_{t..t+N−1} of
+/// horizon × outputs values, stage by stage (paper eq. 4); `n` is their count. Values are in the
+/// plant's output units (as the JSON `reference`); the warm start and the rest of the objective
+/// are kept.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `values` NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_reference(
+    m: *mut DmpcMpc,
+    term: usize,
+    values: *const f64,
+    n: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_reference", || unsafe {
+        let values = input("values", values, n)?;
+        let mut guard = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        let horizon = guard.mpc.horizon();
+        guard
+            .mpc
+            .objective_mut()
+            .set_reference(term, values, horizon)?;
+        Ok(())
+    })
+}
+
+/// Moves the bound of a `soft_upper` / `soft_lower` term or a hard constraint (`term` as in
+/// `dmpc_mpc_set_reference`): one value per listed output (`n` of them), in the plant's output
+/// units.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `values` NULL or `n` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_bound(
+    m: *mut DmpcMpc,
+    term: usize,
+    values: *const f64,
+    n: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_bound", || unsafe {
+        let values = input("values", values, n)?;
+        let mut guard = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        guard.mpc.objective_mut().set_bound(term, values)?;
+        Ok(())
+    })
+}
+
+/// Changes the weight of objective term `term` (as in `dmpc_mpc_set_reference`; finite ≥ 0, 0
+/// switches it off; hard constraints take no weight).
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_term_weight(
+    m: *mut DmpcMpc,
+    term: usize,
+    weight: f64,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_term_weight", || unsafe {
+        let mut guard = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        guard.mpc.objective_mut().set_term_weight(term, weight)?;
         Ok(())
     })
 }
@@ -504,6 +602,8 @@ pub unsafe extern "C" fn dmpc_mpc_solve(
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
         u_apply.expect(state.mpc.dims().nu, "nu of the plant")?;
         let solution = state.mpc.solve(x_hat, theta_hat, u_prev)?;
+        require_finite("u_apply", &solution.u_apply)?;
+        require_finite("plan", state.mpc.plan())?;
         state.solved = true;
         u_apply.write(&solution.u_apply);
         if !info.is_null() {
@@ -561,7 +661,10 @@ pub unsafe extern "C" fn dmpc_mpc_plan(
 /// Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
 /// stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
 /// `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
-/// a const handle.
+/// a const handle. This is the one output that may hold a non-finite value: it records the loss
+/// of every evaluated iterate as it was, so an entry is INFINITY or NaN exactly where an
+/// iteration's loss was not finite (the solve then says `DMPC_SOLVE_NON_FINITE` and returns the
+/// last finite plan).
 ///
 /// # Safety
 /// `m` NULL or a live controller; `buf` NULL or `len` writable doubles; `written` NULL or writable.

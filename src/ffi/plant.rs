@@ -3,13 +3,16 @@
 use std::ffi::{c_char, c_int, c_void};
 use std::sync::Arc;
 
+use crate::core::alloc::checked_size;
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Plant, Progress};
-use crate::core::rollout::{rollout, rollout_vjp, steps_of};
+use crate::core::rollout::{
+    check_step_finite, rollout_vjp_with, rollout_with, steps_of, Finiteness,
+};
 use crate::error::check_vector;
 use crate::ffi::boundary::{
-    call, call_void, give, handle_ref, input, optional_input, out_handle, string, take, write_out,
-    write_string, Failure, FfiResult, Handle, Output,
+    call, call_create, call_void, give, handle_ref, in_callback, input, optional_input, out_handle,
+    require_finite, string, take, write_out, write_string, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::status::DmpcStatus;
 use crate::plants::{default_plant, plant_from_json};
@@ -69,7 +72,7 @@ pub struct DmpcDims {
 pub type DmpcProgressFn =
     Option<unsafe extern "C" fn(fraction: f64, user_data: *mut c_void) -> c_int>;
 
-/// A C callback and its user data, called from whichever thread runs the plant.
+/// A C callback and its user data, called from the calling thread or a worker of the plant.
 struct CProgress {
     callback: unsafe extern "C" fn(f64, *mut c_void) -> c_int,
     user_data: *mut c_void,
@@ -84,7 +87,7 @@ unsafe impl Sync for CProgress {}
 impl CProgress {
     fn report(&self, fraction: f64) -> bool {
         // SAFETY: the caller promised a valid function pointer and user data for the plant's life.
-        unsafe { (self.callback)(fraction, self.user_data) != 0 }
+        in_callback(|| unsafe { (self.callback)(fraction, self.user_data) != 0 })
     }
 }
 
@@ -112,6 +115,21 @@ unsafe fn create(
 /// message names the offending key (`DMPC_ERROR_CONFIG`). The plant's own state is initialised
 /// on first use (`dmpc_plant_get_state`, `dmpc_plant_step`, a rollout from its current state).
 ///
+/// Units of u, theta and y by plant kind (SI throughout):
+/// - `"linear"`: the user's own units (x⁺ = A x + B u + w, y = C x + D u).
+/// - `"beamline"`: inputs and parameters in the units of their key (quadrupole `k1` in 1/m²,
+///   lengths and misalignments in m, angles in rad, energies in eV); outputs `sigma_*`, `mu_*`
+///   in m (positions) or rad (angles), `cov_*` in m·rad.
+/// - `"swimmer"`: u = gait coefficients [a_1..a_M, b_1..b_M] pitch in rad, [α_1..α_M,
+///   β_1..β_M] heave in m; y = [P̄_thrust, P̄_osc] in W per metre of span (ρ = 1); theta the
+///   rheology parameters in m²/s (or their natural logarithm for `log_*` paths).
+///
+/// Size limits (larger values are `DMPC_ERROR_CONFIG`, never an abort): swimmer `grid.nx`,
+/// `grid.ny` ≤ 8192 and nx·ny ≤ 2^24 cells; `body.markers` ≤ 100000; `gait.modes` ≤ 1000;
+/// solver steps per control step (periods_per_step / (frequency·dt)) ≤ 10^7; warm-up steps
+/// ≤ 10^9; `threads` ≤ 1024. A buffer that still cannot be allocated is
+/// `DMPC_ERROR_OUT_OF_MEMORY`.
+///
 /// # Safety
 /// `config_json` must be NULL or a NUL-terminated UTF-8 string; `out` NULL or writable.
 #[no_mangle]
@@ -119,7 +137,7 @@ pub unsafe extern "C" fn dmpc_plant_create(
     config_json: *const c_char,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_create", || unsafe {
+    call_create("dmpc_plant_create", || unsafe {
         create(out, || {
             let text = string("config_json", config_json)?;
             Ok(plant_from_json(text)?)
@@ -137,7 +155,7 @@ pub unsafe extern "C" fn dmpc_plant_create_default(
     name: *const c_char,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_create_default", || unsafe {
+    call_create("dmpc_plant_create_default", || unsafe {
         create(out, || {
             let name = string("name", name)?;
             Ok(default_plant(name)?)
@@ -155,7 +173,7 @@ pub unsafe extern "C" fn dmpc_plant_clone(
     p: *const DmpcPlant,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_clone", || unsafe {
+    call_create("dmpc_plant_clone", || unsafe {
         let out = out_handle(out, "out")?;
         let source = handle_ref(p, "plant")?.handle.lock()?;
         let copy = PlantState {
@@ -260,6 +278,7 @@ pub unsafe extern "C" fn dmpc_plant_get_state(
         let mut plant = handle_ref(p, "plant")?.handle.lock()?;
         x.expect(plant.plant.dims().nx, "nx of the plant")?;
         let state = plant.current_state()?;
+        require_finite("x", state)?;
         x.write(state);
         Ok(())
     })
@@ -327,6 +346,8 @@ pub unsafe extern "C" fn dmpc_plant_step(
         let mut x_next = vec![0.0; dims.nx];
         let mut y_now = vec![0.0; dims.ny];
         guard.plant.step(&x, u, theta, &mut x_next, &mut y_now)?;
+        check_step_finite("plant", 0, "y", &y_now)?;
+        check_step_finite("plant", 0, "x_next", &x_next)?;
         guard.state = Some(x_next);
         y.write(&y_now);
         Ok(())
@@ -364,7 +385,7 @@ pub unsafe extern "C" fn dmpc_rollout(
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
         let steps = steps_of(dims, u_seq)?;
-        y_seq.expect(steps * dims.ny, "steps × ny")?;
+        y_seq.expect(checked_size("y_seq", steps, dims.ny)?, "steps × ny")?;
         if let Some(x_final) = &x_final {
             x_final.expect(dims.nx, "nx of the plant")?;
         }
@@ -372,7 +393,13 @@ pub unsafe extern "C" fn dmpc_rollout(
             Some(x0) => x0.to_vec(),
             None => guard.current_state()?.clone(),
         };
-        let trajectory = rollout(guard.plant.as_mut(), &x0, u_seq, theta)?;
+        let trajectory = rollout_with(
+            guard.plant.as_mut(),
+            &x0,
+            u_seq,
+            theta,
+            Finiteness::Required,
+        )?;
         y_seq.write(&trajectory.y);
         if let Some(x_final) = x_final {
             x_final.write(&trajectory.x_final);
@@ -421,9 +448,9 @@ pub unsafe extern "C" fn dmpc_gradient(
         let x0_bar = Output::optional("x0_bar", x0_bar, nx0_bar)?;
         let mut guard = handle_ref(p, "plant")?.handle.lock()?;
         let dims = guard.plant.dims();
-        let steps = steps_of(dims, u_seq)?;
+        steps_of(dims, u_seq)?;
         for (out, expected, why) in [
-            (&u_bar, steps * dims.nu, "steps × nu"),
+            (&u_bar, u_seq.len(), "steps × nu"),
             (&theta_bar, dims.ntheta, "ntheta of the plant"),
             (&x0_bar, dims.nx, "nx of the plant"),
         ] {
@@ -435,7 +462,7 @@ pub unsafe extern "C" fn dmpc_gradient(
             Some(x0) => x0.to_vec(),
             None => guard.current_state()?.clone(),
         };
-        let gradient = rollout_vjp(
+        let gradient = rollout_vjp_with(
             guard.plant.as_mut(),
             &x0,
             u_seq,
@@ -443,6 +470,7 @@ pub unsafe extern "C" fn dmpc_gradient(
             y_bar,
             x_final_bar,
             MemoryBudget::Auto,
+            Finiteness::Required,
         )?;
         for (out, values) in [
             (u_bar, &gradient.u_bar),
@@ -458,11 +486,18 @@ pub unsafe extern "C" fn dmpc_gradient(
 }
 
 /// Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long plant
-/// operations (a fluid control step, a warm-up). It is called from the thread running the plant,
-/// never concurrently for one plant; a call from it back into the same handle fails with
-/// `DMPC_ERROR_INVALID_ARGUMENT` (instead of deadlocking). Controllers and
-/// estimators created afterwards from this plant inherit it (they copy the plant). `user_data`
-/// is passed back unchanged and must stay valid while any of them may call it.
+/// operations (a fluid control step, a warm-up).
+///
+/// - Thread: it runs on the thread that made the call or, for a plant with worker threads (the
+///   swimmer), on one of the plant's workers; never concurrently for one plant. `user_data` must
+///   be usable from those threads.
+/// - Re-entry: from inside the callback, a `dmpc_*` call on a handle that is busy (the one whose
+///   operation invoked it, or one in use on another thread) fails at once with
+///   `DMPC_ERROR_INVALID_ARGUMENT` instead of waiting, so a callback can never deadlock; calls on
+///   idle handles work as usual.
+/// - Inheritance: controllers and estimators created afterwards from this plant inherit it (they
+///   copy the plant). `user_data` is passed back unchanged and must stay valid while any of them
+///   may call it.
 ///
 /// # Safety
 /// `p` must be NULL or a live plant with no other call running on it; `callback` NULL or a valid
@@ -513,6 +548,37 @@ pub unsafe extern "C" fn dmpc_plant_state_layout(
             ));
         }
         let layout = handle_ref(p, "plant")?.handle.lock()?.plant.state_layout();
+        let n = write_string(&layout, buf, len);
+        write_out("length", length, n)
+    })
+}
+
+/// Copies a human-readable description of the outputs (their names in order, with units)
+/// into `buf` (truncated, NUL-terminated when `len > 0`) and stores its full length in bytes
+/// (without the NUL) in `*length`. `(NULL, 0)` asks for the length only. Thread-safe on a const
+/// handle.
+///
+/// # Safety
+/// `p` must be NULL or a live plant; `buf` NULL or `len` writable bytes; `length` NULL or
+/// writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_plant_output_layout(
+    p: *const DmpcPlant,
+    buf: *mut c_char,
+    len: usize,
+    length: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_plant_output_layout", || unsafe {
+        if length.is_null() {
+            return Err(Failure::null("length"));
+        }
+        if buf.is_null() && len > 0 {
+            return Err(Failure::new(
+                DmpcStatus::DMPC_ERROR_NULL_POINTER,
+                format!("buf is NULL but its length is {len} (pass NULL only with length 0)"),
+            ));
+        }
+        let layout = handle_ref(p, "plant")?.handle.lock()?.plant.output_layout();
         let n = write_string(&layout, buf, len);
         write_out("length", length, n)
     })

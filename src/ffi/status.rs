@@ -40,6 +40,9 @@ pub enum DmpcStatus {
     DMPC_ERROR_PANIC = 9,
     /// The handle was poisoned by an earlier panic; free it and create a new one.
     DMPC_ERROR_POISONED = 10,
+    /// A buffer sized by the caller's numbers (a horizon, a grid, a sequence length) could not be
+    /// allocated, or its size overflows. Nothing was changed; smaller sizes may succeed.
+    DMPC_ERROR_OUT_OF_MEMORY = 11,
     /// A user callback (a callback plant's `step`, `step_vjp`, `step_jvp`) returned non-zero;
     /// the message names the callback and the step and carries the text the callback passed to
     /// `dmpc_callback_error`.
@@ -48,7 +51,7 @@ pub enum DmpcStatus {
 
 impl DmpcStatus {
     /// Every status, in code order (for `dmpc_status_string` and the bindings' tests).
-    pub const ALL: [DmpcStatus; 12] = [
+    pub const ALL: [DmpcStatus; 13] = [
         DmpcStatus::DMPC_OK,
         DmpcStatus::DMPC_ERROR_NULL_POINTER,
         DmpcStatus::DMPC_ERROR_INVALID_ARGUMENT,
@@ -60,6 +63,7 @@ impl DmpcStatus {
         DmpcStatus::DMPC_ERROR_CANCELLED,
         DmpcStatus::DMPC_ERROR_PANIC,
         DmpcStatus::DMPC_ERROR_POISONED,
+        DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY,
         DmpcStatus::DMPC_ERROR_CALLBACK,
     ];
 
@@ -77,6 +81,7 @@ impl DmpcStatus {
             DmpcStatus::DMPC_ERROR_CANCELLED => "DMPC_ERROR_CANCELLED\0",
             DmpcStatus::DMPC_ERROR_PANIC => "DMPC_ERROR_PANIC\0",
             DmpcStatus::DMPC_ERROR_POISONED => "DMPC_ERROR_POISONED\0",
+            DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY => "DMPC_ERROR_OUT_OF_MEMORY\0",
             DmpcStatus::DMPC_ERROR_CALLBACK => "DMPC_ERROR_CALLBACK\0",
         }
     }
@@ -93,6 +98,7 @@ impl From<&Error> for DmpcStatus {
             Error::Numerical(_) => DmpcStatus::DMPC_ERROR_NUMERICAL,
             Error::Unsupported(_) => DmpcStatus::DMPC_ERROR_UNSUPPORTED,
             Error::Cancelled(_) => DmpcStatus::DMPC_ERROR_CANCELLED,
+            Error::OutOfMemory(_) => DmpcStatus::DMPC_ERROR_OUT_OF_MEMORY,
             Error::Callback(_) => DmpcStatus::DMPC_ERROR_CALLBACK,
         }
     }
@@ -126,6 +132,8 @@ pub enum DmpcSolveStatus {
     DMPC_SOLVE_NON_FINITE = 2,
     /// The line search could not decrease the loss any further.
     DMPC_SOLVE_STALLED = 3,
+    /// The options' `time_limit_s` ran out; the best feasible iterate found so far is returned.
+    DMPC_SOLVE_TIME_LIMIT = 4,
 }
 
 /// What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
@@ -135,15 +143,21 @@ pub enum DmpcSolveStatus {
 pub struct DmpcSolveInfo {
     /// `sizeof(DmpcSolveInfo)`, set by the caller.
     pub struct_size: usize,
+    /// How the solve ended (a `DmpcSolveStatus`); every status but an error still returns a
+    /// usable, finite iterate.
     pub status: DmpcSolveStatus,
+    /// Iterations of the solver performed (for hard output constraints: summed over the
+    /// augmented-Lagrangian outer iterations).
     pub iterations: usize,
     /// Forward rollouts (loss evaluations) performed.
     pub loss_evaluations: usize,
     /// Reverse sweeps (gradients) performed.
     pub gradient_evaluations: usize,
-    /// Loss of the returned iterate.
+    /// Loss of the returned iterate (the objective of SPEC §1 in its scaled units; for the
+    /// estimator, the window's weighted least-squares cost).
     pub final_loss: f64,
-    /// Norm of the projected gradient (or step) at the returned iterate.
+    /// Norm (∞) of the projected gradient, or of the last step, at the returned iterate; NaN
+    /// when the solve ended with `DMPC_SOLVE_NON_FINITE` before one was computed.
     pub optimality: f64,
     /// Wall-clock time of the solve in seconds.
     pub solve_time_s: f64,
@@ -158,8 +172,7 @@ impl From<&SolveInfo> for DmpcSolveInfo {
                 SolveStatus::MaxIterations => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
                 SolveStatus::NonFinite => DmpcSolveStatus::DMPC_SOLVE_NON_FINITE,
                 SolveStatus::Stalled => DmpcSolveStatus::DMPC_SOLVE_STALLED,
-                // TODO(merge): DMPC_SOLVE_TIME_LIMIT arrives with the ffi branch.
-                SolveStatus::TimeLimit => DmpcSolveStatus::DMPC_SOLVE_MAX_ITERATIONS,
+                SolveStatus::TimeLimit => DmpcSolveStatus::DMPC_SOLVE_TIME_LIMIT,
             },
             iterations: info.iterations,
             loss_evaluations: info.loss_evaluations,
