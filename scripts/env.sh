@@ -24,6 +24,9 @@ ensure_tools() {
   local missing=()
   "$VENV/bin/python" -c "import numpy, pytest, cffi, matplotlib, scikit_build_core" 2>/dev/null \
     || missing+=(-r "$ROOT/python/requirements-dev.txt")
+  # The EPICS example (c_examples/epics): Channel Access (libca, cadef.h) and the soft IOC.
+  "$VENV/bin/python" -c "import epicscorelibs.path, softioc" 2>/dev/null \
+    || missing+=(-r "$ROOT/c_examples/epics/requirements.txt")
   if ! command -v cmake >/dev/null && [ ! -x "$VENV/bin/cmake" ]; then
     missing+=("cmake==3.31.6")  # this machine has no CMake: use the PyPI wheel
   fi
@@ -45,7 +48,7 @@ build_and_install() {
 
 # Configures and builds the C examples against the installed package.
 build_examples() {
-  cmake -S "$ROOT/c_examples" -B "$BUILD/c_examples" -DCMAKE_PREFIX_PATH="$PREFIX" >/dev/null
+  cmake -S "$ROOT/c_examples" -B "$BUILD/c_examples" -DCMAKE_PREFIX_PATH="$PREFIX" -DEPICS_PYTHON="$VENV/bin/python" >/dev/null
   cmake --build "$BUILD/c_examples"
 }
 

@@ -11,7 +11,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 seconds="${1:-150}"
 seed="${2:-24301}"
 jobs="${FUZZ_JOBS:-2}"
-# The test profile (opt-level 2) is what `cargo test` already built: reusing it costs no second
-# optimised build of the library.
-cargo build --locked --profile test --example fuzz_abi
-exec target/debug/examples/fuzz_abi --seconds "$seconds" --seed "$seed" --jobs "$jobs"
+# The release profile is what scripts/test.sh (`cargo test --release`, which builds the examples
+# too) already built: reusing it costs no second optimised build of the library.
+cargo build --locked --release --example fuzz_abi
+exec target/release/examples/fuzz_abi --seconds "$seconds" --seed "$seed" --jobs "$jobs"

@@ -44,7 +44,8 @@ class DmpcMpcOptions(Structure):
                 ("armijo_c", c_double), ("backtrack_factor", c_double),
                 ("max_backtracks", c_size_t), ("warm_start", c_uint32),
                 ("checkpoint_states", c_size_t), ("constraint_tolerance", c_double),
-                ("max_outer_iterations", c_size_t), ("penalty", c_double)]
+                ("max_outer_iterations", c_size_t), ("penalty", c_double),
+                ("time_limit_s", c_double)]
 
 
 class DmpcEstimatorOptions(Structure):
@@ -53,7 +54,8 @@ class DmpcEstimatorOptions(Structure):
 
     _fields_ = [("struct_size", c_size_t), ("window", c_size_t), ("capacity", c_size_t),
                 ("solver", c_uint32), ("max_iterations", c_size_t), ("learning_rate", c_double),
-                ("tolerance", c_double), ("output_scale", c_double)]
+                ("tolerance", c_double), ("output_scale", c_double),
+                ("time_limit_s", c_double)]
 
 
 DmpcProgressFn = CFUNCTYPE(c_int, c_double, c_void_p)
@@ -101,6 +103,17 @@ class DmpcGradientCheck(Structure):
                 ("x0_error", c_double), ("has_jvp", c_uint32), ("u_jvp_error", c_double),
                 ("theta_jvp_error", c_double), ("x0_jvp_error", c_double),
                 ("max_error", c_double), ("directions", c_size_t), ("relative_step", c_double)]
+
+
+class DmpcMheOptions(Structure):
+    """``DmpcMheOptions``: moving-horizon estimator settings (filled by
+    ``dmpc_mhe_options_default``)."""
+
+    _fields_ = [("struct_size", c_size_t), ("window", c_size_t), ("solver", c_uint32),
+                ("max_iterations", c_size_t), ("tolerance", c_double),
+                ("arrival_weight", c_double), ("estimate_theta", c_uint32),
+                ("theta_weight", c_double), ("checkpoint_states", c_size_t),
+                ("time_limit_s", c_double)]
 
 
 #: Every exported function: name -> (restype, argtypes). tests/test_bindings.py checks this
@@ -155,6 +168,23 @@ FUNCTIONS = {
     "dmpc_callback_error": (None, [c_char_p]),
     "dmpc_plant_check_gradient": (_s, [_p, _d, _z, _d, _z, _d, _z, _z, ctypes.c_uint64,
                                        POINTER(DmpcGradientCheck)]),
+    "dmpc_plant_output_layout": (_s, [_p, POINTER(c_char), _z, POINTER(_z)]),
+    "dmpc_mpc_set_reference": (_s, [_p, _z, _d, _z]),
+    "dmpc_mpc_set_bound": (_s, [_p, _z, _d, _z]),
+    "dmpc_mpc_set_term_weight": (_s, [_p, _z, c_double]),
+    "dmpc_estimator_set_window": (_s, [_p, _z]),
+    "dmpc_mhe_options_default": (_s, [POINTER(DmpcMheOptions)]),
+    "dmpc_mhe_create": (_s, [_p, POINTER(DmpcMheOptions), POINTER(_p)]),
+    "dmpc_mhe_free": (None, [_p]),
+    "dmpc_mhe_set_arrival_prior": (_s, [_p, _d, _z, _d, _z]),
+    "dmpc_mhe_set_output_weights": (_s, [_p, _d, _z]),
+    "dmpc_mhe_set_state_bounds": (_s, [_p, _d, _d, _z]),
+    "dmpc_mhe_set_theta_bounds": (_s, [_p, _d, _d, _z]),
+    "dmpc_mhe_push": (_s, [_p, _d, _z, _d, _z, POINTER(ctypes.c_uint8), _z]),
+    "dmpc_mhe_estimate": (_s, [_p, _d, _z, _d, _z, POINTER(DmpcSolveInfo)]),
+    "dmpc_mhe_window_start": (_s, [_p, _d, _z]),
+    "dmpc_mhe_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
+    "dmpc_mhe_record_count": (_s, [_p, POINTER(_z)]),
 }
 
 

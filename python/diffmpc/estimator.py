@@ -73,6 +73,10 @@ class Estimator(Handle):
         check(lib.dmpc_estimator_set_prior(self._handle, *pointer(vector(theta_bar, "theta_bar")),
                                            float(weight)))
 
+    def set_window(self, window: int) -> None:
+        """Changes the window W at run time (0 = every record held; at most the capacity)."""
+        check(lib.dmpc_estimator_set_window(self._handle, int(window)))
+
     def set_output_weights(self, weights: ArrayLike) -> None:
         """The output weights R = diag(weights): ny non-negative values."""
         check(lib.dmpc_estimator_set_output_weights(self._handle,

@@ -103,6 +103,22 @@ class Mpc(Handle):
         """Forgets the warm start: the next solve starts from u_prev repeated."""
         check(lib.dmpc_mpc_reset(self._handle))
 
+    def set_reference(self, term: int, values: ArrayLike) -> None:
+        """Moves the set point of objective term ``term`` (its index in the objective's
+        ``terms``): one value per listed output, or a (horizon, outputs) trajectory, in the
+        plant's output units. The warm start is kept."""
+        flat = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+        check(lib.dmpc_mpc_set_reference(self._handle, int(term), *pointer(flat)))
+
+    def set_bound(self, term: int, values: ArrayLike) -> None:
+        """Moves the bound of a soft or hard output-bound term (one value per listed output, in
+        the plant's output units)."""
+        check(lib.dmpc_mpc_set_bound(self._handle, int(term), *pointer(vector(values, "values"))))
+
+    def set_term_weight(self, term: int, weight: float) -> None:
+        """Changes the weight of objective term ``term`` (finite, >= 0)."""
+        check(lib.dmpc_mpc_set_term_weight(self._handle, int(term), float(weight)))
+
     def solve(self, x_hat: Optional[ArrayLike], theta_hat: ArrayLike,
               u_prev: ArrayLike) -> Tuple[np.ndarray, SolveInfo]:
         """One receding-horizon solve at the state estimate ``x_hat`` (nx values; None for a

@@ -163,3 +163,12 @@ class Plant(Handle):
         buf = ctypes.create_string_buffer(n.value + 1)
         check(lib.dmpc_plant_state_layout(self._handle, buf, n.value + 1, byref(n)))
         return buf.value.decode()
+
+    def output_layout(self) -> str:
+        """A description of the outputs: their names in order, with units (the swimmer's
+        probes are named here)."""
+        n = c_size_t(0)
+        check(lib.dmpc_plant_output_layout(self._handle, None, 0, byref(n)))
+        buf = ctypes.create_string_buffer(n.value + 1)
+        check(lib.dmpc_plant_output_layout(self._handle, buf, n.value + 1, byref(n)))
+        return buf.value.decode()

@@ -39,6 +39,8 @@ class Status(IntEnum):
     ERROR_PANIC = 9
     #: The handle was poisoned by an earlier panic; free it and create a new one.
     ERROR_POISONED = 10
+    #: A buffer sized by the caller's numbers could not be allocated, or its size overflows.
+    ERROR_OUT_OF_MEMORY = 11
     #: A user callback (a plant made of callbacks) reported failure; the message names the
     #: callback, the step and what the callback said.
     ERROR_CALLBACK = 12
@@ -61,6 +63,8 @@ class SolveStatus(IntEnum):
     NON_FINITE = 2
     #: The line search could not decrease the loss any further.
     STALLED = 3
+    #: The solve's ``time_limit_s`` ran out; the best feasible iterate is returned.
+    TIME_LIMIT = 4
 
     @property
     def c_name(self) -> str:

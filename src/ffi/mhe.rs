@@ -45,8 +45,8 @@ pub struct DmpcMheOptions {
     pub estimate_theta: u32,
     /// λ of the coupled problem's prior λ‖theta − theta_in‖² (≥ 0).
     pub theta_weight: f64,
-    /// States a long rollout's gradient may hold at once, as `DmpcMpcOptions.memory_budget`.
-    pub memory_budget: usize,
+    /// States a long rollout's gradient may hold at once, as `DmpcMpcOptions.checkpoint_states`.
+    pub checkpoint_states: usize,
     /// Wall-clock limit of one estimate in seconds; 0 or INFINITY = none. A solve that hits it
     /// returns its best iterate with `DMPC_SOLVE_TIME_LIMIT`.
     pub time_limit_s: f64,
@@ -69,7 +69,7 @@ impl From<&MheOptions> for DmpcMheOptions {
             arrival_weight: o.arrival_weight,
             estimate_theta: o.estimate_theta as u32,
             theta_weight: o.theta_weight,
-            memory_budget: budget_code(o.memory_budget),
+            checkpoint_states: budget_code(o.memory_budget),
             time_limit_s: o.time_limit_s.unwrap_or(0.0),
         }
     }
@@ -93,7 +93,7 @@ impl DmpcMheOptions {
             arrival_weight: self.arrival_weight,
             estimate_theta: self.estimate_theta != 0,
             theta_weight: self.theta_weight,
-            memory_budget: budget_from_code(self.memory_budget),
+            memory_budget: budget_from_code(self.checkpoint_states),
             time_limit_s: time_limit("options.time_limit_s", self.time_limit_s)?,
         })
     }
