@@ -170,8 +170,7 @@ fn run_time_changes_are_checked_and_leave_the_objective_unchanged_on_error() {
 fn a_trajectory_set_for_another_horizon_is_an_error_at_evaluation() {
     let (y, u, u_prev) = sample(9);
     let mut obj = objective("[0.01, 0.012]", "0.014", 1.0);
-    obj.set_reference(0, &[0.01; 2 * (N + 1)], N + 1)
-        .unwrap();
+    obj.set_reference(0, &[0.01; 2 * (N + 1)], N + 1).unwrap();
     let (mut yb, mut ub) = (vec![0.0; y.len()], vec![0.0; u.len()]);
     let err = obj.evaluate(&y, &u, &u_prev, &mut yb, &mut ub).unwrap_err();
     assert!(err.to_string().contains("trajectory of 5 stages"), "{err}");
