@@ -494,9 +494,9 @@ typedef struct DmpcMheOptions {
    */
   double theta_weight;
   /**
-   * States a long rollout's gradient may hold at once, as `DmpcMpcOptions.memory_budget`.
+   * States a long rollout's gradient may hold at once, as `DmpcMpcOptions.checkpoint_states`.
    */
-  size_t memory_budget;
+  size_t checkpoint_states;
   /**
    * Wall-clock limit of one estimate in seconds; 0 or INFINITY = none. A solve that hits it
    * returns its best iterate with `DMPC_SOLVE_TIME_LIMIT`.

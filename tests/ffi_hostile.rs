@@ -234,7 +234,9 @@ fn absurd_estimator_capacities_are_invalid_arguments() {
 fn the_new_status_has_a_name() {
     let name = unsafe { std::ffi::CStr::from_ptr(dmpc_status_string(11)) };
     assert_eq!(name.to_str().unwrap(), "DMPC_ERROR_OUT_OF_MEMORY");
-    assert_eq!(DmpcStatus::ALL.len(), 12);
+    let name = unsafe { std::ffi::CStr::from_ptr(dmpc_status_string(12)) };
+    assert_eq!(name.to_str().unwrap(), "DMPC_ERROR_CALLBACK");
+    assert_eq!(DmpcStatus::ALL.len(), 13);
 }
 
 // ---------------------------------------------------------------------------------------------
