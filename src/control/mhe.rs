@@ -568,8 +568,8 @@ impl LeastSquares for WindowProblem<'_> {
         let (z, theta) = (z.to_vec(), theta.to_vec());
         let plant = self.mhe.plant.as_mut();
         let ntheta = theta.len();
-        let mut columns_done = false;
-        if n <= readings && self.has_jvp != Some(false) {
+        let by_columns = n <= readings && self.has_jvp != Some(false);
+        if by_columns {
             let zeros_u = vec![0.0; self.u_seq.len()];
             for c in 0..n {
                 let (mut z_dot, mut theta_dot) = (vec![0.0; nx], vec![0.0; ntheta]);
@@ -593,12 +593,10 @@ impl LeastSquares for WindowProblem<'_> {
                     }
                     Err(e) => return Err(e),
                 }
-                if c + 1 == n {
-                    columns_done = true;
-                }
             }
         }
-        if columns_done {
+        // Columns were assembled unless the plant turned out to have no forward rule.
+        if by_columns && self.has_jvp == Some(true) {
             for k in 0..records {
                 for j in 0..ny {
                     let w = self.reading_weight(k, j);

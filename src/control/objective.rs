@@ -162,21 +162,9 @@ fn per_output_scaled(
 ) -> Result<Vec<f64>> {
     let values = per_output(obj, key, outputs.len())?;
     let path = obj.key_path(key);
-    values
-        .iter()
-        .zip(outputs)
-        .map(|(&v, &o)| {
-            let scaled = v * output_scale[o];
-            if v.is_finite() && !scaled.is_finite() {
-                Err(Error::Config(format!(
-                    "{path}: {v} times output_scale {} overflows",
-                    output_scale[o]
-                )))
-            } else {
-                Ok(scaled)
-            }
-        })
-        .collect()
+    // JSON holds no NaN or inf, so a non-finite product is an overflow of the scaling.
+    scale_values(&values, outputs, output_scale, key)
+        .map_err(|e| Error::Config(format!("{path}: {e}")))
 }
 
 fn output_index(obj: &mut ConfigObject, key: &'static str, ny: usize) -> Result<usize> {
