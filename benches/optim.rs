@@ -1,13 +1,15 @@
 //! The dense linear algebra of the solvers at the sizes the library meets: the 35-variable QP of
 //! an IPF quasi-Newton step (N = 5 stages × 7 quadrupoles, box and rate limits), and one
 //! Levenberg–Marquardt update (normal equations and damped Cholesky solve) for the IPF estimator's
-//! window (10 records × 8 sizes, 4 parameters) and for a state-sized problem (400 × 60): the
-//! baseline for moving this linear algebra to another library.
+//! window (10 records × 8 sizes, 4 parameters) and for a state-sized problem (400 × 60), on faer
+//! as the library does it and, beside it, the same update on nalgebra (the implementation faer
+//! replaced), so the change stays measured.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::optim::levenberg_marquardt::{damped_step, normal_equations};
 use diffmpc::optim::qp::{solve_qp, Constraint};
-use nalgebra::DMatrix;
+use faer::Mat;
+use nalgebra::{DMatrix, DVector};
 
 /// A deterministic SPD inverse Hessian like the BFGS model of an IPF solve (dense, graded).
 fn inverse_hessian(n: usize) -> DMatrix<f64> {
@@ -41,12 +43,24 @@ fn ipf_qp() -> (DMatrix<f64>, Vec<f64>, Vec<Constraint>) {
     (inverse_hessian(n), g, constraints)
 }
 
-fn jacobian(rows: usize, cols: usize) -> (DMatrix<f64>, Vec<f64>) {
-    let f = |i: usize, j: usize| {
-        ((i * 13 + j * 5) as f64 * 0.21).sin() + if i % cols == j { 2.0 } else { 0.0 }
-    };
-    let r = (0..rows).map(|i| (i as f64 * 0.7).cos()).collect();
-    (DMatrix::from_fn(rows, cols, f), r)
+fn jacobian_entry(i: usize, j: usize, cols: usize) -> f64 {
+    ((i * 13 + j * 5) as f64 * 0.21).sin() + if i % cols == j { 2.0 } else { 0.0 }
+}
+
+fn residuals(rows: usize) -> Vec<f64> {
+    (0..rows).map(|i| (i as f64 * 0.7).cos()).collect()
+}
+
+/// The update as it was written on nalgebra before the move to faer.
+fn nalgebra_update(jac: &DMatrix<f64>, r: &[f64], mu: f64) -> DVector<f64> {
+    let jtj = jac.transpose() * jac;
+    let jtr = jac.transpose() * DVector::from_column_slice(r);
+    let largest = jtj.diagonal().amax();
+    let mut a = jtj.clone();
+    for i in 0..jtj.nrows() {
+        a[(i, i)] += mu * (jtj[(i, i)] + 1e-12 * (1.0 + largest));
+    }
+    a.cholesky().unwrap().solve(&(-jtr))
 }
 
 fn bench_qp(c: &mut Criterion) {
@@ -65,12 +79,17 @@ fn bench_qp(c: &mut Criterion) {
 
 fn bench_lm(c: &mut Criterion) {
     for (rows, cols) in [(80usize, 4usize), (400, 60)] {
-        let (jac, r) = jacobian(rows, cols);
+        let r = residuals(rows);
+        let jac = Mat::from_fn(rows, cols, |i, j| jacobian_entry(i, j, cols));
         c.bench_function(&format!("lm update {rows}x{cols}"), |b| {
             b.iter(|| {
                 let (jtj, jtr) = normal_equations(black_box(&jac), &r);
                 damped_step(&jtj, &jtr, 1e-3).unwrap()
             })
+        });
+        let jac = DMatrix::from_fn(rows, cols, |i, j| jacobian_entry(i, j, cols));
+        c.bench_function(&format!("lm update {rows}x{cols} (nalgebra)"), |b| {
+            b.iter(|| nalgebra_update(black_box(&jac), &r, 1e-3))
         });
     }
 }

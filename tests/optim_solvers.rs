@@ -21,7 +21,7 @@ use diffmpc::optim::problem::{BoxBounds, Deadline, Problem, Solution, Terminatio
 use diffmpc::optim::qp::Constraint;
 use diffmpc::optim::sqp::{quasi_newton, QuasiNewtonOptions};
 use diffmpc::Result;
-use nalgebra::DMatrix;
+use faer::Mat;
 
 const ARMIJO: Armijo = Armijo {
     c: 1e-4,
@@ -326,8 +326,8 @@ impl LeastSquares for ExponentialFit {
             .map(|(t, y)| x[0] * (x[1] * t).exp() - y)
             .collect())
     }
-    fn jacobian(&mut self, x: &[f64]) -> Result<DMatrix<f64>> {
-        Ok(DMatrix::from_fn(self.t.len(), 2, |k, j| {
+    fn jacobian(&mut self, x: &[f64]) -> Result<Mat<f64>> {
+        Ok(Mat::from_fn(self.t.len(), 2, |k, j| {
             let e = (x[1] * self.t[k]).exp();
             if j == 0 {
                 e

@@ -15,7 +15,8 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use nalgebra::DMatrix;
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Mat, Side};
 
 use crate::control::SolveInfo;
 use crate::core::plant::{Dims, Plant};
@@ -443,7 +444,7 @@ impl Estimator {
     }
 
     /// The Jacobian of [`Estimator::residuals`] w.r.t. θ (rows × ntheta, row-major).
-    fn jacobian(&mut self, theta: &[f64]) -> Result<DMatrix<f64>> {
+    fn jacobian(&mut self, theta: &[f64]) -> Result<Mat<f64>> {
         let Dims { nx, nu, ny, ntheta } = self.dims;
         let s = self.options.output_scale;
         let window = self.window();
@@ -451,7 +452,7 @@ impl Estimator {
             Some((_, l)) if *l > 0.0 => ntheta,
             _ => 0,
         };
-        let mut jac = DMatrix::<f64>::zeros(window.len() * ny + prior_rows, ntheta);
+        let mut jac = Mat::<f64>::zeros(window.len() * ny + prior_rows, ntheta);
         let use_jvp = ntheta < ny && self.has_jvp != Some(false);
         let (zeros_x, mut x_bar, mut u_bar) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nu]);
         let (mut theta_bar, mut y_bar) = (vec![0.0; ntheta], vec![0.0; ny]);
@@ -626,9 +627,11 @@ impl Estimator {
                 )));
             }
             let sigma2 = sum_of_squares(&r) / (m - p) as f64;
-            let inv = (jac.transpose() * &jac)
-                .try_inverse()
-                .ok_or_else(|| Error::Numerical("standard errors: JᵀJ is singular".into()))?;
+            let jtj = jac.transpose() * &jac;
+            let inv = jtj
+                .llt(Side::Lower)
+                .map_err(|_| Error::Numerical("standard errors: JᵀJ is singular".into()))?
+                .inverse();
             Ok((0..p).map(|i| (sigma2 * inv[(i, i)]).sqrt()).collect())
         })();
         self.prior = saved;
@@ -665,13 +668,15 @@ impl LeastSquares for PhiFit<'_> {
         self.estimator.residuals(&theta)
     }
 
-    fn jacobian(&mut self, phi: &[f64]) -> Result<DMatrix<f64>> {
+    fn jacobian(&mut self, phi: &[f64]) -> Result<Mat<f64>> {
         let theta = self.estimator.theta_of(phi);
         let mut jac = self.estimator.jacobian(&theta)?;
         // Chain rule into φ: column i times dθ_i/dφ_i.
         for i in 0..phi.len() {
             let d = self.estimator.reparameterization[i].derivative(phi[i]);
-            jac.column_mut(i).scale_mut(d);
+            for row in 0..jac.nrows() {
+                jac[(row, i)] *= d;
+            }
         }
         Ok(jac)
     }

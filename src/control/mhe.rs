@@ -20,7 +20,7 @@
 use std::collections::VecDeque;
 use std::time::Instant;
 
-use nalgebra::DMatrix;
+use faer::Mat;
 
 use crate::control::{SolveInfo, SolveStatus};
 use crate::core::checkpoint::MemoryBudget;
@@ -548,13 +548,13 @@ impl LeastSquares for WindowProblem<'_> {
     /// J = ∂r/∂v: the prior rows are diagonal; the reading rows are ∂ŷ/∂(z, θ), assembled column
     /// by column from JVPs when the decision vector is shorter than the readings (and the plant
     /// has a forward rule), row by row from VJPs otherwise.
-    fn jacobian(&mut self, v: &[f64]) -> Result<DMatrix<f64>> {
+    fn jacobian(&mut self, v: &[f64]) -> Result<Mat<f64>> {
         let Dims { nx, ny, .. } = self.mhe.dims;
         let records = self.mhe.records.len();
         let readings = records * ny;
         let n = v.len();
         let theta_rows = if self.coupled { n - nx } else { 0 };
-        let mut jac = DMatrix::<f64>::zeros(nx + readings + theta_rows, n);
+        let mut jac = Mat::<f64>::zeros(nx + readings + theta_rows, n);
         for i in 0..nx {
             jac[(i, i)] = self.mhe.arrival_weights[i].sqrt();
         }

@@ -3,7 +3,8 @@
 //! the trial clamped into the box and accepted when it does not raise the cost; μ shrinks threefold
 //! after a success and grows fourfold after a failure.
 
-use nalgebra::{DMatrix, DVector};
+use faer::linalg::solvers::Solve;
+use faer::{Col, Mat, Side};
 
 use crate::error::{Error, Result};
 use crate::optim::dense::norm_inf;
@@ -14,7 +15,7 @@ pub trait LeastSquares {
     fn residuals(&mut self, x: &[f64]) -> Result<Vec<f64>>;
 
     /// J = ∂r/∂x at x (residuals × x.len()).
-    fn jacobian(&mut self, x: &[f64]) -> Result<DMatrix<f64>>;
+    fn jacobian(&mut self, x: &[f64]) -> Result<Mat<f64>>;
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -33,20 +34,21 @@ pub fn sum_of_squares(r: &[f64]) -> f64 {
 }
 
 /// Solves the damped normal equations for δ; None when the Cholesky factorisation fails.
-pub fn damped_step(jtj: &DMatrix<f64>, jtr: &DVector<f64>, mu: f64) -> Option<DVector<f64>> {
+pub fn damped_step(jtj: &Mat<f64>, jtr: &Col<f64>, mu: f64) -> Option<Col<f64>> {
     let n = jtj.nrows();
-    let largest = jtj.diagonal().amax();
+    let largest = (0..n).fold(0.0f64, |m, i| m.max(jtj[(i, i)].abs()));
     let mut a = jtj.clone();
     for i in 0..n {
         // Marquardt's scaling, with a floor so a flat direction stays solvable.
         a[(i, i)] += mu * (jtj[(i, i)] + 1e-12 * (1.0 + largest));
     }
-    a.cholesky().map(|c| c.solve(&(-jtr)))
+    let factor = a.llt(Side::Lower).ok()?;
+    Some(-factor.solve(jtr))
 }
 
 /// JᵀJ and Jᵀr.
-pub fn normal_equations(jac: &DMatrix<f64>, r: &[f64]) -> (DMatrix<f64>, DVector<f64>) {
-    let rv = DVector::from_column_slice(r);
+pub fn normal_equations(jac: &Mat<f64>, r: &[f64]) -> (Mat<f64>, Col<f64>) {
+    let rv = Col::from_fn(r.len(), |i| r[i]);
     let jtj = jac.transpose() * jac;
     let jtr = jac.transpose() * rv;
     (jtj, jtr)
@@ -88,7 +90,7 @@ pub fn levenberg_marquardt(
         iterations += 1;
         let jac = problem.jacobian(&x)?;
         let (jtj, jtr) = normal_equations(&jac, &r);
-        if jtr.amax() == 0.0 {
+        if jtr.iter().all(|v| *v == 0.0) {
             termination = Termination::Converged;
             break;
         }
