@@ -799,6 +799,14 @@ fn linearised_records_match_the_propagation() {
                 if k >= 2 {
                     assert!(plant.linearised_records() >= 1, "{label}: no record kept");
                 }
+                // The θ-only VJP (what the estimator calls) skips the input keys' sensitivities
+                // but gives the same θ̄, bit for bit.
+                let (mut c_u, mut c_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+                plant
+                    .step_vjp_theta(&[], u, theta, &[], &y_bar, &mut [], &mut c_u, &mut c_t)
+                    .unwrap();
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&c_t), bits(&a_t), "{label} point {k}: θ-only θ̄");
                 let mut fresh = BeamlinePlant::from_config(&config).unwrap();
                 let y_fresh = eval(&mut fresh, u, theta);
                 let (mut b_u, mut b_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
@@ -810,6 +818,27 @@ fn linearised_records_match_the_propagation() {
                 assert_close(&a_u, &b_u, &format!("{label} point {k}: u_bar"));
                 assert_close(&a_t, &b_t, &format!("{label} point {k}: theta_bar"));
             }
+            // A VJP at a linearised point after a propagated call elsewhere (which may replace
+            // kept records and rewrites the beam) must not reuse the earlier call's record.
+            let (u_a, theta_a) = &points[3];
+            let (u_b, theta_b) = points.last().unwrap();
+            eval(&mut plant, u_a, theta_a);
+            let mut moved_u = u_b.clone();
+            if let Some(i) = beam_u.iter().position(|b| !b) {
+                moved_u[i] *= 1.0 + 2e-3;
+            }
+            eval(&mut plant, &moved_u, theta_b);
+            let (mut a_u, mut a_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+            plant
+                .step_vjp(&[], u_a, theta_a, &[], &y_bar, &mut [], &mut a_u, &mut a_t)
+                .unwrap();
+            let mut fresh = BeamlinePlant::from_config(&config).unwrap();
+            let (mut b_u, mut b_t) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+            fresh
+                .step_vjp(&[], u_a, theta_a, &[], &y_bar, &mut [], &mut b_u, &mut b_t)
+                .unwrap();
+            assert_close(&a_u, &b_u, &format!("{label} after a move: u_bar"));
+            assert_close(&a_t, &b_t, &format!("{label} after a move: theta_bar"));
         }
     }
 }

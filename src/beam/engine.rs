@@ -642,28 +642,31 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         record.b.outputs(&self.record_beam.1, y);
     }
 
-    /// Reverse rule of [`Engine::record_outputs`]: writes each element key's bar into
-    /// `pair_bars` and returns the incoming beam's (mū, cov̄).
+    /// Reverse rule of [`Engine::record_outputs`]: writes the bars of the element keys marked
+    /// in `wanted` into `pair_bars` (zero elsewhere) and the incoming beam's (mū, cov̄) into
+    /// `beam_bar` (an out-parameter: returned by value, its 56 doubles were copied twice).
     pub fn record_vjp(
         &self,
         e: usize,
         y_bar: &[f64],
+        wanted: &[bool],
         pair_bars: &mut [f64],
-    ) -> Result<(Vec7, Map7)> {
+        beam_bar: &mut (Vec7, Map7),
+    ) -> Result<()> {
         pair_bars.fill(0.0);
         let record = self.records.value(e);
         let mut bar_a = Moments::<NA>::zeros();
         let mut bar_b = Moments::<NB>::zeros();
         record
             .a
-            .vjp(&self.record_beam.0, y_bar, pair_bars, &mut bar_a)?;
+            .vjp(&self.record_beam.0, y_bar, wanted, pair_bars, &mut bar_a)?;
         record
             .b
-            .vjp(&self.record_beam.1, y_bar, pair_bars, &mut bar_b)?;
-        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+            .vjp(&self.record_beam.1, y_bar, wanted, pair_bars, &mut bar_b)?;
+        *beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
         bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
-        Ok(beam_bar)
+        Ok(())
     }
 
     pub fn load_beam(&mut self, frame: usize, mu7: &Vec7, cov7: &Map7) {

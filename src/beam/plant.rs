@@ -85,6 +85,14 @@ pub struct BeamlinePlant {
     propagation: Propagation,
     /// Whether records seen again are linearised (see [`BeamlinePlant::set_record_linearisation`]).
     linearise: bool,
+    /// Per element key: every one (a full VJP), or those read from θ (a θ-only VJP).
+    every_pair: Vec<bool>,
+    theta_pairs: Vec<bool>,
+    /// The record linearisation the last call was served by, loaded with that call's beam, and
+    /// that call's (u, θ): a VJP at the point just evaluated (every estimator iteration) skips
+    /// the lookup and the beam checks. Cleared by anything that changes the engine's records.
+    last_linearised: Option<usize>,
+    last_call: Vec<f64>,
     // Scratch, sized once.
     key: Vec<f64>,
     /// This call's element-key values; their bars on the linearised path.
@@ -188,6 +196,14 @@ impl BeamlinePlant {
             beam_check,
             key: Vec::with_capacity(key_len),
             linearise: true,
+            every_pair: vec![true; pairs],
+            theta_pairs: slots
+                .iter()
+                .flat_map(|s| s.keys.iter())
+                .map(|&(_, source)| matches!(source, Source::Parameter(_)))
+                .collect(),
+            last_linearised: None,
+            last_call: Vec::with_capacity(key_len),
             element_values: Vec::with_capacity(pairs),
             pair_bars: vec![0.0; pairs],
             element_sources: slots
@@ -217,6 +233,7 @@ impl BeamlinePlant {
     /// what was evaluated before, bit for bit; kept linearisations are dropped.
     pub fn set_record_linearisation(&mut self, on: bool) {
         self.linearise = on;
+        self.last_linearised = None;
         if !on {
             with_engine!(&mut self.propagation, e => e.drop_records());
         }
@@ -263,6 +280,15 @@ impl BeamlinePlant {
     /// [`BeamlinePlant::prepare`] runs the propagation). The elements themselves are not written:
     /// nothing on this path reads them.
     fn linearised(&mut self, u: &[f64], theta: &[f64]) -> Result<Option<usize>> {
+        if let Some(record) = self.last_linearised {
+            let same =
+                |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            let (last_u, last_theta) = self.last_call.split_at(u.len());
+            if same(last_u, u) && same(last_theta, theta) {
+                return Ok(Some(record));
+            }
+        }
+        self.last_linearised = None;
         self.element_values.clear();
         self.element_values
             .extend(self.element_sources.iter().map(|s| s.read(u, theta)));
@@ -276,6 +302,10 @@ impl BeamlinePlant {
         self.check_beam()?;
         let (mu, cov) = beam_moments(&self.lattice.beam);
         with_engine!(&mut self.propagation, e => e.load_record_beam(&mu, &cov));
+        self.last_linearised = Some(record);
+        self.last_call.clear();
+        self.last_call.extend_from_slice(u);
+        self.last_call.extend_from_slice(theta);
         Ok(Some(record))
     }
 
@@ -308,6 +338,8 @@ impl BeamlinePlant {
     /// one whose element-key values were propagated before (with another beam) is also kept as
     /// a record linearisation.
     fn prepare(&mut self, u: &[f64], theta: &[f64]) -> Result<usize> {
+        // It writes the beam and may replace kept linearisations.
+        self.last_linearised = None;
         // The element and beam values are written even on a hit: the derivatives read them.
         for slot in &self.slots {
             let optics = self.lattice.elements[slot.element].element.optics_mut();
@@ -429,6 +461,42 @@ impl BeamlinePlant {
         Ok(())
     }
 
+    /// [`Plant::step_vjp`]; with `theta_only`, a record linearisation skips the sensitivities
+    /// of the element keys that are inputs (ū is then left at zero).
+    fn vjp(
+        &mut self,
+        u: &[f64],
+        theta: &[f64],
+        y_bar: &[f64],
+        theta_only: bool,
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        if let Some(record) = self.linearised(u, theta)? {
+            u_bar.fill(0.0);
+            theta_bar.fill(0.0);
+            let wanted = if theta_only {
+                &self.theta_pairs
+            } else {
+                &self.every_pair
+            };
+            let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+            with_engine!(&self.propagation, e => {
+                e.record_vjp(record, y_bar, wanted, &mut self.pair_bars, &mut beam_bar)
+            })?;
+            for (&source, &bar) in self.element_sources.iter().zip(&self.pair_bars) {
+                write(source, bar, u_bar, theta_bar);
+            }
+            for &(key, source) in &self.beam_keys {
+                let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
+                write(source, bar, u_bar, theta_bar);
+            }
+            return Ok(());
+        }
+        let frame = self.prepare(u, theta)?;
+        self.reverse(frame, y_bar, u_bar, theta_bar, false)
+    }
+
     /// The Jacobians dy/du (ny × nu) and dy/dθ (ny × ntheta), row-major: one forward pass, the
     /// element derivatives once, then one reverse sweep per measurement.
     pub fn jacobian(
@@ -518,23 +586,21 @@ impl Plant for BeamlinePlant {
         u_bar: &mut [f64],
         theta_bar: &mut [f64],
     ) -> Result<()> {
-        if let Some(record) = self.linearised(u, theta)? {
-            u_bar.fill(0.0);
-            theta_bar.fill(0.0);
-            let beam_bar = with_engine!(&self.propagation, e => {
-                e.record_vjp(record, y_bar, &mut self.pair_bars)
-            })?;
-            for (&source, &bar) in self.element_sources.iter().zip(&self.pair_bars) {
-                write(source, bar, u_bar, theta_bar);
-            }
-            for &(key, source) in &self.beam_keys {
-                let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
-                write(source, bar, u_bar, theta_bar);
-            }
-            return Ok(());
-        }
-        let frame = self.prepare(u, theta)?;
-        self.reverse(frame, y_bar, u_bar, theta_bar, false)
+        self.vjp(u, theta, y_bar, false, u_bar, theta_bar)
+    }
+
+    fn step_vjp_theta(
+        &mut self,
+        _x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        _x_next_bar: &[f64],
+        y_bar: &[f64],
+        _x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.vjp(u, theta, y_bar, true, u_bar, theta_bar)
     }
 
     fn step_jvp(

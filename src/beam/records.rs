@@ -147,21 +147,29 @@ impl<const N: usize> Lines<N> {
         }
     }
 
-    /// Reverse rule of [`Lines::outputs`]: adds each element key's bar into `pair_bars` and the
-    /// beam's into `beam_bar`.
+    /// Reverse rule of [`Lines::outputs`]: adds the bars of the element keys marked in `wanted`
+    /// into `pair_bars` (the others are left alone: an estimator moving only beam keys skips
+    /// the sensitivities, most of the work) and the beam's into `beam_bar`.
     pub(super) fn vjp(
         &self,
         beam: &Moments<N>,
         y_bar: &[f64],
+        wanted: &[bool],
         pair_bars: &mut [f64],
         beam_bar: &mut Moments<N>,
     ) -> Result<()> {
+        let keys_wanted = wanted.iter().any(|&w| w);
         for line in &self.lines {
             let g = y_bar[line.output];
             if g == 0.0 {
                 continue;
             }
-            let sensitivities = &self.sensitivities[line.sensitivities.clone()];
+            let sensitivities = if keys_wanted {
+                &self.sensitivities[line.sensitivities.clone()]
+            } else {
+                &[]
+            };
+            let sensitivities = sensitivities.iter().filter(|s| wanted[s.pair]);
             match line.quantity {
                 Quantity::Sigma(_) => {
                     let c_m = beam.cov * line.m_i;

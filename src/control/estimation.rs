@@ -413,7 +413,7 @@ impl Estimator {
                 cost += r * r;
                 y_bar[o] = 2.0 * self.weights[o] * s * e;
             }
-            self.plant.step_vjp(
+            self.plant.step_vjp_theta(
                 &record.x_start,
                 &record.u,
                 theta,
@@ -495,7 +495,7 @@ impl Estimator {
                 for o in 0..ny {
                     y_bar.fill(0.0);
                     y_bar[o] = 1.0;
-                    self.plant.step_vjp(
+                    self.plant.step_vjp_theta(
                         &record.x_start,
                         &record.u,
                         theta,

@@ -73,6 +73,25 @@ pub trait Plant: Send {
         theta_bar: &mut [f64],
     ) -> Result<()>;
 
+    /// [`Plant::step_vjp`] when only θ̄ is wanted (parameter estimation): on return `x_bar` and
+    /// `u_bar` hold unspecified values (they are scratch), θ̄ is exact. Plants that can skip the
+    /// state and input cotangents override it (the beamline skips its element-key
+    /// sensitivities); the default computes everything.
+    #[allow(clippy::too_many_arguments)]
+    fn step_vjp_theta(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next_bar: &[f64],
+        y_bar: &[f64],
+        x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar)
+    }
+
     /// Forward-mode rule: the directional derivative (ẋ_{t+1}, ẏ_t) along (ẋ_t, u̇_t, θ̇).
     /// Optional; used by the dot-product tests and by Jacobian assembly when ntheta < ny.
     #[allow(clippy::too_many_arguments)]
