@@ -19,7 +19,10 @@ use nalgebra::DMatrix;
 
 use crate::control::SolveInfo;
 use crate::core::plant::{Dims, Plant};
-use crate::error::{check_vector, Error, Result};
+use crate::core::snapshot::{
+    malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
+};
+use crate::error::{check_len, check_vector, Error, Result};
 use crate::optim::adam::AdamParameters;
 use crate::optim::first_order::{
     projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
@@ -135,10 +138,13 @@ impl Default for EstimatorOptions {
     }
 }
 
+/// One control step: where it started, the input applied, what was measured. Masked outputs
+/// (`valid[o] == false`: a retracted screen, a dead probe) are stored as 0 and contribute nothing.
 struct Record {
     x_start: Vec<f64>,
     u: Vec<f64>,
     y: Vec<f64>,
+    valid: Vec<bool>,
 }
 
 /// A windowed least-squares estimator of theta over its own copy of the plant.
@@ -308,16 +314,53 @@ impl Estimator {
 
     /// Adds one record (x_start empty for a static plant). The oldest is dropped at capacity.
     pub fn push(&mut self, x_start: &[f64], u: &[f64], y: &[f64]) -> Result<()> {
+        self.push_masked(x_start, u, y, None)
+    }
+
+    /// Adds one record whose outputs may be partly missing, as [`crate::control::mhe::Mhe::push`]
+    /// does: `valid` (one flag per output, None = all valid) masks readings that do not exist; a
+    /// masked output contributes nothing to the fit (its residual and Jacobian row are zero) and
+    /// may hold anything, NaN included; a valid one must be finite.
+    pub fn push_masked(
+        &mut self,
+        x_start: &[f64],
+        u: &[f64],
+        y: &[f64],
+        valid: Option<&[bool]>,
+    ) -> Result<()> {
+        let ny = self.dims.ny;
         check_vector("estimator push: x_start", x_start, self.dims.nx)?;
         check_vector("estimator push: u", u, self.dims.nu)?;
-        check_vector("estimator push: y", y, self.dims.ny)?;
+        check_len("estimator push: y", y, ny)?;
+        let valid = match valid {
+            None => vec![true; ny],
+            Some(mask) if mask.len() == ny => mask.to_vec(),
+            Some(mask) => {
+                return Err(Error::LengthMismatch(format!(
+                    "estimator push: the mask has {} flags, expected ny = {ny}",
+                    mask.len()
+                )))
+            }
+        };
+        if let Some(o) = (0..ny).find(|&o| valid[o] && !y[o].is_finite()) {
+            return Err(Error::NonFinite(format!(
+                "estimator push: y[{o}] is {} (mask a missing reading instead)",
+                y[o]
+            )));
+        }
+        let y = y
+            .iter()
+            .zip(&valid)
+            .map(|(&v, &ok)| if ok { v } else { 0.0 })
+            .collect();
         if self.records.len() == self.options.capacity {
             self.records.pop_front();
         }
         self.records.push_back(Record {
             x_start: x_start.to_vec(),
             u: u.to_vec(),
-            y: y.to_vec(),
+            y,
+            valid,
         });
         Ok(())
     }
@@ -377,7 +420,11 @@ impl Estimator {
                 .map_err(|e| e.context(&format!("estimator record {k}")))?;
             self.evaluations += 1;
             for o in 0..ny {
-                r.push(self.weights[o].sqrt() * s * (y_hat[o] - record.y[o]));
+                r.push(if record.valid[o] {
+                    self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
+                } else {
+                    0.0
+                });
             }
         }
         if let Some((theta_bar, lambda)) = &self.prior {
@@ -405,6 +452,10 @@ impl Estimator {
                 .step(&record.x_start, &record.u, theta, &mut x_next, &mut y_hat)
                 .map_err(|e| e.context(&format!("estimator record {k}")))?;
             for o in 0..ny {
+                if !record.valid[o] {
+                    y_bar[o] = 0.0;
+                    continue;
+                }
                 let e = s * (y_hat[o] - record.y[o]);
                 // The cost as Σ r² of the same residuals LM sees, so every solver reports the
                 // same number at the same θ.
@@ -477,8 +528,11 @@ impl Estimator {
                         Ok(()) => {
                             self.has_jvp = Some(true);
                             for o in 0..ny {
-                                jac[(row_block * ny + o, i)] =
-                                    self.weights[o].sqrt() * s * y_dot[o];
+                                jac[(row_block * ny + o, i)] = if record.valid[o] {
+                                    self.weights[o].sqrt() * s * y_dot[o]
+                                } else {
+                                    0.0
+                                };
                             }
                         }
                         Err(Error::Unsupported(_)) => {
@@ -491,7 +545,7 @@ impl Estimator {
                 done = self.has_jvp == Some(true);
             }
             if !done {
-                for o in 0..ny {
+                for o in (0..ny).filter(|&o| record.valid[o]) {
                     y_bar.fill(0.0);
                     y_bar[o] = 1.0;
                     self.plant.step_vjp(
@@ -619,7 +673,12 @@ impl Estimator {
         let result = (|| {
             let r = self.residuals(theta)?;
             let jac = self.jacobian(theta)?;
-            let (m, p) = (r.len(), self.dims.ntheta);
+            // Masked readings are zero rows: they are not observations.
+            let m = self
+                .window()
+                .map(|k| self.records[k].valid.iter().filter(|v| **v).count())
+                .sum::<usize>();
+            let p = self.dims.ntheta;
             if m <= p {
                 return Err(Error::InvalidArgument(format!(
                     "standard errors need more residuals ({m}) than parameters ({p})"
@@ -674,5 +733,161 @@ impl LeastSquares for PhiFit<'_> {
             jac.column_mut(i).scale_mut(d);
         }
         Ok(jac)
+    }
+}
+
+/// Save and restore (see [`crate::core::snapshot`]). Saved: every record held (with its mask),
+/// the window W, the box, the prior, the output weights, the reparameterisation, the loss
+/// history and whether the plant was found to have a JVP (it picks how the Jacobian is
+/// assembled). θ itself is the caller's (passed to every estimate); the solvers start afresh
+/// each estimate. The options other than the window must match.
+impl Estimator {
+    fn snapshot_fingerprints(&self) -> (u64, u64) {
+        let mut fixed = self.options.clone();
+        fixed.window = 0; // changes at run time (`set_window`): saved, not fingerprinted
+        let setup = Fingerprint::new().str(&format!("{fixed:?}")).finish();
+        (plant_fingerprint(self.plant.as_ref()), setup)
+    }
+
+    /// The estimator's run-time state as a versioned, checksummed blob.
+    pub fn save(&self) -> Vec<u8> {
+        let mut w = Writer::new();
+        w.usize(self.options.window);
+        w.f64s(&self.theta_min);
+        w.f64s(&self.theta_max);
+        match &self.prior {
+            None => w.bool(false),
+            Some((theta_bar, lambda)) => {
+                w.bool(true);
+                w.f64s(theta_bar);
+                w.f64(*lambda);
+            }
+        }
+        w.f64s(&self.weights);
+        w.usize(self.reparameterization.len());
+        for r in &self.reparameterization {
+            let (code, scale) = match r {
+                Reparameterization::Identity => (0, 1.0),
+                Reparameterization::Scale(c) => (1, *c),
+                Reparameterization::Log => (2, 1.0),
+            };
+            w.u64(code);
+            w.f64(scale);
+        }
+        w.u64(match self.has_jvp {
+            None => 0,
+            Some(false) => 1,
+            Some(true) => 2,
+        });
+        w.f64s(&self.loss_history);
+        w.usize(self.records.len());
+        for record in &self.records {
+            w.f64s(&record.x_start);
+            w.f64s(&record.u);
+            w.f64s(&record.y);
+            w.bools(&record.valid);
+        }
+        let (plant, setup) = self.snapshot_fingerprints();
+        w.seal(SnapshotKind::Estimator, plant, setup)
+    }
+
+    /// Replaces the run-time state with a blob from [`Estimator::save`] of an estimator built
+    /// from the same plant and options. A truncated, corrupted or foreign blob is an error and
+    /// changes nothing.
+    pub fn restore(&mut self, blob: &[u8]) -> Result<()> {
+        let (plant, setup) = self.snapshot_fingerprints();
+        let mut r = open(blob, SnapshotKind::Estimator, plant, setup)?;
+        let Dims { nx, nu, ny, ntheta } = self.dims;
+        let window = r.usize("estimator: window")?;
+        if window > self.options.capacity {
+            return Err(malformed(format!(
+                "estimator: window {window} exceeds the capacity {}",
+                self.options.capacity
+            )));
+        }
+        let theta_min = r.f64s_of("estimator: theta_min", ntheta)?;
+        let theta_max = r.f64s_of("estimator: theta_max", ntheta)?;
+        if (0..ntheta)
+            .any(|i| theta_min[i].is_nan() || theta_max[i].is_nan() || theta_min[i] > theta_max[i])
+        {
+            return Err(malformed("estimator: inverted or NaN theta bounds".into()));
+        }
+        let prior = if r.bool("estimator: has prior")? {
+            let theta_bar = r.f64s_of("estimator: prior theta", ntheta)?;
+            let lambda = r.f64("estimator: prior weight")?;
+            if theta_bar.iter().any(|x| !x.is_finite()) || !(lambda.is_finite() && lambda >= 0.0) {
+                return Err(malformed("estimator: prior".into()));
+            }
+            Some((theta_bar, lambda))
+        } else {
+            None
+        };
+        let weights = r.f64s_of("estimator: output weights", ny)?;
+        if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+            return Err(malformed("estimator: output weights".into()));
+        }
+        let n = r.usize("estimator: reparameterisation count")?;
+        if n != ntheta {
+            return Err(malformed(format!(
+                "estimator: {n} reparameterisations, expected ntheta = {ntheta}"
+            )));
+        }
+        let mut reparameterization = Vec::with_capacity(n);
+        for _ in 0..n {
+            let code = r.u64("estimator: reparameterisation")?;
+            let scale = r.f64("estimator: reparameterisation scale")?;
+            reparameterization.push(match code {
+                0 => Reparameterization::Identity,
+                1 if scale.is_finite() && scale > 0.0 => Reparameterization::Scale(scale),
+                2 => Reparameterization::Log,
+                _ => return Err(malformed(format!("estimator: reparameterisation {code}"))),
+            });
+        }
+        let has_jvp = match r.u64("estimator: has_jvp")? {
+            0 => None,
+            1 => Some(false),
+            2 => Some(true),
+            other => return Err(malformed(format!("estimator: has_jvp = {other}"))),
+        };
+        let loss_history = r.f64s("estimator: loss history")?;
+        let count = r.usize("estimator: record count")?;
+        if count > self.options.capacity {
+            return Err(malformed(format!(
+                "estimator: {count} records exceed the capacity {}",
+                self.options.capacity
+            )));
+        }
+        let mut records = VecDeque::new();
+        for _ in 0..count {
+            let x_start = r.f64s_of("estimator: record x_start", nx)?;
+            let u = r.f64s_of("estimator: record u", nu)?;
+            let y = r.f64s_of("estimator: record y", ny)?;
+            let valid = r.bools("estimator: record mask")?;
+            if valid.len() != ny
+                || x_start.iter().chain(&u).chain(&y).any(|v| !v.is_finite())
+                || (0..ny).any(|o| !valid[o] && y[o] != 0.0)
+            {
+                return Err(malformed(
+                    "estimator: a record does not fit the plant".into(),
+                ));
+            }
+            records.push_back(Record {
+                x_start,
+                u,
+                y,
+                valid,
+            });
+        }
+        r.finish()?;
+        self.options.window = window;
+        self.theta_min = theta_min;
+        self.theta_max = theta_max;
+        self.prior = prior;
+        self.weights = weights;
+        self.reparameterization = reparameterization;
+        self.has_jvp = has_jvp;
+        self.loss_history = loss_history;
+        self.records = records;
+        Ok(())
     }
 }

@@ -26,6 +26,9 @@ use crate::control::{SolveInfo, SolveStatus};
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
 use crate::core::rollout::{rollout, rollout_jvp, rollout_vjp};
+use crate::core::snapshot::{
+    malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
+};
 use crate::error::{check_len, check_vector, Error, Result};
 use crate::optim::lbfgsb::{lbfgsb, LbfgsbOptions};
 use crate::optim::levenberg_marquardt::{
@@ -686,5 +689,154 @@ impl Problem for WindowProblem<'_> {
             }
         }
         Ok(r.iter().map(|x| x * x).sum())
+    }
+}
+
+/// Save and restore (see [`crate::core::snapshot`]). Saved: the records in (or waiting for) the
+/// window with their masks, the arrival prior and P, R, the state and θ bounds, the last
+/// solve's window-start state, x̂ and θ̂, its loss history and solve info. The solvers start
+/// afresh each estimate (from the saved window-start state), so this is everything the next
+/// estimate reads. The options must match.
+impl Mhe {
+    fn snapshot_fingerprints(&self) -> (u64, u64) {
+        let setup = Fingerprint::new()
+            .str(&format!("{:?}", self.options))
+            .finish();
+        (plant_fingerprint(self.plant.as_ref()), setup)
+    }
+
+    /// The estimator's run-time state as a versioned, checksummed blob.
+    pub fn save(&self) -> Vec<u8> {
+        let mut w = Writer::new();
+        w.usize(self.records.len());
+        for record in &self.records {
+            w.f64s(&record.u);
+            w.f64s(&record.y);
+            w.bools(&record.valid);
+        }
+        for v in [
+            &self.prior,
+            &self.arrival_weights,
+            &self.output_weights,
+            &self.state_lower,
+            &self.state_upper,
+            &self.theta_lower,
+            &self.theta_upper,
+            &self.start_estimate,
+            &self.estimate,
+            &self.theta_estimate,
+            &self.history,
+        ] {
+            w.f64s(v);
+        }
+        match &self.info {
+            None => w.bool(false),
+            Some(info) => {
+                w.bool(true);
+                w.u64(match info.status {
+                    SolveStatus::Converged => 0,
+                    SolveStatus::MaxIterations => 1,
+                    SolveStatus::NonFinite => 2,
+                    SolveStatus::Stalled => 3,
+                    SolveStatus::TimeLimit => 4,
+                });
+                w.usize(info.iterations);
+                w.usize(info.loss_evaluations);
+                w.usize(info.gradient_evaluations);
+                w.f64(info.final_loss);
+                w.f64(info.optimality);
+                w.f64(info.solve_time_s);
+            }
+        }
+        let (plant, setup) = self.snapshot_fingerprints();
+        w.seal(SnapshotKind::Mhe, plant, setup)
+    }
+
+    /// Replaces the run-time state with a blob from [`Mhe::save`] of an MHE built from the same
+    /// plant and options. A truncated, corrupted or foreign blob is an error and changes nothing.
+    pub fn restore(&mut self, blob: &[u8]) -> Result<()> {
+        let (plant, setup) = self.snapshot_fingerprints();
+        let mut r = open(blob, SnapshotKind::Mhe, plant, setup)?;
+        let Dims { nx, nu, ny, ntheta } = self.dims;
+        let count = r.usize("MHE: record count")?;
+        if count > MAX_WINDOW + 1 {
+            return Err(malformed(format!("MHE: {count} records")));
+        }
+        let mut records = VecDeque::new();
+        for _ in 0..count {
+            let u = r.f64s_of("MHE: record u", nu)?;
+            let y = r.f64s_of("MHE: record y", ny)?;
+            let valid = r.bools("MHE: record mask")?;
+            if valid.len() != ny
+                || u.iter().chain(&y).any(|v| !v.is_finite())
+                || (0..ny).any(|j| !valid[j] && y[j] != 0.0)
+            {
+                return Err(malformed("MHE: a record does not fit the plant".into()));
+            }
+            records.push_back(Record { u, y, valid });
+        }
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        let weights = |v: &[f64]| v.iter().all(|x| x.is_finite() && *x >= 0.0);
+        let prior = r.f64s_of("MHE: arrival prior", nx)?;
+        let arrival_weights = r.f64s_of("MHE: arrival weights", nx)?;
+        let output_weights = r.f64s_of("MHE: output weights", ny)?;
+        let state_lower = r.f64s_of("MHE: state lower bounds", nx)?;
+        let state_upper = r.f64s_of("MHE: state upper bounds", nx)?;
+        let theta_lower = r.f64s_of("MHE: theta lower bounds", ntheta)?;
+        let theta_upper = r.f64s_of("MHE: theta upper bounds", ntheta)?;
+        let start_estimate = r.f64s_of("MHE: window-start estimate", nx)?;
+        let estimate = r.f64s_of("MHE: state estimate", nx)?;
+        let theta_estimate = r.f64s_of("MHE: theta estimate", ntheta)?;
+        let history = r.f64s("MHE: loss history")?;
+        let ordered = |lo: &[f64], hi: &[f64]| lo.iter().zip(hi).all(|(l, h)| l <= h);
+        if !(finite(&prior)
+            && weights(&arrival_weights)
+            && weights(&output_weights)
+            && ordered(&state_lower, &state_upper)
+            && ordered(&theta_lower, &theta_upper)
+            && finite(&start_estimate)
+            && finite(&estimate)
+            && finite(&theta_estimate))
+        {
+            return Err(malformed(
+                "MHE: a prior, weight, bound or estimate is out of range".into(),
+            ));
+        }
+        let info = if r.bool("MHE: has solve info")? {
+            let status = match r.u64("MHE: solve status")? {
+                0 => SolveStatus::Converged,
+                1 => SolveStatus::MaxIterations,
+                2 => SolveStatus::NonFinite,
+                3 => SolveStatus::Stalled,
+                4 => SolveStatus::TimeLimit,
+                other => return Err(malformed(format!("MHE: solve status {other}"))),
+            };
+            Some(SolveInfo {
+                status,
+                iterations: r.usize("MHE: iterations")?,
+                loss_evaluations: r.usize("MHE: loss evaluations")?,
+                gradient_evaluations: r.usize("MHE: gradient evaluations")?,
+                final_loss: r.f64("MHE: final loss")?,
+                optimality: r.f64("MHE: optimality")?,
+                solve_time_s: r.f64("MHE: solve time")?,
+            })
+        } else {
+            None
+        };
+        r.finish()?;
+        self.records = records;
+        self.prior = prior;
+        self.arrival_weights = arrival_weights;
+        self.output_weights = output_weights;
+        self.state_lower = state_lower;
+        self.state_upper = state_upper;
+        self.theta_lower = theta_lower;
+        self.theta_upper = theta_upper;
+        self.start_estimate = start_estimate;
+        self.estimate = estimate;
+        self.theta_estimate = theta_estimate;
+        self.history = history;
+        self.info = info;
+        Ok(())
     }
 }

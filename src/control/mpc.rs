@@ -24,6 +24,9 @@ use crate::core::alloc::{checked_size, try_zeros};
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
 use crate::core::rollout::{rollout, rollout_vjp};
+use crate::core::snapshot::{
+    malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
+};
 use crate::error::{check_vector, Error, Result};
 use crate::optim::adam::AdamParameters;
 use crate::optim::augmented_lagrangian::{
@@ -584,5 +587,74 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
             let start = euclidean_projection(&initial, clamped, &constraints)?;
             quasi_newton(p, &constraints, start, &options)
         }
+    }
+}
+
+/// Save and restore (see [`crate::core::snapshot`]). Saved: the warm-start plan, whether there is
+/// one, the plan bounds, the learning rates, the loss history and the objective's run-time
+/// values (weights, references, bounds, augmented-Lagrangian state). The plant holds no state
+/// between calls that changes a result (its caches only change the cost, ARCHITECTURE.md), and
+/// the solvers start afresh each solve, so this is everything the next solve reads.
+impl Mpc {
+    fn snapshot_fingerprints(&self) -> (u64, u64) {
+        let mut setup = Fingerprint::new();
+        setup.str(&format!("{:?}", self.options));
+        self.objective.fingerprint(&mut setup);
+        (plant_fingerprint(self.plant.as_ref()), setup.finish())
+    }
+
+    /// The controller's run-time state as a versioned, checksummed blob.
+    pub fn save(&self) -> Vec<u8> {
+        let mut w = Writer::new();
+        w.f64s(&self.learning_rates);
+        w.f64s(&self.bounds.u_min);
+        w.f64s(&self.bounds.u_max);
+        w.f64s(&self.bounds.du_max);
+        w.f64s(&self.plan);
+        w.bool(self.has_plan);
+        w.f64s(&self.loss_history);
+        self.objective.save_state(&mut w);
+        let (plant, setup) = self.snapshot_fingerprints();
+        w.seal(SnapshotKind::Mpc, plant, setup)
+    }
+
+    /// Replaces the run-time state with a blob from [`Mpc::save`] of a controller built from the
+    /// same plant, options and objective. A truncated, corrupted or foreign blob is an error and
+    /// changes nothing.
+    pub fn restore(&mut self, blob: &[u8]) -> Result<()> {
+        let (plant, setup) = self.snapshot_fingerprints();
+        let mut r = open(blob, SnapshotKind::Mpc, plant, setup)?;
+        let nu = self.dims.nu;
+        let learning_rates = r.f64s_of("mpc: learning rates", nu)?;
+        if learning_rates.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+            return Err(malformed(
+                "mpc: a learning rate is not finite and > 0".into(),
+            ));
+        }
+        let u_min = r.f64s_of("mpc: u_min", nu)?;
+        let u_max = r.f64s_of("mpc: u_max", nu)?;
+        let du_max = r.f64s_of("mpc: du_max", nu)?;
+        let bounds = PlanBounds::new(&u_min, &u_max, &du_max)
+            .map_err(|e| malformed(format!("mpc: bounds: {e}")))?;
+        let plan = r.f64s_of("mpc: plan", self.plan.len())?;
+        if plan.iter().any(|x| !x.is_finite()) {
+            return Err(malformed("mpc: the plan holds a non-finite value".into()));
+        }
+        let has_plan = r.bool("mpc: has_plan")?;
+        let loss_history = r.f64s("mpc: loss history")?;
+        let objective = self.objective.read_state(&mut r)?;
+        r.finish()?;
+        self.learning_rates = learning_rates;
+        self.bounds = bounds;
+        self.plan = plan;
+        self.has_plan = has_plan;
+        self.loss_history = loss_history;
+        self.objective.apply_state(objective);
+        Ok(())
+    }
+
+    /// Whether the next solve starts from a plan (a solve's, `set_plan`'s or a restored one).
+    pub fn has_plan(&self) -> bool {
+        self.has_plan
     }
 }

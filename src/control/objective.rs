@@ -19,6 +19,7 @@
 use serde_json::Value;
 
 use crate::core::config::{f64_array, parse_json, ConfigObject};
+use crate::core::snapshot::{malformed, Fingerprint, Reader, Writer};
 use crate::error::{Error, Result};
 
 /// A user-supplied term. `y` are the scaled outputs (N × ny), `u` the plan (N × nu); the term
@@ -665,5 +666,158 @@ fn stage_reference(reference: &[f64], outputs: usize, k: usize) -> &[f64] {
         reference
     } else {
         &reference[k * outputs..(k + 1) * outputs]
+    }
+}
+
+/// The run-time values of an objective read back from a snapshot, checked against its
+/// structure and not yet applied (so a failed restore changes nothing).
+pub(crate) struct ObjectiveState {
+    weights: Vec<f64>,
+    /// One per term: its reference or bound (empty for terms that have neither).
+    values: Vec<Vec<f64>>,
+    constraint_bounds: Vec<Vec<f64>>,
+    multipliers: Vec<f64>,
+    penalty: f64,
+}
+
+/// Save/restore (see [`crate::core::snapshot`]): the structure (term kinds, listed outputs,
+/// output scale) goes into the fingerprint; what operators change at run time (weights,
+/// references, bounds) and the augmented-Lagrangian state go into the payload. A custom term's
+/// own state lives in the caller's callback and is not saved.
+impl Objective {
+    pub(crate) fn fingerprint(&self, fp: &mut Fingerprint) {
+        fp.usize(self.ny).usize(self.nu).f64s(&self.output_scale);
+        fp.usize(self.entries.len());
+        for entry in &self.entries {
+            match *entry {
+                Entry::Term(j) => {
+                    fp.str("term");
+                    match &self.terms[j].1 {
+                        Term::Track { outputs, .. } => fp.str("track").usizes(outputs),
+                        Term::Terminal { outputs, .. } => fp.str("terminal").usizes(outputs),
+                        Term::Smooth => fp.str("smooth"),
+                        Term::SoftUpper { outputs, .. } => fp.str("soft_upper").usizes(outputs),
+                        Term::SoftLower { outputs, .. } => fp.str("soft_lower").usizes(outputs),
+                        Term::Ratio { num, den, maximize } => fp
+                            .str("ratio")
+                            .usize(*num)
+                            .usize(*den)
+                            .usize(usize::from(*maximize)),
+                        Term::Custom(_) => fp.str("custom"),
+                    };
+                }
+                Entry::Constraint(j) => {
+                    let c = &self.constraints[j];
+                    fp.str("hard").f64(c.sign).usizes(&c.outputs);
+                }
+            }
+        }
+    }
+
+    pub(crate) fn save_state(&self, w: &mut Writer) {
+        w.usize(self.terms.len());
+        for (weight, term) in &self.terms {
+            w.f64(*weight);
+            w.f64s(term_values(term).map_or(&[][..], |(_, v)| v));
+        }
+        w.usize(self.constraints.len());
+        for c in &self.constraints {
+            w.f64s(&c.bound);
+        }
+        w.f64s(&self.multipliers);
+        w.f64(self.penalty);
+    }
+
+    pub(crate) fn read_state(&self, r: &mut Reader) -> Result<ObjectiveState> {
+        let n = r.usize("objective: term count")?;
+        if n != self.terms.len() {
+            return Err(malformed(format!(
+                "objective: {n} terms, the objective has {}",
+                self.terms.len()
+            )));
+        }
+        let mut weights = Vec::with_capacity(n);
+        let mut values = Vec::with_capacity(n);
+        for (j, (_, term)) in self.terms.iter().enumerate() {
+            let weight = r.f64("objective: term weight")?;
+            if !(weight.is_finite() && weight >= 0.0) {
+                return Err(malformed(format!("objective: term {j} weight {weight}")));
+            }
+            let v = r.f64s("objective: term values")?;
+            let ok = match term_values(term) {
+                None => v.is_empty(),
+                Some((count, _)) => {
+                    let reference = matches!(term, Term::Track { .. } | Term::Terminal { .. });
+                    (v.len() == count || (reference && count > 0 && v.len() % count == 0))
+                        && v.iter().all(|x| x.is_finite())
+                }
+            };
+            if !ok {
+                return Err(malformed(format!(
+                    "objective: term {j} has {} reference/bound values that do not fit it",
+                    v.len()
+                )));
+            }
+            weights.push(weight);
+            values.push(v);
+        }
+        let m = r.usize("objective: constraint count")?;
+        if m != self.constraints.len() {
+            return Err(malformed(format!(
+                "objective: {m} hard constraints, the objective has {}",
+                self.constraints.len()
+            )));
+        }
+        let mut constraint_bounds = Vec::with_capacity(m);
+        for (j, c) in self.constraints.iter().enumerate() {
+            let b = r.f64s_of("objective: constraint bound", c.outputs.len())?;
+            if b.iter().any(|x| !x.is_finite()) {
+                return Err(malformed(format!("objective: constraint {j} bound")));
+            }
+            constraint_bounds.push(b);
+        }
+        let multipliers = r.f64s("objective: multipliers")?;
+        let penalty = r.f64("objective: penalty")?;
+        if multipliers.iter().any(|x| !x.is_finite()) || !(penalty.is_finite() && penalty >= 0.0) {
+            return Err(malformed("objective: augmented-Lagrangian state".into()));
+        }
+        Ok(ObjectiveState {
+            weights,
+            values,
+            constraint_bounds,
+            multipliers,
+            penalty,
+        })
+    }
+
+    pub(crate) fn apply_state(&mut self, state: ObjectiveState) {
+        for ((slot, weight), values) in self.terms.iter_mut().zip(state.weights).zip(state.values) {
+            slot.0 = weight;
+            match &mut slot.1 {
+                Term::Track { reference, .. } | Term::Terminal { reference, .. } => {
+                    *reference = values
+                }
+                Term::SoftUpper { bound, .. } | Term::SoftLower { bound, .. } => *bound = values,
+                Term::Smooth | Term::Ratio { .. } | Term::Custom(_) => {}
+            }
+        }
+        for (c, b) in self.constraints.iter_mut().zip(state.constraint_bounds) {
+            c.bound = b;
+        }
+        self.multipliers = state.multipliers;
+        self.penalty = state.penalty;
+    }
+}
+
+/// A term's listed-output count and its reference or bound, if it has one.
+fn term_values(term: &Term) -> Option<(usize, &[f64])> {
+    match term {
+        Term::Track { outputs, reference } | Term::Terminal { outputs, reference } => {
+            Some((outputs.len(), reference))
+        }
+        Term::SoftUpper { outputs, bound } | Term::SoftLower { outputs, bound } => {
+            Some((outputs.len(), bound))
+        }
+        Term::Smooth | Term::Ratio { .. } | Term::Custom(_) => None,
     }
 }

@@ -8,3 +8,4 @@ pub mod gradient_check;
 pub mod plant;
 pub mod point_cache;
 pub mod rollout;
+pub mod snapshot;
