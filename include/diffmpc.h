@@ -1064,6 +1064,34 @@ enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len
 enum DmpcStatus dmpc_mpc_loss_history(const struct DmpcMpc *m, double *buf, size_t len, size_t *written);
 
 /**
+ * Saves the controller's run-time state (warm-start plan, bounds, learning rates, the
+ * objective's current references, bounds and weights, loss history) as a versioned byte blob
+ * with a checksum and a fingerprint of the plant, options and objective. `(NULL, 0)` stores the
+ * blob's size in `*written` and copies nothing; with a buffer of at least that many bytes the
+ * blob is copied and `*written` is its size; a smaller buffer is `DMPC_ERROR_LENGTH_MISMATCH`
+ * (nothing written; the message names the size needed). Custom terms' own state is the
+ * caller's and is not saved. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live controller; `buf` NULL or `capacity` writable bytes; `written` NULL or
+ * writable.
+ */
+enum DmpcStatus dmpc_mpc_save(const struct DmpcMpc *m, uint8_t *buf, size_t capacity, size_t *written);
+
+/**
+ * Restores a blob from `dmpc_mpc_save` (`len` bytes) into a controller created from the same
+ * plant config, options and objective (e.g. after a restart): its next solve continues bit for
+ * bit as the saved controller's would have. A truncated, corrupted (checksum), other-version
+ * or foreign blob (another object kind, plant, options or objective) is
+ * `DMPC_ERROR_INVALID_ARGUMENT` with a message saying which, and leaves the controller as it
+ * was.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `buf` NULL or `len` readable bytes.
+ */
+enum DmpcStatus dmpc_mpc_restore(struct DmpcMpc *m, const uint8_t *buf, size_t len);
+
+/**
  * Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
  * learning rate 1e-3, output scale 1) and sets `struct_size`.
  *
@@ -1191,6 +1219,39 @@ enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const do
 enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
 
 /**
+ * As `dmpc_estimator_push`, with a validity mask for missing readings (a retracted screen, a
+ * dead probe), as `dmpc_mhe_push`: `valid` holds ny bytes (non-zero = valid) or is
+ * `(NULL, 0)` for all valid. A masked output contributes nothing to the fit and may hold
+ * anything (NaN included); a valid one must be finite.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_push_masked(struct DmpcEstimator *e, const double *x_start, size_t nx, const double *u, size_t nu, const double *y, size_t ny, const uint8_t *valid, size_t nvalid);
+
+/**
+ * Saves the estimator's run-time state (every record held with its mask, the window, box,
+ * prior, output weights, reparameterisation, loss history) as a versioned byte blob with a
+ * checksum and a fingerprint of the plant and options; size query and buffer semantics of
+ * `dmpc_mpc_save`. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `e` NULL or a live estimator; `buf` NULL or `capacity` writable bytes; `written` NULL or
+ * writable.
+ */
+enum DmpcStatus dmpc_estimator_save(const struct DmpcEstimator *e, uint8_t *buf, size_t capacity, size_t *written);
+
+/**
+ * Restores a blob from `dmpc_estimator_save` into an estimator created from the same plant
+ * config and options (the window may differ: it is restored); errors as `dmpc_mpc_restore`,
+ * leaving the estimator as it was.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `buf` NULL or `len` readable bytes.
+ */
+enum DmpcStatus dmpc_estimator_restore(struct DmpcEstimator *e, const uint8_t *buf, size_t len);
+
+/**
  * Fills `*options` with the defaults (window 10, Levenberg–Marquardt, 20 iterations,
  * tolerance 1e-12, arrival weight 1, decoupled, automatic memory budget, no time limit) and
  * sets `struct_size`.
@@ -1305,6 +1366,26 @@ enum DmpcStatus dmpc_mhe_loss_history(const struct DmpcMhe *m, double *buf, size
  * `m` NULL or a live MHE; `count` NULL or writable.
  */
 enum DmpcStatus dmpc_mhe_record_count(const struct DmpcMhe *m, size_t *count);
+
+/**
+ * Saves the MHE's run-time state (records with their masks, arrival prior and weights, output
+ * weights, bounds, the last estimates, loss history and solve info) as a versioned byte blob
+ * with a checksum and a fingerprint of the plant and options; size query and buffer semantics
+ * of `dmpc_mpc_save`. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live MHE; `buf` NULL or `capacity` writable bytes; `written` NULL or writable.
+ */
+enum DmpcStatus dmpc_mhe_save(const struct DmpcMhe *m, uint8_t *buf, size_t capacity, size_t *written);
+
+/**
+ * Restores a blob from `dmpc_mhe_save` into an MHE created from the same plant config and
+ * options; errors as `dmpc_mpc_restore`, leaving the MHE as it was.
+ *
+ * # Safety
+ * `m` NULL or a live MHE used by no other call; `buf` NULL or `len` readable bytes.
+ */
+enum DmpcStatus dmpc_mhe_restore(struct DmpcMhe *m, const uint8_t *buf, size_t len);
 
 /**
  * Fills `*callbacks` with zero dims, NULL pointers and `struct_size`.

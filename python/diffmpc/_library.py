@@ -185,6 +185,13 @@ FUNCTIONS = {
     "dmpc_mhe_window_start": (_s, [_p, _d, _z]),
     "dmpc_mhe_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
     "dmpc_mhe_record_count": (_s, [_p, POINTER(_z)]),
+    "dmpc_estimator_push_masked": (_s, [_p, _d, _z, _d, _z, _d, _z, POINTER(ctypes.c_uint8), _z]),
+    "dmpc_mpc_save": (_s, [_p, POINTER(ctypes.c_uint8), _z, POINTER(_z)]),
+    "dmpc_mpc_restore": (_s, [_p, POINTER(ctypes.c_uint8), _z]),
+    "dmpc_estimator_save": (_s, [_p, POINTER(ctypes.c_uint8), _z, POINTER(_z)]),
+    "dmpc_estimator_restore": (_s, [_p, POINTER(ctypes.c_uint8), _z]),
+    "dmpc_mhe_save": (_s, [_p, POINTER(ctypes.c_uint8), _z, POINTER(_z)]),
+    "dmpc_mhe_restore": (_s, [_p, POINTER(ctypes.c_uint8), _z]),
 }
 
 

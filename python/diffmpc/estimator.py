@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 from ctypes import byref, c_size_t, c_uint32, c_void_p
 from enum import IntEnum
 from typing import Any, Mapping, Optional, Sequence, Tuple, Union
@@ -11,6 +12,7 @@ import numpy as np
 from ._arrays import ArrayLike, optional_vector, pointer, vector
 from ._handle import Handle
 from ._library import DmpcEstimatorOptions, lib
+from . import _snapshot
 from ._options import enum_value, fill, history
 from .plant import Plant
 from .status import DiffmpcError, SolveInfo, Status, check, new_c_info
@@ -56,6 +58,7 @@ class Estimator(Handle):
         fill(opts, options, {"solver": EstimatorSolver}, "estimator options")
         self.dims = plant.dims
         self._plant_progress = plant._progress
+        self._recreate = (getattr(plant, "_spec", None), dict(options or {}))
         handle = c_void_p()
         check(lib.dmpc_estimator_create(plant._handle, byref(opts), byref(handle)))
         super().__init__(handle)
@@ -103,6 +106,19 @@ class Estimator(Handle):
             self._handle, *pointer(optional_vector(x_start, "x_start")),
             *pointer(vector(u, "u")), *pointer(vector(y, "y"))))
 
+    def push_masked(self, x_start: Optional[ArrayLike], u: ArrayLike, y: ArrayLike,
+                    valid: Optional[ArrayLike]) -> None:
+        """As :meth:`push`, with ``valid`` (ny booleans, None = all valid) masking readings
+        that are missing (a retracted screen): a masked output contributes nothing and may
+        hold anything (NaN too); a valid one must be finite."""
+        mask, n = None, 0
+        if valid is not None:
+            flags = np.ascontiguousarray(np.asarray(valid, dtype=bool).reshape(-1), dtype=np.uint8)
+            mask, n = flags.ctypes.data_as(ctypes.POINTER(ctypes.c_uint8)), flags.size
+        check(lib.dmpc_estimator_push_masked(
+            self._handle, *pointer(optional_vector(x_start, "x_start")),
+            *pointer(vector(u, "u")), *pointer(vector(y, "y")), mask, n))
+
     def __len__(self) -> int:
         """The number of records stored."""
         n = c_size_t(0)
@@ -134,3 +150,26 @@ class Estimator(Handle):
     def loss_history(self) -> np.ndarray:
         """The loss at every iteration of the last estimate."""
         return history(lib.dmpc_estimator_loss_history, self._handle)
+
+    def save(self) -> bytes:
+        """The estimator's run-time state (records with their masks, window, box, prior,
+        weights, reparameterisation, loss history) as a versioned, checksummed blob."""
+        return _snapshot.save(lib.dmpc_estimator_save, self._handle)
+
+    def restore(self, blob: bytes) -> None:
+        """Restores a blob from :meth:`save` of an estimator created from the same plant
+        config and options. A truncated, corrupted or foreign blob raises
+        :class:`DiffmpcError` and changes nothing."""
+        _snapshot.restore(lib.dmpc_estimator_restore, self._handle, blob)
+
+    def __reduce__(self):
+        spec, options = self._recreate
+        return (_rebuild, (_snapshot.require_spec(spec, "this Estimator"), options, self.save()))
+
+
+def _rebuild(spec, options, blob) -> Estimator:
+    plant = _snapshot.make_plant(spec)
+    estimator = Estimator(plant, options)
+    estimator.restore(blob)
+    plant.close()
+    return estimator

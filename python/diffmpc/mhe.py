@@ -12,6 +12,7 @@ import numpy as np
 from ._arrays import ArrayLike, pointer, vector
 from ._handle import Handle
 from ._library import DmpcMheOptions, lib
+from . import _snapshot
 from ._options import fill, history
 from .plant import Plant
 from .status import DiffmpcError, SolveInfo, Status, check, new_c_info
@@ -35,6 +36,7 @@ class Mhe(Handle):
     _free = lib.dmpc_mhe_free
 
     def __init__(self, plant: Plant, options: Optional[Mapping[str, Any]] = None):
+        self._recreate = (getattr(plant, "_spec", None), dict(options or {}))
         opts = DmpcMheOptions()
         check(lib.dmpc_mhe_options_default(byref(opts)))
         options = dict(options or {})
@@ -101,3 +103,27 @@ class Mhe(Handle):
     def loss_history(self) -> np.ndarray:
         """The loss at every iteration of the last estimate."""
         return history(lib.dmpc_mhe_loss_history, self._handle)
+
+    def save(self) -> bytes:
+        """The MHE's run-time state (records with their masks, arrival prior and weights,
+        output weights, bounds, last estimates, loss history) as a versioned, checksummed
+        blob."""
+        return _snapshot.save(lib.dmpc_mhe_save, self._handle)
+
+    def restore(self, blob: bytes) -> None:
+        """Restores a blob from :meth:`save` of an MHE created from the same plant config and
+        options. A truncated, corrupted or foreign blob raises :class:`DiffmpcError` and
+        changes nothing."""
+        _snapshot.restore(lib.dmpc_mhe_restore, self._handle, blob)
+
+    def __reduce__(self):
+        spec, options = self._recreate
+        return (_rebuild, (_snapshot.require_spec(spec, "this Mhe"), options, self.save()))
+
+
+def _rebuild(spec, options, blob) -> Mhe:
+    plant = _snapshot.make_plant(spec)
+    mhe = Mhe(plant, options)
+    mhe.restore(blob)
+    plant.close()
+    return mhe

@@ -11,6 +11,7 @@ import numpy as np
 from ._arrays import ArrayLike, Json, json_text, optional_vector, pointer, sequence, vector
 from ._handle import Handle
 from ._library import DmpcCustomTerm, DmpcCustomTermFn, DmpcMpcOptions, lib
+from . import _snapshot
 from ._options import fill, history
 from .plant import Plant
 from .status import DiffmpcError, SolveInfo, Status, check, last_error_message, new_c_info
@@ -57,6 +58,8 @@ class Mpc(Handle):
         for i, ((_, weight), callback) in enumerate(zip(custom_terms, self._callbacks)):
             terms[i] = DmpcCustomTerm(callback, None, weight)
         text = None if objective is None else json_text(objective)
+        self._recreate = (getattr(plant, "_spec", None), text, dict(options or {}),
+                          bool(custom_terms))
         handle = c_void_p()
         check(lib.dmpc_mpc_create_with_terms(plant._handle, byref(opts), text, terms,
                                              len(self._callbacks), byref(handle)))
@@ -150,3 +153,30 @@ class Mpc(Handle):
     def loss_history(self) -> np.ndarray:
         """The loss at every iteration of the last solve (empty before the first)."""
         return history(lib.dmpc_mpc_loss_history, self._handle)
+
+    def save(self) -> bytes:
+        """The controller's run-time state (warm-start plan, bounds, learning rates, the
+        objective's current references, bounds and weights, loss history) as a versioned,
+        checksummed blob."""
+        return _snapshot.save(lib.dmpc_mpc_save, self._handle)
+
+    def restore(self, blob: bytes) -> None:
+        """Restores a blob from :meth:`save` of a controller created from the same plant
+        config, objective and options: the next solve continues bit for bit. A truncated,
+        corrupted or foreign blob raises :class:`DiffmpcError` and changes nothing."""
+        _snapshot.restore(lib.dmpc_mpc_restore, self._handle, blob)
+
+    def __reduce__(self):
+        spec, text, options, custom = self._recreate
+        if custom:
+            raise TypeError("an Mpc with custom terms cannot be pickled (its terms are "
+                            "callbacks); use save() and restore() into an Mpc you create")
+        return (_rebuild, (_snapshot.require_spec(spec, "this Mpc"), text, options, self.save()))
+
+
+def _rebuild(spec, text, options, blob) -> Mpc:
+    plant = _snapshot.make_plant(spec)
+    mpc = Mpc(plant, None if text is None else text.decode(), options)
+    mpc.restore(blob)
+    plant.close()
+    return mpc

@@ -36,12 +36,17 @@ class Plant(Handle):
 
     def __init__(self, config: Json):
         handle = c_void_p()
-        check(lib.dmpc_plant_create(_arrays.json_text(config), byref(handle)))
+        text = _arrays.json_text(config)
+        check(lib.dmpc_plant_create(text, byref(handle)))
         self._adopt(handle)
+        self._spec = ("config", text)
 
     def _adopt(self, handle: c_void_p) -> None:
         Handle.__init__(self, handle)
         self._progress = None
+        #: How to build this plant again (for pickling the objects made from it): ("config",
+        #: JSON bytes) or ("default", name); None for a plant of callbacks.
+        self._spec: Optional[Tuple[str, object]] = None
         dims = DmpcDims()
         check(lib.dmpc_plant_dims(self._handle, byref(dims)))
         self.dims = Dims(dims.nx, dims.nu, dims.ny, dims.ntheta)
@@ -58,14 +63,18 @@ class Plant(Handle):
         256² foil), ``"swimmer-small"`` (a coarse foil for tests)."""
         handle = c_void_p()
         check(lib.dmpc_plant_create_default(name.encode(), byref(handle)))
-        return cls._from_handle(handle)
+        plant = cls._from_handle(handle)
+        plant._spec = ("default", name)
+        return plant
 
     def clone(self) -> "Plant":
         """An independent copy (same config; its own current state, copied). Useful for a
         "true" plant beside a model."""
         handle = c_void_p()
         check(lib.dmpc_plant_clone(self._handle, byref(handle)))
-        return Plant._from_handle(handle)
+        plant = Plant._from_handle(handle)
+        plant._spec = self._spec
+        return plant
 
     def _get(self, function, n: int) -> np.ndarray:
         out = np.empty(n)

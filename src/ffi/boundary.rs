@@ -554,3 +554,38 @@ pub unsafe fn write_out<T>(what: &str, out: *mut T, value: T) -> FfiResult<()> {
     unsafe { out.write(value) };
     Ok(())
 }
+
+/// Copies a byte blob (a snapshot) into a caller's buffer of `capacity` bytes and stores its
+/// size in `*written`. `(NULL, 0)` asks for the size (`DMPC_OK`, nothing copied); a buffer
+/// smaller than the blob is `DMPC_ERROR_LENGTH_MISMATCH` naming the size needed, with nothing
+/// written (a truncated blob would be useless).
+///
+/// # Safety
+/// `buf` must be NULL or point to `capacity` writable bytes; `written` NULL or writable.
+pub unsafe fn write_blob(
+    blob: &[u8],
+    buf: *mut u8,
+    capacity: usize,
+    written: *mut usize,
+) -> FfiResult<()> {
+    let wanted = check_pointer("buf", buf.cast_const(), capacity)?;
+    if written.is_null() {
+        return Err(Failure::null("written"));
+    }
+    if wanted {
+        if capacity < blob.len() {
+            return Err(Failure::new(
+                DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+                format!(
+                    "buf holds {capacity} bytes, the snapshot needs {} (pass (NULL, 0) to ask \
+                     for the size)",
+                    blob.len()
+                ),
+            ));
+        }
+        // SAFETY: `capacity >= blob.len()` writable bytes at `buf` per the caller's contract.
+        unsafe { std::ptr::copy_nonoverlapping(blob.as_ptr(), buf, blob.len()) };
+    }
+    // SAFETY: non-NULL and writable per the caller's contract.
+    unsafe { write_out("written", written, blob.len()) }
+}

@@ -6,7 +6,7 @@ use crate::control::estimation::{
 };
 use crate::ffi::boundary::{
     call, call_create, call_void, give, handle_ref, input, out_handle, read_versioned,
-    require_finite, take, time_limit, write_out, Failure, FfiResult, Handle, Output,
+    require_finite, take, time_limit, write_blob, write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::mpc::check_info;
 use crate::ffi::plant::DmpcPlant;
@@ -456,5 +456,79 @@ pub unsafe extern "C" fn dmpc_estimator_loss_history(
         let history = estimator.loss_history();
         buf.write(history);
         write_out("written", written, history.len())
+    })
+}
+
+/// As `dmpc_estimator_push`, with a validity mask for missing readings (a retracted screen, a
+/// dead probe), as `dmpc_mhe_push`: `valid` holds ny bytes (non-zero = valid) or is
+/// `(NULL, 0)` for all valid. A masked output contributes nothing to the fit and may hold
+/// anything (NaN included); a valid one must be finite.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn dmpc_estimator_push_masked(
+    e: *mut DmpcEstimator,
+    x_start: *const f64,
+    nx: usize,
+    u: *const f64,
+    nu: usize,
+    y: *const f64,
+    ny: usize,
+    valid: *const u8,
+    nvalid: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_push_masked", || unsafe {
+        let x_start = input("x_start", x_start, nx)?;
+        let u = input("u", u, nu)?;
+        let y = input("y", y, ny)?;
+        let valid = input("valid", valid, nvalid)?;
+        let mask: Option<Vec<bool>> =
+            (!valid.is_empty()).then(|| valid.iter().map(|&v| v != 0).collect());
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.push_masked(x_start, u, y, mask.as_deref())?;
+        Ok(())
+    })
+}
+
+/// Saves the estimator's run-time state (every record held with its mask, the window, box,
+/// prior, output weights, reparameterisation, loss history) as a versioned byte blob with a
+/// checksum and a fingerprint of the plant and options; size query and buffer semantics of
+/// `dmpc_mpc_save`. Thread-safe on a const handle.
+///
+/// # Safety
+/// `e` NULL or a live estimator; `buf` NULL or `capacity` writable bytes; `written` NULL or
+/// writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_save(
+    e: *const DmpcEstimator,
+    buf: *mut u8,
+    capacity: usize,
+    written: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_save", || unsafe {
+        let blob = handle_ref(e, "estimator")?.handle.lock()?.save();
+        write_blob(&blob, buf, capacity, written)
+    })
+}
+
+/// Restores a blob from `dmpc_estimator_save` into an estimator created from the same plant
+/// config and options (the window may differ: it is restored); errors as `dmpc_mpc_restore`,
+/// leaving the estimator as it was.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; `buf` NULL or `len` readable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_restore(
+    e: *mut DmpcEstimator,
+    buf: *const u8,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_restore", || unsafe {
+        let blob = input("buf", buf, len)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        estimator.restore(blob)?;
+        Ok(())
     })
 }

@@ -4,7 +4,7 @@
 use crate::control::mhe::{Mhe, MheOptions, MheSolver};
 use crate::ffi::boundary::{
     call, call_create, call_void, give, handle_ref, input, out_handle, read_versioned,
-    require_finite, take, time_limit, write_out, Failure, FfiResult, Handle, Output,
+    require_finite, take, time_limit, write_blob, write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::mpc::{budget_code, budget_from_code, check_info};
 use crate::ffi::plant::DmpcPlant;
@@ -375,5 +375,44 @@ pub unsafe extern "C" fn dmpc_mhe_record_count(m: *const DmpcMhe, count: *mut us
     call("dmpc_mhe_record_count", || unsafe {
         let mhe = handle_ref(m, "MHE")?.handle.lock()?;
         write_out("count", count, mhe.record_count())
+    })
+}
+
+/// Saves the MHE's run-time state (records with their masks, arrival prior and weights, output
+/// weights, bounds, the last estimates, loss history and solve info) as a versioned byte blob
+/// with a checksum and a fingerprint of the plant and options; size query and buffer semantics
+/// of `dmpc_mpc_save`. Thread-safe on a const handle.
+///
+/// # Safety
+/// `m` NULL or a live MHE; `buf` NULL or `capacity` writable bytes; `written` NULL or writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mhe_save(
+    m: *const DmpcMhe,
+    buf: *mut u8,
+    capacity: usize,
+    written: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_mhe_save", || unsafe {
+        let blob = handle_ref(m, "MHE")?.handle.lock()?.save();
+        write_blob(&blob, buf, capacity, written)
+    })
+}
+
+/// Restores a blob from `dmpc_mhe_save` into an MHE created from the same plant config and
+/// options; errors as `dmpc_mpc_restore`, leaving the MHE as it was.
+///
+/// # Safety
+/// `m` NULL or a live MHE used by no other call; `buf` NULL or `len` readable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mhe_restore(
+    m: *mut DmpcMhe,
+    buf: *const u8,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mhe_restore", || unsafe {
+        let blob = input("buf", buf, len)?;
+        let mut mhe = handle_ref(m.cast_const(), "MHE")?.handle.lock()?;
+        mhe.restore(blob)?;
+        Ok(())
     })
 }

@@ -10,7 +10,7 @@ use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
     call, call_create, call_void, check_struct_size, give, handle_ref, in_callback, input,
     optional_input, out_handle, read_versioned, require_finite, string, take, time_limit,
-    write_out, Failure, FfiResult, Handle, Output,
+    write_blob, write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
@@ -684,5 +684,53 @@ pub unsafe extern "C" fn dmpc_mpc_loss_history(
         let history = state.mpc.loss_history();
         buf.write(history);
         write_out("written", written, history.len())
+    })
+}
+
+/// Saves the controller's run-time state (warm-start plan, bounds, learning rates, the
+/// objective's current references, bounds and weights, loss history) as a versioned byte blob
+/// with a checksum and a fingerprint of the plant, options and objective. `(NULL, 0)` stores the
+/// blob's size in `*written` and copies nothing; with a buffer of at least that many bytes the
+/// blob is copied and `*written` is its size; a smaller buffer is `DMPC_ERROR_LENGTH_MISMATCH`
+/// (nothing written; the message names the size needed). Custom terms' own state is the
+/// caller's and is not saved. Thread-safe on a const handle.
+///
+/// # Safety
+/// `m` NULL or a live controller; `buf` NULL or `capacity` writable bytes; `written` NULL or
+/// writable.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_save(
+    m: *const DmpcMpc,
+    buf: *mut u8,
+    capacity: usize,
+    written: *mut usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_save", || unsafe {
+        let blob = handle_ref(m, "mpc")?.handle.lock()?.mpc.save();
+        write_blob(&blob, buf, capacity, written)
+    })
+}
+
+/// Restores a blob from `dmpc_mpc_save` (`len` bytes) into a controller created from the same
+/// plant config, options and objective (e.g. after a restart): its next solve continues bit for
+/// bit as the saved controller's would have. A truncated, corrupted (checksum), other-version
+/// or foreign blob (another object kind, plant, options or objective) is
+/// `DMPC_ERROR_INVALID_ARGUMENT` with a message saying which, and leaves the controller as it
+/// was.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `buf` NULL or `len` readable bytes.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_restore(
+    m: *mut DmpcMpc,
+    buf: *const u8,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_restore", || unsafe {
+        let blob = input("buf", buf, len)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        state.mpc.restore(blob)?;
+        state.solved = state.mpc.has_plan();
+        Ok(())
     })
 }
