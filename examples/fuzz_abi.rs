@@ -624,6 +624,26 @@ enum Op {
     Estimate(u8, Arr),
     StandardErrors(u8, Arr, Len),
     StatusString(i32),
+    PushMasked(u8, Option<Arr>, Arr, Arr, Vec<u8>),
+    /// Saves MPC (`estimator` false) or estimator `from` and restores the blob, as `mutation`
+    /// leaves it, into `to` of either kind.
+    Snapshot {
+        from: u8,
+        to: u8,
+        estimator: bool,
+        into_estimator: bool,
+        mutation: BlobMutation,
+    },
+}
+
+/// What happens to a saved blob before it is restored.
+#[derive(Arbitrary, Debug)]
+enum BlobMutation {
+    Intact,
+    Truncate(u16),
+    Flip(u16, u8),
+    Append(u8),
+    Random(Vec<u8>),
 }
 
 #[derive(Debug)]
@@ -1225,12 +1245,144 @@ impl World {
                 };
                 self.check("dmpc_estimator_standard_errors", status, &[&se]);
             }
+            Op::PushMasked(k, x, u, y, mask) => {
+                let d = self.dims(0);
+                let (u0, _) = self.nominal(0, d);
+                let x_now = self.state(0, d);
+                let x = x.as_ref().map(|a| input(a, d.nx, &x_now));
+                let (u, y) = (input(u, d.nu, &u0), input(y, d.ny, &[]));
+                let mask: Vec<u8> = mask.iter().take(d.ny + 1).copied().collect();
+                let status = unsafe {
+                    dmpc_estimator_push_masked(
+                        self.estimators[slot(k)],
+                        x.as_ref().map_or(null(), |b| b.ptr()),
+                        x.as_ref().map_or(0, |b| b.len()),
+                        u.ptr(),
+                        u.len(),
+                        y.ptr(),
+                        y.len(),
+                        if mask.is_empty() {
+                            null()
+                        } else {
+                            mask.as_ptr()
+                        },
+                        mask.len(),
+                    )
+                };
+                self.check("dmpc_estimator_push_masked", status, &[]);
+            }
+            Op::Snapshot {
+                from,
+                to,
+                estimator,
+                into_estimator,
+                mutation,
+            } => self.snapshot(slot(from), slot(to), *estimator, *into_estimator, mutation),
             Op::StatusString(code) => {
                 let name = unsafe { std::ffi::CStr::from_ptr(dmpc_status_string(*code)) };
                 if name.to_bytes().is_empty() {
                     self.violations
                         .push(format!("dmpc_status_string({code}) is empty"));
                 }
+            }
+        }
+    }
+
+    /// A saved blob (size query, then the copy), or None when the save failed.
+    fn save(&mut self, k: usize, estimator: bool) -> Option<Vec<u8>> {
+        let (mut n, mut written) = (0usize, 0usize);
+        let (e, m) = (self.estimators[k], self.mpcs[k]);
+        let call = |buf: *mut u8, cap: usize, out: *mut usize| unsafe {
+            if estimator {
+                dmpc_estimator_save(e, buf, cap, out)
+            } else {
+                dmpc_mpc_save(m, buf, cap, out)
+            }
+        };
+        let status = call(null_mut(), 0, &mut n);
+        let name = if estimator {
+            "dmpc_estimator_save"
+        } else {
+            "dmpc_mpc_save"
+        };
+        self.check(name, status, &[]);
+        if status != DmpcStatus::DMPC_OK {
+            return None;
+        }
+        let mut blob = vec![0u8; n];
+        let status = call(blob.as_mut_ptr(), n, &mut written);
+        self.check(name, status, &[]);
+        if status != DmpcStatus::DMPC_OK || written != n {
+            self.violations.push(format!(
+                "{name}: the size query said {n}, the save gave {status:?}, {written}"
+            ));
+            return None;
+        }
+        Some(blob)
+    }
+
+    fn snapshot(
+        &mut self,
+        from: usize,
+        to: usize,
+        estimator: bool,
+        into_estimator: bool,
+        mutation: &BlobMutation,
+    ) {
+        let Some(mut blob) = self.save(from, estimator) else {
+            return;
+        };
+        let intact = match mutation {
+            BlobMutation::Intact => true,
+            BlobMutation::Truncate(k) => {
+                blob.truncate(*k as usize % blob.len().max(1));
+                false
+            }
+            BlobMutation::Flip(i, bit) => {
+                let i = *i as usize % blob.len().max(1);
+                if let Some(b) = blob.get_mut(i) {
+                    *b ^= 1 << (bit % 8);
+                }
+                blob.is_empty()
+            }
+            BlobMutation::Append(b) => {
+                blob.push(*b);
+                false
+            }
+            BlobMutation::Random(bytes) => {
+                blob = bytes.clone();
+                false
+            }
+        };
+        let before = self.save(to, into_estimator);
+        let name = if into_estimator {
+            "dmpc_estimator_restore"
+        } else {
+            "dmpc_mpc_restore"
+        };
+        let status = unsafe {
+            if into_estimator {
+                dmpc_estimator_restore(self.estimators[to], blob.as_ptr(), blob.len())
+            } else {
+                dmpc_mpc_restore(self.mpcs[to], blob.as_ptr(), blob.len())
+            }
+        };
+        self.check(name, status, &[]);
+        let same_object = from == to && estimator == into_estimator;
+        if status == DmpcStatus::DMPC_OK && !intact {
+            self.violations
+                .push(format!("{name}: a {mutation:?} blob was accepted"));
+        }
+        if status != DmpcStatus::DMPC_OK {
+            if same_object && intact {
+                self.violations.push(format!(
+                    "{name}: its own intact blob was refused: {}",
+                    message()
+                ));
+            }
+            if self.save(to, into_estimator) != before {
+                self.violations
+                    .push(format!("{name}: a refused restore changed the object"));
             }
         }
     }
