@@ -12,7 +12,8 @@ set(CMAKE_C_STANDARD_REQUIRED ON)
 set(CMAKE_C_EXTENSIONS OFF)
 
 enable_testing()
-foreach(example linear_example hostile_caller threads ipf_mpc custom_term options_v1)
+foreach(example linear_example hostile_caller threads ipf_mpc custom_term options_v1
+        save_restore)
   add_executable(${example} ${example}.c)
   target_compile_options(${example} PRIVATE -Wall -Wextra -Wpedantic -Werror)
   target_link_libraries(${example} PRIVATE diffmpc::diffmpc m)
@@ -21,6 +22,10 @@ foreach(example linear_example hostile_caller threads custom_term options_v1)
   add_test(NAME ${example} COMMAND ${example})
 endforeach()
 target_link_libraries(threads PRIVATE Threads::Threads)
+# A controller restart: three snapshots written to a file, restored into fresh objects, the
+# loop continuing bit for bit (issue 17).
+add_test(NAME save_restore
+         COMMAND save_restore ${CMAKE_CURRENT_BINARY_DIR}/save_restore.snapshot)
 # The paper's accelerator experiment (11 closed-loop steps on the IPF beamline), checked against
 # the paper's result; its CSV files land in the build directory (figures: python -m diffmpc.plots).
 add_test(NAME ipf_mpc COMMAND ipf_mpc --check --quiet --out ${CMAKE_CURRENT_BINARY_DIR})
