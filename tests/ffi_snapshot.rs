@@ -2,6 +2,8 @@
 //! equal to the Rust object's, a restored handle continuing bit for bit, every bad blob a
 //! status with a message that leaves the handle as it was, and NULL/short buffers refused.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::ffi::CString;
 use std::ptr::{null, null_mut};
 

@@ -3,6 +3,8 @@
 //! as the loop that never stopped; truncated, corrupted and foreign blobs are errors that leave
 //! the object as it was. The same for the IPF beamline's MPC + estimator loop.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use common::Rng;
@@ -286,7 +288,10 @@ fn ipf(linearise: bool) -> Box<dyn Plant> {
 /// The beamline loop (MPC on the incoming beam estimated by LM, true beam off nominal), run
 /// 2K steps uninterrupted and K + K steps with a save and restore in between; returns the two
 /// traces of (u, θ̂, plan) after the restore point.
-fn beamline_traces(linearise: bool) -> (Vec<[Vec<f64>; 3]>, Vec<[Vec<f64>; 3]>) {
+/// (u, θ̂, plan) of each step.
+type Traces = Vec<[Vec<f64>; 3]>;
+
+fn beamline_traces(linearise: bool) -> (Traces, Traces) {
     const K: usize = 3;
     let make = || {
         let plant = ipf(linearise);
