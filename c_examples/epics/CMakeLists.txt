@@ -33,6 +33,12 @@ add_test(NAME epics_loop
          COMMAND "${driver}" --mode loop --port 15064 ${common} --
                  --variant diffmpc --check --check-beam ${beam} --target-tol-mm 0.5 --theta-tol 0.05 --theta-sigmas 4
                  --csv "${CMAKE_CURRENT_BINARY_DIR}/epics_loop_diffmpc.csv")
+# A screen retracted during one reading (issue 17): the controller sees its IN flag at 0, pushes
+# that record with the screen's two sizes masked, and the loop still meets the same checks.
+add_test(NAME epics_screen_retracted
+         COMMAND "${driver}" --mode loop --port 15104 --retract B@5
+                 --expect "screen B retracted, its 2 sizes masked" ${common} --
+                 --variant diffmpc --check --check-beam ${beam} --target-tol-mm 0.5 --theta-tol 0.05 --theta-sigmas 4)
 # No IOC on the port: a clear message and exit code 3 within seconds.
 add_test(NAME epics_no_ioc COMMAND "${driver}" --mode no-ioc --port 15074 ${common} -- --variant diffmpc)
 # The IOC SIGKILLed after its 4th reading: a clear message and exit code 4.
@@ -43,4 +49,5 @@ add_test(NAME epics_ioc_killed
 add_test(NAME epics_ioc_frozen
          COMMAND "${driver}" --mode freeze-mid-run --port 15094 --kill-after-reading 4 ${common} --
                  --variant diffmpc --reading-timeout 2)
-set_tests_properties(epics_loop epics_no_ioc epics_ioc_killed epics_ioc_frozen PROPERTIES TIMEOUT 360)
+set_tests_properties(epics_loop epics_screen_retracted epics_no_ioc epics_ioc_killed epics_ioc_frozen
+                     PROPERTIES TIMEOUT 360)

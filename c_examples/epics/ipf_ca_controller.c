@@ -5,8 +5,9 @@
  * would, while the machine's true beam is off nominal.
  *
  * Each step t: put the 7 setpoints u_t ({P}:Qj:SP), wait for {P}:COUNTER to tick with readbacks
- * equal to u_t, read the 8 sizes y_t, push (u_t, y_t) into the estimator, re-estimate theta and
- * solve the MPC from u_t for u_{t+1}.
+ * equal to u_t, read the 8 sizes y_t and the 4 screens' IN flags ({P}:SCR_?:IN), push (u_t, y_t)
+ * into the estimator with a retracted screen's 2 sizes masked, re-estimate theta and solve the
+ * MPC from u_t for u_{t+1}.
  *
  * Every wait has a deadline; the controller never hangs on a dead IOC. Exit codes:
  *   0 loop done (and --check held)      1 --check failed, or a library call failed
@@ -38,7 +39,8 @@
 #define NY 8
 #define NTHETA 4
 #define HORIZON 5
-#define NPV (NU + NU + NY + 1) /* setpoints, readbacks, sizes, counter */
+#define NSCREEN 4
+#define NPV (NU + NU + NY + NSCREEN + 1) /* setpoints, readbacks, sizes, screen flags, counter */
 
 enum { EXIT_CHECK = 1, EXIT_USAGE = 2, EXIT_NO_IOC = 3, EXIT_IOC_LOST = 4, EXIT_NO_READING = 5 };
 
@@ -100,7 +102,8 @@ static Link link_state;
 static chid *setpoint_pv(int j) { return &link_state.pv[j]; }
 static chid *readback_pv(int j) { return &link_state.pv[NU + j]; }
 static chid *size_pv(int i) { return &link_state.pv[2 * NU + i]; }
-static chid *counter_pv(void) { return &link_state.pv[2 * NU + NY]; }
+static chid *screen_pv(int s) { return &link_state.pv[2 * NU + NY + s]; }
+static chid *counter_pv(void) { return &link_state.pv[2 * NU + NY + NSCREEN]; }
 
 /* Called with the lock held. */
 static void mark_lost(chid channel) {
@@ -219,7 +222,8 @@ static void connect_all(const char *prefix, double timeout_s) {
     snprintf(names[NU + j], sizeof names[0], "%s:Q%d:RB", prefix, j + 1);
   }
   for (int i = 0; i < NY; i++) snprintf(names[2 * NU + i], sizeof names[0], "%s:%s", prefix, SCREENS[i]);
-  snprintf(names[2 * NU + NY], sizeof names[0], "%s:COUNTER", prefix);
+  for (int s = 0; s < NSCREEN; s++) snprintf(names[2 * NU + NY + s], sizeof names[0], "%s:SCR_%c:IN", prefix, 'A' + s);
+  snprintf(names[2 * NU + NY + NSCREEN], sizeof names[0], "%s:COUNTER", prefix);
   for (int k = 0; k < NPV; k++)
     ca_check(ca_create_channel(names[k], on_connection, NULL, CA_PRIORITY_DEFAULT, &link_state.pv[k]),
              "create channel", names[k]);
@@ -237,18 +241,18 @@ static void connect_all(const char *prefix, double timeout_s) {
     exit(EXIT_NO_IOC);
   }
   ca_check(ca_create_subscription(DBR_LONG, 1, *counter_pv(), DBE_VALUE, on_counter, NULL, NULL),
-           "subscribe", names[2 * NU + NY]);
+           "subscribe", names[2 * NU + NY + NSCREEN]);
   ca_flush_io();
   /* The first update carries the current count: the first step must wait for a later one. */
   if (!wait_for(counter_seen, 0, now_s() + timeout_s)) {
-    fprintf(stderr, "ipf_ca_controller: %s sent no value within %.1f s (exit %d)\n", names[2 * NU + NY],
+    fprintf(stderr, "ipf_ca_controller: %s sent no value within %.1f s (exit %d)\n", names[2 * NU + NY + NSCREEN],
             timeout_s, EXIT_NO_READING);
     exit(EXIT_NO_READING);
   }
 }
 
-/* Reads the latest readbacks and sizes (one batch of gets). */
-static void read_machine(double rb[NU], double y[NY], double deadline) {
+/* Reads the latest readbacks, sizes and screen flags (one batch of gets). */
+static void read_machine(double rb[NU], double y[NY], double in[NSCREEN], double deadline) {
   epicsMutexMustLock(link_state.lock);
   link_state.gets_done = link_state.get_failures = 0;
   epicsMutexUnlock(link_state.lock);
@@ -256,8 +260,10 @@ static void read_machine(double rb[NU], double y[NY], double deadline) {
     ca_check(ca_array_get_callback(DBR_DOUBLE, 1, *readback_pv(j), on_get, &rb[j]), "get", ca_name(*readback_pv(j)));
   for (int i = 0; i < NY; i++)
     ca_check(ca_array_get_callback(DBR_DOUBLE, 1, *size_pv(i), on_get, &y[i]), "get", ca_name(*size_pv(i)));
+  for (int s = 0; s < NSCREEN; s++)
+    ca_check(ca_array_get_callback(DBR_DOUBLE, 1, *screen_pv(s), on_get, &in[s]), "get", ca_name(*screen_pv(s)));
   ca_flush_io();
-  if (!wait_for(gets_finished, NU + NY, deadline)) {
+  if (!wait_for(gets_finished, NU + NY + NSCREEN, deadline)) {
     fprintf(stderr, "ipf_ca_controller: the IOC stopped answering: no reply to the reads in time (exit %d)\n", EXIT_NO_READING);
     exit(EXIT_NO_READING);
   }
@@ -268,8 +274,10 @@ static void read_machine(double rb[NU], double y[NY], double deadline) {
   }
 }
 
-/* One machine step: apply u, then return the first reading taken with exactly u applied. */
-static void apply_and_measure(const double u[NU], double y[NY], double timeout_s) {
+/* One machine step: apply u, then return the first reading taken with exactly u applied, and
+ * which of its sizes are real readings (valid[i] = 0: the screen was retracted, its PV holds an
+ * old value). */
+static void apply_and_measure(const double u[NU], double y[NY], uint8_t valid[NY], double timeout_s) {
   double deadline = now_s() + timeout_s, value[NU];
   epicsMutexMustLock(link_state.lock);
   long before = link_state.counter;
@@ -302,8 +310,9 @@ static void apply_and_measure(const double u[NU], double y[NY], double timeout_s
     epicsMutexMustLock(link_state.lock);
     before = link_state.counter;
     epicsMutexUnlock(link_state.lock);
-    double rb[NU];
-    read_machine(rb, y, deadline);
+    double rb[NU], in[NSCREEN];
+    read_machine(rb, y, in, deadline);
+    for (int i = 0; i < NY; i++) valid[i] = in[i / 2] != 0.0;
     /* A reading of other setpoints (another client wrote meanwhile, or an IOC that reads before
      * all 7 puts landed) does not count: wait for the next. DBR_DOUBLE carries the setpoint
      * exactly, so equality is the test. */
@@ -398,9 +407,11 @@ static void run_loop(const Options *o, Run *run) {
   memcpy(theta_hat, theta_nominal, sizeof theta_hat);
   for (int t = 0; t < o->steps; t++) {
     double start = now_s();
-    apply_and_measure(u, y, o->reading_timeout_s);
+    uint8_t valid[NY];
+    apply_and_measure(u, y, valid, o->reading_timeout_s);
     double measured = now_s();
-    CHECK(dmpc_estimator_push(estimator, NULL, 0, u, NU, y, NY));
+    /* A retracted screen's sizes are masked: the estimator fits the readings that exist. */
+    CHECK(dmpc_estimator_push_masked(estimator, NULL, 0, u, NU, y, NY, valid, NY));
     DmpcSolveInfo est_info = {.struct_size = sizeof est_info};
     CHECK(dmpc_estimate_theta(estimator, theta_hat, NTHETA, &est_info));
     DmpcSolveInfo mpc_info = {.struct_size = sizeof mpc_info};
@@ -410,7 +421,9 @@ static void run_loop(const Options *o, Run *run) {
     run->ms_library[t] = 1e3 * (now_s() - measured);
 
     memcpy(run->u[t], u, sizeof u);
-    for (int i = 0; i < NY; i++) run->y_mm[t][i] = 1e3 * y[i];
+    for (int i = 0; i < NY; i++) run->y_mm[t][i] = valid[i] ? 1e3 * y[i] : NAN;
+    for (int s = 0; s < NSCREEN; s++)
+      if (!valid[2 * s]) printf("step %d: screen %c retracted, its 2 sizes masked in the estimator\n", t, 'A' + s);
     memcpy(run->theta[t], theta_hat, sizeof theta_hat);
     double err = 0;
     for (int i = 0; i < NTHETA; i++) err = fmax(err, fabs(theta_hat[i] / theta_true[i] - 1));
@@ -430,7 +443,7 @@ static int first_feasible_step(const Run *r, int steps) {
   for (int t = 0; t < steps; t++) {
     int ok = 1;
     for (int s = t; s < steps && ok; s++)
-      for (int i = 0; i < NY; i++) ok &= r->y_mm[s][i] < LIMIT_MM;
+      for (int i = 0; i < NY; i++) ok &= !(r->y_mm[s][i] >= LIMIT_MM); /* NaN: not measured */
     if (ok) return t;
   }
   return -1;
@@ -442,7 +455,12 @@ static void print_table(const Options *o, const Run *r) {
   printf("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|\n");
   for (int t = 0; t < o->steps; t++) {
     printf("| %d |", t);
-    for (int i = 0; i < NY; i++) printf(" %.2f |", r->y_mm[t][i]);
+    for (int i = 0; i < NY; i++) {
+      if (isnan(r->y_mm[t][i]))
+        printf(" (out) |"); /* a retracted screen */
+      else
+        printf(" %.2f |", r->y_mm[t][i]);
+    }
     printf(" ");
     for (int j = 0; j < NU; j++) printf("%s%.3f", j ? " " : "", r->u[t][j]);
     if (o->have_beam)

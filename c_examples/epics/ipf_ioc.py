@@ -10,7 +10,12 @@ PVs (prefix ``--prefix``, default ``IPF``), all SI:
   {P}:Q1:SP .. {P}:Q7:SP    quadrupole k1 setpoints [1/m^2], DRVL/DRVH = the drive limits
   {P}:Q1:RB .. {P}:Q7:RB    the k1 actually applied for the latest reading [1/m^2]
   {P}:SX_A, SY_A, .. SY_D   the 8 screen beam sizes of the latest reading [m]
+  {P}:SCR_A:IN .. SCR_D:IN  1 while screen a..d is in the beam, 0 while it is retracted (its two
+                           sizes then keep their old values: there is no new reading of them)
   {P}:COUNTER              ticks once per new reading, after all readbacks and sizes are posted
+
+``--retract B@5`` retracts screen B during reading 5 (the counter's value) and puts it back for
+the next; repeatable.
 
 A reading is taken ``--settle-ms`` after a write completes a set of all 7 setpoints (magnets
 settle; a burst of 7 puts gives one reading), ``--idle-ms`` after a lone write, and once at start. Stop it with SIGTERM/SIGINT; it also dies with its parent
@@ -38,6 +43,7 @@ import diffmpc  # noqa: E402  (needs DIFFMPC_LIB or a built target/)
 from softioc import asyncio_dispatcher, builder, softioc  # noqa: E402
 
 SCREENS = ["SX_A", "SY_A", "SX_B", "SY_B", "SX_C", "SY_C", "SX_D", "SY_D"]
+SCREEN_NAMES = "ABCD"
 NU = 7
 
 
@@ -55,7 +61,17 @@ def parse_args(argv=None):
                         help="delay of a reading after a write that leaves some setpoints unwritten")
     parser.add_argument("--drive-limit", type=float, default=4.0, help="|k1| drive limit [1/m^2]")
     parser.add_argument("--max-lifetime-s", type=float, default=600.0)
-    return parser.parse_args(argv)
+    parser.add_argument("--retract", action="append", default=[], metavar="SCREEN@READING",
+                        help="retract screen A-D during one reading (counter value): its IN flag "
+                             "reads 0 and its sizes are not updated")
+    args = parser.parse_args(argv)
+    args.retracted = {}
+    for spec in args.retract:
+        screen, _, reading = spec.partition("@")
+        if screen not in SCREEN_NAMES or not reading.isdigit():
+            raise SystemExit(f"--retract: expected SCREEN@READING with SCREEN in A-D, got {spec!r}")
+        args.retracted.setdefault(int(reading), set()).add(screen)
+    return args
 
 
 def die_with_parent():
@@ -115,8 +131,10 @@ def build_records(args, machine, schedule_reading):
     readbacks = [builder.aIn(f"Q{j + 1}:RB", initial_value=nominal[j], EGU="1/m^2", PREC=6)
                  for j in range(NU)]
     sizes = [builder.aIn(name, EGU="m", PREC=7) for name in SCREENS]
+    screens_in = [builder.boolIn(f"SCR_{s}:IN", ZNAM="OUT", ONAM="IN", initial_value=1)
+                  for s in SCREEN_NAMES]
     counter = builder.longIn("COUNTER", initial_value=0)
-    return setpoints, readbacks, sizes, counter
+    return setpoints, readbacks, sizes, screens_in, counter
 
 
 def main(argv=None):
@@ -133,13 +151,18 @@ def main(argv=None):
         state["pending"] = None
         state["written"].clear()
         y = machine.measure()
+        out = args.retracted.get(state["count"] + 1, set())
         for record, value in zip(readbacks, machine.applied):
             record.set(float(value))
-        for record, value in zip(sizes, y):
-            record.set(float(value))
+        for record, name in zip(screens_in, SCREEN_NAMES):
+            record.set(0 if name in out else 1)
+        for record, name, value in zip(sizes, SCREENS, y):
+            if name[-1] not in out:  # a retracted screen gives no new reading
+                record.set(float(value))
         state["count"] += 1
         counter.set(state["count"])  # last: a client that sees the tick sees the whole reading
-        print(f"reading {state['count']}", flush=True)
+        retracted = f" (screen {', '.join(sorted(out))} retracted)" if out else ""
+        print(f"reading {state['count']}{retracted}", flush=True)
 
     def schedule_reading(j):
         # Runs on the dispatcher's event loop; restarts the timer on every write. A reading comes
@@ -154,7 +177,8 @@ def main(argv=None):
         delay_ms = args.settle_ms if len(state["written"]) == NU else args.idle_ms
         state["pending"] = loop.call_later(delay_ms * 1e-3, take_reading)
 
-    setpoints, readbacks, sizes, counter = build_records(args, machine, schedule_reading)
+    setpoints, readbacks, sizes, screens_in, counter = build_records(args, machine,
+                                                                     schedule_reading)
     builder.LoadDatabase()
     softioc.iocInit(dispatcher, enable_pva=False)  # CA only: no PVA port to collide with
     dispatcher.loop.call_soon_threadsafe(take_reading)

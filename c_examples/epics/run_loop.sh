@@ -5,8 +5,11 @@
 # parent (PR_SET_PDEATHSIG) and after --max-lifetime-s.
 #
 # usage: run_loop.sh --mode loop|no-ioc|kill-mid-run|freeze-mid-run --controller PATH --python PATH --lib PATH
-#                    [--port N] [--seed N] [--kill-after-reading N] [--log DIR] [-- CONTROLLER ARGS...]
-#   loop          the closed loop; exits with the controller's status
+#                    [--port N] [--seed N] [--kill-after-reading N] [--log DIR]
+#                    [--retract SCREEN@READING] [--expect PATTERN] [-- CONTROLLER ARGS...]
+#   loop          the closed loop; exits with the controller's status (and fails unless the
+#                 controller's output matches every --expect PATTERN)
+#   --retract     passed to the IOC: screen A-D retracted during that reading (repeatable)
 #   no-ioc        no IOC at all: the controller must fail with exit 3 and say so, quickly
 #   kill-mid-run  SIGKILL the IOC after reading N (default 4): the controller must exit 4 and say so
 #   freeze-mid-run  SIGSTOP the IOC after reading N: its sockets stay open but nothing answers, so
@@ -15,6 +18,7 @@ set -u
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 mode="" controller="" python="" lib="" port=15064 seed=17 kill_after=4 log_dir=""
+ioc_args=() expects=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --mode) mode="$2"; shift 2 ;;
@@ -25,6 +29,8 @@ while [ $# -gt 0 ]; do
     --seed) seed="$2"; shift 2 ;;  # the IOC's measurement noise
     --kill-after-reading) kill_after="$2"; shift 2 ;;
     --log) log_dir="$2"; shift 2 ;;
+    --retract) ioc_args+=(--retract "$2"); shift 2 ;;
+    --expect) expects+=("$2"); shift 2 ;;
     --) shift; break ;;
     *) echo "run_loop.sh: unknown argument $1" >&2; exit 2 ;;
   esac
@@ -62,7 +68,7 @@ start_ioc() {
   [ -x "$python" ] || { echo "run_loop.sh: --python $python is not executable" >&2; exit 2; }
   # The server's settings go to the IOC only (libca would read the beacon list as addresses).
   EPICS_CAS_INTF_ADDR_LIST=127.0.0.1 EPICS_CAS_BEACON_ADDR_LIST=127.0.0.1 EPICS_CAS_AUTO_BEACON_ADDR_LIST=NO \
-    "$python" "$here/ipf_ioc.py" --seed "$seed" --max-lifetime-s 300 >"$ioc_log" 2>&1 &
+    "$python" "$here/ipf_ioc.py" --seed "$seed" --max-lifetime-s 300 ${ioc_args[@]+"${ioc_args[@]}"} >"$ioc_log" 2>&1 &
   ioc_pid=$!
   for _ in $(seq 300); do  # up to 30 s: the first import of softioc can be slow on a busy machine
     grep -q '^READY' "$ioc_log" && { sed 's/^/ioc: /' "$ioc_log"; return 0; }
@@ -97,6 +103,9 @@ case "$mode" in
     status=$?
     [ "$status" -ne 0 ] && sed 's/^/ioc: /' "$ioc_log" | tail -20 >&2
     stop_ioc
+    for pattern in ${expects[@]+"${expects[@]}"}; do
+      grep -q "$pattern" "$work/out" || { echo "run_loop.sh: no output matching '$pattern'" >&2; exit 1; }
+    done
     exit "$status"
     ;;
   no-ioc)
