@@ -1084,7 +1084,8 @@ enum DmpcStatus dmpc_mpc_save(const struct DmpcMpc *m, uint8_t *buf, size_t capa
  * bit as the saved controller's would have. A truncated, corrupted (checksum), other-version
  * or foreign blob (another object kind, plant, options or objective) is
  * `DMPC_ERROR_INVALID_ARGUMENT` with a message saying which, and leaves the controller as it
- * was.
+ * was. After a restore `dmpc_mpc_plan` reports the restored plan when the saved controller had
+ * one (from a solve or `dmpc_mpc_set_plan`).
  *
  * # Safety
  * `m` NULL or a live controller used by no other call; `buf` NULL or `len` readable bytes.

@@ -716,7 +716,8 @@ pub unsafe extern "C" fn dmpc_mpc_save(
 /// bit as the saved controller's would have. A truncated, corrupted (checksum), other-version
 /// or foreign blob (another object kind, plant, options or objective) is
 /// `DMPC_ERROR_INVALID_ARGUMENT` with a message saying which, and leaves the controller as it
-/// was.
+/// was. After a restore `dmpc_mpc_plan` reports the restored plan when the saved controller had
+/// one (from a solve or `dmpc_mpc_set_plan`).
 ///
 /// # Safety
 /// `m` NULL or a live controller used by no other call; `buf` NULL or `len` readable bytes.
