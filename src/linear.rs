@@ -363,6 +363,50 @@ impl Plant for LinearPlant {
         Ok(())
     }
 
+    /// The JVP is A ẋ + B u̇ + Σ_j θ̇_j E_j(x, u) with E_j the unit entry θ_j names (times x or
+    /// u), so ⟨c, JVP⟩ depends on x and u through the θ̇_j E_j terms and on θ through the
+    /// entries of A, B, C, D multiplying ẋ and u̇.
+    fn step_jvp_vjp(
+        &mut self,
+        _x: &[f64],
+        _u: &[f64],
+        _theta: &[f64],
+        x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        x_next_dot_bar: &[f64],
+        y_dot_bar: &[f64],
+        x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        x_bar.fill(0.0);
+        u_bar.fill(0.0);
+        for ((bar, e), td) in theta_bar.iter_mut().zip(&self.parameters).zip(theta_dot) {
+            let (r, c) = (e.row, e.col);
+            *bar = match e.block {
+                Block::A => {
+                    x_bar[c] += x_next_dot_bar[r] * td;
+                    x_next_dot_bar[r] * x_dot[c]
+                }
+                Block::B => {
+                    u_bar[c] += x_next_dot_bar[r] * td;
+                    x_next_dot_bar[r] * u_dot[c]
+                }
+                Block::C => {
+                    x_bar[c] += y_dot_bar[r] * td;
+                    y_dot_bar[r] * x_dot[c]
+                }
+                Block::D => {
+                    u_bar[c] += y_dot_bar[r] * td;
+                    y_dot_bar[r] * u_dot[c]
+                }
+                Block::W => 0.0,
+            };
+        }
+        Ok(())
+    }
+
     fn clone_box(&self) -> Box<dyn Plant> {
         Box::new(self.clone())
     }

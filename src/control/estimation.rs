@@ -17,6 +17,7 @@ use std::time::Instant;
 
 use nalgebra::DMatrix;
 
+use crate::control::identifiability::{diagnose, Diagnostics};
 use crate::control::SolveInfo;
 use crate::core::plant::{Dims, Plant};
 use crate::error::{check_vector, Error, Result};
@@ -633,6 +634,60 @@ impl Estimator {
         })();
         self.prior = saved;
         result
+    }
+}
+
+impl Estimator {
+    /// The data rows' Jacobian J_θ and sum of squared residuals at θ, the prior left out (its
+    /// rows are information from outside the window).
+    fn data_jacobian(&mut self, what: &str, theta: &[f64]) -> Result<(DMatrix<f64>, f64)> {
+        check_vector(&format!("{what}: theta"), theta, self.dims.ntheta)?;
+        if self.records.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "{what}: the window is empty (push records first)"
+            )));
+        }
+        let saved = self.prior.take();
+        let result = (|| {
+            let r = self.residuals(theta)?;
+            Ok((self.jacobian(theta)?, sum_of_squares(&r)))
+        })();
+        self.prior = saved;
+        result
+    }
+
+    /// The Gauss–Newton information matrix F_θ = J_θᵀ J_θ of the window at θ (ntheta × ntheta),
+    /// J_θ the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. θ itself (not φ), the prior
+    /// rows left out. Costs one Jacobian (one JVP per parameter or one VJP per output, per record).
+    pub fn information(&mut self, theta: &[f64]) -> Result<DMatrix<f64>> {
+        let (jac, _) = self.data_jacobian("estimator information", theta)?;
+        Ok(jac.transpose() * jac)
+    }
+
+    /// Identifiability of θ at `theta` from the window: F_θ, its eigenvalues, condition number,
+    /// standard errors (as [`Estimator::standard_errors`]), correlations, and F in the search
+    /// variable φ ([`crate::control::identifiability`]). Needs more residuals than parameters.
+    /// A singular F is not an error: it is what the diagnostics are for.
+    pub fn diagnostics(&mut self, theta: &[f64]) -> Result<Diagnostics> {
+        let (jac, ssr) = self.data_jacobian("estimator diagnostics", theta)?;
+        let (m, p) = jac.shape();
+        if m <= p {
+            return Err(Error::InvalidArgument(format!(
+                "estimator diagnostics need more residuals ({m}) than parameters ({p})"
+            )));
+        }
+        let mut dtheta_dphi = Vec::with_capacity(p);
+        for (i, r) in self.reparameterization.iter().enumerate() {
+            if *r == Reparameterization::Log && theta[i] <= 0.0 {
+                return Err(Error::InvalidArgument(format!(
+                    "estimator diagnostics: theta[{i}] = {} must be > 0 under a log \
+                     parameterisation",
+                    theta[i]
+                )));
+            }
+            dtheta_dphi.push(r.derivative(r.to_phi(theta[i])));
+        }
+        Ok(diagnose(&jac, ssr, &dtheta_dphi))
     }
 }
 

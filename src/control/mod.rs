@@ -7,6 +7,8 @@ use crate::optim::problem::Termination;
 
 pub mod closed_loop;
 pub mod estimation;
+pub mod excitation;
+pub mod identifiability;
 pub mod mhe;
 pub mod mpc;
 pub mod objective;

@@ -18,7 +18,10 @@
 
 use std::time::Instant;
 
-use crate::control::objective::Objective;
+use crate::control::excitation::{
+    evaluate_excitation, ExcitationInput, ExcitationSpec, SecondOrder,
+};
+use crate::control::objective::{Evaluation, Objective};
 use crate::control::SolveInfo;
 use crate::core::alloc::{checked_size, try_zeros};
 use crate::core::checkpoint::MemoryBudget;
@@ -219,6 +222,8 @@ pub struct Mpc {
     u_bar: Vec<f64>,
     /// Hard-constraint values g at the last evaluated plan.
     constraint_values: Vec<f64>,
+    /// How the excitation term gets its second-order part from this plant (None: not yet asked).
+    excitation_second_order: Option<SecondOrder>,
 }
 
 /// The fixed data of one solve: where the plan starts from.
@@ -254,6 +259,7 @@ impl Mpc {
             y_bar: try_zeros("mpc: outputs (horizon × ny)", outputs_len)?,
             u_bar: try_zeros("mpc: plan (horizon × nu)", plan_len)?,
             constraint_values: Vec::new(),
+            excitation_second_order: None,
             plant,
             dims,
             options,
@@ -362,6 +368,8 @@ impl Mpc {
             &mut self.y_bar,
             &mut self.u_bar,
         )?;
+        let mut evaluation = evaluation;
+        let excitation_u_bar = self.add_excitation(p, v, &mut evaluation, gradient.is_some())?;
         self.constraint_values = evaluation.constraint_values;
         if let Some(gradient) = gradient {
             if evaluation.loss.is_finite() && all_finite(&self.y_bar) {
@@ -378,11 +386,91 @@ impl Mpc {
                 for ((gi, a), b) in gradient.iter_mut().zip(&g.u_bar).zip(&self.u_bar) {
                     *gi = a + b;
                 }
+                if let Some(e) = excitation_u_bar {
+                    for (gi, b) in gradient.iter_mut().zip(&e) {
+                        *gi += b;
+                    }
+                }
             } else {
                 gradient.fill(f64::NAN);
             }
         }
         Ok(evaluation.loss)
+    }
+
+    /// Adds the objective's excitation terms (which need the plant and θ̂) to `evaluation`;
+    /// returns their plan gradient when asked for. Terms of weight 0 cost nothing.
+    fn add_excitation(
+        &mut self,
+        p: &Origin,
+        v: &[f64],
+        evaluation: &mut Evaluation,
+        gradient: bool,
+    ) -> Result<Option<Vec<f64>>> {
+        let terms = self.objective.excitation_terms();
+        let mut u_bar: Option<Vec<f64>> = None;
+        for (j, weight, spec) in terms.iter().filter(|t| t.1 > 0.0) {
+            let e = self.excitation(p, v, spec, *weight, gradient)?;
+            evaluation.terms[*j] = e.loss;
+            evaluation.loss += e.loss;
+            if gradient {
+                let acc = u_bar.get_or_insert_with(|| vec![0.0; v.len()]);
+                for (a, b) in acc.iter_mut().zip(&e.u_bar) {
+                    *a += b;
+                }
+            }
+        }
+        Ok(u_bar)
+    }
+
+    fn excitation(
+        &mut self,
+        p: &Origin,
+        v: &[f64],
+        spec: &ExcitationSpec,
+        weight: f64,
+        gradient: bool,
+    ) -> Result<crate::control::excitation::ExcitationEvaluation> {
+        let output_scale = self.objective.output_scale().to_vec();
+        let input = ExcitationInput {
+            x0: p.x_hat,
+            plan: v,
+            theta: p.theta_hat,
+            output_scale: &output_scale,
+            weight,
+        };
+        evaluate_excitation(
+            self.plant.as_mut(),
+            spec,
+            &input,
+            gradient,
+            &mut self.excitation_second_order,
+        )
+    }
+
+    /// The information ε I + Σ_k J_kᵀ R J_k of plan `v` (N × nu) from (x̂, θ̂) as the first
+    /// excitation term of the objective sees it (None when the objective has none): what the
+    /// plan would teach the estimator about θ.
+    pub fn plan_information(
+        &mut self,
+        x_hat: &[f64],
+        theta_hat: &[f64],
+        v: &[f64],
+    ) -> Result<Option<nalgebra::DMatrix<f64>>> {
+        check_vector("plan information: x_hat", x_hat, self.dims.nx)?;
+        check_vector("plan information: theta_hat", theta_hat, self.dims.ntheta)?;
+        check_vector("plan information: plan", v, self.plan.len())?;
+        let Some((_, _, spec)) = self.objective.excitation_terms().into_iter().next() else {
+            return Ok(None);
+        };
+        let origin = Origin {
+            x_hat,
+            theta_hat,
+            u_prev: &[],
+        };
+        Ok(Some(
+            self.excitation(&origin, v, &spec, 1.0, false)?.information,
+        ))
     }
 
     /// One receding-horizon solve at (x̂_t, θ̂_t) given the last applied input u_{t−1}.

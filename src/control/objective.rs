@@ -11,6 +11,9 @@
 //! - `soft_upper` / `soft_lower`: Σ_k ‖max(0, ±(ỹ_k[o] − b))‖²   (eq. 22)
 //! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
 //! - `custom`:   a callback returning its loss and gradients.
+//! - `excitation`: −w log det(ε I + Σ_k J_kᵀ R J_k) (or λ_min, trace), J_k = ∂ỹ_k/∂θ along the
+//!   plan. It needs the plant and θ̂, so the objective only parses it and the MPC evaluates it
+//!   ([`crate::control::excitation`]); here it contributes 0.
 //!
 //! Hard output constraints `hard_upper` / `hard_lower` (g = ±(ỹ_k[o] − b) ≤ 0 at every stage) are
 //! not part of J: the MPC enforces them by an augmented Lagrangian, for which the objective adds
@@ -18,6 +21,7 @@
 
 use serde_json::Value;
 
+use crate::control::excitation::{ExcitationSpec, ExcitationVariant};
 use crate::core::config::{f64_array, parse_json, ConfigObject};
 use crate::error::{Error, Result};
 
@@ -58,6 +62,8 @@ enum Term {
         maximize: bool,
     },
     Custom(Box<dyn CustomTerm>),
+    /// Evaluated by the MPC, which has the plant and θ̂.
+    Excitation(ExcitationSpec),
 }
 
 /// A hard output constraint sign·(ỹ_k[o] − b) ≤ 0 for every stage k and listed output o.
@@ -319,13 +325,14 @@ impl Objective {
                     den: output_index(&mut obj, "den", ny)?,
                     maximize: obj.bool_or("maximize", true)?,
                 },
+                "excitation" => Term::Excitation(excitation_spec(&mut obj, ny)?),
                 other => {
                     return Err(obj.error(
                         "type",
                         format!(
                             "unknown term type \"{other}\" (known: track, terminal, smooth, \
-                             soft_upper, soft_lower, ratio, hard_upper, hard_lower; custom terms \
-                             are added by callback)"
+                             soft_upper, soft_lower, ratio, hard_upper, hard_lower, excitation; \
+                             custom terms are added by callback)"
                         ),
                     ))
                 }
@@ -365,6 +372,23 @@ impl Objective {
         self.multipliers.clear();
         self.multipliers.extend_from_slice(multipliers);
         self.penalty = penalty;
+    }
+
+    /// The objective's per-output scale s (ny values).
+    pub fn output_scale(&self) -> &[f64] {
+        &self.output_scale
+    }
+
+    /// The excitation terms: (position in [`Evaluation::terms`], weight, configuration).
+    pub fn excitation_terms(&self) -> Vec<(usize, f64, ExcitationSpec)> {
+        self.terms
+            .iter()
+            .enumerate()
+            .filter_map(|(j, (w, t))| match t {
+                Term::Excitation(spec) => Some((j, *w, spec.clone())),
+                _ => None,
+            })
+            .collect()
     }
 
     /// Adds a custom term with a weight.
@@ -565,6 +589,8 @@ impl Objective {
                         gs[k * ny + *den] -= w * sign * inv_n * a / (b * b);
                     }
                 }
+                // The MPC adds it (it needs the plant); see `excitation_terms`.
+                Term::Excitation(_) => {}
                 Term::Custom(custom) => {
                     self.custom_y_bar.clear();
                     self.custom_y_bar.resize(y.len(), 0.0);
@@ -621,6 +647,46 @@ impl Objective {
             constraint_values,
         })
     }
+}
+
+/// `"excitation"`: `variant` ("log_det" default, "min_eig", "trace"), `epsilon` (> 0, default
+/// 1e-6), `output_weights` (a number or ny values ≥ 0, default 1: R on the scaled outputs).
+fn excitation_spec(obj: &mut ConfigObject, ny: usize) -> Result<ExcitationSpec> {
+    let variant = match obj.str("variant")? {
+        None => ExcitationVariant::LogDet,
+        Some(name) => ExcitationVariant::from_name(name).map_err(|_| {
+            obj.error(
+                "variant",
+                format!("unknown variant \"{name}\" (known: log_det, min_eig, trace)"),
+            )
+        })?,
+    };
+    let epsilon = obj.f64_or("epsilon", 1e-6)?;
+    if !(epsilon.is_finite() && epsilon > 0.0) {
+        return Err(obj.error("epsilon", format!("must be finite and > 0, got {epsilon}")));
+    }
+    let output_weights = if obj.has("output_weights") {
+        per_output(obj, "output_weights", ny)?
+    } else {
+        vec![1.0; ny]
+    };
+    if let Some(o) = output_weights
+        .iter()
+        .position(|w| !(w.is_finite() && *w >= 0.0))
+    {
+        return Err(obj.error(
+            "output_weights",
+            format!(
+                "output {o}: must be finite and ≥ 0, got {}",
+                output_weights[o]
+            ),
+        ));
+    }
+    Ok(ExcitationSpec {
+        variant,
+        epsilon,
+        output_weights,
+    })
 }
 
 /// Plant-unit values for the listed outputs, in the scaled units the terms compare against.

@@ -93,6 +93,33 @@ pub trait Plant: Send {
         )))
     }
 
+    /// Second-order rule, the reverse mode of [`Plant::step_jvp`] with respect to the primal
+    /// point: along the tangent t = (ẋ, u̇, θ̇) and with cotangents c = (ẋ̄', ẏ̄) on the JVP's
+    /// outputs, writes ∇_(x,u,θ) ⟨c, ∂step(x, u, θ)·t⟩ = (∂²step[t])ᵀ c into `x_bar`, `u_bar`,
+    /// `theta_bar`. (The cotangents of the tangents themselves are `step_vjp` of c, the JVP
+    /// being linear in t.) Optional; the MPC's excitation term uses it, and falls back to
+    /// central differences of `step_vjp` along t where a plant has none.
+    #[allow(clippy::too_many_arguments)]
+    fn step_jvp_vjp(
+        &mut self,
+        _x: &[f64],
+        _u: &[f64],
+        _theta: &[f64],
+        _x_dot: &[f64],
+        _u_dot: &[f64],
+        _theta_dot: &[f64],
+        _x_next_dot_bar: &[f64],
+        _y_dot_bar: &[f64],
+        _x_bar: &mut [f64],
+        _u_bar: &mut [f64],
+        _theta_bar: &mut [f64],
+    ) -> Result<()> {
+        Err(Error::Unsupported(format!(
+            "the {} plant has no second-order rule (step_jvp_vjp)",
+            self.kind()
+        )))
+    }
+
     /// An independent copy (own scratch buffers), so an MPC and an estimator each own theirs.
     fn clone_box(&self) -> Box<dyn Plant>;
 
