@@ -1,0 +1,445 @@
+//! Identifiability diagnostics of the estimator and the MPC's excitation term (issue 12):
+//! the information matrix against its closed form, singular information reported as such, the
+//! excitation term's plan gradient against central differences, the linear plant's second-order
+//! rule, and a closed loop whose plain MPC leaves θ unidentified while the excitation term
+//! identifies it.
+
+mod common;
+
+use common::{dot, random_linear, rel_err, Rng};
+use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions};
+use diffmpc::control::estimation::{
+    Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
+};
+use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
+use diffmpc::control::objective::Objective;
+use diffmpc::core::plant::{Dims, Plant};
+use diffmpc::linear::LinearPlant;
+use diffmpc::{Error, Result};
+
+/// y = C x + D u with θ = (C.0.1, D.1.0, C.1.0): the residual Jacobian of a record (x, u) is
+/// known in closed form, √w_o s times (x_1 on row 0 | u_0 on row 1 | x_0 on row 1).
+fn static_like_plant() -> LinearPlant {
+    LinearPlant::new(
+        vec![0.3, 0.1, -0.2, 0.4],
+        vec![1.0, 0.0, 0.5, 1.0],
+        vec![1.0, 0.7, -0.4, 0.2],
+        vec![0.0, 0.0, 0.9, 0.0],
+        2,
+        2,
+        2,
+        &["C.0.1", "D.1.0", "C.1.0"],
+    )
+    .unwrap()
+}
+
+#[test]
+fn information_equals_the_analytic_weighted_jacobian_product() {
+    let mut rng = Rng(12);
+    let plant = static_like_plant();
+    let theta = [0.7, 0.9, -0.4];
+    let (weights, s) = ([2.0, 0.5], 3.0);
+    let mut est = Estimator::new(
+        Box::new(plant.clone()),
+        EstimatorOptions {
+            output_scale: s,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    est.set_output_weights(&weights).unwrap();
+    // A prior must not enter the information (it is not data).
+    est.set_prior(&[0.0; 3], 5.0).unwrap();
+    let mut expected = nalgebra::DMatrix::<f64>::zeros(3, 3);
+    for _ in 0..7 {
+        let (x, u, y) = (
+            rng.vector(2, -1.0, 1.0),
+            rng.vector(2, -1.0, 1.0),
+            rng.vector(2, -1.0, 1.0),
+        );
+        est.push(&x, &u, &y).unwrap();
+        let (r0, r1) = (weights[0].sqrt() * s, weights[1].sqrt() * s);
+        let j = nalgebra::DMatrix::from_row_slice(
+            2,
+            3,
+            &[r0 * x[1], 0.0, 0.0, 0.0, r1 * u[0], r1 * x[0]],
+        );
+        expected += j.transpose() * j;
+    }
+    let info = est.information(&theta).unwrap();
+    let scale = expected.amax();
+    for i in 0..3 {
+        for j in 0..3 {
+            // Sums of a few dozen products of O(1) numbers: rounding ≈ 1e-15 of the largest.
+            assert!(
+                (info[(i, j)] - expected[(i, j)]).abs() <= 1e-12 * scale,
+                "F[{i}][{j}] = {} vs analytic {}",
+                info[(i, j)],
+                expected[(i, j)]
+            );
+        }
+    }
+    let d = est.diagnostics(&theta).unwrap();
+    assert_eq!(d.information, info);
+    assert_eq!(d.rank, 3);
+    assert!(d.condition_number.is_finite() && d.condition_number >= 1.0);
+    assert!((d.reciprocal_condition * d.condition_number - 1.0).abs() < 1e-12);
+    // The standard errors are the existing ones (the same σ² (JᵀJ)⁻¹).
+    let se = est.standard_errors(&theta).unwrap();
+    for (a, b) in d.standard_errors.iter().zip(&se) {
+        assert!(rel_err(*a, *b, 0.0) < 1e-9, "{a} vs {b}");
+    }
+    for i in 0..3 {
+        assert!((d.correlation[(i, i)] - 1.0).abs() < 1e-12);
+        for j in 0..3 {
+            assert!(d.correlation[(i, j)].abs() <= 1.0 + 1e-12);
+            assert!((d.correlation[(i, j)] - d.correlation[(j, i)]).abs() < 1e-12);
+        }
+    }
+}
+
+#[test]
+fn information_in_phi_is_scaled_by_the_reparameterization() {
+    let mut rng = Rng(3);
+    let mut est =
+        Estimator::new(Box::new(static_like_plant()), EstimatorOptions::default()).unwrap();
+    est.set_reparameterization(&[
+        Reparameterization::Log,
+        Reparameterization::Scale(4.0),
+        Reparameterization::Identity,
+    ])
+    .unwrap();
+    for _ in 0..5 {
+        let v = rng.vector(6, -1.0, 1.0);
+        est.push(&v[..2], &v[2..4], &v[4..]).unwrap();
+    }
+    let theta = [0.7, 0.9, -0.4];
+    let d = est.diagnostics(&theta).unwrap();
+    // dθ/dφ: θ for the log, c for the scale, 1 for the identity.
+    let dd = [0.7, 4.0, 1.0];
+    for i in 0..3 {
+        for j in 0..3 {
+            let want = dd[i] * d.information[(i, j)] * dd[j];
+            assert!((d.information_phi[(i, j)] - want).abs() <= 1e-14 * want.abs().max(1.0));
+        }
+    }
+}
+
+#[test]
+fn a_parameter_without_effect_on_the_outputs_is_reported_unidentified() {
+    // θ_1 = w.0 moves x_{t+1} only: the one-step residuals never see it.
+    let plant = LinearPlant::new(
+        vec![0.5, 0.0, 0.0, 0.5],
+        vec![1.0, 0.0, 0.0, 1.0],
+        vec![1.0, 0.0, 0.0, 1.0],
+        vec![0.0; 4],
+        2,
+        2,
+        2,
+        &["C.0.0", "w.0"],
+    )
+    .unwrap();
+    let mut est = Estimator::new(Box::new(plant), EstimatorOptions::default()).unwrap();
+    let mut rng = Rng(8);
+    for _ in 0..6 {
+        let v = rng.vector(6, -1.0, 1.0);
+        est.push(&v[..2], &v[2..4], &v[4..]).unwrap();
+    }
+    let d = est.diagnostics(&[1.0, 0.0]).unwrap();
+    assert_eq!(d.rank, 1);
+    assert!(
+        d.min_eigenvalue.abs() < 1e-14,
+        "λ_min = {}",
+        d.min_eigenvalue
+    );
+    assert!(d.max_eigenvalue > 0.1);
+    assert_eq!(d.condition_number, f64::INFINITY);
+    assert_eq!(d.reciprocal_condition, 0.0);
+    assert!(d.standard_errors[0].is_finite() && d.standard_errors[0] > 0.0);
+    assert_eq!(d.standard_errors[1], f64::INFINITY);
+    assert!(d.correlation[(0, 1)].is_nan() && d.correlation[(1, 1)].is_nan());
+    assert_eq!(d.correlation[(0, 0)], 1.0);
+    // The existing standard errors refuse the same matrix instead.
+    assert!(matches!(
+        est.standard_errors(&[1.0, 0.0]),
+        Err(Error::Numerical(_))
+    ));
+}
+
+/// An MPC over `plant` whose objective is `terms` (a JSON array body).
+fn mpc_with(plant: Box<dyn Plant>, terms: &str, horizon: usize) -> Mpc {
+    let d = plant.dims();
+    let objective = Objective::from_json(&format!(r#"{{"terms":[{terms}]}}"#), d.ny, d.nu).unwrap();
+    Mpc::new(
+        plant,
+        MpcOptions {
+            horizon,
+            ..MpcOptions::default()
+        },
+        objective,
+    )
+    .unwrap()
+}
+
+/// The excitation term's plan gradient against central differences of the loss, per component
+/// and along random directions, at random plans and states, for every variant.
+#[test]
+fn excitation_gradient_matches_central_differences() {
+    let mut rng = Rng(2026);
+    let (nx, nu, ny, n) = (3, 2, 2, 4);
+    for variant in ["log_det", "min_eig", "trace"] {
+        for trial in 0..3 {
+            let plant = random_linear(&mut rng, nx, nu, ny);
+            let theta = {
+                let nominal = plant.nominal_theta();
+                let noise = rng.vector(nominal.len(), -0.2, 0.2);
+                nominal
+                    .iter()
+                    .zip(&noise)
+                    .map(|(a, b)| a + b)
+                    .collect::<Vec<_>>()
+            };
+            let terms = format!(
+                r#"{{"type":"track","outputs":"all","reference":0.1}},
+                   {{"type":"excitation","variant":"{variant}","weight":0.3,"epsilon":1e-2,
+                     "output_weights":[1.0,0.5]}}"#
+            );
+            let mut mpc = mpc_with(Box::new(plant), &terms, n);
+            let x0 = rng.vector(nx, -1.0, 1.0);
+            let u_prev = vec![0.0; nu];
+            let v = rng.vector(n * nu, -1.0, 1.0);
+            let mut g = vec![0.0; v.len()];
+            mpc.loss_and_gradient(&x0, &theta, &u_prev, &v, &mut g)
+                .unwrap();
+            let mut scratch = vec![0.0; v.len()];
+            let mut loss = |w: &[f64]| {
+                mpc.loss_and_gradient(&x0, &theta, &u_prev, w, &mut scratch)
+                    .unwrap()
+            };
+            // h = 1e-5 on O(1) plans: truncation ≈ h² L''' ≈ 1e-10, rounding ≈ 1e-16/h ≈ 1e-11.
+            let h = 1e-5;
+            let gnorm = g.iter().map(|a| a.abs()).fold(0.0, f64::max);
+            for i in 0..v.len() {
+                let (mut vp, mut vm) = (v.clone(), v.clone());
+                vp[i] += h;
+                vm[i] -= h;
+                let fd = (loss(&vp) - loss(&vm)) / (2.0 * h);
+                assert!(
+                    rel_err(g[i], fd, gnorm) < 1e-6,
+                    "{variant} trial {trial}: ∂L/∂u[{i}] = {} vs FD {fd}",
+                    g[i]
+                );
+            }
+            let d = rng.vector(v.len(), -1.0, 1.0);
+            let vp: Vec<f64> = v.iter().zip(&d).map(|(a, b)| a + h * b).collect();
+            let vm: Vec<f64> = v.iter().zip(&d).map(|(a, b)| a - h * b).collect();
+            let fd = (loss(&vp) - loss(&vm)) / (2.0 * h);
+            assert!(
+                rel_err(dot(&g, &d), fd, 1e-8) < 1e-6,
+                "{variant}: directional"
+            );
+        }
+    }
+}
+
+/// Hides the linear plant's second-order rule, so the excitation term falls back to central
+/// differences of `step_vjp`; and, with `jvp: false`, its JVP too.
+struct Without {
+    inner: LinearPlant,
+    jvp: bool,
+}
+
+impl Plant for Without {
+    fn kind(&self) -> &'static str {
+        if self.jvp {
+            "linear-without-second-order"
+        } else {
+            "linear-without-jvp"
+        }
+    }
+    fn dims(&self) -> Dims {
+        self.inner.dims()
+    }
+    fn nominal_input(&self) -> Vec<f64> {
+        self.inner.nominal_input()
+    }
+    fn nominal_theta(&self) -> Vec<f64> {
+        self.inner.nominal_theta()
+    }
+    fn initial_state(&mut self) -> Result<Vec<f64>> {
+        self.inner.initial_state()
+    }
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        t: &[f64],
+        xn: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
+        self.inner.step(x, u, t, xn, y)
+    }
+    fn step_vjp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        t: &[f64],
+        xnb: &[f64],
+        yb: &[f64],
+        xb: &mut [f64],
+        ub: &mut [f64],
+        tb: &mut [f64],
+    ) -> Result<()> {
+        self.inner.step_vjp(x, u, t, xnb, yb, xb, ub, tb)
+    }
+    fn step_jvp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        t: &[f64],
+        xd: &[f64],
+        ud: &[f64],
+        td: &[f64],
+        xnd: &mut [f64],
+        yd: &mut [f64],
+    ) -> Result<()> {
+        if self.jvp {
+            self.inner.step_jvp(x, u, t, xd, ud, td, xnd, yd)
+        } else {
+            Err(Error::Unsupported("no JVP".into()))
+        }
+    }
+    fn clone_box(&self) -> Box<dyn Plant> {
+        Box::new(Without {
+            inner: self.inner.clone(),
+            jvp: self.jvp,
+        })
+    }
+}
+
+#[test]
+fn finite_difference_second_order_fallback_matches_the_exact_rule() {
+    let mut rng = Rng(77);
+    let plant = random_linear(&mut rng, 3, 2, 2);
+    let theta = plant.nominal_theta();
+    let terms = r#"{"type":"excitation","weight":1.0,"epsilon":1e-3}"#;
+    let mut exact = mpc_with(Box::new(plant.clone()), terms, 5);
+    let mut fallback = mpc_with(
+        Box::new(Without {
+            inner: plant,
+            jvp: true,
+        }),
+        terms,
+        5,
+    );
+    let x0 = rng.vector(3, -1.0, 1.0);
+    let v = rng.vector(10, -1.0, 1.0);
+    let (mut g1, mut g2) = (vec![0.0; 10], vec![0.0; 10]);
+    let l1 = exact
+        .loss_and_gradient(&x0, &theta, &[0.0; 2], &v, &mut g1)
+        .unwrap();
+    let l2 = fallback
+        .loss_and_gradient(&x0, &theta, &[0.0; 2], &v, &mut g2)
+        .unwrap();
+    assert_eq!(l1, l2);
+    let gnorm = g1.iter().map(|a| a.abs()).fold(0.0, f64::max);
+    for (a, b) in g1.iter().zip(&g2) {
+        // The plant is linear in (x, u): the difference quotient is exact up to rounding
+        // (ε/h ≈ 1e-11 relative to the cotangents).
+        assert!(rel_err(*a, *b, gnorm) < 1e-8, "exact {a} vs fallback {b}");
+    }
+}
+
+#[test]
+fn a_plant_without_jvp_makes_the_excitation_term_a_config_error_naming_it() {
+    let mut rng = Rng(1);
+    let plant = random_linear(&mut rng, 2, 2, 2);
+    let mut mpc = mpc_with(
+        Box::new(Without {
+            inner: plant,
+            jvp: false,
+        }),
+        r#"{"type":"excitation"}"#,
+        3,
+    );
+    let err = mpc.solve(&[0.0; 2], &[0.1; 6], &[0.0; 2]).unwrap_err();
+    assert!(
+        matches!(&err, Error::Config(m) if m.contains("linear-without-jvp") && m.contains("step_jvp")),
+        "{err}"
+    );
+}
+
+#[test]
+fn excitation_json_is_validated() {
+    for (bad, why) in [
+        (r#"{"type":"excitation","variant":"max_det"}"#, "variant"),
+        (r#"{"type":"excitation","epsilon":0}"#, "epsilon"),
+        (
+            r#"{"type":"excitation","output_weights":[1,2,3]}"#,
+            "output_weights",
+        ),
+        (
+            r#"{"type":"excitation","output_weights":-1}"#,
+            "output_weights",
+        ),
+        (r#"{"type":"excitation","outputs":"all"}"#, "outputs"),
+    ] {
+        let json = format!(r#"{{"terms":[{bad}]}}"#);
+        let err = Objective::from_json(&json, 2, 2)
+            .err()
+            .expect(bad)
+            .to_string();
+        assert!(err.contains(why), "{bad}: {err}");
+    }
+}
+
+/// The linear plant's `step_jvp_vjp` is the derivative of ⟨c, JVP⟩ w.r.t. (x, u, θ): checked
+/// against central differences of the JVP at random points.
+#[test]
+fn linear_second_order_rule_matches_central_differences_of_the_jvp() {
+    let mut rng = Rng(99);
+    let mut plant = random_linear(&mut rng, 3, 2, 2);
+    let Dims { nx, nu, ny, ntheta } = plant.dims();
+    let (x, u, th) = (
+        rng.vector(nx, -1.0, 1.0),
+        rng.vector(nu, -1.0, 1.0),
+        rng.vector(ntheta, -1.0, 1.0),
+    );
+    let (xd, ud, td) = (
+        rng.vector(nx, -1.0, 1.0),
+        rng.vector(nu, -1.0, 1.0),
+        rng.vector(ntheta, -1.0, 1.0),
+    );
+    let (cx, cy) = (rng.vector(nx, -1.0, 1.0), rng.vector(ny, -1.0, 1.0));
+    let (mut xb, mut ub, mut tb) = (vec![0.0; nx], vec![0.0; nu], vec![0.0; ntheta]);
+    plant
+        .step_jvp_vjp(
+            &x, &u, &th, &xd, &ud, &td, &cx, &cy, &mut xb, &mut ub, &mut tb,
+        )
+        .unwrap();
+    let mut pairing = |x: &[f64], u: &[f64], th: &[f64]| {
+        let (mut xn, mut y) = (vec![0.0; nx], vec![0.0; ny]);
+        plant
+            .step_jvp(x, u, th, &xd, &ud, &td, &mut xn, &mut y)
+            .unwrap();
+        dot(&cx, &xn) + dot(&cy, &y)
+    };
+    let h = 1e-6;
+    let (dx, du, dt) = (
+        rng.vector(nx, -1.0, 1.0),
+        rng.vector(nu, -1.0, 1.0),
+        rng.vector(ntheta, -1.0, 1.0),
+    );
+    let shift = |a: &[f64], d: &[f64], s: f64| -> Vec<f64> {
+        a.iter().zip(d).map(|(p, q)| p + s * q).collect()
+    };
+    let fd = (pairing(&shift(&x, &dx, h), &shift(&u, &du, h), &shift(&th, &dt, h))
+        - pairing(
+            &shift(&x, &dx, -h),
+            &shift(&u, &du, -h),
+            &shift(&th, &dt, -h),
+        ))
+        / (2.0 * h);
+    let analytic = dot(&xb, &dx) + dot(&ub, &du) + dot(&tb, &dt);
+    assert!(rel_err(analytic, fd, 1e-8) < 1e-7, "{analytic} vs {fd}");
+}
