@@ -443,3 +443,151 @@ fn linear_second_order_rule_matches_central_differences_of_the_jvp() {
     let analytic = dot(&xb, &dx) + dot(&ub, &du) + dot(&tb, &dt);
     assert!(rel_err(analytic, fd, 1e-8) < 1e-7, "{analytic} vs {fd}");
 }
+
+/// x⁺ = 0.5 x + u (two decoupled states, u ∈ [0, 1]²), y_0 = x_0 + x_1 tracked to 2, and
+/// y_1 = θ_0 x_0 + θ_1 x_1 the measurement θ enters. At the set point x = (1, 1), u = (0.5, 0.5),
+/// every record has x_0 = x_1, so the window only tells θ_0 + θ_1: the information matrix is
+/// rank one, and the truth (1.5, 0.5) and the guess (1, 1) predict the same y_1 = 2.
+fn set_point_plant() -> LinearPlant {
+    LinearPlant::new(
+        vec![0.5, 0.0, 0.0, 0.5],
+        vec![1.0, 0.0, 0.0, 1.0],
+        vec![1.0, 1.0, 1.0, 1.0],
+        vec![0.0; 4],
+        2,
+        2,
+        2,
+        &["C.1.0", "C.1.1"],
+    )
+    .unwrap()
+    .with_initial_state(vec![1.0, 1.0])
+}
+
+const THETA_TRUE: [f64; 2] = [1.5, 0.5];
+const THETA_GUESS: [f64; 2] = [1.0, 1.0];
+
+struct LoopResult {
+    theta: Vec<f64>,
+    min_eigenvalue: f64,
+    condition_number: f64,
+    worst_tracking: f64,
+    /// The first update after which θ̂ stays within 1 % of the truth (None: never).
+    within_one_percent_from: Option<usize>,
+}
+
+fn run_loop(excitation_weight: Option<f64>, steps: usize) -> LoopResult {
+    let excitation = match excitation_weight {
+        Some(w) => format!(
+            r#",{{"type":"excitation","variant":"log_det","weight":{w},"epsilon":1e-3,
+                 "output_weights":[0.0,1.0]}}"#
+        ),
+        None => String::new(),
+    };
+    let objective = Objective::from_json(
+        &format!(
+            r#"{{"terms":[{{"type":"track","outputs":[0],"reference":2.0,"weight":10.0}}{excitation}]}}"#
+        ),
+        2,
+        2,
+    )
+    .unwrap();
+    let mut mpc = Mpc::new(
+        Box::new(set_point_plant()),
+        MpcOptions {
+            horizon: 5,
+            solver: MpcSolver::ProjectedAdam,
+            learning_rate: 0.05,
+            max_iterations: 60,
+            ..MpcOptions::default()
+        },
+        objective,
+    )
+    .unwrap();
+    mpc.set_bounds(&[0.0, 0.0], &[1.0, 1.0], &[f64::INFINITY; 2])
+        .unwrap();
+    let estimator = Estimator::new(
+        Box::new(set_point_plant()),
+        EstimatorOptions {
+            solver: EstimatorSolver::LevenbergMarquardt,
+            max_iterations: 30,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    let mut lp = ClosedLoop::new(
+        Box::new(set_point_plant()),
+        &THETA_TRUE,
+        mpc,
+        estimator,
+        &THETA_GUESS,
+        &[0.5, 0.5],
+        ClosedLoopOptions {
+            estimate_every: 1,
+            noise_std: vec![1e-3, 1e-3],
+            seed: 7,
+        },
+    )
+    .unwrap();
+    let mut worst_tracking = 0.0f64;
+    let mut within_one_percent_from = None;
+    for t in 0..steps {
+        let record = lp.step().unwrap();
+        worst_tracking = worst_tracking.max((record.y_true[0] - 2.0).abs());
+        let close = record
+            .theta_after
+            .iter()
+            .zip(THETA_TRUE)
+            .all(|(a, b)| (a - b).abs() < 0.01 * b);
+        match (close, within_one_percent_from) {
+            (true, None) => within_one_percent_from = Some(t),
+            (false, Some(_)) => within_one_percent_from = None,
+            _ => {}
+        }
+    }
+    let theta = lp.theta_hat().to_vec();
+    let d = lp.estimator_mut().diagnostics(&theta).unwrap();
+    LoopResult {
+        theta,
+        min_eigenvalue: d.min_eigenvalue,
+        condition_number: d.condition_number,
+        worst_tracking,
+        within_one_percent_from,
+    }
+}
+
+#[test]
+fn plain_mpc_leaves_theta_unidentified_and_the_excitation_term_identifies_it() {
+    let steps = 30;
+    let plain = run_loop(None, steps);
+    let excited = run_loop(Some(0.05), steps);
+    eprintln!(
+        "plain:   θ̂ = {:?}, λ_min = {:e}, cond = {:e}, max |y0 − r| = {:e}",
+        plain.theta, plain.min_eigenvalue, plain.condition_number, plain.worst_tracking
+    );
+    eprintln!(
+        "excited: θ̂ = {:?}, λ_min = {:e}, cond = {:e}, max |y0 − r| = {:e}, within 1 % from \
+         update {:?}",
+        excited.theta,
+        excited.min_eigenvalue,
+        excited.condition_number,
+        excited.worst_tracking,
+        excited.within_one_percent_from
+    );
+    assert_eq!(plain.within_one_percent_from, None);
+    // Without excitation: x stays exactly at (1, 1), F is rank one, and θ̂ moves only along
+    // (1, 1) by the noise (σ = 1e-3 on y_1): it stays at the guess, 33 % and 100 % off.
+    assert_eq!(plain.condition_number, f64::INFINITY);
+    assert!(plain.min_eigenvalue.abs() < 1e-10);
+    for (t, g) in plain.theta.iter().zip(THETA_GUESS) {
+        assert!((t - g).abs() < 1e-2, "plain θ̂ = {:?}", plain.theta);
+    }
+    // With excitation: F is well conditioned and both parameters are within 1 %.
+    assert!(excited.condition_number.is_finite());
+    for (t, truth) in excited.theta.iter().zip(THETA_TRUE) {
+        assert!(
+            (t - truth).abs() < 0.01 * truth,
+            "excited θ̂ = {:?}",
+            excited.theta
+        );
+    }
+}
