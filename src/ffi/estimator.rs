@@ -458,3 +458,159 @@ pub unsafe extern "C" fn dmpc_estimator_loss_history(
         write_out("written", written, history.len())
     })
 }
+
+/// What the window's Gauss–Newton information matrix F = JᵀJ says about theta at one point
+/// (J the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. theta itself, the prior left
+/// out). The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is
+/// written on success. Later layouts only append fields; the library writes the prefix the
+/// caller's `struct_size` names.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DmpcIdentifiability {
+    /// `sizeof(DmpcIdentifiability)`, set by the caller.
+    pub struct_size: usize,
+    /// The number of parameters (the side of F).
+    pub ntheta: usize,
+    /// The number of eigenvalues of F above the singularity threshold ntheta · 8 DBL_EPSILON ·
+    /// λ_max; below ntheta, some direction of theta is not identified by the window.
+    pub rank: usize,
+    /// The residuals m in the window (records × ny).
+    pub residual_count: usize,
+    /// The smallest and largest eigenvalue of F (units: residual² / theta²).
+    pub min_eigenvalue: f64,
+    pub max_eigenvalue: f64,
+    /// λ_max / λ_min; INFINITY when rank < ntheta (never a large finite stand-in, never NaN).
+    pub condition_number: f64,
+    /// λ_min / λ_max in [0, 1], 0 when rank < ntheta: always finite.
+    pub reciprocal_condition: f64,
+    /// The condition number of F in the estimator's search variable phi (theta = T(phi)):
+    /// D F D with D = diag(dtheta/dphi); INFINITY when singular.
+    pub condition_number_phi: f64,
+    /// σ² = SSR / (m − ntheta), the residual variance the standard errors use.
+    pub sigma2: f64,
+}
+
+/// `sizeof(DmpcIdentifiability)` of each released layout, oldest first.
+const IDENTIFIABILITY_LAYOUTS: [usize; 1] = [std::mem::size_of::<DmpcIdentifiability>()];
+
+/// The Gauss–Newton information matrix F = JᵀJ of the window at `theta` (ntheta values), with J
+/// the Jacobian of the weighted residuals w.r.t. theta itself (not the search variable) and the
+/// prior left out, written row-major to `info` (ntheta × ntheta values). Any window with a record
+/// works; a singular F is a result, not an error.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_estimator_information(
+    e: *mut DmpcEstimator,
+    theta: *const f64,
+    ntheta: usize,
+    info: *mut f64,
+    ninfo: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_information", || unsafe {
+        let theta = input("theta", theta, ntheta)?;
+        let info = Output::new("info", info, ninfo)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        let p = estimator.dims().ntheta;
+        info.expect(p * p, "ntheta × ntheta of the plant")?;
+        let f = estimator.information(theta)?;
+        let values: Vec<f64> = (0..p)
+            .flat_map(|i| (0..p).map(move |j| (i, j)))
+            .map(|(i, j)| f[(i, j)])
+            .collect();
+        require_finite("info", &values)?;
+        info.write(&values);
+        Ok(())
+    })
+}
+
+/// Identifiability of theta at `theta` (ntheta values) from the window: the scalars in `*out`,
+/// and, each optional (`(NULL, 0)` to decline, else exactly the length given): the eigenvalues
+/// of F ascending (`eigenvalues`, ntheta), the standard errors σ (F⁻¹)_ii^½ (`standard_errors`,
+/// ntheta; the same numbers as `dmpc_estimator_standard_errors`, INFINITY for a parameter with a
+/// component in an unidentified direction) and the correlation matrix of σ² F⁻¹ (`correlation`,
+/// ntheta × ntheta row-major; NaN in the rows and columns of parameters whose standard error is
+/// INFINITY). Needs more residuals than parameters. A singular F is reported, not refused.
+///
+/// # Safety
+/// `e` NULL or a live estimator used by no other call; `out` NULL or a writable
+/// `DmpcIdentifiability` with `struct_size` set; arrays NULL or of the given length.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn dmpc_estimator_diagnostics(
+    e: *mut DmpcEstimator,
+    theta: *const f64,
+    ntheta: usize,
+    out: *mut DmpcIdentifiability,
+    eigenvalues: *mut f64,
+    neigenvalues: usize,
+    standard_errors: *mut f64,
+    nstandard_errors: usize,
+    correlation: *mut f64,
+    ncorrelation: usize,
+) -> DmpcStatus {
+    call("dmpc_estimator_diagnostics", || unsafe {
+        if out.is_null() {
+            return Err(Failure::null("out"));
+        }
+        // SAFETY: non-NULL; struct_size is the first field of every layout.
+        let size = out.cast::<usize>().read_unaligned();
+        if !IDENTIFIABILITY_LAYOUTS.contains(&size) {
+            return Err(Failure::invalid(format!(
+                "out.struct_size is {size}, which is no released layout of DmpcIdentifiability \
+                 (known: {IDENTIFIABILITY_LAYOUTS:?}): set it to sizeof(DmpcIdentifiability)"
+            )));
+        }
+        let theta = input("theta", theta, ntheta)?;
+        let eigenvalues = Output::optional("eigenvalues", eigenvalues, neigenvalues)?;
+        let standard_errors =
+            Output::optional("standard_errors", standard_errors, nstandard_errors)?;
+        let correlation = Output::optional("correlation", correlation, ncorrelation)?;
+        let mut estimator = handle_ref(e.cast_const(), "estimator")?.handle.lock()?;
+        let p = estimator.dims().ntheta;
+        for (o, n) in [
+            (&eigenvalues, p),
+            (&standard_errors, p),
+            (&correlation, p * p),
+        ] {
+            if let Some(o) = o {
+                o.expect(n, "ntheta (or ntheta × ntheta) of the plant")?;
+            }
+        }
+        let d = estimator.diagnostics(theta)?;
+        let scalars = DmpcIdentifiability {
+            struct_size: size,
+            ntheta: p,
+            rank: d.rank,
+            residual_count: d.residual_count,
+            min_eigenvalue: d.min_eigenvalue,
+            max_eigenvalue: d.max_eigenvalue,
+            condition_number: d.condition_number,
+            reciprocal_condition: d.reciprocal_condition,
+            condition_number_phi: d.condition_number_phi,
+            sigma2: d.sigma2,
+        };
+        require_finite("eigenvalues", &d.eigenvalues)?;
+        if let Some(o) = eigenvalues {
+            o.write(&d.eigenvalues);
+        }
+        if let Some(o) = standard_errors {
+            o.write(&d.standard_errors);
+        }
+        if let Some(o) = correlation {
+            let values: Vec<f64> = (0..p)
+                .flat_map(|i| (0..p).map(move |j| (i, j)))
+                .map(|(i, j)| d.correlation[(i, j)])
+                .collect();
+            o.write(&values);
+        }
+        // SAFETY: `size` bytes of `*out` are writable (the caller's layout), a prefix of ours.
+        std::ptr::copy_nonoverlapping(
+            (&scalars as *const DmpcIdentifiability).cast::<u8>(),
+            out.cast::<u8>(),
+            size,
+        );
+        Ok(())
+    })
+}
