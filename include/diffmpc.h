@@ -456,6 +456,55 @@ typedef struct DmpcEstimatorOptions {
 } DmpcEstimatorOptions;
 
 /**
+ * What the window's Gauss–Newton information matrix F = JᵀJ says about theta at one point
+ * (J the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. theta itself, the prior left
+ * out). The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is
+ * written on success. Later layouts only append fields; the library writes the prefix the
+ * caller's `struct_size` names.
+ */
+typedef struct DmpcIdentifiability {
+  /**
+   * `sizeof(DmpcIdentifiability)`, set by the caller.
+   */
+  size_t struct_size;
+  /**
+   * The number of parameters (the side of F).
+   */
+  size_t ntheta;
+  /**
+   * The number of eigenvalues of F above the singularity threshold ntheta · 8 DBL_EPSILON ·
+   * λ_max; below ntheta, some direction of theta is not identified by the window.
+   */
+  size_t rank;
+  /**
+   * The residuals m in the window (records × ny).
+   */
+  size_t residual_count;
+  /**
+   * The smallest and largest eigenvalue of F (units: residual² / theta²).
+   */
+  double min_eigenvalue;
+  double max_eigenvalue;
+  /**
+   * λ_max / λ_min; INFINITY when rank < ntheta (never a large finite stand-in, never NaN).
+   */
+  double condition_number;
+  /**
+   * λ_min / λ_max in [0, 1], 0 when rank < ntheta: always finite.
+   */
+  double reciprocal_condition;
+  /**
+   * The condition number of F in the estimator's search variable phi (theta = T(phi)):
+   * D F D with D = diag(dtheta/dphi); INFINITY when singular.
+   */
+  double condition_number_phi;
+  /**
+   * σ² = SSR / (m − ntheta), the residual variance the standard errors use.
+   */
+  double sigma2;
+} DmpcIdentifiability;
+
+/**
  * MHE settings: fill with `dmpc_mhe_options_default`, then change what you need.
  */
 typedef struct DmpcMheOptions {
@@ -1189,6 +1238,32 @@ enum DmpcStatus dmpc_estimator_standard_errors(struct DmpcEstimator *e, const do
  * `e` NULL or a live estimator; `buf` NULL or `len` writable doubles; `written` NULL or writable.
  */
 enum DmpcStatus dmpc_estimator_loss_history(const struct DmpcEstimator *e, double *buf, size_t len, size_t *written);
+
+/**
+ * The Gauss–Newton information matrix F = JᵀJ of the window at `theta` (ntheta values), with J
+ * the Jacobian of the weighted residuals w.r.t. theta itself (not the search variable) and the
+ * prior left out, written row-major to `info` (ntheta × ntheta values). Any window with a record
+ * works; a singular F is a result, not an error.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_information(struct DmpcEstimator *e, const double *theta, size_t ntheta, double *info, size_t ninfo);
+
+/**
+ * Identifiability of theta at `theta` (ntheta values) from the window: the scalars in `*out`,
+ * and, each optional (`(NULL, 0)` to decline, else exactly the length given): the eigenvalues
+ * of F ascending (`eigenvalues`, ntheta), the standard errors σ (F⁻¹)_ii^½ (`standard_errors`,
+ * ntheta; the same numbers as `dmpc_estimator_standard_errors`, INFINITY for a parameter with a
+ * component in an unidentified direction) and the correlation matrix of σ² F⁻¹ (`correlation`,
+ * ntheta × ntheta row-major; NaN in the rows and columns of parameters whose standard error is
+ * INFINITY). Needs more residuals than parameters. A singular F is reported, not refused.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `out` NULL or a writable
+ * `DmpcIdentifiability` with `struct_size` set; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_diagnostics(struct DmpcEstimator *e, const double *theta, size_t ntheta, struct DmpcIdentifiability *out, double *eigenvalues, size_t neigenvalues, double *standard_errors, size_t nstandard_errors, double *correlation, size_t ncorrelation);
 
 /**
  * Fills `*options` with the defaults (window 10, Levenberg–Marquardt, 20 iterations,

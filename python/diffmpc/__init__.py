@@ -24,14 +24,14 @@ from ._library import (FUNCTIONS, SIZE_MAX, DmpcCustomTerm, DmpcDims, DmpcEstima
                        DmpcMheOptions,
                        DmpcMpcOptions, DmpcSolveInfo, lib, library_path)
 from .callback_plant import CallbackPlant, check_gradient
-from .estimator import Estimator, EstimatorSolver, Reparameterization
+from .estimator import Diagnostics, Estimator, EstimatorSolver, Reparameterization
 from .mhe import Mhe, MheSolver
 from .mpc import Mpc, MpcSolver
 from .plant import Dims, Plant
 from .status import DiffmpcError, SolveInfo, SolveStatus, Status, last_error_message
 
 __all__ = [
-    "Plant", "Dims", "CallbackPlant", "check_gradient", "Mhe", "MheSolver", "Mpc", "MpcSolver", "Estimator", "EstimatorSolver", "Reparameterization",
+    "Plant", "Dims", "CallbackPlant", "check_gradient", "Mhe", "MheSolver", "Mpc", "MpcSolver", "Estimator", "Diagnostics", "EstimatorSolver", "Reparameterization",
     "Status", "SolveStatus", "SolveInfo", "DiffmpcError", "last_error_message",
     "version", "abi_version", "lib", "library_path", "FUNCTIONS", "SIZE_MAX",
     "DmpcDims", "DmpcSolveInfo", "DmpcMpcOptions", "DmpcEstimatorOptions", "DmpcCustomTerm",

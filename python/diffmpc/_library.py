@@ -105,6 +105,16 @@ class DmpcGradientCheck(Structure):
                 ("max_error", c_double), ("directions", c_size_t), ("relative_step", c_double)]
 
 
+class DmpcIdentifiability(Structure):
+    """``DmpcIdentifiability``: what the window's information matrix says about theta."""
+
+    _fields_ = [("struct_size", c_size_t), ("ntheta", c_size_t), ("rank", c_size_t),
+                ("residual_count", c_size_t), ("min_eigenvalue", c_double),
+                ("max_eigenvalue", c_double), ("condition_number", c_double),
+                ("reciprocal_condition", c_double), ("condition_number_phi", c_double),
+                ("sigma2", c_double)]
+
+
 class DmpcMheOptions(Structure):
     """``DmpcMheOptions``: moving-horizon estimator settings (filled by
     ``dmpc_mhe_options_default``)."""
@@ -185,6 +195,9 @@ FUNCTIONS = {
     "dmpc_mhe_window_start": (_s, [_p, _d, _z]),
     "dmpc_mhe_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
     "dmpc_mhe_record_count": (_s, [_p, POINTER(_z)]),
+    "dmpc_estimator_information": (_s, [_p, _d, _z, _d, _z]),
+    "dmpc_estimator_diagnostics": (_s, [_p, _d, _z, POINTER(DmpcIdentifiability), _d, _z, _d,
+                                        _z, _d, _z]),
 }
 
 

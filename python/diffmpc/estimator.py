@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from ctypes import byref, c_size_t, c_uint32, c_void_p
+from ctypes import byref, c_size_t, c_uint32, c_void_p, sizeof
+from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from ._arrays import ArrayLike, optional_vector, pointer, vector
 from ._handle import Handle
-from ._library import DmpcEstimatorOptions, lib
+from ._library import DmpcEstimatorOptions, DmpcIdentifiability, lib
 from ._options import enum_value, fill, history
 from .plant import Plant
 from .status import DiffmpcError, SolveInfo, Status, check, new_c_info
@@ -40,6 +41,33 @@ class Reparameterization(IntEnum):
 
 #: One component's reparameterisation: a kind (enum or name) or ``("scale", c)``.
 ReparameterizationSpec = Union[Reparameterization, str, Tuple[Union[Reparameterization, str], float]]
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Identifiability of theta from the window (``dmpc_estimator_diagnostics``): the
+    Gauss–Newton information matrix F = JᵀJ of the weighted residuals w.r.t. theta itself (the
+    prior left out). ``condition_number`` is ``inf`` and ``reciprocal_condition`` 0 when F is
+    singular (``rank < ntheta``); a parameter in an unidentified direction has an infinite
+    standard error and NaN correlations."""
+
+    information: np.ndarray
+    eigenvalues: np.ndarray
+    min_eigenvalue: float
+    max_eigenvalue: float
+    condition_number: float
+    reciprocal_condition: float
+    condition_number_phi: float
+    rank: int
+    standard_errors: np.ndarray
+    correlation: np.ndarray
+    residual_count: int
+    sigma2: float
+
+    @property
+    def identified(self) -> bool:
+        """Whether every direction of theta is determined by the window (full rank)."""
+        return self.rank == self.information.shape[0]
 
 
 class Estimator(Handle):
@@ -129,6 +157,34 @@ class Estimator(Handle):
         check(lib.dmpc_estimator_standard_errors(self._handle, *pointer(vector(theta, "theta")),
                                                  *pointer(se)))
         return se
+
+    def information(self, theta: ArrayLike) -> np.ndarray:
+        """The Gauss–Newton information matrix F = JᵀJ of the window at ``theta`` (ntheta ×
+        ntheta), J the Jacobian of the weighted residuals w.r.t. theta itself, prior left out."""
+        n = self.dims.ntheta
+        out = np.empty(n * n)
+        check(lib.dmpc_estimator_information(self._handle, *pointer(vector(theta, "theta")),
+                                             *pointer(out)))
+        return out.reshape(n, n)
+
+    def diagnostics(self, theta: ArrayLike) -> Diagnostics:
+        """Identifiability of theta at ``theta``: F, its eigenvalues (ascending), condition
+        number, rank, standard errors and correlations (see :class:`Diagnostics`)."""
+        n = self.dims.ntheta
+        info = DmpcIdentifiability()
+        info.struct_size = sizeof(DmpcIdentifiability)
+        eig, se, corr = np.empty(n), np.empty(n), np.empty(n * n)
+        check(lib.dmpc_estimator_diagnostics(
+            self._handle, *pointer(vector(theta, "theta")), byref(info), *pointer(eig),
+            *pointer(se), *pointer(corr)))
+        return Diagnostics(
+            information=self.information(theta), eigenvalues=eig,
+            min_eigenvalue=info.min_eigenvalue, max_eigenvalue=info.max_eigenvalue,
+            condition_number=info.condition_number,
+            reciprocal_condition=info.reciprocal_condition,
+            condition_number_phi=info.condition_number_phi, rank=info.rank,
+            standard_errors=se, correlation=corr.reshape(n, n),
+            residual_count=info.residual_count, sigma2=info.sigma2)
 
     @property
     def loss_history(self) -> np.ndarray:
