@@ -591,3 +591,70 @@ fn plain_mpc_leaves_theta_unidentified_and_the_excitation_term_identifies_it() {
         );
     }
 }
+
+/// The plan's information as the MPC reports it is ε I + Σ_k x_k x_kᵀ for the set-point plant
+/// (J_k = ∂y_1,k/∂θ = x_k, R = diag(0, 1)), the states rolled out by hand.
+#[test]
+fn plan_information_is_the_sum_over_the_rolled_out_states() {
+    let mut mpc = mpc_with(
+        Box::new(set_point_plant()),
+        r#"{"type":"excitation","epsilon":0.25,"output_weights":[0.0,1.0]}"#,
+        4,
+    );
+    let plan = [0.1, 0.9, 0.4, 0.3, 1.0, 0.0, 0.6, 0.2];
+    let mut x = [0.8, -0.3];
+    let mut want = nalgebra::DMatrix::<f64>::identity(2, 2) * 0.25;
+    for k in 0..4 {
+        let xv = nalgebra::DVector::from_column_slice(&x);
+        want += &xv * xv.transpose();
+        x = [0.5 * x[0] + plan[2 * k], 0.5 * x[1] + plan[2 * k + 1]];
+    }
+    let got = mpc
+        .plan_information(&[0.8, -0.3], &[1.3, 0.2], &plan)
+        .unwrap()
+        .unwrap();
+    assert!((got - want).amax() < 1e-14);
+    let mut plain = mpc_with(Box::new(set_point_plant()), r#"{"type":"smooth"}"#, 4);
+    assert!(plain
+        .plan_information(&[0.8, -0.3], &[1.3, 0.2], &plan)
+        .unwrap()
+        .is_none());
+}
+
+/// Taylor remainder of the excitation loss along a random plan direction: L(v + h d) − L(v) −
+/// h ∇L·d shrinks fourfold per halving of h (second order), which a wrong gradient cannot do.
+#[test]
+fn excitation_taylor_remainder_is_second_order() {
+    let mut rng = Rng(4242);
+    let plant = random_linear(&mut rng, 3, 2, 2);
+    let theta = plant.nominal_theta();
+    let mut mpc = mpc_with(
+        Box::new(plant),
+        r#"{"type":"excitation","variant":"log_det","weight":1.0,"epsilon":1e-2}"#,
+        5,
+    );
+    let x0 = rng.vector(3, -1.0, 1.0);
+    let v = rng.vector(10, -1.0, 1.0);
+    let d = rng.vector(10, -1.0, 1.0);
+    let mut g = vec![0.0; 10];
+    let l0 = mpc
+        .loss_and_gradient(&x0, &theta, &[0.0; 2], &v, &mut g)
+        .unwrap();
+    let slope = dot(&g, &d);
+    let mut scratch = vec![0.0; 10];
+    let remainders: Vec<f64> = [1e-2, 5e-3, 2.5e-3]
+        .iter()
+        .map(|&h| {
+            let w: Vec<f64> = v.iter().zip(&d).map(|(a, b)| a + h * b).collect();
+            let l = mpc
+                .loss_and_gradient(&x0, &theta, &[0.0; 2], &w, &mut scratch)
+                .unwrap();
+            (l - l0 - h * slope).abs()
+        })
+        .collect();
+    for pair in remainders.windows(2) {
+        let ratio = pair[0] / pair[1];
+        // Second order: 4; a first-order error (wrong gradient) gives 2.
+        assert!((3.5..4.5).contains(&ratio), "remainders {remainders:?}");
+    }
+}

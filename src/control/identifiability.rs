@@ -99,7 +99,7 @@ pub fn diagnose(jac_theta: &DMatrix<f64>, ssr: f64, dtheta_dphi: &[f64]) -> Diag
     for (j, &l) in eigenvalues.iter().enumerate() {
         if identified[j] {
             let v = eigenvectors.column(j);
-            covariance += (sigma2 / l) * &v * v.transpose();
+            covariance += v * v.transpose() * (sigma2 / l);
         }
     }
     let unidentified: Vec<bool> = (0..p)
