@@ -383,6 +383,10 @@ fn excitation_json_is_validated() {
             "output_weights",
         ),
         (r#"{"type":"excitation","outputs":"all"}"#, "outputs"),
+        (
+            r#"{"type":"excitation","active_below_min_eig":-1}"#,
+            "active_below_min_eig",
+        ),
     ] {
         let json = format!(r#"{{"terms":[{bad}]}}"#);
         let err = Objective::from_json(&json, 2, 2)
@@ -473,13 +477,28 @@ struct LoopResult {
     worst_tracking: f64,
     /// The first update after which θ̂ stays within 1 % of the truth (None: never).
     within_one_percent_from: Option<usize>,
+    /// Per step: whether an excitation term was on for the next solve.
+    excitation_on: Vec<bool>,
+    /// max |y_0 − r| over the last five steps.
+    late_tracking: f64,
 }
 
 fn run_loop(excitation_weight: Option<f64>, steps: usize) -> LoopResult {
+    run_scheduled(excitation_weight, None, steps)
+}
+
+/// The loop, optionally with an excitation term of weight w and an `active_below_min_eig`
+/// schedule.
+fn run_scheduled(
+    excitation_weight: Option<f64>,
+    schedule: Option<f64>,
+    steps: usize,
+) -> LoopResult {
+    let schedule = schedule.map_or(String::new(), |v| format!(r#","active_below_min_eig":{v}"#));
     let excitation = match excitation_weight {
         Some(w) => format!(
             r#",{{"type":"excitation","variant":"log_det","weight":{w},"epsilon":1e-3,
-                 "output_weights":[0.0,1.0]}}"#
+                 "output_weights":[0.0,1.0]{schedule}}}"#
         ),
         None => String::new(),
     };
@@ -495,9 +514,9 @@ fn run_loop(excitation_weight: Option<f64>, steps: usize) -> LoopResult {
         Box::new(set_point_plant()),
         MpcOptions {
             horizon: 5,
-            solver: MpcSolver::ProjectedAdam,
+            solver: MpcSolver::ProjectedQuasiNewton,
             learning_rate: 0.05,
-            max_iterations: 60,
+            max_iterations: 100,
             ..MpcOptions::default()
         },
         objective,
@@ -530,9 +549,14 @@ fn run_loop(excitation_weight: Option<f64>, steps: usize) -> LoopResult {
     .unwrap();
     let mut worst_tracking = 0.0f64;
     let mut within_one_percent_from = None;
+    let (mut excitation_on, mut late_tracking) = (Vec::new(), 0.0f64);
     for t in 0..steps {
         let record = lp.step().unwrap();
         worst_tracking = worst_tracking.max((record.y_true[0] - 2.0).abs());
+        if t + 5 >= steps {
+            late_tracking = late_tracking.max((record.y_true[0] - 2.0).abs());
+        }
+        excitation_on.push(!lp.mpc_mut().objective_mut().excitation_terms().is_empty());
         let close = record
             .theta_after
             .iter()
@@ -552,7 +576,52 @@ fn run_loop(excitation_weight: Option<f64>, steps: usize) -> LoopResult {
         condition_number: d.condition_number,
         worst_tracking,
         within_one_percent_from,
+        excitation_on,
+        late_tracking,
     }
+}
+
+/// With `active_below_min_eig`, the term is on until the estimator's information reaches the
+/// threshold, then off: θ̂ stays identified and the loop returns to plain tracking.
+#[test]
+fn the_excitation_schedule_switches_the_term_off_once_theta_is_determined() {
+    let steps = 30;
+    let run = run_scheduled(Some(0.05), Some(1.0), steps);
+    let off_from = run.excitation_on.iter().position(|on| !on);
+    eprintln!(
+        "scheduled: θ̂ = {:?}, λ_min = {:e}, term on at steps {:?}, off from {off_from:?}, \
+         max |y0 − r| over the last 5 steps {:e}",
+        run.theta,
+        run.min_eigenvalue,
+        run.excitation_on
+            .iter()
+            .enumerate()
+            .filter(|(_, on)| **on)
+            .map(|(t, _)| t)
+            .collect::<Vec<_>>(),
+        run.late_tracking
+    );
+    assert!(run.excitation_on[0], "on while the window is rank one");
+    let off_from = off_from.expect("the term must switch off");
+    assert!(run.excitation_on[off_from..].iter().all(|on| !on));
+    assert!(run.min_eigenvalue >= 1.0);
+    for (t, truth) in run.theta.iter().zip(THETA_TRUE) {
+        assert!((t - truth).abs() < 0.01 * truth, "θ̂ = {:?}", run.theta);
+    }
+    // Once off, the loop tracks y_0 exactly again (quasi-Newton solves the plain problem to
+    // rounding), where the loop that keeps exciting trades mm-level tracking for information.
+    assert!(run.late_tracking < 1e-9, "{}", run.late_tracking);
+    let always = run_loop(Some(0.05), steps);
+    eprintln!(
+        "always on: max |y0 − r| over the last 5 steps {:e}",
+        always.late_tracking
+    );
+    assert!(
+        run.late_tracking < always.late_tracking,
+        "{} vs {}",
+        run.late_tracking,
+        always.late_tracking
+    );
 }
 
 #[test]

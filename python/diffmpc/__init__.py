@@ -21,7 +21,7 @@ Figures of the examples' CSV files: :mod:`diffmpc.plots` (needs matplotlib).
 from __future__ import annotations
 
 from ._library import (FUNCTIONS, SIZE_MAX, DmpcCustomTerm, DmpcDims, DmpcEstimatorOptions,
-                       DmpcMheOptions,
+                       DmpcIdentifiability, DmpcMheOptions,
                        DmpcMpcOptions, DmpcSolveInfo, lib, library_path)
 from .callback_plant import CallbackPlant, check_gradient
 from .estimator import Diagnostics, Estimator, EstimatorSolver, Reparameterization
@@ -35,6 +35,7 @@ __all__ = [
     "Status", "SolveStatus", "SolveInfo", "DiffmpcError", "last_error_message",
     "version", "abi_version", "lib", "library_path", "FUNCTIONS", "SIZE_MAX",
     "DmpcDims", "DmpcSolveInfo", "DmpcMpcOptions", "DmpcEstimatorOptions", "DmpcCustomTerm",
+    "DmpcIdentifiability",
 ]
 
 

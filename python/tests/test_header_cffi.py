@@ -43,7 +43,8 @@ def test_header_parses_with_cffi(ffi):
 
 
 @pytest.mark.parametrize("name", ["DmpcDims", "DmpcSolveInfo", "DmpcMpcOptions",
-                                  "DmpcEstimatorOptions", "DmpcCustomTerm"])
+                                  "DmpcEstimatorOptions", "DmpcCustomTerm",
+                                  "DmpcIdentifiability"])
 def test_struct_layouts_agree_with_ctypes(ffi, name):
     struct = getattr(diffmpc, name)
     assert ffi.sizeof(name) == ctypes.sizeof(struct)

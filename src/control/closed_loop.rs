@@ -223,6 +223,16 @@ impl ClosedLoop {
         } else {
             (None, Vec::new())
         };
+        if self.mpc.objective_mut().has_excitation_schedule() {
+            // The excitation term's schedule (issue 12): on while θ̂ is poorly determined. A
+            // window with no more residuals than parameters counts as no information.
+            let min_eigenvalue = match self.estimator.diagnostics(&self.theta_hat) {
+                Ok(d) => d.min_eigenvalue,
+                Err(Error::InvalidArgument(_)) => 0.0,
+                Err(e) => return Err(e),
+            };
+            self.mpc.objective_mut().schedule_excitation(min_eigenvalue);
+        }
         let time_estimation_s = started.elapsed().as_secs_f64();
 
         let x_true = std::mem::replace(&mut self.x, x_next);

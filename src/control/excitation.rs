@@ -69,6 +69,12 @@ pub struct ExcitationSpec {
     pub epsilon: f64,
     /// R = diag(output_weights), ny values ≥ 0, on the scaled outputs.
     pub output_weights: Vec<f64>,
+    /// The weight schedule: the term is on only while the estimator's information has its
+    /// smallest eigenvalue below this (in the estimator's units: residual² per unit θ²); None =
+    /// always on. Applied by [`crate::control::objective::Objective::schedule_excitation`].
+    pub active_below_min_eig: Option<f64>,
+    /// Whether the schedule has the term on now (always true without a schedule).
+    pub active: bool,
 }
 
 /// How the second-order part is computed (learned from the plant on first use).

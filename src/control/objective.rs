@@ -379,16 +379,37 @@ impl Objective {
         &self.output_scale
     }
 
-    /// The excitation terms: (position in [`Evaluation::terms`], weight, configuration).
+    /// The excitation terms their schedules have on: (position in [`Evaluation::terms`],
+    /// weight, configuration).
     pub fn excitation_terms(&self) -> Vec<(usize, f64, ExcitationSpec)> {
         self.terms
             .iter()
             .enumerate()
             .filter_map(|(j, (w, t))| match t {
-                Term::Excitation(spec) => Some((j, *w, spec.clone())),
+                Term::Excitation(spec) if spec.active => Some((j, *w, spec.clone())),
                 _ => None,
             })
             .collect()
+    }
+
+    /// Whether any excitation term has an `active_below_min_eig` schedule.
+    pub fn has_excitation_schedule(&self) -> bool {
+        self.terms.iter().any(
+            |(_, t)| matches!(t, Term::Excitation(spec) if spec.active_below_min_eig.is_some()),
+        )
+    }
+
+    /// Applies the excitation terms' schedules: each scheduled term is on while `min_eigenvalue`
+    /// (the estimator's smallest information eigenvalue, e.g. `Diagnostics::min_eigenvalue`;
+    /// 0 while it cannot be computed yet) is below its `active_below_min_eig`.
+    pub fn schedule_excitation(&mut self, min_eigenvalue: f64) {
+        for (_, t) in self.terms.iter_mut() {
+            if let Term::Excitation(spec) = t {
+                if let Some(v) = spec.active_below_min_eig {
+                    spec.active = min_eigenvalue.is_nan() || min_eigenvalue < v;
+                }
+            }
+        }
     }
 
     /// Adds a custom term with a weight.
@@ -650,7 +671,8 @@ impl Objective {
 }
 
 /// `"excitation"`: `variant` ("log_det" default, "min_eig", "trace"), `epsilon` (> 0, default
-/// 1e-6), `output_weights` (a number or ny values ≥ 0, default 1: R on the scaled outputs).
+/// 1e-6), `output_weights` (a number or ny values ≥ 0, default 1: R on the scaled outputs),
+/// `active_below_min_eig` (optional, ≥ 0: the weight schedule).
 fn excitation_spec(obj: &mut ConfigObject, ny: usize) -> Result<ExcitationSpec> {
     let variant = match obj.str("variant")? {
         None => ExcitationVariant::LogDet,
@@ -682,10 +704,21 @@ fn excitation_spec(obj: &mut ConfigObject, ny: usize) -> Result<ExcitationSpec> 
             ),
         ));
     }
+    let active_below_min_eig = obj.f64("active_below_min_eig")?;
+    if let Some(v) = active_below_min_eig {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(obj.error(
+                "active_below_min_eig",
+                format!("must be finite and ≥ 0, got {v}"),
+            ));
+        }
+    }
     Ok(ExcitationSpec {
         variant,
         epsilon,
         output_weights,
+        active_below_min_eig,
+        active: true,
     })
 }
 
