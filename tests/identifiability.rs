@@ -727,3 +727,67 @@ fn excitation_taylor_remainder_is_second_order() {
         assert!((3.5..4.5).contains(&ratio), "remainders {remainders:?}");
     }
 }
+
+/// The stated cost: N steps and N·p JVPs for the value; the gradient adds N·(p + 1) VJPs and
+/// N·p second-order calls, each one `step_jvp_vjp` or (fallback) two VJPs. The sensitivity
+/// cotangent at stage 0 is not needed (x̂ is given), which saves p VJPs.
+#[test]
+fn excitation_plant_calls_are_as_documented() {
+    use diffmpc::control::excitation::{
+        evaluate_excitation, ExcitationInput, ExcitationSpec, ExcitationVariant,
+    };
+    let mut rng = Rng(5);
+    let plant = random_linear(&mut rng, 3, 2, 2);
+    let (n, p) = (6, plant.dims().ntheta);
+    let spec = ExcitationSpec {
+        variant: ExcitationVariant::LogDet,
+        epsilon: 1e-3,
+        output_weights: vec![1.0, 1.0],
+        active_below_min_eig: None,
+        active: true,
+    };
+    let (x0, plan, theta) = (
+        rng.vector(3, -1.0, 1.0),
+        rng.vector(2 * n, -1.0, 1.0),
+        plant.nominal_theta(),
+    );
+    let input = ExcitationInput {
+        x0: &x0,
+        plan: &plan,
+        theta: &theta,
+        output_scale: &[1.0, 1.0],
+        weight: 1.0,
+    };
+    let mut exact = plant.clone();
+    let mut mode = None;
+    let e = evaluate_excitation(&mut exact, &spec, &input, true, &mut mode).unwrap();
+    assert_eq!(
+        (
+            e.calls.steps,
+            e.calls.jvps,
+            e.calls.vjps,
+            e.calls.second_order
+        ),
+        (n, n * p, n + (n - 1) * p, n * p)
+    );
+    let value_only = evaluate_excitation(&mut exact, &spec, &input, false, &mut mode).unwrap();
+    assert_eq!(
+        (value_only.calls.vjps, value_only.calls.second_order),
+        (0, 0)
+    );
+    let mut fallback = Without {
+        inner: plant,
+        jvp: true,
+    };
+    let mut mode = None;
+    let f = evaluate_excitation(&mut fallback, &spec, &input, true, &mut mode).unwrap();
+    assert_eq!(
+        (
+            f.calls.steps,
+            f.calls.jvps,
+            f.calls.vjps,
+            f.calls.second_order
+        ),
+        (n, n * p, n + (n - 1) * p + 2 * n * p, 0)
+    );
+}

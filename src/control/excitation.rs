@@ -27,8 +27,8 @@
 //!   names the plant.
 //!
 //! Cost of one evaluation over N stages with p = ntheta: N plant steps and N·p JVPs for the value;
-//! the gradient adds N·(p + 1) VJPs and N·p second-order calls (each one `step_jvp_vjp`, or two
-//! `step_vjp` for the finite-difference fallback). Memory: the N + 1 states and N·p sensitivities
+//! the gradient adds N + (N − 1)·p VJPs and N·p second-order calls (each one `step_jvp_vjp`, or
+//! two `step_vjp` for the finite-difference fallback). Memory: the N + 1 states and N·p sensitivities
 //! are held (no checkpointing).
 
 use nalgebra::DMatrix;
