@@ -55,7 +55,9 @@ fn format(errors: &[f64]) -> String {
 #[test]
 fn sigma_px_with_and_without_the_excitation_term() {
     let steps = 11;
+    let started = std::time::Instant::now();
     let plain = run_with(&settings(Variant::Paper), steps).unwrap();
+    let plain_s = started.elapsed().as_secs_f64();
     let plain_errors = sigma_px_errors(&plain);
     eprintln!(
         "plain      σ_px rel. error per step: {}",
@@ -66,7 +68,12 @@ fn sigma_px_with_and_without_the_excitation_term() {
     for weight in [0.01, 0.1] {
         let mut s = settings(Variant::Paper);
         s.objective = with_excitation(weight);
+        let started = std::time::Instant::now();
         let run = run_with(&s, steps).unwrap();
+        eprintln!(
+            "w = {weight:<5} loop time {:.3} s vs {plain_s:.3} s plain (wall, shared machine)",
+            started.elapsed().as_secs_f64()
+        );
         let errors = sigma_px_errors(&run);
         let last = &run[steps - 1].y_mm;
         eprintln!(
