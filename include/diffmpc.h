@@ -458,9 +458,11 @@ typedef struct DmpcEstimatorOptions {
 /**
  * What the window's Gauss–Newton information matrix F = JᵀJ says about theta at one point
  * (J the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. theta itself, the prior left
- * out). The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is
- * written on success. Later layouts only append fields; the library writes the prefix the
- * caller's `struct_size` names.
+ * out). Every field is finite (the ABI never reports success with inf or NaN): a singular F
+ * shows as `rank < ntheta` and `reciprocal_condition = 0` (condition number 1/that, infinite).
+ * The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is written on
+ * success. Later layouts only append fields; the library writes the prefix the caller's
+ * `struct_size` names.
  */
 typedef struct DmpcIdentifiability {
   /**
@@ -486,18 +488,14 @@ typedef struct DmpcIdentifiability {
   double min_eigenvalue;
   double max_eigenvalue;
   /**
-   * λ_max / λ_min; INFINITY when rank < ntheta (never a large finite stand-in, never NaN).
-   */
-  double condition_number;
-  /**
-   * λ_min / λ_max in [0, 1], 0 when rank < ntheta: always finite.
+   * λ_min / λ_max in [0, 1], the reciprocal condition number; exactly 0 when rank < ntheta.
    */
   double reciprocal_condition;
   /**
-   * The condition number of F in the estimator's search variable phi (theta = T(phi)):
-   * D F D with D = diag(dtheta/dphi); INFINITY when singular.
+   * The same for F in the estimator's search variable phi (theta = T(phi)): D F D with
+   * D = diag(dtheta/dphi), the matrix Levenberg–Marquardt sees.
    */
-  double condition_number_phi;
+  double reciprocal_condition_phi;
   /**
    * σ² = SSR / (m − ntheta), the residual variance the standard errors use.
    */
@@ -1254,10 +1252,12 @@ enum DmpcStatus dmpc_estimator_information(struct DmpcEstimator *e, const double
  * Identifiability of theta at `theta` (ntheta values) from the window: the scalars in `*out`,
  * and, each optional (`(NULL, 0)` to decline, else exactly the length given): the eigenvalues
  * of F ascending (`eigenvalues`, ntheta), the standard errors σ (F⁻¹)_ii^½ (`standard_errors`,
- * ntheta; the same numbers as `dmpc_estimator_standard_errors`, INFINITY for a parameter with a
- * component in an unidentified direction) and the correlation matrix of σ² F⁻¹ (`correlation`,
- * ntheta × ntheta row-major; NaN in the rows and columns of parameters whose standard error is
- * INFINITY). Needs more residuals than parameters. A singular F is reported, not refused.
+ * ntheta; the same numbers as `dmpc_estimator_standard_errors` where F is regular) and the
+ * correlation matrix of σ² F⁻¹ (`correlation`, ntheta × ntheta row-major). A parameter with a
+ * component in an unidentified direction has no finite standard error: its entry is −1 (a
+ * standard error is never negative), and its row and column of `correlation` are 0 (its
+ * diagonal too). Needs more residuals than parameters. A singular F is reported, not refused;
+ * every output is finite.
  *
  * # Safety
  * `e` NULL or a live estimator used by no other call; `out` NULL or a writable

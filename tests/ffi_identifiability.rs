@@ -1,7 +1,7 @@
 //! The identifiability calls of the C ABI (`dmpc_estimator_information`,
 //! `dmpc_estimator_diagnostics`) give exactly what the Rust API gives, report a singular
-//! information matrix as INFINITY/0 with DMPC_OK, and refuse bad pointers, lengths and struct
-//! sizes; an MPC created through the ABI with an excitation term gives the Rust MPC's plan.
+//! information matrix with DMPC_OK in finite numbers (rank, reciprocal condition 0, standard
+//! error −1), and refuse bad pointers, lengths and struct sizes; an MPC created through the ABI with an excitation term gives the Rust MPC's plan.
 
 use std::ffi::CString;
 use std::ptr::{null, null_mut};
@@ -76,9 +76,8 @@ fn empty_info() -> DmpcIdentifiability {
         residual_count: 0,
         min_eigenvalue: 0.0,
         max_eigenvalue: 0.0,
-        condition_number: 0.0,
         reciprocal_condition: 0.0,
-        condition_number_phi: 0.0,
+        reciprocal_condition_phi: 0.0,
         sigma2: 0.0,
     }
 }
@@ -121,7 +120,8 @@ fn information_and_diagnostics_equal_the_rust_ones() {
     assert_eq!(status, DMPC_OK, "{}", last_error());
     let d = rust.diagnostics(&theta).unwrap();
     assert_eq!((info.ntheta, info.rank, info.residual_count), (2, 2, 12));
-    assert_eq!(info.condition_number, d.condition_number);
+    assert_eq!(info.reciprocal_condition, d.reciprocal_condition);
+    assert!(info.reciprocal_condition > 0.0);
     assert_eq!(info.min_eigenvalue, d.min_eigenvalue);
     assert_eq!(info.sigma2, d.sigma2);
     assert_eq!(eig.to_vec(), d.eigenvalues);
@@ -149,7 +149,7 @@ fn information_and_diagnostics_equal_the_rust_ones() {
 }
 
 #[test]
-fn a_rank_one_window_is_reported_with_infinite_condition_and_ok_status() {
+fn a_rank_one_window_is_reported_in_finite_numbers_with_ok_status() {
     let (e, _) = both(false);
     let theta = [1.0, 1.0];
     let (mut info, mut se, mut corr) = (empty_info(), [0.0; 2], [0.0; 4]);
@@ -169,10 +169,10 @@ fn a_rank_one_window_is_reported_with_infinite_condition_and_ok_status() {
     };
     assert_eq!(status, DMPC_OK, "{}", last_error());
     assert_eq!(info.rank, 1);
-    assert_eq!(info.condition_number, f64::INFINITY);
     assert_eq!(info.reciprocal_condition, 0.0);
-    assert_eq!(se, [f64::INFINITY; 2]);
-    assert!(corr.iter().all(|c| c.is_nan()));
+    // θ_0 + θ_1 is known, each alone is not: no finite standard error for either.
+    assert_eq!(se, [-1.0; 2]);
+    assert_eq!(corr, [0.0; 4]);
     unsafe { dmpc_estimator_free(e) };
 }
 

@@ -110,9 +110,8 @@ class DmpcIdentifiability(Structure):
 
     _fields_ = [("struct_size", c_size_t), ("ntheta", c_size_t), ("rank", c_size_t),
                 ("residual_count", c_size_t), ("min_eigenvalue", c_double),
-                ("max_eigenvalue", c_double), ("condition_number", c_double),
-                ("reciprocal_condition", c_double), ("condition_number_phi", c_double),
-                ("sigma2", c_double)]
+                ("max_eigenvalue", c_double), ("reciprocal_condition", c_double),
+                ("reciprocal_condition_phi", c_double), ("sigma2", c_double)]
 
 
 class DmpcMheOptions(Structure):

@@ -49,7 +49,7 @@ class Diagnostics:
     Gauss–Newton information matrix F = JᵀJ of the weighted residuals w.r.t. theta itself (the
     prior left out). ``condition_number`` is ``inf`` and ``reciprocal_condition`` 0 when F is
     singular (``rank < ntheta``); a parameter in an unidentified direction has an infinite
-    standard error and NaN correlations."""
+    standard error and NaN correlations (the C call encodes these as -1 and 0)."""
 
     information: np.ndarray
     eigenvalues: np.ndarray
@@ -58,6 +58,7 @@ class Diagnostics:
     condition_number: float
     reciprocal_condition: float
     condition_number_phi: float
+    reciprocal_condition_phi: float
     rank: int
     standard_errors: np.ndarray
     correlation: np.ndarray
@@ -177,13 +178,23 @@ class Estimator(Handle):
         check(lib.dmpc_estimator_diagnostics(
             self._handle, *pointer(vector(theta, "theta")), byref(info), *pointer(eig),
             *pointer(se), *pointer(corr)))
+        unidentified = se < 0.0
+        se = np.where(unidentified, np.inf, se)
+        corr = corr.reshape(n, n)
+        corr[unidentified, :] = np.nan
+        corr[:, unidentified] = np.nan
+
+        def condition(reciprocal: float) -> float:
+            return np.inf if reciprocal == 0.0 else 1.0 / reciprocal
+
         return Diagnostics(
             information=self.information(theta), eigenvalues=eig,
             min_eigenvalue=info.min_eigenvalue, max_eigenvalue=info.max_eigenvalue,
-            condition_number=info.condition_number,
+            condition_number=condition(info.reciprocal_condition),
             reciprocal_condition=info.reciprocal_condition,
-            condition_number_phi=info.condition_number_phi, rank=info.rank,
-            standard_errors=se, correlation=corr.reshape(n, n),
+            condition_number_phi=condition(info.reciprocal_condition_phi),
+            reciprocal_condition_phi=info.reciprocal_condition_phi, rank=info.rank,
+            standard_errors=se, correlation=corr,
             residual_count=info.residual_count, sigma2=info.sigma2)
 
     @property

@@ -28,7 +28,7 @@ def test_information_is_the_weighted_jacobian_product_and_diagnostics_agree():
     assert d.identified and d.rank == 2 and d.residual_count == 12
     np.testing.assert_allclose(d.eigenvalues, np.linalg.eigvalsh(xs.T @ xs), rtol=1e-10)
     np.testing.assert_allclose(d.standard_errors, est.standard_errors(theta), rtol=1e-9)
-    assert np.isclose(d.condition_number, d.max_eigenvalue / d.min_eigenvalue)
+    assert np.isclose(d.condition_number, d.max_eigenvalue / d.min_eigenvalue, rtol=1e-12)
     np.testing.assert_allclose(np.diag(d.correlation), 1.0)
 
 
@@ -37,6 +37,7 @@ def test_a_rank_one_window_reports_infinite_condition_not_nan():
     assert not d.identified and d.rank == 1
     assert d.condition_number == np.inf and d.reciprocal_condition == 0.0
     assert np.all(np.isinf(d.standard_errors))
+    assert np.all(np.isnan(d.correlation))
 
 
 def test_the_excitation_term_moves_the_plan_off_a_rank_one_set_point():

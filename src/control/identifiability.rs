@@ -48,6 +48,8 @@ pub struct Diagnostics {
     pub information_phi: DMatrix<f64>,
     pub eigenvalues_phi: Vec<f64>,
     pub condition_number_phi: f64,
+    /// λ_min / λ_max of F_φ in [0, 1] (0 when singular).
+    pub reciprocal_condition_phi: f64,
     /// The residuals m in the window (records × ny) and σ² = SSR/(m − p).
     pub residual_count: usize,
     pub sigma2: f64,
@@ -76,6 +78,16 @@ pub fn condition_number(eigenvalues: &[f64]) -> f64 {
         f64::INFINITY
     } else {
         hi / lo
+    }
+}
+
+/// λ_min/λ_max in [0, 1]: 0 exactly when [`condition_number`] is +∞.
+pub fn reciprocal_condition(eigenvalues: &[f64]) -> f64 {
+    let c = condition_number(eigenvalues);
+    if c.is_finite() {
+        (1.0 / c).clamp(0.0, 1.0)
+    } else {
+        0.0
     }
 }
 
@@ -129,12 +141,9 @@ pub fn diagnose(jac_theta: &DMatrix<f64>, ssr: f64, dtheta_dphi: &[f64]) -> Diag
     let (eigenvalues_phi, _) = sorted_eigen(&information_phi);
     Diagnostics {
         condition_number: condition_number(&eigenvalues),
-        reciprocal_condition: if rank < p || max_eigenvalue <= 0.0 {
-            0.0
-        } else {
-            (min_eigenvalue / max_eigenvalue).clamp(0.0, 1.0)
-        },
+        reciprocal_condition: reciprocal_condition(&eigenvalues),
         condition_number_phi: condition_number(&eigenvalues_phi),
+        reciprocal_condition_phi: reciprocal_condition(&eigenvalues_phi),
         information,
         eigenvalues,
         eigenvectors,

@@ -461,9 +461,11 @@ pub unsafe extern "C" fn dmpc_estimator_loss_history(
 
 /// What the window's Gauss–Newton information matrix F = JᵀJ says about theta at one point
 /// (J the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. theta itself, the prior left
-/// out). The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is
-/// written on success. Later layouts only append fields; the library writes the prefix the
-/// caller's `struct_size` names.
+/// out). Every field is finite (the ABI never reports success with inf or NaN): a singular F
+/// shows as `rank < ntheta` and `reciprocal_condition = 0` (condition number 1/that, infinite).
+/// The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is written on
+/// success. Later layouts only append fields; the library writes the prefix the caller's
+/// `struct_size` names.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DmpcIdentifiability {
@@ -479,13 +481,11 @@ pub struct DmpcIdentifiability {
     /// The smallest and largest eigenvalue of F (units: residual² / theta²).
     pub min_eigenvalue: f64,
     pub max_eigenvalue: f64,
-    /// λ_max / λ_min; INFINITY when rank < ntheta (never a large finite stand-in, never NaN).
-    pub condition_number: f64,
-    /// λ_min / λ_max in [0, 1], 0 when rank < ntheta: always finite.
+    /// λ_min / λ_max in [0, 1], the reciprocal condition number; exactly 0 when rank < ntheta.
     pub reciprocal_condition: f64,
-    /// The condition number of F in the estimator's search variable phi (theta = T(phi)):
-    /// D F D with D = diag(dtheta/dphi); INFINITY when singular.
-    pub condition_number_phi: f64,
+    /// The same for F in the estimator's search variable phi (theta = T(phi)): D F D with
+    /// D = diag(dtheta/dphi), the matrix Levenberg–Marquardt sees.
+    pub reciprocal_condition_phi: f64,
     /// σ² = SSR / (m − ntheta), the residual variance the standard errors use.
     pub sigma2: f64,
 }
@@ -528,10 +528,12 @@ pub unsafe extern "C" fn dmpc_estimator_information(
 /// Identifiability of theta at `theta` (ntheta values) from the window: the scalars in `*out`,
 /// and, each optional (`(NULL, 0)` to decline, else exactly the length given): the eigenvalues
 /// of F ascending (`eigenvalues`, ntheta), the standard errors σ (F⁻¹)_ii^½ (`standard_errors`,
-/// ntheta; the same numbers as `dmpc_estimator_standard_errors`, INFINITY for a parameter with a
-/// component in an unidentified direction) and the correlation matrix of σ² F⁻¹ (`correlation`,
-/// ntheta × ntheta row-major; NaN in the rows and columns of parameters whose standard error is
-/// INFINITY). Needs more residuals than parameters. A singular F is reported, not refused.
+/// ntheta; the same numbers as `dmpc_estimator_standard_errors` where F is regular) and the
+/// correlation matrix of σ² F⁻¹ (`correlation`, ntheta × ntheta row-major). A parameter with a
+/// component in an unidentified direction has no finite standard error: its entry is −1 (a
+/// standard error is never negative), and its row and column of `correlation` are 0 (its
+/// diagonal too). Needs more residuals than parameters. A singular F is reported, not refused;
+/// every output is finite.
 ///
 /// # Safety
 /// `e` NULL or a live estimator used by no other call; `out` NULL or a writable
@@ -586,24 +588,45 @@ pub unsafe extern "C" fn dmpc_estimator_diagnostics(
             residual_count: d.residual_count,
             min_eigenvalue: d.min_eigenvalue,
             max_eigenvalue: d.max_eigenvalue,
-            condition_number: d.condition_number,
             reciprocal_condition: d.reciprocal_condition,
-            condition_number_phi: d.condition_number_phi,
+            reciprocal_condition_phi: d.reciprocal_condition_phi,
             sigma2: d.sigma2,
         };
+        // The C encoding of "no finite standard error" (Rust: +∞ and NaN correlations).
+        let se: Vec<f64> = d
+            .standard_errors
+            .iter()
+            .map(|s| if s.is_finite() { *s } else { -1.0 })
+            .collect();
+        let corr: Vec<f64> = (0..p)
+            .flat_map(|i| (0..p).map(move |j| (i, j)))
+            .map(|(i, j)| {
+                if se[i] < 0.0 || se[j] < 0.0 {
+                    0.0
+                } else {
+                    d.correlation[(i, j)]
+                }
+            })
+            .collect();
+        let scalar_values = [
+            scalars.min_eigenvalue,
+            scalars.max_eigenvalue,
+            scalars.reciprocal_condition,
+            scalars.reciprocal_condition_phi,
+            scalars.sigma2,
+        ];
+        require_finite("out", &scalar_values)?;
         require_finite("eigenvalues", &d.eigenvalues)?;
+        require_finite("standard_errors", &se)?;
+        require_finite("correlation", &corr)?;
         if let Some(o) = eigenvalues {
             o.write(&d.eigenvalues);
         }
         if let Some(o) = standard_errors {
-            o.write(&d.standard_errors);
+            o.write(&se);
         }
         if let Some(o) = correlation {
-            let values: Vec<f64> = (0..p)
-                .flat_map(|i| (0..p).map(move |j| (i, j)))
-                .map(|(i, j)| d.correlation[(i, j)])
-                .collect();
-            o.write(&values);
+            o.write(&corr);
         }
         // SAFETY: `size` bytes of `*out` are writable (the caller's layout), a prefix of ours.
         std::ptr::copy_nonoverlapping(
