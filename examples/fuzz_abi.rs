@@ -623,6 +623,8 @@ enum Op {
     Push(u8, Option<Arr>, Arr, Arr),
     Estimate(u8, Arr),
     StandardErrors(u8, Arr, Len),
+    Information(u8, Arr, Len),
+    Diagnostics(u8, Arr, Len, Len, Len),
     StatusString(i32),
 }
 
@@ -1224,6 +1226,71 @@ impl World {
                     )
                 };
                 self.check("dmpc_estimator_standard_errors", status, &[&se]);
+            }
+            Op::Information(k, theta, info) => {
+                let d = self.dims(0);
+                let (_, t0) = self.nominal(0, d);
+                let theta = input(theta, d.ntheta, &t0);
+                let mut info = output(*info, d.ntheta * d.ntheta);
+                let status = unsafe {
+                    dmpc_estimator_information(
+                        self.estimators[slot(k)],
+                        theta.ptr(),
+                        theta.len(),
+                        info.mut_ptr(),
+                        info.len(),
+                    )
+                };
+                self.check("dmpc_estimator_information", status, &[&info]);
+            }
+            Op::Diagnostics(k, theta, eig, se, corr) => {
+                let d = self.dims(0);
+                let (_, t0) = self.nominal(0, d);
+                let theta = input(theta, d.ntheta, &t0);
+                let mut eig = output(*eig, d.ntheta);
+                let mut se = output(*se, d.ntheta);
+                let mut corr = output(*corr, d.ntheta * d.ntheta);
+                let mut out = DmpcIdentifiability {
+                    struct_size: std::mem::size_of::<DmpcIdentifiability>(),
+                    ntheta: 0,
+                    rank: 0,
+                    residual_count: 0,
+                    min_eigenvalue: SENTINEL,
+                    max_eigenvalue: SENTINEL,
+                    reciprocal_condition: SENTINEL,
+                    reciprocal_condition_phi: SENTINEL,
+                    sigma2: SENTINEL,
+                };
+                let status = unsafe {
+                    dmpc_estimator_diagnostics(
+                        self.estimators[slot(k)],
+                        theta.ptr(),
+                        theta.len(),
+                        &mut out,
+                        eig.mut_ptr(),
+                        eig.len(),
+                        se.mut_ptr(),
+                        se.len(),
+                        corr.mut_ptr(),
+                        corr.len(),
+                    )
+                };
+                let scalars = Buffer {
+                    data: vec![
+                        out.min_eigenvalue,
+                        out.max_eigenvalue,
+                        out.reciprocal_condition,
+                        out.reciprocal_condition_phi,
+                        out.sigma2,
+                    ],
+                    null_len: None,
+                };
+                // On failure the struct must be untouched (its doubles stay SENTINEL).
+                self.check(
+                    "dmpc_estimator_diagnostics",
+                    status,
+                    &[&eig, &se, &corr, &scalars],
+                );
             }
             Op::StatusString(code) => {
                 let name = unsafe { std::ffi::CStr::from_ptr(dmpc_status_string(*code)) };
