@@ -9,7 +9,8 @@
 //! 14 mm limit as a hard 13.9 mm constraint and a terminal tracking weight, Levenberg–Marquardt
 //! estimation). `main` prints both trajectories of σ_D side by side and their quality: the
 //! integrated |σ_D − 10 mm|, the worst overshoot, the step from which σ_D stays within 0.5 mm,
-//! and the largest size from step 2 on.
+//! and the largest size from step 2 on. Every update also reports the condition number of the
+//! window's information matrix about θ (`Estimator::diagnostics`).
 //!
 //!     cargo run --release --example ipf_closed_loop [-- --steps N]
 
@@ -73,6 +74,9 @@ pub struct Step {
     pub theta_error: f64,
     pub mpc_loss: f64,
     pub estimation_loss: f64,
+    /// The condition number of the window's information matrix about θ after this step's
+    /// record (`Estimator::diagnostics`, in θ's units; ∞ while θ is not identified).
+    pub condition_number: f64,
     pub mpc_history: Vec<f64>,
     pub estimation_history: Vec<f64>,
     pub time_ms: f64,
@@ -165,6 +169,7 @@ pub fn run_with(settings: &Settings, steps: usize) -> Result<Vec<Step>> {
         estimator.push(&[], &u, &y)?;
         let estimation = estimator.estimate(&mut theta_hat)?;
         let estimation_history = estimator.loss_history().to_vec();
+        let condition_number = estimator.diagnostics(&theta_hat)?.condition_number;
         let solution = mpc.solve(&[], &theta_hat, &u)?;
         let time_ms = start.elapsed().as_secs_f64() * 1e3;
         let theta_error = theta_hat
@@ -179,6 +184,7 @@ pub fn run_with(settings: &Settings, steps: usize) -> Result<Vec<Step>> {
             theta_error,
             mpc_loss: solution.info.final_loss,
             estimation_loss: estimation.final_loss,
+            condition_number,
             mpc_history: mpc.loss_history().to_vec(),
             estimation_history,
             time_ms,
@@ -250,15 +256,15 @@ pub fn quality(run: &[Step]) -> Quality {
 pub fn print_run(variant: Variant, run: &[Step]) {
     println!("\n== {} solvers ==", variant.name());
     println!(
-        "step |  sx_a  sy_a  sx_b  sy_b  sx_c  sy_c  sx_d  sy_d [mm] | {:<55} | theta err |   MPC loss  est. loss |      ms",
+        "step |  sx_a  sy_a  sx_b  sy_b  sx_c  sy_c  sx_d  sy_d [mm] | {:<55} | theta err | cond(F)  |   MPC loss  est. loss |      ms",
         "Q1..Q7 [1/m^2]"
     );
     for (t, s) in run.iter().enumerate() {
         let sizes: String = s.y_mm.iter().map(|v| format!("{v:6.2}")).collect();
         let u: String = s.u.iter().map(|v| format!("{v:7.3} ")).collect();
         println!(
-            "{t:4} |{sizes}      | {u}| {:9.2e} | {:10.3e} {:10.3e} | {:7.3}",
-            s.theta_error, s.mpc_loss, s.estimation_loss, s.time_ms
+            "{t:4} |{sizes}      | {u}| {:9.2e} | {:8.2e} | {:10.3e} {:10.3e} | {:7.3}",
+            s.theta_error, s.condition_number, s.mpc_loss, s.estimation_loss, s.time_ms
         );
     }
 }
