@@ -456,6 +456,53 @@ typedef struct DmpcEstimatorOptions {
 } DmpcEstimatorOptions;
 
 /**
+ * What the window's Gauss–Newton information matrix F = JᵀJ says about theta at one point
+ * (J the Jacobian of the weighted residuals √w s (ŷ − y) w.r.t. theta itself, the prior left
+ * out). Every field is finite (the ABI never reports success with inf or NaN): a singular F
+ * shows as `rank < ntheta` and `reciprocal_condition = 0` (condition number 1/that, infinite).
+ * The caller sets `struct_size = sizeof(DmpcIdentifiability)`; every other field is written on
+ * success. Later layouts only append fields; the library writes the prefix the caller's
+ * `struct_size` names.
+ */
+typedef struct DmpcIdentifiability {
+  /**
+   * `sizeof(DmpcIdentifiability)`, set by the caller.
+   */
+  size_t struct_size;
+  /**
+   * The number of parameters (the side of F).
+   */
+  size_t ntheta;
+  /**
+   * The number of eigenvalues of F above the singularity threshold ntheta · 8 DBL_EPSILON ·
+   * λ_max; below ntheta, some direction of theta is not identified by the window.
+   */
+  size_t rank;
+  /**
+   * The residuals m in the window (records × ny).
+   */
+  size_t residual_count;
+  /**
+   * The smallest and largest eigenvalue of F (units: residual² / theta²).
+   */
+  double min_eigenvalue;
+  double max_eigenvalue;
+  /**
+   * λ_min / λ_max in [0, 1], the reciprocal condition number; exactly 0 when rank < ntheta.
+   */
+  double reciprocal_condition;
+  /**
+   * The same for F in the estimator's search variable phi (theta = T(phi)): D F D with
+   * D = diag(dtheta/dphi), the matrix Levenberg–Marquardt sees.
+   */
+  double reciprocal_condition_phi;
+  /**
+   * σ² = SSR / (m − ntheta), the residual variance the standard errors use.
+   */
+  double sigma2;
+} DmpcIdentifiability;
+
+/**
  * MHE settings: fill with `dmpc_mhe_options_default`, then change what you need.
  */
 typedef struct DmpcMheOptions {
@@ -1251,6 +1298,34 @@ enum DmpcStatus dmpc_estimator_save(const struct DmpcEstimator *e, uint8_t *buf,
  * `e` NULL or a live estimator used by no other call; `buf` NULL or `len` readable bytes.
  */
 enum DmpcStatus dmpc_estimator_restore(struct DmpcEstimator *e, const uint8_t *buf, size_t len);
+
+/**
+ * The Gauss–Newton information matrix F = JᵀJ of the window at `theta` (ntheta values), with J
+ * the Jacobian of the weighted residuals w.r.t. theta itself (not the search variable) and the
+ * prior left out, written row-major to `info` (ntheta × ntheta values). Any window with a record
+ * works; a singular F is a result, not an error.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_information(struct DmpcEstimator *e, const double *theta, size_t ntheta, double *info, size_t ninfo);
+
+/**
+ * Identifiability of theta at `theta` (ntheta values) from the window: the scalars in `*out`,
+ * and, each optional (`(NULL, 0)` to decline, else exactly the length given): the eigenvalues
+ * of F ascending (`eigenvalues`, ntheta), the standard errors σ (F⁻¹)_ii^½ (`standard_errors`,
+ * ntheta; the same numbers as `dmpc_estimator_standard_errors` where F is regular) and the
+ * correlation matrix of σ² F⁻¹ (`correlation`, ntheta × ntheta row-major). A parameter with a
+ * component in an unidentified direction has no finite standard error: its entry is −1 (a
+ * standard error is never negative), and its row and column of `correlation` are 0 (its
+ * diagonal too). Needs more residuals than parameters. A singular F is reported, not refused;
+ * every output is finite.
+ *
+ * # Safety
+ * `e` NULL or a live estimator used by no other call; `out` NULL or a writable
+ * `DmpcIdentifiability` with `struct_size` set; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_estimator_diagnostics(struct DmpcEstimator *e, const double *theta, size_t ntheta, struct DmpcIdentifiability *out, double *eigenvalues, size_t neigenvalues, double *standard_errors, size_t nstandard_errors, double *correlation, size_t ncorrelation);
 
 /**
  * Fills `*options` with the defaults (window 10, Levenberg–Marquardt, 20 iterations,

@@ -105,6 +105,15 @@ class DmpcGradientCheck(Structure):
                 ("max_error", c_double), ("directions", c_size_t), ("relative_step", c_double)]
 
 
+class DmpcIdentifiability(Structure):
+    """``DmpcIdentifiability``: what the window's information matrix says about theta."""
+
+    _fields_ = [("struct_size", c_size_t), ("ntheta", c_size_t), ("rank", c_size_t),
+                ("residual_count", c_size_t), ("min_eigenvalue", c_double),
+                ("max_eigenvalue", c_double), ("reciprocal_condition", c_double),
+                ("reciprocal_condition_phi", c_double), ("sigma2", c_double)]
+
+
 class DmpcMheOptions(Structure):
     """``DmpcMheOptions``: moving-horizon estimator settings (filled by
     ``dmpc_mhe_options_default``)."""
@@ -192,6 +201,9 @@ FUNCTIONS = {
     "dmpc_estimator_restore": (_s, [_p, POINTER(ctypes.c_uint8), _z]),
     "dmpc_mhe_save": (_s, [_p, POINTER(ctypes.c_uint8), _z, POINTER(_z)]),
     "dmpc_mhe_restore": (_s, [_p, POINTER(ctypes.c_uint8), _z]),
+    "dmpc_estimator_information": (_s, [_p, _d, _z, _d, _z]),
+    "dmpc_estimator_diagnostics": (_s, [_p, _d, _z, POINTER(DmpcIdentifiability), _d, _z, _d,
+                                        _z, _d, _z]),
 }
 
 

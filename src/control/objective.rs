@@ -11,6 +11,9 @@
 //! - `soft_upper` / `soft_lower`: Σ_k ‖max(0, ±(ỹ_k[o] − b))‖²   (eq. 22)
 //! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
 //! - `custom`:   a callback returning its loss and gradients.
+//! - `excitation`: −w log det(ε I + Σ_k J_kᵀ R J_k) (or λ_min, trace), J_k = ∂ỹ_k/∂θ along the
+//!   plan. It needs the plant and θ̂, so the objective only parses it and the MPC evaluates it
+//!   ([`crate::control::excitation`]); here it contributes 0.
 //!
 //! Hard output constraints `hard_upper` / `hard_lower` (g = ±(ỹ_k[o] − b) ≤ 0 at every stage) are
 //! not part of J: the MPC enforces them by an augmented Lagrangian, for which the objective adds
@@ -18,6 +21,7 @@
 
 use serde_json::Value;
 
+use crate::control::excitation::{ExcitationSpec, ExcitationVariant};
 use crate::core::config::{f64_array, parse_json, ConfigObject};
 use crate::core::snapshot::{malformed, Fingerprint, Reader, Writer};
 use crate::error::{Error, Result};
@@ -59,6 +63,8 @@ enum Term {
         maximize: bool,
     },
     Custom(Box<dyn CustomTerm>),
+    /// Evaluated by the MPC, which has the plant and θ̂.
+    Excitation(ExcitationSpec),
 }
 
 /// A hard output constraint sign·(ỹ_k[o] − b) ≤ 0 for every stage k and listed output o.
@@ -320,13 +326,14 @@ impl Objective {
                     den: output_index(&mut obj, "den", ny)?,
                     maximize: obj.bool_or("maximize", true)?,
                 },
+                "excitation" => Term::Excitation(excitation_spec(&mut obj, ny)?),
                 other => {
                     return Err(obj.error(
                         "type",
                         format!(
                             "unknown term type \"{other}\" (known: track, terminal, smooth, \
-                             soft_upper, soft_lower, ratio, hard_upper, hard_lower; custom terms \
-                             are added by callback)"
+                             soft_upper, soft_lower, ratio, hard_upper, hard_lower, excitation; \
+                             custom terms are added by callback)"
                         ),
                     ))
                 }
@@ -366,6 +373,44 @@ impl Objective {
         self.multipliers.clear();
         self.multipliers.extend_from_slice(multipliers);
         self.penalty = penalty;
+    }
+
+    /// The objective's per-output scale s (ny values).
+    pub fn output_scale(&self) -> &[f64] {
+        &self.output_scale
+    }
+
+    /// The excitation terms their schedules have on: (position in [`Evaluation::terms`],
+    /// weight, configuration).
+    pub fn excitation_terms(&self) -> Vec<(usize, f64, ExcitationSpec)> {
+        self.terms
+            .iter()
+            .enumerate()
+            .filter_map(|(j, (w, t))| match t {
+                Term::Excitation(spec) if spec.active => Some((j, *w, spec.clone())),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Whether any excitation term has an `active_below_min_eig` schedule.
+    pub fn has_excitation_schedule(&self) -> bool {
+        self.terms.iter().any(
+            |(_, t)| matches!(t, Term::Excitation(spec) if spec.active_below_min_eig.is_some()),
+        )
+    }
+
+    /// Applies the excitation terms' schedules: each scheduled term is on while `min_eigenvalue`
+    /// (the estimator's smallest information eigenvalue, e.g. `Diagnostics::min_eigenvalue`;
+    /// 0 while it cannot be computed yet) is below its `active_below_min_eig`.
+    pub fn schedule_excitation(&mut self, min_eigenvalue: f64) {
+        for (_, t) in self.terms.iter_mut() {
+            if let Term::Excitation(spec) = t {
+                if let Some(v) = spec.active_below_min_eig {
+                    spec.active = min_eigenvalue.is_nan() || min_eigenvalue < v;
+                }
+            }
+        }
     }
 
     /// Adds a custom term with a weight.
@@ -566,6 +611,8 @@ impl Objective {
                         gs[k * ny + *den] -= w * sign * inv_n * a / (b * b);
                     }
                 }
+                // The MPC adds it (it needs the plant); see `excitation_terms`.
+                Term::Excitation(_) => {}
                 Term::Custom(custom) => {
                     self.custom_y_bar.clear();
                     self.custom_y_bar.resize(y.len(), 0.0);
@@ -624,6 +671,58 @@ impl Objective {
     }
 }
 
+/// `"excitation"`: `variant` ("log_det" default, "min_eig", "trace"), `epsilon` (> 0, default
+/// 1e-6), `output_weights` (a number or ny values ≥ 0, default 1: R on the scaled outputs),
+/// `active_below_min_eig` (optional, ≥ 0: the weight schedule).
+fn excitation_spec(obj: &mut ConfigObject, ny: usize) -> Result<ExcitationSpec> {
+    let variant = match obj.str("variant")? {
+        None => ExcitationVariant::LogDet,
+        Some(name) => ExcitationVariant::from_name(name).map_err(|_| {
+            obj.error(
+                "variant",
+                format!("unknown variant \"{name}\" (known: log_det, min_eig, trace)"),
+            )
+        })?,
+    };
+    let epsilon = obj.f64_or("epsilon", 1e-6)?;
+    if !(epsilon.is_finite() && epsilon > 0.0) {
+        return Err(obj.error("epsilon", format!("must be finite and > 0, got {epsilon}")));
+    }
+    let output_weights = if obj.has("output_weights") {
+        per_output(obj, "output_weights", ny)?
+    } else {
+        vec![1.0; ny]
+    };
+    if let Some(o) = output_weights
+        .iter()
+        .position(|w| !(w.is_finite() && *w >= 0.0))
+    {
+        return Err(obj.error(
+            "output_weights",
+            format!(
+                "output {o}: must be finite and ≥ 0, got {}",
+                output_weights[o]
+            ),
+        ));
+    }
+    let active_below_min_eig = obj.f64("active_below_min_eig")?;
+    if let Some(v) = active_below_min_eig {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(obj.error(
+                "active_below_min_eig",
+                format!("must be finite and ≥ 0, got {v}"),
+            ));
+        }
+    }
+    Ok(ExcitationSpec {
+        variant,
+        epsilon,
+        output_weights,
+        active_below_min_eig,
+        active: true,
+    })
+}
+
 /// Plant-unit values for the listed outputs, in the scaled units the terms compare against.
 fn scale_values(
     values: &[f64],
@@ -678,6 +777,8 @@ pub(crate) struct ObjectiveState {
     constraint_bounds: Vec<Vec<f64>>,
     multipliers: Vec<f64>,
     penalty: f64,
+    /// Whether each excitation term's schedule has it on, in term order.
+    excitation_active: Vec<bool>,
 }
 
 /// Save/restore (see [`crate::core::snapshot`]): the structure (term kinds, listed outputs,
@@ -704,6 +805,12 @@ impl Objective {
                             .usize(*den)
                             .usize(usize::from(*maximize)),
                         Term::Custom(_) => fp.str("custom"),
+                        Term::Excitation(spec) => fp
+                            .str("excitation")
+                            .str(&format!("{:?}", spec.variant))
+                            .f64(spec.epsilon)
+                            .f64s(&spec.output_weights)
+                            .f64(spec.active_below_min_eig.unwrap_or(f64::NAN)),
                     };
                 }
                 Entry::Constraint(j) => {
@@ -726,6 +833,18 @@ impl Objective {
         }
         w.f64s(&self.multipliers);
         w.f64(self.penalty);
+        w.bools(&self.excitation_active());
+    }
+
+    /// The schedule state of every excitation term, in term order.
+    fn excitation_active(&self) -> Vec<bool> {
+        self.terms
+            .iter()
+            .filter_map(|(_, t)| match t {
+                Term::Excitation(spec) => Some(spec.active),
+                _ => None,
+            })
+            .collect()
     }
 
     pub(crate) fn read_state(&self, r: &mut Reader) -> Result<ObjectiveState> {
@@ -781,12 +900,21 @@ impl Objective {
         if multipliers.iter().any(|x| !x.is_finite()) || !(penalty.is_finite() && penalty >= 0.0) {
             return Err(malformed("objective: augmented-Lagrangian state".into()));
         }
+        let excitation_active = r.bools("objective: excitation schedule")?;
+        if excitation_active.len() != self.excitation_active().len() {
+            return Err(malformed(format!(
+                "objective: {} excitation terms, the objective has {}",
+                excitation_active.len(),
+                self.excitation_active().len()
+            )));
+        }
         Ok(ObjectiveState {
             weights,
             values,
             constraint_bounds,
             multipliers,
             penalty,
+            excitation_active,
         })
     }
 
@@ -798,7 +926,13 @@ impl Objective {
                     *reference = values
                 }
                 Term::SoftUpper { bound, .. } | Term::SoftLower { bound, .. } => *bound = values,
-                Term::Smooth | Term::Ratio { .. } | Term::Custom(_) => {}
+                Term::Smooth | Term::Ratio { .. } | Term::Custom(_) | Term::Excitation(_) => {}
+            }
+        }
+        let mut active = state.excitation_active.into_iter();
+        for (_, term) in &mut self.terms {
+            if let Term::Excitation(spec) = term {
+                spec.active = active.next().unwrap_or(spec.active);
             }
         }
         for (c, b) in self.constraints.iter_mut().zip(state.constraint_bounds) {
@@ -818,6 +952,6 @@ fn term_values(term: &Term) -> Option<(usize, &[f64])> {
         Term::SoftUpper { outputs, bound } | Term::SoftLower { outputs, bound } => {
             Some((outputs.len(), bound))
         }
-        Term::Smooth | Term::Ratio { .. } | Term::Custom(_) => None,
+        Term::Smooth | Term::Ratio { .. } | Term::Custom(_) | Term::Excitation(_) => None,
     }
 }
