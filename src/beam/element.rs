@@ -1,7 +1,10 @@
 //! The element enum: one variant per element type, read from a config and dispatched to its
 //! [`Optics`] (the contract lives in [`super::optics`], apart from this dispatcher).
 
+use super::aperture::Aperture;
+use super::combined_corrector::CombinedCorrector;
 use super::corrector::{Corrector, CorrectorPlane};
+use super::custom_map::CustomMap;
 use super::dipole::Dipole;
 use super::drift::Drift;
 use super::marker::{Marker, MarkerKind};
@@ -9,6 +12,7 @@ pub use super::optics::{Key, Optics};
 use super::quadrupole::Quadrupole;
 use super::sextupole::Sextupole;
 use super::solenoid::Solenoid;
+use super::undulator::Undulator;
 use crate::core::config::ConfigObject;
 use crate::error::Result;
 
@@ -22,10 +26,14 @@ pub enum Element {
     Solenoid(Solenoid),
     Sextupole(Sextupole),
     Marker(Marker),
+    CombinedCorrector(CombinedCorrector),
+    Undulator(Undulator),
+    CustomMap(CustomMap),
+    Aperture(Aperture),
 }
 
 /// The element types a config may name.
-pub const ELEMENT_TYPES: [&str; 11] = [
+pub const ELEMENT_TYPES: [&str; 15] = [
     "drift",
     "quadrupole",
     "dipole",
@@ -37,6 +45,29 @@ pub const ELEMENT_TYPES: [&str; 11] = [
     "marker",
     "screen",
     "bpm",
+    "combined_corrector",
+    "undulator",
+    "custom_transfer_map",
+    "aperture",
+];
+
+/// Element types Cheetah 0.8.4 has that the moment plant refuses, and why (docs/config.md).
+pub const REFUSED_TYPES: [(&str, &str); 3] = [
+    (
+        "cavity",
+        "an accelerating cavity changes the reference energy and p = ΔE/(P₀c); the moment plant \
+         keeps the energy fixed along the line and p invariant, so it has no cavity yet (not a \
+         drift in disguise: refused so that no energy gain is silently dropped)",
+    ),
+    (
+        "transverse_deflecting_cavity",
+        "Cheetah 0.8.4 tracks a transverse deflecting cavity only for particle beams \
+         (drift_kick_drift); it has no map for a moment (parameter) beam, and neither has diffmpc",
+    ),
+    (
+        "space_charge_kick",
+        "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
+    ),
 ];
 
 impl Element {
@@ -57,16 +88,25 @@ impl Element {
             "solenoid" => Element::Solenoid(Solenoid::from_config(obj)?),
             "sextupole" => Element::Sextupole(Sextupole::from_config(obj)?),
             "marker" => Element::Marker(Marker::new(MarkerKind::Marker)),
-            "screen" => Element::Marker(Marker::new(MarkerKind::Screen)),
+            "screen" => Element::Marker(Marker::screen_from_config(obj)?),
             "bpm" => Element::Marker(Marker::new(MarkerKind::Bpm)),
+            "combined_corrector" => {
+                Element::CombinedCorrector(CombinedCorrector::from_config(obj)?)
+            }
+            "undulator" => Element::Undulator(Undulator::from_config(obj)?),
+            "custom_transfer_map" => Element::CustomMap(CustomMap::from_config(obj)?),
+            "aperture" => Element::Aperture(Aperture::from_config(obj)?),
             other => {
+                if let Some((_, why)) = REFUSED_TYPES.iter().find(|(t, _)| *t == other) {
+                    return Err(obj.error("type", format!("\"{other}\": {why}")));
+                }
                 return Err(obj.error(
                     "type",
                     format!(
                         "unknown element type \"{other}\" (known: {})",
                         ELEMENT_TYPES.join(", ")
                     ),
-                ))
+                ));
             }
         };
         if let Err((key, why)) = element.optics().validate() {
@@ -88,6 +128,10 @@ impl Element {
             Element::Solenoid(_) => "solenoid",
             Element::Sextupole(_) => "sextupole",
             Element::Marker(m) => m.kind.type_name(),
+            Element::CombinedCorrector(_) => "combined_corrector",
+            Element::Undulator(_) => "undulator",
+            Element::CustomMap(_) => "custom_transfer_map",
+            Element::Aperture(_) => "aperture",
         }
     }
 
@@ -100,6 +144,10 @@ impl Element {
             Element::Solenoid(e) => e,
             Element::Sextupole(e) => e,
             Element::Marker(e) => e,
+            Element::CombinedCorrector(e) => e,
+            Element::Undulator(e) => e,
+            Element::CustomMap(e) => e,
+            Element::Aperture(e) => e,
         }
     }
 
@@ -112,12 +160,16 @@ impl Element {
             Element::Solenoid(e) => e,
             Element::Sextupole(e) => e,
             Element::Marker(e) => e,
+            Element::CombinedCorrector(e) => e,
+            Element::Undulator(e) => e,
+            Element::CustomMap(e) => e,
+            Element::Aperture(e) => e,
         }
     }
 
     /// Whether this element has an identity map whatever its keys (read-out points).
     pub fn is_identity(&self) -> bool {
-        matches!(self, Element::Marker(_))
+        matches!(self, Element::Marker(_) | Element::Aperture(_))
     }
 }
 

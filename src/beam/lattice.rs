@@ -66,11 +66,13 @@ impl Quantity {
     }
 }
 
-/// A measurement: `quantity` read at the exit of element `element`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// A measurement: `quantity` read at the exit of element `element`, less `offset` (a screen's
+/// misalignment for its centroid readings, as Cheetah's `Screen`; zero otherwise).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Measurement {
     pub element: usize,
     pub quantity: Quantity,
+    pub offset: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -172,7 +174,7 @@ impl Lattice {
             let at = format!("measurements[{i}]");
             lattice
                 .measurements
-                .push(parse_measurement(&at, text, &by_name)?);
+                .push(parse_measurement(&at, text, &by_name, &lattice.elements)?);
         }
         if lattice.measurements.is_empty() {
             return Err(top.error("measurements", "a plant needs at least one measurement"));
@@ -295,7 +297,7 @@ impl Lattice {
             .iter()
             .map(|m| {
                 let (mu, cov) = &tracked[m.element];
-                m.quantity.evaluate(mu, cov)
+                m.quantity.evaluate(mu, cov) - m.offset
             })
             .collect()
     }
@@ -305,6 +307,7 @@ fn parse_measurement(
     at: &str,
     text: &str,
     by_name: &HashMap<String, usize>,
+    elements: &[NamedElement],
 ) -> Result<Measurement> {
     let (owner, quantity) = text.split_once('.').ok_or_else(|| {
         Error::Config(format!(
@@ -325,5 +328,13 @@ fn parse_measurement(
                 known.join(", ")
             ))
         })?;
-    Ok(Measurement { element, quantity })
+    let offset = match (&elements[element].element, quantity) {
+        (Element::Marker(m), Quantity::Mu(i)) => m.centroid_offset(i),
+        _ => 0.0,
+    };
+    Ok(Measurement {
+        element,
+        quantity,
+        offset,
+    })
 }

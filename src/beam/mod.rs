@@ -8,7 +8,9 @@
 //! - [`species`]: particle species and relativistic factors;
 //! - one file per element type, each with its map and the map's derivative with respect to every
 //!   key: [`drift`], [`quadrupole`], [`dipole`] (sector bend and rbend, edges and fringe),
-//!   [`corrector`], [`solenoid`], [`sextupole`], [`marker`] (marker/screen/bpm), sharing
+//!   [`corrector`], [`combined_corrector`], [`solenoid`], [`sextupole`], [`undulator`],
+//!   [`custom_map`] (a user's 7×7), [`aperture`] (identity on moments), [`marker`]
+//!   (marker/screen/bpm), sharing
 //!   [`body`] (Cheetah's `base_rmatrix`) and [`transform`] (tilt, misalignment);
 //! - [`optics`]: the keys and the map/derivative/VJP contract every element type meets;
 //! - [`element`]: the element enum dispatching to them;
@@ -18,8 +20,11 @@
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
 //!   the incoming beam while the element keys stay put).
 
+pub mod aperture;
 pub mod body;
+pub mod combined_corrector;
 pub mod corrector;
+pub mod custom_map;
 pub mod dipole;
 pub mod drift;
 pub mod element;
@@ -35,6 +40,7 @@ pub mod sextupole;
 pub mod solenoid;
 pub mod species;
 pub mod transform;
+pub mod undulator;
 
 use serde_json::Value;
 

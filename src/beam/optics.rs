@@ -44,6 +44,11 @@ keys! {
     MisalignmentY => "misalignment_y",
     K => "k",
     K2 => "k2",
+    HorizontalAngle => "horizontal_angle",
+    VerticalAngle => "vertical_angle",
+    Period => "period",
+    Kx => "kx",
+    Ky => "ky",
 }
 
 impl Key {

@@ -280,6 +280,15 @@ impl BeamlinePlant {
     }
 
     /// The runtime beam's sizes and covariance, when beam keys vary.
+    /// Screen misalignments off the centroid readings (constants: no derivative changes).
+    fn subtract_offsets(&self, y: &mut [f64]) {
+        for (out, m) in y.iter_mut().zip(&self.lattice.measurements) {
+            if m.offset != 0.0 {
+                *out -= m.offset;
+            }
+        }
+    }
+
     fn check_beam(&self) -> Result<()> {
         if self.beam_keys.is_empty() {
             return Ok(());
@@ -500,10 +509,12 @@ impl Plant for BeamlinePlant {
     ) -> Result<()> {
         if let Some(record) = self.linearised(u, theta)? {
             with_engine!(&self.propagation, e => e.record_outputs(record, y));
+            self.subtract_offsets(y);
             return Ok(());
         }
         let frame = self.prepare(u, theta)?;
         with_engine!(&self.propagation, e => e.outputs(frame, y));
+        self.subtract_offsets(y);
         Ok(())
     }
 
