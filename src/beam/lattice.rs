@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use serde_json::Value;
 
 use super::element::{unknown_key_message, Element};
+use super::import;
 use super::moments::{beam_moments, Beam, BeamKey};
 use super::optics::Key;
 use super::species::{Relativistic, Species};
@@ -102,18 +103,43 @@ impl Lattice {
         let beam = Beam::from_config(&mut beam_obj)?;
         beam_obj.finish()?;
 
-        let items = match top.required_value("elements")? {
-            Value::Array(items) => items,
-            other => return Err(top.error("elements", format!("expected an array, got {other}"))),
+        let items: Vec<(Value, String)> = match (top.has("elements"), top.has("lattice")) {
+            (true, true) => {
+                return Err(top.error(
+                    "lattice",
+                    "give either \"elements\" or \"lattice\" (an imported file), not both",
+                ))
+            }
+            (false, true) => {
+                let mut obj = top.object("lattice")?.expect("present");
+                let imported = import::read(&mut obj)?;
+                obj.finish()?;
+                imported
+                    .into_iter()
+                    .map(|i| (i.config, format!("lattice: {}", i.origin)))
+                    .collect()
+            }
+            _ => match top.required_value("elements")? {
+                Value::Array(items) => items
+                    .iter()
+                    .enumerate()
+                    .map(|(i, item)| {
+                        let name = item.get("name").and_then(Value::as_str).unwrap_or("?");
+                        (item.clone(), format!("elements[{i}] ({name})"))
+                    })
+                    .collect(),
+                other => {
+                    return Err(top.error("elements", format!("expected an array, got {other}")))
+                }
+            },
         };
         let mut elements = Vec::with_capacity(items.len());
         let mut by_name: HashMap<String, usize> = HashMap::new();
-        for (i, item) in items.iter().enumerate() {
-            let label = format!("elements[{i}]");
-            let mut probe = ConfigObject::new(&label, item)?;
+        for (i, (item, at)) in items.iter().enumerate() {
+            let mut probe = ConfigObject::new(at, item)?;
             let name = probe.required_str("name")?.to_string();
             let type_name = probe.required_str("type")?;
-            let at = format!("elements[{i}] ({name})");
+            let at = at.as_str();
             if name.is_empty() || name.contains('.') || name == "beam" {
                 return Err(Error::Config(format!(
                     "{at}.name: element names must be non-empty, contain no '.', and not be \"beam\" (paths are NAME.key)"
@@ -121,10 +147,11 @@ impl Lattice {
             }
             if let Some(&first) = by_name.get(&name) {
                 return Err(Error::Config(format!(
-                    "{at}.name: duplicate element name \"{name}\" (also elements[{first}])"
+                    "{at}.name: duplicate element name \"{name}\" (also {})",
+                    items[first].1
                 )));
             }
-            let mut obj = ConfigObject::new(&at, item)?;
+            let mut obj = ConfigObject::new(at, item)?;
             obj.required_str("name")?;
             obj.required_str("type")?;
             let element = Element::from_config(type_name, &mut obj)?;

@@ -15,6 +15,7 @@
 //! - [`optics`]: the keys and the map/derivative/VJP contract every element type meets;
 //! - [`element`]: the element enum dispatching to them;
 //! - [`moments`]: the incoming beam (mu, cov) and its derivative;
+//! - [`import`]: Cheetah's lattice JSON and an Elegant `.lte` subset as element lists;
 //! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
@@ -29,6 +30,7 @@ pub mod dipole;
 pub mod drift;
 pub mod element;
 pub mod engine;
+pub mod import;
 pub mod lattice;
 pub mod marker;
 pub mod moments;
