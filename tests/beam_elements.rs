@@ -181,9 +181,15 @@ fn new_element_map_derivatives_match_central_differences() {
             for &key in base.optics().keys() {
                 let analytic = base.optics().map_derivative(&rel, key);
                 let value = base.optics().get(key);
-                // The undulators here focus at up to ~600 rad/m (100 MeV protons), so their
-                // step is 10 times smaller to keep the truncation (omega h)^2 small.
-                let relative = if config["type"] == "undulator" { 1e-7 } else { 1e-6 };
+                // The undulators here focus at up to ~600 rad/m (100 MeV protons): a step of
+                // 1e-7 keeps the truncation (omega h)^2 small. The weak one's period derivative
+                // is ~1e-6, so its period step is larger, to keep the roundoff below that.
+                let weak_period = config["ky"] == 0.0 && key == Key::Period;
+                let relative = match (config["type"] == "undulator", weak_period) {
+                    (true, true) => 1e-4,
+                    (true, false) => 1e-7,
+                    _ => 1e-6,
+                };
                 let h = relative * value.abs().max(if key == Key::Period { 0.01 } else { 1.0 });
                 let mut plus = base.clone();
                 plus.optics_mut().set(key, value + h);
