@@ -151,8 +151,8 @@ fn random_custom_map(rng: &mut Rng) -> Value {
         }
         row[6] = rng.range(-1e-3, 1e-3);
     }
-    for j in 0..6 {
-        m[4][j] += rng.range(-0.3, 0.3);
+    for entry in m[4].iter_mut().take(6) {
+        *entry += rng.range(-0.3, 0.3);
     }
     json!(m)
 }

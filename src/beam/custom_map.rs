@@ -17,7 +17,8 @@ use crate::error::Result;
 pub struct CustomMap {
     /// m (placement only)
     pub length: f64,
-    pub map: Map7,
+    /// Boxed: 392 bytes would make every `Element` that large.
+    pub map: Box<Map7>,
 }
 
 impl CustomMap {
@@ -39,7 +40,10 @@ impl CustomMap {
         if let Some(why) = unsupported_structure(&map) {
             return Err(obj.error("map", why));
         }
-        Ok(CustomMap { length, map })
+        Ok(CustomMap {
+            length,
+            map: Box::new(map),
+        })
     }
 }
 
@@ -74,7 +78,7 @@ impl Optics for CustomMap {
         Length => length,
     });
     fn map(&self, _rel: &Relativistic) -> Map7 {
-        self.map
+        *self.map
     }
     fn map_derivative(&self, _rel: &Relativistic, key: Key) -> Map7 {
         match key {

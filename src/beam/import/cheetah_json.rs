@@ -63,8 +63,11 @@ use Feature::{Ignored, Key};
 
 const TRACKING: (&str, Feature) = ("tracking_method", Ignored);
 
+/// A class's features and what each becomes.
+type Features = &'static [(&'static str, Feature)];
+
 /// (Cheetah class, diffmpc type, features).
-const CLASSES: &[(&str, &str, &[(&str, Feature)])] = &[
+const CLASSES: &[(&str, &str, Features)] = &[
     ("Drift", "drift", &[("length", Key("length")), TRACKING]),
     (
         "Quadrupole",
@@ -165,7 +168,7 @@ const CLASSES: &[(&str, &str, &[(&str, Feature)])] = &[
     ),
 ];
 
-const DIPOLE: &[(&str, Feature)] = &[
+const DIPOLE: Features = &[
     ("length", Key("length")),
     ("angle", Key("angle")),
     ("k1", Key("k1")),
