@@ -278,6 +278,51 @@ fn elegant_lines_nest_repeat_reverse_and_rename_repeated_elements() {
 }
 
 #[test]
+fn an_elegant_ematrix_is_a_custom_transfer_map() {
+    let text = "Q1: QUAD, L=0.1\n\
+                E: EMATRIX, L=0.5, ORDER=1, C1=1e-4, R11=1, R12=0.5, R21=-0.1, R22=1, R33=1, &\n\
+                R34=0.4, R44=1, R55=1, R56=-0.2, R66=1\n\
+                A: LINE=(Q1, E)\n";
+    let l = elegant(text).unwrap();
+    let e = &l.elements[1].element;
+    assert_eq!(e.type_name(), "custom_transfer_map");
+    let r = e.optics().map(&l.rel);
+    assert_eq!(
+        (r[(0, 1)], r[(0, 6)], r[(4, 5)], r[(6, 6)]),
+        (0.5, 1e-4, -0.2, 1.0)
+    );
+    // Elegant's R starts at zero: without R66 the p row is not e_p, which the plant refuses.
+    let e = elegant("Q1: QUAD, L=0.1\nE: EMATRIX, R11=1\nA: LINE=(Q1, E)\n").unwrap_err();
+    assert!(e.contains("row 5"), "{e}");
+}
+
+#[test]
+fn hostile_lattices_are_config_errors_not_crashes() {
+    // Nesting deeper than the limit (a stack overflow would abort the process).
+    let mut text = String::from("Q1: QUAD, L=0.1\nL0: LINE=(Q1)\n");
+    for i in 1..=300 {
+        text.push_str(&format!("L{i}: LINE=(L{})\n", i - 1));
+    }
+    let e = elegant(&text).unwrap_err();
+    assert!(e.contains("levels deep"), "{e}");
+    let parens = format!(
+        "Q1: QUAD, L=0.1\nA: LINE=({}Q1{})\n",
+        "(".repeat(300),
+        ")".repeat(300)
+    );
+    let e = elegant(&parens).unwrap_err();
+    assert!(e.contains("levels deep"), "{e}");
+    // Repetition to billions of elements.
+    let e = elegant("Q1: QUAD, L=0.1\nA: LINE=(1000*(1000*(1000*Q1)))\n").unwrap_err();
+    assert!(e.contains("more than 100000 elements"), "{e}");
+    // Not a regular file.
+    let e = lattice_of(json!({"format": "elegant", "file": "/dev/zero"})).unwrap_err();
+    assert!(e.contains("not a regular file"), "{e}");
+    let e = lattice_of(json!({"format": "elegant", "file": "/no/such/file.lte"})).unwrap_err();
+    assert!(e.contains("cannot read"), "{e}");
+}
+
+#[test]
 fn unsupported_elegant_input_is_a_config_error_naming_the_element_and_the_line() {
     let e = elegant("Q1: QUAD, L=0.1\nW: WIGGLER, L=1\nL1: LINE=(Q1, W)\n").unwrap_err();
     assert!(

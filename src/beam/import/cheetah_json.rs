@@ -13,7 +13,7 @@
 
 use serde_json::{Map, Value};
 
-use super::{element, Imported};
+use super::{element, too_deep, too_many, Imported, MAX_DEPTH, MAX_ELEMENTS};
 use crate::beam::element::REFUSED_TYPES;
 use crate::core::config::parse_json;
 use crate::error::{Error, Result};
@@ -250,10 +250,16 @@ fn flatten(
                     "line {at}: contains itself through \"{member}\""
                 )));
             }
+            if stack.len() >= MAX_DEPTH {
+                return Err(too_deep(&at));
+            }
             stack.push(member.to_string());
             flatten(member, element_table, lattices, stack, out)?;
             stack.pop();
         } else if let Some(entry) = element_table.get(member) {
+            if out.len() >= MAX_ELEMENTS {
+                return Err(too_many(&at));
+            }
             let origin = format!("line {at}: element {member}");
             out.push(Imported {
                 config: convert(member, entry, &origin)?,

@@ -13,7 +13,8 @@
 //! HKICK/HKIC, VKICK/VKIC (L, KICK) → horizontal/vertical_corrector; KICKER/KICK (L, HKICK,
 //! VKICK) → combined_corrector; SEXT/SEXTUPOLE (L, K2, TILT) → sextupole; MARK/MARKER/WATCH →
 //! marker; MONI/MONITOR/HMON/VMON (L) → bpm, between two drifts of L/2 (`NAME_predrift`,
-//! `NAME_postdrift`) when L > 0, as Cheetah; SOLE/SOLENOID (L, KS) → solenoid with
+//! `NAME_postdrift`) when L > 0, as Cheetah; EMATRIX (L, ORDER = 1, C1..C6, R11..R66, R starting
+//! at zero as in Elegant and Cheetah) → custom_transfer_map; SOLE/SOLENOID (L, KS) → solenoid with
 //! k = KS/2 (Elegant's KS = B/(Bρ), diffmpc's k = B/(2Bρ); Cheetah's converter drops KS);
 //! RFCA/RFCW → cavity, which the moment plant refuses with its reason. A reversed line `-NAME`
 //! reverses the order only (as Cheetah; the elements are not flipped). Values are numbers or
@@ -25,7 +26,7 @@ use std::collections::HashMap;
 
 use serde_json::{Map, Value};
 
-use super::{element, Imported};
+use super::{element, too_deep, too_many, Imported, MAX_DEPTH, MAX_ELEMENTS};
 use crate::beam::element::REFUSED_TYPES;
 use crate::error::{Error, Result};
 
@@ -91,7 +92,7 @@ pub fn elements(text: &str, line: Option<&str>) -> Result<Vec<Imported>> {
         let definition = definition.trim();
         let parsed = if let Some(items) = line_body(definition) {
             last_line = Some(key.clone());
-            Definition::Line(parse_items(items).map_err(|m| at(format!("line {label}: {m}")))?)
+            Definition::Line(parse_items(items, 0).map_err(|m| at(format!("line {label}: {m}")))?)
         } else {
             let mut parts = split_top(definition, ',').into_iter();
             let type_name = parts.next().unwrap_or_default().trim().to_ascii_lowercase();
@@ -229,7 +230,12 @@ fn line_body(definition: &str) -> Option<&str> {
     inner.strip_prefix('(')?.strip_suffix(')')
 }
 
-fn parse_items(text: &str) -> std::result::Result<Vec<Item>, String> {
+fn parse_items(text: &str, depth: usize) -> std::result::Result<Vec<Item>, String> {
+    if depth >= MAX_DEPTH {
+        return Err(format!(
+            "parentheses nested more than {MAX_DEPTH} levels deep"
+        ));
+    }
     let mut items = vec![];
     for raw in split_top(text, ',') {
         let mut s = raw.trim();
@@ -254,7 +260,7 @@ fn parse_items(text: &str) -> std::result::Result<Vec<Item>, String> {
         }
         let item = if let Some(inner) = s.strip_prefix('(').and_then(|s| s.strip_suffix(')')) {
             Item::Group {
-                items: parse_items(inner)?,
+                items: parse_items(inner, depth + 1)?,
                 reversed,
                 times,
             }
@@ -291,12 +297,21 @@ fn expand(
             times, reversed, ..
         } => (*times, *reversed),
     };
+    if stack.len() >= MAX_DEPTH {
+        return Err(too_deep(&at(stack)));
+    }
     for _ in 0..times {
+        if out.len() >= MAX_ELEMENTS {
+            return Err(too_many(&at(stack)));
+        }
         let mut part = vec![];
         match item {
             Item::Group { items, .. } => {
                 for i in items {
                     expand(i, definitions, stack, &mut part)?;
+                    if part.len() > MAX_ELEMENTS {
+                        return Err(too_many(&at(stack)));
+                    }
                 }
             }
             Item::Name { name, .. } => match definitions.get(name) {
@@ -316,6 +331,9 @@ fn expand(
                     stack.push(name.clone());
                     for i in items {
                         expand(i, definitions, stack, &mut part)?;
+                        if part.len() > MAX_ELEMENTS {
+                            return Err(too_many(&at(stack)));
+                        }
                     }
                     stack.pop();
                 }
@@ -337,6 +355,9 @@ fn expand(
             part.reverse();
         }
         out.extend(part);
+        if out.len() > MAX_ELEMENTS {
+            return Err(too_many(&at(stack)));
+        }
     }
     Ok(())
 }
@@ -434,6 +455,49 @@ fn convert(
         push(out, element(name, "marker", Map::new()));
         return Ok(());
     }
+    if type_name == "ematrix" {
+        // As Cheetah: R starts at zero (Elegant's convention), Rij and Ci fill it, R[6][6] = 1.
+        let mut r = [[0.0f64; 7]; 7];
+        r[6][6] = 1.0;
+        let mut keys = Map::new();
+        for (p, v) in parameters {
+            let x = value(v).map_err(|m| fail(format!("{}: {m}", p.to_uppercase())))?;
+            let digit = |c: Option<char>| {
+                c.and_then(|c| c.to_digit(10))
+                    .filter(|d| (1..=6).contains(d))
+            };
+            let mut chars = p.chars();
+            match (
+                chars.next(),
+                digit(chars.next()),
+                digit(chars.next()),
+                chars.next(),
+            ) {
+                (Some('l'), None, None, None) if p == "l" => {
+                    keys.insert("length".into(), Value::from(x));
+                }
+                (Some('o'), ..) if p == "order" => {
+                    if x != 1.0 {
+                        return Err(fail(format!(
+                            "EMATRIX ORDER={x}: only first order is supported"
+                        )));
+                    }
+                }
+                (Some('r'), Some(i), Some(j), None) => r[i as usize - 1][j as usize - 1] = x,
+                (Some('c'), Some(i), None, None) => r[i as usize - 1][6] = x,
+                _ => {
+                    return Err(fail(format!(
+                        "EMATRIX parameter \"{}\" is not understood (understood: L, ORDER, \
+                         C1..C6, R11..R66)",
+                        p.to_uppercase()
+                    )))
+                }
+            }
+        }
+        keys.insert("map".into(), serde_json::json!(r));
+        push(out, element(name, "custom_transfer_map", keys));
+        return Ok(());
+    }
     if ["moni", "monitor", "hmon", "vmon"].contains(&type_name) {
         let mut length = 0.0;
         for (p, v) in parameters {
@@ -466,7 +530,7 @@ fn convert(
     else {
         return Err(fail(format!(
             "Elegant type \"{}\" is not supported (supported: DRIF, QUAD, SBEN/CSBEND, RBEN, \
-             HKICK, VKICK, KICKER, SEXT, MARK, WATCH, MONI, SOLE; RFCA refused with a reason)",
+             HKICK, VKICK, KICKER, SEXT, MARK, WATCH, MONI, SOLE, EMATRIX; RFCA refused with a reason)",
             type_name.to_uppercase()
         )));
     };

@@ -18,6 +18,13 @@ use serde_json::{Map, Value};
 use crate::core::config::ConfigObject;
 use crate::error::{Error, Result};
 
+/// Limits that keep a hostile file a config error rather than a stack overflow or an exhausted
+/// memory (the C boundary must not abort): nesting of lines/segments/parentheses, elements after
+/// flattening, and the size of a lattice file.
+pub const MAX_DEPTH: usize = 200;
+pub const MAX_ELEMENTS: usize = 100_000;
+pub const MAX_FILE_BYTES: u64 = 64 << 20;
+
 /// One element object of a beamline config and a label saying where it came from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Imported {
@@ -97,8 +104,34 @@ pub fn read(obj: &mut ConfigObject) -> Result<Vec<Imported>> {
     Ok(items)
 }
 
+/// A regular file of at most [`MAX_FILE_BYTES`] (not a device or a pipe, which could hang).
 fn read_file(obj: &ConfigObject, path: &str) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| obj.error("file", format!("cannot read {path}: {e}")))
+    let fail = |m: String| obj.error("file", format!("cannot read {path}: {m}"));
+    let meta = std::fs::metadata(path).map_err(|e| fail(e.to_string()))?;
+    if !meta.is_file() {
+        return Err(fail("not a regular file".into()));
+    }
+    if meta.len() > MAX_FILE_BYTES {
+        return Err(fail(format!(
+            "{} bytes, more than the {MAX_FILE_BYTES} a lattice file may have",
+            meta.len()
+        )));
+    }
+    std::fs::read_to_string(path).map_err(|e| fail(e.to_string()))
+}
+
+/// The error for a lattice that flattens to more than [`MAX_ELEMENTS`].
+pub(crate) fn too_many(at: &str) -> Error {
+    Error::Config(format!(
+        "line {at}: the lattice flattens to more than {MAX_ELEMENTS} elements"
+    ))
+}
+
+/// The error for nesting deeper than [`MAX_DEPTH`].
+pub(crate) fn too_deep(at: &str) -> Error {
+    Error::Config(format!(
+        "line {at}: nested more than {MAX_DEPTH} levels deep"
+    ))
 }
 
 fn prefix(obj: &ConfigObject, e: Error) -> Error {
