@@ -224,7 +224,7 @@ fn elegant_lines_nest_repeat_reverse_and_rename_repeated_elements() {
         "! a comment\n\
          d1: drift, l=0.5   ! trailing comment\n\
          Q1: QUAD, L=0.2, &\n   K1=\"3 2 /\"\n\
-         q2: quad, l=0.2, k1=-1.5, tilt=0.1\n\
+         q2: quad, l=0.2, k1=-1.5, tilt=0.1, group=\"arc\"\n\
          M1: MONI, L=0.4\n\
          S: SOLE, L=0.3, KS=1.2\n\
          K: KICKER, L=0.1, HKICK=1e-3, VKICK=-2e-3\n\

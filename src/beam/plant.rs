@@ -279,7 +279,6 @@ impl BeamlinePlant {
         Ok(Some(record))
     }
 
-    /// The runtime beam's sizes and covariance, when beam keys vary.
     /// Screen misalignments off the centroid readings (constants: no derivative changes).
     fn subtract_offsets(&self, y: &mut [f64]) {
         for (out, m) in y.iter_mut().zip(&self.lattice.measurements) {
@@ -289,6 +288,7 @@ impl BeamlinePlant {
         }
     }
 
+    /// The runtime beam's sizes and covariance, when beam keys vary.
     fn check_beam(&self) -> Result<()> {
         if self.beam_keys.is_empty() {
             return Ok(());

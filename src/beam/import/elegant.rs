@@ -18,9 +18,9 @@
 //! k = KS/2 (Elegant's KS = B/(Bρ), diffmpc's k = B/(2Bρ); Cheetah's converter drops KS);
 //! RFCA/RFCW → cavity, which the moment plant refuses with its reason. A reversed line `-NAME`
 //! reverses the order only (as Cheetah; the elements are not flipped). Values are numbers or
-//! quoted RPN expressions of numbers and `+ - * /`; anything else (other types, parameters,
-//! variables, `%` statements) is a config error naming the element and the line, where Cheetah
-//! would warn and substitute a drift.
+//! quoted RPN expressions of numbers and `+ - * /`. `GROUP` is ignored, as Cheetah does; anything
+//! else (other types, parameters, variables, `%` statements) is a config error naming the element
+//! and the line, where Cheetah would warn and substitute a drift.
 
 use std::collections::HashMap;
 
@@ -431,6 +431,13 @@ fn convert(
     out: &mut Vec<Imported>,
 ) -> Result<()> {
     let fail = |m: String| Error::Config(format!("{origin}: {m}"));
+    // GROUP only labels elements for Elegant's own bookkeeping (Cheetah ignores it too).
+    let parameters: Vec<(String, String)> = parameters
+        .iter()
+        .filter(|(p, _)| p != "group")
+        .cloned()
+        .collect();
+    let parameters = parameters.as_slice();
     let push = |out: &mut Vec<Imported>, config: Value| {
         out.push(Imported {
             config,
