@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use serde_json::Value;
 
 use super::element::{unknown_key_message, Element};
+use super::import;
 use super::moments::{beam_moments, Beam, BeamKey};
 use super::optics::Key;
 use super::species::{Relativistic, Species};
@@ -66,11 +67,13 @@ impl Quantity {
     }
 }
 
-/// A measurement: `quantity` read at the exit of element `element`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// A measurement: `quantity` read at the exit of element `element`, less `offset` (a screen's
+/// misalignment for its centroid readings, as Cheetah's `Screen`; zero otherwise).
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Measurement {
     pub element: usize,
     pub quantity: Quantity,
+    pub offset: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -100,18 +103,43 @@ impl Lattice {
         let beam = Beam::from_config(&mut beam_obj)?;
         beam_obj.finish()?;
 
-        let items = match top.required_value("elements")? {
-            Value::Array(items) => items,
-            other => return Err(top.error("elements", format!("expected an array, got {other}"))),
+        let items: Vec<(Value, String)> = match (top.has("elements"), top.has("lattice")) {
+            (true, true) => {
+                return Err(top.error(
+                    "lattice",
+                    "give either \"elements\" or \"lattice\" (an imported file), not both",
+                ))
+            }
+            (false, true) => {
+                let mut obj = top.object("lattice")?.expect("present");
+                let imported = import::read(&mut obj)?;
+                obj.finish()?;
+                imported
+                    .into_iter()
+                    .map(|i| (i.config, format!("lattice: {}", i.origin)))
+                    .collect()
+            }
+            _ => match top.required_value("elements")? {
+                Value::Array(items) => items
+                    .iter()
+                    .enumerate()
+                    .map(|(i, item)| {
+                        let name = item.get("name").and_then(Value::as_str).unwrap_or("?");
+                        (item.clone(), format!("elements[{i}] ({name})"))
+                    })
+                    .collect(),
+                other => {
+                    return Err(top.error("elements", format!("expected an array, got {other}")))
+                }
+            },
         };
         let mut elements = Vec::with_capacity(items.len());
         let mut by_name: HashMap<String, usize> = HashMap::new();
-        for (i, item) in items.iter().enumerate() {
-            let label = format!("elements[{i}]");
-            let mut probe = ConfigObject::new(&label, item)?;
+        for (i, (item, at)) in items.iter().enumerate() {
+            let mut probe = ConfigObject::new(at, item)?;
             let name = probe.required_str("name")?.to_string();
             let type_name = probe.required_str("type")?;
-            let at = format!("elements[{i}] ({name})");
+            let at = at.as_str();
             if name.is_empty() || name.contains('.') || name == "beam" {
                 return Err(Error::Config(format!(
                     "{at}.name: element names must be non-empty, contain no '.', and not be \"beam\" (paths are NAME.key)"
@@ -119,10 +147,11 @@ impl Lattice {
             }
             if let Some(&first) = by_name.get(&name) {
                 return Err(Error::Config(format!(
-                    "{at}.name: duplicate element name \"{name}\" (also elements[{first}])"
+                    "{at}.name: duplicate element name \"{name}\" (also {})",
+                    items[first].1
                 )));
             }
-            let mut obj = ConfigObject::new(&at, item)?;
+            let mut obj = ConfigObject::new(at, item)?;
             obj.required_str("name")?;
             obj.required_str("type")?;
             let element = Element::from_config(type_name, &mut obj)?;
@@ -172,7 +201,7 @@ impl Lattice {
             let at = format!("measurements[{i}]");
             lattice
                 .measurements
-                .push(parse_measurement(&at, text, &by_name)?);
+                .push(parse_measurement(&at, text, &by_name, &lattice.elements)?);
         }
         if lattice.measurements.is_empty() {
             return Err(top.error("measurements", "a plant needs at least one measurement"));
@@ -295,7 +324,7 @@ impl Lattice {
             .iter()
             .map(|m| {
                 let (mu, cov) = &tracked[m.element];
-                m.quantity.evaluate(mu, cov)
+                m.quantity.evaluate(mu, cov) - m.offset
             })
             .collect()
     }
@@ -305,6 +334,7 @@ fn parse_measurement(
     at: &str,
     text: &str,
     by_name: &HashMap<String, usize>,
+    elements: &[NamedElement],
 ) -> Result<Measurement> {
     let (owner, quantity) = text.split_once('.').ok_or_else(|| {
         Error::Config(format!(
@@ -325,5 +355,13 @@ fn parse_measurement(
                 known.join(", ")
             ))
         })?;
-    Ok(Measurement { element, quantity })
+    let offset = match (&elements[element].element, quantity) {
+        (Element::Marker(m), Quantity::Mu(i)) => m.centroid_offset(i),
+        _ => 0.0,
+    };
+    Ok(Measurement {
+        element,
+        quantity,
+        offset,
+    })
 }
