@@ -215,7 +215,7 @@ struct SwimmerSpec {
     carreau: bool,
 }
 
-const ELEMENT_TYPES: [&str; 12] = [
+const ELEMENT_TYPES: [&str; 16] = [
     "drift",
     "quadrupole",
     "dipole",
@@ -227,9 +227,13 @@ const ELEMENT_TYPES: [&str; 12] = [
     "marker",
     "screen",
     "bpm",
+    "combined_corrector",
+    "undulator",
+    "aperture",
+    "custom_transfer_map",
     "warp_drive",
 ];
-const ELEMENT_KEYS: [&str; 14] = [
+const ELEMENT_KEYS: [&str; 21] = [
     "length",
     "k1",
     "k2",
@@ -242,6 +246,13 @@ const ELEMENT_KEYS: [&str; 14] = [
     "gap",
     "tilt",
     "misalignment",
+    "horizontal_angle",
+    "vertical_angle",
+    "period",
+    "kx",
+    "ky",
+    "x_max",
+    "map",
     "colour",
     "name",
 ];

@@ -74,7 +74,10 @@ pub fn sorted_eigen(matrix: &DMatrix<f64>) -> (Vec<f64>, DMatrix<f64>) {
             ),
             Err(_) => {
                 let eigen = SymmetricEigen::new(matrix.clone());
-                (eigen.eigenvalues.iter().copied().collect(), eigen.eigenvectors)
+                (
+                    eigen.eigenvalues.iter().copied().collect(),
+                    eigen.eigenvectors,
+                )
             }
         };
     let mut order: Vec<usize> = (0..p).collect();
