@@ -28,6 +28,7 @@ pub mod lattice;
 pub mod marker;
 pub mod moments;
 pub mod optics;
+pub mod particles;
 pub mod plant;
 pub mod quadrupole;
 mod records;

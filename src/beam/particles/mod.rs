@@ -1,0 +1,187 @@
+//! Particle beams (issue 15): N macro-particles in Cheetah's 7-D layout (x, px, y, py, τ, p, 1)
+//! and units (CONVENTIONS §1), tracked element by element through the same maps the moment beam
+//! uses, with the reverse sweep over particles beside the forward one.
+//!
+//! - [`linear`]: x' = R x with each element's own first-order map ([`super::optics::Optics::map`],
+//!   not a copy), and its VJP x̄ = Rᵀ x̄', R̄ = Σₙ x̄'ₙ xₙᵀ;
+//! - [`second_order`]: Cheetah's `second_order` method, x'ᵢ = Σⱼₖ Tᵢⱼₖ xⱼ xₖ (the default of a
+//!   sextupole in Cheetah 0.8.4), for drift, quadrupole and sextupole;
+//! - [`statistics`]: weighted centroids, covariances (Cheetah's unbiased weighted estimator),
+//!   sizes and emittances of a particle beam, each with its VJP; [`histogram`]: screen images;
+//! - [`tracker`]: the fold over a [`super::Lattice`] and the reverse sweep with checkpoints.
+//!
+//! Particles are stored row-major, one `[f64; 7]` per particle, as Cheetah's `(N, 7)` tensor.
+
+pub mod histogram;
+pub mod linear;
+mod scalar;
+pub mod second_order;
+pub mod statistics;
+pub mod tracker;
+
+pub use tracker::{ParticleGradient, ParticleTracker, TrackingMethod};
+
+use super::species::Species;
+use super::{Map7, Vec7};
+use crate::error::{Error, Result};
+
+/// The elementary charge, C (SI exact), for Cheetah's default per-particle charge.
+pub const ELEMENTARY_CHARGE_C: f64 = 1.602_176_634e-19;
+
+/// One macro-particle: (x, px, y, py, τ, p, 1).
+pub type Particle = [f64; 7];
+
+/// Particles per rayon task: large enough that a task outweighs its scheduling, small enough to
+/// balance 10⁵ particles over a few cores. Results never depend on it (see [`linear`]).
+pub(crate) const CHUNK: usize = 2048;
+
+/// A particle beam as Cheetah's `ParticleBeam`: coordinates, charge per macro-particle (C) and
+/// survival probability per particle (the weights of every statistic).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParticleBeam {
+    pub particles: Vec<Particle>,
+    pub charges_c: Vec<f64>,
+    pub survival: Vec<f64>,
+}
+
+impl ParticleBeam {
+    /// Particles with Cheetah's defaults: each carries the species' charge (`charge_coulomb`) and
+    /// survives with probability 1. Every particle's last coordinate must be 1 (the affine
+    /// coordinate) and every coordinate finite.
+    pub fn new(particles: Vec<Particle>, species: &Species) -> Result<ParticleBeam> {
+        let n = particles.len();
+        let beam = ParticleBeam {
+            particles,
+            charges_c: vec![species.charge_e * ELEMENTARY_CHARGE_C; n],
+            survival: vec![1.0; n],
+        };
+        beam.validate()?;
+        Ok(beam)
+    }
+
+    pub fn len(&self) -> usize {
+        self.particles.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.particles.is_empty()
+    }
+
+    /// Ok, or what makes the beam unusable (no particles, lengths, non-finite or non-affine rows).
+    pub fn validate(&self) -> Result<()> {
+        let n = self.particles.len();
+        if n < 2 {
+            return Err(Error::InvalidArgument(format!(
+                "a particle beam needs at least 2 particles (its covariance is the unbiased estimate), got {n}"
+            )));
+        }
+        if self.charges_c.len() != n || self.survival.len() != n {
+            return Err(Error::InvalidArgument(format!(
+                "particle beam: {n} particles but {} charges and {} survival probabilities",
+                self.charges_c.len(),
+                self.survival.len()
+            )));
+        }
+        for (i, p) in self.particles.iter().enumerate() {
+            if let Some(k) = p.iter().position(|v| !v.is_finite()) {
+                return Err(Error::InvalidArgument(format!(
+                    "particle {i}: coordinate {k} is {}",
+                    p[k]
+                )));
+            }
+            if p[6] != 1.0 {
+                return Err(Error::InvalidArgument(format!(
+                    "particle {i}: the affine coordinate (index 6) must be 1, got {}",
+                    p[6]
+                )));
+            }
+        }
+        if let Some(i) = self
+            .survival
+            .iter()
+            .position(|w| !w.is_finite() || *w < 0.0)
+        {
+            return Err(Error::InvalidArgument(format!(
+                "particle {i}: survival probability {} is not a finite number ≥ 0",
+                self.survival[i]
+            )));
+        }
+        if self.survival.iter().sum::<f64>() <= 0.0 {
+            return Err(Error::InvalidArgument(
+                "particle beam: every survival probability is 0 (no statistic is defined)".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Total charge Σ qₙ wₙ, C (Cheetah's `total_charge`).
+    pub fn total_charge_c(&self) -> f64 {
+        self.charges_c
+            .iter()
+            .zip(&self.survival)
+            .map(|(q, w)| q * w)
+            .sum()
+    }
+
+    /// `n` particles drawn from the Gaussian with mean `mu` and covariance `cov` (rows/columns
+    /// 0..6; row 6 of `mu` must be 1): x = mu + L z with L the Cholesky factor of cov and z standard
+    /// normal from a fixed-seed generator (SplitMix64 + Box–Muller), so a seed gives the same
+    /// particles on every machine. Cheetah's `from_parameters` draws from torch's generator instead;
+    /// fixtures therefore carry their particles.
+    pub fn gaussian(
+        mu: &Vec7,
+        cov: &Map7,
+        n: usize,
+        seed: u64,
+        species: &Species,
+    ) -> Result<ParticleBeam> {
+        let l = cov
+            .fixed_view::<6, 6>(0, 0)
+            .into_owned()
+            .cholesky()
+            .ok_or_else(|| {
+                Error::InvalidArgument("gaussian particles: cov is not positive definite".into())
+            })?
+            .l();
+        let mut rng = SplitMix64(seed);
+        let mut particles = Vec::with_capacity(n);
+        for _ in 0..n {
+            let mut z = nalgebra::SVector::<f64, 6>::zeros();
+            for k in 0..6 {
+                z[k] = rng.normal();
+            }
+            let x = l * z;
+            let mut p = [0.0; 7];
+            for k in 0..6 {
+                p[k] = mu[k] + x[k];
+            }
+            p[6] = 1.0;
+            particles.push(p);
+        }
+        ParticleBeam::new(particles, species)
+    }
+}
+
+/// SplitMix64 (Steele, Lea, Flood 2014): a small, well-mixed, seedable generator.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform on (0, 1]: 53 random bits, never 0 (the log below).
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) + 1) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Standard normal (Box–Muller, the cosine branch only: simple, and speed is irrelevant here).
+    fn normal(&mut self) -> f64 {
+        let r = (-2.0 * self.uniform().ln()).sqrt();
+        r * (2.0 * std::f64::consts::PI * self.uniform()).cos()
+    }
+}

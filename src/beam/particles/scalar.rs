@@ -1,0 +1,129 @@
+//! A scalar for the second-order map's construction, either f64 or a forward-mode dual number
+//! (value, derivative): the tensor T of [`super::second_order`] is built by one generic function,
+//! and dT/d(key) is that function evaluated on a dual seeded in `key` — the chain rule carried
+//! through every arithmetic step, exact to rounding (no differencing).
+
+use std::ops::{Add, Mul, Neg, Sub};
+
+use crate::beam::body::{stumpff, stumpff_derivative};
+
+pub(crate) trait Scalar:
+    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Neg<Output = Self>
+{
+    fn constant(v: f64) -> Self;
+    /// Multiplication by a plain number.
+    fn scale(self, k: f64) -> Self;
+    fn sin_cos(self) -> (Self, Self);
+    /// Stumpff functions c0..c3 at self (see [`crate::beam::body::stumpff`]).
+    fn stumpff4(self) -> [Self; 4];
+    /// Value and every derivative exactly zero.
+    fn is_exact_zero(&self) -> bool;
+}
+
+impl Scalar for f64 {
+    fn constant(v: f64) -> f64 {
+        v
+    }
+    fn scale(self, k: f64) -> f64 {
+        self * k
+    }
+    fn sin_cos(self) -> (f64, f64) {
+        f64::sin_cos(self)
+    }
+    fn stumpff4(self) -> [f64; 4] {
+        let c = stumpff(self);
+        [c[0], c[1], c[2], c[3]]
+    }
+    fn is_exact_zero(&self) -> bool {
+        *self == 0.0
+    }
+}
+
+/// v + d ε with ε² = 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Dual {
+    pub v: f64,
+    pub d: f64,
+}
+
+impl Dual {
+    pub fn variable(v: f64) -> Dual {
+        Dual { v, d: 1.0 }
+    }
+}
+
+impl Add for Dual {
+    type Output = Dual;
+    fn add(self, o: Dual) -> Dual {
+        Dual {
+            v: self.v + o.v,
+            d: self.d + o.d,
+        }
+    }
+}
+
+impl Sub for Dual {
+    type Output = Dual;
+    fn sub(self, o: Dual) -> Dual {
+        Dual {
+            v: self.v - o.v,
+            d: self.d - o.d,
+        }
+    }
+}
+
+impl Mul for Dual {
+    type Output = Dual;
+    fn mul(self, o: Dual) -> Dual {
+        Dual {
+            v: self.v * o.v,
+            d: self.d * o.v + self.v * o.d,
+        }
+    }
+}
+
+impl Neg for Dual {
+    type Output = Dual;
+    fn neg(self) -> Dual {
+        Dual {
+            v: -self.v,
+            d: -self.d,
+        }
+    }
+}
+
+impl Scalar for Dual {
+    fn constant(v: f64) -> Dual {
+        Dual { v, d: 0.0 }
+    }
+    fn scale(self, k: f64) -> Dual {
+        Dual {
+            v: self.v * k,
+            d: self.d * k,
+        }
+    }
+    fn sin_cos(self) -> (Dual, Dual) {
+        let (s, c) = self.v.sin_cos();
+        (
+            Dual {
+                v: s,
+                d: c * self.d,
+            },
+            Dual {
+                v: c,
+                d: -s * self.d,
+            },
+        )
+    }
+    fn stumpff4(self) -> [Dual; 4] {
+        let c = stumpff(self.v);
+        let dc = stumpff_derivative(&c);
+        std::array::from_fn(|k| Dual {
+            v: c[k],
+            d: dc[k] * self.d,
+        })
+    }
+    fn is_exact_zero(&self) -> bool {
+        self.v == 0.0 && self.d == 0.0
+    }
+}

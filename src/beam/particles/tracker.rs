@@ -1,0 +1,358 @@
+//! Tracking a particle beam through a [`Lattice`] (a fold over its elements, as Cheetah's
+//! `Segment.track`), measurements at element exits, and the reverse sweep over particles.
+//!
+//! Each element is tracked with its [`TrackingMethod`]: `Linear` applies the element's own 7×7
+//! map ([`crate::beam::optics::Optics::map`], the moment beam's map), `SecondOrder` Cheetah's
+//! T tensor. Defaults are Cheetah 0.8.4's: a sextupole tracks at second order, every other element
+//! linearly. Markers, screens and BPMs are identities and are skipped.
+//!
+//! **Memory of the reverse sweep.** The particles entering every `checkpoint_every`-th element
+//! are kept from the forward pass (⌈E/k⌉ copies of N×7 f64); the reverse sweep re-tracks one
+//! segment of k elements at a time from its checkpoint (k + 1 copies) and runs backwards through
+//! it. With the default k = ⌈√E⌉ that is about 2√E + 1 beam copies — for the 31 elements of the IPF
+//! line and 10⁵ particles, 13 × 5.6 MB ≈ 73 MB instead of 31 × 5.6 MB ≈ 174 MB — for one extra
+//! forward pass. k = 1 stores every entrance and recomputes nothing.
+
+use super::linear::{track_linear, track_linear_vjp};
+use super::second_order::{
+    second_order_tensor, second_order_tensor_derivative, supports_second_order, tensor_dot,
+    track_second_order, track_second_order_vjp, Tensor7,
+};
+use super::statistics::{moments_of, moments_vjp_at, ParticleQuantity};
+use super::{Particle, ParticleBeam};
+use crate::beam::element::Element;
+use crate::beam::lattice::{Lattice, Path};
+use crate::beam::{Map7, Vec7};
+use crate::error::{Error, Result};
+
+/// How an element moves particles (Cheetah's `tracking_method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrackingMethod {
+    /// The first-order map (Cheetah's `"linear"`).
+    Linear,
+    /// Cheetah's `"second_order"` (drift, quadrupole, sextupole).
+    SecondOrder,
+}
+
+impl TrackingMethod {
+    /// Cheetah 0.8.4's default for an element.
+    pub fn default_for(element: &Element) -> TrackingMethod {
+        match element {
+            Element::Sextupole(_) => TrackingMethod::SecondOrder,
+            _ => TrackingMethod::Linear,
+        }
+    }
+}
+
+/// A measurement of a particle beam: `quantity` at the exit of element `element`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParticleMeasurement {
+    pub element: usize,
+    pub quantity: ParticleQuantity,
+}
+
+impl ParticleMeasurement {
+    /// `"ELEMENT.quantity"`, with the moment quantities and the emittances of
+    /// [`super::statistics::PARTICLE_QUANTITIES`].
+    pub fn parse(lattice: &Lattice, text: &str) -> Result<ParticleMeasurement> {
+        let (owner, name) = text.split_once('.').ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\" is not ELEMENT.quantity"
+            ))
+        })?;
+        let element = lattice.element_index(owner).ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\": no element named \"{owner}\""
+            ))
+        })?;
+        let quantity = ParticleQuantity::from_name(name).ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\": unknown quantity \"{name}\""
+            ))
+        })?;
+        Ok(ParticleMeasurement { element, quantity })
+    }
+
+    /// The lattice's own (moment) measurements, read on particles.
+    pub fn from_lattice(lattice: &Lattice) -> Vec<ParticleMeasurement> {
+        lattice
+            .measurements
+            .iter()
+            .map(|m| ParticleMeasurement {
+                element: m.element,
+                quantity: ParticleQuantity::Moment(m.quantity),
+            })
+            .collect()
+    }
+}
+
+/// Cotangents from [`ParticleTracker::measure_vjp`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParticleGradient {
+    /// One per requested path, in order.
+    pub paths: Vec<f64>,
+    /// One row per incoming particle. Column 6 is the cotangent of the constant affine coordinate
+    /// (it collects the offset columns' share; it has no use as a gradient).
+    pub particles: Vec<Particle>,
+}
+
+/// One element's action at the current key values.
+enum Stage {
+    Identity,
+    Linear(Map7),
+    SecondOrder(Box<Tensor7>),
+}
+
+impl Stage {
+    fn apply(&self, particles: &mut [Particle]) {
+        match self {
+            Stage::Identity => {}
+            Stage::Linear(r) => track_linear(r, particles),
+            Stage::SecondOrder(t) => track_second_order(t, particles),
+        }
+    }
+}
+
+/// The tracking method of every element of a lattice, and the checkpoint interval of the reverse
+/// sweep. The lattice itself (keys, energy, species) is passed to every call, so one tracker serves
+/// a lattice whose keys change between calls.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParticleTracker {
+    pub methods: Vec<TrackingMethod>,
+    /// k of the module doc (≥ 1).
+    pub checkpoint_every: usize,
+}
+
+impl ParticleTracker {
+    /// Cheetah's default methods, k = ⌈√E⌉.
+    pub fn new(lattice: &Lattice) -> ParticleTracker {
+        let e = lattice.elements.len();
+        ParticleTracker {
+            methods: lattice
+                .elements
+                .iter()
+                .map(|e| TrackingMethod::default_for(&e.element))
+                .collect(),
+            checkpoint_every: ((e as f64).sqrt().ceil() as usize).max(1),
+        }
+    }
+
+    /// Sets element `name`'s method; an element without that method is an error naming it.
+    pub fn set_method(
+        &mut self,
+        lattice: &Lattice,
+        name: &str,
+        method: TrackingMethod,
+    ) -> Result<()> {
+        let index = lattice.element_index(name).ok_or_else(|| {
+            Error::InvalidArgument(format!("tracking method: no element named \"{name}\""))
+        })?;
+        let element = &lattice.elements[index].element;
+        if method == TrackingMethod::SecondOrder && !supports_second_order(element) {
+            return Err(Error::InvalidArgument(format!(
+                "element {name}: a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole and sextupole)",
+                element.type_name()
+            )));
+        }
+        self.methods[index] = method;
+        Ok(())
+    }
+
+    fn check(&self, lattice: &Lattice, beam: &ParticleBeam) -> Result<()> {
+        if self.methods.len() != lattice.elements.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle tracker has {} methods for a lattice of {} elements",
+                self.methods.len(),
+                lattice.elements.len()
+            )));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(Error::InvalidArgument(
+                "particle tracker: checkpoint_every must be ≥ 1".into(),
+            ));
+        }
+        beam.validate()
+    }
+
+    fn stages(&self, lattice: &Lattice) -> Vec<Stage> {
+        lattice
+            .elements
+            .iter()
+            .zip(&self.methods)
+            .map(|(e, method)| {
+                if e.element.is_identity() {
+                    Stage::Identity
+                } else {
+                    match method {
+                        TrackingMethod::Linear => {
+                            Stage::Linear(e.element.optics().map(&lattice.rel))
+                        }
+                        TrackingMethod::SecondOrder => Stage::SecondOrder(Box::new(
+                            second_order_tensor(&e.element, &lattice.rel),
+                        )),
+                    }
+                }
+            })
+            .collect()
+    }
+
+    /// Tracks `beam` through every element; `observe(index, particles)` sees the particles at the
+    /// exit of each element. Returns the outgoing beam.
+    pub fn track(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        mut observe: impl FnMut(usize, &[Particle]),
+    ) -> Result<ParticleBeam> {
+        self.check(lattice, beam)?;
+        let mut out = beam.clone();
+        for (i, stage) in self.stages(lattice).iter().enumerate() {
+            stage.apply(&mut out.particles);
+            observe(i, &out.particles);
+        }
+        Ok(out)
+    }
+
+    /// The measurements at the current keys.
+    pub fn measure(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+    ) -> Result<Vec<f64>> {
+        let mut y = vec![0.0; measurements.len()];
+        self.track(lattice, beam, |i, particles| {
+            let mut at = measurements
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| m.element == i)
+                .peekable();
+            if at.peek().is_some() {
+                let (mu, cov) = moments_of(particles, &beam.survival);
+                for (k, m) in at {
+                    y[k] = m.quantity.evaluate(&mu, &cov, &lattice.rel);
+                }
+            }
+        })?;
+        Ok(y)
+    }
+
+    /// Reverse mode of [`ParticleTracker::measure`]: ȳ ↦ (path̄ for each of `paths`, x̄ of every
+    /// incoming particle). `paths` must be element keys (`beam.KEY` has no meaning here: the
+    /// incoming particles are the beam, and their cotangents are returned instead).
+    pub fn measure_vjp(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+        y_bar: &[f64],
+        paths: &[Path],
+    ) -> Result<ParticleGradient> {
+        self.check(lattice, beam)?;
+        if y_bar.len() != measurements.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle measure_vjp: ȳ has {} values, expected {} (one per measurement)",
+                y_bar.len(),
+                measurements.len()
+            )));
+        }
+        for path in paths {
+            if let Path::Beam(key) = path {
+                return Err(Error::InvalidArgument(format!(
+                    "particle tracking: beam.{} is not differentiable here (the incoming particles are the beam; use their cotangents)",
+                    key.name()
+                )));
+            }
+        }
+        let stages = self.stages(lattice);
+        let n_elements = stages.len();
+        let k = self.checkpoint_every;
+        let survival = &beam.survival;
+
+        // Forward: the particles entering elements 0, k, 2k, ….
+        let mut checkpoints: Vec<Vec<Particle>> = Vec::with_capacity(n_elements.div_ceil(k));
+        let mut current = beam.particles.clone();
+        for (i, stage) in stages.iter().enumerate() {
+            if i % k == 0 {
+                checkpoints.push(current.clone());
+            }
+            if i + 1 < n_elements {
+                stage.apply(&mut current);
+            }
+        }
+        drop(current);
+
+        let mut bar = vec![[0.0; 7]; beam.len()];
+        let mut path_bar = vec![0.0; paths.len()];
+        let mut segment: Vec<Vec<Particle>> = Vec::with_capacity(k + 1);
+        for (s, checkpoint) in checkpoints.iter().enumerate().rev() {
+            let start = s * k;
+            let end = (start + k).min(n_elements);
+            // segment[j] = particles entering element start + j; segment[end − start] = leaving
+            // element end − 1.
+            segment.clear();
+            segment.push(checkpoint.clone());
+            for stage in &stages[start..end] {
+                let mut next = segment.last().expect("one state").clone();
+                stage.apply(&mut next);
+                segment.push(next);
+            }
+            for e in (start..end).rev() {
+                let exiting = &segment[e - start + 1];
+                let mut mu_bar = Vec7::zeros();
+                let mut cov_bar = Map7::zeros();
+                let mut any = false;
+                let mut moments = None;
+                for (m, yb) in measurements.iter().zip(y_bar) {
+                    if m.element == e && *yb != 0.0 {
+                        let (mu, cov) =
+                            *moments.get_or_insert_with(|| moments_of(exiting, survival));
+                        m.quantity.evaluate_vjp(
+                            &mu,
+                            &cov,
+                            &lattice.rel,
+                            *yb,
+                            &mut mu_bar,
+                            &mut cov_bar,
+                        );
+                        any = true;
+                    }
+                }
+                if let (true, Some((mu, _))) = (any, moments) {
+                    moments_vjp_at(exiting, survival, &mu, &mu_bar, &cov_bar, &mut bar);
+                }
+                let entering = &segment[e - start];
+                let element = &lattice.elements[e].element;
+                match &stages[e] {
+                    Stage::Identity => {}
+                    Stage::Linear(r) => {
+                        let r_bar = track_linear_vjp(r, entering, &mut bar);
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    *slot += element.optics().map_vjp(&lattice.rel, &r_bar, key);
+                                }
+                            }
+                        }
+                    }
+                    Stage::SecondOrder(t) => {
+                        let t_bar = track_second_order_vjp(t, entering, &mut bar);
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    let dt =
+                                        second_order_tensor_derivative(element, &lattice.rel, key);
+                                    *slot += tensor_dot(&t_bar, &dt);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(ParticleGradient {
+            paths: path_bar,
+            particles: bar,
+        })
+    }
+}
