@@ -92,7 +92,10 @@ fn tracked_sizes_match_the_moment_beam_to_sampling_error() {
     let bound = 5.0 / (2.0 * (n as f64 - 1.0)).sqrt();
     for (k, (a, b)) in y.iter().zip(&expected).enumerate() {
         let rel = (a - b).abs() / b;
-        assert!(rel <= bound, "y[{k}]: particles {a}, moments {b}, rel {rel:e} > {bound:e}");
+        assert!(
+            rel <= bound,
+            "y[{k}]: particles {a}, moments {b}, rel {rel:e} > {bound:e}"
+        );
     }
 }
 
@@ -101,7 +104,10 @@ fn fixture_ipf() -> (Value, Lattice, ParticleBeam) {
     let mut config = read("data/ipf/plant.json");
     config["elements"] = fixture["elements"].clone();
     let lattice = Lattice::from_config(&config).unwrap();
-    assert_eq!(lattice.rel.energy_ev, fixture["energy_ev"].as_f64().unwrap());
+    assert_eq!(
+        lattice.rel.energy_ev,
+        fixture["energy_ev"].as_f64().unwrap()
+    );
     let beam = ParticleBeam::new(particles(&fixture["particles"]), &lattice.species).unwrap();
     (fixture, lattice, beam)
 }
@@ -133,7 +139,13 @@ fn ipf_particles_and_their_properties_match_cheetah_to_1e_12() {
             for (n, (a, b)) in ours.iter().zip(&theirs).enumerate() {
                 for k in 0..7 {
                     let floor = if k < 6 { spread[k] } else { 1.0 };
-                    assert_close(&format!("{name} particle {n}[{k}]"), a[k], b[k], 1e-12, floor);
+                    assert_close(
+                        &format!("{name} particle {n}[{k}]"),
+                        a[k],
+                        b[k],
+                        1e-12,
+                        floor,
+                    );
                 }
             }
             let tracked = ParticleBeam {
@@ -207,14 +219,26 @@ fn screen_histogram_matches_cheetah_exactly() {
         .as_array()
         .unwrap()
         .iter()
-        .map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect())
+        .map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
         .collect();
     let [width, height] = screen.effective_resolution();
     assert_eq!((theirs.len(), theirs[0].len()), (height, width));
     for (row, line) in theirs.iter().enumerate() {
         for (col, &t) in line.iter().enumerate() {
             // Counts of equal charges: the sums are exact up to the order of additions.
-            assert_close(&format!("pixel ({row}, {col})"), image[row * width + col], t, 1e-14, 1e-30);
+            assert_close(
+                &format!("pixel ({row}, {col})"),
+                image[row * width + col],
+                t,
+                1e-14,
+                1e-30,
+            );
         }
     }
 }
@@ -282,7 +306,13 @@ fn second_order_maps_and_tracking_match_cheetah_to_1e_12() {
             .collect();
         for (n, (a, b)) in out.particles.iter().zip(&theirs).enumerate() {
             for k in 0..6 {
-                assert_close(&format!("{label} particle {n}[{k}]"), a[k], b[k], 1e-12, spread[k]);
+                assert_close(
+                    &format!("{label} particle {n}[{k}]"),
+                    a[k],
+                    b[k],
+                    1e-12,
+                    spread[k],
+                );
             }
         }
     }
@@ -290,7 +320,8 @@ fn second_order_maps_and_tracking_match_cheetah_to_1e_12() {
 
 #[test]
 fn a_sextupole_tracks_at_second_order_by_default_as_in_cheetah() {
-    let lattice = single_element_lattice(&json!({"type": "sextupole", "length": 0.2, "k2": 5.0}), 1e9);
+    let lattice =
+        single_element_lattice(&json!({"type": "sextupole", "length": 0.2, "k2": 5.0}), 1e9);
     let tracker = ParticleTracker::new(&lattice);
     assert_eq!(tracker.methods[0], TrackingMethod::SecondOrder);
     let mut tracker = tracker;
@@ -330,7 +361,13 @@ fn gradient_lattice() -> Lattice {
     Lattice::from_config(&config).unwrap()
 }
 
-fn gradient_setup() -> (Lattice, ParticleTracker, ParticleBeam, Vec<ParticleMeasurement>, Vec<Path>) {
+fn gradient_setup() -> (
+    Lattice,
+    ParticleTracker,
+    ParticleBeam,
+    Vec<ParticleMeasurement>,
+    Vec<Path>,
+) {
     let lattice = gradient_lattice();
     let mut tracker = ParticleTracker::new(&lattice);
     tracker
@@ -342,8 +379,15 @@ fn gradient_setup() -> (Lattice, ParticleTracker, ParticleBeam, Vec<ParticleMeas
     let (mu, cov) = diffmpc::beam::moments::beam_moments(&lattice.beam);
     let beam = ParticleBeam::gaussian(&mu, &cov, 400, 5, &lattice.species).unwrap();
     let measurements: Vec<ParticleMeasurement> = [
-        "M1.sigma_x", "M1.mu_y", "M1.emittance_x", "M2.sigma_x", "M2.sigma_y", "M2.mu_x",
-        "M2.cov_x_px", "M2.normalized_emittance_y", "M2.projected_emittance_x",
+        "M1.sigma_x",
+        "M1.mu_y",
+        "M1.emittance_x",
+        "M2.sigma_x",
+        "M2.sigma_y",
+        "M2.mu_x",
+        "M2.cov_x_px",
+        "M2.normalized_emittance_y",
+        "M2.projected_emittance_x",
     ]
     .iter()
     .map(|t| ParticleMeasurement::parse(&lattice, t).unwrap())
@@ -362,36 +406,57 @@ fn noise(seed: u64, n: usize) -> Vec<f64> {
     let mut s = seed;
     (0..n)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         })
         .collect()
 }
 
 /// L = ⟨ȳ, y⟩ for a fixed ȳ.
-fn loss(lattice: &Lattice, tracker: &ParticleTracker, beam: &ParticleBeam, m: &[ParticleMeasurement], y_bar: &[f64]) -> f64 {
+fn loss(
+    lattice: &Lattice,
+    tracker: &ParticleTracker,
+    beam: &ParticleBeam,
+    m: &[ParticleMeasurement],
+    y_bar: &[f64],
+) -> f64 {
     let y = tracker.measure(lattice, beam, m).unwrap();
     y.iter().zip(y_bar).map(|(a, b)| a * b).sum()
 }
 
-fn y_bar(lattice: &Lattice, tracker: &ParticleTracker, beam: &ParticleBeam, m: &[ParticleMeasurement]) -> Vec<f64> {
+fn y_bar(
+    lattice: &Lattice,
+    tracker: &ParticleTracker,
+    beam: &ParticleBeam,
+    m: &[ParticleMeasurement],
+) -> Vec<f64> {
     // ȳ scaled by 1/y so every measurement weighs alike whatever its unit.
     let y = tracker.measure(lattice, beam, m).unwrap();
-    y.iter().zip(noise(3, y.len())).map(|(y, r)| r / y.abs()).collect()
+    y.iter()
+        .zip(noise(3, y.len()))
+        .map(|(y, r)| r / y.abs())
+        .collect()
 }
 
 #[test]
 fn key_gradients_match_central_differences() {
     let (lattice, tracker, beam, m, paths) = gradient_setup();
     let yb = y_bar(&lattice, &tracker, &beam, &m);
-    let grad = tracker.measure_vjp(&lattice, &beam, &m, &yb, &paths).unwrap();
+    let grad = tracker
+        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+        .unwrap();
     for (path, &g) in paths.iter().zip(&grad.paths) {
         let value = lattice.get(path);
         // Steps of 1e-6 of the key's value, floored at 1e-6 of a typical magnitude of that key
         // (1 mm offsets, 0.1 for strengths, angles and lengths) so a key that sits at 0 still
         // moves far above rounding.
         let typical = match path {
-            Path::Element { key: Key::MisalignmentX | Key::MisalignmentY, .. } => 1e-3,
+            Path::Element {
+                key: Key::MisalignmentX | Key::MisalignmentY,
+                ..
+            } => 1e-3,
             _ => 0.1,
         };
         let h = 1e-6 * value.abs().max(typical);
@@ -405,7 +470,10 @@ fn key_gradients_match_central_differences() {
         // Central differences at h ~ 1e-6 relative: truncation ~h², rounding ~1e-16/h; 1e-6
         // relative (of the larger of the two, floored for keys with ~zero effect).
         let err = (g - fd).abs() / g.abs().max(fd.abs()).max(1e-6);
-        assert!(err <= 1e-6, "{name}: VJP {g:e}, central difference {fd:e} (error {err:e})");
+        assert!(
+            err <= 1e-6,
+            "{name}: VJP {g:e}, central difference {fd:e} (error {err:e})"
+        );
     }
 }
 
@@ -413,7 +481,9 @@ fn key_gradients_match_central_differences() {
 fn particle_gradients_pass_the_taylor_test_at_second_order() {
     let (lattice, tracker, beam, m, paths) = gradient_setup();
     let yb = y_bar(&lattice, &tracker, &beam, &m);
-    let grad = tracker.measure_vjp(&lattice, &beam, &m, &yb, &paths).unwrap();
+    let grad = tracker
+        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+        .unwrap();
     // A random direction in particle space, scaled per coordinate by the beam's spread.
     let (_, cov) = moments(&beam);
     let r = noise(9, beam.len() * 6);
@@ -448,21 +518,33 @@ fn particle_gradients_pass_the_taylor_test_at_second_order() {
     let rs: Vec<f64> = hs.iter().map(|&h| remainder(h)).collect();
     for w in rs.windows(2) {
         let order = (w[0] / w[1]).log2();
-        assert!((order - 2.0).abs() < 0.3, "Taylor remainders {rs:?}: order {order}");
+        assert!(
+            (order - 2.0).abs() < 0.3,
+            "Taylor remainders {rs:?}: order {order}"
+        );
     }
     // And the directional derivative itself against a central difference.
     let h = 1e-5;
     let mut plus = beam.clone();
     let mut minus = beam.clone();
-    for ((p, q), d) in plus.particles.iter_mut().zip(minus.particles.iter_mut()).zip(&direction) {
+    for ((p, q), d) in plus
+        .particles
+        .iter_mut()
+        .zip(minus.particles.iter_mut())
+        .zip(&direction)
+    {
         for k in 0..6 {
             p[k] += h * d[k];
             q[k] -= h * d[k];
         }
     }
-    let fd = (loss(&lattice, &tracker, &plus, &m, &yb) - loss(&lattice, &tracker, &minus, &m, &yb)) / (2.0 * h);
+    let fd = (loss(&lattice, &tracker, &plus, &m, &yb) - loss(&lattice, &tracker, &minus, &m, &yb))
+        / (2.0 * h);
     let err = (fd - slope).abs() / slope.abs();
-    assert!(err <= 1e-6, "∇L·d {slope:e} vs central difference {fd:e} ({err:e})");
+    assert!(
+        err <= 1e-6,
+        "∇L·d {slope:e} vs central difference {fd:e} ({err:e})"
+    );
 }
 
 #[test]
@@ -472,7 +554,11 @@ fn checkpoint_interval_changes_no_bit_of_the_gradient() {
     let mut results = vec![];
     for k in [1, 3, lattice.elements.len()] {
         tracker.checkpoint_every = k;
-        results.push(tracker.measure_vjp(&lattice, &beam, &m, &yb, &paths).unwrap());
+        results.push(
+            tracker
+                .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+                .unwrap(),
+        );
     }
     assert_eq!(results[0], results[1]);
     assert_eq!(results[0], results[2]);
@@ -487,4 +573,45 @@ fn beam_paths_are_refused_with_a_reason() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("beam.sigma_x"), "{err}");
+}
+
+#[test]
+fn vjp_and_jvp_satisfy_the_dot_product_identity() {
+    let (lattice, tracker, beam, m, paths) = gradient_setup();
+    let yb = y_bar(&lattice, &tracker, &beam, &m);
+    let grad = tracker
+        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+        .unwrap();
+    let key_dots: Vec<f64> = noise(21, paths.len())
+        .iter()
+        .zip(&paths)
+        .map(|(r, p)| r * lattice.get(p).abs().max(1e-3))
+        .collect();
+    let r = noise(22, beam.len() * 7);
+    let particle_dots: Vec<Particle> = (0..beam.len())
+        .map(|n| std::array::from_fn(|k| if k < 6 { r[7 * n + k] * 1e-3 } else { 0.0 }))
+        .collect();
+    let y_dot = tracker
+        .measure_jvp(&lattice, &beam, &m, &paths, &key_dots, &particle_dots)
+        .unwrap();
+    let lhs: f64 = yb.iter().zip(&y_dot).map(|(a, b)| a * b).sum();
+    let rhs: f64 = grad
+        .paths
+        .iter()
+        .zip(&key_dots)
+        .map(|(a, b)| a * b)
+        .sum::<f64>()
+        + grad
+            .particles
+            .iter()
+            .zip(&particle_dots)
+            .map(|(g, d)| g.iter().zip(d).map(|(a, b)| a * b).sum::<f64>())
+            .sum::<f64>();
+    // Two independent sweeps (tangents forward, cotangents backward) of the same linearisation:
+    // equal up to the rounding of ~10⁴-term sums.
+    let err = (lhs - rhs).abs() / lhs.abs().max(rhs.abs());
+    assert!(
+        err <= 1e-11,
+        "⟨ȳ, J v⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ = {rhs:e} (error {err:e})"
+    );
 }

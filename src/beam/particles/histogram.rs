@@ -50,7 +50,11 @@ impl Screen {
                 self.resolution, self.binning
             )));
         }
-        if self.pixel_size_m.iter().any(|p| !p.is_finite() || *p <= 0.0) {
+        if self
+            .pixel_size_m
+            .iter()
+            .any(|p| !p.is_finite() || *p <= 0.0)
+        {
             return Err(Error::InvalidArgument(format!(
                 "screen: pixel sizes must be finite and > 0, got {:?}",
                 self.pixel_size_m

@@ -65,3 +65,18 @@ pub fn track_linear_vjp(r: &Map7, entering: &[Particle], bar: &mut [Particle]) -
         .collect();
     partial.iter().fold(Map7::zeros(), |acc, m| acc + m)
 }
+
+/// Forward rule of [`track_linear`]: ẋ'ₙ = R ẋₙ + Ṙ xₙ, with `entering` the particles before the
+/// map; overwrites `dot`.
+pub fn track_linear_jvp(r: &Map7, r_dot: &Map7, entering: &[Particle], dot: &mut [Particle]) {
+    assert_eq!(entering.len(), dot.len());
+    dot.par_chunks_mut(CHUNK)
+        .zip(entering.par_chunks(CHUNK))
+        .for_each(|(dots, xs)| {
+            for (d, x) in dots.iter_mut().zip(xs) {
+                let a = apply(r, d);
+                let b = apply(r_dot, x);
+                *d = std::array::from_fn(|i| a[i] + b[i]);
+            }
+        });
+}

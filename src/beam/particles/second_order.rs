@@ -346,3 +346,30 @@ pub fn tensor_dot(a: &Tensor7, b: &Tensor7) -> f64 {
     }
     s
 }
+
+/// Forward rule of [`track_second_order`]: ẋ'ᵢ = Σⱼₖ Tᵢⱼₖ (ẋⱼ xₖ + xⱼ ẋₖ) + Σⱼₖ Ṫᵢⱼₖ xⱼ xₖ, with
+/// `entering` the particles before the map; overwrites `dot`.
+pub fn track_second_order_jvp(
+    t: &Tensor7,
+    t_dot: &Tensor7,
+    entering: &[Particle],
+    dot: &mut [Particle],
+) {
+    assert_eq!(entering.len(), dot.len());
+    dot.par_chunks_mut(CHUNK)
+        .zip(entering.par_chunks(CHUNK))
+        .for_each(|(dots, xs)| {
+            for (d, x) in dots.iter_mut().zip(xs) {
+                let from_t_dot = apply(t_dot, x);
+                *d = std::array::from_fn(|i| {
+                    let mut s = from_t_dot[i];
+                    for j in 0..7 {
+                        for k in 0..7 {
+                            s += t[i][j][k] * (d[j] * x[k] + x[j] * d[k]);
+                        }
+                    }
+                    s
+                });
+            }
+        });
+}

@@ -120,6 +120,30 @@ pub fn moments_vjp_at(
         });
 }
 
+/// Forward rule of [`moments_of`]: (μ̇, Σ̇) from the particles' tangents,
+/// μ̇ = Σ w̃ₙ ẋₙ, Σ̇ = (1/c) Σₙ w̃ₙ (ẋₙ dₙᵀ + dₙ ẋₙᵀ), dₙ = xₙ − μ.
+pub fn moments_jvp(
+    particles: &[Particle],
+    survival: &[f64],
+    mu: &Vec7,
+    dot: &[Particle],
+) -> (Vec7, Map7) {
+    let (wsum, w2) = weight_sums(survival);
+    let c = 1.0 - w2 / (wsum * wsum);
+    let mut mu_dot = Vec7::zeros();
+    let mut cov_dot = Map7::zeros();
+    for ((x, d), w) in particles.iter().zip(dot).zip(survival) {
+        let wn = w / wsum;
+        for i in 0..6 {
+            mu_dot[i] += wn * d[i];
+            for j in 0..6 {
+                cov_dot[(i, j)] += wn / c * (d[i] * (x[j] - mu[j]) + (x[i] - mu[i]) * d[j]);
+            }
+        }
+    }
+    (mu_dot, cov_dot)
+}
+
 /// Transverse plane for emittances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Plane {
@@ -152,12 +176,24 @@ pub enum ParticleQuantity {
 
 /// The quantity names a particle measurement may use beyond the moment ones.
 pub const PARTICLE_QUANTITIES: [(&str, ParticleQuantity); 6] = [
-    ("projected_emittance_x", ParticleQuantity::ProjectedEmittance(Plane::X)),
-    ("projected_emittance_y", ParticleQuantity::ProjectedEmittance(Plane::Y)),
+    (
+        "projected_emittance_x",
+        ParticleQuantity::ProjectedEmittance(Plane::X),
+    ),
+    (
+        "projected_emittance_y",
+        ParticleQuantity::ProjectedEmittance(Plane::Y),
+    ),
     ("emittance_x", ParticleQuantity::Emittance(Plane::X)),
     ("emittance_y", ParticleQuantity::Emittance(Plane::Y)),
-    ("normalized_emittance_x", ParticleQuantity::NormalizedEmittance(Plane::X)),
-    ("normalized_emittance_y", ParticleQuantity::NormalizedEmittance(Plane::Y)),
+    (
+        "normalized_emittance_x",
+        ParticleQuantity::NormalizedEmittance(Plane::X),
+    ),
+    (
+        "normalized_emittance_y",
+        ParticleQuantity::NormalizedEmittance(Plane::Y),
+    ),
 ];
 
 impl ParticleQuantity {
@@ -190,6 +226,22 @@ impl ParticleQuantity {
                 ParticleQuantity::Emittance(plane).evaluate(mu, cov, rel) * rel.beta * rel.gamma
             }
         }
+    }
+
+    /// Forward rule: ẏ = ⟨∂y/∂(μ, Σ), (μ̇, Σ̇)⟩ (the partials read from the reverse rule at ȳ = 1:
+    /// y is scalar, so both directions share them).
+    pub fn evaluate_jvp(
+        self,
+        mu: &Vec7,
+        cov: &Map7,
+        rel: &Relativistic,
+        mu_dot: &Vec7,
+        cov_dot: &Map7,
+    ) -> f64 {
+        let mut mu_bar = Vec7::zeros();
+        let mut cov_bar = Map7::zeros();
+        self.evaluate_vjp(mu, cov, rel, 1.0, &mut mu_bar, &mut cov_bar);
+        mu_bar.dot(mu_dot) + cov_bar.dot(cov_dot)
     }
 
     /// Reverse rule: adds ȳ ∂y/∂(μ, Σ) to (μ̄, Σ̄).

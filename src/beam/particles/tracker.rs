@@ -13,12 +13,12 @@
 //! line and 10⁵ particles, 13 × 5.6 MB ≈ 73 MB instead of 31 × 5.6 MB ≈ 174 MB — for one extra
 //! forward pass. k = 1 stores every entrance and recomputes nothing.
 
-use super::linear::{track_linear, track_linear_vjp};
+use super::linear::{track_linear, track_linear_jvp, track_linear_vjp};
 use super::second_order::{
     second_order_tensor, second_order_tensor_derivative, supports_second_order, tensor_dot,
-    track_second_order, track_second_order_vjp, Tensor7,
+    track_second_order, track_second_order_jvp, track_second_order_vjp, Tensor7,
 };
-use super::statistics::{moments_of, moments_vjp_at, ParticleQuantity};
+use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
 use super::{Particle, ParticleBeam};
 use crate::beam::element::Element;
 use crate::beam::lattice::{Lattice, Path};
@@ -354,5 +354,78 @@ impl ParticleTracker {
             paths: path_bar,
             particles: bar,
         })
+    }
+
+    /// Forward mode of [`ParticleTracker::measure`]: ẏ along key tangents `path_dots` (one per
+    /// path of `paths`, element keys only) and particle tangents `particle_dots` (one row per
+    /// incoming particle).
+    pub fn measure_jvp(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+        paths: &[Path],
+        path_dots: &[f64],
+        particle_dots: &[Particle],
+    ) -> Result<Vec<f64>> {
+        self.check(lattice, beam)?;
+        if path_dots.len() != paths.len() || particle_dots.len() != beam.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle measure_jvp: {} key tangents for {} paths, {} particle tangents for {} particles",
+                path_dots.len(),
+                paths.len(),
+                particle_dots.len(),
+                beam.len()
+            )));
+        }
+        let mut x = beam.particles.clone();
+        let mut dot = particle_dots.to_vec();
+        let mut y_dot = vec![0.0; measurements.len()];
+        for (e, stage) in self.stages(lattice).iter().enumerate() {
+            let element = &lattice.elements[e].element;
+            let dots: Vec<(crate::beam::optics::Key, f64)> = paths
+                .iter()
+                .zip(path_dots)
+                .filter_map(|(p, &d)| match *p {
+                    Path::Element { index, key } if index == e => Some((key, d)),
+                    Path::Beam(_) => None,
+                    _ => None,
+                })
+                .collect();
+            match stage {
+                Stage::Identity => {}
+                Stage::Linear(r) => {
+                    let r_dot = element.optics().map_jvp(&lattice.rel, &dots);
+                    track_linear_jvp(r, &r_dot, &x, &mut dot);
+                }
+                Stage::SecondOrder(t) => {
+                    let mut t_dot: Tensor7 = [[[0.0; 7]; 7]; 7];
+                    for &(key, d) in &dots {
+                        let dt = second_order_tensor_derivative(element, &lattice.rel, key);
+                        for i in 0..7 {
+                            for j in 0..7 {
+                                for k in 0..7 {
+                                    t_dot[i][j][k] += d * dt[i][j][k];
+                                }
+                            }
+                        }
+                    }
+                    track_second_order_jvp(t, &t_dot, &x, &mut dot);
+                }
+            }
+            stage.apply(&mut x);
+            if measurements.iter().any(|m| m.element == e) {
+                let (mu, cov) = moments_of(&x, &beam.survival);
+                let (mu_dot, cov_dot) = moments_jvp(&x, &beam.survival, &mu, &dot);
+                for (slot, m) in y_dot.iter_mut().zip(measurements) {
+                    if m.element == e {
+                        *slot = m
+                            .quantity
+                            .evaluate_jvp(&mu, &cov, &lattice.rel, &mu_dot, &cov_dot);
+                    }
+                }
+            }
+        }
+        Ok(y_dot)
     }
 }
