@@ -319,6 +319,69 @@ fn second_order_maps_and_tracking_match_cheetah_to_1e_12() {
 }
 
 #[test]
+fn drift_kick_drift_tracking_matches_cheetah_to_1e_12() {
+    let fixture = read("tests/data/beam/particles_drift_kick_drift.json");
+    let energy_ev = fixture["energy_ev"].as_f64().unwrap();
+    let incoming = particles(&fixture["particles"]);
+    for case in fixture["cases"].as_array().unwrap() {
+        let lattice = single_element_lattice(case, energy_ev);
+        let num_steps = case["num_steps"].as_u64().unwrap_or(1) as usize;
+        let mut tracker = ParticleTracker::new(&lattice);
+        tracker
+            .set_method(&lattice, "E", TrackingMethod::DriftKickDrift { num_steps })
+            .unwrap();
+        let beam = ParticleBeam::new(incoming.clone(), &lattice.species).unwrap();
+        let out = tracker.track(&lattice, &beam, |_, _| {}).unwrap();
+        let theirs = particles(&case["particles_out"]);
+        let spread: Vec<f64> = (0..6)
+            .map(|k| theirs.iter().map(|p| p[k].abs()).fold(0.0, f64::max))
+            .collect();
+        let label = format!("{case:.60}");
+        let mut worst: f64 = 0.0;
+        for (n, (a, b)) in out.particles.iter().zip(&theirs).enumerate() {
+            for k in 0..6 {
+                worst = worst.max((a[k] - b[k]).abs() / (b[k].abs() + spread[k]));
+                assert_close(
+                    &format!("{label} particle {n}[{k}]"),
+                    a[k],
+                    b[k],
+                    1e-12,
+                    spread[k],
+                );
+            }
+        }
+        eprintln!("{label}: worst error {worst:e}");
+    }
+}
+
+#[test]
+fn drift_kick_drift_is_refused_where_it_is_not_implemented() {
+    let lattice =
+        single_element_lattice(&json!({"type": "sextupole", "length": 0.2, "k2": 5.0}), 1e9);
+    let mut tracker = ParticleTracker::new(&lattice);
+    let err = tracker
+        .set_method(
+            &lattice,
+            "E",
+            TrackingMethod::DriftKickDrift { num_steps: 1 },
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("element E") && err.contains("sextupole"),
+        "{err}"
+    );
+    // A method set directly on the public field is checked when tracking.
+    tracker.methods[0] = TrackingMethod::DriftKickDrift { num_steps: 1 };
+    let beam = ParticleBeam::new(
+        vec![[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 3],
+        &lattice.species,
+    )
+    .unwrap();
+    assert!(tracker.track(&lattice, &beam, |_, _| {}).is_err());
+}
+
+#[test]
 fn a_sextupole_tracks_at_second_order_by_default_as_in_cheetah() {
     let lattice =
         single_element_lattice(&json!({"type": "sextupole", "length": 0.2, "k2": 5.0}), 1e9);
@@ -335,7 +398,8 @@ fn a_sextupole_tracks_at_second_order_by_default_as_in_cheetah() {
 // ---------------------------------------------------------------- gradients
 
 /// A line with every tracking path: a drift, a tilted misaligned quadrupole and a sextupole at
-/// second order, a linear quadrupole and a sector bend, read at two markers.
+/// second order, a quadrupole and a drift with drift_kick_drift, a linear sector bend, read at
+/// two markers.
 fn gradient_lattice() -> Lattice {
     let config = json!({
         "kind": "beamline",
@@ -350,7 +414,8 @@ fn gradient_lattice() -> Lattice {
             {"type": "sextupole", "name": "S1", "length": 0.25, "k2": 120.0, "tilt": -0.2,
              "misalignment": [-3e-4, 2e-4]},
             {"type": "marker", "name": "M1"},
-            {"type": "quadrupole", "name": "Q2", "length": 0.3, "k1": -2.2},
+            {"type": "quadrupole", "name": "Q2", "length": 0.3, "k1": -2.2, "tilt": 0.1,
+             "misalignment": [1e-4, 2e-4]},
             {"type": "dipole", "name": "B1", "length": 1.0, "angle": 0.2, "e1": 0.05},
             {"type": "drift", "name": "D2", "length": 1.1},
             {"type": "marker", "name": "M2"},
@@ -375,6 +440,20 @@ fn gradient_setup() -> (
         .unwrap();
     tracker
         .set_method(&lattice, "D1", TrackingMethod::SecondOrder)
+        .unwrap();
+    tracker
+        .set_method(
+            &lattice,
+            "Q2",
+            TrackingMethod::DriftKickDrift { num_steps: 2 },
+        )
+        .unwrap();
+    tracker
+        .set_method(
+            &lattice,
+            "D2",
+            TrackingMethod::DriftKickDrift { num_steps: 1 },
+        )
         .unwrap();
     let (mu, cov) = diffmpc::beam::moments::beam_moments(&lattice.beam);
     let beam = ParticleBeam::gaussian(&mu, &cov, 400, 5, &lattice.species).unwrap();

@@ -3,12 +3,17 @@
 //! and dT/d(key) is that function evaluated on a dual seeded in `key` — the chain rule carried
 //! through every arithmetic step, exact to rounding (no differencing).
 
-use std::ops::{Add, Mul, Neg, Sub};
+use std::ops::{Add, Div, Mul, Neg, Sub};
 
 use crate::beam::body::{stumpff, stumpff_derivative};
 
 pub(crate) trait Scalar:
-    Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Neg<Output = Self>
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
 {
     fn constant(v: f64) -> Self;
     /// Multiplication by a plain number.
@@ -18,6 +23,9 @@ pub(crate) trait Scalar:
     fn stumpff4(self) -> [Self; 4];
     /// Value and every derivative exactly zero.
     fn is_exact_zero(&self) -> bool;
+    fn sqrt(self) -> Self;
+    /// The value (for branches, which follow the value as the forward code does).
+    fn value(&self) -> f64;
 }
 
 impl Scalar for f64 {
@@ -36,6 +44,12 @@ impl Scalar for f64 {
     }
     fn is_exact_zero(&self) -> bool {
         *self == 0.0
+    }
+    fn sqrt(self) -> f64 {
+        f64::sqrt(self)
+    }
+    fn value(&self) -> f64 {
+        *self
     }
 }
 
@@ -78,6 +92,17 @@ impl Mul for Dual {
         Dual {
             v: self.v * o.v,
             d: self.d * o.v + self.v * o.d,
+        }
+    }
+}
+
+impl Div for Dual {
+    type Output = Dual;
+    fn div(self, o: Dual) -> Dual {
+        let v = self.v / o.v;
+        Dual {
+            v,
+            d: (self.d - v * o.d) / o.v,
         }
     }
 }
@@ -125,5 +150,15 @@ impl Scalar for Dual {
     }
     fn is_exact_zero(&self) -> bool {
         self.v == 0.0 && self.d == 0.0
+    }
+    fn sqrt(self) -> Dual {
+        let r = self.v.sqrt();
+        Dual {
+            v: r,
+            d: self.d / (2.0 * r),
+        }
+    }
+    fn value(&self) -> f64 {
+        self.v
     }
 }

@@ -13,6 +13,10 @@
 //! line and 10⁵ particles, 13 × 5.6 MB ≈ 73 MB instead of 31 × 5.6 MB ≈ 174 MB — for one extra
 //! forward pass. k = 1 stores every entrance and recomputes nothing.
 
+use super::drift_kick_drift::{
+    check_drift_kick_drift, track_drift_kick_drift, track_drift_kick_drift_jvp,
+    track_drift_kick_drift_vjp, Reference,
+};
 use super::linear::{track_linear, track_linear_jvp, track_linear_vjp};
 use super::second_order::{
     second_order_tensor, second_order_tensor_derivative, supports_second_order, tensor_dot,
@@ -32,6 +36,9 @@ pub enum TrackingMethod {
     Linear,
     /// Cheetah's `"second_order"` (drift, quadrupole, sextupole).
     SecondOrder,
+    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift and quadrupole here), with the quadrupole's
+    /// `num_steps` (Cheetah's default 1; a drift ignores it).
+    DriftKickDrift { num_steps: usize },
 }
 
 impl TrackingMethod {
@@ -97,18 +104,29 @@ pub struct ParticleGradient {
 }
 
 /// One element's action at the current key values.
-enum Stage {
+enum Stage<'a> {
     Identity,
     Linear(Map7),
     SecondOrder(Box<Tensor7>),
+    DriftKickDrift {
+        element: &'a Element,
+        reference: Reference,
+        num_steps: usize,
+    },
 }
 
-impl Stage {
+impl Stage<'_> {
     fn apply(&self, particles: &mut [Particle]) {
         match self {
             Stage::Identity => {}
             Stage::Linear(r) => track_linear(r, particles),
             Stage::SecondOrder(t) => track_second_order(t, particles),
+            Stage::DriftKickDrift {
+                element,
+                reference,
+                num_steps,
+            } => track_drift_kick_drift(element, reference, *num_steps, particles)
+                .expect("checked by set_method"),
         }
     }
 }
@@ -154,6 +172,15 @@ impl ParticleTracker {
                 element.type_name()
             )));
         }
+        if let TrackingMethod::DriftKickDrift { num_steps } = method {
+            check_drift_kick_drift(element)
+                .map_err(|why| Error::InvalidArgument(format!("element {name}: {why}")))?;
+            if num_steps == 0 {
+                return Err(Error::InvalidArgument(format!(
+                    "element {name}: drift_kick_drift needs num_steps ≥ 1"
+                )));
+            }
+        }
         self.methods[index] = method;
         Ok(())
     }
@@ -166,6 +193,23 @@ impl ParticleTracker {
                 lattice.elements.len()
             )));
         }
+        for (e, method) in lattice.elements.iter().zip(&self.methods) {
+            let ok = match method {
+                TrackingMethod::Linear => Ok(()),
+                TrackingMethod::SecondOrder if supports_second_order(&e.element) => Ok(()),
+                TrackingMethod::SecondOrder => Err(format!(
+                    "a {} has no second-order map",
+                    e.element.type_name()
+                )),
+                TrackingMethod::DriftKickDrift { num_steps: 0 } => {
+                    Err("drift_kick_drift needs num_steps ≥ 1".into())
+                }
+                TrackingMethod::DriftKickDrift { .. } => check_drift_kick_drift(&e.element),
+            };
+            if let Err(why) = ok {
+                return Err(Error::InvalidArgument(format!("element {}: {why}", e.name)));
+            }
+        }
         if self.checkpoint_every == 0 {
             return Err(Error::InvalidArgument(
                 "particle tracker: checkpoint_every must be ≥ 1".into(),
@@ -174,7 +218,7 @@ impl ParticleTracker {
         beam.validate()
     }
 
-    fn stages(&self, lattice: &Lattice) -> Vec<Stage> {
+    fn stages<'a>(&self, lattice: &'a Lattice) -> Vec<Stage<'a>> {
         lattice
             .elements
             .iter()
@@ -190,6 +234,14 @@ impl ParticleTracker {
                         TrackingMethod::SecondOrder => Stage::SecondOrder(Box::new(
                             second_order_tensor(&e.element, &lattice.rel),
                         )),
+                        TrackingMethod::DriftKickDrift { num_steps } => Stage::DriftKickDrift {
+                            element: &e.element,
+                            reference: Reference {
+                                energy_ev: lattice.rel.energy_ev,
+                                mass_ev: lattice.species.mass_ev,
+                            },
+                            num_steps: *num_steps,
+                        },
                     }
                 }
             })
@@ -347,6 +399,24 @@ impl ParticleTracker {
                             }
                         }
                     }
+                    Stage::DriftKickDrift {
+                        reference,
+                        num_steps,
+                        ..
+                    } => {
+                        let key_bar = track_drift_kick_drift_vjp(
+                            element, reference, *num_steps, entering, &mut bar,
+                        );
+                        let keys = element.optics().keys();
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    let at = keys.iter().position(|k| *k == key).expect("a key");
+                                    *slot += key_bar[at];
+                                }
+                            }
+                        }
+                    }
                 }
             }
         }
@@ -411,6 +481,13 @@ impl ParticleTracker {
                         }
                     }
                     track_second_order_jvp(t, &t_dot, &x, &mut dot);
+                }
+                Stage::DriftKickDrift {
+                    reference,
+                    num_steps,
+                    ..
+                } => {
+                    track_drift_kick_drift_jvp(element, reference, *num_steps, &dots, &x, &mut dot)
                 }
             }
             stage.apply(&mut x);

@@ -1,0 +1,341 @@
+//! Cheetah's `drift_kick_drift` tracking method (the Bmad-X routines of `cheetah/utils/bmadx.py`,
+//! formerly the `bmadx` method) for drift and quadrupole:
+//!
+//! - Cheetah (τ, p) ↔ Bmad (z, pz): with P0c = √(E0² − m²), E = E0 + p P0c, P = √(E² − m²),
+//!   β = P/E: z = −β τ, pz = P/P0c − 1 (and back);
+//! - drift: Bmad's exact drift, x += L Px/Pl, y += L Py/Pl with Pl = √(1 − Px² − Py²),
+//!   Px = px/(1 + pz), and z advanced by L (β/β0 − 1/Pl) in its cancellation-free form;
+//! - quadrupole: misalignment/tilt into the magnet frame, `num_steps` thick-lens steps with the
+//!   chromatic strength k1/(1 + pz) and the second-order path-length terms of z plus the
+//!   low-energy correction of z, then back to the lab frame.
+//!
+//! Nonlinear in every coordinate, so the map of a particle is a function, not a matrix. The
+//! particle-level function is written once, generic over [`Scalar`]; its derivatives (the 6×6
+//! Jacobian of one particle, and ∂x'/∂key) are that function on dual numbers seeded in one input
+//! each — forward-mode chain rule through the same operations, exact to rounding. The reverse
+//! rule is then x̄ = Jᵀ x̄', key̅ = Σₙ x̄'ₙ · ∂x'ₙ/∂key (one dual pass per coordinate and key, per
+//! particle: 6 + keys passes of the forward cost).
+
+use rayon::prelude::*;
+
+use super::scalar::{Dual, Scalar};
+use super::{Particle, CHUNK};
+use crate::beam::element::Element;
+use crate::beam::optics::Key;
+use crate::error::{Error, Result};
+
+/// The reference: total energy E0 and rest energy m, eV.
+#[derive(Debug, Clone, Copy)]
+pub struct Reference {
+    pub energy_ev: f64,
+    pub mass_ev: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Params<S> {
+    length: S,
+    k1: S,
+    tilt: S,
+    dx: S,
+    dy: S,
+}
+
+/// Ok for a drift, or a quadrupole of non-zero length (Cheetah divides by it); an error naming
+/// the element type otherwise.
+pub fn check_drift_kick_drift(element: &Element) -> std::result::Result<(), String> {
+    match element {
+        Element::Drift(_) => Ok(()),
+        Element::Quadrupole(q) if q.length > 0.0 => Ok(()),
+        Element::Quadrupole(_) => Err(
+            "a quadrupole of length 0 has no drift_kick_drift map (Cheetah's strength k1·L/L is 0/0)"
+                .into(),
+        ),
+        other => Err(format!(
+            "a {} has no drift_kick_drift map here (implemented for drift and quadrupole; Cheetah 0.8.4 also has one for dipoles)",
+            other.type_name()
+        )),
+    }
+}
+
+fn params(element: &Element) -> (bool, Params<f64>) {
+    match element {
+        Element::Drift(d) => (
+            false,
+            Params {
+                length: d.length,
+                k1: 0.0,
+                tilt: 0.0,
+                dx: 0.0,
+                dy: 0.0,
+            },
+        ),
+        Element::Quadrupole(q) => (
+            true,
+            Params {
+                length: q.length,
+                k1: q.k1,
+                tilt: q.tilt,
+                dx: q.misalignment[0],
+                dy: q.misalignment[1],
+            },
+        ),
+        other => panic!("a {} has no drift_kick_drift map", other.type_name()),
+    }
+}
+
+/// Keys of the element, in [`crate::beam::optics::Optics::keys`] order.
+fn keys(element: &Element) -> &'static [Key] {
+    element.optics().keys()
+}
+
+fn seeded(p: &Params<f64>, key: Option<Key>) -> Params<Dual> {
+    let mut d = Params {
+        length: Dual::constant(p.length),
+        k1: Dual::constant(p.k1),
+        tilt: Dual::constant(p.tilt),
+        dx: Dual::constant(p.dx),
+        dy: Dual::constant(p.dy),
+    };
+    match key {
+        None => {}
+        Some(Key::Length) => d.length.d = 1.0,
+        Some(Key::K1) => d.k1.d = 1.0,
+        Some(Key::Tilt) => d.tilt.d = 1.0,
+        Some(Key::MisalignmentX) => d.dx.d = 1.0,
+        Some(Key::MisalignmentY) => d.dy.d = 1.0,
+        Some(other) => panic!("drift_kick_drift has no key {}", other.name()),
+    }
+    d
+}
+
+/// √(1 + x) − 1 without cancellation (Bmad's `sqrt_one`).
+fn sqrt_one<S: Scalar>(x: S) -> S {
+    x / ((S::constant(1.0) + x).sqrt() + S::constant(1.0))
+}
+
+/// One particle through the element.
+fn track_one<S: Scalar>(
+    quadrupole: bool,
+    p: &Params<S>,
+    v: [S; 6],
+    reference: &Reference,
+    num_steps: usize,
+) -> [S; 6] {
+    let c = S::constant;
+    let mc2 = reference.mass_ev;
+    let e0 = reference.energy_ev;
+    let p0c = (e0 * e0 - mc2 * mc2).sqrt();
+    let [mut x, mut px, mut y, mut py, tau, delta] = v;
+    // Cheetah → Bmad.
+    let energy = c(e0) + delta.scale(p0c);
+    let pmom = (energy * energy - c(mc2 * mc2)).sqrt();
+    let beta = pmom / energy;
+    let mut z = -(beta * tau);
+    let pz = (pmom - c(p0c)) / c(p0c);
+
+    if !quadrupole {
+        let l = p.length;
+        let big_p = c(1.0) + pz;
+        let bpx = px / big_p;
+        let bpy = py / big_p;
+        let pxy2 = bpx * bpx + bpy * bpy;
+        let pl = (c(1.0) - pxy2).sqrt();
+        let dz = l
+            * (sqrt_one(
+                (pz.scale(2.0) + pz * pz).scale(mc2 * mc2)
+                    / ((big_p * big_p).scale(p0c * p0c) + c(mc2 * mc2)),
+            ) + sqrt_one(-pxy2) / pl);
+        x = x + l * bpx / pl;
+        y = y + l * bpy / pl;
+        z = z + dz;
+    } else {
+        let (sn, cs) = p.tilt.sin_cos();
+        let xi = x - p.dx;
+        let yi = y - p.dy;
+        x = xi * cs + yi * sn;
+        y = -(xi * sn) + yi * cs;
+        let (pxl, pyl) = (px, py);
+        px = pxl * cs + pyl * sn;
+        py = -(pxl * sn) + pyl * cs;
+        let step = p.length.scale(1.0 / num_steps as f64);
+        let b1 = p.k1 * p.length;
+        for _ in 0..num_steps {
+            let rel_p = c(1.0) + pz;
+            let k1 = b1 / (p.length * rel_p);
+            let (tx, dzx) = quadrupole_coefficients(-k1, step, rel_p);
+            let (ty, dzy) = quadrupole_coefficients(k1, step, rel_p);
+            z = z
+                + dzx[0] * x * x
+                + dzx[1] * x * px
+                + dzx[2] * px * px
+                + dzy[0] * y * y
+                + dzy[1] * y * py
+                + dzy[2] * py * py;
+            let (x1, px1) = (tx[0] * x + tx[1] * px, tx[2] * x + tx[3] * px);
+            let (y1, py1) = (ty[0] * y + ty[1] * py, ty[2] * y + ty[3] * py);
+            x = x1;
+            px = px1;
+            y = y1;
+            py = py1;
+            z = z + low_energy_z_correction(pz, p0c, mc2, step);
+        }
+        let (xe, ye) = (x, y);
+        x = xe * cs - ye * sn + p.dx;
+        y = xe * sn + ye * cs + p.dy;
+        let (pxe, pye) = (px, py);
+        px = pxe * cs - pye * sn;
+        py = pxe * sn + pye * cs;
+    }
+
+    // Bmad → Cheetah.
+    let ref_energy = (p0c * p0c + mc2 * mc2).sqrt();
+    let pmom = (c(1.0) + pz).scale(p0c);
+    let energy = (pmom * pmom + c(mc2 * mc2)).sqrt();
+    let beta = pmom / energy;
+    let tau = -(z / beta);
+    let delta = (energy - c(ref_energy)).scale(1.0 / p0c);
+    [x, px, y, py, tau, delta]
+}
+
+/// Bmad-X's `calculate_quadrupole_coefficients(k1, L, rel_p)`: the 2×2 map (a11, a12, a21, a22)
+/// and the z coefficients (c1, c2, c3) of one plane, with Cheetah's sign: argument −k1 focuses.
+/// cos(√(−k) L) and sin(√(−k) L)/√(−k) are the Stumpff c0, L c1 of z = −k L².
+fn quadrupole_coefficients<S: Scalar>(k: S, length: S, rel_p: S) -> ([S; 4], [S; 3]) {
+    let cz = (-(k * length * length)).stumpff4();
+    let cx = cz[0];
+    let sx = length * cz[1];
+    let a = [cx, sx / rel_p, k * sx * rel_p, cx];
+    let c1 = k * (length - cx * sx).scale(0.25);
+    let c2 = -(k * sx * sx / rel_p.scale(2.0));
+    let c3 = -((cx * sx + length) / (rel_p * rel_p).scale(4.0));
+    (a, [c1, c2, c3])
+}
+
+/// Bmad-X's `low_energy_z_correction`: z gained over `ds` because a particle of momentum
+/// deviation pz travels at β ≠ β0 (series below 3e-7 of the energy, as Bmad).
+fn low_energy_z_correction<S: Scalar>(pz: S, p0c: f64, mc2: f64, ds: S) -> S {
+    let c = S::constant;
+    let pm = (c(1.0) + pz).scale(p0c);
+    let beta = pm / (pm * pm + c(mc2 * mc2)).sqrt();
+    let e_tot = (p0c * p0c + mc2 * mc2).sqrt();
+    let beta0 = p0c / e_tot;
+    let b02 = beta0 * beta0;
+    let m_e = mc2 / e_tot;
+    let evaluation = mc2 * (beta0 * pz.value()) * (beta0 * pz.value());
+    if evaluation < 3e-7 * e_tot {
+        ds * pz
+            * (c(1.0) - pz.scale(1.5 * b02) + (pz * pz).scale(b02 * (2.0 * b02 - m_e * m_e / 2.0)))
+                .scale(m_e * m_e)
+    } else {
+        ds * (beta - c(beta0)).scale(1.0 / beta0)
+    }
+}
+
+/// Tracks particles through a drift or quadrupole with `drift_kick_drift`, in place.
+pub fn track_drift_kick_drift(
+    element: &Element,
+    reference: &Reference,
+    num_steps: usize,
+    particles: &mut [Particle],
+) -> Result<()> {
+    check_drift_kick_drift(element).map_err(Error::InvalidArgument)?;
+    let (quad, p) = params(element);
+    particles.par_chunks_mut(CHUNK).for_each(|chunk| {
+        for x in chunk {
+            let v: [f64; 6] = std::array::from_fn(|k| x[k]);
+            let out = track_one(quad, &p, v, reference, num_steps);
+            x[..6].copy_from_slice(&out);
+        }
+    });
+    Ok(())
+}
+
+/// Reverse rule: overwrites `bar` (cotangents of the exiting particles) with those of the
+/// entering ones; returns the element keys' cotangents in [`crate::beam::optics::Optics::keys`]
+/// order. Chunk sums are added in chunk order (bit-identical for any thread count).
+pub fn track_drift_kick_drift_vjp(
+    element: &Element,
+    reference: &Reference,
+    num_steps: usize,
+    entering: &[Particle],
+    bar: &mut [Particle],
+) -> Vec<f64> {
+    let (quad, p) = params(element);
+    let keys = keys(element);
+    let partial: Vec<Vec<f64>> = entering
+        .par_chunks(CHUNK)
+        .zip(bar.par_chunks_mut(CHUNK))
+        .map(|(xs, bars)| {
+            let mut key_bar = vec![0.0; keys.len()];
+            let constant = seeded(&p, None);
+            for (x, b) in xs.iter().zip(bars.iter_mut()) {
+                let input = |seed: Option<usize>| -> [Dual; 6] {
+                    std::array::from_fn(|k| Dual {
+                        v: x[k],
+                        d: if seed == Some(k) { 1.0 } else { 0.0 },
+                    })
+                };
+                let mut back = [0.0; 7];
+                for (j, slot) in back.iter_mut().enumerate().take(6) {
+                    let col = track_one(quad, &constant, input(Some(j)), reference, num_steps);
+                    *slot = (0..6).map(|i| b[i] * col[i].d).sum();
+                }
+                for (slot, &key) in key_bar.iter_mut().zip(keys) {
+                    let col = track_one(
+                        quad,
+                        &seeded(&p, Some(key)),
+                        input(None),
+                        reference,
+                        num_steps,
+                    );
+                    *slot += (0..6).map(|i| b[i] * col[i].d).sum::<f64>();
+                }
+                // The affine coordinate does not enter this map.
+                *b = back;
+            }
+            key_bar
+        })
+        .collect();
+    let mut total = vec![0.0; keys.len()];
+    for part in &partial {
+        for (t, v) in total.iter_mut().zip(part) {
+            *t += v;
+        }
+    }
+    total
+}
+
+/// Forward rule: ẋ' from the particles' tangents (overwritten) and the keys' tangents `dots`.
+pub fn track_drift_kick_drift_jvp(
+    element: &Element,
+    reference: &Reference,
+    num_steps: usize,
+    dots: &[(Key, f64)],
+    entering: &[Particle],
+    dot: &mut [Particle],
+) {
+    let (quad, p) = params(element);
+    let mut d = seeded(&p, None);
+    for &(key, v) in dots {
+        match key {
+            Key::Length => d.length.d += v,
+            Key::K1 => d.k1.d += v,
+            Key::Tilt => d.tilt.d += v,
+            Key::MisalignmentX => d.dx.d += v,
+            Key::MisalignmentY => d.dy.d += v,
+            other => panic!("drift_kick_drift has no key {}", other.name()),
+        }
+    }
+    dot.par_chunks_mut(CHUNK)
+        .zip(entering.par_chunks(CHUNK))
+        .for_each(|(dots, xs)| {
+            for (t, x) in dots.iter_mut().zip(xs) {
+                let v: [Dual; 6] = std::array::from_fn(|k| Dual { v: x[k], d: t[k] });
+                let out = track_one(quad, &d, v, reference, num_steps);
+                for k in 0..6 {
+                    t[k] = out[k].d;
+                }
+                t[6] = 0.0;
+            }
+        });
+}
