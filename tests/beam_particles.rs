@@ -271,7 +271,10 @@ fn second_order_maps_and_tracking_match_cheetah_to_1e_12() {
     for case in fixture["cases"].as_array().unwrap() {
         let lattice = single_element_lattice(case, energy_ev);
         let element = &lattice.elements[0].element;
-        let label = format!("{case:.60}");
+        let label = format!(
+            "{} k1 {} k2 {} tilt {}",
+            case["type"], case["k1"], case["k2"], case["tilt"]
+        );
         let t = diffmpc::beam::particles::second_order::second_order_tensor(element, &lattice.rel);
         let theirs_t = &case["T"];
         let t_scale = (0..7)
@@ -336,7 +339,7 @@ fn drift_kick_drift_tracking_matches_cheetah_to_1e_12() {
         let spread: Vec<f64> = (0..6)
             .map(|k| theirs.iter().map(|p| p[k].abs()).fold(0.0, f64::max))
             .collect();
-        let label = format!("{case:.60}");
+        let label = format!("{} (num_steps {num_steps})", case["type"]);
         let mut worst: f64 = 0.0;
         for (n, (a, b)) in out.particles.iter().zip(&theirs).enumerate() {
             for k in 0..6 {

@@ -1,0 +1,52 @@
+//! Particle tracking on the IPF line (31 elements, linear maps) with 10⁵ Gaussian particles:
+//!
+//! - `ipf_1e5_forward`: track and read the lattice's 8 sizes;
+//! - `ipf_1e5_gradient`: the same and the reverse sweep (∂(Σ ȳ·y)/∂ of the 7 quadrupole k1 and of
+//!   every particle), with the default checkpoints (⌈√31⌉ = 6).
+//!
+//! Few samples (the cases take tens of ms): the benchmark is a sanity figure, not a regression
+//! gate.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use diffmpc::beam::moments::beam_moments;
+use diffmpc::beam::particles::tracker::ParticleMeasurement;
+use diffmpc::beam::particles::{ParticleBeam, ParticleTracker};
+use diffmpc::beam::Lattice;
+use diffmpc::core::config::parse_json;
+
+fn setup() -> (
+    Lattice,
+    ParticleTracker,
+    ParticleBeam,
+    Vec<ParticleMeasurement>,
+) {
+    let lattice = Lattice::from_config(&parse_json(diffmpc::beam::IPF_CONFIG).unwrap()).unwrap();
+    let (mu, cov) = beam_moments(&lattice.beam);
+    let beam = ParticleBeam::gaussian(&mu, &cov, 100_000, 1, &lattice.species).unwrap();
+    let tracker = ParticleTracker::new(&lattice);
+    let measurements = ParticleMeasurement::from_lattice(&lattice);
+    (lattice, tracker, beam, measurements)
+}
+
+fn particles(c: &mut Criterion) {
+    let (lattice, tracker, beam, measurements) = setup();
+    let mut group = c.benchmark_group("beam_particles");
+    group.sample_size(10);
+    group.bench_function("ipf_1e5_forward", |b| {
+        b.iter(|| black_box(tracker.measure(&lattice, &beam, &measurements).unwrap()))
+    });
+    let y_bar = vec![1.0; measurements.len()];
+    group.bench_function("ipf_1e5_gradient", |b| {
+        b.iter(|| {
+            black_box(
+                tracker
+                    .measure_vjp(&lattice, &beam, &measurements, &y_bar, &lattice.inputs)
+                    .unwrap(),
+            )
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, particles);
+criterion_main!(benches);
