@@ -336,18 +336,22 @@ impl ParticleTracker {
 
         let mut bar = vec![[0.0; 7]; beam.len()];
         let mut path_bar = vec![0.0; paths.len()];
-        let mut segment: Vec<Vec<Particle>> = Vec::with_capacity(k + 1);
+        // Allocated once per call and refilled per segment (fresh allocations of this size are
+        // page faults on every call).
+        let mut segment: Vec<Vec<Particle>> = vec![Vec::new(); k.min(n_elements) + 1];
         for (s, checkpoint) in checkpoints.iter().enumerate().rev() {
             let start = s * k;
             let end = (start + k).min(n_elements);
             // segment[j] = particles entering element start + j; segment[end − start] = leaving
             // element end − 1.
-            segment.clear();
-            segment.push(checkpoint.clone());
-            for stage in &stages[start..end] {
-                let mut next = segment.last().expect("one state").clone();
-                stage.apply(&mut next);
-                segment.push(next);
+            segment[0].clear();
+            segment[0].extend_from_slice(checkpoint);
+            for (j, stage) in stages[start..end].iter().enumerate() {
+                let (done, rest) = segment.split_at_mut(j + 1);
+                let next = &mut rest[0];
+                next.clear();
+                next.extend_from_slice(&done[j]);
+                stage.apply(next);
             }
             for e in (start..end).rev() {
                 let exiting = &segment[e - start + 1];
