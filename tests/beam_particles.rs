@@ -697,3 +697,71 @@ fn vjp_and_jvp_satisfy_the_dot_product_identity() {
         "⟨ȳ, J v⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ = {rhs:e} (error {err:e})"
     );
 }
+
+#[test]
+fn space_charge_kick_matches_cheetah_on_the_same_particles_and_grid() {
+    use diffmpc::beam::particles::space_charge::SpaceChargeKick;
+    use diffmpc::beam::species::{Relativistic, Species};
+    let fixture = read("tests/data/beam/particles_space_charge.json");
+    let species = Species::ELECTRON;
+    assert_eq!(
+        species.mass_ev,
+        fixture["electron_mass_ev"].as_f64().unwrap()
+    );
+    let rel = Relativistic::new(fixture["energy_ev"].as_f64().unwrap(), &species).unwrap();
+    let incoming = particles(&fixture["particles"]);
+    let mut beam = ParticleBeam::new(incoming.clone(), &species).unwrap();
+    beam.charges_c = fixture["charges_c"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let s = &fixture["settings"];
+    let kick = SpaceChargeKick {
+        effect_length_m: s["effect_length"].as_f64().unwrap(),
+        grid_shape: std::array::from_fn(|k| s["grid_shape"][k].as_u64().unwrap() as usize),
+        grid_extent_sigmas: [
+            s["grid_extent_x"].as_f64().unwrap(),
+            s["grid_extent_y"].as_f64().unwrap(),
+            s["grid_extent_tau"].as_f64().unwrap(),
+        ],
+    };
+    kick.apply(&mut beam, &rel, &species).unwrap();
+    let theirs = particles(&fixture["particles_out"]);
+    // The kick Δ = out − in of each momentum, relative to the largest kick of that coordinate:
+    // the two codes sum the deposit and the FFTs in different orders (rounding ~1e-16 of the
+    // field, grown by the 32³-point transforms; measured 7.3e-13), so the 1e-12 is
+    // taken relative to the largest kick (a kick is ~20 % of the momentum spread here).
+    let mut worst: f64 = 0.0;
+    for k in [1, 3, 5] {
+        let scale = theirs
+            .iter()
+            .zip(&incoming)
+            .map(|(t, i)| (t[k] - i[k]).abs())
+            .fold(0.0, f64::max);
+        assert!(scale > 0.0);
+        for (n, ((a, b), i)) in beam
+            .particles
+            .iter()
+            .zip(&theirs)
+            .zip(&incoming)
+            .enumerate()
+        {
+            let err = ((a[k] - i[k]) - (b[k] - i[k])).abs() / scale;
+            worst = worst.max(err);
+            assert!(
+                err <= 1e-12,
+                "particle {n}[{k}]: kick {} vs Cheetah {} (error {err:e} of the largest kick)",
+                a[k] - i[k],
+                b[k] - i[k]
+            );
+        }
+    }
+    for (a, b) in beam.particles.iter().zip(&theirs) {
+        for k in [0, 2, 4] {
+            assert_close("position", a[k], b[k], 1e-15, 1e-3);
+        }
+    }
+    eprintln!("space charge: worst kick error {worst:e} of the largest kick");
+}

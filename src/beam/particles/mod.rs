@@ -17,6 +17,7 @@ pub mod histogram;
 pub mod linear;
 mod scalar;
 pub mod second_order;
+pub mod space_charge;
 pub mod statistics;
 pub mod tracker;
 
