@@ -765,3 +765,39 @@ fn space_charge_kick_matches_cheetah_on_the_same_particles_and_grid() {
     }
     eprintln!("space charge: worst kick error {worst:e} of the largest kick");
 }
+
+#[test]
+fn a_space_charge_kick_in_the_tracker_acts_at_its_element_exit_and_is_not_differentiated() {
+    use diffmpc::beam::particles::space_charge::SpaceChargeKick;
+    let lattice = single_element_lattice(&json!({"type": "drift", "length": 0.4}), 1e9);
+    let (mu, cov) = diffmpc::beam::moments::beam_moments(&lattice.beam);
+    let mut beam = ParticleBeam::gaussian(&mu, &cov, 300, 4, &lattice.species).unwrap();
+    beam.charges_c = vec![1e-9 / 300.0; 300];
+    let kick = SpaceChargeKick {
+        effect_length_m: 0.4,
+        grid_shape: [8, 8, 8],
+        grid_extent_sigmas: [3.0, 3.0, 3.0],
+    };
+    let mut tracker = ParticleTracker::new(&lattice);
+    tracker.space_charge.push((0, kick.clone()));
+    let ours = tracker.track(&lattice, &beam, |_, _| {}).unwrap();
+    let mut expected = ParticleTracker::new(&lattice)
+        .track(&lattice, &beam, |_, _| {})
+        .unwrap();
+    kick.apply(&mut expected, &lattice.rel, &lattice.species)
+        .unwrap();
+    assert_eq!(ours, expected);
+    assert_ne!(
+        ours.particles,
+        ParticleTracker::new(&lattice)
+            .track(&lattice, &beam, |_, _| {})
+            .unwrap()
+            .particles
+    );
+    let m = ParticleMeasurement::from_lattice(&lattice);
+    let err = tracker
+        .measure_vjp(&lattice, &beam, &m, &[1.0], &[])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("space-charge"), "{err}");
+}

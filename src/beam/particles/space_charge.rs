@@ -16,7 +16,7 @@
 //! Forward only: its VJP (adjoint of the deposit, the convolution — G is symmetric, so the
 //! adjoint is the same convolution — the difference stencil and the interpolation, plus the
 //! dependence of the grid on σ) is not implemented, and the tracker refuses to differentiate
-//! through a kick.
+//! through a kick. The FFT plans and buffers are made per call (no reuse yet).
 
 use rustfft::num_complex::Complex64;
 use rustfft::FftPlanner;
@@ -75,7 +75,7 @@ impl SpaceChargeKick {
         let (_, cov) = moments_of(&beam.particles, &beam.survival);
         let sigma = [cov[(0, 0)].sqrt(), cov[(2, 2)].sqrt(), cov[(4, 4)].sqrt()];
         let half: [f64; 3] = std::array::from_fn(|k| self.grid_extent_sigmas[k] * sigma[k]);
-        if half.iter().any(|h| !(*h > 0.0)) {
+        if half.iter().any(|h| h.is_nan() || *h <= 0.0) {
             return Err(Error::InvalidArgument(
                 "space charge: the beam has zero size in x, y or τ (the grid would be empty)"
                     .into(),

@@ -22,6 +22,7 @@ use super::second_order::{
     second_order_tensor, second_order_tensor_derivative, supports_second_order, tensor_dot,
     track_second_order, track_second_order_jvp, track_second_order_vjp, Tensor7,
 };
+use super::space_charge::SpaceChargeKick;
 use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
 use super::{Particle, ParticleBeam};
 use crate::beam::element::Element;
@@ -106,7 +107,7 @@ pub struct ParticleGradient {
 /// One element's action at the current key values.
 enum Stage<'a> {
     Identity,
-    Linear(Map7),
+    Linear(Box<Map7>),
     SecondOrder(Box<Tensor7>),
     DriftKickDrift {
         element: &'a Element,
@@ -139,6 +140,11 @@ pub struct ParticleTracker {
     pub methods: Vec<TrackingMethod>,
     /// k of the module doc (≥ 1).
     pub checkpoint_every: usize,
+    /// Space-charge kicks, each applied at the exit of the element with that index (Cheetah puts
+    /// a `SpaceChargeKick` between elements; typically a drift is split around it). Forward
+    /// only: [`ParticleTracker::measure_vjp`] and [`ParticleTracker::measure_jvp`] refuse a
+    /// tracker that has kicks.
+    pub space_charge: Vec<(usize, SpaceChargeKick)>,
 }
 
 impl ParticleTracker {
@@ -152,6 +158,7 @@ impl ParticleTracker {
                 .map(|e| TrackingMethod::default_for(&e.element))
                 .collect(),
             checkpoint_every: ((e as f64).sqrt().ceil() as usize).max(1),
+            space_charge: vec![],
         }
     }
 
@@ -218,6 +225,17 @@ impl ParticleTracker {
         beam.validate()
     }
 
+    fn refuse_space_charge(&self) -> Result<()> {
+        if self.space_charge.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument(
+                "particle tracking: the space-charge kick has no derivative here yet (forward only)"
+                    .into(),
+            ))
+        }
+    }
+
     fn stages<'a>(&self, lattice: &'a Lattice) -> Vec<Stage<'a>> {
         lattice
             .elements
@@ -229,7 +247,7 @@ impl ParticleTracker {
                 } else {
                     match method {
                         TrackingMethod::Linear => {
-                            Stage::Linear(e.element.optics().map(&lattice.rel))
+                            Stage::Linear(Box::new(e.element.optics().map(&lattice.rel)))
                         }
                         TrackingMethod::SecondOrder => Stage::SecondOrder(Box::new(
                             second_order_tensor(&e.element, &lattice.rel),
@@ -257,9 +275,22 @@ impl ParticleTracker {
         mut observe: impl FnMut(usize, &[Particle]),
     ) -> Result<ParticleBeam> {
         self.check(lattice, beam)?;
+        if let Some((index, _)) = self
+            .space_charge
+            .iter()
+            .find(|(i, _)| *i >= lattice.elements.len())
+        {
+            return Err(Error::InvalidArgument(format!(
+                "space-charge kick after element {index}: the lattice has {} elements",
+                lattice.elements.len()
+            )));
+        }
         let mut out = beam.clone();
         for (i, stage) in self.stages(lattice).iter().enumerate() {
             stage.apply(&mut out.particles);
+            for (_, kick) in self.space_charge.iter().filter(|(at, _)| *at == i) {
+                kick.apply(&mut out, &lattice.rel, &lattice.species)?;
+            }
             observe(i, &out.particles);
         }
         Ok(out)
@@ -301,6 +332,7 @@ impl ParticleTracker {
         paths: &[Path],
     ) -> Result<ParticleGradient> {
         self.check(lattice, beam)?;
+        self.refuse_space_charge()?;
         if y_bar.len() != measurements.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle measure_vjp: ȳ has {} values, expected {} (one per measurement)",
@@ -443,6 +475,7 @@ impl ParticleTracker {
         particle_dots: &[Particle],
     ) -> Result<Vec<f64>> {
         self.check(lattice, beam)?;
+        self.refuse_space_charge()?;
         if path_dots.len() != paths.len() || particle_dots.len() != beam.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle measure_jvp: {} key tangents for {} paths, {} particle tangents for {} particles",
