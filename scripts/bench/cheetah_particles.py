@@ -1,7 +1,8 @@
 """Cheetah 0.8.4's side of benches/beam_particles.rs (run outside CI, CPU torch):
 10^5 Gaussian particles through the IPF line (data/ipf/plant.json), forward (the 8 sizes at the
-diagnostics) and gradient (backward of the summed sizes to the 7 quadrupole k1). Prints the median
-wall and CPU time per call over `REPEATS` calls."""
+diagnostics) and gradient (backward of the summed sizes to the 7 quadrupole k1), and one
+SpaceChargeKick (32³ grid) on the same particles carrying 1 nC. Prints the median wall and CPU
+time per call over `REPEATS` calls."""
 
 import json
 import pathlib
@@ -60,15 +61,21 @@ def main():
             total.backward()
         return total
 
-    for label, with_grad in [("forward", False), ("gradient", True)]:
+    kick = cheetah.SpaceChargeKick(effect_length=t(0.5), grid_shape=(32, 32, 32), dtype=F64)
+    charged = cheetah.ParticleBeam(particles, energy, species=species, dtype=F64,
+                                   particle_charges=torch.full((100_000,), 1e-9 / 1e5, dtype=F64))
+
+    cases = [("ipf_1e5_forward", lambda: run(False)), ("ipf_1e5_gradient", lambda: run(True)),
+             ("space_charge_kick_1e5_32cubed", lambda: kick.track(charged))]
+    for label, call in cases:
         walls, cpus = [], []
         for _ in range(REPEATS):
             w0, c0 = time.perf_counter(), time.process_time()
-            run(with_grad)
+            call()
             walls.append(time.perf_counter() - w0)
             cpus.append(time.process_time() - c0)
         print(f"cheetah {cheetah.__version__} torch {torch.__version__} threads {torch.get_num_threads()}: "
-              f"ipf_1e5_{label}: median wall {1e3 * statistics.median(walls):.1f} ms, "
+              f"{label}: median wall {1e3 * statistics.median(walls):.1f} ms, "
               f"CPU {1e3 * statistics.median(cpus):.1f} ms")
 
 
