@@ -801,3 +801,99 @@ fn a_space_charge_kick_in_the_tracker_acts_at_its_element_exit_and_is_not_differ
         .to_string();
     assert!(err.contains("space-charge"), "{err}");
 }
+
+#[test]
+fn tracking_and_gradients_are_bit_identical_for_any_thread_count() {
+    let (lattice, tracker, _, m, paths) = gradient_setup();
+    // More particles than one rayon chunk (2048), so the chunk sums are really split.
+    let (mu, cov) = diffmpc::beam::moments::beam_moments(&lattice.beam);
+    let beam = ParticleBeam::gaussian(&mu, &cov, 5000, 8, &lattice.species).unwrap();
+    let yb = vec![1.0; m.len()];
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                (
+                    tracker.measure(&lattice, &beam, &m).unwrap(),
+                    tracker
+                        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+                        .unwrap(),
+                )
+            })
+    };
+    let one = run(1);
+    assert_eq!(one, run(3));
+    assert_eq!(one, run(8));
+}
+
+#[test]
+fn malformed_particle_beams_are_refused_with_the_particle_named() {
+    let species = diffmpc::beam::species::Species::PROTON;
+    let good = [1e-3, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+    let err = ParticleBeam::new(
+        vec![good, [1e-3, f64::NAN, 0.0, 0.0, 0.0, 0.0, 1.0]],
+        &species,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("particle 1") && err.contains("coordinate 1"),
+        "{err}"
+    );
+    let err = ParticleBeam::new(vec![good, [0.0; 7]], &species)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("particle 1") && err.contains("affine"),
+        "{err}"
+    );
+    let err = ParticleBeam::new(vec![good], &species)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("at least 2"), "{err}");
+    let mut beam = ParticleBeam::new(vec![good, good], &species).unwrap();
+    beam.survival = vec![0.0, 0.0];
+    assert!(beam
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("survival"));
+    beam.survival = vec![1.0];
+    assert!(beam
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("2 particles but 2 charges and 1 survival"));
+}
+
+#[test]
+fn a_screen_drops_particles_off_its_sensor_and_refuses_an_empty_one() {
+    let species = diffmpc::beam::species::Species::PROTON;
+    let beam = ParticleBeam::new(
+        vec![
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            [0.5e-3, 0.0, -0.5e-3, 0.0, 0.0, 0.0, 1.0],
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        ],
+        &species,
+    )
+    .unwrap();
+    let screen = Screen {
+        resolution: [4, 2],
+        pixel_size_m: [1e-3, 1e-3],
+        binning: 1,
+        misalignment_m: [0.0, 0.0],
+    };
+    let image = screen.histogram(&beam).unwrap();
+    let q = diffmpc::beam::particles::ELEMENTARY_CHARGE_C;
+    // Row 1 (y ∈ [0, 1 mm)), column 2 (x ∈ [0, 1 mm)) holds the on-axis particle; row 0 column 2
+    // the second; the third is 1 m off the sensor.
+    assert_eq!(image, vec![0.0, 0.0, q, 0.0, 0.0, 0.0, q, 0.0]);
+    let empty = Screen {
+        binning: 8,
+        ..screen
+    };
+    assert!(empty.histogram(&beam).is_err());
+}
