@@ -1,0 +1,545 @@
+//! Tracking a particle beam through a [`Lattice`] (a fold over its elements, as Cheetah's
+//! `Segment.track`), measurements at element exits, and the reverse sweep over particles.
+//!
+//! Each element is tracked with its [`TrackingMethod`]: `Linear` applies the element's own 7×7
+//! map ([`crate::beam::optics::Optics::map`], the moment beam's map), `SecondOrder` Cheetah's
+//! T tensor. Defaults are Cheetah 0.8.4's: a sextupole tracks at second order, every other element
+//! linearly. Markers, screens and BPMs are identities and are skipped.
+//!
+//! **Memory of the reverse sweep.** The particles entering every `checkpoint_every`-th element
+//! are kept from the forward pass (⌈E/k⌉ copies of N×7 f64); the reverse sweep re-tracks one
+//! segment of k elements at a time from its checkpoint (k + 1 copies) and runs backwards through
+//! it. With the default k = ⌈√E⌉ that is about 2√E + 1 beam copies — for the 31 elements of the IPF
+//! line and 10⁵ particles, 13 × 5.6 MB ≈ 73 MB instead of 31 × 5.6 MB ≈ 174 MB — for one extra
+//! forward pass. k = 1 stores every entrance and recomputes nothing.
+
+use super::drift_kick_drift::{
+    check_drift_kick_drift, track_drift_kick_drift, track_drift_kick_drift_jvp,
+    track_drift_kick_drift_vjp, Reference,
+};
+use super::linear::{track_linear, track_linear_jvp, track_linear_vjp};
+use super::second_order::{
+    second_order_tensor, second_order_tensor_derivative, supports_second_order, tensor_dot,
+    track_second_order, track_second_order_jvp, track_second_order_vjp, Tensor7,
+};
+use super::space_charge::SpaceChargeKick;
+use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
+use super::{Particle, ParticleBeam};
+use crate::beam::element::Element;
+use crate::beam::lattice::{Lattice, Path};
+use crate::beam::{Map7, Vec7};
+use crate::error::{Error, Result};
+
+/// How an element moves particles (Cheetah's `tracking_method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrackingMethod {
+    /// The first-order map (Cheetah's `"linear"`).
+    Linear,
+    /// Cheetah's `"second_order"` (drift, quadrupole, sextupole).
+    SecondOrder,
+    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift and quadrupole here), with the quadrupole's
+    /// `num_steps` (Cheetah's default 1; a drift ignores it).
+    DriftKickDrift { num_steps: usize },
+}
+
+impl TrackingMethod {
+    /// Cheetah 0.8.4's default for an element.
+    pub fn default_for(element: &Element) -> TrackingMethod {
+        match element {
+            Element::Sextupole(_) => TrackingMethod::SecondOrder,
+            _ => TrackingMethod::Linear,
+        }
+    }
+}
+
+/// A measurement of a particle beam: `quantity` at the exit of element `element`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParticleMeasurement {
+    pub element: usize,
+    pub quantity: ParticleQuantity,
+}
+
+impl ParticleMeasurement {
+    /// `"ELEMENT.quantity"`, with the moment quantities and the emittances of
+    /// [`super::statistics::PARTICLE_QUANTITIES`].
+    pub fn parse(lattice: &Lattice, text: &str) -> Result<ParticleMeasurement> {
+        let (owner, name) = text.split_once('.').ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\" is not ELEMENT.quantity"
+            ))
+        })?;
+        let element = lattice.element_index(owner).ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\": no element named \"{owner}\""
+            ))
+        })?;
+        let quantity = ParticleQuantity::from_name(name).ok_or_else(|| {
+            Error::Config(format!(
+                "particle measurement \"{text}\": unknown quantity \"{name}\""
+            ))
+        })?;
+        Ok(ParticleMeasurement { element, quantity })
+    }
+
+    /// The lattice's own (moment) measurements, read on particles.
+    pub fn from_lattice(lattice: &Lattice) -> Vec<ParticleMeasurement> {
+        lattice
+            .measurements
+            .iter()
+            .map(|m| ParticleMeasurement {
+                element: m.element,
+                quantity: ParticleQuantity::Moment(m.quantity),
+            })
+            .collect()
+    }
+}
+
+/// Cotangents from [`ParticleTracker::measure_vjp`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParticleGradient {
+    /// One per requested path, in order.
+    pub paths: Vec<f64>,
+    /// One row per incoming particle. Column 6 is the cotangent of the constant affine coordinate
+    /// (it collects the offset columns' share; it has no use as a gradient).
+    pub particles: Vec<Particle>,
+}
+
+/// One element's action at the current key values.
+enum Stage<'a> {
+    Identity,
+    Linear(Box<Map7>),
+    SecondOrder(Box<Tensor7>),
+    DriftKickDrift {
+        element: &'a Element,
+        reference: Reference,
+        num_steps: usize,
+    },
+}
+
+impl Stage<'_> {
+    fn apply(&self, particles: &mut [Particle]) {
+        match self {
+            Stage::Identity => {}
+            Stage::Linear(r) => track_linear(r, particles),
+            Stage::SecondOrder(t) => track_second_order(t, particles),
+            Stage::DriftKickDrift {
+                element,
+                reference,
+                num_steps,
+            } => track_drift_kick_drift(element, reference, *num_steps, particles)
+                .expect("checked by set_method"),
+        }
+    }
+}
+
+/// The tracking method of every element of a lattice, and the checkpoint interval of the reverse
+/// sweep. The lattice itself (keys, energy, species) is passed to every call, so one tracker serves
+/// a lattice whose keys change between calls.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParticleTracker {
+    pub methods: Vec<TrackingMethod>,
+    /// k of the module doc (≥ 1).
+    pub checkpoint_every: usize,
+    /// Space-charge kicks, each applied at the exit of the element with that index (Cheetah puts
+    /// a `SpaceChargeKick` between elements; typically a drift is split around it). Forward
+    /// only: [`ParticleTracker::measure_vjp`] and [`ParticleTracker::measure_jvp`] refuse a
+    /// tracker that has kicks.
+    pub space_charge: Vec<(usize, SpaceChargeKick)>,
+}
+
+impl ParticleTracker {
+    /// Cheetah's default methods, k = ⌈√E⌉.
+    pub fn new(lattice: &Lattice) -> ParticleTracker {
+        let e = lattice.elements.len();
+        ParticleTracker {
+            methods: lattice
+                .elements
+                .iter()
+                .map(|e| TrackingMethod::default_for(&e.element))
+                .collect(),
+            checkpoint_every: ((e as f64).sqrt().ceil() as usize).max(1),
+            space_charge: vec![],
+        }
+    }
+
+    /// Sets element `name`'s method; an element without that method is an error naming it.
+    pub fn set_method(
+        &mut self,
+        lattice: &Lattice,
+        name: &str,
+        method: TrackingMethod,
+    ) -> Result<()> {
+        let index = lattice.element_index(name).ok_or_else(|| {
+            Error::InvalidArgument(format!("tracking method: no element named \"{name}\""))
+        })?;
+        let element = &lattice.elements[index].element;
+        if method == TrackingMethod::SecondOrder && !supports_second_order(element) {
+            return Err(Error::InvalidArgument(format!(
+                "element {name}: a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole and sextupole)",
+                element.type_name()
+            )));
+        }
+        if let TrackingMethod::DriftKickDrift { num_steps } = method {
+            check_drift_kick_drift(element)
+                .map_err(|why| Error::InvalidArgument(format!("element {name}: {why}")))?;
+            if num_steps == 0 {
+                return Err(Error::InvalidArgument(format!(
+                    "element {name}: drift_kick_drift needs num_steps ≥ 1"
+                )));
+            }
+        }
+        self.methods[index] = method;
+        Ok(())
+    }
+
+    fn check(&self, lattice: &Lattice, beam: &ParticleBeam) -> Result<()> {
+        if self.methods.len() != lattice.elements.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle tracker has {} methods for a lattice of {} elements",
+                self.methods.len(),
+                lattice.elements.len()
+            )));
+        }
+        for (e, method) in lattice.elements.iter().zip(&self.methods) {
+            let ok = match method {
+                TrackingMethod::Linear => Ok(()),
+                TrackingMethod::SecondOrder if supports_second_order(&e.element) => Ok(()),
+                TrackingMethod::SecondOrder => Err(format!(
+                    "a {} has no second-order map",
+                    e.element.type_name()
+                )),
+                TrackingMethod::DriftKickDrift { num_steps: 0 } => {
+                    Err("drift_kick_drift needs num_steps ≥ 1".into())
+                }
+                TrackingMethod::DriftKickDrift { .. } => check_drift_kick_drift(&e.element),
+            };
+            if let Err(why) = ok {
+                return Err(Error::InvalidArgument(format!("element {}: {why}", e.name)));
+            }
+        }
+        if self.checkpoint_every == 0 {
+            return Err(Error::InvalidArgument(
+                "particle tracker: checkpoint_every must be ≥ 1".into(),
+            ));
+        }
+        beam.validate()
+    }
+
+    fn refuse_space_charge(&self) -> Result<()> {
+        if self.space_charge.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument(
+                "particle tracking: the space-charge kick has no derivative here yet (forward only)"
+                    .into(),
+            ))
+        }
+    }
+
+    fn stages<'a>(&self, lattice: &'a Lattice) -> Vec<Stage<'a>> {
+        lattice
+            .elements
+            .iter()
+            .zip(&self.methods)
+            .map(|(e, method)| {
+                if e.element.is_identity() {
+                    Stage::Identity
+                } else {
+                    match method {
+                        TrackingMethod::Linear => {
+                            Stage::Linear(Box::new(e.element.optics().map(&lattice.rel)))
+                        }
+                        TrackingMethod::SecondOrder => Stage::SecondOrder(Box::new(
+                            second_order_tensor(&e.element, &lattice.rel),
+                        )),
+                        TrackingMethod::DriftKickDrift { num_steps } => Stage::DriftKickDrift {
+                            element: &e.element,
+                            reference: Reference {
+                                energy_ev: lattice.rel.energy_ev,
+                                mass_ev: lattice.species.mass_ev,
+                            },
+                            num_steps: *num_steps,
+                        },
+                    }
+                }
+            })
+            .collect()
+    }
+
+    /// Tracks `beam` through every element; `observe(index, particles)` sees the particles at the
+    /// exit of each element. Returns the outgoing beam.
+    pub fn track(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        mut observe: impl FnMut(usize, &[Particle]),
+    ) -> Result<ParticleBeam> {
+        self.check(lattice, beam)?;
+        if let Some((index, _)) = self
+            .space_charge
+            .iter()
+            .find(|(i, _)| *i >= lattice.elements.len())
+        {
+            return Err(Error::InvalidArgument(format!(
+                "space-charge kick after element {index}: the lattice has {} elements",
+                lattice.elements.len()
+            )));
+        }
+        let mut out = beam.clone();
+        for (i, stage) in self.stages(lattice).iter().enumerate() {
+            stage.apply(&mut out.particles);
+            for (_, kick) in self.space_charge.iter().filter(|(at, _)| *at == i) {
+                kick.apply(&mut out, &lattice.rel, &lattice.species)?;
+            }
+            observe(i, &out.particles);
+        }
+        Ok(out)
+    }
+
+    /// The measurements at the current keys.
+    pub fn measure(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+    ) -> Result<Vec<f64>> {
+        let mut y = vec![0.0; measurements.len()];
+        self.track(lattice, beam, |i, particles| {
+            let mut at = measurements
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| m.element == i)
+                .peekable();
+            if at.peek().is_some() {
+                let (mu, cov) = moments_of(particles, &beam.survival);
+                for (k, m) in at {
+                    y[k] = m.quantity.evaluate(&mu, &cov, &lattice.rel);
+                }
+            }
+        })?;
+        Ok(y)
+    }
+
+    /// Reverse mode of [`ParticleTracker::measure`]: ȳ ↦ (path̄ for each of `paths`, x̄ of every
+    /// incoming particle). `paths` must be element keys (`beam.KEY` has no meaning here: the
+    /// incoming particles are the beam, and their cotangents are returned instead).
+    pub fn measure_vjp(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+        y_bar: &[f64],
+        paths: &[Path],
+    ) -> Result<ParticleGradient> {
+        self.check(lattice, beam)?;
+        self.refuse_space_charge()?;
+        if y_bar.len() != measurements.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle measure_vjp: ȳ has {} values, expected {} (one per measurement)",
+                y_bar.len(),
+                measurements.len()
+            )));
+        }
+        for path in paths {
+            if let Path::Beam(key) = path {
+                return Err(Error::InvalidArgument(format!(
+                    "particle tracking: beam.{} is not differentiable here (the incoming particles are the beam; use their cotangents)",
+                    key.name()
+                )));
+            }
+        }
+        let stages = self.stages(lattice);
+        let n_elements = stages.len();
+        let k = self.checkpoint_every;
+        let survival = &beam.survival;
+
+        // Forward: the particles entering elements 0, k, 2k, ….
+        let mut checkpoints: Vec<Vec<Particle>> = Vec::with_capacity(n_elements.div_ceil(k));
+        let mut current = beam.particles.clone();
+        for (i, stage) in stages.iter().enumerate() {
+            if i % k == 0 {
+                checkpoints.push(current.clone());
+            }
+            if i + 1 < n_elements {
+                stage.apply(&mut current);
+            }
+        }
+        drop(current);
+
+        let mut bar = vec![[0.0; 7]; beam.len()];
+        let mut path_bar = vec![0.0; paths.len()];
+        // Allocated once per call and refilled per segment (fresh allocations of this size are
+        // page faults on every call).
+        let mut segment: Vec<Vec<Particle>> = vec![Vec::new(); k.min(n_elements) + 1];
+        for (s, checkpoint) in checkpoints.iter().enumerate().rev() {
+            let start = s * k;
+            let end = (start + k).min(n_elements);
+            // segment[j] = particles entering element start + j; segment[end − start] = leaving
+            // element end − 1.
+            segment[0].clear();
+            segment[0].extend_from_slice(checkpoint);
+            for (j, stage) in stages[start..end].iter().enumerate() {
+                let (done, rest) = segment.split_at_mut(j + 1);
+                let next = &mut rest[0];
+                next.clear();
+                next.extend_from_slice(&done[j]);
+                stage.apply(next);
+            }
+            for e in (start..end).rev() {
+                let exiting = &segment[e - start + 1];
+                let mut mu_bar = Vec7::zeros();
+                let mut cov_bar = Map7::zeros();
+                let mut any = false;
+                let mut moments = None;
+                for (m, yb) in measurements.iter().zip(y_bar) {
+                    if m.element == e && *yb != 0.0 {
+                        let (mu, cov) =
+                            *moments.get_or_insert_with(|| moments_of(exiting, survival));
+                        m.quantity.evaluate_vjp(
+                            &mu,
+                            &cov,
+                            &lattice.rel,
+                            *yb,
+                            &mut mu_bar,
+                            &mut cov_bar,
+                        );
+                        any = true;
+                    }
+                }
+                if let (true, Some((mu, _))) = (any, moments) {
+                    moments_vjp_at(exiting, survival, &mu, &mu_bar, &cov_bar, &mut bar);
+                }
+                let entering = &segment[e - start];
+                let element = &lattice.elements[e].element;
+                match &stages[e] {
+                    Stage::Identity => {}
+                    Stage::Linear(r) => {
+                        let r_bar = track_linear_vjp(r, entering, &mut bar);
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    *slot += element.optics().map_vjp(&lattice.rel, &r_bar, key);
+                                }
+                            }
+                        }
+                    }
+                    Stage::SecondOrder(t) => {
+                        let t_bar = track_second_order_vjp(t, entering, &mut bar);
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    let dt =
+                                        second_order_tensor_derivative(element, &lattice.rel, key);
+                                    *slot += tensor_dot(&t_bar, &dt);
+                                }
+                            }
+                        }
+                    }
+                    Stage::DriftKickDrift {
+                        reference,
+                        num_steps,
+                        ..
+                    } => {
+                        let key_bar = track_drift_kick_drift_vjp(
+                            element, reference, *num_steps, entering, &mut bar,
+                        );
+                        let keys = element.optics().keys();
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    let at = keys.iter().position(|k| *k == key).expect("a key");
+                                    *slot += key_bar[at];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(ParticleGradient {
+            paths: path_bar,
+            particles: bar,
+        })
+    }
+
+    /// Forward mode of [`ParticleTracker::measure`]: ẏ along key tangents `path_dots` (one per
+    /// path of `paths`, element keys only) and particle tangents `particle_dots` (one row per
+    /// incoming particle).
+    pub fn measure_jvp(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        measurements: &[ParticleMeasurement],
+        paths: &[Path],
+        path_dots: &[f64],
+        particle_dots: &[Particle],
+    ) -> Result<Vec<f64>> {
+        self.check(lattice, beam)?;
+        self.refuse_space_charge()?;
+        if path_dots.len() != paths.len() || particle_dots.len() != beam.len() {
+            return Err(Error::InvalidArgument(format!(
+                "particle measure_jvp: {} key tangents for {} paths, {} particle tangents for {} particles",
+                path_dots.len(),
+                paths.len(),
+                particle_dots.len(),
+                beam.len()
+            )));
+        }
+        let mut x = beam.particles.clone();
+        let mut dot = particle_dots.to_vec();
+        let mut y_dot = vec![0.0; measurements.len()];
+        for (e, stage) in self.stages(lattice).iter().enumerate() {
+            let element = &lattice.elements[e].element;
+            let dots: Vec<(crate::beam::optics::Key, f64)> = paths
+                .iter()
+                .zip(path_dots)
+                .filter_map(|(p, &d)| match *p {
+                    Path::Element { index, key } if index == e => Some((key, d)),
+                    Path::Beam(_) => None,
+                    _ => None,
+                })
+                .collect();
+            match stage {
+                Stage::Identity => {}
+                Stage::Linear(r) => {
+                    let r_dot = element.optics().map_jvp(&lattice.rel, &dots);
+                    track_linear_jvp(r, &r_dot, &x, &mut dot);
+                }
+                Stage::SecondOrder(t) => {
+                    let mut t_dot: Tensor7 = [[[0.0; 7]; 7]; 7];
+                    for &(key, d) in &dots {
+                        let dt = second_order_tensor_derivative(element, &lattice.rel, key);
+                        for i in 0..7 {
+                            for j in 0..7 {
+                                for k in 0..7 {
+                                    t_dot[i][j][k] += d * dt[i][j][k];
+                                }
+                            }
+                        }
+                    }
+                    track_second_order_jvp(t, &t_dot, &x, &mut dot);
+                }
+                Stage::DriftKickDrift {
+                    reference,
+                    num_steps,
+                    ..
+                } => {
+                    track_drift_kick_drift_jvp(element, reference, *num_steps, &dots, &x, &mut dot)
+                }
+            }
+            stage.apply(&mut x);
+            if measurements.iter().any(|m| m.element == e) {
+                let (mu, cov) = moments_of(&x, &beam.survival);
+                let (mu_dot, cov_dot) = moments_jvp(&x, &beam.survival, &mu, &dot);
+                for (slot, m) in y_dot.iter_mut().zip(measurements) {
+                    if m.element == e {
+                        *slot = m
+                            .quantity
+                            .evaluate_jvp(&mu, &cov, &lattice.rel, &mu_dot, &cov_dot);
+                    }
+                }
+            }
+        }
+        Ok(y_dot)
+    }
+}
