@@ -277,11 +277,13 @@ fn truncated_corrupted_and_foreign_blobs_are_errors_that_change_nothing() {
 }
 
 /// The IPF beamline as the estimator and controller see it; `linearise` switches the plant's
-/// record linearisations (ARCHITECTURE.md, "Fast static plant").
+/// record linearisations (ARCHITECTURE.md, "Fast static plant") through the config key a C
+/// caller has (`record_linearisation`).
 fn ipf(linearise: bool) -> Box<dyn Plant> {
-    let config: serde_json::Value = serde_json::from_str(diffmpc::beam::IPF_CONFIG).unwrap();
-    let mut plant = BeamlinePlant::from_config(&config).unwrap();
-    plant.set_record_linearisation(linearise);
+    let mut config: serde_json::Value = serde_json::from_str(diffmpc::beam::IPF_CONFIG).unwrap();
+    config["record_linearisation"] = serde_json::json!(linearise);
+    let plant = BeamlinePlant::from_config(&config).unwrap();
+    assert_eq!(plant.linearised_records(), 0);
     Box::new(plant)
 }
 

@@ -85,6 +85,11 @@ pub struct Lattice {
     pub inputs: Vec<Path>,
     pub parameters: Vec<Path>,
     pub measurements: Vec<Measurement>,
+    /// Config key `record_linearisation` (default true): whether the plant serves records seen
+    /// again from their linearisation ([`super::BeamlinePlant::set_record_linearisation`]).
+    /// Off, results do not depend on what was evaluated before, so a controller restored from a
+    /// snapshot into a fresh process continues bit for bit.
+    pub record_linearisation: bool,
 }
 
 impl Lattice {
@@ -171,6 +176,7 @@ impl Lattice {
             inputs: vec![],
             parameters: vec![],
             measurements: vec![],
+            record_linearisation: true,
         };
         let mut seen: HashMap<Path, String> = HashMap::new();
         for list in ["inputs", "parameters"] {
@@ -206,6 +212,7 @@ impl Lattice {
         if lattice.measurements.is_empty() {
             return Err(top.error("measurements", "a plant needs at least one measurement"));
         }
+        lattice.record_linearisation = top.bool_or("record_linearisation", true)?;
         top.finish()?;
 
         // A varied fint_exit on a dipole that did not give one starts from fint and is independent

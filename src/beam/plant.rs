@@ -195,7 +195,7 @@ impl BeamlinePlant {
             nominal_theta,
             beam_check,
             key: Vec::with_capacity(key_len),
-            linearise: true,
+            linearise: lattice.record_linearisation,
             every_pair: vec![true; pairs],
             theta_pairs: slots
                 .iter()
