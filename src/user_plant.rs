@@ -187,7 +187,8 @@ pub fn clear_callback_message() {
     CALLBACK_MESSAGE.with(|m| m.borrow_mut().take());
 }
 
-fn take_callback_message() -> Option<String> {
+/// Takes the message `set_callback_message` left on this thread (each is reported once).
+pub fn take_callback_message() -> Option<String> {
     CALLBACK_MESSAGE.with(|m| m.borrow_mut().take())
 }
 

@@ -429,6 +429,7 @@ fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u6
                 final_loss: 0.0,
                 optimality: 0.0,
                 solve_time_s: 0.0,
+                max_constraint_violation: 0.0,
             };
             let status = dmpc_mpc_solve(
                 mpc,
@@ -474,6 +475,7 @@ fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u6
             final_loss: 0.0,
             optimality: 0.0,
             solve_time_s: 0.0,
+            max_constraint_violation: 0.0,
         };
         let status = dmpc_estimate_theta(estimator, theta.as_mut_ptr(), nt, &mut info);
         assert_eq!(status, DMPC_OK, "{}", last_error());

@@ -608,6 +608,7 @@ impl Estimator {
             final_loss: solution.loss,
             optimality: solution.optimality,
             solve_time_s: start.elapsed().as_secs_f64(),
+            max_constraint_violation: 0.0,
         })
     }
 

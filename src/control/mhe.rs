@@ -360,6 +360,7 @@ impl Mhe {
             final_loss: solution.loss,
             optimality: solution.optimality,
             solve_time_s: start.elapsed().as_secs_f64(),
+            max_constraint_violation: 0.0,
         };
         self.info = Some(info.clone());
         Ok(info)

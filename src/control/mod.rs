@@ -52,4 +52,8 @@ pub struct SolveInfo {
     /// Norm of the projected gradient (or step) at the returned iterate.
     pub optimality: f64,
     pub solve_time_s: f64,
+    /// The largest constraint violation max(0, max g) at the returned iterate, over the MPC's
+    /// constraint list (hard output bounds, linear constraints, constraint callbacks), each in
+    /// its own units; 0 when the problem has none (and for the estimators).
+    pub max_constraint_violation: f64,
 }

@@ -14,7 +14,10 @@
 //!   polytope (box ∩ rate) ([`crate::optim::sqp`]), the "principled constrained solver" the paper
 //!   names as future work.
 //!
-//! Hard output constraints wrap the chosen solver in [`crate::optim::augmented_lagrangian`].
+//! Constraints g ≤ 0 beyond the input box and rate limits (hard output bounds, linear constraints
+//! on outputs and inputs, constraint callbacks: the objective's constraint list, paper eq. 5e)
+//! wrap the chosen solver in [`crate::optim::augmented_lagrangian`]; the solve reports the largest
+//! violation left at the returned plan.
 
 use std::time::Instant;
 
@@ -87,8 +90,8 @@ pub struct MpcOptions {
     pub warm_start: bool,
     /// States the gradient of a dynamic plant's rollout may hold at once.
     pub memory_budget: MemoryBudget,
-    /// Hard output constraints (`hard_upper`/`hard_lower` terms): the largest violation accepted,
-    /// in the objective's scaled output units.
+    /// Constraints (hard output bounds, linear constraints, constraint callbacks): the largest
+    /// violation accepted, in each constraint's units (scaled outputs for hard output bounds).
     pub constraint_tolerance: f64,
     /// Augmented-Lagrangian outer iterations (each a full run of the chosen solver).
     pub max_outer_iterations: usize,
@@ -241,6 +244,7 @@ impl Mpc {
                 dims.nu
             )));
         }
+        objective.check_horizon(options.horizon)?;
         let plan_len = checked_size("mpc: plan (horizon × nu)", options.horizon, dims.nu)?;
         let outputs_len = checked_size("mpc: outputs (horizon × ny)", options.horizon, dims.ny)?;
         Ok(Mpc {
@@ -438,9 +442,20 @@ impl Mpc {
                 run_solver(&mut plan_loss, initial, deadline)?
             }
         };
+        let constrained = self.objective.has_hard_constraints();
         self.loss_history = solution.history;
         self.plan = solution.x;
         self.has_plan = true;
+        // The violation at the returned plan itself (the last evaluation may have been a trial).
+        let max_constraint_violation = if constrained {
+            let plan = std::mem::take(&mut self.plan);
+            let evaluated = self.evaluate(&problem, &plan, None);
+            self.plan = plan;
+            evaluated?;
+            self.constraint_values.iter().fold(0.0f64, |m, g| m.max(*g))
+        } else {
+            0.0
+        };
         Ok(MpcSolution {
             u_apply: self.plan[..nu].to_vec(),
             info: SolveInfo {
@@ -451,6 +466,7 @@ impl Mpc {
                 final_loss: solution.loss,
                 optimality: solution.optimality,
                 solve_time_s: start.elapsed().as_secs_f64(),
+                max_constraint_violation,
             },
         })
     }

@@ -12,12 +12,24 @@
 //! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
 //! - `custom`:   a callback returning its loss and gradients.
 //!
-//! Hard output constraints `hard_upper` / `hard_lower` (g = ±(ỹ_k[o] − b) ≤ 0 at every stage) are
-//! not part of J: the MPC enforces them by an augmented Lagrangian, for which the objective adds
-//! Σ (ρ/2) [max(0, g + λ/ρ)² − (λ/ρ)²] with the multipliers λ and penalty ρ the MPC sets.
+//! The paper's generic constraints g(x, u) ≤ 0 (eq. 5e) are not part of J. They form one list,
+//! in this order (the order of the multipliers and of [`Evaluation::constraint_values`]):
+//! - hard output bounds, the `hard_upper` / `hard_lower` terms: g = ±(ỹ_k[o] − b) at every
+//!   stage, in the scaled output units;
+//! - linear constraints, the JSON `constraints` array: a_y·y_k + a_u·u_k ≤ upper (and/or
+//!   ≥ lower) at each listed stage k, in the plant's own units (y unscaled, like references and
+//!   bounds), g = a·z − upper and g = lower − a·z;
+//! - constraint callbacks ([`ConstraintFunction`]): m values g(Y, U) over the whole horizon, Y
+//!   the plant's unscaled outputs, with their VJP.
+//!
+//! The MPC enforces them by an augmented Lagrangian, for which the objective adds
+//! Σ (ρ/2) [max(0, g + λ/ρ)² − (λ/ρ)²] with the multipliers λ and penalty ρ the MPC sets; its
+//! gradient is Σ ρ max(0, g + λ/ρ) ∇g, which a callback supplies as the VJP of g with the
+//! cotangent ρ max(0, g + λ/ρ).
 
 use serde_json::Value;
 
+use crate::control::mpc::MAX_HORIZON;
 use crate::core::config::{f64_array, parse_json, ConfigObject};
 use crate::error::{Error, Result};
 
@@ -32,6 +44,57 @@ pub trait CustomTerm: Send {
         y_bar: &mut [f64],
         u_bar: &mut [f64],
     ) -> Result<f64>;
+}
+
+/// A user-supplied constraint g(Y, U) ≤ 0 over the whole horizon (paper eq. 5e): `y` are the
+/// plant's unscaled outputs (N × ny), `u` the plan (N × nu).
+pub trait ConstraintFunction: Send {
+    /// m, the number of constraint values (fixed for the constraint's life).
+    fn count(&self) -> usize;
+
+    /// Writes g(Y, U) (m values, ≤ 0 where satisfied) into `g`.
+    fn value(&mut self, y: &[f64], u: &[f64], horizon: usize, g: &mut [f64]) -> Result<()>;
+
+    /// Given λ (m values), writes ∂(λ·g)/∂Y into `y_bar` and ∂(λ·g)/∂U into `u_bar` (both
+    /// zeroed on entry).
+    fn vjp(
+        &mut self,
+        y: &[f64],
+        u: &[f64],
+        horizon: usize,
+        lambda: &[f64],
+        y_bar: &mut [f64],
+        u_bar: &mut [f64],
+    ) -> Result<()>;
+}
+
+/// Which stages of the horizon a linear constraint holds at.
+#[derive(Debug, Clone, PartialEq)]
+enum Stages {
+    All,
+    Listed(Vec<usize>),
+}
+
+/// lower ≤ a_y·y_k + a_u·u_k ≤ upper at the listed stages, in the plant's units.
+struct LinearConstraint {
+    a_y: Vec<f64>,
+    a_u: Vec<f64>,
+    lower: Option<f64>,
+    upper: Option<f64>,
+    stages: Stages,
+}
+
+impl LinearConstraint {
+    fn sides(&self) -> usize {
+        self.lower.is_some() as usize + self.upper.is_some() as usize
+    }
+
+    fn stage_count(&self, horizon: usize) -> usize {
+        match &self.stages {
+            Stages::All => horizon,
+            Stages::Listed(k) => k.len(),
+        }
+    }
 }
 
 enum Term {
@@ -82,6 +145,10 @@ pub struct Objective {
     output_scale: Vec<f64>,
     terms: Vec<(f64, Term)>,
     constraints: Vec<HardConstraint>,
+    /// The JSON `constraints`, after the hard output bounds in the constraint list.
+    linear_constraints: Vec<LinearConstraint>,
+    /// Constraint callbacks, last in the constraint list, in the order they were added.
+    constraint_functions: Vec<Box<dyn ConstraintFunction>>,
     /// What each term index names, in the order of the JSON `terms` array, custom terms after:
     /// the index operators use to move a set point or a weight at run time.
     entries: Vec<Entry>,
@@ -93,6 +160,9 @@ pub struct Objective {
     y_scaled_bar: Vec<f64>,
     custom_y_bar: Vec<f64>,
     custom_u_bar: Vec<f64>,
+    /// Scratch for the constraint callbacks' values and cotangents λ̃ = ρ max(0, g + λ/ρ).
+    constraint_g: Vec<f64>,
+    constraint_lambda: Vec<f64>,
 }
 
 /// The value of an objective and its gradients.
@@ -102,7 +172,8 @@ pub struct Evaluation {
     pub loss: f64,
     /// The loss of each term (weighted), in order.
     pub terms: Vec<f64>,
-    /// g for every hard constraint instance (≤ 0 when satisfied), in multiplier order.
+    /// g for every constraint instance (≤ 0 when satisfied), in multiplier order: hard output
+    /// bounds, linear constraints, constraint callbacks.
     pub constraint_values: Vec<f64>,
 }
 
@@ -212,6 +283,8 @@ impl Objective {
             output_scale: vec![1.0; ny],
             terms: Vec::new(),
             constraints: Vec::new(),
+            linear_constraints: Vec::new(),
+            constraint_functions: Vec::new(),
             entries: Vec::new(),
             multipliers: Vec::new(),
             penalty: 0.0,
@@ -219,6 +292,8 @@ impl Objective {
             y_scaled_bar: Vec::new(),
             custom_y_bar: Vec::new(),
             custom_u_bar: Vec::new(),
+            constraint_g: Vec::new(),
+            constraint_lambda: Vec::new(),
         }
     }
 
@@ -334,6 +409,18 @@ impl Objective {
             objective.entries.push(Entry::Term(objective.terms.len()));
             objective.terms.push((weight, term));
         }
+        if let Some(list) = top.value("constraints") {
+            let list = list.as_array().ok_or_else(|| {
+                Error::Config(
+                    "objective.constraints: expected an array of constraint objects".into(),
+                )
+            })?;
+            for (i, c) in list.iter().enumerate() {
+                let constraint =
+                    linear_constraint(&format!("objective.constraints[{i}]"), c, ny, nu)?;
+                objective.linear_constraints.push(constraint);
+            }
+        }
         top.finish()?;
         Ok(objective)
     }
@@ -346,18 +433,57 @@ impl Objective {
         self.nu
     }
 
-    /// Whether any hard output constraint is present (the MPC then runs an augmented Lagrangian).
+    /// Whether any constraint is present: a hard output bound, a linear constraint or a
+    /// constraint callback (the MPC then runs an augmented Lagrangian).
     pub fn has_hard_constraints(&self) -> bool {
-        !self.constraints.is_empty()
+        !(self.constraints.is_empty()
+            && self.linear_constraints.is_empty()
+            && self.constraint_functions.is_empty())
     }
 
     /// The number of constraint instances over a horizon of `n` stages.
     pub fn constraint_count(&self, n: usize) -> usize {
-        n * self
+        let bounds = n * self
             .constraints
             .iter()
             .map(|c| c.outputs.len())
-            .sum::<usize>()
+            .sum::<usize>();
+        let linear: usize = self
+            .linear_constraints
+            .iter()
+            .map(|c| c.sides() * c.stage_count(n))
+            .sum();
+        let callbacks: usize = self.constraint_functions.iter().map(|c| c.count()).sum();
+        bounds + linear + callbacks
+    }
+
+    /// Fails unless every stage a linear constraint lists lies in a horizon of `n` stages.
+    pub fn check_horizon(&self, n: usize) -> Result<()> {
+        for (i, c) in self.linear_constraints.iter().enumerate() {
+            if let Stages::Listed(stages) = &c.stages {
+                if let Some(k) = stages.iter().find(|k| **k >= n) {
+                    return Err(Error::InvalidArgument(format!(
+                        "objective.constraints[{i}].steps: stage {k} is outside the horizon of \
+                         {n} stages (0 … {})",
+                        n - 1
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds a constraint callback g(Y, U) ≤ 0 (m = `function.count()` ≥ 1 values), last in the
+    /// constraint list.
+    pub fn add_constraint(&mut self, function: Box<dyn ConstraintFunction>) -> Result<()> {
+        let m = function.count();
+        if m == 0 || m > MAX_CONSTRAINT_VALUES {
+            return Err(Error::InvalidArgument(format!(
+                "a constraint callback must have 1 ≤ m ≤ {MAX_CONSTRAINT_VALUES} values, got {m}"
+            )));
+        }
+        self.constraint_functions.push(function);
+        Ok(())
     }
 
     /// Sets the augmented-Lagrangian multipliers (one per constraint instance, ≥ 0) and ρ > 0.
@@ -594,29 +720,109 @@ impl Objective {
             }
             term_losses.push(w * loss);
         }
-        let mut constraint_values = Vec::new();
-        let mut al = 0.0;
+        for (i, (yb, g)) in y_bar.iter_mut().zip(gs.iter()).enumerate() {
+            *yb = g * self.output_scale[i % ny];
+        }
+        let mut constraints = ConstraintPass {
+            values: Vec::with_capacity(self.constraint_count(horizon)),
+            multipliers: &self.multipliers,
+            penalty: self.penalty,
+            augmented: 0.0,
+        };
         for c in &self.constraints {
             for k in 0..horizon {
                 for (&o, &b) in c.outputs.iter().zip(&c.bound) {
-                    let g = c.sign * (ys[k * ny + o] - b);
-                    let index = constraint_values.len();
-                    constraint_values.push(g);
-                    if self.penalty > 0.0 {
-                        let rho = self.penalty;
-                        let lambda = self.multipliers.get(index).copied().unwrap_or(0.0);
-                        let shifted = (g + lambda / rho).max(0.0);
-                        al += 0.5 * rho * (shifted * shifted - (lambda / rho).powi(2));
-                        gs[k * ny + o] += rho * shifted * c.sign;
+                    let w = constraints.push(c.sign * (ys[k * ny + o] - b));
+                    y_bar[k * ny + o] += w * c.sign * self.output_scale[o];
+                }
+            }
+        }
+        for c in &self.linear_constraints {
+            for k in 0..c.stage_count(horizon) {
+                let k = match &c.stages {
+                    Stages::All => k,
+                    Stages::Listed(stages) => stages[k],
+                };
+                if k >= horizon {
+                    return Err(Error::InvalidArgument(format!(
+                        "a linear constraint holds at stage {k}, outside the horizon of {horizon} \
+                         stages"
+                    )));
+                }
+                let (y_k, u_k) = (&y[k * ny..(k + 1) * ny], &u[k * nu..(k + 1) * nu]);
+                let z = dot(&c.a_y, y_k) + dot(&c.a_u, u_k);
+                for (bound, sign) in [(c.upper, 1.0), (c.lower, -1.0)] {
+                    let Some(bound) = bound else { continue };
+                    let w = sign * constraints.push(sign * (z - bound));
+                    if w != 0.0 {
+                        for (yb, a) in y_bar[k * ny..(k + 1) * ny].iter_mut().zip(&c.a_y) {
+                            *yb += w * a;
+                        }
+                        for (ub, a) in u_bar[k * nu..(k + 1) * nu].iter_mut().zip(&c.a_u) {
+                            *ub += w * a;
+                        }
                     }
                 }
             }
         }
-        for (i, (yb, g)) in y_bar.iter_mut().zip(gs.iter()).enumerate() {
-            *yb = g * self.output_scale[i % ny];
+        for (index, function) in self.constraint_functions.iter_mut().enumerate() {
+            let what = || format!("constraint callback {index}");
+            let m = function.count();
+            let g = &mut self.constraint_g;
+            g.clear();
+            g.resize(m, f64::NAN);
+            function
+                .value(y, u, horizon, g)
+                .map_err(|e| e.context(&what()))?;
+            if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+                return Err(Error::NonFinite(format!(
+                    "{}: g[{i}] is {} (written non-finite, or not written at all)",
+                    what(),
+                    g[i]
+                )));
+            }
+            self.constraint_lambda.clear();
+            for &gi in g.iter() {
+                let w = constraints.push(gi);
+                self.constraint_lambda.push(w);
+            }
+            if self.constraint_lambda.iter().all(|w| *w == 0.0) {
+                continue;
+            }
+            self.custom_y_bar.clear();
+            self.custom_y_bar.resize(y.len(), 0.0);
+            self.custom_u_bar.clear();
+            self.custom_u_bar.resize(u.len(), 0.0);
+            function
+                .vjp(
+                    y,
+                    u,
+                    horizon,
+                    &self.constraint_lambda,
+                    &mut self.custom_y_bar,
+                    &mut self.custom_u_bar,
+                )
+                .map_err(|e| e.context(&what()))?;
+            for (name, values) in [("y_bar", &self.custom_y_bar), ("u_bar", &self.custom_u_bar)] {
+                if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                    return Err(Error::NonFinite(format!(
+                        "{} VJP: {name}[{i}] is {}",
+                        what(),
+                        values[i]
+                    )));
+                }
+            }
+            for (yb, c) in y_bar.iter_mut().zip(&self.custom_y_bar) {
+                *yb += c;
+            }
+            for (ub, c) in u_bar.iter_mut().zip(&self.custom_u_bar) {
+                *ub += c;
+            }
         }
+        let augmented = constraints.augmented;
+        let constraint_values = constraints.values;
         Ok(Evaluation {
-            loss: term_losses.iter().sum::<f64>() + al,
+            loss: term_losses.iter().sum::<f64>() + augmented,
             terms: term_losses,
             constraint_values,
         })
@@ -666,4 +872,116 @@ fn stage_reference(reference: &[f64], outputs: usize, k: usize) -> &[f64] {
     } else {
         &reference[k * outputs..(k + 1) * outputs]
     }
+}
+
+/// The most values one constraint callback may have (its buffers are allocated per controller).
+pub const MAX_CONSTRAINT_VALUES: usize = 1 << 24;
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Collects g over the constraint list and the augmented-Lagrangian terms.
+struct ConstraintPass<'a> {
+    values: Vec<f64>,
+    multipliers: &'a [f64],
+    penalty: f64,
+    augmented: f64,
+}
+
+impl ConstraintPass<'_> {
+    /// Records the next constraint value g and returns the weight of ∇g in the augmented
+    /// Lagrangian's gradient, ρ max(0, g + λ/ρ) (0 when no penalty is set).
+    fn push(&mut self, g: f64) -> f64 {
+        let index = self.values.len();
+        self.values.push(g);
+        if self.penalty <= 0.0 {
+            return 0.0;
+        }
+        let rho = self.penalty;
+        let lambda = self.multipliers.get(index).copied().unwrap_or(0.0);
+        let shifted = (g + lambda / rho).max(0.0);
+        self.augmented += 0.5 * rho * (shifted * shifted - (lambda / rho).powi(2));
+        rho * shifted
+    }
+}
+
+/// One entry of the JSON `constraints` array: `{"a_y": [ny], "a_u": [nu], "upper": v,
+/// "lower": v, "steps": "all" | [k, ...]}` (a_y or a_u may be left out: zeros; at least one of
+/// upper and lower; plant units).
+fn linear_constraint(path: &str, value: &Value, ny: usize, nu: usize) -> Result<LinearConstraint> {
+    let mut obj = ConfigObject::new(path, value)?;
+    let mut coefficients = |key: &'static str, n: usize, what: &str| -> Result<Vec<f64>> {
+        let key_path = obj.key_path(key);
+        match obj.f64_array(key)? {
+            None => Ok(vec![0.0; n]),
+            Some(a) if a.len() == n => Ok(a),
+            Some(a) => Err(Error::Config(format!(
+                "{key_path}: has {} values, expected {n} (one per {what})",
+                a.len()
+            ))),
+        }
+    };
+    let a_y = coefficients("a_y", ny, "plant output")?;
+    let a_u = coefficients("a_u", nu, "plant input")?;
+    if a_y.iter().chain(&a_u).all(|a| *a == 0.0) {
+        return Err(Error::Config(format!(
+            "{path}: a_y and a_u are all zero (or missing): the constraint constrains nothing"
+        )));
+    }
+    let upper = obj.f64("upper")?;
+    let lower = obj.f64("lower")?;
+    match (lower, upper) {
+        (None, None) => {
+            return Err(Error::Config(format!(
+                "{path}: needs \"upper\", \"lower\" or both"
+            )))
+        }
+        (Some(l), Some(u)) if l > u => {
+            return Err(Error::Config(format!(
+                "{path}: lower = {l} is above upper = {u}"
+            )))
+        }
+        _ => {}
+    }
+    let steps_path = obj.key_path("steps");
+    let stages = match obj.value("steps") {
+        None => Stages::All,
+        Some(Value::String(s)) if s == "all" => Stages::All,
+        Some(v @ Value::Array(_)) => {
+            let steps = f64_array(&steps_path, v)?;
+            if steps.is_empty() {
+                return Err(Error::Config(format!("{steps_path}: is empty")));
+            }
+            let mut stages = Vec::with_capacity(steps.len());
+            for (i, &k) in steps.iter().enumerate() {
+                if k.fract() != 0.0 || k < 0.0 || k > MAX_HORIZON as f64 {
+                    return Err(Error::Config(format!(
+                        "{steps_path}[{i}]: {k} is not a stage index (0 ≤ k < horizon)"
+                    )));
+                }
+                let k = k as usize;
+                if stages.contains(&k) {
+                    return Err(Error::Config(format!(
+                        "{steps_path}[{i}]: stage {k} is listed twice"
+                    )));
+                }
+                stages.push(k);
+            }
+            Stages::Listed(stages)
+        }
+        Some(other) => {
+            return Err(Error::Config(format!(
+                "{steps_path}: expected \"all\" or an array of stage indices, got {other}"
+            )))
+        }
+    };
+    obj.finish()?;
+    Ok(LinearConstraint {
+        a_y,
+        a_u,
+        lower,
+        upper,
+        stages,
+    })
 }

@@ -8,7 +8,7 @@ use crate::ffi::boundary::{
     call, call_create, call_void, give, handle_ref, input, out_handle, read_versioned,
     require_finite, take, time_limit, write_out, Failure, FfiResult, Handle, Output,
 };
-use crate::ffi::mpc::check_info;
+use crate::ffi::mpc::{check_info, write_info};
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
 
@@ -404,9 +404,7 @@ pub unsafe extern "C" fn dmpc_estimate_theta(
         let result = estimator.estimate(&mut estimate)?;
         require_finite("theta", &estimate)?;
         out.write(&estimate);
-        if !info.is_null() {
-            info.write(DmpcSolveInfo::from(&result));
-        }
+        write_info(info, &result);
         Ok(())
     })
 }

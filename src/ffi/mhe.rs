@@ -6,7 +6,7 @@ use crate::ffi::boundary::{
     call, call_create, call_void, give, handle_ref, input, out_handle, read_versioned,
     require_finite, take, time_limit, write_out, Failure, FfiResult, Handle, Output,
 };
-use crate::ffi::mpc::{budget_code, budget_from_code, check_info};
+use crate::ffi::mpc::{budget_code, budget_from_code, check_info, write_info};
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
 
@@ -316,9 +316,7 @@ pub unsafe extern "C" fn dmpc_mhe_estimate(
         require_finite("x_hat", mhe.state_estimate())?;
         theta_out.write(&estimate);
         x_out.write(mhe.state_estimate());
-        if !info.is_null() {
-            info.write(DmpcSolveInfo::from(&result));
-        }
+        write_info(info, &result);
         Ok(())
     })
 }

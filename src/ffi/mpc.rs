@@ -4,7 +4,8 @@
 use std::ffi::{c_char, c_int, c_void};
 
 use crate::control::mpc::{Mpc, MpcOptions, MpcSolver};
-use crate::control::objective::{CustomTerm, Objective};
+use crate::control::objective::{ConstraintFunction, CustomTerm, Objective};
+use crate::control::SolveInfo;
 use crate::core::checkpoint::MemoryBudget;
 use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
@@ -13,7 +14,7 @@ use crate::ffi::boundary::{
     write_out, Failure, FfiResult, Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
-use crate::ffi::status::{DmpcSolveInfo, DmpcStatus};
+use crate::ffi::status::{DmpcSolveInfo, DmpcStatus, SOLVE_INFO_LAYOUTS};
 
 /// The MPC solvers (values of `DmpcMpcOptions.solver`).
 #[allow(non_camel_case_types)]
@@ -267,6 +268,154 @@ impl CustomTerm for CTerm {
         check_finite(&format!("{what}: y_bar"), y_bar)?;
         check_finite(&format!("{what}: u_bar"), u_bar)?;
         Ok(loss)
+    }
+}
+
+/// The value of a constraint callback g(Y, U) ≤ 0 over the whole horizon (paper eq. 5e), with
+/// H = `horizon` and the plant's dimensions ny_p, nu_p:
+///
+/// - `y` (in): the plant's outputs of the whole horizon, row-major H × ny_p, in the plant's own
+///   units (NOT multiplied by the objective's `output_scale`, unlike a custom term's); `ny` is
+///   the TOTAL length H · ny_p.
+/// - `u` (in): the plan, row-major H × nu_p; `nu` is the TOTAL length H · nu_p.
+/// - `horizon` (in): H.
+/// - `g` (out, `m` values): the constraint values, ≤ 0 where satisfied; every one must be
+///   written and finite (`DMPC_ERROR_NON_FINITE` otherwise, naming the entry).
+///
+/// Return 0 on success; any other value fails the solve with `DMPC_ERROR_CALLBACK` (the message
+/// set with `dmpc_callback_error`, if any, is part of it). Called on the thread running
+/// `dmpc_mpc_solve`, never concurrently for one controller; from inside it, a call on a busy
+/// handle (this controller included) fails with `DMPC_ERROR_INVALID_ARGUMENT` instead of
+/// deadlocking.
+pub type DmpcConstraintFn = Option<
+    unsafe extern "C" fn(
+        y: *const f64,
+        ny: usize,
+        u: *const f64,
+        nu: usize,
+        horizon: usize,
+        g: *mut f64,
+        m: usize,
+        user_data: *mut c_void,
+    ) -> c_int,
+>;
+
+/// The reverse-mode rule of a constraint callback: given `lambda` (in, `m` values), writes
+/// `y_bar` = ∂(λ·g)/∂Y (out, `ny` values, zeroed on entry) and `u_bar` = ∂(λ·g)/∂U (out, `nu`
+/// values, zeroed on entry) at (Y, U); the other arguments as in `DmpcConstraintFn`. Same
+/// return and threading rules; non-finite cotangents are `DMPC_ERROR_NON_FINITE`.
+pub type DmpcConstraintVjpFn = Option<
+    unsafe extern "C" fn(
+        y: *const f64,
+        ny: usize,
+        u: *const f64,
+        nu: usize,
+        horizon: usize,
+        lambda: *const f64,
+        m: usize,
+        y_bar: *mut f64,
+        u_bar: *mut f64,
+        user_data: *mut c_void,
+    ) -> c_int,
+>;
+
+type ConstraintValue = unsafe extern "C" fn(
+    *const f64,
+    usize,
+    *const f64,
+    usize,
+    usize,
+    *mut f64,
+    usize,
+    *mut c_void,
+) -> c_int;
+type ConstraintVjp = unsafe extern "C" fn(
+    *const f64,
+    usize,
+    *const f64,
+    usize,
+    usize,
+    *const f64,
+    usize,
+    *mut f64,
+    *mut f64,
+    *mut c_void,
+) -> c_int;
+
+struct CConstraint {
+    value: ConstraintValue,
+    vjp: ConstraintVjp,
+    m: usize,
+    user_data: *mut c_void,
+}
+
+// SAFETY: the header requires the callbacks and their user data to be usable from the thread
+// that runs the controller; the library calls them from one thread at a time.
+unsafe impl Send for CConstraint {}
+
+/// A non-zero return as `Error::Callback`, with the message the callback left, if any.
+fn callback_failure(what: &str, rc: c_int) -> Error {
+    let message =
+        crate::user_plant::take_callback_message().map_or_else(String::new, |m| format!(": {m}"));
+    Error::Callback(format!("{what} returned {rc}{message}"))
+}
+
+impl ConstraintFunction for CConstraint {
+    fn count(&self) -> usize {
+        self.m
+    }
+
+    fn value(&mut self, y: &[f64], u: &[f64], horizon: usize, g: &mut [f64]) -> Result<()> {
+        crate::user_plant::clear_callback_message();
+        // SAFETY: the slices are valid for their lengths (g has m values); the callback's
+        // validity is the caller's promise at registration.
+        let rc = in_callback(|| unsafe {
+            (self.value)(
+                y.as_ptr(),
+                y.len(),
+                u.as_ptr(),
+                u.len(),
+                horizon,
+                g.as_mut_ptr(),
+                g.len(),
+                self.user_data,
+            )
+        });
+        if rc != 0 {
+            return Err(callback_failure("value callback", rc));
+        }
+        Ok(())
+    }
+
+    fn vjp(
+        &mut self,
+        y: &[f64],
+        u: &[f64],
+        horizon: usize,
+        lambda: &[f64],
+        y_bar: &mut [f64],
+        u_bar: &mut [f64],
+    ) -> Result<()> {
+        crate::user_plant::clear_callback_message();
+        // SAFETY: as in `value`.
+        let rc = in_callback(|| unsafe {
+            (self.vjp)(
+                y.as_ptr(),
+                y.len(),
+                u.as_ptr(),
+                u.len(),
+                horizon,
+                lambda.as_ptr(),
+                lambda.len(),
+                y_bar.as_mut_ptr(),
+                u_bar.as_mut_ptr(),
+                self.user_data,
+            )
+        });
+        if rc != 0 {
+            return Err(callback_failure("VJP callback", rc));
+        }
+        Ok(())
     }
 }
 
@@ -555,6 +704,42 @@ pub unsafe extern "C" fn dmpc_mpc_set_term_weight(
     })
 }
 
+/// Adds a constraint g(Y, U) ≤ 0 of `m` values over the horizon (paper eq. 5e) to the
+/// controller's constraint list, after the objective's hard output bounds and linear
+/// `constraints` and the constraint callbacks added before. `value` computes g, `vjp` its
+/// reverse-mode rule (see `DmpcConstraintFn`, `DmpcConstraintVjpFn`); both non-NULL;
+/// 1 ≤ m ≤ 2^24. Every solve then enforces it by the augmented Lagrangian (options
+/// `constraint_tolerance`, `max_outer_iterations`, `penalty`) and reports the largest violation
+/// in `DmpcSolveInfo.max_constraint_violation`. `user_data` is passed back unchanged and must
+/// stay valid while the controller lives; the library never frees it.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; the callbacks honour their contract.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_add_constraint(
+    mpc: *mut DmpcMpc,
+    value: DmpcConstraintFn,
+    vjp: DmpcConstraintVjpFn,
+    m: usize,
+    user_data: *mut c_void,
+) -> DmpcStatus {
+    call("dmpc_mpc_add_constraint", || unsafe {
+        let value = value.ok_or_else(|| Failure::null("value"))?;
+        let vjp = vjp.ok_or_else(|| Failure::null("vjp"))?;
+        let mut guard = handle_ref(mpc.cast_const(), "mpc")?.handle.lock()?;
+        guard
+            .mpc
+            .objective_mut()
+            .add_constraint(Box::new(CConstraint {
+                value,
+                vjp,
+                m,
+                user_data,
+            }))?;
+        Ok(())
+    })
+}
+
 /// Forgets the warm start: the next solve starts from u_prev repeated.
 ///
 /// # Safety
@@ -606,14 +791,13 @@ pub unsafe extern "C" fn dmpc_mpc_solve(
         require_finite("plan", state.mpc.plan())?;
         state.solved = true;
         u_apply.write(&solution.u_apply);
-        if !info.is_null() {
-            info.write(DmpcSolveInfo::from(&solution.info));
-        }
+        write_info(info, &solution.info);
         Ok(())
     })
 }
 
-/// Checks a caller's info struct before any work is done.
+/// Checks a caller's info struct before any work is done: its `struct_size` must be a released
+/// layout of `DmpcSolveInfo` (v1 without `max_constraint_violation`, or this header's).
 ///
 /// # Safety
 /// `info` NULL or pointing to at least a `size_t`.
@@ -622,13 +806,40 @@ pub(crate) unsafe fn check_info(info: *const DmpcSolveInfo) -> FfiResult<()> {
         return Ok(());
     }
     // SAFETY: non-NULL; struct_size is the first field.
-    let size = unsafe { (*info).struct_size };
+    let size = unsafe { info.cast::<usize>().read_unaligned() };
+    if SOLVE_INFO_LAYOUTS.contains(&size) {
+        return Ok(());
+    }
     check_struct_size(
         "info",
         size,
         std::mem::size_of::<DmpcSolveInfo>(),
         "sizeof(DmpcSolveInfo)",
     )
+}
+
+/// Writes what a solve did into a caller's info struct checked by [`check_info`]: the fields of
+/// the caller's layout, `struct_size` left as the caller set it. NULL is a no-op.
+///
+/// # Safety
+/// `info` NULL or writable for its `struct_size` bytes, which [`check_info`] accepted.
+pub(crate) unsafe fn write_info(info: *mut DmpcSolveInfo, solve: &SolveInfo) {
+    if info.is_null() {
+        return;
+    }
+    // SAFETY: non-NULL; struct_size is the first field and was checked to be a released layout.
+    let size = unsafe { info.cast::<usize>().read_unaligned() };
+    let mut value = DmpcSolveInfo::from(solve);
+    value.struct_size = size;
+    let size = size.min(std::mem::size_of::<DmpcSolveInfo>());
+    // SAFETY: the caller's struct holds `size` writable bytes of the same prefix layout.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            (&value as *const DmpcSolveInfo).cast::<u8>(),
+            info.cast::<u8>(),
+            size,
+        )
+    };
 }
 
 /// Copies the plan of the last solve (horizon × nu values, row-major, feasible) to `u_seq`,

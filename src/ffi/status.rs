@@ -137,7 +137,8 @@ pub enum DmpcSolveStatus {
 }
 
 /// What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
-/// the library fills every other field on success and leaves it untouched on failure.
+/// the library fills every other field its layout has on success (keeping `struct_size`) and
+/// leaves it untouched on failure.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DmpcSolveInfo {
@@ -161,7 +162,21 @@ pub struct DmpcSolveInfo {
     pub optimality: f64,
     /// Wall-clock time of the solve in seconds.
     pub solve_time_s: f64,
+    /// The largest constraint violation max(0, max g) left at the returned plan, over the
+    /// controller's constraints (hard output bounds in scaled output units, linear constraints
+    /// in the units of their `upper`/`lower`, constraint callbacks in theirs); 0 without
+    /// constraints and for the estimators. Added in layout v2: a caller built against the v1
+    /// header (`struct_size` = the offset of this field) gets every other field, and this one is
+    /// not written.
+    pub max_constraint_violation: f64,
 }
+
+/// `sizeof(DmpcSolveInfo)` of each released layout, oldest first: v1 ends at `solve_time_s`, v2
+/// (this header) adds `max_constraint_violation`.
+pub(crate) const SOLVE_INFO_LAYOUTS: [usize; 2] = [
+    std::mem::offset_of!(DmpcSolveInfo, max_constraint_violation),
+    std::mem::size_of::<DmpcSolveInfo>(),
+];
 
 impl From<&SolveInfo> for DmpcSolveInfo {
     fn from(info: &SolveInfo) -> DmpcSolveInfo {
@@ -180,6 +195,7 @@ impl From<&SolveInfo> for DmpcSolveInfo {
             final_loss: info.final_loss,
             optimality: info.optimality,
             solve_time_s: info.solve_time_s,
+            max_constraint_violation: info.max_constraint_violation,
         }
     }
 }
