@@ -24,6 +24,9 @@ use std::sync::{Arc, Mutex};
 
 use crate::core::plant::{Dims, Plant, Progress};
 use crate::error::{Error, Result};
+// The re-entry guard of the C boundary: this plant's callbacks are C callbacks like the
+// progress and custom-term ones, and must follow the same rule.
+use crate::ffi::boundary::in_callback;
 
 /// `step(x, u, theta, x_next, y, user_data)`: writes x_{t+1} (nx) and y_t (ny); 0 on success.
 pub type StepFn = unsafe extern "C" fn(
@@ -320,14 +323,17 @@ impl CallbackPlant {
             .map_err(|why| Error::Callback(format!("{callback} callback: {why}")))?;
         // A message left by an earlier callback that then succeeded must not be reported here.
         clear_callback_message();
+        // Inside the callback, a call on any busy handle is refused instead of waited for
+        // (`in_callback`): two plants whose callbacks call into each other's busy handles on two
+        // threads would otherwise deadlock.
         let rc = match Arc::get_mut(data) {
             // No other plant shares this user_data, and none can start to while we hold
             // `&mut self` (sharing needs a clone of this plant): no lock, no re-entry marker.
             // Re-entry through this plant's own handle is refused by the handle's lock.
-            Some(unique) => run(unique.pointer),
+            Some(unique) => in_callback(|| run(unique.pointer)),
             None => {
                 let _entered = data.enter(callback)?;
-                run(data.pointer)
+                in_callback(|| run(data.pointer))
             }
         };
         if rc != 0 {

@@ -6,7 +6,8 @@ use std::ffi::{c_char, c_int, c_void, CStr};
 
 use crate::core::plant::Dims;
 use crate::ffi::boundary::{
-    call, call_void, check_struct_size, input, out_handle, write_out, Failure, FfiResult,
+    call, call_create, call_void, check_struct_size, input, out_handle, write_out, Failure,
+    FfiResult,
 };
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::DmpcStatus;
@@ -242,7 +243,7 @@ pub unsafe extern "C" fn dmpc_plant_create_callbacks(
     callbacks: *const DmpcPlantCallbacks,
     out: *mut *mut DmpcPlant,
 ) -> DmpcStatus {
-    call("dmpc_plant_create_callbacks", || unsafe {
+    call_create("dmpc_plant_create_callbacks", || unsafe {
         let out = out_handle(out, "out")?;
         if callbacks.is_null() {
             return Err(Failure::null("callbacks"));
