@@ -1,7 +1,8 @@
 /* Bring your own plant: a continuous stirred-tank reactor written here, in C, as diffmpc
  * callbacks -- its step and a hand-written reverse-mode rule (VJP) -- checked with
  * dmpc_plant_check_gradient, then controlled by MPC under input bounds and rate limits while the
- * estimator learns the unknown heat-transfer coefficient from noisy measurements.
+ * estimator learns the unknown heat-transfer coefficient from noisy measurements, and a
+ * constraint callback keeps the jacket's temperature difference in limits.
  *
  * The classic exothermic A -> B reactor (Seborg et al.), in SI units:
  *
@@ -17,10 +18,16 @@
  * C_A = 900 mol/m^3, needs T_c of about 295 K, close to the fold above which the true reactor
  * ignites (about 299 K), and the model starts out believing in a cleaner heat exchanger
  * (UA = 833 W/K) than the true one (750 W/K) until the estimator has corrected it.
+ * The jacket may not run more than DT_MAX = 28 K colder than the reactor (T - T_c <= 28 K: the
+ * wall's thermal stress): a constraint g(x, u) <= 0 that couples the predicted state and the
+ * input, the paper's eq. 5e, added to the MPC as a callback with its VJP
+ * (dmpc_mpc_add_constraint). Unconstrained, its transient reaches a measured T - T_c of 29.8 K; with it, 28.1 K.
  * The same plant in Python: python/examples/cstr_mpc.py.
  *
  * Exits non-zero unless the gradient check passes (<= 1e-7), C_A ends within 1 % of the set
- * point and the estimate of UA within 1 % of the truth. */
+ * point, the estimate of UA within 1 % of the truth, every solve meets the temperature-difference
+ * limit on its predictions (violation <= 1e-6 K) and the measured T - T_c stays within
+ * DT_MAX + 0.5 K (the model's UA is still being learnt and the sensors are noisy). */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -61,6 +68,7 @@ static const Reactor REACTOR = {
 #define UA_NOMINAL (5.0e4 / 60.0) /* W/K: the design value */
 #define UA_TRUE 750.0             /* W/K: the fouled exchanger of the "true" reactor */
 #define SET_POINT 900.0           /* C_A, mol/m^3 */
+#define DT_MAX 28.0               /* K: the largest T - T_c the jacket allows */
 
 /* f(x, T_c; UA) and, when jac != NULL, its partial derivatives: jac = df/dx (row-major 2x2),
  * df_du = df/dT_c, df_dtheta = df/dUA. */
@@ -176,6 +184,34 @@ static DmpcPlant *create_reactor(void) {
   return plant;
 }
 
+/* ---- the constraint: T_{k+1} - T_c,k <= DT_MAX at every stage k of the horizon ------------- */
+
+/* g_k = y_k[1] - u_k - DT_MAX: y_k is the state at the end of stage k (plant units, kelvin),
+ * u_k the coolant temperature applied during it. y holds horizon x 2 values, u horizon x 1. */
+static int jacket_limit(const double *y, size_t ny, const double *u, size_t nu, size_t horizon,
+                        double *g, size_t m, void *user_data) {
+  const double limit = *(const double *)user_data;
+  if (ny != 2 * horizon || nu != horizon || m != horizon) {
+    dmpc_callback_error("jacket_limit: unexpected dimensions");
+    return 1;
+  }
+  for (size_t k = 0; k < horizon; ++k) g[k] = y[2 * k + 1] - u[k] - limit;
+  return 0;
+}
+
+/* Its VJP: d(lambda . g)/dy_k[1] = lambda_k, d(lambda . g)/du_k = -lambda_k (y_bar and u_bar
+ * arrive zeroed). */
+static int jacket_limit_vjp(const double *y, size_t ny, const double *u, size_t nu,
+                            size_t horizon, const double *lambda, size_t m, double *y_bar,
+                            double *u_bar, void *user_data) {
+  (void)y, (void)u, (void)ny, (void)nu, (void)m, (void)user_data;
+  for (size_t k = 0; k < horizon; ++k) {
+    y_bar[2 * k + 1] = lambda[k];
+    u_bar[k] = -lambda[k];
+  }
+  return 0;
+}
+
 /* ---- sensor noise: a small deterministic Gaussian generator (xorshift64* + Box-Muller) ------ */
 
 static uint64_t rng_state = 0x9e3779b97f4a7c15ULL;
@@ -228,6 +264,9 @@ static int closed_loop(const DmpcPlant *model, int steps, int quiet) {
   /* Coolant between 280 and 305 K, changing by at most 1 K per 6 s step. */
   const double u_min[1] = {280.0}, u_max[1] = {305.0}, du_max[1] = {1.0};
   CHECK(dmpc_mpc_set_bounds(mpc, u_min, u_max, 1, du_max, 1));
+  static const double jacket_dt_max = DT_MAX;
+  CHECK(dmpc_mpc_add_constraint(mpc, jacket_limit, jacket_limit_vjp, mpc_options.horizon,
+                                (void *)&jacket_dt_max));
 
   DmpcEstimatorOptions estimator_options;
   CHECK(dmpc_estimator_options_default(&estimator_options));
@@ -246,11 +285,14 @@ static int closed_loop(const DmpcPlant *model, int steps, int quiet) {
   CHECK(dmpc_plant_nominal_input(model, u_prev, 1));
   CHECK(dmpc_plant_get_state(truth, x, 2));
   for (int i = 0; i < 2; ++i) x_hat[i] = x[i] + noise[i] * gaussian();
+  double worst_violation = 0.0, worst_difference = -INFINITY;
   for (int t = 0; t < steps; ++t) {
     double u[1];
     DmpcSolveInfo info = {.struct_size = sizeof(DmpcSolveInfo)};
     CHECK(dmpc_mpc_solve(mpc, x_hat, 2, theta_hat, 1, u_prev, 1, u, 1, &info));
+    worst_violation = fmax(worst_violation, info.max_constraint_violation);
     CHECK(dmpc_plant_step(truth, u, 1, theta_true, 1, y, 2));
+    worst_difference = fmax(worst_difference, y[1] - u[0]);
     for (int i = 0; i < 2; ++i) y[i] += noise[i] * gaussian();
     CHECK(dmpc_estimator_push(estimator, x_hat, 2, u, 1, y, 2));
     DmpcSolveInfo estimate_info = {.struct_size = sizeof(DmpcSolveInfo)};
@@ -267,7 +309,19 @@ static int closed_loop(const DmpcPlant *model, int steps, int quiet) {
   printf("after %d steps: C_A = %.2f mol/m^3 (set point %.0f), UA-hat = %.2f W/K (true %.0f, "
          "error %.2f %%)\n",
          steps, x[0], SET_POINT, theta_hat[0], UA_TRUE, 100.0 * theta_error);
+  printf("jacket: largest T - T_c measured %.2f K (limit %.1f K), largest predicted violation "
+         "%.1e K\n",
+         worst_difference, DT_MAX, worst_violation);
   int failures = 0;
+  if (!(worst_violation <= 1e-6)) {
+    fprintf(stderr, "a solve left its T - T_c limit violated by %.3e K\n", worst_violation);
+    ++failures;
+  }
+  if (!(worst_difference <= DT_MAX + 0.5)) {
+    fprintf(stderr, "the measured T - T_c reached %.3f K (limit %.1f K)\n", worst_difference,
+            DT_MAX);
+    ++failures;
+  }
   if (!(fabs(x[0] - SET_POINT) < 0.01 * SET_POINT)) {
     fprintf(stderr, "C_A = %.3f did not reach the set point %.0f within 1 %%\n", x[0], SET_POINT);
     ++failures;

@@ -368,8 +368,37 @@ typedef struct DmpcCustomTerm {
 } DmpcCustomTerm;
 
 /**
+ * The value of a constraint callback g(Y, U) ≤ 0 over the whole horizon (paper eq. 5e), with
+ * H = `horizon` and the plant's dimensions ny_p, nu_p:
+ *
+ * - `y` (in): the plant's outputs of the whole horizon, row-major H × ny_p, in the plant's own
+ *   units (NOT multiplied by the objective's `output_scale`, unlike a custom term's); `ny` is
+ *   the TOTAL length H · ny_p.
+ * - `u` (in): the plan, row-major H × nu_p; `nu` is the TOTAL length H · nu_p.
+ * - `horizon` (in): H.
+ * - `g` (out, `m` values): the constraint values, ≤ 0 where satisfied; every one must be
+ *   written and finite (`DMPC_ERROR_NON_FINITE` otherwise, naming the entry).
+ *
+ * Return 0 on success; any other value fails the solve with `DMPC_ERROR_CALLBACK` (the message
+ * set with `dmpc_callback_error`, if any, is part of it). Called on the thread running
+ * `dmpc_mpc_solve`, never concurrently for one controller; from inside it, a call on a busy
+ * handle (this controller included) fails with `DMPC_ERROR_INVALID_ARGUMENT` instead of
+ * deadlocking.
+ */
+typedef int (*DmpcConstraintFn)(const double *y, size_t ny, const double *u, size_t nu, size_t horizon, double *g, size_t m, void *user_data);
+
+/**
+ * The reverse-mode rule of a constraint callback: given `lambda` (in, `m` values), writes
+ * `y_bar` = ∂(λ·g)/∂Y (out, `ny` values, zeroed on entry) and `u_bar` = ∂(λ·g)/∂U (out, `nu`
+ * values, zeroed on entry) at (Y, U); the other arguments as in `DmpcConstraintFn`. Same
+ * return and threading rules; non-finite cotangents are `DMPC_ERROR_NON_FINITE`.
+ */
+typedef int (*DmpcConstraintVjpFn)(const double *y, size_t ny, const double *u, size_t nu, size_t horizon, const double *lambda, size_t m, double *y_bar, double *u_bar, void *user_data);
+
+/**
  * What a solve did. The caller sets `struct_size = sizeof(DmpcSolveInfo)` before passing it;
- * the library fills every other field on success and leaves it untouched on failure.
+ * the library fills every other field its layout has on success (keeping `struct_size`) and
+ * leaves it untouched on failure.
  */
 typedef struct DmpcSolveInfo {
   /**
@@ -408,6 +437,15 @@ typedef struct DmpcSolveInfo {
    * Wall-clock time of the solve in seconds.
    */
   double solve_time_s;
+  /**
+   * The largest constraint violation max(0, max g) left at the returned plan, over the
+   * controller's constraints (hard output bounds in scaled output units, linear constraints
+   * in the units of their `upper`/`lower`, constraint callbacks in theirs); 0 without
+   * constraints and for the estimators. Added in layout v2: a caller built against the v1
+   * header (`struct_size` = the offset of this field) gets every other field, and this one is
+   * not written.
+   */
+  double max_constraint_violation;
 } DmpcSolveInfo;
 
 /**
@@ -1017,6 +1055,21 @@ enum DmpcStatus dmpc_mpc_set_bound(struct DmpcMpc *m, size_t term, const double 
  * `m` NULL or a live controller used by no other call.
  */
 enum DmpcStatus dmpc_mpc_set_term_weight(struct DmpcMpc *m, size_t term, double weight);
+
+/**
+ * Adds a constraint g(Y, U) ≤ 0 of `m` values over the horizon (paper eq. 5e) to the
+ * controller's constraint list, after the objective's hard output bounds and linear
+ * `constraints` and the constraint callbacks added before. `value` computes g, `vjp` its
+ * reverse-mode rule (see `DmpcConstraintFn`, `DmpcConstraintVjpFn`); both non-NULL;
+ * 1 ≤ m ≤ 2^24. Every solve then enforces it by the augmented Lagrangian (options
+ * `constraint_tolerance`, `max_outer_iterations`, `penalty`) and reports the largest violation
+ * in `DmpcSolveInfo.max_constraint_violation`. `user_data` is passed back unchanged and must
+ * stay valid while the controller lives; the library never frees it.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; the callbacks honour their contract.
+ */
+enum DmpcStatus dmpc_mpc_add_constraint(struct DmpcMpc *mpc, DmpcConstraintFn value, DmpcConstraintVjpFn vjp, size_t m, void *user_data);
 
 /**
  * Forgets the warm start: the next solve starts from u_prev repeated.

@@ -32,7 +32,8 @@ class DmpcSolveInfo(Structure):
 
     _fields_ = [("struct_size", c_size_t), ("status", c_int), ("iterations", c_size_t),
                 ("loss_evaluations", c_size_t), ("gradient_evaluations", c_size_t),
-                ("final_loss", c_double), ("optimality", c_double), ("solve_time_s", c_double)]
+                ("final_loss", c_double), ("optimality", c_double), ("solve_time_s", c_double),
+                ("max_constraint_violation", c_double)]
 
 
 class DmpcMpcOptions(Structure):
@@ -62,6 +63,13 @@ DmpcProgressFn = CFUNCTYPE(c_int, c_double, c_void_p)
 DmpcCustomTermFn = CFUNCTYPE(c_int, POINTER(c_double), c_size_t, POINTER(c_double), c_size_t,
                              c_size_t, POINTER(c_double), POINTER(c_double), POINTER(c_double),
                              c_void_p)
+
+
+DmpcConstraintFn = CFUNCTYPE(c_int, POINTER(c_double), c_size_t, POINTER(c_double), c_size_t,
+                             c_size_t, POINTER(c_double), c_size_t, c_void_p)
+DmpcConstraintVjpFn = CFUNCTYPE(c_int, POINTER(c_double), c_size_t, POINTER(c_double), c_size_t,
+                                c_size_t, POINTER(c_double), c_size_t, POINTER(c_double),
+                                POINTER(c_double), c_void_p)
 
 
 class DmpcCustomTerm(Structure):
@@ -172,6 +180,7 @@ FUNCTIONS = {
     "dmpc_mpc_set_reference": (_s, [_p, _z, _d, _z]),
     "dmpc_mpc_set_bound": (_s, [_p, _z, _d, _z]),
     "dmpc_mpc_set_term_weight": (_s, [_p, _z, c_double]),
+    "dmpc_mpc_add_constraint": (_s, [_p, DmpcConstraintFn, DmpcConstraintVjpFn, _z, c_void_p]),
     "dmpc_estimator_set_window": (_s, [_p, _z]),
     "dmpc_mhe_options_default": (_s, [POINTER(DmpcMheOptions)]),
     "dmpc_mhe_create": (_s, [_p, POINTER(DmpcMheOptions), POINTER(_p)]),

@@ -10,13 +10,19 @@ import numpy as np
 
 from ._arrays import ArrayLike, Json, json_text, optional_vector, pointer, sequence, vector
 from ._handle import Handle
-from ._library import DmpcCustomTerm, DmpcCustomTermFn, DmpcMpcOptions, lib
+from ._library import (DmpcConstraintFn, DmpcConstraintVjpFn, DmpcCustomTerm, DmpcCustomTermFn,
+                       DmpcMpcOptions, lib)
 from ._options import fill, history
 from .plant import Plant
 from .status import DiffmpcError, SolveInfo, Status, check, last_error_message, new_c_info
 
 #: ``fn(y (N x ny), u (N x nu)) -> (loss, y_bar (N x ny), u_bar (N x nu))``.
 CustomTerm = Callable[[np.ndarray, np.ndarray], Tuple[float, ArrayLike, ArrayLike]]
+
+#: ``fn(y (N x ny), u (N x nu)) -> g (m values, <= 0 where satisfied)``, y in plant units.
+ConstraintValue = Callable[[np.ndarray, np.ndarray], ArrayLike]
+#: ``vjp(y, u, lam (m)) -> (y_bar (N x ny), u_bar (N x nu))``: the gradients of lam . g.
+ConstraintVjp = Callable[[np.ndarray, np.ndarray, np.ndarray], Tuple[ArrayLike, ArrayLike]]
 
 
 class MpcSolver(IntEnum):
@@ -77,6 +83,60 @@ class Mpc(Handle):
                 return 1
         return evaluate
 
+    def add_constraint(self, fn: ConstraintValue, vjp: ConstraintVjp, m: int) -> None:
+        """Adds a constraint ``g(y, u) <= 0`` of ``m`` values over the horizon (paper eq. 5e),
+        enforced by the augmented Lagrangian in every solve after the objective's hard bounds and
+        linear ``constraints``. ``fn(y, u)`` returns g; ``vjp(y, u, lam)`` returns the gradients
+        of ``lam @ g`` w.r.t. y and u. ``y`` (horizon x ny) is in the plant's own units (not
+        multiplied by ``output_scale``), ``u`` is the plan (horizon x nu). An exception raised in
+        either is the ``__cause__`` of the solve's :class:`DiffmpcError` (``ERROR_CALLBACK``);
+        non-finite values are ``ERROR_NON_FINITE``. The functions live as long as the
+        controller."""
+        m = int(m)
+        value_fn = DmpcConstraintFn(self._constraint_value(fn, m))
+        vjp_fn = DmpcConstraintVjpFn(self._constraint_vjp(vjp, m))
+        check(lib.dmpc_mpc_add_constraint(self._handle, value_fn, vjp_fn, m, None))
+        self._callbacks.extend([value_fn, vjp_fn])
+
+    def _fail(self, error: BaseException) -> int:
+        self._errors.append(error)
+        lib.dmpc_callback_error(f"{type(error).__name__}: {error}".encode("utf-8", "replace"))
+        return 1
+
+    def _constraint_value(self, fn: ConstraintValue, m: int):
+        def value(y, ny, u, nu, horizon, g, count, _user_data):
+            try:
+                y_arr = np.ctypeslib.as_array(y, (ny,)).reshape(horizon, -1)
+                u_arr = np.ctypeslib.as_array(u, (nu,)).reshape(horizon, -1)
+                out = np.asarray(fn(y_arr.copy(), u_arr.copy()), dtype=float).reshape(-1)
+                if out.size != count:
+                    raise ValueError(f"the constraint returned {out.size} values, expected m = "
+                                     f"{count}")
+                np.ctypeslib.as_array(g, (count,))[:] = out
+                return 0
+            except BaseException as error:  # reported after the solve returns
+                return self._fail(error)
+        return value
+
+    def _constraint_vjp(self, vjp: ConstraintVjp, m: int):
+        def evaluate(y, ny, u, nu, horizon, lam, count, y_bar, u_bar, _user_data):
+            try:
+                y_arr = np.ctypeslib.as_array(y, (ny,)).reshape(horizon, -1)
+                u_arr = np.ctypeslib.as_array(u, (nu,)).reshape(horizon, -1)
+                lam_arr = np.ctypeslib.as_array(lam, (count,)).copy()
+                gy, gu = vjp(y_arr.copy(), u_arr.copy(), lam_arr)
+                gy = np.asarray(gy, dtype=float).reshape(-1)
+                gu = np.asarray(gu, dtype=float).reshape(-1)
+                if gy.size != ny or gu.size != nu:
+                    raise ValueError(f"the constraint VJP returned {gy.size} and {gu.size} "
+                                     f"values, expected {ny} (y_bar) and {nu} (u_bar)")
+                np.ctypeslib.as_array(y_bar, (ny,))[:] = gy
+                np.ctypeslib.as_array(u_bar, (nu,))[:] = gu
+                return 0
+            except BaseException as error:
+                return self._fail(error)
+        return evaluate
+
     def set_bounds(self, u_min: ArrayLike, u_max: ArrayLike, du_max: ArrayLike) -> None:
         """Constraints on every planned input: ``u_min <= u <= u_max`` and
         ``|u_{t+k} - u_{t+k-1}| <= du_max`` (u_{t-1} = the last applied input), each nu values;
@@ -125,7 +185,8 @@ class Mpc(Handle):
         static plant) and parameter estimate ``theta_hat`` (ntheta) given the last applied
         input ``u_prev`` (nu): returns the input to apply now (nu values) and what the solve
         did. Hitting the iteration limit is not an error: see ``info.status``. An exception
-        raised by a custom term is the ``__cause__`` of the :class:`DiffmpcError`."""
+        raised by a custom term or a constraint callback is the ``__cause__`` of the
+        :class:`DiffmpcError`."""
         u_apply = np.empty(self.dims.nu)
         info = new_c_info()
         self._errors.clear()

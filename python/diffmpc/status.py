@@ -120,6 +120,9 @@ class SolveInfo:
     optimality: float
     #: Wall-clock time of the solve in seconds.
     solve_time_s: float
+    #: The largest constraint violation max(0, max g) left at the returned plan (hard output
+    #: bounds, linear ``constraints``, constraint callbacks); 0 without constraints.
+    max_constraint_violation: float = 0.0
 
     @classmethod
     def from_c(cls, info: DmpcSolveInfo) -> "SolveInfo":
@@ -127,7 +130,8 @@ class SolveInfo:
                    loss_evaluations=info.loss_evaluations,
                    gradient_evaluations=info.gradient_evaluations,
                    final_loss=info.final_loss, optimality=info.optimality,
-                   solve_time_s=info.solve_time_s)
+                   solve_time_s=info.solve_time_s,
+                   max_constraint_violation=info.max_constraint_violation)
 
 
 def new_c_info() -> DmpcSolveInfo:
