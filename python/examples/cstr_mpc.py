@@ -1,9 +1,13 @@
 """A continuous stirred-tank reactor as a user-defined plant (issue 16), from Python: the step and
 its hand-written VJP in numpy, checked with the library's gradient checker, then a closed loop in
 which MPC drives the reactor to a set point under input bounds and rate limits while the
-estimator learns the unknown heat-transfer coefficient from noisy measurements.
+estimator learns the unknown heat-transfer coefficient from noisy measurements, and a linear
+constraint that couples state and input (the paper's eq. 5e) keeps the jacket's temperature
+difference T - T_c at most 28 K (the wall's thermal stress): unconstrained, the transient reaches
+about 29.8 K.
 
-The same plant as c_examples/user_plant.c. The reactor starts in its steady state at a coolant
+The same plant as c_examples/user_plant.c (which adds the same limit as a C constraint callback;
+here it is the objective's JSON ``constraints`` entry). The reactor starts in its steady state at a coolant
 temperature of 290 K (C_A = 941 mol/m^3); the set point, 900 mol/m^3, needs about 295 K, close
 to the fold above which the true reactor ignites (about 299 K) -- and the model believes in a
 better heat exchanger than the true one until the estimator has corrected UA. The classic exothermic A -> B reactor (Seborg et al.),
@@ -47,6 +51,7 @@ SUBSTEPS = 10
 UA_NOMINAL = 5.0e4 / 60.0   # W/K: the design value the model starts from
 UA_TRUE = 750.0             # W/K: the fouled exchanger the "true" reactor has
 SET_POINT = 900.0           # C_A, mol/m^3 (from the 941 mol/m^3 the reactor starts at)
+DT_MAX = 28.0               # K: the largest T - T_c the jacket allows
 
 
 def derivative(x, coolant, ua):
@@ -114,9 +119,11 @@ def run(steps: int = 60, seed: int = 3, quiet: bool = False) -> dict:
     truth = plant.clone()
     # Track C_A (mol/m^3) over the horizon; a coolant move of 1 K costs as much as 1 mol/m^3 of
     # tracking error.
+    # T_{k+1} - T_c,k <= DT_MAX at every stage: a_y . y_k + a_u . u_k <= upper, plant units (K).
     mpc = diffmpc.Mpc(plant, {
         "terms": [{"type": "track", "outputs": [0], "reference": [SET_POINT], "weight": 1.0},
-                  {"type": "smooth", "weight": 1.0}]},
+                  {"type": "smooth", "weight": 1.0}],
+        "constraints": [{"a_y": [0.0, 1.0], "a_u": [-1.0], "upper": DT_MAX}]},
         {"horizon": 10, "solver": "projected_quasi_newton", "max_iterations": 30})
     mpc.set_bounds([280.0], [305.0], [1.0])
     estimator = diffmpc.Estimator(plant, {"solver": "levenberg_marquardt", "window": 0,
@@ -128,8 +135,10 @@ def run(steps: int = 60, seed: int = 3, quiet: bool = False) -> dict:
     u_prev = plant.nominal_input()
     x_hat = truth.state + noise * rng.standard_normal(2)
     history = []
+    worst_violation = 0.0
     for t in range(steps):
-        u, _info = mpc.solve(x_hat, theta_hat, u_prev)
+        u, info = mpc.solve(x_hat, theta_hat, u_prev)
+        worst_violation = max(worst_violation, info.max_constraint_violation)
         y = truth.step(u, [UA_TRUE]) + noise * rng.standard_normal(2)
         estimator.push(x_hat, u, y)
         theta_hat, _ = estimator.estimate(theta_hat)
@@ -139,7 +148,7 @@ def run(steps: int = 60, seed: int = 3, quiet: bool = False) -> dict:
                   f"T = {y[1]:6.2f} K, UA-hat = {theta_hat[0]:7.2f} W/K")
         x_hat, u_prev = y, u
     return {"check": check, "history": np.array(history), "state": truth.state,
-            "theta_hat": float(theta_hat[0])}
+            "theta_hat": float(theta_hat[0]), "worst_violation": worst_violation}
 
 
 def main() -> int:
@@ -149,10 +158,16 @@ def main() -> int:
     result = run(args.steps)
     concentration = result["state"][0]
     theta_error = abs(result["theta_hat"] - UA_TRUE) / UA_TRUE
+    history = result["history"]
+    difference = float(np.max(history[:, 3] - history[:, 1]))  # measured T - T_c
     print(f"final C_A = {concentration:.2f} mol/m^3 (set point {SET_POINT}), "
-          f"UA-hat error {100 * theta_error:.2f} %")
+          f"UA-hat error {100 * theta_error:.2f} %, largest T - T_c {difference:.2f} K (limit "
+          f"{DT_MAX} K), largest predicted violation {result['worst_violation']:.1e} K")
+    # The predictions meet the limit to the solver's tolerance; the measured difference may
+    # exceed it a little while UA is being learnt and through sensor noise.
     ok = (result["check"]["max"] <= 1e-7 and abs(concentration - SET_POINT) < 0.01 * SET_POINT
-          and theta_error < 0.01)
+          and theta_error < 0.01 and result["worst_violation"] <= 1e-6
+          and difference <= DT_MAX + 0.5)
     return 0 if ok else 1
 
 

@@ -149,3 +149,5 @@ def test_the_cstr_example_runs_briefly_and_learns_the_heat_transfer_coefficient(
     assert abs(result["theta_hat"] - cstr_mpc.UA_TRUE) / cstr_mpc.UA_TRUE < 0.02
     # The controller has started moving C_A from 941 towards the 900 mol/m^3 set point.
     assert result["state"][0] < 935.0
+    # Every plan meets the jacket's T - T_c limit (the JSON constraint) to the AL tolerance.
+    assert result["worst_violation"] <= 1e-6
