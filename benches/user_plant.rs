@@ -7,6 +7,13 @@
 //!
 //! overhead per step = (median(callbacks) − median(linear)) / 1000.
 //!
+//! Load-independent: instruction counts under callgrind, one plant per run (no criterion):
+//!
+//!     DMPC_BENCH_ONLY=linear    valgrind --tool=callgrind target/release/deps/user_plant-* --bench
+//!     DMPC_BENCH_ONLY=callbacks valgrind --tool=callgrind target/release/deps/user_plant-* --bench
+//!
+//! overhead per step = (Ir(callbacks) − Ir(linear)) / (REPEATS × 1000), for rollout + gradient.
+//!
 //! Times are the benchmark thread's CPU time (CLOCK_THREAD_CPUTIME_ID), not wall time: on a shared
 //! machine the wall clock also counts the time other processes held the core, which swamps a
 //! difference of tens of nanoseconds per step.
@@ -14,7 +21,7 @@
 use std::ffi::{c_int, c_void};
 use std::time::Duration;
 
-use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use criterion::{black_box, criterion_group, Criterion};
 use diffmpc::core::checkpoint::MemoryBudget;
 use diffmpc::core::rollout::{rollout, rollout_vjp};
 use diffmpc::linear::LinearPlant;
@@ -170,5 +177,45 @@ fn bench_per_step(c: &mut Criterion) {
     }
 }
 
+/// Rollouts and gradients of one plant only, for instruction counts under callgrind.
+const REPEATS: usize = 100;
+
+fn count_only(which: &str) {
+    let mut builtin = linear();
+    let mut callbacks = callback_plant();
+    let x0 = builtin.initial_state().unwrap();
+    let theta = builtin.nominal_theta();
+    let u: Vec<f64> = (0..2 * STEPS).map(|i| (i as f64 * 0.37).sin()).collect();
+    let y_bar: Vec<f64> = (0..2 * STEPS).map(|i| (i as f64 * 0.11).cos()).collect();
+    let plant: &mut dyn Plant = match which {
+        "linear" => &mut builtin,
+        "callbacks" => &mut callbacks,
+        other => panic!("DMPC_BENCH_ONLY={other}: expected linear or callbacks"),
+    };
+    for _ in 0..REPEATS {
+        black_box(rollout(&mut *plant, &x0, black_box(&u), &theta).unwrap());
+        black_box(
+            rollout_vjp(
+                &mut *plant,
+                &x0,
+                &u,
+                &theta,
+                black_box(&y_bar),
+                None,
+                MemoryBudget::StoreAll,
+            )
+            .unwrap(),
+        );
+    }
+}
+
 criterion_group!(benches, bench_per_step);
-criterion_main!(benches);
+
+fn main() {
+    if let Ok(which) = std::env::var("DMPC_BENCH_ONLY") {
+        count_only(&which);
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

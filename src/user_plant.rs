@@ -256,6 +256,14 @@ impl UserData {
     }
 }
 
+/// Whether every value is finite, without a branch per element (v·0 is 0 for a finite v and NaN
+/// for ±∞ and NaN): the check runs on every output of every callback, the fast path of
+/// [`CallbackPlant::check_written`], which names the culprit.
+#[inline(always)]
+fn all_finite(values: &[f64]) -> bool {
+    values.iter().fold(0.0, |acc, v| acc + v * 0.0) == 0.0
+}
+
 /// A [`Plant`] whose step and derivatives are the user's callbacks.
 pub struct CallbackPlant {
     callbacks: Callbacks,
@@ -413,6 +421,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_next) & all_finite(y) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step", "x_next", x_next, &names.states)?;
         self.check_written("step", "y", y, &names.outputs)
@@ -449,6 +460,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_bar) & all_finite(u_bar) & all_finite(theta_bar) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step_vjp", "x_bar", x_bar, &names.states)?;
         self.check_written("step_vjp", "u_bar", u_bar, &names.inputs)?;
@@ -489,6 +503,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_next_dot) & all_finite(y_dot) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step_jvp", "x_next_dot", x_next_dot, &names.states)?;
         self.check_written("step_jvp", "y_dot", y_dot, &names.outputs)
