@@ -1072,6 +1072,7 @@ impl World {
                     final_loss: 0.0,
                     optimality: 0.0,
                     solve_time_s: 0.0,
+                    max_constraint_violation: 0.0,
                 };
                 let status = unsafe {
                     dmpc_mpc_solve(

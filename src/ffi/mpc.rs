@@ -9,9 +9,9 @@ use crate::control::SolveInfo;
 use crate::core::checkpoint::MemoryBudget;
 use crate::error::{check_finite, Error, Result};
 use crate::ffi::boundary::{
-    call, call_create, call_void, check_struct_size, give, handle_ref, in_callback, input,
-    optional_input, out_handle, read_versioned, require_finite, string, take, time_limit,
-    write_out, Failure, FfiResult, Handle, Output,
+    call, call_create, call_void, give, handle_ref, in_callback, input, optional_input, out_handle,
+    read_versioned, require_finite, string, take, time_limit, write_out, Failure, FfiResult,
+    Handle, Output,
 };
 use crate::ffi::plant::DmpcPlant;
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus, SOLVE_INFO_LAYOUTS};
@@ -810,12 +810,11 @@ pub(crate) unsafe fn check_info(info: *const DmpcSolveInfo) -> FfiResult<()> {
     if SOLVE_INFO_LAYOUTS.contains(&size) {
         return Ok(());
     }
-    check_struct_size(
-        "info",
-        size,
-        std::mem::size_of::<DmpcSolveInfo>(),
-        "sizeof(DmpcSolveInfo)",
-    )
+    Err(Failure::invalid(format!(
+        "info.struct_size is {size}, which is no released layout of DmpcSolveInfo (known: {} \
+         (v1), {} (v2, this library's header)): set it to sizeof(DmpcSolveInfo)",
+        SOLVE_INFO_LAYOUTS[0], SOLVE_INFO_LAYOUTS[1]
+    )))
 }
 
 /// Writes what a solve did into a caller's info struct checked by [`check_info`]: the fields of
