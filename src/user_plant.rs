@@ -24,6 +24,9 @@ use std::sync::{Arc, Mutex};
 
 use crate::core::plant::{Dims, Plant, Progress};
 use crate::error::{Error, Result};
+// The re-entry guard of the C boundary: this plant's callbacks are C callbacks like the
+// progress and custom-term ones, and must follow the same rule.
+use crate::ffi::boundary::in_callback;
 
 /// `step(x, u, theta, x_next, y, user_data)`: writes x_{t+1} (nx) and y_t (ny); 0 on success.
 pub type StepFn = unsafe extern "C" fn(
@@ -187,7 +190,8 @@ pub fn clear_callback_message() {
     CALLBACK_MESSAGE.with(|m| m.borrow_mut().take());
 }
 
-fn take_callback_message() -> Option<String> {
+/// Takes the message `set_callback_message` left on this thread (each is reported once).
+pub fn take_callback_message() -> Option<String> {
     CALLBACK_MESSAGE.with(|m| m.borrow_mut().take())
 }
 
@@ -250,6 +254,14 @@ impl UserData {
             owner: &self.owner,
         })
     }
+}
+
+/// Whether every value is finite, without a branch per element (v·0 is 0 for a finite v and NaN
+/// for ±∞ and NaN): the check runs on every output of every callback, the fast path of
+/// [`CallbackPlant::check_written`], which names the culprit.
+#[inline(always)]
+fn all_finite(values: &[f64]) -> bool {
+    values.iter().fold(0.0, |acc, v| acc + v * 0.0) == 0.0
 }
 
 /// A [`Plant`] whose step and derivatives are the user's callbacks.
@@ -319,14 +331,17 @@ impl CallbackPlant {
             .map_err(|why| Error::Callback(format!("{callback} callback: {why}")))?;
         // A message left by an earlier callback that then succeeded must not be reported here.
         clear_callback_message();
+        // Inside the callback, a call on any busy handle is refused instead of waited for
+        // (`in_callback`): two plants whose callbacks call into each other's busy handles on two
+        // threads would otherwise deadlock.
         let rc = match Arc::get_mut(data) {
             // No other plant shares this user_data, and none can start to while we hold
             // `&mut self` (sharing needs a clone of this plant): no lock, no re-entry marker.
             // Re-entry through this plant's own handle is refused by the handle's lock.
-            Some(unique) => run(unique.pointer),
+            Some(unique) => in_callback(|| run(unique.pointer)),
             None => {
                 let _entered = data.enter(callback)?;
-                run(data.pointer)
+                in_callback(|| run(data.pointer))
             }
         };
         if rc != 0 {
@@ -406,6 +421,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_next) & all_finite(y) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step", "x_next", x_next, &names.states)?;
         self.check_written("step", "y", y, &names.outputs)
@@ -442,6 +460,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_bar) & all_finite(u_bar) & all_finite(theta_bar) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step_vjp", "x_bar", x_bar, &names.states)?;
         self.check_written("step_vjp", "u_bar", u_bar, &names.inputs)?;
@@ -482,6 +503,9 @@ impl Plant for CallbackPlant {
                 )
             }
         })?;
+        if all_finite(x_next_dot) & all_finite(y_dot) {
+            return Ok(());
+        }
         let names = &self.description.names;
         self.check_written("step_jvp", "x_next_dot", x_next_dot, &names.states)?;
         self.check_written("step_jvp", "y_dot", y_dot, &names.outputs)

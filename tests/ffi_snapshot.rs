@@ -100,6 +100,7 @@ fn step(h: &Handles, t: usize, x_hat: &mut [f64; 2], theta: &mut [f64; 2]) -> Ve
         final_loss: 0.0,
         optimality: 0.0,
         solve_time_s: 0.0,
+        max_constraint_violation: 0.0,
     };
     unsafe {
         ok(dmpc_mpc_solve(

@@ -664,6 +664,7 @@ impl Estimator {
             final_loss: solution.loss,
             optimality: solution.optimality,
             solve_time_s: start.elapsed().as_secs_f64(),
+            max_constraint_violation: 0.0,
         })
     }
 
@@ -688,9 +689,19 @@ impl Estimator {
             }
             let sigma2 = sum_of_squares(&r) / (m - p) as f64;
             let jtj = jac.transpose() * &jac;
+            if jtj
+                .col_iter()
+                .flat_map(|c| c.iter())
+                .any(|v| !v.is_finite())
+            {
+                return Err(Error::Numerical(
+                    "standard errors (se): JᵀJ is not finite (the scaled residuals overflow)"
+                        .into(),
+                ));
+            }
             let inv = jtj
                 .llt(Side::Lower)
-                .map_err(|_| Error::Numerical("standard errors: JᵀJ is singular".into()))?
+                .map_err(|_| Error::Numerical("standard errors (se): JᵀJ is singular".into()))?
                 .inverse();
             Ok((0..p).map(|i| (sigma2 * inv[(i, i)]).sqrt()).collect())
         })();

@@ -363,6 +363,7 @@ impl Mhe {
             final_loss: solution.loss,
             optimality: solution.optimality,
             solve_time_s: start.elapsed().as_secs_f64(),
+            max_constraint_violation: 0.0,
         };
         self.info = Some(info.clone());
         Ok(info)
@@ -819,6 +820,7 @@ impl Mhe {
                 final_loss: r.f64("MHE: final loss")?,
                 optimality: r.f64("MHE: optimality")?,
                 solve_time_s: r.f64("MHE: solve time")?,
+                max_constraint_violation: 0.0,
             })
         } else {
             None
