@@ -1,10 +1,16 @@
 //! Sparse sensors on the swimmer (`probes`, `pressure_probes`): the readings are the state at the
-//! end of the control step, interpolated bilinearly on the MAC grid, and their gradients through a
-//! whole control step (500 solver steps on a 32² grid) are exact: central differences on the smooth
-//! central scheme, the VJP/JVP dot-product identity on upwind.
+//! end of the control step (`"probe_sampling": "end"`, the default) or the mean over the sub-steps
+//! of the measurement window (`"mean"`), interpolated bilinearly on the MAC grid, and their
+//! gradients through a whole control step (500 solver steps on a 32² grid) are exact: central
+//! differences on the smooth central scheme, the VJP/JVP dot-product identity on upwind, for both
+//! samplings.
 
 #![allow(clippy::type_complexity)]
 
+use std::sync::Arc;
+
+use diffmpc::fluid::probes::{ProbeConfig, Probes};
+use diffmpc::fluid::step::{Solver, SolverState, StepControls};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
 use serde_json::{json, Value};
@@ -48,7 +54,18 @@ struct Case {
 }
 
 fn case(advection: &str) -> Case {
-    let mut plant = SwimmerPlant::from_config(&config(advection)).unwrap();
+    case_with(config(advection))
+}
+
+/// The same case with the probes read as window means.
+fn mean_case(advection: &str) -> Case {
+    let mut c = config(advection);
+    c["probe_sampling"] = json!("mean");
+    case_with(c)
+}
+
+fn case_with(config: Value) -> Case {
+    let mut plant = SwimmerPlant::from_config(&config).unwrap();
     let x = plant.initial_state().unwrap();
     let u: Vec<f64> = plant
         .nominal_input()
@@ -110,7 +127,17 @@ fn probes_append_named_readings_of_the_final_state_to_y() {
 /// state direction equals fourth-order central differences (ε = 1e-4: truncation ~ε⁴).
 #[test]
 fn probe_gradients_match_central_differences_on_the_central_scheme() {
-    let mut c = case("central");
+    central_differences_check(case("central"));
+}
+
+/// The window means' gradient, the same way: their adjoint is added sub-step by sub-step inside
+/// the reverse sweep, so this checks that part of it.
+#[test]
+fn window_mean_probe_gradients_match_central_differences_on_the_central_scheme() {
+    central_differences_check(mean_case("central"));
+}
+
+fn central_differences_check(mut c: Case) {
     let d = c.plant.dims();
     let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
     // Weight only the probes, so the test is about them and not about the powers.
@@ -169,7 +196,15 @@ fn probe_gradients_match_central_differences_on_the_central_scheme() {
 /// differences cannot check the adjoint but the forward-mode rule can.
 #[test]
 fn probe_adjoint_and_forward_mode_satisfy_the_dot_product_identity_on_upwind() {
-    let mut c = case("upwind");
+    dot_product_check(case("upwind"));
+}
+
+#[test]
+fn window_mean_probe_adjoint_and_forward_mode_satisfy_the_dot_product_identity_on_upwind() {
+    dot_product_check(mean_case("upwind"));
+}
+
+fn dot_product_check(mut c: Case) {
     let d = c.plant.dims();
     let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
     let y_bar = random(d.ny, 21);
@@ -237,4 +272,79 @@ fn probe_config_errors_name_the_point() {
             .to_string();
         assert!(err.contains(needle), "{err} (expected {needle:?})");
     }
+}
+
+/// The window means equal an independent evaluation: the solver stepped by hand through the
+/// control step, each state after a window sub-step packed and read by the (separately tested)
+/// end-of-step stencils, and averaged. The powers and x_{t+1} do not depend on the sampling.
+#[test]
+fn window_mean_probes_average_the_readings_of_every_sub_step_in_the_window() {
+    let mut c = mean_case("upwind");
+    let d = c.plant.dims();
+    let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
+    let (y, x_next) = step(&mut c, &x, &u, &theta);
+    let mut end = case("upwind");
+    let (y_end, x_next_end) = step(&mut end, &x, &u, &theta);
+    assert_eq!(x_next, x_next_end);
+    assert_eq!(y[..2], y_end[..2]);
+
+    let cfg = c.plant.config().clone();
+    let grid = cfg.solver.grid;
+    let mut solver = Solver::new(Arc::new(cfg.solver.clone()), &cfg.rheology);
+    let mut state = SolverState::<f64>::zeros(&grid);
+    let psi_end = c.plant.unpack(&x, &mut state);
+    let raw = cfg.solver.gait.kinematics(&u, 0.0, state.time).pitch;
+    let controls = StepControls {
+        gait: u.clone(),
+        pitch_continuity: psi_end - raw,
+        rheology: cfg.rheology,
+    };
+    let probes = Probes::new(
+        &grid,
+        &ProbeConfig {
+            sampling: Default::default(),
+            ..cfg.probes.clone()
+        },
+    );
+    let steps = cfg.steps_per_period * cfg.periods_per_step;
+    let window_start = steps - cfg.steps_per_period * cfg.measure_periods;
+    let (mut next, mut packed) = (SolverState::zeros(&grid), vec![0.0; d.nx]);
+    let (mut reading, mut mean) = (vec![0.0; probes.len()], vec![0.0; probes.len()]);
+    for i in 0..steps {
+        solver.step(&state, &controls, &mut next).unwrap();
+        std::mem::swap(&mut state, &mut next);
+        if i >= window_start {
+            c.plant.pack(&state, 0.0, &mut packed);
+            probes.sample(&packed, &mut reading);
+            for (m, r) in mean.iter_mut().zip(&reading) {
+                *m += r / (steps - window_start) as f64;
+            }
+        }
+    }
+    // Same operations in a different summation order: a few ulps of readings of order 1.
+    for (k, (a, b)) in y[2..].iter().zip(&mean).enumerate() {
+        assert!((a - b).abs() <= 1e-13, "reading {k}: {a} vs {b}");
+    }
+    // The mean is not the end reading: the flow moves during the window.
+    let gap = y[2..]
+        .iter()
+        .zip(&y_end[2..])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(gap > 1e-4, "window means equal the end readings ({gap:e})");
+    assert!(c
+        .plant
+        .output_layout()
+        .contains("averaged over the same window"));
+}
+
+#[test]
+fn an_unknown_probe_sampling_is_a_config_error_that_names_the_choices() {
+    let mut c = config("upwind");
+    c["probe_sampling"] = json!("median");
+    let err = SwimmerPlant::from_config(&c).err().unwrap().to_string();
+    assert!(
+        err.contains("probe_sampling") && err.contains("end, mean"),
+        "{err}"
+    );
 }

@@ -11,7 +11,7 @@ use super::body::Ellipse;
 use super::gait::Gait;
 use super::grid::Grid;
 use super::immersed::STENCIL;
-use super::probes::ProbeConfig;
+use super::probes::{ProbeConfig, ProbeSampling};
 use super::rheology::Rheology;
 use super::step::{BodyForce, SolverConfig};
 
@@ -60,7 +60,8 @@ pub struct SwimmerConfig {
     pub warmup_periods: usize,
     /// Worker threads (0: one per core).
     pub threads: usize,
-    /// Velocity and pressure probes read at the end of each control step (after y's powers).
+    /// Velocity and pressure probes read at the end of each control step or as window means
+    /// (after y's powers).
     pub probes: ProbeConfig,
 }
 
@@ -347,9 +348,19 @@ impl SwimmerConfig {
             }
             None => None,
         };
+        let sampling = match top.str("probe_sampling")? {
+            None => ProbeSampling::End,
+            Some(name) => ProbeSampling::parse(name).ok_or_else(|| {
+                top.error(
+                    "probe_sampling",
+                    format!("unknown sampling \"{name}\" (end, mean)"),
+                )
+            })?,
+        };
         let probes = ProbeConfig {
             velocity: probe_points(&mut top, "probes", lx, ly)?,
             pressure: probe_points(&mut top, "pressure_probes", lx, ly)?,
+            sampling,
         };
         let threads = top.usize_in("threads", 0, 0, MAX_THREADS)?;
         top.finish()?;

@@ -22,10 +22,10 @@ use crate::error::{check_vector, Error, Result};
 
 use super::config::SwimmerConfig;
 use super::immersed::Forces;
-use super::probes::Probes;
+use super::probes::{ProbeSampling, Probes};
 use super::real::{Dual, Real};
 use super::rheology::Rheology;
-use super::rollout::{run, run_keeping, run_vjp, RunPlan};
+use super::rollout::{run, run_keeping, run_sampling, run_vjp_sampling, RunPlan};
 use super::step::{Solver, SolverConfig, SolverState, StepControls};
 
 /// Values of the state after the three fields.
@@ -48,7 +48,7 @@ pub struct SwimmerPlant {
     last_sweep: SweepStats,
     /// The checkpoints of the last forward control step, for a gradient at the same point.
     memo: ForwardMemo,
-    /// Point sensors read from x_{t+1}, appended to y after the two powers.
+    /// Point sensors read from x_{t+1} or as window means, appended to y after the two powers.
     probes: Arc<Probes>,
 }
 
@@ -335,9 +335,21 @@ impl Plant for SwimmerPlant {
         let entry = self.memo.claim();
         let (solver, scratch, progress) = (&mut self.solver, &mut self.scratch, &self.progress);
         let kept = self.memo.value_mut(entry);
+        let window_probes =
+            self.probes.sampling() == ProbeSampling::Mean && !self.probes.is_empty();
+        let probes = &*self.probes;
+        let probe_means = window_probes.then(|| (probes, &mut y[POWERS..]));
         let means = self.pool.install(|| {
             run_keeping(
-                solver, &mut state, scratch, &controls, plan, progress, &keep, kept,
+                solver,
+                &mut state,
+                scratch,
+                &controls,
+                plan,
+                progress,
+                &keep,
+                kept,
+                probe_means,
             )
         });
         if means.is_ok() {
@@ -352,7 +364,9 @@ impl Plant for SwimmerPlant {
                 .kinematics(u, controls.pitch_continuity, state.time)
                 .pitch;
             self.pack(&state, psi, x_next);
-            self.probes.sample(x_next, &mut y[POWERS..]);
+            if !window_probes {
+                self.probes.sample(x_next, &mut y[POWERS..]);
+            }
         });
         self.state = state;
         result
@@ -379,9 +393,11 @@ impl Plant for SwimmerPlant {
         let psi_end = self.unpack(x, &mut state0);
         let controls = self.controls(u, theta, psi_end, state0.time);
         let mut final_bar = SolverState::zeros(&grid);
-        // The probes read x_{t+1}: their cotangents join x̄_{t+1} before the sweep starts.
+        // End-of-step probes read x_{t+1}: their cotangents join x̄_{t+1} before the sweep
+        // starts. Window means are the sweep's own business.
+        let window_probes = self.probes.sampling() == ProbeSampling::Mean;
         let with_probes;
-        let x_next_bar = if self.probes.is_empty() {
+        let x_next_bar = if self.probes.is_empty() || window_probes {
             x_next_bar
         } else {
             let mut total = x_next_bar.to_vec();
@@ -406,14 +422,17 @@ impl Plant for SwimmerPlant {
             std::mem::take(self.memo.value_mut(entry))
         });
         let (solver, budget, progress) = (&mut self.solver, self.budget, &self.progress);
+        let probe_bar =
+            (window_probes && !self.probes.is_empty()).then(|| (&*self.probes, &y_bar[POWERS..]));
         let (mut adjoint0, controls_bar, stats) = self.pool.install(|| {
-            run_vjp(
+            run_vjp_sampling(
                 solver,
                 &state0,
                 &controls,
                 plan,
                 means_bar,
                 final_bar,
+                probe_bar,
                 budget,
                 checkpoints,
                 progress,
@@ -471,14 +490,18 @@ impl Plant for SwimmerPlant {
             .dual_solver
             .get_or_insert_with(|| pool.install(|| Solver::new(config, &rheology)));
         let mut scratch = SolverState::<Dual>::zeros(&grid);
+        let window_probes = self.probes.sampling() == ProbeSampling::Mean;
+        let mut probe_means = vec![Dual::default(); self.probes.len()];
         let means = pool.install(|| {
-            run(
+            run_sampling(
                 solver,
                 &mut state,
                 &mut scratch,
                 &controls,
                 plan,
                 &self.progress,
+                &self.probes,
+                &mut probe_means,
             )
         })?;
         let y = [
@@ -497,7 +520,13 @@ impl Plant for SwimmerPlant {
         for (o, v) in x_next_dot.iter_mut().zip(&xn) {
             *o = v.d;
         }
-        self.probes.sample(x_next_dot, &mut y_dot[POWERS..]);
+        if window_probes {
+            for (o, v) in y_dot[POWERS..].iter_mut().zip(&probe_means) {
+                *o = v.d;
+            }
+        } else {
+            self.probes.sample(x_next_dot, &mut y_dot[POWERS..]);
+        }
         Ok(())
     }
 
@@ -514,10 +543,14 @@ impl Plant for SwimmerPlant {
         names.extend(self.probes.names().iter().cloned());
         format!(
             "swimmer outputs ({}): {} — the powers are time means over the last measure_periods \
-             (W per unit depth), the probes read the state at the end of the control step \
+             (W per unit depth), the probes read {} \
              (velocities in m/s, the accumulated pressure P in m²/s)",
             names.len(),
-            names.join(", ")
+            names.join(", "),
+            match self.probes.sampling() {
+                ProbeSampling::End => "the state at the end of the control step",
+                ProbeSampling::Mean => "the flow averaged over the same window as the powers",
+            }
         )
     }
 

@@ -1,15 +1,43 @@
 //! Sparse sensors: point probes of the velocity (u_x, u_y) and of the accumulated pressure P,
-//! read from the state at the end of each control step by bilinear interpolation on each
-//! quantity's own staggered points (periodic, see [`super::grid`]):
+//! read by bilinear interpolation on each quantity's own staggered points (periodic, see
+//! [`super::grid`]) either from the state at the end of each control step (`"end"`) or as the
+//! mean over the solver sub-steps of the measurement window (`"mean"`, the same steps the powers
+//! average):
 //!
 //!     u_x[i,j] at ((i+1)h, (j+½)h),   u_y[i,j] at ((i+½)h, (j+1)h),   P[i,j] at ((i+½)h, (j+½)h)
 //!
 //! A probe is a fixed linear functional of x_{t+1}, y_probe = S x_{t+1} with four weights per
 //! reading, so its reverse rule is x̄_{t+1} += Sᵀ ȳ_probe and its forward rule ẏ_probe = S ẋ_{t+1}:
-//! the plant's existing adjoint carries the rest. The probe positions are known parameters (phi),
-//! not differentiated.
+//! the plant's existing adjoint carries the rest. A window mean is the same functional applied
+//! to every sub-step state s_{i+1} of the window and averaged, ȳ = (1/W) Σ S s_{i+1}, so its reverse
+//! rule adds (1/W) Sᵀ ȳ to each s̄_{i+1} as the reverse sweep passes it
+//! ([`super::rollout::run_vjp_sampling`]). The probe positions are known parameters (phi), not
+//! differentiated.
 
 use super::grid::Grid;
+use super::real::Real;
+use super::step::SolverState;
+
+/// When the probes read the flow.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ProbeSampling {
+    /// The state at the end of the control step, x_{t+1}.
+    #[default]
+    End,
+    /// The mean over the states after each solver sub-step of the measurement window (the last
+    /// `measure_periods` of the control step, where the powers are averaged too).
+    Mean,
+}
+
+impl ProbeSampling {
+    pub fn parse(name: &str) -> Option<ProbeSampling> {
+        match name {
+            "end" => Some(ProbeSampling::End),
+            "mean" => Some(ProbeSampling::Mean),
+            _ => None,
+        }
+    }
+}
 
 /// Where the probes sit, in metres, as the config lists them.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -18,6 +46,8 @@ pub struct ProbeConfig {
     pub velocity: Vec<[f64; 2]>,
     /// Each point gives one reading of the accumulated pressure P.
     pub pressure: Vec<[f64; 2]>,
+    /// End-of-step readings or window means (`"probe_sampling"`).
+    pub sampling: ProbeSampling,
 }
 
 /// One reading: four (state index, weight) pairs whose weights sum to 1.
@@ -28,6 +58,9 @@ type Stencil = [(usize, f64); 4];
 pub struct Probes {
     stencils: Vec<Stencil>,
     names: Vec<String>,
+    sampling: ProbeSampling,
+    /// Cells per field: state index k is field k / cells, cell k % cells.
+    cells: usize,
 }
 
 /// The bilinear stencil of a point on the staggered lattice whose node (i, j) sits at
@@ -53,7 +86,11 @@ impl Probes {
     /// order, each `grid.cells()` long.
     pub fn new(grid: &Grid, config: &ProbeConfig) -> Probes {
         let n = grid.cells();
-        let mut probes = Probes::default();
+        let mut probes = Probes {
+            sampling: config.sampling,
+            cells: n,
+            ..Probes::default()
+        };
         for (k, &p) in config.velocity.iter().enumerate() {
             probes.stencils.push(stencil(grid, p, [1.0, 0.5], 0));
             probes.stencils.push(stencil(grid, p, [0.5, 1.0], n));
@@ -81,6 +118,10 @@ impl Probes {
         &self.names
     }
 
+    pub fn sampling(&self) -> ProbeSampling {
+        self.sampling
+    }
+
     /// y = S x: every reading of the state `x` (or of a tangent of it).
     pub fn sample(&self, x: &[f64], y: &mut [f64]) {
         for (y, s) in y.iter_mut().zip(&self.stencils) {
@@ -93,6 +134,45 @@ impl Probes {
         for (&g, s) in y_bar.iter().zip(&self.stencils) {
             for &(i, w) in s {
                 x_bar[i] += w * g;
+            }
+        }
+    }
+
+    /// The field of a solver state that state index `k` falls in, and the cell.
+    fn field<'s, T>(&self, s: &'s SolverState<T>, k: usize) -> (&'s [T], usize) {
+        let (f, cell) = (k / self.cells, k % self.cells);
+        let field = match f {
+            0 => &s.ux,
+            1 => &s.uy,
+            _ => &s.p,
+        };
+        (field, cell)
+    }
+
+    /// y += w S s: `weight` times every reading of a solver state (one sub-step's share of a
+    /// window mean), in any [`Real`] (the forward-mode rule runs it on duals).
+    pub fn accumulate<T: Real>(&self, s: &SolverState<T>, weight: f64, y: &mut [T]) {
+        for (y, stencil) in y.iter_mut().zip(&self.stencils) {
+            let mut v = T::cst(0.0);
+            for &(k, w) in stencil {
+                let (field, cell) = self.field(s, k);
+                v += field[cell] * (w * weight);
+            }
+            *y += v;
+        }
+    }
+
+    /// s̄ += w Sᵀ ȳ: the adjoint of [`Probes::accumulate`].
+    pub fn accumulate_vjp(&self, y_bar: &[f64], weight: f64, s_bar: &mut SolverState<f64>) {
+        for (&g, stencil) in y_bar.iter().zip(&self.stencils) {
+            for &(k, w) in stencil {
+                let (f, cell) = (k / self.cells, k % self.cells);
+                let field = match f {
+                    0 => &mut s_bar.ux,
+                    1 => &mut s_bar.uy,
+                    _ => &mut s_bar.p,
+                };
+                field[cell] += w * weight * g;
             }
         }
     }
@@ -116,6 +196,7 @@ mod tests {
         let config = ProbeConfig {
             velocity: vec![[3.0 * h, 3.5 * h], [3.5 * h, 3.5 * h]],
             pressure: vec![[2.5 * h, 3.5 * h]],
+            ..ProbeConfig::default()
         };
         let probes = Probes::new(&g, &config);
         let mut y = vec![0.0; probes.len()];
@@ -126,7 +207,7 @@ mod tests {
             &g,
             &ProbeConfig {
                 velocity: vec![uy_at],
-                pressure: vec![],
+                ..ProbeConfig::default()
             },
         );
         let mut yy = [0.0; 2];
@@ -146,6 +227,7 @@ mod tests {
         let config = |q| ProbeConfig {
             velocity: vec![q],
             pressure: vec![q],
+            ..ProbeConfig::default()
         };
         Probes::new(&g, &config(p)).sample(&x, &mut a);
         Probes::new(&g, &config(shifted)).sample(&x, &mut b);
@@ -172,7 +254,7 @@ mod tests {
                 &g,
                 &ProbeConfig {
                     velocity: vec![point],
-                    pressure: vec![],
+                    ..ProbeConfig::default()
                 },
             );
             let mut y = [0.0; 2];
@@ -200,6 +282,7 @@ mod tests {
         let config = ProbeConfig {
             velocity: (0..5).map(|_| [next() * g.lx, next() * g.ly]).collect(),
             pressure: (0..3).map(|_| [next() * g.lx, next() * g.ly]).collect(),
+            ..ProbeConfig::default()
         };
         let probes = Probes::new(&g, &config);
         let x: Vec<f64> = (0..3 * g.cells()).map(|_| next() - 0.5).collect();
@@ -214,5 +297,39 @@ mod tests {
             (lhs - rhs).abs() <= 1e-14 * lhs.abs().max(1.0),
             "{lhs} vs {rhs}"
         );
+    }
+
+    /// The solver-state form reads exactly what the packed form reads, and its adjoint is the
+    /// packed adjoint: ⟨w S s, ȳ⟩ = ⟨s, w Sᵀ ȳ⟩.
+    #[test]
+    fn accumulating_on_a_solver_state_matches_sampling_the_packed_state() {
+        let g = grid();
+        let n = g.cells();
+        let config = ProbeConfig {
+            velocity: vec![[0.37, 0.81], [1.51, 0.02]],
+            pressure: vec![[0.93, 1.11]],
+            ..ProbeConfig::default()
+        };
+        let probes = Probes::new(&g, &config);
+        let x: Vec<f64> = (0..3 * n).map(|k| (0.7 * k as f64).sin()).collect();
+        let mut s = SolverState::<f64>::zeros(&g);
+        s.ux.copy_from_slice(&x[..n]);
+        s.uy.copy_from_slice(&x[n..2 * n]);
+        s.p.copy_from_slice(&x[2 * n..]);
+        let (mut packed, mut fields) = (vec![0.0; probes.len()], vec![1.0; probes.len()]);
+        probes.sample(&x, &mut packed);
+        probes.accumulate(&s, 0.25, &mut fields);
+        for (p, f) in packed.iter().zip(&fields) {
+            assert!((1.0 + 0.25 * p - f).abs() < 1e-15, "{p} vs {f}");
+        }
+        let y_bar: Vec<f64> = (0..probes.len()).map(|k| (1.3 * k as f64).cos()).collect();
+        let mut s_bar = SolverState::<f64>::zeros(&g);
+        probes.accumulate_vjp(&y_bar, 0.25, &mut s_bar);
+        let lhs: f64 = packed.iter().zip(&y_bar).map(|(a, b)| 0.25 * a * b).sum();
+        let rhs: f64 = [(&s.ux, &s_bar.ux), (&s.uy, &s_bar.uy), (&s.p, &s_bar.p)]
+            .iter()
+            .flat_map(|(a, b)| a.iter().zip(b.iter()).map(|(a, b)| a * b))
+            .sum();
+        assert!((lhs - rhs).abs() < 1e-14, "{lhs} vs {rhs}");
     }
 }

@@ -1,7 +1,9 @@
 //! A run of many solver steps with the controls held, the window means of the forces it
 //! measures, and the run's exact adjoint by a checkpointed reverse sweep
 //! ([`crate::core::checkpoint::reverse_sweep`]): O(√steps) stored states, one extra forward pass
-//! (none when the forward run that evaluated the loss kept its checkpoints).
+//! (none when the forward run that evaluated the loss kept its checkpoints). Window-mean probe
+//! readings ([`super::probes::ProbeSampling::Mean`]) are measured over the same window as the
+//! forces, on the state after each of its sub-steps.
 
 use crate::core::checkpoint::{
     first_pass_checkpoints, reverse_sweep, reverse_sweep_from_checkpoints, MemoryBudget,
@@ -11,6 +13,7 @@ use crate::core::plant::Progress;
 use crate::error::{Error, Result};
 
 use super::immersed::Forces;
+use super::probes::Probes;
 use super::real::Real;
 use super::step::{ControlsBar, Solver, SolverState, StepControls};
 
@@ -51,11 +54,46 @@ pub fn run<T: Real>(
     plan: RunPlan,
     progress: &Option<Progress>,
 ) -> Result<Forces<T>> {
-    run_visiting(solver, state, scratch, controls, plan, progress, |_, _| {})
+    run_visiting(
+        solver,
+        state,
+        scratch,
+        controls,
+        plan,
+        progress,
+        None,
+        |_, _| {},
+    )
+}
+
+/// [`run`], also writing the window means of the probe readings into `probe_means`
+/// (`probes.len()` values).
+#[allow(clippy::too_many_arguments)]
+pub fn run_sampling<T: Real>(
+    solver: &mut Solver<T>,
+    state: &mut SolverState<T>,
+    scratch: &mut SolverState<T>,
+    controls: &StepControls<T>,
+    plan: RunPlan,
+    progress: &Option<Progress>,
+    probes: &Probes,
+    probe_means: &mut [T],
+) -> Result<Forces<T>> {
+    run_visiting(
+        solver,
+        state,
+        scratch,
+        controls,
+        plan,
+        progress,
+        Some((probes, probe_means)),
+        |_, _| {},
+    )
 }
 
 /// [`run`], also copying the states s_i at `indices` (ascending) into `kept` (whose buffers are
-/// reused): the checkpoints a later [`run_vjp`] at the same point can start from.
+/// reused): the checkpoints a later [`run_vjp`] at the same point can start from. With
+/// `probe_means`, the window means of those probes' readings are written into its slice.
 #[allow(clippy::too_many_arguments)]
 pub fn run_keeping(
     solver: &mut Solver<f64>,
@@ -66,20 +104,31 @@ pub fn run_keeping(
     progress: &Option<Progress>,
     indices: &[usize],
     kept: &mut Vec<SolverState<f64>>,
+    probe_means: Option<(&Probes, &mut [f64])>,
 ) -> Result<Forces<f64>> {
     kept.truncate(indices.len());
     let mut next = 0;
-    run_visiting(solver, state, scratch, controls, plan, progress, |i, s| {
-        if indices.get(next) == Some(&i) {
-            match kept.get_mut(next) {
-                Some(buffer) => buffer.clone_from(s),
-                None => kept.push(s.clone()),
+    run_visiting(
+        solver,
+        state,
+        scratch,
+        controls,
+        plan,
+        progress,
+        probe_means,
+        |i, s| {
+            if indices.get(next) == Some(&i) {
+                match kept.get_mut(next) {
+                    Some(buffer) => buffer.clone_from(s),
+                    None => kept.push(s.clone()),
+                }
+                next += 1;
             }
-            next += 1;
-        }
-    })
+        },
+    )
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run_visiting<T: Real>(
     solver: &mut Solver<T>,
     state: &mut SolverState<T>,
@@ -87,8 +136,12 @@ fn run_visiting<T: Real>(
     controls: &StepControls<T>,
     plan: RunPlan,
     progress: &Option<Progress>,
+    mut probe_means: Option<(&Probes, &mut [T])>,
     mut visit: impl FnMut(usize, &SolverState<T>),
 ) -> Result<Forces<T>> {
+    if let Some((_, means)) = probe_means.as_mut() {
+        means.fill(T::cst(0.0));
+    }
     let mut means = Forces {
         fx: T::cst(0.0),
         fy: T::cst(0.0),
@@ -104,6 +157,10 @@ fn run_visiting<T: Real>(
             means.fx += record.forces.fx * weight;
             means.fy += record.forces.fy * weight;
             means.p_osc += record.forces.p_osc * weight;
+            // The window mean reads s_{i+1}, the state this step produced.
+            if let Some((probes, probe_means)) = probe_means.as_mut() {
+                probes.accumulate(state, weight, probe_means);
+            }
         }
     }
     Ok(means)
@@ -177,6 +234,9 @@ struct Chain<'a> {
     step_bar: Forces<f64>,
     adjoint: SolverState<f64>,
     controls_bar: ControlsBar,
+    /// The window-mean probes and their readings' cotangents, when y has any.
+    probe_bar: Option<(&'a Probes, &'a [f64])>,
+    weight: f64,
     progress: &'a Option<Progress>,
     calls: usize,
     total_calls: usize,
@@ -215,6 +275,11 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
     fn backward(&mut self, index: usize, state: &SolverState<f64>) -> Result<()> {
         self.tick()?;
         let forces_bar = if index >= self.plan.window_start {
+            // s_{i+1}'s share of the probes' window means joins its cotangent before the step's
+            // adjoint carries it back to s_i.
+            if let Some((probes, y_bar)) = self.probe_bar {
+                probes.accumulate_vjp(y_bar, self.weight, &mut self.adjoint);
+            }
             self.step_bar
         } else {
             Forces::default()
@@ -259,6 +324,35 @@ pub fn run_vjp(
     checkpoints: Option<Vec<SolverState<f64>>>,
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
+    run_vjp_sampling(
+        solver,
+        state0,
+        controls,
+        plan,
+        means_bar,
+        final_bar,
+        None,
+        budget,
+        checkpoints,
+        progress,
+    )
+}
+
+/// [`run_vjp`] with the cotangents of window-mean probe readings (the adjoint of
+/// [`run_sampling`]).
+#[allow(clippy::too_many_arguments)]
+pub fn run_vjp_sampling(
+    solver: &mut Solver<f64>,
+    state0: &SolverState<f64>,
+    controls: &StepControls<f64>,
+    plan: RunPlan,
+    means_bar: Forces<f64>,
+    final_bar: SolverState<f64>,
+    probe_bar: Option<(&Probes, &[f64])>,
+    budget: MemoryBudget,
+    checkpoints: Option<Vec<SolverState<f64>>>,
+    progress: &Option<Progress>,
+) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     let weight = 1.0 / plan.window_len().max(1) as f64;
     // u* of one checkpoint segment (≈ √steps fields), so no reverse step recomputes its own.
     let starts = first_pass_checkpoints(plan.steps, budget)?;
@@ -280,6 +374,8 @@ pub fn run_vjp(
         },
         adjoint: final_bar,
         controls_bar: ControlsBar::new(controls.gait.len()),
+        probe_bar,
+        weight,
         progress,
         calls: 0,
         // The forward passes (the first one unless checkpoints are given, and the
