@@ -135,6 +135,12 @@ impl ClosedLoop {
         self.state_estimator.as_ref().map(|(m, _)| m)
     }
 
+    /// The moving-horizon estimator, to retune it between steps (its bounds or weights, e.g. a
+    /// state known exactly as the window slides); its estimate is read at the next step.
+    pub fn state_estimator_mut(&mut self) -> Option<&mut Mhe> {
+        self.state_estimator.as_mut().map(|(m, _)| m)
+    }
+
     /// The state the next MPC solve plans from.
     pub fn state_used(&self) -> &[f64] {
         match &self.state_estimator {

@@ -1,0 +1,578 @@
+//! Moving-horizon state estimation on the swimmer from sparse probes (issue 10, paper eq. 8).
+//!
+//! The true plant is warmed up under a different gait from the model's, so its wake is one the
+//! estimator has never seen; both warm-ups are whole periods of sine-only gaits, so the body's pose
+//! (t, x_c, y_c, ψ_end) agrees and only the flow is unknown. The sensors are K velocity probes in
+//! the wake plus the two powers. Three runs:
+//!
+//! - `loop`: the closed loop of paper §III-F with the MPC planning from the MHE's estimate x̂
+//!   (θ = log η known), then the same loop planning from the true state; per cycle the relative
+//!   L2 error of x̂'s velocity field, of the open-loop prediction from the same prior (no
+//!   measurements used) and E = P̄_thrust / P̄_osc of both loops;
+//! - `coupled`: (x, log η) estimated together by one MHE from the probes and the powers, the
+//!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
+//! - `both`: `loop` then `coupled`.
+//!
+//!     cargo run --release --example swimmer_mhe -- --run loop --cycles 8 \
+//!         --out docs/results/swimmer_small_mhe
+//!
+//! The error is ‖û − u‖ / ‖u − U∞ e_x‖ over both velocity components on the whole grid (the
+//! disturbance the swimmer makes, so a uniform stream does not flatter it); the ratio of two such
+//! errors does not depend on the normalisation. Times: wall and process CPU (getrusage) per MHE
+//! solve.
+
+use std::io::Write;
+use std::time::Instant;
+
+use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions};
+use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
+use diffmpc::control::mhe::{Mhe, MheOptions, MheSolver};
+use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
+use diffmpc::control::objective::Objective;
+use diffmpc::fluid::SwimmerPlant;
+use diffmpc::plants::default_config;
+use diffmpc::{Error, Plant, Result};
+use serde_json::{json, Value};
+
+/// E = P̄_thrust / P̄_osc, maximised.
+const EFFICIENCY: &str = r#"{"terms":[{"type":"ratio","num":0,"den":1,"maximize":true}]}"#;
+
+/// The paper's viscosity.
+const ETA_TRUE: f64 = 1e-3;
+
+#[derive(Debug, Clone)]
+struct Args {
+    plant: String,
+    config: Option<String>,
+    run: String,
+    cycles: usize,
+    window: usize,
+    iterations: usize,
+    probes: usize,
+    sampling: String,
+    /// σ of the probe readings (m/s) and of the powers (relative) in R = 1/σ².
+    probe_sigma: f64,
+    power_sigma: f64,
+    /// σ of the arrival prior per velocity / pressure cell: P = 1/σ².
+    field_sigma: f64,
+    /// σ of the pose scalars (t, x_c, y_c, ψ_end), which the swimmer knows.
+    pose_sigma: f64,
+    gait_steps: usize,
+    eta_factor: f64,
+    eta_sigma: f64,
+    threads: usize,
+    out: Option<String>,
+}
+
+fn usage() -> ! {
+    eprintln!(
+        "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|both] \
+         [--cycles N] [--window L] [--iterations K] [--probes 8..16] [--sampling end|mean] \
+         [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--pose-sigma S] [--gait-steps S] \
+         [--eta-factor F] [--eta-sigma S] [--threads T] [--out PREFIX]"
+    );
+    std::process::exit(2)
+}
+
+fn parse_args() -> Args {
+    let mut a = Args {
+        plant: "swimmer-small".into(),
+        config: None,
+        run: "both".into(),
+        cycles: 8,
+        window: 2,
+        iterations: 20,
+        probes: 16,
+        sampling: "mean".into(),
+        probe_sigma: 1e-2,
+        power_sigma: 1e-2,
+        field_sigma: 1.0,
+        pose_sigma: 1e-6,
+        gait_steps: 5,
+        eta_factor: 2.0,
+        eta_sigma: 10.0,
+        threads: 0,
+        out: None,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = || it.next().unwrap_or_else(|| usage());
+        let number = |s: String| s.parse::<f64>().unwrap_or_else(|_| usage());
+        match flag.as_str() {
+            "--plant" => a.plant = value(),
+            "--config" => a.config = Some(value()),
+            "--run" => a.run = value(),
+            "--cycles" => a.cycles = number(value()) as usize,
+            "--window" => a.window = number(value()) as usize,
+            "--iterations" => a.iterations = number(value()) as usize,
+            "--probes" => a.probes = number(value()) as usize,
+            "--sampling" => a.sampling = value(),
+            "--probe-sigma" => a.probe_sigma = number(value()),
+            "--power-sigma" => a.power_sigma = number(value()),
+            "--field-sigma" => a.field_sigma = number(value()),
+            "--pose-sigma" => a.pose_sigma = number(value()),
+            "--gait-steps" => a.gait_steps = number(value()) as usize,
+            "--eta-factor" => a.eta_factor = number(value()),
+            "--eta-sigma" => a.eta_sigma = number(value()),
+            "--threads" => a.threads = number(value()) as usize,
+            "--out" => a.out = Some(value()),
+            _ => usage(),
+        }
+    }
+    if !(1..=64).contains(&a.probes) || !["loop", "coupled", "both"].contains(&a.run.as_str()) {
+        usage()
+    }
+    a
+}
+
+/// The model's config with the probes: a lattice of up to 4 columns of 4 points in the wake
+/// behind the body (x from ½ to 4 semi-major axes a past its trailing edge, y within ±1.2 a of its
+/// axis), nudged off the grid lines.
+fn model_config(args: &Args) -> Result<Value> {
+    let text = match &args.config {
+        Some(path) => std::fs::read_to_string(path)
+            .map_err(|e| Error::InvalidArgument(format!("{path}: {e}")))?,
+        None => default_config(&args.plant)?.to_string(),
+    };
+    let mut value: Value =
+        serde_json::from_str(&text).map_err(|e| Error::Config(format!("swimmer config: {e}")))?;
+    if args.threads > 0 {
+        value["threads"] = args.threads.into();
+    }
+    let centre = [
+        value["body"]["center"][0].as_f64().unwrap_or(0.0),
+        value["body"]["center"][1].as_f64().unwrap_or(0.0),
+    ];
+    let a = value["body"]["semi_major"].as_f64().unwrap_or(0.5);
+    let (lx, ly) = (
+        value["grid"]["lx"].as_f64().unwrap_or(1.0),
+        value["grid"]["ly"].as_f64().unwrap_or(1.0),
+    );
+    let columns = args.probes.div_ceil(4);
+    let mut points = Vec::new();
+    'lattice: for c in 0..columns {
+        for r in 0..4 {
+            if points.len() == args.probes {
+                break 'lattice;
+            }
+            let along = c as f64 / (columns.max(2) - 1) as f64;
+            let x = centre[0] + a * (1.5 + 3.5 * along);
+            let y = centre[1] + a * 1.2 * (r as f64 / 1.5 - 1.0);
+            // Off the grid lines by an irrational fraction of the box.
+            points.push(json!([
+                (x + 0.0137 * lx).rem_euclid(lx),
+                (y + 0.0071 * ly).rem_euclid(ly)
+            ]));
+        }
+    }
+    value["probes"] = Value::Array(points);
+    value["probe_sampling"] = json!(args.sampling);
+    Ok(value)
+}
+
+/// The true plant: the same model warmed up under another sine-only gait (a stronger third
+/// pitch harmonic and a weaker heave), so its wake differs and its pose does not.
+fn true_config(model: &Value) -> Value {
+    let mut value = model.clone();
+    value["gait"]["initial"] =
+        json!({"pitch_sin": [0.35, 0.0, 0.12], "heave_sin": [0.1, 0.0, 0.06]});
+    value
+}
+
+fn build_mpc(args: &Args, plant: Box<dyn Plant>) -> Result<Mpc> {
+    let dims = plant.dims();
+    // The paper's controller: one stage of two periods, projected Adam, 5 steps per cycle, rates
+    // 2e-2 (pitch) / 4e-3 (heave), as in examples/swimmer_closed_loop.rs.
+    let options = MpcOptions {
+        horizon: 1,
+        solver: MpcSolver::ProjectedAdam,
+        max_iterations: args.gait_steps,
+        learning_rate: 2e-2,
+        tolerance: 0.0,
+        ..MpcOptions::default()
+    };
+    let objective = Objective::from_json(EFFICIENCY, dims.ny, dims.nu)?;
+    let mut mpc = Mpc::new(plant, options, objective)?;
+    let rates: Vec<f64> = (0..dims.nu)
+        .map(|j| if j < dims.nu / 2 { 2e-2 } else { 4e-3 })
+        .collect();
+    mpc.set_learning_rates(&rates)?;
+    Ok(mpc)
+}
+
+/// An MHE on its own copy of the model, with the prior, P and R of the arguments; `pose` is the
+/// true (t, x_c, y_c, ψ_end), written into the prior.
+fn build_mhe(
+    args: &Args,
+    model: &SwimmerPlant,
+    powers: [f64; 2],
+    pose: &[f64],
+    coupled: bool,
+) -> Result<Mhe> {
+    let dims = model.dims();
+    let options = MheOptions {
+        window: args.window,
+        solver: MheSolver::Lbfgsb,
+        max_iterations: args.iterations,
+        tolerance: 0.0,
+        estimate_theta: coupled,
+        theta_weight: 1.0 / (args.eta_sigma * args.eta_sigma),
+        ..MheOptions::default()
+    };
+    let mut mhe = Mhe::new(model.clone_box(), options)?;
+    let mut prior = mhe.arrival_prior().to_vec();
+    let fields = dims.nx - pose.len();
+    prior[fields..].copy_from_slice(pose);
+    let mut weights = vec![1.0 / (args.field_sigma * args.field_sigma); dims.nx];
+    for w in &mut weights[fields..] {
+        *w = 1.0 / (args.pose_sigma * args.pose_sigma);
+    }
+    mhe.set_arrival_prior(&prior, &weights)?;
+    let mut r = vec![1.0 / (args.probe_sigma * args.probe_sigma); dims.ny];
+    for (k, p) in powers.iter().enumerate() {
+        let s = args.power_sigma * p.abs().max(1e-12);
+        r[k] = 1.0 / (s * s);
+    }
+    mhe.set_output_weights(&r)?;
+    Ok(mhe)
+}
+
+/// Bounds that hold the window start's pose (the trailing scalars) at the swimmer's known pose
+/// and leave the fields free. The pose does not depend on the flow, so this is exact; it also keeps
+/// L-BFGS from the ill-conditioning a stiff pose prior next to a soft field prior would cause.
+fn fix_pose(mhe: &mut Mhe, pose: &[f64]) -> Result<()> {
+    let nx = mhe.dims().nx;
+    let fields = nx - pose.len();
+    let (mut lower, mut upper) = (vec![f64::NEG_INFINITY; nx], vec![f64::INFINITY; nx]);
+    lower[fields..].copy_from_slice(pose);
+    upper[fields..].copy_from_slice(pose);
+    mhe.set_state_bounds(&lower, &upper)
+}
+
+/// ‖a − b‖ / ‖b − U∞ e_x‖ over the velocity fields (the first 2N entries).
+fn field_error(a: &[f64], b: &[f64], cells: usize, background: f64) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for k in 0..2 * cells {
+        let d = a[k] - b[k];
+        num += d * d;
+        let v = if k < cells { b[k] - background } else { b[k] };
+        den += v * v;
+    }
+    (num / den).sqrt()
+}
+
+/// Process CPU time (user + system, all threads) in seconds.
+fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes into the struct it is given and nothing else.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return f64::NAN;
+    }
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(usage.ru_utime) + t(usage.ru_stime)
+}
+
+fn io(e: std::io::Error) -> Error {
+    Error::InvalidArgument(format!("output: {e}"))
+}
+
+fn create(args: &Args, suffix: &str) -> Result<Option<std::fs::File>> {
+    match &args.out {
+        Some(prefix) => {
+            let path = format!("{prefix}_{suffix}");
+            std::fs::File::create(&path)
+                .map(Some)
+                .map_err(|e| Error::InvalidArgument(format!("{path}: {e}")))
+        }
+        None => Ok(None),
+    }
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("swimmer_mhe: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let args = parse_args();
+    let total = Instant::now();
+    let model_value = model_config(&args)?;
+    let mut model = SwimmerPlant::from_config(&model_value)?;
+    let mut truth = SwimmerPlant::from_config(&true_config(&model_value))?;
+    let dims = model.dims();
+    let cells = (dims.nx - 4) / 3;
+    let background = model.config().solver.background_velocity;
+    println!(
+        "# swimmer_mhe {}: {} cells, {} solver steps per cycle, {} probes ({} sampling) + 2 powers, \
+         window L = {}, L-BFGS ≤ {} iterations, σ_probe = {} m/s, σ_power = {} (rel), σ_field = {}, \
+         σ_pose = {}",
+        args.config.as_deref().unwrap_or(&args.plant),
+        cells,
+        model.solver_steps(),
+        args.probes,
+        args.sampling,
+        args.window,
+        args.iterations,
+        args.probe_sigma,
+        args.power_sigma,
+        args.field_sigma,
+        args.pose_sigma
+    );
+    println!("# {}", model.output_layout());
+    let x_model = model.initial_state()?;
+    let x_true = truth.initial_state()?;
+    let pose = &x_true[3 * cells..];
+    let pose_gap = pose
+        .iter()
+        .zip(&x_model[3 * cells..])
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "# warm-ups: the prior's velocity error {:.4} (relative), pose difference {:.2e} (known pose \
+         written into the prior)",
+        field_error(&x_model, &x_true, cells, background),
+        pose_gap
+    );
+    // Scales of the powers for R: what the model predicts from its prior at the nominal gait.
+    let (u0, theta_true) = (model.nominal_input(), vec![ETA_TRUE.ln()]);
+    let (mut xn, mut y0) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
+    model.step(&x_model, &u0, &theta_true, &mut xn, &mut y0)?;
+    let powers = [y0[0], y0[1]];
+    if args.run != "coupled" {
+        loop_experiment(&args, &model, truth.clone(), powers, cells, background)?;
+    }
+    if args.run != "loop" {
+        coupled_experiment(&args, &model, truth, powers, cells, background)?;
+    }
+    println!("# total wall time {:.1} s", total.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn closed_loop(args: &Args, model: &SwimmerPlant, truth: SwimmerPlant) -> Result<ClosedLoop> {
+    let estimator = Estimator::new(
+        model.clone_box(),
+        EstimatorOptions {
+            window: 1,
+            capacity: 1,
+            solver: EstimatorSolver::GradientDescent,
+            ..EstimatorOptions::default()
+        },
+    )?;
+    let theta = [ETA_TRUE.ln()];
+    ClosedLoop::new(
+        Box::new(truth),
+        &theta,
+        build_mpc(args, model.clone_box())?,
+        estimator,
+        &theta,
+        &model.nominal_input(),
+        ClosedLoopOptions {
+            // θ known: this run is about the state.
+            estimate_every: 0,
+            ..ClosedLoopOptions::default()
+        },
+    )
+}
+
+fn loop_experiment(
+    args: &Args,
+    model: &SwimmerPlant,
+    truth: SwimmerPlant,
+    powers: [f64; 2],
+    cells: usize,
+    background: f64,
+) -> Result<()> {
+    let dims = model.dims();
+    let theta = [ETA_TRUE.ln()];
+    let mut on_truth = closed_loop(args, model, truth.clone())?;
+    let pose = on_truth.state()[3 * cells..].to_vec();
+    let mhe = build_mhe(args, model, powers, &pose, false)?;
+    let prior = mhe.arrival_prior().to_vec();
+    let mut estimated = closed_loop(args, model, truth)?.with_state_estimator(mhe)?;
+    let mut csv = create(args, "state.csv")?;
+    if let Some(f) = csv.as_mut() {
+        writeln!(
+            f,
+            "cycle,error_mhe,error_open_loop,reduction,E_estimated,E_true_state,mhe_status,\
+             mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s,mpc_wall_s"
+        )
+        .map_err(io)?;
+    }
+    println!(
+        "cycle  err(x̂)     err(open)  reduction  E(x̂ loop)  E(x loop)  MHE it  J           wall    cpu     (s)"
+    );
+    let mut open_loop = model.clone();
+    let mut x_open = prior;
+    let (mut e_est, mut e_true) = (Vec::new(), Vec::new());
+    let (mut y, mut x_next) = (vec![0.0; dims.ny], vec![0.0; dims.nx]);
+    let mut solve_wall = Vec::new();
+    let mut solve_cpu = Vec::new();
+    let mut poses = Vec::new();
+    for cycle in 0..=args.cycles {
+        // The estimate the MPC is about to plan from against the true state now.
+        let x_hat = estimated.state_used().to_vec();
+        let x_now = estimated.state().to_vec();
+        poses.push(x_now[3 * cells..].to_vec());
+        let err = field_error(&x_hat, &x_now, cells, background);
+        let err_open = field_error(&x_open, &x_now, cells, background);
+        if cycle == args.cycles {
+            println!(
+                "{cycle:5}  {err:.4e}  {err_open:.4e}  {:9.2}  (final estimate)",
+                err_open / err
+            );
+            if let Some(f) = csv.as_mut() {
+                writeln!(
+                    f,
+                    "{cycle},{err:.8e},{err_open:.8e},{:.6},,,,,,,,",
+                    err_open / err
+                )
+                .map_err(io)?;
+            }
+            break;
+        }
+        // This step's solve will have the window start at cycle s = max(0, cycle + 1 − L).
+        let start = (cycle + 1).saturating_sub(args.window);
+        if let Some(mhe) = estimated.state_estimator_mut() {
+            fix_pose(mhe, &poses[start])?;
+        }
+        let cpu0 = cpu_seconds();
+        let r = estimated.step()?;
+        let cpu = cpu_seconds() - cpu0;
+        let info = r
+            .state_estimation
+            .clone()
+            .expect("the loop estimates the state");
+        // The MHE's share of the cycle's CPU: its wall share of the cycle (MPC, plant and MHE run
+        // one after another on the same threads).
+        let cycle_wall = r.time_mpc_s + r.time_plant_s + r.time_state_estimation_s;
+        let mhe_cpu = cpu * r.time_state_estimation_s / cycle_wall.max(1e-12);
+        solve_wall.push(r.time_state_estimation_s);
+        solve_cpu.push(mhe_cpu);
+        if let Some(mhe) = estimated.state_estimator() {
+            let h = mhe.loss_history();
+            println!(
+                "#   MHE J: {:.4e} -> {:.4e} over {} iterates ({:?}, |∇| {:.2e})",
+                h.first().copied().unwrap_or(f64::NAN),
+                h.last().copied().unwrap_or(f64::NAN),
+                h.len(),
+                info.status,
+                info.optimality
+            );
+        }
+        let r_true = on_truth.step()?;
+        let efficiency = |y: &[f64]| y[0] / y[1];
+        e_est.push(efficiency(&r.y_true));
+        e_true.push(efficiency(&r_true.y_true));
+        open_loop.step(&x_open, &r.u, &theta, &mut x_next, &mut y)?;
+        std::mem::swap(&mut x_open, &mut x_next);
+        println!(
+            "{cycle:5}  {err:.4e}  {err_open:.4e}  {:9.2}  {:9.5}  {:9.5}  {:6}  {:.4e}  {:6.1}  {:6.1}",
+            err_open / err,
+            e_est[cycle],
+            e_true[cycle],
+            info.iterations,
+            info.final_loss,
+            r.time_state_estimation_s,
+            mhe_cpu
+        );
+        if let Some(f) = csv.as_mut() {
+            writeln!(
+                f,
+                "{cycle},{err:.8e},{err_open:.8e},{:.6},{:.10e},{:.10e},{:?},{},{:.8e},{:.3},{:.3},{:.3}",
+                err_open / err,
+                e_est[cycle],
+                e_true[cycle],
+                info.status,
+                info.iterations,
+                info.final_loss,
+                r.time_state_estimation_s,
+                mhe_cpu,
+                r.time_mpc_s
+            )
+            .map_err(io)?;
+            f.flush().map_err(io)?;
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let n = e_est.len();
+    let last_half = n / 2;
+    let (a, b) = (mean(&e_est[last_half..]), mean(&e_true[last_half..]));
+    println!(
+        "# E over cycles {last_half}..{n}: {a:.5} on the estimated state vs {b:.5} on the true \
+         state (gap {:.2} %); final E {:.5} vs {:.5} (gap {:.2} %)",
+        100.0 * (a - b).abs() / b.abs(),
+        e_est[n - 1],
+        e_true[n - 1],
+        100.0 * (e_est[n - 1] - e_true[n - 1]).abs() / e_true[n - 1].abs()
+    );
+    println!(
+        "# MHE solve: mean wall {:.1} s, mean CPU {:.1} s (max wall {:.1} s) over {} solves",
+        mean(&solve_wall),
+        mean(&solve_cpu),
+        solve_wall.iter().copied().fold(0.0, f64::max),
+        solve_wall.len()
+    );
+    Ok(())
+}
+
+fn coupled_experiment(
+    args: &Args,
+    model: &SwimmerPlant,
+    mut truth: SwimmerPlant,
+    powers: [f64; 2],
+    cells: usize,
+    background: f64,
+) -> Result<()> {
+    let dims = model.dims();
+    let theta_true = [ETA_TRUE.ln()];
+    let mut x = truth.initial_state()?;
+    let pose = x[3 * cells..].to_vec();
+    let mut mhe = build_mhe(args, model, powers, &pose, true)?;
+    let mut theta = [(args.eta_factor * ETA_TRUE).ln()];
+    println!(
+        "# coupled MHE: (x, log η) from the probes and powers, η̂_0 = {:.3e}, σ(log η) prior = {}",
+        theta[0].exp(),
+        args.eta_sigma
+    );
+    let mut poses = vec![pose];
+    let mut csv = create(args, "coupled.csv")?;
+    if let Some(f) = csv.as_mut() {
+        writeln!(
+            f,
+            "cycle,eta_hat,eta_error,error_mhe,mhe_status,mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s"
+        )
+        .map_err(io)?;
+    }
+    println!("cycle  η̂             |η̂/η − 1|   err(x̂)      MHE it  J           wall    cpu   (s)");
+    let u = model.nominal_input();
+    let (mut x_next, mut y) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
+    for cycle in 0..args.cycles {
+        truth.step(&x, &u, &theta_true, &mut x_next, &mut y)?;
+        std::mem::swap(&mut x, &mut x_next);
+        poses.push(x[3 * cells..].to_vec());
+        mhe.push(&u, &y, None)?;
+        fix_pose(&mut mhe, &poses[(cycle + 1).saturating_sub(args.window)])?;
+        let cpu0 = cpu_seconds();
+        let info = mhe.estimate(&mut theta)?;
+        let cpu = cpu_seconds() - cpu0;
+        let eta = theta[0].exp();
+        let eta_error = (eta / ETA_TRUE - 1.0).abs();
+        let err = field_error(mhe.state_estimate(), &x, cells, background);
+        println!(
+            "{cycle:5}  {eta:.6e}  {eta_error:.3e}  {err:.4e}  {:6}  {:.4e}  {:6.1}  {cpu:6.1}",
+            info.iterations, info.final_loss, info.solve_time_s
+        );
+        if let Some(f) = csv.as_mut() {
+            writeln!(
+                f,
+                "{cycle},{eta:.10e},{eta_error:.6e},{err:.8e},{:?},{},{:.8e},{:.3},{cpu:.3}",
+                info.status, info.iterations, info.final_loss, info.solve_time_s
+            )
+            .map_err(io)?;
+            f.flush().map_err(io)?;
+        }
+    }
+    Ok(())
+}
