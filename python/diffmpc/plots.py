@@ -9,6 +9,10 @@
   ``swimmer_<variant>_offline.csv`` holds the offline reference E): the paper's three panels,
   (a) swimming efficiency with its 5-point centred mean, (b) the viscosity estimate, (c) the
   power-prediction residual.
+- Swimmer MHE (``<stem>_state.csv`` from ``examples/swimmer_mhe.rs``, with an optional
+  ``<stem>_coupled.csv``): the relative L2 error of the estimated velocity field per cycle against
+  the open-loop model's, E of the loop on the estimated state against the loop on the true state,
+  and the coupled estimate of the viscosity.
 
 Each figure is written as PNG and SVG. From the command line::
 
@@ -204,6 +208,68 @@ def swimmer_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     return written
 
 
+def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
+                       formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """The moving-horizon estimator's state error over time as ``<stem>.png``/``.svg`` from
+    ``<stem>_state.csv`` (and, when present, the coupled run's ``<stem>_coupled.csv``): (a) the
+    relative L2 error of the velocity field of the MHE estimate and of the open-loop model from the
+    same prior, (b) E of the loop planning from the estimate and from the true state, (c) the
+    coupled run's viscosity estimate."""
+    plt = _pyplot()
+    csv_path = pathlib.Path(csv_path)
+    out = pathlib.Path(out_dir) if out_dir is not None else csv_path.parent
+    out.mkdir(parents=True, exist_ok=True)
+    stem = csv_path.stem[:-len("_state")] if csv_path.stem.endswith("_state") else csv_path.stem
+    coupled_path = csv_path.with_name(stem + "_coupled.csv")
+    data = read_csv(csv_path)
+    coupled = read_csv(coupled_path) if coupled_path.exists() else None
+    panels = 3 if coupled is not None else 2
+    fig, axes = plt.subplots(panels, 1, figsize=(7.6, 2.5 * panels), sharex=False,
+                             gridspec_kw={"hspace": 0.45})
+    outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
+    cycle = data["cycle"]
+    a = axes[0]
+    a.plot(cycle, data["error_open_loop"], marker="s", markersize=3, color="C7",
+           label="open-loop model (no measurements)")
+    a.plot(cycle, data["error_mhe"], marker="o", markersize=3.5, color="C0",
+           label=r"MHE estimate $\hat x_t$")
+    a.plot(cycle, data["error_mhe"][0] / 10 * np.ones_like(cycle), color="black",
+           linestyle=":", linewidth=1.0, label="10× below the prior")
+    a.set_yscale("log")
+    a.set_ylabel(r"$\|\hat u - u\| / \|u - U_\infty\|$")
+    a.set_xlabel("control step (cycle)")
+    a.set_title(f"(a) velocity-field error ({stem.replace('_', ' ')})", loc="left")
+    a.legend(**outside)
+    b = axes[1]
+    # The last row holds the final estimate only: its E columns are empty.
+    e_hat, e_true = (np.array([float(v) if v != "" else np.nan for v in data[key]])
+                     for key in ("E_estimated", "E_true_state"))
+    steps = ~np.isnan(e_hat)
+    b.plot(cycle[steps], e_hat[steps], marker="o", markersize=3.5, color="C0",
+           label=r"MPC on $\hat x$ (MHE)")
+    b.plot(cycle[steps], e_true[steps], marker="s", markersize=3, color="C3",
+           label="MPC on the true x")
+    b.set_ylabel(r"$E = P_\mathrm{thrust} / P_\mathrm{osc}$")
+    b.set_xlabel("control step (cycle)")
+    b.set_title("(b) swimming efficiency of the two loops", loc="left")
+    b.legend(**outside)
+    if coupled is not None:
+        c = axes[2]
+        c.plot(coupled["cycle"], 1e3 * coupled["eta_hat"], marker="o", markersize=3.5,
+               color="C1", label=r"$\hat\eta$ (coupled MHE)")
+        c.axhline(1e3 * ETA_TRUE, color="black", linestyle="--", linewidth=1.2,
+                  label=r"$\eta_\mathrm{true}$")
+        c.axhspan(0.99e3 * ETA_TRUE, 1.01e3 * ETA_TRUE, color="black", alpha=0.08,
+                  label="±1 %")
+        c.set_ylabel(r"$\hat\eta$ [$10^{-3}$ m$^2$/s]")
+        c.set_xlabel("control step (cycle)")
+        c.set_title("(c) coupled (x, log η) estimate from the probes", loc="left")
+        c.legend(**outside)
+    written = _save(fig, out / stem, formats)
+    plt.close(fig)
+    return written
+
+
 def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
          offline_e: Optional[float] = None,
          formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
@@ -215,9 +281,12 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     written: List[pathlib.Path] = []
     for file in files:
         name = file.stem
-        if name.endswith("_loss_history") or name.endswith("_offline"):
+        if name.endswith("_loss_history") or name.endswith("_offline") \
+                or name.endswith("_mhe_coupled") or "_mhe_reduced_coupled" in name:
             continue
-        if name.startswith("ipf_"):
+        if name.endswith("_state") and "_mhe" in name:
+            written += swimmer_mhe_figure(file, out_dir=out_dir, formats=formats)
+        elif name.startswith("ipf_"):
             written += ipf_figures(file, out_dir=out_dir, formats=formats)
         elif name.startswith("swimmer_"):
             written += swimmer_figure(file, out_dir=out_dir, offline_e=offline_e,

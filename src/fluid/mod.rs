@@ -11,7 +11,8 @@
 //! - [`immersed`]: truncated Gaussian kernel, interpolation, spreading, marker forces;
 //! - [`body`]: the ellipse's markers and rigid kinematics;
 //! - [`gait`]: Fourier heave and pitch;
-//! - [`probes`]: point sensors of velocity and pressure (bilinear on the MAC grid) and their adjoint;
+//! - [`probes`]: point sensors of velocity and pressure (bilinear on the MAC grid, read at the end
+//!   of a control step or as window means) and their adjoint;
 //! - [`step`]: one solver step and its adjoint;
 //! - [`real`]: the scalar type (f64, or a dual number for forward mode).
 
