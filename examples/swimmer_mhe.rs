@@ -13,8 +13,9 @@
 //!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
 //! - `both`: `loop` then `coupled`.
 //!
-//!     cargo run --release --example swimmer_mhe -- --run loop --cycles 8 \
-//!         --out docs/results/swimmer_small_mhe
+//! Run as
+//!
+//!     cargo run --release --example swimmer_mhe -- --run loop --cycles 8 --out docs/results/swimmer_small_mhe
 //!
 //! The error is ‖û − u‖ / ‖u − U∞ e_x‖ over both velocity components on the whole grid (the
 //! disturbance the swimmer makes, so a uniform stream does not flatter it); the ratio of two such
