@@ -281,8 +281,9 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     written: List[pathlib.Path] = []
     for file in files:
         name = file.stem
+        # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv).
         if name.endswith("_loss_history") or name.endswith("_offline") \
-                or name.endswith("_mhe_coupled") or "_mhe_reduced_coupled" in name:
+                or ("_mhe" in name and "_coupled" in name):
             continue
         if name.endswith("_state") and "_mhe" in name:
             written += swimmer_mhe_figure(file, out_dir=out_dir, formats=formats)
