@@ -44,7 +44,8 @@ def test_without_a_coupled_run_the_figure_has_two_panels(tmp_path):
 
 
 def test_the_command_line_routes_mhe_csvs_to_the_mhe_figure(tmp_path):
-    write_mhe_csvs(tmp_path / "runs" if (tmp_path / "runs").mkdir() is None else tmp_path)
+    (tmp_path / "runs").mkdir()
+    write_mhe_csvs(tmp_path / "runs")
     out = tmp_path / "figures"
     done = subprocess.run([sys.executable, "-m", "diffmpc.plots", str(tmp_path / "runs"),
                            "--out", str(out)], capture_output=True, text=True)
