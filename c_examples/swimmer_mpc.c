@@ -60,6 +60,23 @@ static int on_progress(double fraction, void *user_data) {
   return 1; /* never cancel */
 }
 
+/* The MPC's own progress (after each gradient evaluation: fraction = k / max_iterations) names
+ * the iteration in the MPC phase's label, which the plant's progress line prints. */
+typedef struct {
+  char *label;
+  size_t label_size;
+  int cycle, cycles, max_iterations;
+} MpcProgress;
+
+static int on_mpc_progress(double fraction, void *user_data) {
+  MpcProgress *m = user_data;
+  int done = (int)lround(fraction * m->max_iterations);
+  int next = done < m->max_iterations ? done + 1 : m->max_iterations;
+  snprintf(m->label, m->label_size, "cycle %d/%d: MPC iteration %d/%d", m->cycle, m->cycles, next,
+           m->max_iterations);
+  return 1; /* never cancel */
+}
+
 static void begin_phase(Progress *p, const char *what) {
   p->what = what;
   p->last_percent = -1;
@@ -201,6 +218,10 @@ int main(int argc, char **argv) {
   CHECK(dmpc_plant_clone(truth, &model));
   CHECK(dmpc_plant_set_progress(model, on_progress, &model_progress));
   DmpcMpc *mpc = make_mpc(model, mpc_solver, (size_t)gait_steps);
+  static char phase[3][96];
+  static MpcProgress mpc_progress;
+  mpc_progress = (MpcProgress){phase[0], sizeof phase[0], 0, cycles, gait_steps};
+  CHECK(dmpc_mpc_set_progress(mpc, on_mpc_progress, &mpc_progress));
   DmpcEstimatorOptions eo;
   CHECK(dmpc_estimator_options_default(&eo));
   eo.window = (size_t)window;
@@ -242,8 +263,8 @@ int main(int argc, char **argv) {
   for (int t = 0; t < cycles; t++) {
     double start = now_s();
     double theta_used = theta_hat;
-    static char phase[3][96];
-    snprintf(phase[0], sizeof phase[0], "cycle %d/%d: MPC, %d gait steps", t + 1, cycles, gait_steps);
+    mpc_progress.cycle = t + 1;
+    snprintf(phase[0], sizeof phase[0], "cycle %d/%d: MPC iteration 1/%d", t + 1, cycles, gait_steps);
     snprintf(phase[1], sizeof phase[1], "cycle %d/%d: true plant and prediction", t + 1, cycles);
     snprintf(phase[2], sizeof phase[2], "cycle %d/%d: estimator, %d records", t + 1, cycles, window);
     begin_phase(&model_progress, phase[0]);

@@ -1193,6 +1193,22 @@ enum DmpcStatus dmpc_mpc_save(const struct DmpcMpc *m, uint8_t *buf, size_t capa
 enum DmpcStatus dmpc_mpc_restore(struct DmpcMpc *m, const uint8_t *buf, size_t len);
 
 /**
+ * Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long solves:
+ * after the k-th gradient evaluation of a `dmpc_mpc_solve` it is called with
+ * `fraction` = k / `options.max_iterations` (capped at 1), so `k = round(fraction ×
+ * max_iterations)` is the iteration of the first-order solvers (about it for the line-search
+ * ones; an augmented-Lagrangian solve's outer iterations keep counting). Return 0 to cancel:
+ * the solve then fails with `DMPC_ERROR_CANCELLED`. Thread and re-entry rules as for
+ * `dmpc_plant_set_progress` (it runs on the thread that called `dmpc_mpc_solve`); the
+ * controller's plant keeps its own progress callback, if any.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; `callback` NULL or a valid function;
+ * `user_data` valid for as long as the callback may be called.
+ */
+enum DmpcStatus dmpc_mpc_set_progress(struct DmpcMpc *m, DmpcProgressFn callback, void *user_data);
+
+/**
  * Fills `*options` with the defaults (expanding window, capacity 10000, Adam, 50 iterations,
  * learning rate 1e-3, output scale 1) and sets `struct_size`.
  *

@@ -956,3 +956,74 @@ fn a_v1_options_layout_is_read_with_defaults_for_the_fields_it_lacks() {
     expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "no released layout");
     unsafe { dmpc_plant_free(p) };
 }
+
+#[test]
+fn an_mpc_progress_callback_cancels_the_solve_and_cannot_reenter_its_controller() {
+    let r = within(60, move || {
+        let p = plant(LINEAR);
+        let mut o = mpc_options();
+        o.horizon = 3;
+        o.max_iterations = 4;
+        let (status, m) = mpc_with(p, &o);
+        assert_eq!(status, DMPC_OK, "{}", last_error());
+        let mut r = Reentry::new();
+        r.mpc = m;
+        r.plant = p; // idle: the controller owns a copy, so this one answers normally
+        let data = &mut *r as *mut Reentry as *mut c_void;
+        assert_eq!(
+            unsafe { dmpc_mpc_set_progress(m, Some(reenter_and_cancel), data) },
+            DMPC_OK
+        );
+        let (x, theta, u) = ([0.0], [0.9], [0.0]);
+        let mut u_apply = [f64::NAN];
+        let solve = |u_apply: &mut [f64; 1]| unsafe {
+            dmpc_mpc_solve(
+                m,
+                x.as_ptr(),
+                1,
+                theta.as_ptr(),
+                1,
+                u.as_ptr(),
+                1,
+                u_apply.as_mut_ptr(),
+                1,
+                null_mut(),
+            )
+        };
+        expect_error(
+            solve(&mut u_apply),
+            DMPC_ERROR_CANCELLED,
+            "cancelled by the progress callback after 1 gradient evaluations",
+        );
+        assert!(u_apply[0].is_nan(), "a cancelled solve wrote u_apply");
+        // Removed (NULL), the solve runs; a NULL handle is refused.
+        assert_eq!(
+            unsafe { dmpc_mpc_set_progress(m, None, null_mut()) },
+            DMPC_OK
+        );
+        assert_eq!(solve(&mut u_apply), DMPC_OK, "{}", last_error());
+        expect_error(
+            unsafe { dmpc_mpc_set_progress(null_mut(), None, null_mut()) },
+            DMPC_ERROR_NULL_POINTER,
+            "mpc",
+        );
+        unsafe {
+            dmpc_mpc_free(m);
+            dmpc_plant_free(p);
+        }
+        Sendable(r)
+    });
+    // The plant answered (idle copy); the busy controller refused.
+    assert_eq!(r.0.statuses.len(), 2, "{:?}", r.0.messages);
+    assert_eq!(r.0.statuses[0], DMPC_OK, "{}", r.0.messages[0]);
+    assert_eq!(
+        r.0.statuses[1], DMPC_ERROR_INVALID_ARGUMENT,
+        "{}",
+        r.0.messages[1]
+    );
+    assert!(
+        r.0.messages[1].contains("re-entrant call"),
+        "{}",
+        r.0.messages[1]
+    );
+}

@@ -326,3 +326,62 @@ fn time_limits_must_be_positive() {
     };
     assert!(unlimited.validate().is_ok());
 }
+
+#[test]
+fn the_progress_callback_counts_gradient_evaluations_and_can_cancel_a_solve() {
+    use std::sync::{Arc, Mutex};
+    let p = plant();
+    let x0 = p.clone().initial_state().unwrap();
+    let theta = p.nominal_theta();
+    let options = MpcOptions {
+        max_iterations: 7,
+        tolerance: 0.0,
+        ..MpcOptions::default()
+    };
+    // Projected Adam takes one gradient per iteration: the fractions are exactly k / 7.
+    let mut mpc = controller(
+        Box::new(p.clone()),
+        MpcSolver::ProjectedAdam,
+        false,
+        options.clone(),
+    );
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let sink = seen.clone();
+    mpc.set_progress(Some(Arc::new(move |f: f64| {
+        sink.lock().unwrap().push(f);
+        true
+    })));
+    let solution = mpc.solve(&x0, &theta, &[0.1, -0.1]).unwrap();
+    let fractions = seen.lock().unwrap().clone();
+    assert_eq!(fractions.len(), solution.info.gradient_evaluations);
+    let want: Vec<f64> = (1..=fractions.len())
+        .map(|k| (k as f64 / 7.0).min(1.0))
+        .collect();
+    assert_eq!(fractions, want);
+    assert!(
+        fractions.len() >= 7,
+        "{} gradient evaluations",
+        fractions.len()
+    );
+    // Cancelling at the third report ends every solver's solve with Cancelled.
+    for solver in SOLVERS {
+        let mut mpc = controller(Box::new(p.clone()), solver, true, options.clone());
+        let calls = Arc::new(Mutex::new(0usize));
+        let count = calls.clone();
+        mpc.set_progress(Some(Arc::new(move |_| {
+            let mut n = count.lock().unwrap();
+            *n += 1;
+            *n < 3
+        })));
+        match mpc.solve(&x0, &theta, &[0.1, -0.1]) {
+            Err(diffmpc::Error::Cancelled(message)) => {
+                assert!(message.contains("progress callback"), "{message}")
+            }
+            other => panic!("{solver:?}: expected Cancelled, got {other:?}"),
+        }
+        assert_eq!(*calls.lock().unwrap(), 3, "{solver:?}");
+        // Removed, the next solve runs to its end.
+        mpc.set_progress(None);
+        mpc.solve(&x0, &theta, &[0.1, -0.1]).unwrap();
+    }
+}

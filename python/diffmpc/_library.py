@@ -162,6 +162,7 @@ FUNCTIONS = {
     "dmpc_mpc_free": (None, [_p]),
     "dmpc_mpc_set_bounds": (_s, [_p, _d, _d, _z, _d, _z]),
     "dmpc_mpc_set_learning_rates": (_s, [_p, _d, _z]),
+    "dmpc_mpc_set_progress": (_s, [_p, DmpcProgressFn, c_void_p]),
     "dmpc_mpc_set_plan": (_s, [_p, _d, _z]),
     "dmpc_mpc_reset": (_s, [_p]),
     "dmpc_mpc_solve": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, POINTER(DmpcSolveInfo)]),

@@ -11,7 +11,7 @@ import numpy as np
 from ._arrays import ArrayLike, Json, json_text, optional_vector, pointer, sequence, vector
 from ._handle import Handle
 from ._library import (DmpcConstraintFn, DmpcConstraintVjpFn, DmpcCustomTerm, DmpcCustomTermFn,
-                       DmpcMpcOptions, lib)
+                       DmpcMpcOptions, DmpcProgressFn, lib)
 from . import _snapshot
 from ._options import fill, history
 from .plant import Plant
@@ -156,6 +156,25 @@ class Mpc(Handle):
         """One learning rate per input (nu values, each > 0), replacing
         ``options["learning_rate"]``."""
         check(lib.dmpc_mpc_set_learning_rates(self._handle, *pointer(vector(rates, "rates"))))
+
+    def set_progress(self, callback: Optional[Callable[[float], bool]]) -> None:
+        """``callback(fraction) -> bool`` after each gradient evaluation of a solve, with
+        ``fraction`` = k / max_iterations (so ``round(fraction * max_iterations)`` is the
+        iteration), or None to remove it. False, or an exception, cancels the solve with
+        ``Status.ERROR_CANCELLED``."""
+        if callback is None:
+            self._progress = None
+            check(lib.dmpc_mpc_set_progress(self._handle, DmpcProgressFn(), None))
+            return
+
+        def trampoline(fraction, _user_data):
+            try:
+                return 1 if callback(fraction) else 0
+            except BaseException:  # an exception cancels; it cannot cross the C frames
+                return 0
+
+        self._progress = DmpcProgressFn(trampoline)
+        check(lib.dmpc_mpc_set_progress(self._handle, self._progress, None))
 
     def set_plan(self, u_seq: ArrayLike) -> None:
         """Replaces the warm-start plan (horizon x nu), e.g. to seed the first solve."""

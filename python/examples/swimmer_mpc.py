@@ -56,13 +56,16 @@ def run_loop(plant: str = "swimmer-small", cycles: int = 30, variant: str = "pap
              progress: bool = True) -> dict:
     mpc_solver, estimator_solver = VARIANTS[variant]
     truth = make_plant(plant, dt)
+    # The progress line names the cycle and the phase (MPC iteration k/N, true plant, estimator);
+    # the plant's own progress gives the percentage of each long plant operation.
+    phase = ["warm-up"]
     if progress:
         last = [-1]
 
         def report(fraction: float) -> bool:
             percent = int(100 * fraction)
-            if percent // 10 != last[0] // 10:
-                print(f"\r  plant step {percent:3d}%", end="", file=sys.stderr, flush=True)
+            if percent // 10 != last[0] // 10 or percent < last[0]:
+                print(f"\r  {phase[0]:<44s} {percent:3d}%", end="", file=sys.stderr, flush=True)
             last[0] = percent
             return True
         truth.set_progress(report)
@@ -76,6 +79,14 @@ def run_loop(plant: str = "swimmer-small", cycles: int = 30, variant: str = "pap
                                           "tolerance": 0.0})
     if mpc_solver != "projected_quasi_newton":
         mpc.set_learning_rates(gait_rates(nu))
+    cycle = [0]
+
+    def mpc_progress(fraction: float) -> bool:
+        done = round(fraction * gait_steps)
+        phase[0] = f"cycle {cycle[0]}/{cycles}: MPC iteration {min(done + 1, gait_steps)}/{gait_steps}"
+        return True
+    if progress:
+        mpc.set_progress(mpc_progress)
     est = diffmpc.Estimator(model, {"window": window, "capacity": window,
                                     "solver": estimator or estimator_solver,
                                     "max_iterations": 1, "learning_rate": eta_rate,
@@ -87,13 +98,17 @@ def run_loop(plant: str = "swimmer-small", cycles: int = 30, variant: str = "pap
     for t in range(cycles):
         t0 = time.perf_counter()
         theta_used = theta_hat.copy()
+        cycle[0] = t + 1
+        phase[0] = f"cycle {t + 1}/{cycles}: MPC iteration 1/{gait_steps}"
         u, _ = mpc.solve(x, theta_hat, u)
+        phase[0] = f"cycle {t + 1}/{cycles}: true plant and prediction"
         y = truth.step(u, theta_true)
         est.push(x, u, y)
         # The model's one-cycle-ahead prediction at the eta-hat the MPC planned with.
         y_pred, _ = model.rollout(u[np.newaxis, :], theta_used, x0=x)
         estimated = (t + 1) % estimate_every == 0
         if estimated:
+            phase[0] = f"cycle {t + 1}/{cycles}: estimator, {window} records"
             theta_hat, _ = est.estimate(theta_hat)
         x = truth.state
         residual = np.abs(y_pred[0] - y) / abs(y[1])

@@ -28,7 +28,7 @@ use crate::control::objective::{Evaluation, Objective};
 use crate::control::SolveInfo;
 use crate::core::alloc::{checked_size, try_zeros};
 use crate::core::checkpoint::MemoryBudget;
-use crate::core::plant::{Dims, Plant};
+use crate::core::plant::{Dims, Plant, Progress};
 use crate::core::rollout::{rollout, rollout_vjp};
 use crate::core::snapshot::{
     malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
@@ -230,6 +230,8 @@ pub struct Mpc {
     constraint_values: Vec<f64>,
     /// How the excitation term gets its second-order part from this plant (None: not yet asked).
     excitation_second_order: Option<SecondOrder>,
+    /// Told k / max_iterations after the k-th gradient evaluation of a solve ([`Mpc::set_progress`]).
+    progress: Option<Progress>,
 }
 
 /// The fixed data of one solve: where the plan starts from.
@@ -267,6 +269,7 @@ impl Mpc {
             u_bar: try_zeros("mpc: plan (horizon × nu)", plan_len)?,
             constraint_values: Vec::new(),
             excitation_second_order: None,
+            progress: None,
             plant,
             dims,
             options,
@@ -349,6 +352,31 @@ impl Mpc {
 
     /// The objective and its gradient at plan `v` (paper: roll the horizon out, evaluate J,
     /// differentiate through the simulator).
+    /// Installs (or removes) a progress/cancel callback for long solves (a swimmer plan's
+    /// gradient is minutes): after the k-th gradient evaluation of a solve it is told
+    /// k / max_iterations, capped at 1 (one gradient per iteration for the first-order solvers,
+    /// about one for the line-search ones; an augmented-Lagrangian solve's outer iterations keep
+    /// counting). Returning `false` ends the solve with [`Error::Cancelled`].
+    pub fn set_progress(&mut self, progress: Option<Progress>) {
+        self.progress = progress;
+    }
+
+    fn report_progress(&self) -> Result<()> {
+        let Some(progress) = &self.progress else {
+            return Ok(());
+        };
+        let fraction =
+            (self.gradient_evaluations as f64 / self.options.max_iterations as f64).min(1.0);
+        if progress(fraction) {
+            Ok(())
+        } else {
+            Err(Error::Cancelled(format!(
+                "mpc solve: cancelled by the progress callback after {} gradient evaluations",
+                self.gradient_evaluations
+            )))
+        }
+    }
+
     pub fn loss_and_gradient(
         &mut self,
         x_hat: &[f64],
@@ -390,6 +418,7 @@ impl Mpc {
                     self.options.memory_budget,
                 )?;
                 self.gradient_evaluations += 1;
+                self.report_progress()?;
                 for ((gi, a), b) in gradient.iter_mut().zip(&g.u_bar).zip(&self.u_bar) {
                     *gi = a + b;
                 }

@@ -13,7 +13,7 @@ use crate::ffi::boundary::{
     read_versioned, require_finite, string, take, time_limit, write_blob, write_out, Failure,
     FfiResult, Handle, Output,
 };
-use crate::ffi::plant::DmpcPlant;
+use crate::ffi::plant::{progress_from_c, DmpcPlant, DmpcProgressFn};
 use crate::ffi::status::{DmpcSolveInfo, DmpcStatus, SOLVE_INFO_LAYOUTS};
 
 /// The MPC solvers (values of `DmpcMpcOptions.solver`).
@@ -942,6 +942,31 @@ pub unsafe extern "C" fn dmpc_mpc_restore(
         let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
         state.mpc.restore(blob)?;
         state.solved = state.mpc.has_plan();
+        Ok(())
+    })
+}
+
+/// Installs (callback non-NULL) or removes (NULL) a progress/cancel callback for long solves:
+/// after the k-th gradient evaluation of a `dmpc_mpc_solve` it is called with
+/// `fraction` = k / `options.max_iterations` (capped at 1), so `k = round(fraction ×
+/// max_iterations)` is the iteration of the first-order solvers (about it for the line-search
+/// ones; an augmented-Lagrangian solve's outer iterations keep counting). Return 0 to cancel:
+/// the solve then fails with `DMPC_ERROR_CANCELLED`. Thread and re-entry rules as for
+/// `dmpc_plant_set_progress` (it runs on the thread that called `dmpc_mpc_solve`); the
+/// controller's plant keeps its own progress callback, if any.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `callback` NULL or a valid function;
+/// `user_data` valid for as long as the callback may be called.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_progress(
+    m: *mut DmpcMpc,
+    callback: DmpcProgressFn,
+    user_data: *mut c_void,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_progress", || unsafe {
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        state.mpc.set_progress(progress_from_c(callback, user_data));
         Ok(())
     })
 }

@@ -91,6 +91,21 @@ impl CProgress {
     }
 }
 
+/// A C progress callback as the library's [`Progress`] (None for a NULL callback); each call
+/// runs under [`in_callback`], so re-entrant calls on busy handles fail instead of waiting.
+pub(crate) fn progress_from_c(
+    callback: DmpcProgressFn,
+    user_data: *mut c_void,
+) -> Option<Progress> {
+    callback.map(|callback| {
+        let c = CProgress {
+            callback,
+            user_data,
+        };
+        Arc::new(move |fraction: f64| c.report(fraction)) as Progress
+    })
+}
+
 unsafe fn create(
     out: *mut *mut DmpcPlant,
     make: impl FnOnce() -> FfiResult<Box<dyn Plant>>,
@@ -510,14 +525,9 @@ pub unsafe extern "C" fn dmpc_plant_set_progress(
 ) -> DmpcStatus {
     call("dmpc_plant_set_progress", || unsafe {
         let mut guard = handle_ref(p.cast_const(), "plant")?.handle.lock()?;
-        let progress: Option<Progress> = callback.map(|callback| {
-            let c = CProgress {
-                callback,
-                user_data,
-            };
-            Arc::new(move |fraction: f64| c.report(fraction)) as Progress
-        });
-        guard.plant.set_progress(progress);
+        guard
+            .plant
+            .set_progress(progress_from_c(callback, user_data));
         Ok(())
     })
 }
