@@ -767,7 +767,7 @@ fn space_charge_kick_matches_cheetah_on_the_same_particles_and_grid() {
 }
 
 #[test]
-fn a_space_charge_kick_in_the_tracker_acts_at_its_element_exit_and_is_not_differentiated() {
+fn a_space_charge_kick_in_the_tracker_acts_at_its_element_exit() {
     use diffmpc::beam::particles::space_charge::SpaceChargeKick;
     let lattice = single_element_lattice(&json!({"type": "drift", "length": 0.4}), 1e9);
     let (mu, cov) = diffmpc::beam::moments::beam_moments(&lattice.beam);
@@ -794,12 +794,318 @@ fn a_space_charge_kick_in_the_tracker_acts_at_its_element_exit_and_is_not_differ
             .unwrap()
             .particles
     );
-    let m = ParticleMeasurement::from_lattice(&lattice);
+    tracker.space_charge.push((2, kick));
     let err = tracker
-        .measure_vjp(&lattice, &beam, &m, &[1.0], &[])
+        .track(&lattice, &beam, |_, _| {})
         .unwrap_err()
         .to_string();
-    assert!(err.contains("space-charge"), "{err}");
+    assert!(err.contains("space-charge kick after element 2"), "{err}");
+}
+
+/// The space-charge fixture's particles and charges (Cheetah's, 10 MeV electrons, 1 nC), and a
+/// kick on a coarser grid.
+fn space_charge_setup() -> (
+    ParticleBeam,
+    diffmpc::beam::species::Relativistic,
+    diffmpc::beam::species::Species,
+    diffmpc::beam::particles::space_charge::SpaceChargeKick,
+) {
+    use diffmpc::beam::particles::space_charge::SpaceChargeKick;
+    use diffmpc::beam::species::{Relativistic, Species};
+    let fixture = read("tests/data/beam/particles_space_charge.json");
+    let species = Species::ELECTRON;
+    let rel = Relativistic::new(fixture["energy_ev"].as_f64().unwrap(), &species).unwrap();
+    let mut beam = ParticleBeam::new(particles(&fixture["particles"]), &species).unwrap();
+    beam.charges_c = fixture["charges_c"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    // Survival weights away from 1, so the weighted deposit and covariance are exercised.
+    beam.survival = noise(91, beam.len())
+        .iter()
+        .map(|v| 0.75 + 0.25 * v)
+        .collect();
+    let kick = SpaceChargeKick {
+        effect_length_m: 0.5,
+        grid_shape: [8, 9, 10],
+        grid_extent_sigmas: [3.0, 3.5, 4.0],
+    };
+    (beam, rel, species, kick)
+}
+
+/// Per-coordinate spread of the particles (to scale directions and cotangents).
+fn spreads(beam: &ParticleBeam) -> [f64; 7] {
+    let n = beam.len() as f64;
+    std::array::from_fn(|k| {
+        let m = beam.particles.iter().map(|p| p[k]).sum::<f64>() / n;
+        (beam
+            .particles
+            .iter()
+            .map(|p| (p[k] - m).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt()
+    })
+}
+
+fn direction(beam: &ParticleBeam, seed: u64) -> Vec<Particle> {
+    let s = spreads(beam);
+    let z = noise(seed, 7 * beam.len());
+    (0..beam.len())
+        .map(|i| std::array::from_fn(|k| if k == 6 { 0.0 } else { z[7 * i + k] * s[k] }))
+        .collect()
+}
+
+/// The kick's change of the particles, K(x) − x (its derivative is the JVP minus the identity).
+fn kicked_minus_identity(
+    beam: &ParticleBeam,
+    kick: &diffmpc::beam::particles::space_charge::SpaceChargeKick,
+    rel: &diffmpc::beam::species::Relativistic,
+    species: &diffmpc::beam::species::Species,
+    along: &[Particle],
+    eps: f64,
+) -> Vec<Particle> {
+    let mut b = beam.clone();
+    for (p, v) in b.particles.iter_mut().zip(along) {
+        for k in 0..6 {
+            p[k] += eps * v[k];
+        }
+    }
+    let start = b.particles.clone();
+    kick.apply(&mut b, rel, species).unwrap();
+    b.particles
+        .iter()
+        .zip(&start)
+        .map(|(a, s)| std::array::from_fn(|k| a[k] - s[k]))
+        .collect()
+}
+
+#[test]
+fn space_charge_jvp_matches_central_differences() {
+    let (beam, rel, species, kick) = space_charge_setup();
+    let v = direction(&beam, 5);
+    let mut jv = v.clone();
+    kick.apply_jvp(&beam, &rel, &species, &mut jv).unwrap();
+    // 1e-5 of each coordinate's spread: at 1e-6 rounding (~1e-6 of the largest derivative)
+    // dominates, the truncation error is ~1e-10 here.
+    let eps = 1e-5;
+    let plus = kicked_minus_identity(&beam, &kick, &rel, &species, &v, eps);
+    let minus = kicked_minus_identity(&beam, &kick, &rel, &species, &v, -eps);
+    let s = spreads(&beam);
+    let mut worst: f64 = 0.0;
+    for k in [1, 3, 5] {
+        // Relative to the largest derivative of that coordinate.
+        let fd: Vec<f64> = plus
+            .iter()
+            .zip(&minus)
+            .map(|(a, b)| (a[k] - b[k]) / (2.0 * eps))
+            .collect();
+        let ad: Vec<f64> = jv.iter().zip(&v).map(|(j, v)| j[k] - v[k]).collect();
+        let scale = fd.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
+        assert!(
+            scale > 1e-3 * s[k],
+            "coordinate {k}: a negligible kick derivative {scale:e}"
+        );
+        for (i, (a, b)) in ad.iter().zip(&fd).enumerate() {
+            let err = (a - b).abs() / scale;
+            worst = worst.max(err);
+            assert!(
+                err <= 1e-6,
+                "particle {i}[{k}]: JVP {a:e}, central difference {b:e} ({err:e})"
+            );
+        }
+    }
+    // Positions do not move (τ to rounding: it goes through z = −β τ and back), and the affine
+    // coordinate stays constant.
+    for (j, v) in jv.iter().zip(&v) {
+        for k in [0, 2, 4, 6] {
+            assert!(
+                (j[k] - v[k]).abs() <= 1e-15 * v[k].abs(),
+                "{k}: {} vs {}",
+                j[k],
+                v[k]
+            );
+        }
+    }
+    eprintln!("space charge JVP vs central differences: worst {worst:e} of the largest derivative");
+}
+
+#[test]
+fn space_charge_jvp_passes_the_taylor_test_at_second_order() {
+    let (beam, rel, species, kick) = space_charge_setup();
+    let v = direction(&beam, 6);
+    let mut jv = v.clone();
+    kick.apply_jvp(&beam, &rel, &species, &mut jv).unwrap();
+    let base = kicked_minus_identity(&beam, &kick, &rel, &species, &v, 0.0);
+    let remainder = |eps: f64| -> f64 {
+        let moved = kicked_minus_identity(&beam, &kick, &rel, &species, &v, eps);
+        let mut r = 0.0;
+        for ((m, b), (j, v)) in moved.iter().zip(&base).zip(jv.iter().zip(&v)) {
+            for k in [1, 3, 5] {
+                r += (m[k] - b[k] - eps * (j[k] - v[k])).powi(2);
+            }
+        }
+        r.sqrt()
+    };
+    // Small steps: the CIC weights are piecewise linear, and a larger step would cross a cell
+    // boundary of some particle (a kink, where the remainder is first order).
+    let steps = [4e-5, 2e-5, 1e-5];
+    let r: Vec<f64> = steps.iter().map(|&e| remainder(e)).collect();
+    for w in r.windows(2) {
+        let order = (w[0] / w[1]).log2();
+        assert!(
+            (order - 2.0).abs() < 0.15,
+            "remainders {r:?}: order {order} (expected 2)"
+        );
+    }
+}
+
+#[test]
+fn space_charge_vjp_and_jvp_satisfy_the_dot_product_identity() {
+    let (beam, rel, species, kick) = space_charge_setup();
+    let v = direction(&beam, 7);
+    let mut jv = v.clone();
+    kick.apply_jvp(&beam, &rel, &species, &mut jv).unwrap();
+    let s = spreads(&beam);
+    let z = noise(8, 7 * beam.len());
+    let yb: Vec<Particle> = (0..beam.len())
+        .map(|i| std::array::from_fn(|k| if k == 6 { 0.0 } else { z[7 * i + k] / s[k] }))
+        .collect();
+    let mut jt = yb.clone();
+    kick.apply_vjp(&beam, &rel, &species, &mut jt).unwrap();
+    // The kick's part alone (the identity's share ⟨ȳ, v⟩ cancels on both sides).
+    let identity: f64 = yb
+        .iter()
+        .zip(&v)
+        .map(|(a, b)| (0..7).map(|k| a[k] * b[k]).sum::<f64>())
+        .sum();
+    let lhs: f64 = yb
+        .iter()
+        .zip(&jv)
+        .map(|(a, b)| (0..7).map(|k| a[k] * b[k]).sum::<f64>())
+        .sum::<f64>()
+        - identity;
+    let rhs: f64 = jt
+        .iter()
+        .zip(&v)
+        .map(|(a, b)| (0..7).map(|k| a[k] * b[k]).sum::<f64>())
+        .sum::<f64>()
+        - identity;
+    let err = (lhs - rhs).abs() / lhs.abs();
+    assert!(
+        lhs.abs() > 1e-3 * identity.abs(),
+        "a negligible kick: {lhs:e} vs {identity:e}"
+    );
+    assert!(
+        err <= 1e-10,
+        "⟨ȳ, J v⟩ − ⟨ȳ, v⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ − ⟨ȳ, v⟩ = {rhs:e} (error {err:e})"
+    );
+}
+
+#[test]
+fn gradients_through_a_tracker_with_space_charge_match_central_differences() {
+    use diffmpc::beam::particles::space_charge::SpaceChargeKick;
+    let (beam, _, _, _) = space_charge_setup();
+    let config = json!({
+        "kind": "beamline",
+        "species": "electron",
+        "energy_ev": 1e7,
+        "beam": {"sigma_x": 1e-3, "sigma_px": 1e-3, "sigma_y": 1e-3, "sigma_py": 1e-3,
+                 "sigma_tau": 1e-3, "sigma_p": 1e-3},
+        "elements": [
+            {"type": "drift", "name": "D1", "length": 0.3},
+            {"type": "quadrupole", "name": "Q", "length": 0.1, "k1": 4.0},
+            {"type": "drift", "name": "D2", "length": 0.5},
+            {"type": "marker", "name": "M"}
+        ],
+        "inputs": ["Q.k1"],
+        "measurements": ["M.sigma_x", "M.sigma_y", "M.mu_px"],
+    });
+    let lattice = Lattice::from_config(&config).unwrap();
+    let mut tracker = ParticleTracker::new(&lattice);
+    tracker.checkpoint_every = 2;
+    for (at, length) in [(0, 0.3), (2, 0.5)] {
+        tracker.space_charge.push((
+            at,
+            SpaceChargeKick {
+                effect_length_m: length,
+                grid_shape: [8, 8, 8],
+                grid_extent_sigmas: [3.0, 3.0, 3.0],
+            },
+        ));
+    }
+    let m = ParticleMeasurement::from_lattice(&lattice);
+    let paths = [
+        Path::Element {
+            index: 1,
+            key: Key::K1,
+        },
+        Path::Element {
+            index: 2,
+            key: Key::Length,
+        },
+    ];
+    let yb = [1.0 / 1e-3, -0.7 / 1e-3, 0.4 / 1e-3];
+    let g = tracker
+        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+        .unwrap();
+    let without = ParticleTracker::new(&lattice)
+        .measure(&lattice, &beam, &m)
+        .unwrap();
+    let with = tracker.measure(&lattice, &beam, &m).unwrap();
+    assert!(
+        (with[0] - without[0]).abs() > 1e-3 * without[0],
+        "{with:?} vs {without:?}"
+    );
+    let value = |l: &Lattice, b: &ParticleBeam| -> f64 {
+        let y = tracker.measure(l, b, &m).unwrap();
+        y.iter().zip(&yb).map(|(a, b)| a * b).sum()
+    };
+    for (p, path) in paths.iter().enumerate() {
+        let x0 = lattice.get(path);
+        let h = 1e-6 * x0.abs();
+        let mut lp = lattice.clone();
+        lp.set(path, x0 + h);
+        let mut lm = lattice.clone();
+        lm.set(path, x0 - h);
+        let fd = (value(&lp, &beam) - value(&lm, &beam)) / (2.0 * h);
+        let err = (g.paths[p] - fd).abs() / fd.abs();
+        assert!(
+            err <= 1e-6,
+            "path {p}: VJP {:e}, central difference {fd:e} ({err:e})",
+            g.paths[p]
+        );
+    }
+    // Particles: the VJP against the JVP (dot product) and against a central difference.
+    let v = direction(&beam, 9);
+    let ydot = tracker
+        .measure_jvp(&lattice, &beam, &m, &paths, &[0.0, 0.0], &v)
+        .unwrap();
+    let lhs: f64 = ydot.iter().zip(&yb).map(|(a, b)| a * b).sum();
+    let rhs: f64 = g
+        .particles
+        .iter()
+        .zip(&v)
+        .map(|(a, b)| (0..6).map(|k| a[k] * b[k]).sum::<f64>())
+        .sum();
+    assert!((lhs - rhs).abs() <= 1e-10 * lhs.abs(), "{lhs:e} vs {rhs:e}");
+    let eps = 1e-6;
+    let shifted = |e: f64| {
+        let mut b = beam.clone();
+        for (p, d) in b.particles.iter_mut().zip(&v) {
+            for k in 0..6 {
+                p[k] += e * d[k];
+            }
+        }
+        value(&lattice, &b)
+    };
+    let fd = (shifted(eps) - shifted(-eps)) / (2.0 * eps);
+    assert!(
+        (fd - lhs).abs() <= 1e-6 * lhs.abs(),
+        "JVP {lhs:e}, central difference {fd:e}"
+    );
 }
 
 #[test]

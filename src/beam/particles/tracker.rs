@@ -141,9 +141,10 @@ pub struct ParticleTracker {
     /// k of the module doc (≥ 1).
     pub checkpoint_every: usize,
     /// Space-charge kicks, each applied at the exit of the element with that index (Cheetah puts
-    /// a `SpaceChargeKick` between elements; typically a drift is split around it). Forward
-    /// only: [`ParticleTracker::measure_vjp`] and [`ParticleTracker::measure_jvp`] refuse a
-    /// tracker that has kicks.
+    /// a `SpaceChargeKick` between elements; typically a drift is split around it), in order.
+    /// Differentiated by [`SpaceChargeKick::apply_vjp`] / [`SpaceChargeKick::apply_jvp`]; the
+    /// reverse sweep keeps, per re-tracked segment, one extra copy of the particles entering each
+    /// kick of the segment.
     pub space_charge: Vec<(usize, SpaceChargeKick)>,
 }
 
@@ -225,15 +226,47 @@ impl ParticleTracker {
         beam.validate()
     }
 
-    fn refuse_space_charge(&self) -> Result<()> {
-        if self.space_charge.is_empty() {
-            Ok(())
-        } else {
-            Err(Error::InvalidArgument(
-                "particle tracking: the space-charge kick has no derivative here yet (forward only)"
-                    .into(),
-            ))
+    fn check_space_charge(&self, lattice: &Lattice) -> Result<()> {
+        if let Some((index, _)) = self
+            .space_charge
+            .iter()
+            .find(|(i, _)| *i >= lattice.elements.len())
+        {
+            return Err(Error::InvalidArgument(format!(
+                "space-charge kick after element {index}: the lattice has {} elements",
+                lattice.elements.len()
+            )));
         }
+        Ok(())
+    }
+
+    fn kicks_at(&self, element: usize) -> impl Iterator<Item = &SpaceChargeKick> {
+        self.space_charge
+            .iter()
+            .filter(move |(at, _)| *at == element)
+            .map(|(_, kick)| kick)
+    }
+
+    /// Applies the kicks at element `element`'s exit to `particles` (charges and survival of
+    /// `beam`); with `record`, the particles entering each kick are pushed to it first.
+    fn apply_kicks(
+        &self,
+        lattice: &Lattice,
+        element: usize,
+        beam: &ParticleBeam,
+        particles: &mut Vec<Particle>,
+        mut record: Option<&mut Vec<Vec<Particle>>>,
+    ) -> Result<()> {
+        for kick in self.kicks_at(element) {
+            if let Some(r) = record.as_deref_mut() {
+                r.push(particles.clone());
+            }
+            let mut b = with_particles(beam, std::mem::take(particles));
+            let done = kick.apply(&mut b, &lattice.rel, &lattice.species);
+            *particles = b.particles;
+            done?;
+        }
+        Ok(())
     }
 
     fn stages<'a>(&self, lattice: &'a Lattice) -> Vec<Stage<'a>> {
@@ -275,16 +308,7 @@ impl ParticleTracker {
         mut observe: impl FnMut(usize, &[Particle]),
     ) -> Result<ParticleBeam> {
         self.check(lattice, beam)?;
-        if let Some((index, _)) = self
-            .space_charge
-            .iter()
-            .find(|(i, _)| *i >= lattice.elements.len())
-        {
-            return Err(Error::InvalidArgument(format!(
-                "space-charge kick after element {index}: the lattice has {} elements",
-                lattice.elements.len()
-            )));
-        }
+        self.check_space_charge(lattice)?;
         let mut out = beam.clone();
         for (i, stage) in self.stages(lattice).iter().enumerate() {
             stage.apply(&mut out.particles);
@@ -332,7 +356,7 @@ impl ParticleTracker {
         paths: &[Path],
     ) -> Result<ParticleGradient> {
         self.check(lattice, beam)?;
-        self.refuse_space_charge()?;
+        self.check_space_charge(lattice)?;
         if y_bar.len() != measurements.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle measure_vjp: ȳ has {} values, expected {} (one per measurement)",
@@ -362,6 +386,7 @@ impl ParticleTracker {
             }
             if i + 1 < n_elements {
                 stage.apply(&mut current);
+                self.apply_kicks(lattice, i, beam, &mut current, None)?;
             }
         }
         drop(current);
@@ -371,6 +396,8 @@ impl ParticleTracker {
         // Allocated once per call and refilled per segment (fresh allocations of this size are
         // page faults on every call).
         let mut segment: Vec<Vec<Particle>> = vec![Vec::new(); k.min(n_elements) + 1];
+        // The particles entering each space-charge kick of the segment, per element.
+        let mut kick_inputs: Vec<Vec<Vec<Particle>>> = vec![Vec::new(); k.min(n_elements)];
         for (s, checkpoint) in checkpoints.iter().enumerate().rev() {
             let start = s * k;
             let end = (start + k).min(n_elements);
@@ -384,6 +411,8 @@ impl ParticleTracker {
                 next.clear();
                 next.extend_from_slice(&done[j]);
                 stage.apply(next);
+                kick_inputs[j].clear();
+                self.apply_kicks(lattice, start + j, beam, next, Some(&mut kick_inputs[j]))?;
             }
             for e in (start..end).rev() {
                 let exiting = &segment[e - start + 1];
@@ -408,6 +437,15 @@ impl ParticleTracker {
                 }
                 if let (true, Some((mu, _))) = (any, moments) {
                     moments_vjp_at(exiting, survival, &mu, &mu_bar, &cov_bar, &mut bar);
+                }
+                let kicks: Vec<&SpaceChargeKick> = self.kicks_at(e).collect();
+                for (kick, entering) in kicks
+                    .into_iter()
+                    .zip(kick_inputs[e - start].drain(..))
+                    .rev()
+                {
+                    let b = with_particles(beam, entering);
+                    kick.apply_vjp(&b, &lattice.rel, &lattice.species, &mut bar)?;
                 }
                 let entering = &segment[e - start];
                 let element = &lattice.elements[e].element;
@@ -475,7 +513,7 @@ impl ParticleTracker {
         particle_dots: &[Particle],
     ) -> Result<Vec<f64>> {
         self.check(lattice, beam)?;
-        self.refuse_space_charge()?;
+        self.check_space_charge(lattice)?;
         if path_dots.len() != paths.len() || particle_dots.len() != beam.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle measure_jvp: {} key tangents for {} paths, {} particle tangents for {} particles",
@@ -528,6 +566,12 @@ impl ParticleTracker {
                 }
             }
             stage.apply(&mut x);
+            for kick in self.kicks_at(e) {
+                let mut b = with_particles(beam, std::mem::take(&mut x));
+                kick.apply_jvp(&b, &lattice.rel, &lattice.species, &mut dot)?;
+                kick.apply(&mut b, &lattice.rel, &lattice.species)?;
+                x = b.particles;
+            }
             if measurements.iter().any(|m| m.element == e) {
                 let (mu, cov) = moments_of(&x, &beam.survival);
                 let (mu_dot, cov_dot) = moments_jvp(&x, &beam.survival, &mu, &dot);
@@ -541,5 +585,14 @@ impl ParticleTracker {
             }
         }
         Ok(y_dot)
+    }
+}
+
+/// `beam`'s charges and survival with other particles.
+fn with_particles(beam: &ParticleBeam, particles: Vec<Particle>) -> ParticleBeam {
+    ParticleBeam {
+        particles,
+        charges_c: beam.charges_c.clone(),
+        survival: beam.survival.clone(),
     }
 }
