@@ -3,13 +3,17 @@
 //! Levenberg–Marquardt update (normal equations and damped Cholesky solve) for the IPF estimator's
 //! window (10 records × 8 sizes, 4 parameters) and for a state-sized problem (400 × 60), on faer
 //! as the library does it and, beside it, the same update on nalgebra (the implementation faer
-//! replaced), so the change stays measured.
+//! replaced), so the change stays measured; the QP likewise beside the implementation it replaced
+//! (tests/support/qp_reference.rs).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::optim::levenberg_marquardt::{damped_step, normal_equations};
 use diffmpc::optim::qp::{solve_qp, Constraint};
 use faer::Mat;
 use nalgebra::{DMatrix, DVector};
+
+#[path = "../tests/support/qp_reference.rs"]
+mod qp_reference;
 
 /// A deterministic SPD inverse Hessian like the BFGS model of an IPF solve (dense, graded).
 fn inverse_hessian(n: usize) -> DMatrix<f64> {
@@ -75,6 +79,23 @@ fn bench_qp(c: &mut Criterion) {
         })
     });
     eprintln!("qp ipf: {active} constraints active at the solution");
+    c.bench_function(
+        "qp ipf 35 variables (before: basis rebuilt per candidate)",
+        |b| {
+            b.iter(|| {
+                let mut p = vec![0.0; 35];
+                let mut working = Vec::new();
+                qp_reference::reference_solve_qp(
+                    &h,
+                    black_box(&g),
+                    &constraints,
+                    &mut p,
+                    &mut working,
+                )
+                .unwrap();
+            })
+        },
+    );
 }
 
 fn bench_lm(c: &mut Criterion) {

@@ -18,10 +18,14 @@ use diffmpc::optim::levenberg_marquardt::{
 };
 use diffmpc::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
 use diffmpc::optim::problem::{BoxBounds, Deadline, Problem, Solution, Termination};
-use diffmpc::optim::qp::Constraint;
+use diffmpc::optim::qp::{solve_qp, Constraint};
 use diffmpc::optim::sqp::{quasi_newton, QuasiNewtonOptions};
 use diffmpc::Result;
 use faer::Mat;
+use nalgebra::DMatrix;
+
+#[path = "support/qp_reference.rs"]
+mod qp_reference;
 
 const ARMIJO: Armijo = Armijo {
     c: 1e-4,
@@ -540,4 +544,104 @@ fn an_ascent_direction_fails_and_an_expired_deadline_evaluates_nothing() {
     let outcome = armijo(&mut bowl, &[1.0], 0.5, down, rule, past).unwrap();
     assert_eq!(outcome, LineSearch::TimeLimit);
     assert_eq!(bowl.0, 4);
+}
+
+/// splitmix64: a small deterministic generator for random test problems (no `rand` dependency).
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn symmetric(&mut self) -> f64 {
+        2.0 * self.uniform() - 1.0
+    }
+}
+
+/// A plan-shaped QP: a random SPD inverse Hessian (dense, condition up to ~1e3), a random gradient
+/// large enough to push about half the box and rate limits of a stages × inputs plan active, and a
+/// feasible random start (every limit contains it).
+fn random_plan_qp(
+    rng: &mut SplitMix,
+    stages: usize,
+    inputs: usize,
+) -> (DMatrix<f64>, Vec<f64>, Vec<Constraint>, Vec<f64>) {
+    let n = stages * inputs;
+    let w = DMatrix::from_fn(n, n, |_, _| rng.symmetric());
+    let mut h = &w * w.transpose() / n as f64;
+    for i in 0..n {
+        h[(i, i)] += 1e-3 + rng.uniform();
+    }
+    let start: Vec<f64> = (0..n).map(|_| 0.05 * rng.symmetric()).collect();
+    let mut constraints = Vec::new();
+    for k in 0..stages {
+        for j in 0..inputs {
+            let i = k * inputs + j;
+            let bound = 0.2 + rng.uniform();
+            constraints.push(Constraint::single(i, 1.0, -bound));
+            constraints.push(Constraint::single(i, -1.0, -bound));
+            if k > 0 {
+                let rate = 0.1 + 0.5 * rng.uniform();
+                constraints.push(Constraint::pair(i, 1.0, i - inputs, -1.0, -rate));
+                constraints.push(Constraint::pair(i, -1.0, i - inputs, 1.0, -rate));
+            }
+        }
+    }
+    let g = (0..n).map(|_| 20.0 * rng.symmetric()).collect();
+    (h, g, constraints, start)
+}
+
+#[test]
+fn the_active_set_qp_matches_the_implementation_it_replaced() {
+    // The rewrite keeps the Gram–Schmidt basis of the working set instead of rebuilding it, which
+    // is the same arithmetic in the same order: solutions agree to round-off of the KKT solves
+    // (1e-12 relative to the bounds, which are O(1)), active sets and iteration counts exactly.
+    let mut rng = SplitMix(0x5eed_0013);
+    let mut worst = 0.0f64;
+    let mut active_total = 0;
+    for (trial, (stages, inputs)) in [(5, 7), (3, 2), (10, 4), (6, 7), (1, 9)]
+        .into_iter()
+        .cycle()
+        .take(20)
+        .enumerate()
+    {
+        let (h, g, constraints, start) = random_plan_qp(&mut rng, stages, inputs);
+        let mut p_new = start.clone();
+        let mut w_new = Vec::new();
+        let it_new = solve_qp(&h, &g, &constraints, &mut p_new, &mut w_new).unwrap();
+        let mut p_old = start.clone();
+        let mut w_old = Vec::new();
+        let it_old =
+            qp_reference::reference_solve_qp(&h, &g, &constraints, &mut p_old, &mut w_old).unwrap();
+        worst = worst.max(max_error(&p_new, &p_old));
+        assert_eq!(w_new, w_old, "trial {trial}: active sets differ");
+        assert_eq!(it_new, it_old, "trial {trial}: iteration counts differ");
+        for (i, c) in constraints.iter().enumerate() {
+            assert!(
+                c.slack(&p_new) >= -1e-12,
+                "trial {trial}: constraint {i} violated"
+            );
+        }
+        // A warm start from the final active set is optimal at once.
+        let mut p_warm = p_new.clone();
+        let mut w_warm = w_new.clone();
+        let mut p_warm_old = p_new.clone();
+        let mut w_warm_old = w_new.clone();
+        solve_qp(&h, &g, &constraints, &mut p_warm, &mut w_warm).unwrap();
+        qp_reference::reference_solve_qp(&h, &g, &constraints, &mut p_warm_old, &mut w_warm_old)
+            .unwrap();
+        worst = worst.max(max_error(&p_warm, &p_warm_old));
+        assert_eq!(w_warm, w_warm_old, "trial {trial}: warm active sets differ");
+        active_total += w_new.len();
+    }
+    assert!(worst <= 1e-12, "largest difference {worst:e}");
+    // Not a vacuous comparison: the problems do bind (about half the limits of each plan).
+    assert!(
+        active_total > 100,
+        "only {active_total} constraints active in all"
+    );
 }

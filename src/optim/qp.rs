@@ -81,7 +81,17 @@ pub fn solve_qp(
     candidates.extend((0..constraints.len()).filter(|i| !warm.contains(i) && is_active(*i, p)));
     // Keep only independent normals so the reduced system stays regular (e.g. a box and a rate
     // bound on the same entry have the same normal).
-    *working = independent_subset(constraints, &candidates, n);
+    let mut basis = NormalBasis::new(n);
+    working.clear();
+    for &ci in &candidates {
+        if basis.try_push(&constraints[ci]) {
+            working.push(ci);
+        }
+    }
+    let mut in_working = vec![false; constraints.len()];
+    for &ci in working.iter() {
+        in_working[ci] = true;
+    }
     let g = DVector::from_column_slice(g);
     // The model gradient G p + g (G = H⁻¹ is never formed beyond this one solve), then kept up to
     // date from the EQP's own relation G·step = Aᵀλ − grad.
@@ -109,7 +119,14 @@ pub fn solve_qp(
             match multipliers.iter().position(|&l| l < -tol) {
                 None => return Ok(iteration),
                 Some(w) => {
-                    working.remove(w);
+                    in_working[working.remove(w)] = false;
+                    basis.truncate(w);
+                    for &ci in &working[w..] {
+                        // Normals after w keep their order; their basis vectors are rebuilt and
+                        // stay independent (a subset of an independent set).
+                        let kept = basis.try_push(&constraints[ci]);
+                        debug_assert!(kept);
+                    }
                 }
             }
             continue;
@@ -118,7 +135,7 @@ pub fn solve_qp(
         let mut alpha = 1.0;
         let mut blocking = None;
         for (i, c) in constraints.iter().enumerate() {
-            if working.contains(&i) {
+            if in_working[i] {
                 continue;
             }
             let a_step = c.dot(step.as_slice());
@@ -128,10 +145,7 @@ pub fn solve_qp(
                 // An active constraint in the span of the working set has a·step = 0 but for
                 // round-off; it cannot block (adding it would be pruned again: a cycle).
                 let parallel_to_working_set = -a_step <= 1e-8 * step_norm;
-                if slack <= feasibility_tol
-                    && parallel_to_working_set
-                    && depends_on(constraints, working, i, n)
-                {
+                if slack <= feasibility_tol && parallel_to_working_set && !basis.is_independent(c) {
                     continue;
                 }
                 if limit < alpha {
@@ -149,8 +163,10 @@ pub fn solve_qp(
         grad += change;
         match blocking {
             Some(i) => {
-                working.push(i);
-                *working = independent_subset(constraints, working, n);
+                if basis.try_push(&constraints[i]) {
+                    working.push(i);
+                    in_working[i] = true;
+                }
             }
             None => at_working_set_minimum = true,
         }
@@ -235,38 +251,64 @@ fn equality_qp(
     Ok((step, lambda.iter().copied().collect()))
 }
 
-/// Whether constraint i's normal lies in the span of the working set's normals.
-fn depends_on(constraints: &[Constraint], working: &[usize], i: usize, n: usize) -> bool {
-    let mut with = working.to_vec();
-    with.push(i);
-    independent_subset(constraints, &with, n).len() == working.len()
+/// An orthonormal basis of the working set's normals, by Gram–Schmidt in working-set order, kept
+/// up to date as constraints enter and leave (one O(|W|·n) projection per test), so the
+/// independence test of a blocking candidate no longer rebuilds the basis of the whole working set.
+struct NormalBasis {
+    n: usize,
+    /// |W| vectors of length n, row after row.
+    vectors: Vec<f64>,
+    residual: Vec<f64>,
 }
 
-/// A linearly independent subset of the given constraints' normals (Gram–Schmidt on the dense
-/// normals; n is small).
-fn independent_subset(constraints: &[Constraint], candidates: &[usize], n: usize) -> Vec<usize> {
-    let mut basis: Vec<Vec<f64>> = Vec::new();
-    let mut kept = Vec::new();
-    for &ci in candidates {
-        let c = &constraints[ci];
-        let mut v = vec![0.0; n];
+impl NormalBasis {
+    fn new(n: usize) -> Self {
+        NormalBasis {
+            n,
+            vectors: Vec::new(),
+            residual: vec![0.0; n],
+        }
+    }
+
+    /// Projects the constraint's normal off the basis into `residual`; returns (‖rest‖, ‖a‖).
+    fn project(&mut self, c: &Constraint) -> (f64, f64) {
+        let v = &mut self.residual;
+        v.iter_mut().for_each(|x| *x = 0.0);
         for &(i, a) in &c.terms[..c.count] {
             v[i] += a;
         }
         let original: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        for b in &basis {
+        for b in self.vectors.chunks_exact(self.n) {
             let proj: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
             for (x, y) in v.iter_mut().zip(b) {
                 *x -= proj * y;
             }
         }
         let rest: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        (rest, original)
+    }
+
+    /// Whether the normal is outside the span of the basis (relative threshold 1e-10).
+    fn is_independent(&mut self, c: &Constraint) -> bool {
+        let (rest, original) = self.project(c);
+        rest > 1e-10 * original
+    }
+
+    /// Adds the normal if it is independent of the basis; returns whether it was added.
+    fn try_push(&mut self, c: &Constraint) -> bool {
+        let (rest, original) = self.project(c);
         if rest > 1e-10 * original {
-            basis.push(v.iter().map(|x| x / rest).collect());
-            kept.push(ci);
+            self.vectors.extend(self.residual.iter().map(|x| x / rest));
+            true
+        } else {
+            false
         }
     }
-    kept
+
+    /// Keeps the first `len` basis vectors.
+    fn truncate(&mut self, len: usize) {
+        self.vectors.truncate(len * self.n);
+    }
 }
 
 #[cfg(test)]
