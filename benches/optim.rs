@@ -68,7 +68,8 @@ fn nalgebra_update(jac: &DMatrix<f64>, r: &[f64], mu: f64) -> DVector<f64> {
 }
 
 fn bench_qp(c: &mut Criterion) {
-    let (h, g, constraints) = ipf_qp();
+    let (h_nalgebra, g, constraints) = ipf_qp();
+    let h = Mat::from_fn(35, 35, |i, j| h_nalgebra[(i, j)]);
     let mut active = 0;
     c.bench_function("qp ipf 35 variables", |b| {
         b.iter(|| {
@@ -80,7 +81,7 @@ fn bench_qp(c: &mut Criterion) {
     });
     eprintln!("qp ipf: {active} constraints active at the solution");
     c.bench_function(
-        "qp ipf 35 variables (before: basis rebuilt per candidate)",
+        "qp ipf 35 variables (before: nalgebra, basis rebuilt per candidate)",
         |b| {
             b.iter(|| {
                 let mut p = vec![0.0; 35];

@@ -597,9 +597,10 @@ fn random_plan_qp(
 
 #[test]
 fn the_active_set_qp_matches_the_implementation_it_replaced() {
-    // The rewrite keeps the Gram–Schmidt basis of the working set instead of rebuilding it, which
-    // is the same arithmetic in the same order: solutions agree to round-off of the KKT solves
-    // (1e-12 relative to the bounds, which are O(1)), active sets and iteration counts exactly.
+    // The rewrite keeps the Gram–Schmidt basis of the working set instead of rebuilding it (the
+    // same arithmetic in the same order) and moved from nalgebra to faer (another Cholesky and
+    // matrix-product summation order): solutions agree to round-off of the KKT solves (1e-12
+    // relative to the bounds, which are O(1)), active sets and iteration counts exactly.
     let mut rng = SplitMix(0x5eed_0013);
     let mut worst = 0.0f64;
     let mut active_total = 0;
@@ -612,7 +613,8 @@ fn the_active_set_qp_matches_the_implementation_it_replaced() {
         let (h, g, constraints, start) = random_plan_qp(&mut rng, stages, inputs);
         let mut p_new = start.clone();
         let mut w_new = Vec::new();
-        let it_new = solve_qp(&h, &g, &constraints, &mut p_new, &mut w_new).unwrap();
+        let h_faer = Mat::from_fn(h.nrows(), h.ncols(), |i, j| h[(i, j)]);
+        let it_new = solve_qp(&h_faer, &g, &constraints, &mut p_new, &mut w_new).unwrap();
         let mut p_old = start.clone();
         let mut w_old = Vec::new();
         let it_old =
@@ -631,7 +633,7 @@ fn the_active_set_qp_matches_the_implementation_it_replaced() {
         let mut w_warm = w_new.clone();
         let mut p_warm_old = p_new.clone();
         let mut w_warm_old = w_new.clone();
-        solve_qp(&h, &g, &constraints, &mut p_warm, &mut w_warm).unwrap();
+        solve_qp(&h_faer, &g, &constraints, &mut p_warm, &mut w_warm).unwrap();
         qp_reference::reference_solve_qp(&h, &g, &constraints, &mut p_warm_old, &mut w_warm_old)
             .unwrap();
         worst = worst.max(max_error(&p_warm, &p_warm_old));

@@ -8,7 +8,8 @@
 //! they are stored sparsely. The answer is exact up to the round-off of the KKT solves, which makes
 //! it both the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver.
 
-use nalgebra::{DMatrix, DVector};
+use faer::linalg::solvers::Solve;
+use faer::{Col, ColRef, Mat, Side};
 
 use crate::error::{Error, Result};
 
@@ -56,7 +57,7 @@ impl Constraint {
 /// returns the final active set. Returns the number of active-set iterations. Fails if `p` is
 /// infeasible or the iteration limit is hit.
 pub fn solve_qp(
-    h: &DMatrix<f64>,
+    h: &Mat<f64>,
     g: &[f64],
     constraints: &[Constraint],
     p: &mut [f64],
@@ -92,16 +93,16 @@ pub fn solve_qp(
     for &ci in working.iter() {
         in_working[ci] = true;
     }
-    let g = DVector::from_column_slice(g);
+    let g = ColRef::from_slice(g);
     // The model gradient G p + g (G = H⁻¹ is never formed beyond this one solve), then kept up to
     // date from the EQP's own relation G·step = Aᵀλ − grad.
-    let mut grad = if p.iter().all(|v| *v == 0.0) {
-        g.clone()
+    let mut grad: Col<f64> = if p.iter().all(|v| *v == 0.0) {
+        g.to_owned()
     } else {
-        let factor = h.clone().cholesky().ok_or_else(|| {
+        let factor = h.llt(Side::Lower).map_err(|_| {
             Error::Numerical("qp: the inverse Hessian is not positive definite".into())
         })?;
-        factor.solve(&DVector::from_column_slice(p)) + &g
+        factor.solve(ColRef::from_slice(p)) + g
     };
 
     let max_iterations = 10 * (n + constraints.len()) + 100;
@@ -110,12 +111,12 @@ pub fn solve_qp(
     let mut at_working_set_minimum = false;
     for iteration in 0..max_iterations {
         let (step, multipliers) = equality_qp(h, &grad, constraints, working)?;
-        let step_norm = step.amax();
+        let step_norm = amax(step.as_ref());
         if at_working_set_minimum || step_norm <= 1e-14 * scale {
             at_working_set_minimum = false;
             // Stationary on the working set: optimal if every multiplier is non-negative;
             // otherwise release the lowest-index negative one (Bland's rule, against cycling).
-            let tol = 1e-12 * (1.0 + grad.amax());
+            let tol = 1e-12 * (1.0 + amax(grad.as_ref()));
             match multipliers.iter().position(|&l| l < -tol) {
                 None => return Ok(iteration),
                 Some(w) => {
@@ -138,7 +139,7 @@ pub fn solve_qp(
             if in_working[i] {
                 continue;
             }
-            let a_step = c.dot(step.as_slice());
+            let a_step = c.dot(as_slice(step.as_ref()));
             if a_step < 0.0 {
                 let slack = c.slack(p);
                 let limit = slack.max(0.0) / -a_step;
@@ -154,13 +155,12 @@ pub fn solve_qp(
                 }
             }
         }
-        for (pi, si) in p.iter_mut().zip(step.iter()) {
+        for (pi, si) in p.iter_mut().zip(as_slice(step.as_ref())) {
             *pi += alpha * si;
         }
         // G step = −grad + Aᵀλ  ⇒  grad(p + α step) = grad + α (Aᵀλ − grad).
         let a_lambda = constraint_combination(constraints, working, &multipliers, n);
-        let change = (a_lambda - &grad) * alpha;
-        grad += change;
+        grad = &grad + (a_lambda - &grad) * alpha;
         match blocking {
             Some(i) => {
                 if basis.try_push(&constraints[i]) {
@@ -176,14 +176,25 @@ pub fn solve_qp(
     )))
 }
 
+/// The contiguous storage of an owned column.
+fn as_slice(c: ColRef<'_, f64>) -> &[f64] {
+    c.try_as_col_major()
+        .expect("owned faer columns are contiguous")
+        .as_slice()
+}
+
+fn amax(c: ColRef<'_, f64>) -> f64 {
+    c.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+}
+
 /// Σ_w λ_w a_w as a dense vector.
 fn constraint_combination(
     constraints: &[Constraint],
     working: &[usize],
     lambda: &[f64],
     n: usize,
-) -> DVector<f64> {
-    let mut out = DVector::zeros(n);
+) -> Col<f64> {
+    let mut out = Col::zeros(n);
     for (&ci, &l) in working.iter().zip(lambda) {
         let c = &constraints[ci];
         for &(i, a) in &c.terms[..c.count] {
@@ -197,26 +208,29 @@ fn constraint_combination(
 /// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad). A has one or two non-zeros per row, so
 /// H Aᵀ costs O(n) per constraint and the reduced system is |W| × |W|.
 fn equality_qp(
-    h: &DMatrix<f64>,
-    grad: &DVector<f64>,
+    h: &Mat<f64>,
+    grad: &Col<f64>,
     constraints: &[Constraint],
     working: &[usize],
-) -> Result<(DVector<f64>, Vec<f64>)> {
-    let n = grad.len();
+) -> Result<(Col<f64>, Vec<f64>)> {
+    let n = grad.nrows();
     let m = working.len();
-    let mut ha = DMatrix::<f64>::zeros(n, m);
+    let mut ha = Mat::<f64>::zeros(n, m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
         for &(i, a) in &c.terms[..c.count] {
-            ha.column_mut(w).axpy(a, &h.column(i), 1.0);
+            let column = h.col(i);
+            for (out, v) in ha.col_mut(w).iter_mut().zip(column.iter()) {
+                *out += a * v;
+            }
         }
     }
     let h_grad = h * grad;
     if m == 0 {
         return Ok((-h_grad, Vec::new()));
     }
-    let mut reduced = DMatrix::<f64>::zeros(m, m);
-    let mut rhs = DVector::<f64>::zeros(m);
+    let mut reduced = Mat::<f64>::zeros(m, m);
+    let mut rhs = Col::<f64>::zeros(m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
         for &(i, a) in &c.terms[..c.count] {
@@ -227,21 +241,16 @@ fn equality_qp(
         }
     }
     let factor = reduced
-        .cholesky()
-        .ok_or_else(|| Error::Numerical("qp: singular reduced KKT system".into()))?;
+        .llt(Side::Lower)
+        .map_err(|_| Error::Numerical("qp: singular reduced KKT system".into()))?;
     let mut lambda = factor.solve(&rhs);
     let mut step = &ha * &lambda - h_grad;
     // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing penalty)
     // leaves A·step visibly non-zero, and a step that leaves its own working set lets dependent
     // constraints block it and the method cycle. Two corrections restore A·step = 0 to round-off.
     for _ in 0..2 {
-        let residual = DVector::from_iterator(
-            m,
-            working
-                .iter()
-                .map(|&ci| constraints[ci].dot(step.as_slice())),
-        );
-        if residual.amax() <= 1e-15 * step.amax() {
+        let residual = Col::from_fn(m, |w| constraints[working[w]].dot(as_slice(step.as_ref())));
+        if amax(residual.as_ref()) <= 1e-15 * amax(step.as_ref()) {
             break;
         }
         let correction = factor.solve(&residual);
@@ -317,7 +326,7 @@ mod tests {
 
     #[test]
     fn projection_onto_a_box_is_the_clamp() {
-        let g = DMatrix::<f64>::identity(3, 3);
+        let g = Mat::<f64>::identity(3, 3);
         let z = [2.0, -3.0, 0.5];
         // minimise ½‖p − z‖² = ½pᵀp − zᵀp over [-1, 1]³, starting from the feasible 0.
         let lin: Vec<f64> = z.iter().map(|v| -v).collect();
@@ -334,7 +343,7 @@ mod tests {
     #[test]
     fn coupled_constraint_matches_the_hand_solution() {
         // min ½‖p − (1, −1)‖² s.t. p0 − p1 ≤ 1: the projection onto the half-plane is (0.5, −0.5).
-        let g = DMatrix::<f64>::identity(2, 2);
+        let g = Mat::<f64>::identity(2, 2);
         let cons = [Constraint::pair(0, -1.0, 1, 1.0, -1.0)];
         let mut p = [0.0, 0.0];
         solve_qp(&g, &[-1.0, 1.0], &cons, &mut p, &mut vec![]).unwrap();

@@ -5,7 +5,7 @@
 //! stopping test (the QP direction vanishes). The model is kept as the inverse Hessian H = B⁻¹
 //! (BFGS inverse update), which is what the range-space QP needs.
 
-use nalgebra::{DMatrix, DVector};
+use faer::{ColRef, Mat};
 
 use crate::error::Result;
 use crate::optim::dense::{all_finite, dot, norm_inf};
@@ -47,7 +47,7 @@ pub fn quasi_newton(
             history,
         });
     }
-    let mut h = DMatrix::<f64>::from_diagonal(&DVector::from_column_slice(&options.rates));
+    let mut h = Mat::<f64>::from_fn(len, len, |i, j| if i == j { options.rates[i] } else { 0.0 });
     let mut first_update = true;
     let mut termination = Termination::MaxIterations;
     let mut iterations = 1;
@@ -101,12 +101,13 @@ pub fn quasi_newton(
             termination = Termination::NonFinite;
             break;
         }
-        let s = DVector::from_iterator(len, trial.iter().zip(&x).map(|(a, b)| a - b));
-        let y = DVector::from_iterator(len, g_new.iter().zip(&g).map(|(a, b)| a - b));
-        let sy = s.dot(&y);
+        let s: Vec<f64> = trial.iter().zip(&x).map(|(a, b)| a - b).collect();
+        let y: Vec<f64> = g_new.iter().zip(&g).map(|(a, b)| a - b).collect();
+        let sy = dot(&s, &y);
         if first_update && sy > 0.0 {
             // Shanno–Phua scaling: start the curvature model at the observed scale.
-            h = DMatrix::identity(len, len) * (sy / y.dot(&y));
+            let scale = sy / dot(&y, &y);
+            h = Mat::from_fn(len, len, |i, j| if i == j { scale } else { 0.0 });
             first_update = false;
         }
         bfgs_inverse_update(&mut h, &s, &y);
@@ -132,7 +133,7 @@ pub fn euclidean_projection(
 ) -> Result<Vec<f64>> {
     let len = z.len();
     let mut x = start;
-    let identity = DMatrix::<f64>::identity(len, len);
+    let identity = Mat::<f64>::identity(len, len);
     let linear: Vec<f64> = z.iter().map(|v| -v).collect();
     solve_qp(&identity, &linear, constraints, &mut x, &mut Vec::new())?;
     Ok(x)
@@ -141,15 +142,19 @@ pub fn euclidean_projection(
 /// The BFGS update of the inverse Hessian, H⁺ = (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ with
 /// ρ = 1/(sᵀy), skipped when the curvature sᵀy is not clearly positive (an Armijo step on a
 /// non-convex loss does not guarantee it), which keeps H positive definite.
-fn bfgs_inverse_update(h: &mut DMatrix<f64>, s: &DVector<f64>, y: &DVector<f64>) {
-    let sy = s.dot(y);
-    if sy.is_nan() || sy <= 1e-12 * s.norm() * y.norm() {
+fn bfgs_inverse_update(h: &mut Mat<f64>, s: &[f64], y: &[f64]) {
+    let sy = dot(s, y);
+    if sy.is_nan() || sy <= 1e-12 * dot(s, s).sqrt() * dot(y, y).sqrt() {
         return;
     }
     let rho = 1.0 / sy;
-    let hy = &*h * y;
-    let yhy = y.dot(&hy);
+    let hy = &*h * ColRef::from_slice(y);
+    let yhy: f64 = y.iter().zip(hy.iter()).map(|(a, b)| a * b).sum();
     // Expanded form: H − ρ (H y sᵀ + s yᵀ H) + (ρ² yᵀHy + ρ) s sᵀ (H symmetric).
-    *h -= (&hy * s.transpose() + s * hy.transpose()) * rho;
-    *h += s * s.transpose() * (rho * rho * yhy + rho);
+    let ss = rho * rho * yhy + rho;
+    for j in 0..s.len() {
+        for i in 0..s.len() {
+            h[(i, j)] += ss * s[i] * s[j] - rho * (hy[i] * s[j] + s[i] * hy[j]);
+        }
+    }
 }
