@@ -87,7 +87,7 @@ fn bench_qp(c: &mut Criterion) {
                 let mut p = vec![0.0; 35];
                 let mut working = Vec::new();
                 qp_reference::reference_solve_qp(
-                    &h,
+                    &h_nalgebra,
                     black_box(&g),
                     &constraints,
                     &mut p,

@@ -4,9 +4,14 @@
 //!
 //! G symmetric positive definite and given through its inverse H, by the primal active-set method
 //! (Nocedal & Wright, Alg. 16.3) from a feasible start, each equality subproblem solved in range
-//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables (box and rate limits), so
-//! they are stored sparsely. The answer is exact up to the round-off of the KKT solves, which makes
-//! it both the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver.
+//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables
+//! (box and rate limits), so they are stored sparsely. The working set's reduced matrix A H Aᵀ is
+//! kept Cholesky-factored and updated as constraints enter (a row appended) and leave (a row
+//! deleted, a rank-one update), and the independence test of a blocking constraint projects onto
+//! a Gram–Schmidt basis kept alongside, so an iteration costs O(n² + n|W| + |W|²) rather than a
+//! refactorisation. The answer is exact up to the round-off of the KKT solves, which makes it both
+//! the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver. Storage is faer;
+//! the factor updates are written here (faer offers rank-r updates, not row insertion/deletion).
 
 use faer::linalg::solvers::Solve;
 use faer::{Col, ColRef, Mat, Side};
@@ -90,8 +95,10 @@ pub fn solve_qp(
         }
     }
     let mut in_working = vec![false; constraints.len()];
-    for &ci in working.iter() {
+    let mut kkt = ReducedKkt::new(n);
+    for (w, &ci) in working.iter().enumerate() {
         in_working[ci] = true;
+        kkt.push(h, constraints, &working[..w], &constraints[ci])?;
     }
     let g = ColRef::from_slice(g);
     // The model gradient G p + g (G = H⁻¹ is never formed beyond this one solve), then kept up to
@@ -110,7 +117,7 @@ pub fn solve_qp(
     // up to round-off, so it is not trusted to be exactly zero.
     let mut at_working_set_minimum = false;
     for iteration in 0..max_iterations {
-        let (step, multipliers) = equality_qp(h, &grad, constraints, working)?;
+        let (step, multipliers) = kkt.equality_qp(h, &grad, constraints, working);
         let step_norm = amax(step.as_ref());
         if at_working_set_minimum || step_norm <= 1e-14 * scale {
             at_working_set_minimum = false;
@@ -121,6 +128,7 @@ pub fn solve_qp(
                 None => return Ok(iteration),
                 Some(w) => {
                     in_working[working.remove(w)] = false;
+                    kkt.remove(w);
                     basis.truncate(w);
                     for &ci in &working[w..] {
                         // Normals after w keep their order; their basis vectors are rebuilt and
@@ -164,6 +172,7 @@ pub fn solve_qp(
         match blocking {
             Some(i) => {
                 if basis.try_push(&constraints[i]) {
+                    kkt.push(h, constraints, working, &constraints[i])?;
                     working.push(i);
                     in_working[i] = true;
                 }
@@ -204,60 +213,176 @@ fn constraint_combination(
     out
 }
 
-/// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working), with H = G⁻¹, by the range-space
-/// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad). A has one or two non-zeros per row, so
-/// H Aᵀ costs O(n) per constraint and the reduced system is |W| × |W|.
-fn equality_qp(
-    h: &Mat<f64>,
-    grad: &Col<f64>,
-    constraints: &[Constraint],
-    working: &[usize],
-) -> Result<(Col<f64>, Vec<f64>)> {
-    let n = grad.nrows();
-    let m = working.len();
-    let mut ha = Mat::<f64>::zeros(n, m);
-    for (w, &ci) in working.iter().enumerate() {
-        let c = &constraints[ci];
+/// The range-space KKT system of the working set, kept factored as constraints enter and leave:
+/// the columns H a_w and the Cholesky factor L of the reduced matrix A H Aᵀ (|W| × |W|, working
+/// order). Adding a constraint appends a row to L (one triangular solve, O(|W|²)); removing one
+/// deletes its row and column and restores the trailing block by a rank-one update (O(|W|²));
+/// neither refactors, and H Aᵀ is formed once per constraint, not once per iteration.
+struct ReducedKkt {
+    n: usize,
+    /// H a_w for each working constraint, one length-n column after another.
+    ha: Vec<f64>,
+    /// The lower factor in the leading |W| × |W| block (|W| ≤ n: the normals are independent).
+    l: Mat<f64>,
+    m: usize,
+}
+
+impl ReducedKkt {
+    fn new(n: usize) -> Self {
+        ReducedKkt {
+            n,
+            ha: Vec::with_capacity(n * n),
+            l: Mat::zeros(n, n),
+            m: 0,
+        }
+    }
+
+    /// Appends constraint c after the working constraints `working` (the current factor's order).
+    fn push(
+        &mut self,
+        h: &Mat<f64>,
+        constraints: &[Constraint],
+        working: &[usize],
+        c: &Constraint,
+    ) -> Result<()> {
+        let (n, m) = (self.n, self.m);
+        debug_assert_eq!(working.len(), m);
+        let start = self.ha.len();
+        self.ha.resize(start + n, 0.0);
         for &(i, a) in &c.terms[..c.count] {
-            let column = h.col(i);
-            for (out, v) in ha.col_mut(w).iter_mut().zip(column.iter()) {
+            for (out, v) in self.ha[start..].iter_mut().zip(as_slice(h.col(i))) {
                 *out += a * v;
             }
         }
-    }
-    let h_grad = h * grad;
-    if m == 0 {
-        return Ok((-h_grad, Vec::new()));
-    }
-    let mut reduced = Mat::<f64>::zeros(m, m);
-    let mut rhs = Col::<f64>::zeros(m);
-    for (w, &ci) in working.iter().enumerate() {
-        let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
-            for v in 0..m {
-                reduced[(w, v)] += a * ha[(i, v)];
+        let ha_new = &self.ha[start..];
+        // Row m of L: L[..m, ..m] x = (a_k H a_new)_k, then the pivot from the diagonal entry.
+        let mut pivot = c.dot(ha_new);
+        for k in 0..m {
+            let mut x = constraints[working[k]].dot(ha_new);
+            for j in 0..k {
+                x -= self.l[(k, j)] * self.l[(m, j)];
             }
-            rhs[w] += a * h_grad[i];
+            x /= self.l[(k, k)];
+            self.l[(m, k)] = x;
+            pivot -= x * x;
+        }
+        if !(pivot > 0.0) {
+            self.ha.truncate(start);
+            return Err(Error::Numerical("qp: singular reduced KKT system".into()));
+        }
+        self.l[(m, m)] = pivot.sqrt();
+        self.m += 1;
+        Ok(())
+    }
+
+    /// Removes the w-th working constraint: with L = [L₁₁ 0 0; l₂₁ᵀ d 0; L₃₁ l₃₂ L₃₃], the factor
+    /// without row and column w is [L₁₁ 0; L₃₁ L̃₃₃] where L̃₃₃ L̃₃₃ᵀ = L₃₃ L₃₃ᵀ + l₃₂ l₃₂ᵀ.
+    fn remove(&mut self, w: usize) {
+        let (n, m) = (self.n, self.m);
+        self.ha.drain(w * n..(w + 1) * n);
+        let mut v: Vec<f64> = (w + 1..m).map(|i| self.l[(i, w)]).collect();
+        for i in w + 1..m {
+            for j in 0..i {
+                if j != w {
+                    let to = if j < w { j } else { j - 1 };
+                    self.l[(i - 1, to)] = self.l[(i, j)];
+                }
+            }
+            self.l[(i - 1, i - 1)] = self.l[(i, i)];
+        }
+        for j in 0..m {
+            self.l[(m - 1, j)] = 0.0;
+        }
+        self.m -= 1;
+        // The rank-one update of the trailing block by Givens-like rotations (Golub & Van Loan
+        // §6.5.4), which keeps its diagonal positive.
+        for (k, kk) in (w..self.m).enumerate() {
+            let diagonal = self.l[(kk, kk)];
+            let r = diagonal.hypot(v[k]);
+            let (cos, sin) = (r / diagonal, v[k] / diagonal);
+            self.l[(kk, kk)] = r;
+            for (i, ii) in (k + 1..v.len()).zip(kk + 1..self.m) {
+                let lik = (self.l[(ii, kk)] + sin * v[i]) / cos;
+                self.l[(ii, kk)] = lik;
+                v[i] = cos * v[i] - sin * lik;
+            }
         }
     }
-    let factor = reduced
-        .llt(Side::Lower)
-        .map_err(|_| Error::Numerical("qp: singular reduced KKT system".into()))?;
-    let mut lambda = factor.solve(&rhs);
-    let mut step = &ha * &lambda - h_grad;
-    // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing penalty)
-    // leaves A·step visibly non-zero, and a step that leaves its own working set lets dependent
-    // constraints block it and the method cycle. Two corrections restore A·step = 0 to round-off.
-    for _ in 0..2 {
-        let residual = Col::from_fn(m, |w| constraints[working[w]].dot(as_slice(step.as_ref())));
-        if amax(residual.as_ref()) <= 1e-15 * amax(step.as_ref()) {
-            break;
+
+    /// L Lᵀ x = b in place.
+    fn solve(&self, b: &mut [f64]) {
+        let m = self.m;
+        for i in 0..m {
+            let mut x = b[i];
+            for j in 0..i {
+                x -= self.l[(i, j)] * b[j];
+            }
+            b[i] = x / self.l[(i, i)];
         }
-        let correction = factor.solve(&residual);
-        step -= &ha * &correction;
-        lambda -= correction;
+        for i in (0..m).rev() {
+            let mut x = b[i];
+            for j in i + 1..m {
+                x -= self.l[(j, i)] * b[j];
+            }
+            b[i] = x / self.l[(i, i)];
+        }
     }
-    Ok((step, lambda.iter().copied().collect()))
+
+    /// Adds Σ_w coefficients_w · H a_w to `out`.
+    fn add_ha_times(&self, coefficients: &[f64], scale: f64, out: &mut [f64]) {
+        for (column, &c) in self.ha.chunks_exact(self.n).zip(coefficients) {
+            for (o, v) in out.iter_mut().zip(column) {
+                *o += scale * c * v;
+            }
+        }
+    }
+
+    /// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working), with H = G⁻¹, by the range-space
+    /// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad).
+    fn equality_qp(
+        &self,
+        h: &Mat<f64>,
+        grad: &Col<f64>,
+        constraints: &[Constraint],
+        working: &[usize],
+    ) -> (Col<f64>, Vec<f64>) {
+        let mut step = -(h * grad);
+        if self.m == 0 {
+            return (step, Vec::new());
+        }
+        let step_slice = step
+            .as_mut()
+            .try_as_col_major_mut()
+            .expect("owned faer columns are contiguous")
+            .as_slice_mut();
+        // A H grad = −A step at this point.
+        let mut lambda: Vec<f64> = working
+            .iter()
+            .map(|&ci| -constraints[ci].dot(step_slice))
+            .collect();
+        self.solve(&mut lambda);
+        self.add_ha_times(&lambda, 1.0, step_slice);
+        // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing
+        // penalty) leaves A·step visibly non-zero, and a step that leaves its own working set lets
+        // dependent constraints block it and the method cycle. Two corrections restore A·step = 0
+        // to round-off.
+        for _ in 0..2 {
+            let mut residual: Vec<f64> = working
+                .iter()
+                .map(|&ci| constraints[ci].dot(step_slice))
+                .collect();
+            let step_max = step_slice.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if residual.iter().fold(0.0f64, |m, v| m.max(v.abs())) <= 1e-15 * step_max {
+                break;
+            }
+            self.solve(&mut residual);
+            self.add_ha_times(&residual, -1.0, step_slice);
+            for (l, c) in lambda.iter_mut().zip(&residual) {
+                *l -= c;
+            }
+        }
+        (step, lambda)
+    }
 }
 
 /// An orthonormal basis of the working set's normals, by Gram–Schmidt in working-set order, kept
@@ -351,5 +476,53 @@ mod tests {
             (p[0] - 0.5).abs() < 1e-15 && (p[1] + 0.5).abs() < 1e-15,
             "{p:?}"
         );
+    }
+
+    #[test]
+    fn removing_a_constraint_from_the_factor_matches_refactoring_without_it() {
+        // A dense SPD H and six coupled rows; after removing row 2 (and then the first), L Lᵀ must
+        // equal A H Aᵀ of the remaining rows to round-off (entries are O(1): 1e-13 absolute).
+        let n = 6;
+        let h = Mat::<f64>::from_fn(n, n, |i, j| {
+            let d = if i == j { 2.0 + i as f64 } else { 0.0 };
+            d + 0.3 * (((i * 5 + j * 5) as f64) * 0.7).cos()
+        });
+        let cons: Vec<Constraint> = (0..6)
+            .map(|k| Constraint::pair(k, 1.0 + k as f64 * 0.1, (k + 2) % n, -0.7, 0.0))
+            .collect();
+        let mut working: Vec<usize> = Vec::new();
+        let mut kkt = ReducedKkt::new(n);
+        for ci in 0..6 {
+            kkt.push(&h, &cons, &working, &cons[ci]).unwrap();
+            working.push(ci);
+        }
+        for w in [2, 0] {
+            working.remove(w);
+            kkt.remove(w);
+            let m = working.len();
+            assert_eq!(kkt.m, m);
+            for r in 0..m {
+                for c in 0..m {
+                    let llt: f64 = (0..m).map(|k| kkt.l[(r, k)] * kkt.l[(c, k)]).sum();
+                    let column: Vec<f64> = (0..n)
+                        .map(|i| {
+                            (0..n)
+                                .map(|j| h[(i, j)] * dense(&cons[working[c]], n)[j])
+                                .sum()
+                        })
+                        .collect();
+                    let exact = cons[working[r]].dot(&column);
+                    assert!((llt - exact).abs() < 1e-13, "({r},{c}): {llt} vs {exact}");
+                }
+            }
+        }
+    }
+
+    fn dense(c: &Constraint, n: usize) -> Vec<f64> {
+        let mut v = vec![0.0; n];
+        for &(i, a) in &c.terms[..c.count] {
+            v[i] += a;
+        }
+        v
     }
 }
