@@ -4,7 +4,8 @@
 //! SplitMix64 stream produces (so case N of a run is reproducible from its seed alone): a plant
 //! config (mutated linear, beamline, the embedded "ipf", a tiny swimmer, raw or truncated bytes),
 //! an objective, and a random sequence of `dmpc_*` calls on valid and NULL handles with extreme
-//! numbers (±1e308, subnormals, NaN, inf), wrong and huge lengths, and bad enum values.
+//! numbers (±1e308, subnormals, NaN, inf), wrong and huge lengths, and bad enum values, and
+//! constraint callbacks that fail, write NaN, inf, 1e308 or nothing.
 //!
 //! Invariants checked after every call: a non-OK status has a non-empty message and is never
 //! `DMPC_ERROR_PANIC`; an OK status leaves the message empty and every output it wrote finite;
@@ -621,6 +622,13 @@ enum Op {
     FreeMpc(u8),
     MpcBounds(u8, Arr, Arr, Option<Arr>),
     MpcRates(u8, Arr),
+    /// Adds a constraint callback of the given behaviour with m chosen by the u8 (valid, zero,
+    /// just past 2^24, usize::MAX); later solves call it.
+    MpcAddConstraint(u8, Hostility, u8),
+    /// On a fresh linear plant and controller (one of the three solvers by the u8), adds a constraint callback of
+    /// the given behaviour (m = 1 + the second u8 % 4) and solves, so hostile callbacks reach the
+    /// augmented Lagrangian whatever the rest of the case made; frees both after.
+    ConstrainedSolve(Hostility, u8, u8),
     MpcSetPlan(u8, u8, Arr),
     MpcSolve(u8, Option<Arr>, Arr, Arr, Len),
     MpcPlan(u8, Len),
@@ -647,6 +655,95 @@ enum Op {
         into_estimator: bool,
         mutation: BlobMutation,
     },
+}
+
+/// How a constraint callback behaves (passed to it as its `user_data`, an integer).
+#[derive(Arbitrary, Debug, Clone, Copy)]
+enum Hostility {
+    /// g_i = u_(i mod nu) − 1 with its exact VJP.
+    Honest,
+    /// Returns non-zero from both callbacks.
+    Fails,
+    /// Writes NaN into g.
+    NanValue,
+    /// Writes +inf into the cotangents.
+    InfCotangent,
+    /// Writes nothing at all (g as the library left it).
+    Silent,
+    /// g = 1e308 everywhere (an infeasible, near-overflowing constraint).
+    Huge,
+}
+
+const HOSTILITIES: [Hostility; 6] = [
+    Hostility::Honest,
+    Hostility::Fails,
+    Hostility::NanValue,
+    Hostility::InfCotangent,
+    Hostility::Silent,
+    Hostility::Huge,
+];
+
+fn hostility(user_data: *mut std::ffi::c_void) -> Hostility {
+    HOSTILITIES[user_data as usize % HOSTILITIES.len()]
+}
+
+unsafe extern "C" fn hostile_constraint(
+    _y: *const f64,
+    _ny: usize,
+    u: *const f64,
+    nu: usize,
+    _horizon: usize,
+    g: *mut f64,
+    m: usize,
+    user_data: *mut std::ffi::c_void,
+) -> std::ffi::c_int {
+    let g = unsafe { std::slice::from_raw_parts_mut(g, m) };
+    let u = unsafe { std::slice::from_raw_parts(u, nu) };
+    match hostility(user_data) {
+        Hostility::Fails => return 7,
+        Hostility::NanValue => g.fill(f64::NAN),
+        Hostility::Huge => g.fill(1e308),
+        Hostility::Silent => {}
+        Hostility::Honest | Hostility::InfCotangent => {
+            for (i, gi) in g.iter_mut().enumerate() {
+                *gi = if nu == 0 { -1.0 } else { u[i % nu] - 1.0 };
+            }
+        }
+    }
+    0
+}
+
+unsafe extern "C" fn hostile_constraint_vjp(
+    _y: *const f64,
+    ny: usize,
+    _u: *const f64,
+    nu: usize,
+    _horizon: usize,
+    lambda: *const f64,
+    m: usize,
+    y_bar: *mut f64,
+    u_bar: *mut f64,
+    user_data: *mut std::ffi::c_void,
+) -> std::ffi::c_int {
+    let lambda = unsafe { std::slice::from_raw_parts(lambda, m) };
+    let y_bar = unsafe { std::slice::from_raw_parts_mut(y_bar, ny) };
+    let u_bar = unsafe { std::slice::from_raw_parts_mut(u_bar, nu) };
+    match hostility(user_data) {
+        Hostility::Fails => return 7,
+        Hostility::InfCotangent => {
+            y_bar.fill(f64::INFINITY);
+            u_bar.fill(f64::INFINITY);
+        }
+        Hostility::Silent => {}
+        Hostility::Honest | Hostility::NanValue | Hostility::Huge => {
+            if nu > 0 {
+                for (i, l) in lambda.iter().enumerate() {
+                    u_bar[i % nu] += l;
+                }
+            }
+        }
+    }
+    0
 }
 
 /// What happens to a saved blob before it is restored.
@@ -1069,6 +1166,32 @@ impl World {
                 };
                 self.check("dmpc_mpc_set_bounds", status, &[]);
             }
+            Op::MpcAddConstraint(k, behaviour, m) => {
+                let m = match m % 5 {
+                    0 => 0,
+                    1 => 1,
+                    2 => 3,
+                    3 => (1 << 24) + 1,
+                    _ => usize::MAX,
+                };
+                let code = HOSTILITIES
+                    .iter()
+                    .position(|h| std::mem::discriminant(h) == std::mem::discriminant(behaviour))
+                    .expect("every behaviour is listed");
+                let status = unsafe {
+                    dmpc_mpc_add_constraint(
+                        self.mpcs[slot(k)],
+                        Some(hostile_constraint),
+                        Some(hostile_constraint_vjp),
+                        m,
+                        code as *mut std::ffi::c_void,
+                    )
+                };
+                self.check("dmpc_mpc_add_constraint", status, &[]);
+            }
+            Op::ConstrainedSolve(behaviour, m, solver) => {
+                self.constrained_solve(*behaviour, 1 + *m as usize % 4, *solver as u32 % 3)
+            }
             Op::MpcRates(k, rates) => {
                 let rates = input(rates, self.plant_nu_for_mpc(), &[]);
                 let status = unsafe {
@@ -1468,6 +1591,72 @@ impl World {
 
     fn plant_nu_for_mpc(&self) -> usize {
         self.dims(0).nu
+    }
+
+    fn constrained_solve(&mut self, behaviour: Hostility, m: usize, solver: u32) {
+        let config = CString::new(LINEAR_BASE).unwrap();
+        let mut plant = null_mut();
+        let status = unsafe { dmpc_plant_create(config.as_ptr(), &mut plant) };
+        self.check("dmpc_plant_create", status, &[]);
+        let mut o = std::mem::MaybeUninit::<DmpcMpcOptions>::uninit();
+        unsafe { dmpc_mpc_options_default(o.as_mut_ptr()) };
+        let mut o = unsafe { o.assume_init() };
+        o.horizon = 3;
+        o.solver = solver;
+        o.max_iterations = 8;
+        o.max_outer_iterations = 3;
+        let objective =
+            CString::new(r#"{"terms": [{"type": "track", "outputs": [0], "reference": [0.5]}]}"#)
+                .unwrap();
+        let mut mpc = null_mut();
+        let status = unsafe { dmpc_mpc_create(plant, &o, objective.as_ptr(), &mut mpc) };
+        self.check("dmpc_mpc_create", status, &[]);
+        let code = HOSTILITIES
+            .iter()
+            .position(|h| std::mem::discriminant(h) == std::mem::discriminant(&behaviour))
+            .expect("every behaviour is listed");
+        let status = unsafe {
+            dmpc_mpc_add_constraint(
+                mpc,
+                Some(hostile_constraint),
+                Some(hostile_constraint_vjp),
+                m,
+                code as *mut std::ffi::c_void,
+            )
+        };
+        self.check("dmpc_mpc_add_constraint", status, &[]);
+        let (x, theta, u_prev) = ([0.1, 0.0], [0.3, 0.0], [0.0]);
+        let mut u_apply = output(Len::Exact, 1);
+        let mut info = DmpcSolveInfo {
+            struct_size: std::mem::size_of::<DmpcSolveInfo>(),
+            status: DmpcSolveStatus::DMPC_SOLVE_CONVERGED,
+            iterations: 0,
+            loss_evaluations: 0,
+            gradient_evaluations: 0,
+            final_loss: 0.0,
+            optimality: 0.0,
+            solve_time_s: 0.0,
+            max_constraint_violation: 0.0,
+        };
+        let status = unsafe {
+            dmpc_mpc_solve(
+                mpc,
+                x.as_ptr(),
+                x.len(),
+                theta.as_ptr(),
+                theta.len(),
+                u_prev.as_ptr(),
+                u_prev.len(),
+                u_apply.mut_ptr(),
+                u_apply.len(),
+                &mut info,
+            )
+        };
+        self.check("dmpc_mpc_solve", status, &[&u_apply]);
+        unsafe {
+            dmpc_mpc_free(mpc);
+            dmpc_plant_free(plant);
+        }
     }
 
     fn create_mpc(&mut self, pk: usize, mk: usize, spec: &MpcSpec) {
