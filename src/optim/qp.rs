@@ -266,7 +266,7 @@ impl ReducedKkt {
             self.l[(m, k)] = x;
             pivot -= x * x;
         }
-        if !(pivot > 0.0) {
+        if pivot.is_nan() || pivot <= 0.0 {
             self.ha.truncate(start);
             return Err(Error::Numerical("qp: singular reduced KKT system".into()));
         }
