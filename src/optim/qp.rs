@@ -4,11 +4,17 @@
 //!
 //! G symmetric positive definite and given through its inverse H, by the primal active-set method
 //! (Nocedal & Wright, Alg. 16.3) from a feasible start, each equality subproblem solved in range
-//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables (box and rate limits), so
-//! they are stored sparsely. The answer is exact up to the round-off of the KKT solves, which makes
-//! it both the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver.
+//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables
+//! (box and rate limits), so they are stored sparsely. The working set's reduced matrix A H Aᵀ is
+//! kept Cholesky-factored and updated as constraints enter (a row appended) and leave (a row
+//! deleted, a rank-one update), and the independence test of a blocking constraint projects onto
+//! a Gram–Schmidt basis kept alongside, so an iteration costs O(n² + n|W| + |W|²) rather than a
+//! refactorisation. The answer is exact up to the round-off of the KKT solves, which makes it both
+//! the exact Euclidean projection (G = I) and the quasi-Newton subproblem solver. Storage is faer;
+//! the factor updates are written here (faer offers rank-r updates, not row insertion/deletion).
 
-use nalgebra::{DMatrix, DVector};
+use faer::linalg::solvers::Solve;
+use faer::{Col, ColRef, Mat, Side};
 
 use crate::error::{Error, Result};
 
@@ -56,7 +62,7 @@ impl Constraint {
 /// returns the final active set. Returns the number of active-set iterations. Fails if `p` is
 /// infeasible or the iteration limit is hit.
 pub fn solve_qp(
-    h: &DMatrix<f64>,
+    h: &Mat<f64>,
     g: &[f64],
     constraints: &[Constraint],
     p: &mut [f64],
@@ -81,17 +87,29 @@ pub fn solve_qp(
     candidates.extend((0..constraints.len()).filter(|i| !warm.contains(i) && is_active(*i, p)));
     // Keep only independent normals so the reduced system stays regular (e.g. a box and a rate
     // bound on the same entry have the same normal).
-    *working = independent_subset(constraints, &candidates, n);
-    let g = DVector::from_column_slice(g);
+    let mut basis = NormalBasis::new(n);
+    working.clear();
+    for &ci in &candidates {
+        if basis.try_push(&constraints[ci]) {
+            working.push(ci);
+        }
+    }
+    let mut in_working = vec![false; constraints.len()];
+    let mut kkt = ReducedKkt::new(n);
+    for (w, &ci) in working.iter().enumerate() {
+        in_working[ci] = true;
+        kkt.push(h, constraints, &working[..w], &constraints[ci])?;
+    }
+    let g = ColRef::from_slice(g);
     // The model gradient G p + g (G = H⁻¹ is never formed beyond this one solve), then kept up to
     // date from the EQP's own relation G·step = Aᵀλ − grad.
-    let mut grad = if p.iter().all(|v| *v == 0.0) {
-        g.clone()
+    let mut grad: Col<f64> = if p.iter().all(|v| *v == 0.0) {
+        g.to_owned()
     } else {
-        let factor = h.clone().cholesky().ok_or_else(|| {
+        let factor = h.llt(Side::Lower).map_err(|_| {
             Error::Numerical("qp: the inverse Hessian is not positive definite".into())
         })?;
-        factor.solve(&DVector::from_column_slice(p)) + &g
+        factor.solve(ColRef::from_slice(p)) + g
     };
 
     let max_iterations = 10 * (n + constraints.len()) + 100;
@@ -99,17 +117,25 @@ pub fn solve_qp(
     // up to round-off, so it is not trusted to be exactly zero.
     let mut at_working_set_minimum = false;
     for iteration in 0..max_iterations {
-        let (step, multipliers) = equality_qp(h, &grad, constraints, working)?;
-        let step_norm = step.amax();
+        let (step, multipliers) = kkt.equality_qp(h, &grad, constraints, working);
+        let step_norm = amax(step.as_ref());
         if at_working_set_minimum || step_norm <= 1e-14 * scale {
             at_working_set_minimum = false;
             // Stationary on the working set: optimal if every multiplier is non-negative;
             // otherwise release the lowest-index negative one (Bland's rule, against cycling).
-            let tol = 1e-12 * (1.0 + grad.amax());
+            let tol = 1e-12 * (1.0 + amax(grad.as_ref()));
             match multipliers.iter().position(|&l| l < -tol) {
                 None => return Ok(iteration),
                 Some(w) => {
-                    working.remove(w);
+                    in_working[working.remove(w)] = false;
+                    kkt.remove(w);
+                    basis.truncate(w);
+                    for &ci in &working[w..] {
+                        // Normals after w keep their order; their basis vectors are rebuilt and
+                        // stay independent (a subset of an independent set).
+                        let kept = basis.try_push(&constraints[ci]);
+                        debug_assert!(kept);
+                    }
                 }
             }
             continue;
@@ -118,20 +144,17 @@ pub fn solve_qp(
         let mut alpha = 1.0;
         let mut blocking = None;
         for (i, c) in constraints.iter().enumerate() {
-            if working.contains(&i) {
+            if in_working[i] {
                 continue;
             }
-            let a_step = c.dot(step.as_slice());
+            let a_step = c.dot(as_slice(step.as_ref()));
             if a_step < 0.0 {
                 let slack = c.slack(p);
                 let limit = slack.max(0.0) / -a_step;
                 // An active constraint in the span of the working set has a·step = 0 but for
                 // round-off; it cannot block (adding it would be pruned again: a cycle).
                 let parallel_to_working_set = -a_step <= 1e-8 * step_norm;
-                if slack <= feasibility_tol
-                    && parallel_to_working_set
-                    && depends_on(constraints, working, i, n)
-                {
+                if slack <= feasibility_tol && parallel_to_working_set && !basis.is_independent(c) {
                     continue;
                 }
                 if limit < alpha {
@@ -140,17 +163,19 @@ pub fn solve_qp(
                 }
             }
         }
-        for (pi, si) in p.iter_mut().zip(step.iter()) {
+        for (pi, si) in p.iter_mut().zip(as_slice(step.as_ref())) {
             *pi += alpha * si;
         }
         // G step = −grad + Aᵀλ  ⇒  grad(p + α step) = grad + α (Aᵀλ − grad).
         let a_lambda = constraint_combination(constraints, working, &multipliers, n);
-        let change = (a_lambda - &grad) * alpha;
-        grad += change;
+        grad = &grad + (a_lambda - &grad) * alpha;
         match blocking {
             Some(i) => {
-                working.push(i);
-                *working = independent_subset(constraints, working, n);
+                if basis.try_push(&constraints[i]) {
+                    kkt.push(h, constraints, working, &constraints[i])?;
+                    working.push(i);
+                    in_working[i] = true;
+                }
             }
             None => at_working_set_minimum = true,
         }
@@ -160,14 +185,25 @@ pub fn solve_qp(
     )))
 }
 
+/// The contiguous storage of an owned column.
+fn as_slice(c: ColRef<'_, f64>) -> &[f64] {
+    c.try_as_col_major()
+        .expect("owned faer columns are contiguous")
+        .as_slice()
+}
+
+fn amax(c: ColRef<'_, f64>) -> f64 {
+    c.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+}
+
 /// Σ_w λ_w a_w as a dense vector.
 fn constraint_combination(
     constraints: &[Constraint],
     working: &[usize],
     lambda: &[f64],
     n: usize,
-) -> DVector<f64> {
-    let mut out = DVector::zeros(n);
+) -> Col<f64> {
+    let mut out = Col::zeros(n);
     for (&ci, &l) in working.iter().zip(lambda) {
         let c = &constraints[ci];
         for &(i, a) in &c.terms[..c.count] {
@@ -177,96 +213,236 @@ fn constraint_combination(
     out
 }
 
-/// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working), with H = G⁻¹, by the range-space
-/// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad). A has one or two non-zeros per row, so
-/// H Aᵀ costs O(n) per constraint and the reduced system is |W| × |W|.
-fn equality_qp(
-    h: &DMatrix<f64>,
-    grad: &DVector<f64>,
-    constraints: &[Constraint],
-    working: &[usize],
-) -> Result<(DVector<f64>, Vec<f64>)> {
-    let n = grad.len();
-    let m = working.len();
-    let mut ha = DMatrix::<f64>::zeros(n, m);
-    for (w, &ci) in working.iter().enumerate() {
-        let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
-            ha.column_mut(w).axpy(a, &h.column(i), 1.0);
+/// The range-space KKT system of the working set, kept factored as constraints enter and leave:
+/// the columns H a_w and the Cholesky factor L of the reduced matrix A H Aᵀ (|W| × |W|, working
+/// order). Adding a constraint appends a row to L (one triangular solve, O(|W|²)); removing one
+/// deletes its row and column and restores the trailing block by a rank-one update (O(|W|²));
+/// neither refactors, and H Aᵀ is formed once per constraint, not once per iteration.
+struct ReducedKkt {
+    n: usize,
+    /// H a_w for each working constraint, one length-n column after another.
+    ha: Vec<f64>,
+    /// The lower factor in the leading |W| × |W| block (|W| ≤ n: the normals are independent).
+    l: Mat<f64>,
+    m: usize,
+}
+
+impl ReducedKkt {
+    fn new(n: usize) -> Self {
+        ReducedKkt {
+            n,
+            ha: Vec::with_capacity(n * n),
+            l: Mat::zeros(n, n),
+            m: 0,
         }
     }
-    let h_grad = h * grad;
-    if m == 0 {
-        return Ok((-h_grad, Vec::new()));
-    }
-    let mut reduced = DMatrix::<f64>::zeros(m, m);
-    let mut rhs = DVector::<f64>::zeros(m);
-    for (w, &ci) in working.iter().enumerate() {
-        let c = &constraints[ci];
+
+    /// Appends constraint c after the working constraints `working` (the current factor's order).
+    fn push(
+        &mut self,
+        h: &Mat<f64>,
+        constraints: &[Constraint],
+        working: &[usize],
+        c: &Constraint,
+    ) -> Result<()> {
+        let (n, m) = (self.n, self.m);
+        debug_assert_eq!(working.len(), m);
+        let start = self.ha.len();
+        self.ha.resize(start + n, 0.0);
         for &(i, a) in &c.terms[..c.count] {
-            for v in 0..m {
-                reduced[(w, v)] += a * ha[(i, v)];
+            for (out, v) in self.ha[start..].iter_mut().zip(as_slice(h.col(i))) {
+                *out += a * v;
             }
-            rhs[w] += a * h_grad[i];
+        }
+        let ha_new = &self.ha[start..];
+        // Row m of L: L[..m, ..m] x = (a_k H a_new)_k, then the pivot from the diagonal entry.
+        let mut pivot = c.dot(ha_new);
+        for k in 0..m {
+            let mut x = constraints[working[k]].dot(ha_new);
+            for j in 0..k {
+                x -= self.l[(k, j)] * self.l[(m, j)];
+            }
+            x /= self.l[(k, k)];
+            self.l[(m, k)] = x;
+            pivot -= x * x;
+        }
+        if pivot.is_nan() || pivot <= 0.0 {
+            self.ha.truncate(start);
+            return Err(Error::Numerical("qp: singular reduced KKT system".into()));
+        }
+        self.l[(m, m)] = pivot.sqrt();
+        self.m += 1;
+        Ok(())
+    }
+
+    /// Removes the w-th working constraint: with L = [L₁₁ 0 0; l₂₁ᵀ d 0; L₃₁ l₃₂ L₃₃], the factor
+    /// without row and column w is [L₁₁ 0; L₃₁ L̃₃₃] where L̃₃₃ L̃₃₃ᵀ = L₃₃ L₃₃ᵀ + l₃₂ l₃₂ᵀ.
+    fn remove(&mut self, w: usize) {
+        let (n, m) = (self.n, self.m);
+        self.ha.drain(w * n..(w + 1) * n);
+        let mut v: Vec<f64> = (w + 1..m).map(|i| self.l[(i, w)]).collect();
+        for i in w + 1..m {
+            for j in 0..i {
+                if j != w {
+                    let to = if j < w { j } else { j - 1 };
+                    self.l[(i - 1, to)] = self.l[(i, j)];
+                }
+            }
+            self.l[(i - 1, i - 1)] = self.l[(i, i)];
+        }
+        for j in 0..m {
+            self.l[(m - 1, j)] = 0.0;
+        }
+        self.m -= 1;
+        // The rank-one update of the trailing block by Givens-like rotations (Golub & Van Loan
+        // §6.5.4), which keeps its diagonal positive.
+        for (k, kk) in (w..self.m).enumerate() {
+            let diagonal = self.l[(kk, kk)];
+            let r = diagonal.hypot(v[k]);
+            let (cos, sin) = (r / diagonal, v[k] / diagonal);
+            self.l[(kk, kk)] = r;
+            for (i, ii) in (k + 1..v.len()).zip(kk + 1..self.m) {
+                let lik = (self.l[(ii, kk)] + sin * v[i]) / cos;
+                self.l[(ii, kk)] = lik;
+                v[i] = cos * v[i] - sin * lik;
+            }
         }
     }
-    let factor = reduced
-        .cholesky()
-        .ok_or_else(|| Error::Numerical("qp: singular reduced KKT system".into()))?;
-    let mut lambda = factor.solve(&rhs);
-    let mut step = &ha * &lambda - h_grad;
-    // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing penalty)
-    // leaves A·step visibly non-zero, and a step that leaves its own working set lets dependent
-    // constraints block it and the method cycle. Two corrections restore A·step = 0 to round-off.
-    for _ in 0..2 {
-        let residual = DVector::from_iterator(
-            m,
-            working
+
+    /// L Lᵀ x = b in place.
+    fn solve(&self, b: &mut [f64]) {
+        let m = self.m;
+        for i in 0..m {
+            let mut x = b[i];
+            for j in 0..i {
+                x -= self.l[(i, j)] * b[j];
+            }
+            b[i] = x / self.l[(i, i)];
+        }
+        for i in (0..m).rev() {
+            let mut x = b[i];
+            for j in i + 1..m {
+                x -= self.l[(j, i)] * b[j];
+            }
+            b[i] = x / self.l[(i, i)];
+        }
+    }
+
+    /// Adds Σ_w coefficients_w · H a_w to `out`.
+    fn add_ha_times(&self, coefficients: &[f64], scale: f64, out: &mut [f64]) {
+        for (column, &c) in self.ha.chunks_exact(self.n).zip(coefficients) {
+            for (o, v) in out.iter_mut().zip(column) {
+                *o += scale * c * v;
+            }
+        }
+    }
+
+    /// min ½ sᵀGs + gradᵀs s.t. a_iᵀ s = 0 (i in working), with H = G⁻¹, by the range-space
+    /// method: (A H Aᵀ) λ = A H grad, s = H (Aᵀλ − grad).
+    fn equality_qp(
+        &self,
+        h: &Mat<f64>,
+        grad: &Col<f64>,
+        constraints: &[Constraint],
+        working: &[usize],
+    ) -> (Col<f64>, Vec<f64>) {
+        let mut step = -(h * grad);
+        if self.m == 0 {
+            return (step, Vec::new());
+        }
+        let step_slice = step
+            .as_mut()
+            .try_as_col_major_mut()
+            .expect("owned faer columns are contiguous")
+            .as_slice_mut();
+        // A H grad = −A step at this point.
+        let mut lambda: Vec<f64> = working
+            .iter()
+            .map(|&ci| -constraints[ci].dot(step_slice))
+            .collect();
+        self.solve(&mut lambda);
+        self.add_ha_times(&lambda, 1.0, step_slice);
+        // Iterative refinement: an ill-conditioned H (a quasi-Newton model under a growing
+        // penalty) leaves A·step visibly non-zero, and a step that leaves its own working set lets
+        // dependent constraints block it and the method cycle. Two corrections restore A·step = 0
+        // to round-off.
+        for _ in 0..2 {
+            let mut residual: Vec<f64> = working
                 .iter()
-                .map(|&ci| constraints[ci].dot(step.as_slice())),
-        );
-        if residual.amax() <= 1e-15 * step.amax() {
-            break;
+                .map(|&ci| constraints[ci].dot(step_slice))
+                .collect();
+            let step_max = step_slice.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if residual.iter().fold(0.0f64, |m, v| m.max(v.abs())) <= 1e-15 * step_max {
+                break;
+            }
+            self.solve(&mut residual);
+            self.add_ha_times(&residual, -1.0, step_slice);
+            for (l, c) in lambda.iter_mut().zip(&residual) {
+                *l -= c;
+            }
         }
-        let correction = factor.solve(&residual);
-        step -= &ha * &correction;
-        lambda -= correction;
+        (step, lambda)
     }
-    Ok((step, lambda.iter().copied().collect()))
 }
 
-/// Whether constraint i's normal lies in the span of the working set's normals.
-fn depends_on(constraints: &[Constraint], working: &[usize], i: usize, n: usize) -> bool {
-    let mut with = working.to_vec();
-    with.push(i);
-    independent_subset(constraints, &with, n).len() == working.len()
+/// An orthonormal basis of the working set's normals, by Gram–Schmidt in working-set order, kept
+/// up to date as constraints enter and leave (one O(|W|·n) projection per test), so the
+/// independence test of a blocking candidate no longer rebuilds the basis of the whole working set.
+struct NormalBasis {
+    n: usize,
+    /// |W| vectors of length n, row after row.
+    vectors: Vec<f64>,
+    residual: Vec<f64>,
 }
 
-/// A linearly independent subset of the given constraints' normals (Gram–Schmidt on the dense
-/// normals; n is small).
-fn independent_subset(constraints: &[Constraint], candidates: &[usize], n: usize) -> Vec<usize> {
-    let mut basis: Vec<Vec<f64>> = Vec::new();
-    let mut kept = Vec::new();
-    for &ci in candidates {
-        let c = &constraints[ci];
-        let mut v = vec![0.0; n];
+impl NormalBasis {
+    fn new(n: usize) -> Self {
+        NormalBasis {
+            n,
+            vectors: Vec::new(),
+            residual: vec![0.0; n],
+        }
+    }
+
+    /// Projects the constraint's normal off the basis into `residual`; returns (‖rest‖, ‖a‖).
+    fn project(&mut self, c: &Constraint) -> (f64, f64) {
+        let v = &mut self.residual;
+        v.iter_mut().for_each(|x| *x = 0.0);
         for &(i, a) in &c.terms[..c.count] {
             v[i] += a;
         }
         let original: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        for b in &basis {
+        for b in self.vectors.chunks_exact(self.n) {
             let proj: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
             for (x, y) in v.iter_mut().zip(b) {
                 *x -= proj * y;
             }
         }
         let rest: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        (rest, original)
+    }
+
+    /// Whether the normal is outside the span of the basis (relative threshold 1e-10).
+    fn is_independent(&mut self, c: &Constraint) -> bool {
+        let (rest, original) = self.project(c);
+        rest > 1e-10 * original
+    }
+
+    /// Adds the normal if it is independent of the basis; returns whether it was added.
+    fn try_push(&mut self, c: &Constraint) -> bool {
+        let (rest, original) = self.project(c);
         if rest > 1e-10 * original {
-            basis.push(v.iter().map(|x| x / rest).collect());
-            kept.push(ci);
+            self.vectors.extend(self.residual.iter().map(|x| x / rest));
+            true
+        } else {
+            false
         }
     }
-    kept
+
+    /// Keeps the first `len` basis vectors.
+    fn truncate(&mut self, len: usize) {
+        self.vectors.truncate(len * self.n);
+    }
 }
 
 #[cfg(test)]
@@ -275,7 +451,7 @@ mod tests {
 
     #[test]
     fn projection_onto_a_box_is_the_clamp() {
-        let g = DMatrix::<f64>::identity(3, 3);
+        let g = Mat::<f64>::identity(3, 3);
         let z = [2.0, -3.0, 0.5];
         // minimise ½‖p − z‖² = ½pᵀp − zᵀp over [-1, 1]³, starting from the feasible 0.
         let lin: Vec<f64> = z.iter().map(|v| -v).collect();
@@ -292,7 +468,7 @@ mod tests {
     #[test]
     fn coupled_constraint_matches_the_hand_solution() {
         // min ½‖p − (1, −1)‖² s.t. p0 − p1 ≤ 1: the projection onto the half-plane is (0.5, −0.5).
-        let g = DMatrix::<f64>::identity(2, 2);
+        let g = Mat::<f64>::identity(2, 2);
         let cons = [Constraint::pair(0, -1.0, 1, 1.0, -1.0)];
         let mut p = [0.0, 0.0];
         solve_qp(&g, &[-1.0, 1.0], &cons, &mut p, &mut vec![]).unwrap();
@@ -300,5 +476,53 @@ mod tests {
             (p[0] - 0.5).abs() < 1e-15 && (p[1] + 0.5).abs() < 1e-15,
             "{p:?}"
         );
+    }
+
+    #[test]
+    fn removing_a_constraint_from_the_factor_matches_refactoring_without_it() {
+        // A dense SPD H and six coupled rows; after removing row 2 (and then the first), L Lᵀ must
+        // equal A H Aᵀ of the remaining rows to round-off (entries are O(1): 1e-13 absolute).
+        let n = 6;
+        let h = Mat::<f64>::from_fn(n, n, |i, j| {
+            let d = if i == j { 2.0 + i as f64 } else { 0.0 };
+            d + 0.3 * (((i * 5 + j * 5) as f64) * 0.7).cos()
+        });
+        let cons: Vec<Constraint> = (0..6)
+            .map(|k| Constraint::pair(k, 1.0 + k as f64 * 0.1, (k + 2) % n, -0.7, 0.0))
+            .collect();
+        let mut working: Vec<usize> = Vec::new();
+        let mut kkt = ReducedKkt::new(n);
+        for ci in 0..6 {
+            kkt.push(&h, &cons, &working, &cons[ci]).unwrap();
+            working.push(ci);
+        }
+        for w in [2, 0] {
+            working.remove(w);
+            kkt.remove(w);
+            let m = working.len();
+            assert_eq!(kkt.m, m);
+            for r in 0..m {
+                for c in 0..m {
+                    let llt: f64 = (0..m).map(|k| kkt.l[(r, k)] * kkt.l[(c, k)]).sum();
+                    let column: Vec<f64> = (0..n)
+                        .map(|i| {
+                            (0..n)
+                                .map(|j| h[(i, j)] * dense(&cons[working[c]], n)[j])
+                                .sum()
+                        })
+                        .collect();
+                    let exact = cons[working[r]].dot(&column);
+                    assert!((llt - exact).abs() < 1e-13, "({r},{c}): {llt} vs {exact}");
+                }
+            }
+        }
+    }
+
+    fn dense(c: &Constraint, n: usize) -> Vec<f64> {
+        let mut v = vec![0.0; n];
+        for &(i, a) in &c.terms[..c.count] {
+            v[i] += a;
+        }
+        v
     }
 }
