@@ -837,6 +837,17 @@ impl Objective {
             if self.constraint_lambda.iter().all(|w| *w == 0.0) {
                 continue;
             }
+            // λ̃ = ρ max(0, g + λ/ρ) overflows for a finite but huge g: say so here, rather than
+            // let the callback's VJP be blamed for the infinite cotangent it was handed.
+            if let Some(i) = self.constraint_lambda.iter().position(|w| !w.is_finite()) {
+                return Err(Error::NonFinite(format!(
+                    "{}: the augmented-Lagrangian weight of g[{i}] = {} overflows (ρ = {}): \
+                     the constraint value is too large to penalise",
+                    what(),
+                    g[i],
+                    constraints.penalty
+                )));
+            }
             self.custom_y_bar.clear();
             self.custom_y_bar.resize(y.len(), 0.0);
             self.custom_u_bar.clear();
