@@ -14,6 +14,10 @@ use diffmpc::beam::species::{Relativistic, Species};
 use diffmpc::beam::{BeamlinePlant, Lattice, Map7};
 use diffmpc::core::config::{parse_json, ConfigObject};
 use diffmpc::Plant;
+
+#[path = "support/beam_jacobian.rs"]
+mod beam_jacobian;
+use beam_jacobian::{check_against_central_differences, eval};
 use serde_json::{json, Value};
 
 fn read(path: &str) -> Value {
@@ -262,12 +266,6 @@ fn line(coupled: bool) -> Value {
     })
 }
 
-fn eval(plant: &mut BeamlinePlant, u: &[f64], theta: &[f64]) -> Vec<f64> {
-    let mut y = vec![0.0; plant.dims().ny];
-    plant.step(&[], u, theta, &mut [], &mut y).unwrap();
-    y
-}
-
 fn step_for(value: f64, name: &str) -> f64 {
     let scale = if name.starts_with("beam.cov") {
         1e-7
@@ -281,87 +279,12 @@ fn step_for(value: f64, name: &str) -> f64 {
     1e-5 * value.abs().max(scale)
 }
 
-fn max_abs(v: &[f64]) -> f64 {
-    v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
-}
-
 #[test]
 fn plant_gradients_through_the_new_elements_match_central_differences() {
     for coupled in [false, true] {
         let mut plant = BeamlinePlant::from_config(&line(coupled)).unwrap();
         assert_eq!(plant.planes_decoupled(), !coupled);
-        let dims = plant.dims();
-        let names: Vec<String> = plant
-            .input_names()
-            .into_iter()
-            .chain(plant.parameter_names())
-            .collect();
-        let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
-        let mut x: Vec<f64> = u.iter().chain(&theta).copied().collect();
-        let mut columns = vec![];
-        for k in 0..x.len() {
-            let h = step_for(x[k], &names[k]);
-            let x0 = x[k];
-            x[k] = x0 + h;
-            let plus = eval(&mut plant, &x[..dims.nu], &x[dims.nu..]);
-            x[k] = x0 - h;
-            let minus = eval(&mut plant, &x[..dims.nu], &x[dims.nu..]);
-            x[k] = x0;
-            let fd: Vec<f64> = plus
-                .iter()
-                .zip(&minus)
-                .map(|(p, m)| (p - m) / (2.0 * h))
-                .collect();
-            let (mut u_dot, mut theta_dot) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-            if k < dims.nu {
-                u_dot[k] = 1.0;
-            } else {
-                theta_dot[k - dims.nu] = 1.0;
-            }
-            let mut jvp = vec![0.0; dims.ny];
-            plant
-                .step_jvp(&[], &u, &theta, &[], &u_dot, &theta_dot, &mut [], &mut jvp)
-                .unwrap();
-            // As tests/beam_gradients.rs: truncation ~1e-10 and roundoff ~1e-11 of the column.
-            let scale = max_abs(&jvp).max(max_abs(&fd));
-            for i in 0..dims.ny {
-                let err = (jvp[i] - fd[i]).abs();
-                assert!(
-                    err <= 1e-6 * scale + 1e-12,
-                    "coupled {coupled}: d y[{i}] / d {}: analytic {} vs central difference {} (|Δ| {err:e})",
-                    names[k],
-                    jvp[i],
-                    fd[i]
-                );
-            }
-            columns.push(jvp);
-        }
-        for i in 0..dims.ny {
-            let mut y_bar = vec![0.0; dims.ny];
-            y_bar[i] = 1.0;
-            let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-            plant
-                .step_vjp(
-                    &[],
-                    &u,
-                    &theta,
-                    &[],
-                    &y_bar,
-                    &mut [],
-                    &mut u_bar,
-                    &mut theta_bar,
-                )
-                .unwrap();
-            for (k, bar) in u_bar.iter().chain(&theta_bar).enumerate() {
-                let col = &columns[k];
-                assert!(
-                    (bar - col[i]).abs() <= 1e-10 * max_abs(col) + 1e-300,
-                    "row {i} / {}: VJP {bar} vs JVP {}",
-                    names[k],
-                    col[i]
-                );
-            }
-        }
+        check_against_central_differences(&mut plant, step_for, &format!("coupled {coupled}"));
     }
 }
 

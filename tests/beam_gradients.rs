@@ -13,6 +13,10 @@ use std::collections::BTreeSet;
 use diffmpc::beam::element::{Element, Key};
 use diffmpc::beam::{BeamlinePlant, Lattice};
 use diffmpc::Plant;
+
+#[path = "support/beam_jacobian.rs"]
+mod beam_jacobian;
+use beam_jacobian::{check_against_central_differences, eval, max_abs};
 use serde_json::{json, Value};
 
 /// A small deterministic generator (SplitMix64), so failures reproduce.
@@ -247,12 +251,6 @@ fn random_case(seed: u64, coupled: bool) -> Case {
     Case { config, varied }
 }
 
-fn eval(plant: &mut BeamlinePlant, u: &[f64], theta: &[f64]) -> Vec<f64> {
-    let mut y = vec![0.0; plant.dims().ny];
-    plant.step(&[], u, theta, &mut [], &mut y).unwrap();
-    y
-}
-
 /// A finite-difference step for a key: 1e-5 of the value's typical scale.
 fn step_for(value: f64, path: &str) -> f64 {
     let scale = if path.starts_with("beam.cov") {
@@ -265,92 +263,9 @@ fn step_for(value: f64, path: &str) -> f64 {
     1e-5 * value.abs().max(scale)
 }
 
-fn max_abs(v: &[f64]) -> f64 {
-    v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
-}
-
-/// Every column of the Jacobian (JVP) against central differences, and every row (VJP) against
-/// the JVP columns.
-fn check_against_central_differences(case: &Case) {
+fn check_case(case: &Case) {
     let mut plant = BeamlinePlant::from_config(&case.config).unwrap();
-    let dims = plant.dims();
-    let names: Vec<String> = plant
-        .input_names()
-        .into_iter()
-        .chain(plant.parameter_names())
-        .collect();
-    let u = plant.nominal_input();
-    let theta = plant.nominal_theta();
-    let mut x: Vec<f64> = u.iter().chain(&theta).copied().collect();
-    let n = x.len();
-    let mut columns = vec![];
-    for k in 0..n {
-        let h = step_for(x[k], &names[k]);
-        let x0 = x[k];
-        x[k] = x0 + h;
-        let plus = eval(&mut plant, &x[..dims.nu], &x[dims.nu..]);
-        x[k] = x0 - h;
-        let minus = eval(&mut plant, &x[..dims.nu], &x[dims.nu..]);
-        x[k] = x0;
-        let fd: Vec<f64> = plus
-            .iter()
-            .zip(&minus)
-            .map(|(p, m)| (p - m) / (2.0 * h))
-            .collect();
-        let (mut u_dot, mut theta_dot) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-        if k < dims.nu {
-            u_dot[k] = 1.0;
-        } else {
-            theta_dot[k - dims.nu] = 1.0;
-        }
-        let mut jvp = vec![0.0; dims.ny];
-        plant
-            .step_jvp(&[], &u, &theta, &[], &u_dot, &theta_dot, &mut [], &mut jvp)
-            .unwrap();
-        // Central differences at h = 1e-5·scale: truncation ~1e-10, roundoff ~1e-11 of the
-        // column's scale; 1e-6 of the largest entry of the column (plus an absolute floor for
-        // columns that are zero, e.g. a sextupole's k2) leaves room for both.
-        let scale = max_abs(&jvp).max(max_abs(&fd));
-        for i in 0..dims.ny {
-            let err = (jvp[i] - fd[i]).abs();
-            assert!(
-                err <= 1e-6 * scale + 1e-12,
-                "d y[{i}] / d {}: analytic {} vs central difference {} (|Δ| {err:e}, column scale {scale:e})",
-                names[k],
-                jvp[i],
-                fd[i]
-            );
-        }
-        columns.push(jvp);
-    }
-    // Rows from the VJP equal the JVP columns (two independent sweeps of the same derivative).
-    for i in 0..dims.ny {
-        let mut y_bar = vec![0.0; dims.ny];
-        y_bar[i] = 1.0;
-        let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-        plant
-            .step_vjp(
-                &[],
-                &u,
-                &theta,
-                &[],
-                &y_bar,
-                &mut [],
-                &mut u_bar,
-                &mut theta_bar,
-            )
-            .unwrap();
-        for (k, bar) in u_bar.iter().chain(&theta_bar).enumerate() {
-            let col = &columns[k];
-            let err = (bar - col[i]).abs();
-            assert!(
-                err <= 1e-10 * max_abs(col) + 1e-300,
-                "row {i} / {}: VJP {bar} vs JVP {}",
-                names[k],
-                col[i]
-            );
-        }
-    }
+    check_against_central_differences(&mut plant, step_for, "case");
 }
 
 #[test]
@@ -427,7 +342,7 @@ fn plant_gradients_match_central_differences_without_coupling() {
             "seed {seed}: expected decoupled planes"
         );
         covered.extend(case.varied.iter().cloned());
-        check_against_central_differences(&case);
+        check_case(&case);
     }
     assert_coverage(&covered, false);
 }
@@ -443,7 +358,7 @@ fn plant_gradients_match_central_differences_with_tilts_and_solenoids() {
             "seed {seed}: expected a coupled lattice"
         );
         covered.extend(case.varied.iter().cloned());
-        check_against_central_differences(&case);
+        check_case(&case);
     }
     assert_coverage(&covered, true);
 }
