@@ -4,7 +4,7 @@
 //! window (10 records × 8 sizes, 4 parameters) and for a state-sized problem (400 × 60), on faer
 //! as the library does it and, beside it, the same update on nalgebra (the implementation faer
 //! replaced), so the change stays measured; the QP likewise beside the implementation it replaced
-//! (tests/support/qp_reference.rs).
+//! (tests/suite/support/qp_reference.rs).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::optim::levenberg_marquardt::{damped_step, normal_equations};
@@ -12,7 +12,7 @@ use diffmpc::optim::qp::{solve_qp, Constraint};
 use faer::Mat;
 use nalgebra::{DMatrix, DVector};
 
-#[path = "../tests/support/qp_reference.rs"]
+#[path = "../tests/suite/support/qp_reference.rs"]
 mod qp_reference;
 
 /// A deterministic SPD inverse Hessian like the BFGS model of an IPF solve (dense, graded).

@@ -22,7 +22,7 @@
 #include <stdint.h>
 
 /**
- * Major version of the library (Cargo.toml; checked by tests/header.rs).
+ * Major version of the library (Cargo.toml; checked by tests/suite/header.rs).
  */
 #define DMPC_VERSION_MAJOR 0
 

@@ -9,7 +9,7 @@
 //!   plant's VJP against its rollout.
 //!
 //! `include/diffmpc.h` is generated from this module by cbindgen (`cbindgen.toml`); the test
-//! `tests/header.rs` fails when the checked-in header is stale. Only `dmpc_*` symbols leave the
+//! `tests/suite/header.rs` fails when the checked-in header is stale. Only `dmpc_*` symbols leave the
 //! shared library (`build.rs`, `src/ffi/exports.map`).
 
 use std::ffi::c_char;
@@ -37,7 +37,7 @@ pub use mpc::DmpcMpc;
 pub use plant::DmpcPlant;
 pub use status::{DmpcSolveInfo, DmpcSolveStatus, DmpcStatus};
 
-/// Major version of the library (Cargo.toml; checked by tests/header.rs).
+/// Major version of the library (Cargo.toml; checked by tests/suite/header.rs).
 pub const DMPC_VERSION_MAJOR: u32 = 0;
 /// Minor version of the library.
 pub const DMPC_VERSION_MINOR: u32 = 1;

@@ -14,7 +14,7 @@
 //!
 //! This file is the scheme: one face's flux and its partials. [`kernels`] applies it to the whole
 //! grid fast (padded rows, row tiling over rayon tasks, an AVX2 compilation of the same code);
-//! `tests/fluid_operators.rs` ties the two bit for bit to a cell-by-cell transcription of the
+//! `tests/suite/fluid_operators.rs` ties the two bit for bit to a cell-by-cell transcription of the
 //! definition.
 
 use super::real::Real;

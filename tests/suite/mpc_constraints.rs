@@ -4,7 +4,7 @@
 //! against each other (a callback equals its JSON twin), by finite differences of the
 //! augmented-Lagrangian terms, and with hostile callbacks through the C ABI.
 
-mod common;
+use crate::common;
 
 use std::ffi::{c_int, c_void, CString};
 use std::ptr::null_mut;

@@ -1,7 +1,7 @@
 //! Operators move set points, limits and weights while the controller runs: the run-time setters
 //! of the objective give exactly the objective that a JSON with those values would have built.
 
-mod common;
+use crate::common;
 
 use common::{rel_err, Rng};
 use diffmpc::control::objective::Objective;

@@ -3,7 +3,7 @@
 //! without those outputs; what a masked reading holds (NaN included) does not matter; a NaN in
 //! a valid reading is still an error.
 
-mod common;
+use crate::common;
 
 use common::Rng;
 use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};

@@ -4,7 +4,7 @@
 //! rule, and a closed loop whose plain MPC leaves θ unidentified while the excitation term
 //! identifies it.
 
-mod common;
+use crate::common;
 
 use common::{dot, random_linear, rel_err, Rng};
 use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions};

@@ -47,7 +47,9 @@ fn no_file_names_a_folder_outside_the_repository() {
     let mut files = Vec::new();
     walk(root, &mut files);
     assert!(
-        files.iter().any(|f| f.ends_with("tests/self_contained.rs")),
+        files
+            .iter()
+            .any(|f| f.ends_with("tests/suite/self_contained.rs")),
         "the walk missed this very file: {} files seen",
         files.len()
     );
@@ -90,4 +92,39 @@ fn the_reference_fixtures_are_in_the_repository() {
     ] {
         assert!(root.join(fixture).is_file(), "{fixture} is missing");
     }
+}
+
+/// The integration tests are one binary (`tests/suite/main.rs`): a file in `tests/suite/` that
+/// `main.rs` does not declare would never be compiled, and a file left directly in `tests/` would
+/// build a binary of its own again. Both are caught here.
+#[test]
+fn every_test_file_is_a_module_of_the_suite() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let main = std::fs::read_to_string(root.join("tests/suite/main.rs")).unwrap();
+    let declared: Vec<&str> = main
+        .lines()
+        .filter_map(|line| line.strip_prefix("mod ")?.strip_suffix(';'))
+        .collect();
+    let mut missing = Vec::new();
+    for entry in std::fs::read_dir(root.join("tests/suite")).unwrap() {
+        let path = entry.unwrap().path();
+        let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
+        let is_module = path.is_dir() || path.extension().is_some_and(|e| e == "rs");
+        if is_module && stem != "main" && !declared.contains(&stem.as_str()) {
+            missing.push(stem);
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "tests/suite/main.rs does not declare: {missing:?}"
+    );
+    let stray: Vec<_> = std::fs::read_dir(root.join("tests"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "rs"))
+        .collect();
+    assert!(
+        stray.is_empty(),
+        "test files outside tests/suite/ build binaries of their own: {stray:?}"
+    );
 }

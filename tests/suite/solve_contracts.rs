@@ -2,7 +2,7 @@
 //! estimate (re-evaluated, bit for bit), and a time limit ends the solve with `TimeLimit` and a
 //! feasible best iterate (a deliberately slow plant makes the limit bite).
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

@@ -48,7 +48,7 @@ fn eval(plant: &mut BeamlinePlant, u: &[f64], theta: &[f64]) -> Vec<f64> {
 
 /// The imported IPF plant gives the hand-written plant's sizes (≤ 1e-13 relative: the same maps
 /// in the same order, so in practice bit-identical) and Cheetah's (≤ 1e-12, the bound of
-/// tests/beam_cheetah.rs) at the six cases of tests/data/ipf/cheetah_reference.json.
+/// tests/suite/beam_cheetah.rs) at the six cases of tests/data/ipf/cheetah_reference.json.
 fn assert_same_as_ipf(imported: &Value, what: &str) {
     let mut ours = BeamlinePlant::from_config(imported).unwrap();
     let mut direct = BeamlinePlant::from_config(&read("data/ipf/plant.json")).unwrap();

@@ -2,9 +2,7 @@
 //! independent runs) with and without the excitation term in the paper's MPC objective. The loop
 //! is `examples/ipf_closed_loop.rs` (included), the paper's solvers; only the objective differs.
 
-#[path = "../examples/ipf_closed_loop.rs"]
-#[allow(dead_code)]
-mod ipf;
+use crate::ipf;
 
 use diffmpc::control::estimation::Estimator;
 use diffmpc::plants::default_plant;

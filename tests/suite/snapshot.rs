@@ -5,7 +5,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
-mod common;
+use crate::common;
 
 use common::Rng;
 use diffmpc::beam::plant::BeamlinePlant;
@@ -383,7 +383,7 @@ fn a_restored_beamline_loop_continues_bit_for_bit_without_record_linearisations(
 fn with_record_linearisations_a_restored_beamline_loop_agrees_to_rounding() {
     // The plant's record linearisations are a cache that is not saved: a restored plant starts
     // without them and propagates where the uninterrupted one evaluated a linearisation, which
-    // agrees with the propagation to rounding (1e-13, tests/beam_gradients.rs), not bit for
+    // agrees with the propagation to rounding (1e-13, tests/suite/beam_gradients.rs), not bit for
     // bit. Over a few solves that stays far below 1e-9 relative.
     let (uninterrupted, restored) = beamline_traces(true);
     for (t, (a, b)) in uninterrupted.iter().zip(&restored).enumerate() {

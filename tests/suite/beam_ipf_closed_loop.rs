@@ -4,9 +4,7 @@
 //! 10 mm with the paper's solvers; with diffmpc's solvers within 0.05 mm, and θ̂ within 1% of
 //! θ_true after the first update.
 
-#[path = "../examples/ipf_closed_loop.rs"]
-#[allow(dead_code)]
-mod ipf;
+use crate::ipf;
 
 use ipf::{first_feasible_step, quality, run_loop, terminal_error_mm, Variant, LIMIT_MM};
 

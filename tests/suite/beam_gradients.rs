@@ -14,8 +14,7 @@ use diffmpc::beam::element::{Element, Key};
 use diffmpc::beam::{BeamlinePlant, Lattice};
 use diffmpc::Plant;
 
-#[path = "support/beam_jacobian.rs"]
-mod beam_jacobian;
+use crate::support::beam_jacobian;
 use beam_jacobian::{check_against_central_differences, eval, max_abs};
 use serde_json::{json, Value};
 

@@ -1,5 +1,5 @@
 //! The checked-in C header is exactly what the pinned cbindgen generates from src/ffi/, and its
-//! version macros agree with Cargo.toml. Regenerate with `DMPC_BLESS=1 cargo test --test header`.
+//! version macros agree with Cargo.toml. Regenerate with `DMPC_BLESS=1 cargo test --release --test suite header::`.
 
 use std::path::Path;
 
@@ -32,7 +32,7 @@ fn checked_in_header_matches_cbindgen_output() {
             .unwrap_or(checked_in.lines().count().min(generated.lines().count()));
         panic!(
             "include/diffmpc.h is stale (first difference at line {}): run \
-             `DMPC_BLESS=1 cargo test --test header` and commit it",
+             `DMPC_BLESS=1 cargo test --release --test suite header::` and commit it",
             first_difference + 1
         );
     }

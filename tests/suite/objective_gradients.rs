@@ -1,6 +1,6 @@
 //! Every objective term's gradient (w.r.t. the plant outputs and the plan) is exact.
 
-mod common;
+use crate::common;
 
 use common::{add_scaled, dot, rel_err, Rng};
 use diffmpc::control::objective::{CustomTerm, Objective};

@@ -1,7 +1,7 @@
 //! The rollout VJP is the exact derivative of the rollout: central differences, second-order
 //! Taylor remainder, the VJP/JVP dot-product identity, and checkpointing that changes nothing.
 
-mod common;
+use crate::common;
 
 use common::{add_scaled, dot, random_linear, rel_err, Rng};
 use diffmpc::core::checkpoint::MemoryBudget;

@@ -1,7 +1,7 @@
 //! Parameter estimation on the linear plant: exact recovery from noise-free data, recovery within
 //! the standard error from noisy data, and Levenberg–Marquardt's few iterations against Adam's many.
 
-mod common;
+use crate::common;
 
 use common::Rng;
 use diffmpc::control::estimation::{

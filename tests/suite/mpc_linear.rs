@@ -1,7 +1,7 @@
 //! MPC on the linear plant against closed-form answers: the unconstrained quadratic problem is a
 //! least-squares solve, the constrained one an independently solved dense QP.
 
-mod common;
+use crate::common;
 
 use common::{random_linear, Rng};
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};

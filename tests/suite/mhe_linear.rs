@@ -6,7 +6,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
-mod common;
+use crate::common;
 
 use common::{rel_err, Rng};
 use diffmpc::control::mhe::{Mhe, MheOptions, MheSolver};

@@ -24,8 +24,7 @@ use diffmpc::Result;
 use faer::Mat;
 use nalgebra::DMatrix;
 
-#[path = "support/qp_reference.rs"]
-mod qp_reference;
+use crate::support::qp_reference;
 
 const ARMIJO: Armijo = Armijo {
     c: 1e-4,

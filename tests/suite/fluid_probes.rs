@@ -15,7 +15,7 @@ use diffmpc::fluid::SwimmerPlant;
 use diffmpc::Plant;
 use serde_json::{json, Value};
 
-/// The 32² case of tests/fluid_gradients.rs, with 3 velocity and 2 pressure probes in the wake,
+/// The 32² case of tests/suite/fluid_gradients.rs, with 3 velocity and 2 pressure probes in the wake,
 /// off every grid line.
 fn config(advection: &str) -> Value {
     json!({"kind": "swimmer",

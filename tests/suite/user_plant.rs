@@ -3,7 +3,7 @@
 //! correct VJP from a wrong one, and hostile callbacks (NULL, absurd dims, failures, NaN,
 //! re-entry, slowness) end in their status with a message naming what went wrong.
 
-mod common;
+use crate::common;
 
 use std::ffi::{c_char, c_int, c_void, CString};
 use std::ptr::{null, null_mut};
