@@ -33,12 +33,20 @@
 //! is one side's; tests use random particles, away from these sets (the Taylor test's steps are
 //! kept small for that reason).
 //!
-//! The FFT planner is kept per thread (rustfft caches its plans), so repeated kicks reuse the
-//! plans; the padded buffers are still allocated per call.
+//! **Parallel, and the same for any thread count.** The per-particle steps run over rayon's
+//! threads in particle order (each particle's result is its own, so the answer is bit-identical
+//! to a serial loop). The scatters (the deposit, its tangent, the interpolation's transpose) sum
+//! into one partial grid per fixed block of particles, [`block_len`], and the partial grids are
+//! added in block order: the rounding depends on the particle count only, never on the threads.
+//! The IGF kernel runs over rayon by planes and each FFT pass over lines (rustfft's own kernels,
+//! with one scratch buffer per task instead of an allocation per line); every value there is
+//! computed exactly as serially.
 
+use rayon::prelude::*;
 use rustfft::num_complex::Complex64;
-use rustfft::FftPlanner;
+use rustfft::{Fft, FftPlanner};
 use std::cell::RefCell;
+use std::sync::Arc;
 
 thread_local! {
     /// rustfft's planner caches the plans it has made: one per thread serves every kick.
@@ -140,7 +148,7 @@ impl SpaceChargeKick {
         let mass_kg = species.mass_ev * EV_TO_KG;
         let si: Vec<[f64; 6]> = beam
             .particles
-            .iter()
+            .par_iter()
             .map(|p| to_si(p, rel, mass_kg))
             .collect();
         let weights: Vec<f64> = beam
@@ -175,14 +183,17 @@ impl SpaceChargeKick {
     ) -> Result<()> {
         let fw = self.forward(beam, rel, species)?;
         let Grid { n, half, cell, .. } = fw.grid;
-        for (p, s) in beam.particles.iter_mut().zip(&fw.si) {
-            let f = interpolate(&fw.field, n, half, cell, [s[0], s[2], s[4]]);
-            let mut out = *s;
-            out[1] += f[0] * fw.dt;
-            out[3] += f[1] * fw.dt;
-            out[5] += f[2] * fw.dt;
-            *p = from_si(&out, rel, fw.mass_kg);
-        }
+        beam.particles
+            .par_iter_mut()
+            .zip(fw.si.par_iter())
+            .for_each(|(p, s)| {
+                let f = interpolate(&fw.field, n, half, cell, [s[0], s[2], s[4]]);
+                let mut out = *s;
+                out[1] += f[0] * fw.dt;
+                out[3] += f[1] * fw.dt;
+                out[5] += f[2] * fw.dt;
+                *p = from_si(&out, rel, fw.mass_kg);
+            });
         Ok(())
     }
 
@@ -218,27 +229,38 @@ impl SpaceChargeKick {
         let cell_dot: [f64; 3] = std::array::from_fn(|a| 2.0 * half_dot[a] / n[a] as f64);
         let s_dot: Vec<[f64; 6]> = beam
             .particles
-            .iter()
-            .zip(dot.iter())
+            .par_iter()
+            .zip(dot.par_iter())
             .map(|(p, d)| {
                 let j = to_si_jacobian(p, rel, fw.mass_kg);
                 std::array::from_fn(|r| (0..7).map(|c| j[r][c] * d[c]).sum())
             })
             .collect();
         // ρ̇: the moving weights, and ρ ∝ 1/V with V̇/V = Σ ḣ/h.
-        let mut rho_dot = vec![0.0; fw.rho.len()];
         let inv_volume = 1.0 / (cell[0] * cell[1] * cell[2]);
-        for ((s, sd), &q) in fw.si.iter().zip(&s_dot).zip(&fw.weights) {
-            let pos = [s[0], s[2], s[4]];
-            let Some((base, frac)) = deposit_cell(pos, n, half) else {
-                continue;
-            };
-            let ud = u_dot(pos, [sd[0], sd[2], sd[4]], half, half_dot, n);
-            for_corners(base, frac, n, |at, _, dw| {
-                let wd: f64 = (0..3).map(|a| dw[a] * ud[a]).sum();
-                rho_dot[at] += q * wd * inv_volume;
-            });
-        }
+        let block = block_len(fw.si.len());
+        let partials: Vec<Vec<f64>> = fw
+            .si
+            .par_chunks(block)
+            .zip(s_dot.par_chunks(block))
+            .zip(fw.weights.par_chunks(block))
+            .map(|((si, s_dot), weights)| {
+                let mut part = vec![0.0; fw.rho.len()];
+                for ((s, sd), &q) in si.iter().zip(s_dot).zip(weights) {
+                    let pos = [s[0], s[2], s[4]];
+                    let Some((base, frac)) = deposit_cell(pos, n, half) else {
+                        continue;
+                    };
+                    let ud = u_dot(pos, [sd[0], sd[2], sd[4]], half, half_dot, n);
+                    for_corners(base, frac, n, |at, _, dw| {
+                        let wd: f64 = (0..3).map(|a| dw[a] * ud[a]).sum();
+                        part[at] += q * wd * inv_volume;
+                    });
+                }
+                part
+            })
+            .collect();
+        let mut rho_dot = sum_in_order(partials, fw.rho.len());
         let volume_rate: f64 = (0..3).map(|a| half_dot[a] / half[a]).sum();
         for (rd, r) in rho_dot.iter_mut().zip(&fw.rho) {
             *rd -= r * volume_rate;
@@ -257,24 +279,28 @@ impl SpaceChargeKick {
                 *fd -= f * cell_dot[a] / cell[a];
             }
         }
-        for (s, (d, sd)) in fw.si.iter().zip(dot.iter_mut().zip(&s_dot)) {
-            let pos = [s[0], s[2], s[4]];
-            let f_dot = interpolate(&field_dot, n, half, cell, pos);
-            let ud = u_dot(pos, [sd[0], sd[2], sd[4]], half, half_dot, n);
-            let df = interpolate_du(&fw.field, n, half, cell, pos);
-            let mut out = *s;
-            let f = interpolate(&fw.field, n, half, cell, pos);
-            out[1] += f[0] * fw.dt;
-            out[3] += f[1] * fw.dt;
-            out[5] += f[2] * fw.dt;
-            let mut out_dot = *sd;
-            for k in 0..3 {
-                let chain: f64 = (0..3).map(|a| df[k][a] * ud[a]).sum();
-                out_dot[2 * k + 1] += (f_dot[k] + chain) * fw.dt;
-            }
-            let j = from_si_jacobian(&out, rel, fw.mass_kg);
-            *d = std::array::from_fn(|r| (0..6).map(|c| j[r][c] * out_dot[c]).sum());
-        }
+        let field = &fw.field;
+        fw.si
+            .par_iter()
+            .zip(dot.par_iter_mut().zip(s_dot.par_iter()))
+            .for_each(|(s, (d, sd))| {
+                let pos = [s[0], s[2], s[4]];
+                let f_dot = interpolate(&field_dot, n, half, cell, pos);
+                let ud = u_dot(pos, [sd[0], sd[2], sd[4]], half, half_dot, n);
+                let df = interpolate_du(field, n, half, cell, pos);
+                let mut out = *s;
+                let f = interpolate(field, n, half, cell, pos);
+                out[1] += f[0] * fw.dt;
+                out[3] += f[1] * fw.dt;
+                out[5] += f[2] * fw.dt;
+                let mut out_dot = *sd;
+                for k in 0..3 {
+                    let chain: f64 = (0..3).map(|a| df[k][a] * ud[a]).sum();
+                    out_dot[2 * k + 1] += (f_dot[k] + chain) * fw.dt;
+                }
+                let j = from_si_jacobian(&out, rel, fw.mass_kg);
+                *d = std::array::from_fn(|r| (0..6).map(|c| j[r][c] * out_dot[c]).sum());
+            });
         Ok(())
     }
 
@@ -303,24 +329,48 @@ impl SpaceChargeKick {
             sigma,
         } = fw.grid;
         let size = fw.rho.len();
-        let mut s_bar: Vec<[f64; 6]> = Vec::with_capacity(beam.len());
-        let mut field_bar = [vec![0.0; size], vec![0.0; size], vec![0.0; size]];
+        let block = block_len(fw.si.len());
+        let mut s_bar: Vec<[f64; 6]> = vec![[0.0; 6]; beam.len()];
+        // One partial F̄ (and h̄) per block of particles, added in block order below.
+        let partials: Vec<([Vec<f64>; 3], [f64; 3])> = fw
+            .si
+            .par_chunks(block)
+            .zip(bar.par_chunks(block))
+            .zip(s_bar.par_chunks_mut(block))
+            .map(|((si, bar), s_bar)| {
+                let mut field_bar = [vec![0.0; size], vec![0.0; size], vec![0.0; size]];
+                let mut half_bar = [0.0; 3];
+                for ((s, b), sb_out) in si.iter().zip(bar).zip(s_bar.iter_mut()) {
+                    let pos = [s[0], s[2], s[4]];
+                    let f = interpolate(&fw.field, n, half, cell, pos);
+                    let mut out = *s;
+                    out[1] += f[0] * fw.dt;
+                    out[3] += f[1] * fw.dt;
+                    out[5] += f[2] * fw.dt;
+                    let j = from_si_jacobian(&out, rel, fw.mass_kg);
+                    let mut sb: [f64; 6] =
+                        std::array::from_fn(|c| (0..7).map(|r| j[r][c] * b[r]).sum());
+                    let f_bar = [sb[1] * fw.dt, sb[3] * fw.dt, sb[5] * fw.dt];
+                    // Interpolation's transpose, and its weights' motion.
+                    let u_bar =
+                        interpolate_vjp(&fw.field, &mut field_bar, n, half, cell, pos, f_bar);
+                    add_u_bar(pos, u_bar, half, n, &mut sb, &mut half_bar);
+                    *sb_out = sb;
+                }
+                (field_bar, half_bar)
+            })
+            .collect();
         let mut half_bar = [0.0; 3];
-        for (s, b) in fw.si.iter().zip(bar.iter()) {
-            let pos = [s[0], s[2], s[4]];
-            let f = interpolate(&fw.field, n, half, cell, pos);
-            let mut out = *s;
-            out[1] += f[0] * fw.dt;
-            out[3] += f[1] * fw.dt;
-            out[5] += f[2] * fw.dt;
-            let j = from_si_jacobian(&out, rel, fw.mass_kg);
-            let mut sb: [f64; 6] = std::array::from_fn(|c| (0..7).map(|r| j[r][c] * b[r]).sum());
-            let f_bar = [sb[1] * fw.dt, sb[3] * fw.dt, sb[5] * fw.dt];
-            // Interpolation's transpose, and its weights' motion.
-            let u_bar = interpolate_vjp(&fw.field, &mut field_bar, n, half, cell, pos, f_bar);
-            add_u_bar(pos, u_bar, half, n, &mut sb, &mut half_bar);
-            s_bar.push(sb);
+        let mut field_parts: [Vec<Vec<f64>>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        for (part, h) in partials {
+            for a in 0..3 {
+                half_bar[a] += h[a];
+            }
+            for (parts, grid) in field_parts.iter_mut().zip(part) {
+                parts.push(grid);
+            }
         }
+        let field_bar = field_parts.map(|parts| sum_in_order(parts, size));
         // The stencil: F_a = −γ⁻² (φ₊ − φ₋)/(2 cell_a) inside.
         let mut cell_bar = [0.0; 3];
         for a in 0..3 {
@@ -336,11 +386,8 @@ impl SpaceChargeKick {
         let rho_bar = convolve(&fw.gv, &phi_bar, n);
         let gv_bar = correlate(&phi_bar, &fw.rho, n);
         let d = igf_cell(cell, rel.gamma);
-        for a in 0..3 {
-            let mut dd = [0.0; 3];
-            dd[a] = 1.0;
-            let dg = igf_values(n, d, Some(dd));
-            let g: f64 = gv_bar.iter().zip(&dg).map(|(x, y)| x * y).sum();
+        for (a, dg) in igf_partials(n, d).iter().enumerate() {
+            let g: f64 = gv_bar.iter().zip(dg).map(|(x, y)| x * y).sum();
             cell_bar[a] += if a == 2 { g * rel.gamma } else { g };
         }
         // The deposit: ρ = Σ q W / V.
@@ -349,18 +396,33 @@ impl SpaceChargeKick {
         for a in 0..3 {
             half_bar[a] -= rr / half[a];
         }
-        for ((s, sb), &q) in fw.si.iter().zip(s_bar.iter_mut()).zip(&fw.weights) {
-            let pos = [s[0], s[2], s[4]];
-            let Some((base, frac)) = deposit_cell(pos, n, half) else {
-                continue;
-            };
-            let mut u_bar = [0.0; 3];
-            for_corners(base, frac, n, |at, _, dw| {
-                for a in 0..3 {
-                    u_bar[a] += q * inv_volume * rho_bar[at] * dw[a];
+        let half_parts: Vec<[f64; 3]> = fw
+            .si
+            .par_chunks(block)
+            .zip(s_bar.par_chunks_mut(block))
+            .zip(fw.weights.par_chunks(block))
+            .map(|((si, s_bar), weights)| {
+                let mut half_bar = [0.0; 3];
+                for ((s, sb), &q) in si.iter().zip(s_bar.iter_mut()).zip(weights) {
+                    let pos = [s[0], s[2], s[4]];
+                    let Some((base, frac)) = deposit_cell(pos, n, half) else {
+                        continue;
+                    };
+                    let mut u_bar = [0.0; 3];
+                    for_corners(base, frac, n, |at, _, dw| {
+                        for a in 0..3 {
+                            u_bar[a] += q * inv_volume * rho_bar[at] * dw[a];
+                        }
+                    });
+                    add_u_bar(pos, u_bar, half, n, sb, &mut half_bar);
                 }
-            });
-            add_u_bar(pos, u_bar, half, n, sb, &mut half_bar);
+                half_bar
+            })
+            .collect();
+        for h in half_parts {
+            for a in 0..3 {
+                half_bar[a] += h[a];
+            }
         }
         for a in 0..3 {
             half_bar[a] += 2.0 * cell_bar[a] / n[a] as f64;
@@ -370,10 +432,14 @@ impl SpaceChargeKick {
         for (a, i) in [0, 2, 4].into_iter().enumerate() {
             cov_bar[(i, i)] = half_bar[a] * self.grid_extent_sigmas[a] / (2.0 * sigma[a]);
         }
-        for ((p, sb), b) in beam.particles.iter().zip(&s_bar).zip(bar.iter_mut()) {
-            let j = to_si_jacobian(p, rel, fw.mass_kg);
-            *b = std::array::from_fn(|c| (0..6).map(|r| j[r][c] * sb[r]).sum());
-        }
+        beam.particles
+            .par_iter()
+            .zip(s_bar.par_iter())
+            .zip(bar.par_iter_mut())
+            .for_each(|((p, sb), b)| {
+                let j = to_si_jacobian(p, rel, fw.mass_kg);
+                *b = std::array::from_fn(|c| (0..6).map(|r| j[r][c] * sb[r]).sum());
+            });
         moments_vjp_at(
             &beam.particles,
             &beam.survival,
@@ -525,7 +591,61 @@ fn deposit(
     half: [f64; 3],
     cell: [f64; 3],
 ) -> Vec<f64> {
-    let mut grid = vec![0.0; n[0] * n[1] * n[2]];
+    let size = n[0] * n[1] * n[2];
+    let block = block_len(si.len());
+    let partials: Vec<Vec<f64>> = si
+        .par_chunks(block)
+        .zip(weights.par_chunks(block))
+        .map(|(si, weights)| {
+            let mut grid = vec![0.0; size];
+            deposit_block(si, weights, n, half, &mut grid);
+            grid
+        })
+        .collect();
+    let mut grid = sum_in_order(partials, size);
+    let inv_volume = 1.0 / (cell[0] * cell[1] * cell[2]);
+    grid.par_iter_mut().for_each(|v| *v *= inv_volume);
+    grid
+}
+
+/// Particles per block of the scatters: a function of the particle count only (so the rounding
+/// is the same for any thread count), at most [`MAX_BLOCKS`] blocks (each holds a partial grid)
+/// and at least [`super::CHUNK`] particles per block.
+fn block_len(particles: usize) -> usize {
+    particles.div_ceil(MAX_BLOCKS).max(super::CHUNK)
+}
+
+/// Partial grids per scatter, at most: 16 × 32³ doubles is 4 MiB.
+const MAX_BLOCKS: usize = 16;
+
+/// Σ of the partial grids, in their order (each grid point's sum is a fixed sequence).
+fn sum_in_order(partials: Vec<Vec<f64>>, size: usize) -> Vec<f64> {
+    let mut partials = partials.into_iter();
+    let Some(mut total) = partials.next() else {
+        return vec![0.0; size];
+    };
+    let rest: Vec<Vec<f64>> = partials.collect();
+    total
+        .par_chunks_mut(4096)
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            for part in &rest {
+                for (t, v) in chunk.iter_mut().zip(&part[c * 4096..]) {
+                    *t += v;
+                }
+            }
+        });
+    total
+}
+
+/// The cloud-in-cell charges (not yet divided by the cell volume) of a block of particles.
+fn deposit_block(
+    si: &[[f64; 6]],
+    weights: &[f64],
+    n: [usize; 3],
+    half: [f64; 3],
+    grid: &mut [f64],
+) {
     for (p, &q) in si.iter().zip(weights) {
         let pos = [p[0], p[2], p[4]];
         if (0..3).any(|a| !(pos[a] >= -half[a] && pos[a] <= half[a])) {
@@ -559,11 +679,6 @@ fn deposit(
             }
         }
     }
-    let inv_volume = 1.0 / (cell[0] * cell[1] * cell[2]);
-    for v in &mut grid {
-        *v *= inv_volume;
-    }
-    grid
 }
 
 /// The integrated potential of Cheetah's `_integrated_potential` (an antiderivative of 1/r over
@@ -604,38 +719,94 @@ fn igf_cell(cell: [f64; 3], gamma: f64) -> [f64; 3] {
 
 /// The IGF on the n grid for the cell `d`: Σ over the 8 corners ±F(i dx ± dx/2, …); with
 /// `tangent = Some(ḋ)` instead its derivative Σₐ ∂G/∂dₐ ḋₐ (each corner's argument is
-/// dₐ (iₐ ± ½), so ∂/∂dₐ brings ∂F/∂aₐ × (iₐ ± ½)).
+/// dₐ (iₐ ± ½), so ∂/∂dₐ brings ∂F/∂aₐ × (iₐ ± ½)). Planes of constant i run in parallel; every
+/// value is summed exactly as serially.
 fn igf_values(n: [usize; 3], d: [f64; 3], tangent: Option<[f64; 3]>) -> Vec<f64> {
     let mut values = vec![0.0; n[0] * n[1] * n[2]];
-    for i in 0..n[0] {
-        for j in 0..n[1] {
-            for k in 0..n[2] {
-                let idx = [i as f64, j as f64, k as f64];
-                let mut v = 0.0;
-                // Cheetah's order of the eight corners (the forward sum is bit-stable).
-                for sg in CORNERS {
-                    let sign = sg[0] * sg[1] * sg[2];
-                    let m: [f64; 3] = std::array::from_fn(|a| idx[a] + 0.5 * sg[a]);
-                    let (x, y, t) = (
-                        idx[0] * d[0] + sg[0] * (0.5 * d[0]),
-                        idx[1] * d[1] + sg[1] * (0.5 * d[1]),
-                        idx[2] * d[2] + sg[2] * (0.5 * d[2]),
-                    );
-                    v += sign
-                        * match tangent {
-                            None => integrated_potential(x, y, t),
-                            Some(dd) => {
-                                integrated_potential_dx(x, y, t) * m[0] * dd[0]
-                                    + integrated_potential_dx(y, x, t) * m[1] * dd[1]
-                                    + integrated_potential_dx(t, y, x) * m[2] * dd[2]
-                            }
-                        };
-                }
-                values[flat(n, i, j, k)] = v;
-            }
-        }
-    }
     values
+        .par_chunks_mut(n[1] * n[2])
+        .enumerate()
+        .for_each(|(i, plane)| {
+            for j in 0..n[1] {
+                for k in 0..n[2] {
+                    plane[j * n[2] + k] = igf_corners(i, j, k, d, |x, y, t, m| match tangent {
+                        None => integrated_potential(x, y, t),
+                        Some(dd) => {
+                            integrated_potential_dx(x, y, t) * m[0] * dd[0]
+                                + integrated_potential_dx(y, x, t) * m[1] * dd[1]
+                                + integrated_potential_dx(t, y, x) * m[2] * dd[2]
+                        }
+                    });
+                }
+            }
+        });
+    values
+}
+
+/// ∂G/∂dₐ for a = 0, 1, 2 in one pass (what [`igf_values`] gives for ḋ = eₐ, bit for bit: the
+/// other two terms it adds are exact zeros), for the reverse sweep's three cell cotangents.
+fn igf_partials(n: [usize; 3], d: [f64; 3]) -> [Vec<f64>; 3] {
+    let size = n[0] * n[1] * n[2];
+    let mut out = [vec![0.0; size], vec![0.0; size], vec![0.0; size]];
+    let [g0, g1, g2] = &mut out;
+    g0.par_chunks_mut(n[1] * n[2])
+        .zip(g1.par_chunks_mut(n[1] * n[2]))
+        .zip(g2.par_chunks_mut(n[1] * n[2]))
+        .enumerate()
+        .for_each(|(i, ((p0, p1), p2))| {
+            for j in 0..n[1] {
+                for k in 0..n[2] {
+                    let mut v = [0.0; 3];
+                    for sg in CORNERS {
+                        let sign = sg[0] * sg[1] * sg[2];
+                        let (x, y, t, m) = corner_point(i, j, k, d, sg);
+                        v[0] += sign * (integrated_potential_dx(x, y, t) * m[0]);
+                        v[1] += sign * (integrated_potential_dx(y, x, t) * m[1]);
+                        v[2] += sign * (integrated_potential_dx(t, y, x) * m[2]);
+                    }
+                    p0[j * n[2] + k] = v[0];
+                    p1[j * n[2] + k] = v[1];
+                    p2[j * n[2] + k] = v[2];
+                }
+            }
+        });
+    out
+}
+
+/// A corner of cell (i, j, k): its point (x, y, t) and the multipliers iₐ ± ½.
+fn corner_point(
+    i: usize,
+    j: usize,
+    k: usize,
+    d: [f64; 3],
+    sg: [f64; 3],
+) -> (f64, f64, f64, [f64; 3]) {
+    let idx = [i as f64, j as f64, k as f64];
+    let m: [f64; 3] = std::array::from_fn(|a| idx[a] + 0.5 * sg[a]);
+    (
+        idx[0] * d[0] + sg[0] * (0.5 * d[0]),
+        idx[1] * d[1] + sg[1] * (0.5 * d[1]),
+        idx[2] * d[2] + sg[2] * (0.5 * d[2]),
+        m,
+    )
+}
+
+/// Σ over the eight corners of cell (i, j, k), in Cheetah's order (the forward sum is
+/// bit-stable), of sign × `f`(x, y, t, multipliers).
+fn igf_corners(
+    i: usize,
+    j: usize,
+    k: usize,
+    d: [f64; 3],
+    f: impl Fn(f64, f64, f64, [f64; 3]) -> f64,
+) -> f64 {
+    let mut v = 0.0;
+    for sg in CORNERS {
+        let sign = sg[0] * sg[1] * sg[2];
+        let (x, y, t, m) = corner_point(i, j, k, d, sg);
+        v += sign * f(x, y, t, m);
+    }
+    v
 }
 
 /// The potential of `rho` (n grid) by the kernel `values` (n grid, mirrored as Cheetah into the
@@ -715,61 +886,98 @@ fn correlate(phi_bar: &[f64], rho: &[f64], n: [usize; 3]) -> Vec<f64> {
     fft3(&mut p, m, true);
     let scale = 1.0 / (4.0 * std::f64::consts::PI * EPSILON_0) / (m[0] * m[1] * m[2]) as f64;
     let mut out = vec![0.0; n[0] * n[1] * n[2]];
-    for a in 0..n[0] {
-        for b in 0..n[1] {
-            for c in 0..n[2] {
-                let mut v = 0.0;
-                for sa in signs(a, m[0]) {
-                    for sb in signs(b, m[1]) {
-                        for sc in signs(c, m[2]) {
-                            v += p[flat(m, sa, sb, sc)].re;
+    out.par_chunks_mut(n[1] * n[2])
+        .enumerate()
+        .for_each(|(a, plane)| {
+            for b in 0..n[1] {
+                for c in 0..n[2] {
+                    let mut v = 0.0;
+                    for sa in signs(a, m[0]) {
+                        for sb in signs(b, m[1]) {
+                            for sc in signs(c, m[2]) {
+                                v += p[flat(m, sa, sb, sc)].re;
+                            }
                         }
                     }
+                    plane[b * n[2] + c] = v * scale;
                 }
-                out[flat(n, a, b, c)] = v * scale;
             }
-        }
-    }
+        });
     out
 }
 
 /// The padded indices of ±a (one when a = 0).
-fn signs(a: usize, m: usize) -> Vec<usize> {
-    if a == 0 {
-        vec![0]
-    } else {
-        vec![a, m - a]
-    }
+fn signs(a: usize, m: usize) -> impl Iterator<Item = usize> {
+    [a, m - a].into_iter().take(if a == 0 { 1 } else { 2 })
 }
 
-/// In-place 3-D FFT (unnormalised), one axis at a time.
+/// In-place 3-D FFT (unnormalised), one axis at a time, each pass over lines in parallel. The
+/// last axis is contiguous: rustfft transforms a whole block of lines per call. The other two
+/// are transposed into contiguous lines first (within a plane for the middle axis, across the
+/// array for the first), transformed, and transposed back. Each line is transformed by the same
+/// rustfft plan as a line-by-line loop would use, so the result is the same to the bit.
 fn fft3(data: &mut [Complex64], m: [usize; 3], inverse: bool) {
-    for axis in 0..3 {
-        let len = m[axis];
-        let fft = PLANNER.with(|p| {
+    let plans: [Arc<dyn Fft<f64>>; 3] = std::array::from_fn(|axis| {
+        PLANNER.with(|p| {
             let mut planner = p.borrow_mut();
             if inverse {
-                planner.plan_fft_inverse(len)
+                planner.plan_fft_inverse(m[axis])
             } else {
-                planner.plan_fft_forward(len)
+                planner.plan_fft_forward(m[axis])
             }
-        });
-        let mut line = vec![Complex64::new(0.0, 0.0); len];
-        let strides = [m[1] * m[2], m[2], 1];
-        let others: Vec<usize> = (0..3).filter(|&a| a != axis).collect();
-        for u in 0..m[others[0]] {
-            for v in 0..m[others[1]] {
-                let start = u * strides[others[0]] + v * strides[others[1]];
-                for (t, slot) in line.iter_mut().enumerate() {
-                    *slot = data[start + t * strides[axis]];
-                }
-                fft.process(&mut line);
-                for (t, value) in line.iter().enumerate() {
-                    data[start + t * strides[axis]] = *value;
+        })
+    });
+    let zero = Complex64::new(0.0, 0.0);
+    let plane = m[1] * m[2];
+    // Last axis: every run of m[2] values is a line.
+    let fft = &plans[2];
+    data.par_chunks_mut(plane).for_each_init(
+        || vec![zero; fft.get_inplace_scratch_len()],
+        |scratch, lines| fft.process_with_scratch(lines, scratch),
+    );
+    // Middle axis: within each plane, the m[2] columns of length m[1].
+    let fft = &plans[1];
+    data.par_chunks_mut(plane).for_each_init(
+        || (vec![zero; plane], vec![zero; fft.get_inplace_scratch_len()]),
+        |(lines, scratch), values| {
+            for j in 0..m[1] {
+                for k in 0..m[2] {
+                    lines[k * m[1] + j] = values[j * m[2] + k];
                 }
             }
+            fft.process_with_scratch(lines, scratch);
+            for j in 0..m[1] {
+                for k in 0..m[2] {
+                    values[j * m[2] + k] = lines[k * m[1] + j];
+                }
+            }
+        },
+    );
+    // First axis: the m[1]·m[2] columns of length m[0], gathered into contiguous lines.
+    let fft = &plans[0];
+    let mut lines = vec![zero; data.len()];
+    const LINES_PER_TASK: usize = 64;
+    let source: &[Complex64] = data;
+    lines
+        .par_chunks_mut(m[0] * LINES_PER_TASK)
+        .enumerate()
+        .for_each_init(
+            || vec![zero; fft.get_inplace_scratch_len()],
+            |scratch, (b, block)| {
+                for (c, line) in block.chunks_mut(m[0]).enumerate() {
+                    let column = b * LINES_PER_TASK + c;
+                    for (i, v) in line.iter_mut().enumerate() {
+                        *v = source[i * plane + column];
+                    }
+                }
+                fft.process_with_scratch(block, scratch);
+            },
+        );
+    data.par_chunks_mut(plane).enumerate().for_each(|(i, row)| {
+        for (column, v) in row.iter_mut().enumerate() {
+            *v = lines[column * m[0] + i];
         }
-    }
+    });
 }
 
 /// −(1/γ²) ∇φ by central differences, zero on each axis's first and last plane.
