@@ -1203,3 +1203,55 @@ fn a_screen_drops_particles_off_its_sensor_and_refuses_an_empty_one() {
     };
     assert!(empty.histogram(&beam).is_err());
 }
+
+/// The space-charge kick and its derivatives are the same to the bit in a pool of 1 and of 3
+/// threads, on a beam of several scatter blocks (the partial grids are added in block order).
+#[test]
+fn space_charge_results_do_not_depend_on_the_thread_count() {
+    let (small, rel, species, kick) = space_charge_setup();
+    // Tile the fixture's particles (shifted a little per copy) past three blocks of 2048.
+    let count = 3 * 2048 + 17;
+    let jitter = noise(7, 7 * count);
+    let spread = spreads(&small);
+    let pick = |i: usize| i % small.len();
+    let mut beam = ParticleBeam::new(
+        (0..count)
+            .map(|i| {
+                std::array::from_fn(|k| {
+                    let p = small.particles[pick(i)][k];
+                    if k == 6 {
+                        p
+                    } else {
+                        p + 0.05 * spread[k] * jitter[7 * i + k]
+                    }
+                })
+            })
+            .collect(),
+        &species,
+    )
+    .unwrap();
+    beam.charges_c = (0..count).map(|i| small.charges_c[pick(i)]).collect();
+    beam.survival = (0..count).map(|i| small.survival[pick(i)]).collect();
+    let along = direction(&beam, 12);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut kicked = beam.clone();
+            kick.apply(&mut kicked, &rel, &species).unwrap();
+            let mut dot = along.clone();
+            kick.apply_jvp(&beam, &rel, &species, &mut dot).unwrap();
+            let mut bar = along.clone();
+            kick.apply_vjp(&beam, &rel, &species, &mut bar).unwrap();
+            (kicked.particles, dot, bar)
+        })
+    };
+    let bits = |v: &[Particle]| -> Vec<u64> { v.iter().flatten().map(|x| x.to_bits()).collect() };
+    let (one, three) = (run(1), run(3));
+    assert!(bits(&one.0) == bits(&three.0), "forward differs");
+    assert!(bits(&one.1) == bits(&three.1), "JVP differs");
+    assert!(bits(&one.2) == bits(&three.2), "VJP differs");
+    assert!(one.0.iter().zip(&beam.particles).any(|(a, b)| a[1] != b[1]));
+}
