@@ -3,7 +3,9 @@
 - IPF beamline (``ipf_<variant>.csv`` and ``ipf_<variant>_loss_history.csv``, from
   ``c_examples/ipf_mpc.c`` or ``python/examples/ipf_mpc.py``): quadrupole setpoints and beam
   sizes per closed-loop step with the 14 mm limit and the 10 mm target, and the MPC and
-  estimation losses per iteration of the first steps on log axes.
+  estimation losses per iteration of the first steps on log axes; with both variants' CSVs in
+  one directory, ``ipf_quality``: the two trajectories of sigma_D and of the largest size side
+  by side.
 - Swimmer (``swimmer_<variant>.csv``, from ``c_examples/swimmer_mpc.c``,
   ``python/examples/swimmer_mpc.py`` or the Rust example; an optional
   ``swimmer_<variant>_offline.csv`` holds the offline reference E): the paper's three panels,
@@ -149,6 +151,45 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
     return written
 
 
+def ipf_quality_figure(csv_paths: Dict[str, PathLike], out_stem: PathLike,
+                       formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """The IPF closed loop of several variants side by side (``{name: ipf_<variant>.csv}``): one
+    column per variant, sigma_x and sigma_y at screen D against the 10 mm target (top) and the
+    largest of the 8 sizes against the 14 mm limit (bottom), on shared axes."""
+    plt = _pyplot()
+    out_stem = pathlib.Path(out_stem)
+    out_stem.parent.mkdir(parents=True, exist_ok=True)
+    runs = {name: read_csv(path) for name, path in csv_paths.items()}
+    fig, axes = plt.subplots(2, len(runs), figsize=(3.4 * len(runs), 4.8), sharex=True,
+                             sharey="row", squeeze=False,
+                             gridspec_kw={"hspace": 0.12, "wspace": 0.08})
+    colors = plt.get_cmap("tab10").colors
+    for col, (name, data) in enumerate(runs.items()):
+        top, bottom = axes[0, col], axes[1, col]
+        steps = data["step"]
+        for plane, color in (("x", colors[0]), ("y", colors[1])):
+            top.plot(steps, data[f"s{plane}_d_mm"], marker="o", markersize=3, color=color,
+                     label=rf"$\sigma_{plane}$ at D")
+        top.axhspan(TARGET_MM - 0.5, TARGET_MM + 0.5, color="0.85", zorder=0,
+                    label="10 mm ± 0.5 mm")
+        top.axhline(TARGET_MM, color="0.45", linestyle="-.", linewidth=1.0)
+        top.set_title(f"{name} solvers")
+        sizes = np.stack([data[c] for c in SIZE_COLUMNS], axis=1)
+        bottom.plot(steps, sizes.max(axis=1), marker="o", markersize=3, color=colors[3],
+                    label="largest of the 8 sizes")
+        bottom.axhline(LIMIT_MM, color="black", linestyle="--", linewidth=1.2,
+                       label=f"{LIMIT_MM:g} mm limit")
+        bottom.set_xlabel("closed-loop step")
+        bottom.set_xticks(steps)
+    axes[0, 0].set_ylabel("rms size at screen D [mm]")
+    axes[1, 0].set_ylabel("largest rms size [mm]")
+    axes[0, -1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    axes[1, -1].legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    written = _save(fig, out_stem, formats)
+    plt.close(fig)
+    return written
+
+
 def _centred_mean(values: np.ndarray, half_width: int = 2) -> np.ndarray:
     return np.array([values[max(0, i - half_width):i + half_width + 1].mean()
                      for i in range(len(values))])
@@ -279,6 +320,16 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     for path in map(pathlib.Path, paths):
         files += sorted(path.glob("*.csv")) if path.is_dir() else [path]
     written: List[pathlib.Path] = []
+    by_dir: Dict[pathlib.Path, Dict[str, pathlib.Path]] = {}
+    for file in files:
+        for variant in ("paper", "diffmpc"):
+            if file.stem in (f"ipf_{variant}", f"ipf_{variant}_python"):
+                by_dir.setdefault(file.parent, {})[variant] = file
+    for directory, pair in by_dir.items():
+        if len(pair) == 2:  # both variants: the side-by-side figure
+            target = pathlib.Path(out_dir) if out_dir is not None else directory
+            written += ipf_quality_figure({k: pair[k] for k in ("paper", "diffmpc")},
+                                          target / "ipf_quality", formats)
     for file in files:
         name = file.stem
         # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv).

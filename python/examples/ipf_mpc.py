@@ -3,8 +3,9 @@
 Each step t: measure the true IPF beamline's 8 beam sizes at the applied quadrupole setpoints u_t,
 add the record, re-estimate the incoming beam theta = (sigma_x, sigma_px, sigma_y, sigma_py) over all
 records so far, and solve the static-horizon MPC from u_t for u_{t+1}. Run with the paper's solvers
-(projected Adam, Adam estimation) and with diffmpc's (quasi-Newton SQP with a hard 13.9 mm limit,
-Levenberg-Marquardt). Writes the same CSV files as c_examples/ipf_mpc.c and, when matplotlib is
+(projected Adam, Adam estimation) and with diffmpc's (quasi-Newton SQP with a hard 13.9 mm limit
+and a terminal tracking weight, Levenberg-Marquardt). Prints both trajectories of sigma_D side by
+side and their quality (the table of examples/ipf_closed_loop.rs and c_examples/ipf_mpc.c). Writes the same CSV files as c_examples/ipf_mpc.c and, when matplotlib is
 installed, the paper's two figures per variant (PNG and SVG, diffmpc.plots).
 
     pip install .            # once, from the repository root
@@ -28,11 +29,22 @@ LIMIT_MM, TARGET_MM = 14.0, 10.0
 
 def objective(hard: bool) -> dict:
     # References and bounds are in the plant's units (m); output_scale only makes the loss read in mm.
-    limit = ({"type": "hard_upper", "outputs": "all", "bound": 13.9e-3} if hard else
-             {"type": "soft_upper", "outputs": "all", "bound": LIMIT_MM * 1e-3, "weight": 1.0})
+    reference = [TARGET_MM * 1e-3] * 2
+    track = {"type": "track", "outputs": [6, 7], "reference": reference, "weight": 1.0}
+    smooth = {"type": "smooth", "weight": 1e-4}
+    if not hard:
+        return {"output_scale": 1000.0, "terms": [
+            track, smooth,
+            {"type": "soft_upper", "outputs": "all", "bound": LIMIT_MM * 1e-3, "weight": 1.0}]}
+    # diffmpc's variant: the limit as a hard constraint with a 0.1 mm margin, and the end of the
+    # horizon weighted as well as every stage. With the stage costs alone the plan spends its first
+    # stages on the constraint and sigma_D dips to 3 mm (sigma_x, step 2) before it settles; the
+    # terminal weight lands sigma_D on 10 mm at the first step and keeps it there.
     return {"output_scale": 1000.0, "terms": [
-        {"type": "track", "outputs": [6, 7], "reference": [TARGET_MM * 1e-3] * 2, "weight": 1.0},
-        {"type": "smooth", "weight": 1e-4}, limit]}
+        track,
+        {"type": "terminal", "outputs": [6, 7], "reference": reference, "weight": 4.0},
+        smooth,
+        {"type": "hard_upper", "outputs": "all", "bound": 13.9e-3}]}
 
 
 VARIANTS = {
@@ -88,6 +100,23 @@ def first_feasible_step(run: dict) -> int:
     return -1
 
 
+def quality(run: dict) -> dict:
+    """How sigma_D = (sx_d, sy_d) travels to 10 mm (as `quality` in examples/ipf_closed_loop.rs):
+    the integrated |sigma_D - 10 mm| over steps and both sizes, the worst overshoot (a move past
+    10 mm to the far side from where that size started), the first step from which both stay
+    within 0.5 mm (-1: never) and the largest of all 8 sizes from step 2 on, all in mm."""
+    y = run["y_mm"]
+    error = y[:, 6:8] - TARGET_MM
+    side = np.sign(error[0])
+    crossed = error * side < 0
+    within = np.all(np.abs(error) <= 0.5, axis=1)
+    settle = next((t for t in range(len(within)) if within[t:].all()), -1)
+    return {"integrated_mm": float(np.abs(error).sum()),
+            "worst_overshoot_mm": float(np.abs(error[crossed]).max()) if crossed.any() else 0.0,
+            "settle_step": settle,
+            "max_size_from_step_2_mm": float(y[2:].max()) if len(y) > 2 else 0.0}
+
+
 SIZE_NAMES = ["sx_a", "sy_a", "sx_b", "sy_b", "sx_c", "sy_c", "sx_d", "sy_d"]
 
 
@@ -127,6 +156,13 @@ def main() -> None:
     runs = {name: run_loop(name, args.steps) for name in VARIANTS}
     for name, run in runs.items():
         write_outputs(run, name, args.out)
+    try:
+        from diffmpc import plots
+        plots.ipf_quality_figure({name: os.path.join(args.out, f"ipf_{name}_python.csv")
+                                  for name in VARIANTS}, os.path.join(args.out, "ipf_quality"))
+    except ImportError:  # matplotlib missing: CSV only
+        pass
+    for name, run in runs.items():
         print(f"\n== {name} ==")
         for t in range(args.steps):
             print(f"{t:3d} sizes [mm] {np.array2string(run['y_mm'][t], precision=2)} "
@@ -136,7 +172,18 @@ def main() -> None:
     print(f"{'first step with all sizes < 14 mm':34s} "
           f"{first_feasible_step(runs['paper']):10d} {first_feasible_step(runs['diffmpc']):10d}")
     err = {k: np.max(np.abs(r["y_mm"][-1, 6:] - TARGET_MM)) for k, r in runs.items()}
-    print(f"{'final max |sigma_d - 10 mm| [mm]':34s} {err['paper']:10.4f} {err['diffmpc']:10.4f}")
+    print(f"{'final max |sigma_d - 10 mm| [mm]':34s} {err['paper']:10.3e} {err['diffmpc']:10.3e}")
+    print("\n== sigma_D = (sx_d, sy_d) per step [mm] ==")
+    print(f"step | {'paper':>15s} | {'diffmpc':>15s}")
+    for t in range(args.steps):
+        print(f"{t:4d} | " + " | ".join(f"{r['y_mm'][t, 6]:7.3f} {r['y_mm'][t, 7]:7.3f}"
+                                         for r in runs.values()))
+    print(f"\n{'solvers':8s} | integrated |sigma_D - 10| [mm] | worst overshoot [mm] | "
+          f"settled (0.5 mm) from step | max size from step 2 [mm]")
+    for name, run in runs.items():
+        q = quality(run)
+        print(f"{name:8s} | {q['integrated_mm']:30.3f} | {q['worst_overshoot_mm']:20.3f} | "
+              f"{q['settle_step']:26d} | {q['max_size_from_step_2_mm']:25.3f}")
 
 
 if __name__ == "__main__":

@@ -74,3 +74,14 @@ def test_the_command_line_draws_every_csv_of_a_directory(tmp_path):
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(f"{stem}.{fmt}" for fmt in ("png", "svg") for stem in (
         "ipf_paper_python_setpoints_sizes", "ipf_paper_python_losses", "swimmer_paper-adam"))
+
+
+def test_both_ipf_variants_in_a_directory_give_the_side_by_side_figure(tmp_path):
+    for variant in ("paper", "diffmpc"):
+        ipf_mpc.write_outputs(ipf_mpc.run_loop(variant, steps=3), variant, str(tmp_path))
+    written = plots.draw([tmp_path], formats=("png", "svg"))
+    for suffix in (".png", ".svg"):
+        assert tmp_path / ("ipf_quality" + suffix) in written
+        assert_figure(tmp_path / ("ipf_quality" + suffix))
+    svg = (tmp_path / "ipf_quality.svg").read_bytes()
+    assert b"paper solvers" in svg and b"diffmpc solvers" in svg
