@@ -45,10 +45,14 @@ static const char *OBJECTIVE =
 
 /* diffmpc's variant enforces the 14 mm limit as a hard constraint (augmented Lagrangian) with a
  * 0.1 mm margin, instead of the paper's soft hinge that the exact optimiser is free to trade
- * against tracking. */
+ * against tracking, and weights the end of the horizon as well as every stage: with the stage
+ * costs alone the plan spends its first stages on the constraint and sigma_D dips to 3 mm
+ * (sigma_x, step 2) before it settles; the terminal weight lands sigma_D on 10 mm at the first
+ * step and keeps it there (the quality table below; examples/ipf_closed_loop.rs). */
 static const char *OBJECTIVE_HARD =
     "{\"output_scale\": 1000.0, \"terms\": ["
     "{\"type\": \"track\", \"outputs\": [6, 7], \"reference\": [0.01, 0.01], \"weight\": 1.0},"
+    "{\"type\": \"terminal\", \"outputs\": [6, 7], \"reference\": [0.01, 0.01], \"weight\": 4.0},"
     "{\"type\": \"smooth\", \"weight\": 1e-4},"
     "{\"type\": \"hard_upper\", \"outputs\": \"all\", \"bound\": 0.0139}]}";
 
@@ -65,7 +69,7 @@ typedef struct {
 
 static const Variant VARIANTS[2] = {
     {"paper", "soft 14 mm hinge", DMPC_MPC_PROJECTED_ADAM, 50, 1e-2, DMPC_ESTIMATOR_ADAM, 50, 1e-3},
-    {"diffmpc", "hard 13.9 mm limit", DMPC_MPC_PROJECTED_QUASI_NEWTON, 100, 1e-2, DMPC_ESTIMATOR_LEVENBERG_MARQUARDT, 20, 1e-3},
+    {"diffmpc", "hard 13.9 mm limit, terminal weight", DMPC_MPC_PROJECTED_QUASI_NEWTON, 100, 1e-2, DMPC_ESTIMATOR_LEVENBERG_MARQUARDT, 20, 1e-3},
 };
 
 typedef struct {
@@ -198,6 +202,35 @@ static double terminal_error_mm(const Run *r, int steps) {
   return fmax(fabs(r->y_mm[steps - 1][6] - TARGET_MM), fabs(r->y_mm[steps - 1][7] - TARGET_MM));
 }
 
+/* How sigma_D = (sx_d, sy_d) travels to 10 mm (as `quality` in examples/ipf_closed_loop.rs). */
+typedef struct {
+  double integrated_mm;       /* sum over steps and both sizes of |sigma_D - 10 mm| */
+  double worst_overshoot_mm;  /* largest move past 10 mm to the far side from the start; 0 if none */
+  int settle_step;            /* first step from which both stay within 0.5 mm; -1: never */
+  double max_from_step_2_mm;  /* largest of the 8 sizes from step 2 on */
+} Quality;
+
+static Quality quality(const Run *r, int steps) {
+  Quality q = {0.0, 0.0, -1, 0.0};
+  for (int o = 6; o <= 7; o++) {
+    double side = r->y_mm[0][o] > TARGET_MM ? 1.0 : -1.0;
+    for (int t = 0; t < steps; t++) {
+      double error = r->y_mm[t][o] - TARGET_MM;
+      q.integrated_mm += fabs(error);
+      if (error * side < 0) q.worst_overshoot_mm = fmax(q.worst_overshoot_mm, fabs(error));
+    }
+  }
+  for (int t = 0; t < steps && q.settle_step < 0; t++) {
+    int ok = 1;
+    for (int s = t; s < steps && ok; s++)
+      ok &= fabs(r->y_mm[s][6] - TARGET_MM) <= 0.5 && fabs(r->y_mm[s][7] - TARGET_MM) <= 0.5;
+    if (ok) q.settle_step = t;
+  }
+  for (int t = 2; t < steps; t++)
+    for (int i = 0; i < NY; i++) q.max_from_step_2_mm = fmax(q.max_from_step_2_mm, r->y_mm[t][i]);
+  return q;
+}
+
 static void write_csv(const char *dir, const Variant *v, const Run *r, int steps) {
   char path[1024];
   snprintf(path, sizeof path, "%s/ipf_%s.csv", dir, v->name);
@@ -270,8 +303,17 @@ int main(int argc, char **argv) {
   printf("\n%-34s %12s %12s\n", "", "paper", "diffmpc");
   printf("%-34s %12d %12d\n", "first step with all sizes < 14 mm", first_feasible_step(&runs[0], steps),
          first_feasible_step(&runs[1], steps));
-  printf("%-34s %12.4f %12.4f\n", "final max |sigma_d - 10 mm| [mm]", terminal_error_mm(&runs[0], steps),
+  printf("%-34s %12.3e %12.3e\n", "final max |sigma_d - 10 mm| [mm]", terminal_error_mm(&runs[0], steps),
          terminal_error_mm(&runs[1], steps));
+  Quality q[2] = {quality(&runs[0], steps), quality(&runs[1], steps)};
+  printf("%-34s %12.3f %12.3f\n", "integrated |sigma_d - 10 mm| [mm]", q[0].integrated_mm, q[1].integrated_mm);
+  printf("%-34s %12.3f %12.3f\n", "worst overshoot [mm]", q[0].worst_overshoot_mm, q[1].worst_overshoot_mm);
+  printf("%-34s %12d %12d\n", "settled (0.5 mm) from step", q[0].settle_step, q[1].settle_step);
+  printf("%-34s %12.3f %12.3f\n", "max size from step 2 [mm]", q[0].max_from_step_2_mm, q[1].max_from_step_2_mm);
+  printf("\n== sigma_D = (sx_d, sy_d) per step [mm] ==\n%4s | %15s | %15s\n", "step", "paper", "diffmpc");
+  for (int t = 0; t < steps; t++)
+    printf("%4d | %7.3f %7.3f | %7.3f %7.3f\n", t, runs[0].y_mm[t][6], runs[0].y_mm[t][7], runs[1].y_mm[t][6],
+           runs[1].y_mm[t][7]);
   for (int t = 0; t < steps; t++) {
     char label[64];
     snprintf(label, sizeof label, "theta-hat rel. error after step %d", t);
@@ -287,6 +329,16 @@ int main(int argc, char **argv) {
       ok = 0, fprintf(stderr, "check: paper run ends %.3f mm from target\n", terminal_error_mm(&runs[0], steps));
     if (runs[1].theta_error[0] > 0.01)
       ok = 0, fprintf(stderr, "check: diffmpc theta error after the first update %.3g\n", runs[1].theta_error[0]);
+    /* Issue 11: diffmpc's trajectory at least as good as the paper's on every metric, and its
+     * final result exact. */
+    if (steps >= 11) {
+      if (q[1].integrated_mm > q[0].integrated_mm || q[1].worst_overshoot_mm > q[0].worst_overshoot_mm ||
+          q[1].settle_step < 0 || (q[0].settle_step >= 0 && q[1].settle_step > q[0].settle_step) ||
+          q[1].max_from_step_2_mm >= LIMIT_MM)
+        ok = 0, fprintf(stderr, "check: diffmpc trajectory worse than the paper's on some metric\n");
+      if (terminal_error_mm(&runs[1], steps) > 1e-6)
+        ok = 0, fprintf(stderr, "check: diffmpc run ends %.3g mm from target\n", terminal_error_mm(&runs[1], steps));
+    }
     if (!ok) return EXIT_FAILURE;
     printf("check: the paper's result holds\n");
   }

@@ -153,7 +153,7 @@ def ipf_figures(csv_path: PathLike, history_path: Optional[PathLike] = None,
 
 def ipf_quality_figure(csv_paths: Dict[str, PathLike], out_stem: PathLike,
                        formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
-    """The IPF closed loop of several variants side by side (``{name: ipf_<variant>.csv}``): one
+    """The IPF closed loop of several variants side by side (``{title: ipf_<variant>.csv}``): one
     column per variant, sigma_x and sigma_y at screen D against the 10 mm target (top) and the
     largest of the 8 sizes against the 14 mm limit (bottom), on shared axes."""
     plt = _pyplot()
@@ -173,7 +173,7 @@ def ipf_quality_figure(csv_paths: Dict[str, PathLike], out_stem: PathLike,
         top.axhspan(TARGET_MM - 0.5, TARGET_MM + 0.5, color="0.85", zorder=0,
                     label="10 mm ± 0.5 mm")
         top.axhline(TARGET_MM, color="0.45", linestyle="-.", linewidth=1.0)
-        top.set_title(f"{name} solvers")
+        top.set_title(name)
         sizes = np.stack([data[c] for c in SIZE_COLUMNS], axis=1)
         bottom.plot(steps, sizes.max(axis=1), marker="o", markersize=3, color=colors[3],
                     label="largest of the 8 sizes")
@@ -328,7 +328,7 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     for directory, pair in by_dir.items():
         if len(pair) == 2:  # both variants: the side-by-side figure
             target = pathlib.Path(out_dir) if out_dir is not None else directory
-            written += ipf_quality_figure({k: pair[k] for k in ("paper", "diffmpc")},
+            written += ipf_quality_figure({f"{k} solvers": pair[k] for k in ("paper", "diffmpc")},
                                           target / "ipf_quality", formats)
     for file in files:
         name = file.stem

@@ -158,7 +158,7 @@ def main() -> None:
         write_outputs(run, name, args.out)
     try:
         from diffmpc import plots
-        plots.ipf_quality_figure({name: os.path.join(args.out, f"ipf_{name}_python.csv")
+        plots.ipf_quality_figure({f"{name} solvers": os.path.join(args.out, f"ipf_{name}_python.csv")
                                   for name in VARIANTS}, os.path.join(args.out, "ipf_quality"))
     except ImportError:  # matplotlib missing: CSV only
         pass
