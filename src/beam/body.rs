@@ -171,6 +171,34 @@ pub fn body_map_jvp(
     r
 }
 
+/// d²c_k/dz² for k = 0, 1 from c_0..c_5 (c_k' = (k c_{k+2} − c_{k+1})/2 applied twice).
+pub fn stumpff_second_derivative(c: &[f64; 6]) -> [f64; 2] {
+    let d = stumpff_derivative(c);
+    // c0'' = −c1'/2; c1'' = (c3' − c2')/2 with c3' = (3 c5 − c4)/2, c2' = (2 c4 − c3)/2.
+    [-0.5 * d[1], 0.25 * (3.0 * c[5] - 3.0 * c[4] + c[3])]
+}
+
+/// ∂²[`body_map`]/∂k1² at hx = 0 (a quadrupole's body): per plane K = ±k1, z = K L², so
+/// dz/dk1 = ±L² and (dz/dk1)² = L⁴; the entries c0(z), L c1(z), −K L c1(z) give
+/// c0'' L⁴, L c1'' L⁴ and −2 (dK/dk1) L c1' (dz/dk1) − K L c1'' L⁴. Nothing else depends on k1.
+pub fn body_map_k1_second_derivative(length: f64, k1: f64, _rel: &Relativistic) -> Map7 {
+    let l2 = length * length;
+    let l4 = l2 * l2;
+    let mut r = Map7::zeros();
+    // (plane rows, K, dK/dk1)
+    for (i, k, dk) in [(0, k1, 1.0), (2, -k1, -1.0)] {
+        let c = stumpff(k * l2);
+        let d = stumpff_derivative(&c);
+        let dd = stumpff_second_derivative(&c);
+        let dz = dk * l2;
+        r[(i, i)] = dd[0] * l4;
+        r[(i + 1, i + 1)] = dd[0] * l4;
+        r[(i, i + 1)] = length * dd[1] * l4;
+        r[(i + 1, i)] = -2.0 * dk * length * d[1] * dz - k * length * dd[1] * l4;
+    }
+    r
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

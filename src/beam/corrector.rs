@@ -73,6 +73,10 @@ impl Optics for Corrector {
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         corrector_map_derivative(self, rel, key)
     }
+    /// R is affine in the length and in the kick, and they sit in different entries.
+    fn map_second_derivative(&self, _rel: &Relativistic, _a: Key, _b: Key) -> Option<Map7> {
+        Some(Map7::zeros())
+    }
     fn couples_planes(&self, _variable: &[Key]) -> bool {
         false
     }

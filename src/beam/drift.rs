@@ -48,6 +48,10 @@ impl Optics for Drift {
     fn map_derivative(&self, rel: &Relativistic, _key: Key) -> Map7 {
         drift_map_length_derivative(rel)
     }
+    /// R is affine in the length.
+    fn map_second_derivative(&self, _rel: &Relativistic, _a: Key, _b: Key) -> Option<Map7> {
+        Some(Map7::zeros())
+    }
     fn couples_planes(&self, _variable: &[Key]) -> bool {
         false
     }

@@ -19,7 +19,8 @@
 //! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
-//!   the incoming beam while the element keys stay put).
+//!   the incoming beam while the element keys stay put); `second_order`: the plant's
+//!   `step_jvp_vjp`, forward-over-reverse through the moments.
 
 pub mod aperture;
 pub mod body;
@@ -39,6 +40,7 @@ pub mod particles;
 pub mod plant;
 pub mod quadrupole;
 mod records;
+mod second_order;
 pub mod sextupole;
 pub mod solenoid;
 pub mod species;

@@ -112,6 +112,12 @@ pub trait Optics {
     fn map(&self, rel: &Relativistic) -> Map7;
     /// dR/d(key) at the current values.
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7;
+    /// ∂²R/∂a∂b at the current values, where the element type has it hand-derived; `None`
+    /// otherwise. The beamline's second-order rule (`Plant::step_jvp_vjp`) needs it only for
+    /// the elements whose keys the tangent moves, and reports the rest as unsupported.
+    fn map_second_derivative(&self, _rel: &Relativistic, _a: Key, _b: Key) -> Option<Map7> {
+        None
+    }
     /// Whether R, or dR/dk for any k in `variable`, can mix the (x, px, p) and (y, py) planes.
     fn couples_planes(&self, variable: &[Key]) -> bool;
     /// Ok, or the key whose value makes the map undefined and why.

@@ -1,7 +1,9 @@
 //! The beamline as a static plant (paper §VI, SPEC §3): nx = 0 and y = h(u; θ), with u and θ any
 //! element or beam keys and y any moments at read-out points. `step_vjp` and `step_jvp` are exact:
 //! the propagation's reverse/forward sweeps ([`super::engine`]) composed with each element's map
-//! derivative and the beam moments' derivative.
+//! derivative and the beam moments' derivative. `step_jvp_vjp` (the second-order rule the MPC's
+//! excitation term uses) is exact too: forward-over-reverse through the moments
+//! ([`super::second_order`]).
 
 use serde_json::Value;
 
@@ -9,6 +11,7 @@ use super::engine::Engine;
 use super::lattice::{Lattice, Path};
 use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
 use super::optics::Key;
+use super::second_order::{hessian_vector, Chain, VariedMaps};
 use super::{Map7, Vec7};
 use crate::core::plant::{Dims, Plant};
 use crate::error::{Error, Result};
@@ -83,6 +86,8 @@ pub struct BeamlinePlant {
     beam_keys: Vec<(BeamKey, Source)>,
     beam_check: BeamCheck,
     propagation: Propagation,
+    /// The propagation as the second-order rule walks it (fixed runs multiplied once).
+    chain: Chain,
     /// Whether records seen again are linearised (see [`BeamlinePlant::set_record_linearisation`]).
     linearise: bool,
     /// Per element key: every one (a full VJP), or those read from θ (a θ-only VJP).
@@ -183,6 +188,7 @@ impl BeamlinePlant {
         };
         let (mu, cov) = beam_moments(&lattice.beam);
         with_engine!(&mut propagation, e => e.load_beam_everywhere(&mu, &cov));
+        let chain = Chain::new(&lattice, &slot_of);
         let pairs: usize = slots.iter().map(|s| s.keys.len()).sum();
         Ok(BeamlinePlant {
             dims: Dims {
@@ -218,6 +224,7 @@ impl BeamlinePlant {
             slots,
             beam_keys,
             propagation,
+            chain,
             lattice,
         })
     }
@@ -539,6 +546,126 @@ impl BeamlinePlant {
     }
 }
 
+impl BeamlinePlant {
+    /// [`Plant::step_jvp_vjp`]: ∇_(u,θ) ⟨c, ∂h·t⟩, hand-derived (see [`super::second_order`]).
+    /// Exact wherever the tangent moves only beam keys and element keys whose maps have a second
+    /// derivative (quadrupole k1, drift and corrector keys); another element key moved by the
+    /// tangent is `Unsupported` (the excitation term then falls back to differences of VJPs).
+    /// It writes (u, θ) into the lattice as a propagated call does, and leaves the engine's
+    /// frames and record linearisations alone.
+    #[allow(clippy::too_many_arguments)]
+    fn second_order_rule(
+        &mut self,
+        u: &[f64],
+        theta: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        c: &[f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        // A record linearisation's cache hit reads the lattice's beam: it must be reloaded.
+        self.last_linearised = None;
+        for slot in &self.slots {
+            let optics = self.lattice.elements[slot.element].element.optics_mut();
+            for &(key, source) in &slot.keys {
+                optics.set(key, source.read(u, theta));
+            }
+        }
+        for &(key, source) in &self.beam_keys {
+            self.lattice.beam.set(key, source.read(u, theta));
+        }
+        self.check_beam()?;
+        let rel = self.lattice.rel;
+        let mut varied = Vec::with_capacity(self.slots.len());
+        for slot in &self.slots {
+            let named = &self.lattice.elements[slot.element];
+            let optics = named.element.optics();
+            if let Err((key, why)) = optics.validate() {
+                return Err(Error::InvalidArgument(format!(
+                    "beamline: {}.{}: {why}",
+                    named.name,
+                    key.name()
+                )));
+            }
+            let derivatives: Vec<Map7> = slot
+                .keys
+                .iter()
+                .map(|&(key, _)| optics.map_derivative(&rel, key))
+                .collect();
+            let dots: Vec<(usize, Key, f64)> = slot
+                .keys
+                .iter()
+                .enumerate()
+                .map(|(k, &(key, source))| (k, key, source.read(u_dot, theta_dot)))
+                .filter(|&(_, _, dot)| dot != 0.0)
+                .collect();
+            let tangent = if dots.is_empty() {
+                None
+            } else {
+                let r_dot = dots
+                    .iter()
+                    .fold(Map7::zeros(), |acc, &(k, _, dot)| acc + derivatives[k] * dot);
+                let mut second = Vec::with_capacity(slot.keys.len());
+                for &(a, _) in &slot.keys {
+                    let mut acc = Map7::zeros();
+                    for &(_, b, dot) in &dots {
+                        let Some(d2) = optics.map_second_derivative(&rel, a, b) else {
+                            return Err(Error::Unsupported(format!(
+                                "beamline: {}: no second derivative of its map with respect to                                  ({}, {}) (step_jvp_vjp along that key)",
+                                named.name,
+                                a.name(),
+                                b.name()
+                            )));
+                        };
+                        acc += d2 * dot;
+                    }
+                    second.push(acc);
+                }
+                Some((r_dot, second))
+            };
+            varied.push(VariedMaps {
+                map: optics.map(&rel),
+                derivatives,
+                tangent,
+            });
+        }
+        let beam = beam_moments(&self.lattice.beam);
+        let mut beam_dot = (Vec7::zeros(), Map7::zeros());
+        for &(key, source) in &self.beam_keys {
+            let dot = source.read(u_dot, theta_dot);
+            if dot != 0.0 {
+                let (mu, cov) = beam_moments_derivative(&self.lattice.beam, key);
+                beam_dot.0 += mu * dot;
+                beam_dot.1 += cov * dot;
+            }
+        }
+        let result = hessian_vector(&self.chain, &self.lattice, &varied, beam, beam_dot, c);
+        u_bar.fill(0.0);
+        theta_bar.fill(0.0);
+        for (slot, bars) in self.slots.iter().zip(&result.key_bar_dots) {
+            for (&(_, source), &bar) in slot.keys.iter().zip(bars) {
+                write(source, bar, u_bar, theta_bar);
+            }
+        }
+        // The tangent of `beam_moments_vjp`.
+        let ((_, cov_bar), (mu_bar_dot, cov_bar_dot)) = (result.beam_bar, result.beam_bar_dot);
+        for &(key, source) in &self.beam_keys {
+            let bar = match key {
+                BeamKey::Mu(i) => mu_bar_dot[i],
+                BeamKey::Sigma(i) => {
+                    let sigma_dot = source.read(u_dot, theta_dot);
+                    2.0 * sigma_dot * cov_bar[(i, i)]
+                        + 2.0 * self.lattice.beam.sigma[i] * cov_bar_dot[(i, i)]
+                }
+                BeamKey::Cov(i, j) => cov_bar_dot[(i, j)] + cov_bar_dot[(j, i)],
+            };
+            write(source, bar, u_bar, theta_bar);
+        }
+        Ok(())
+    }
+}
+
 fn write(source: Source, value: f64, u_bar: &mut [f64], theta_bar: &mut [f64]) {
     match source {
         Source::Input(i) => u_bar[i] = value,
@@ -650,6 +777,23 @@ impl Plant for BeamlinePlant {
         }
         with_engine!(&mut self.propagation, e => e.tangent(frame, &self.r_dots, &beam_dot, y_dot));
         Ok(())
+    }
+
+    fn step_jvp_vjp(
+        &mut self,
+        _x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        _x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        _x_next_dot_bar: &[f64],
+        y_dot_bar: &[f64],
+        _x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.second_order_rule(u, theta, u_dot, theta_dot, y_dot_bar, u_bar, theta_bar)
     }
 
     fn clone_box(&self) -> Box<dyn Plant> {

@@ -4,7 +4,7 @@
 //!
 //! k1 > 0 focuses x. tilt = π/4 makes a skew quadrupole.
 
-use super::body::{body_map, body_map_jvp};
+use super::body::{body_map, body_map_jvp, body_map_k1_second_derivative};
 use super::optics::{key_table, read_length, read_misalignment, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{
@@ -78,6 +78,19 @@ pub fn quadrupole_map_derivative(q: &Quadrupole, rel: &Relativistic, key: Key) -
     }
 }
 
+/// ∂²(quadrupole_map)/∂k1², the one pair of the quadrupole's keys with a hand-derived second
+/// derivative (the IPF inputs); tilt and misalignment act linearly on the body map, so they
+/// transform it as they transform the first derivative.
+pub fn quadrupole_map_k1_second_derivative(q: &Quadrupole, rel: &Relativistic) -> Map7 {
+    let [dx, dy] = q.misalignment;
+    let d2_body = body_map_k1_second_derivative(q.length, q.k1, rel);
+    if q.tilt == 0.0 && dx == 0.0 && dy == 0.0 {
+        d2_body
+    } else {
+        misaligned_jvp(&tilted_jvp(&d2_body, q.tilt), dx, dy)
+    }
+}
+
 impl Optics for Quadrupole {
     key_table!("quadrupole" {
         Length => length,
@@ -91,6 +104,9 @@ impl Optics for Quadrupole {
     }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         quadrupole_map_derivative(self, rel, key)
+    }
+    fn map_second_derivative(&self, rel: &Relativistic, a: Key, b: Key) -> Option<Map7> {
+        (a == Key::K1 && b == Key::K1).then(|| quadrupole_map_k1_second_derivative(self, rel))
     }
     fn couples_planes(&self, variable: &[Key]) -> bool {
         self.tilt != 0.0 || variable.contains(&Key::Tilt)
