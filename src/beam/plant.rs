@@ -612,7 +612,8 @@ impl BeamlinePlant {
                     for &(_, b, dot) in &dots {
                         let Some(d2) = optics.map_second_derivative(&rel, a, b) else {
                             return Err(Error::Unsupported(format!(
-                                "beamline: {}: no second derivative of its map with respect to                                  ({}, {}) (step_jvp_vjp along that key)",
+                                "beamline: {}: no second derivative of its map with respect to ({}, {}) \
+                                 (step_jvp_vjp along that key)",
                                 named.name,
                                 a.name(),
                                 b.name()
