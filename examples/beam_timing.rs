@@ -8,10 +8,77 @@ use diffmpc::beam::BeamlinePlant;
 use diffmpc::control::estimation::{
     Estimator, EstimatorOptions, EstimatorSolver, Reparameterization,
 };
+use diffmpc::control::excitation::{
+    evaluate_excitation, ExcitationInput, ExcitationSpec, ExcitationVariant,
+};
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
 use diffmpc::core::config::parse_json;
-use diffmpc::{Plant, Result};
+use diffmpc::{Dims, Plant, Result};
+
+/// The beamline without its second-order rule: what the excitation term's finite-difference
+/// fallback costs on it.
+#[derive(Clone)]
+struct WithoutSecondOrder(BeamlinePlant);
+
+impl Plant for WithoutSecondOrder {
+    fn kind(&self) -> &'static str {
+        "beamline without step_jvp_vjp"
+    }
+    fn dims(&self) -> Dims {
+        self.0.dims()
+    }
+    fn nominal_input(&self) -> Vec<f64> {
+        self.0.nominal_input()
+    }
+    fn nominal_theta(&self) -> Vec<f64> {
+        self.0.nominal_theta()
+    }
+    fn initial_state(&mut self) -> Result<Vec<f64>> {
+        self.0.initial_state()
+    }
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        th: &[f64],
+        xn: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
+        self.0.step(x, u, th, xn, y)
+    }
+    #[allow(clippy::too_many_arguments)]
+    fn step_vjp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        th: &[f64],
+        xnb: &[f64],
+        yb: &[f64],
+        xb: &mut [f64],
+        ub: &mut [f64],
+        tb: &mut [f64],
+    ) -> Result<()> {
+        self.0.step_vjp(x, u, th, xnb, yb, xb, ub, tb)
+    }
+    #[allow(clippy::too_many_arguments)]
+    fn step_jvp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        th: &[f64],
+        xd: &[f64],
+        ud: &[f64],
+        td: &[f64],
+        xnd: &mut [f64],
+        yd: &mut [f64],
+    ) -> Result<()> {
+        self.0.step_jvp(x, u, th, xd, ud, td, xnd, yd)
+    }
+    fn clone_box(&self) -> Box<dyn Plant> {
+        Box::new(self.clone())
+    }
+}
 
 fn cpu_seconds() -> f64 {
     let mut ts = libc::timespec {
@@ -173,6 +240,73 @@ fn main() -> Result<()> {
         propagating.estimate(&mut th).unwrap();
     });
 
+    // The excitation term's second-order part: ∇_u ⟨c, ∂y/∂θ_i⟩ along θ̇ = e_i, by the exact
+    // rule and by the fallback's two VJPs at θ ± h e_i (h as in `control/excitation.rs`).
+    let t_dot = [0.0, 1.0, 0.0, 0.0];
+    let second_order = time(repeat, 20_000, |k| {
+        plant
+            .step_jvp_vjp(
+                &[],
+                &us[k % 64],
+                &theta,
+                &[],
+                &[0.0; 7],
+                &t_dot,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
+            .unwrap();
+    });
+    let h = 6e-6 * 2.9;
+    let shifted = |sign: f64| {
+        let mut th = theta;
+        th[1] += sign * h;
+        th
+    };
+    let (theta_plus, theta_minus) = (shifted(1.0), shifted(-1.0));
+    let fallback = time(repeat, 20_000, |k| {
+        for th in [&theta_plus, &theta_minus] {
+            plant
+                .step_vjp(
+                    &[],
+                    &us[k % 64],
+                    th,
+                    &[],
+                    &y_bar,
+                    &mut [],
+                    &mut u_bar,
+                    &mut theta_bar,
+                )
+                .unwrap();
+        }
+    });
+    // The whole term (value and plan gradient, N = 5, log det over the 8 sizes in mm).
+    let spec = ExcitationSpec {
+        variant: ExcitationVariant::LogDet,
+        epsilon: 1e-6,
+        output_weights: vec![1.0; 8],
+        active_below_min_eig: None,
+        active: true,
+    };
+    let plan: Vec<f64> = us.iter().take(5).flatten().copied().collect();
+    let excitation_input = ExcitationInput {
+        x0: &[],
+        plan: &plan,
+        theta: &theta,
+        output_scale: &[1000.0; 8],
+        weight: 0.1,
+    };
+    let excitation = time(repeat, 2_000, |_| {
+        evaluate_excitation(&mut plant, &spec, &excitation_input, true, &mut None).unwrap();
+    });
+    let mut without = WithoutSecondOrder(plant.clone());
+    let excitation_fallback = time(repeat, 2_000, |_| {
+        evaluate_excitation(&mut without, &spec, &excitation_input, true, &mut None).unwrap();
+    });
+
     println!("IPF beamline, CPU time per call (median of {repeat} runs):");
     println!("  forward, 8 sizes                     {forward:9.3} µs");
     println!("  VJP (7 inputs + 4 parameters), cold  {vjp:9.3} µs");
@@ -181,5 +315,9 @@ fn main() -> Result<()> {
     println!("  paper MPC step (Adam 50, N = 5)      {mpc_step:9.1} µs");
     println!("  paper estimation (Adam 50, W = 11)   {estimation:9.1} µs");
     println!("    the same, propagation only         {propagation_only:9.1} µs");
+    println!("  step_jvp_vjp along θ̇ = e_1, exact    {second_order:9.3} µs");
+    println!("    the fallback's two VJPs at θ ± h e_1 {fallback:9.3} µs");
+    println!("  excitation term + gradient (N = 5)   {excitation:9.1} µs");
+    println!("    the same, finite-difference fallback {excitation_fallback:9.1} µs");
     Ok(())
 }

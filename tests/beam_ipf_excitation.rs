@@ -19,8 +19,8 @@ use diffmpc::control::excitation::{
 };
 use diffmpc::plants::default_plant;
 use diffmpc::{Dims, Error, Plant, Result};
-use serde_json::{json, Value};
 use ipf::{first_feasible_step, run_with, settings, terminal_error_mm, Step, Variant, THETA_TRUE};
+use serde_json::{json, Value};
 
 /// The information of the run's records at θ_true (the paper's estimator settings, outputs in
 /// mm): its smallest eigenvalue, condition number and (F⁻¹)_11^½, the σ_px row.
@@ -147,12 +147,26 @@ fn ipf_plant() -> BeamlinePlant {
 /// quantity read at two screens.
 fn coupled_plant() -> BeamlinePlant {
     let quantities = [
-        "sigma_x", "sigma_px", "sigma_y", "sigma_py", "mu_x", "mu_px", "mu_y", "mu_py",
-        "cov_x_px", "cov_y_py",
+        "sigma_x", "sigma_px", "sigma_y", "sigma_py", "mu_x", "mu_px", "mu_y", "mu_py", "cov_x_px",
+        "cov_y_py",
     ];
     let beam_keys = [
-        "mu_x", "mu_px", "mu_y", "mu_py", "mu_tau", "mu_p", "sigma_x", "sigma_px", "sigma_y",
-        "sigma_py", "sigma_tau", "sigma_p", "cov_x_px", "cov_y_py", "cov_tau_p", "cov_x_p",
+        "mu_x",
+        "mu_px",
+        "mu_y",
+        "mu_py",
+        "mu_tau",
+        "mu_p",
+        "sigma_x",
+        "sigma_px",
+        "sigma_y",
+        "sigma_py",
+        "sigma_tau",
+        "sigma_p",
+        "cov_x_px",
+        "cov_y_py",
+        "cov_tau_p",
+        "cov_x_p",
         "cov_px_p",
     ];
     let measurements: Vec<String> = ["S1", "S2"]
@@ -201,7 +215,8 @@ fn scales(plant: &BeamlinePlant) -> (Vec<f64>, Vec<f64>) {
 
 /// A random point within ±20 % of the nominal one (sizes stay positive, the beam definite).
 fn random_point(rng: &mut Rng, plant: &BeamlinePlant) -> (Vec<f64>, Vec<f64>) {
-    let mut jitter = |v: &[f64]| -> Vec<f64> { v.iter().map(|a| a * (1.0 + 0.2 * rng.signed())).collect() };
+    let mut jitter =
+        |v: &[f64]| -> Vec<f64> { v.iter().map(|a| a * (1.0 + 0.2 * rng.signed())).collect() };
     let u = jitter(&plant.nominal_input());
     let theta = jitter(&plant.nominal_theta());
     (u, theta)
@@ -216,7 +231,17 @@ fn hessian_vector(
     let Dims { nu, ntheta, .. } = plant.dims();
     let (mut u_bar, mut theta_bar) = (vec![0.0; nu], vec![0.0; ntheta]);
     plant.step_jvp_vjp(
-        &[], u, theta, &[], u_dot, theta_dot, &[], c, &mut [], &mut u_bar, &mut theta_bar,
+        &[],
+        u,
+        theta,
+        &[],
+        u_dot,
+        theta_dot,
+        &[],
+        c,
+        &mut [],
+        &mut u_bar,
+        &mut theta_bar,
     )?;
     Ok((u_bar, theta_bar))
 }
@@ -241,7 +266,10 @@ fn vjp_difference(plant: &mut BeamlinePlant, z: &[f64], t: &[f64], c: &[f64], h:
         p.iter().zip(&m).map(|(a, b)| (a - b) / (2.0 * h)).collect()
     };
     let (coarse, fine) = (central(h), central(h / 2.0));
-    fine.iter().zip(&coarse).map(|(f, c)| (4.0 * f - c) / 3.0).collect()
+    fine.iter()
+        .zip(&coarse)
+        .map(|(f, c)| (4.0 * f - c) / 3.0)
+        .collect()
 }
 
 fn max_abs(v: &[f64]) -> f64 {
@@ -284,7 +312,8 @@ fn check_against_differences(plant: &mut BeamlinePlant, seed: u64, label: &str) 
             let exact: Vec<f64> = hu.iter().chain(&ht).copied().collect();
             let fd = vjp_difference(plant, &z, &t, &c, 1e-4);
             // In scaled coordinates (z = s ∘ ζ): S H t, compared in the max norm.
-            let scaled = |v: &[f64]| -> Vec<f64> { v.iter().zip(&scale).map(|(a, s)| a * s).collect() };
+            let scaled =
+                |v: &[f64]| -> Vec<f64> { v.iter().zip(&scale).map(|(a, s)| a * s).collect() };
             let (e, f) = (scaled(&exact), scaled(&fd));
             let diff: Vec<f64> = e.iter().zip(&f).map(|(a, b)| a - b).collect();
             let relative = max_abs(&diff) / max_abs(&f);
@@ -324,26 +353,37 @@ fn the_beam_second_order_rule_is_symmetric_and_linear_in_the_tangent() {
             let t1 = random_tangent(&mut rng, (&su, &st), Moves::Both);
             let t2 = random_tangent(&mut rng, (&su, &st), Moves::Both);
             let mut h = |t: &[f64]| -> Vec<f64> {
-                let (a, b) = hessian_vector(&mut plant, (&u, &theta), (&t[..nu], &t[nu..]), &c)
-                    .unwrap();
+                let (a, b) =
+                    hessian_vector(&mut plant, (&u, &theta), (&t[..nu], &t[nu..]), &c).unwrap();
                 a.into_iter().chain(b).collect()
             };
             let (h1, h2) = (h(&t1), h(&t2));
             // ⟨t₂, H t₁⟩ = ⟨t₁, H t₂⟩ (H is a Hessian), to rounding.
             let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-            let size = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x * y).abs()).sum::<f64>();
+            let size =
+                |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x * y).abs()).sum::<f64>();
             let (a, b) = (dot(&t2, &h1), dot(&t1, &h2));
             let gap = (a - b).abs() / size(&t2, &h1).max(size(&t1, &h2));
-            assert!(gap <= 1e-12, "⟨t₂, H t₁⟩ = {a:e}, ⟨t₁, H t₂⟩ = {b:e}: {gap:e}");
+            assert!(
+                gap <= 1e-12,
+                "⟨t₂, H t₁⟩ = {a:e}, ⟨t₁, H t₂⟩ = {b:e}: {gap:e}"
+            );
             // H (α t₁ + β t₂) = α H t₁ + β H t₂.
             let (alpha, beta) = (rng.signed(), rng.signed());
-            let mixed: Vec<f64> = t1.iter().zip(&t2).map(|(x, y)| alpha * x + beta * y).collect();
+            let mixed: Vec<f64> = t1
+                .iter()
+                .zip(&t2)
+                .map(|(x, y)| alpha * x + beta * y)
+                .collect();
             let hm = h(&mixed);
             for (i, ((m, x), y)) in hm.iter().zip(&h1).zip(&h2).enumerate() {
                 let expected = alpha * x + beta * y;
                 let tolerance =
                     1e-11 * (alpha * x).abs().max((beta * y).abs()) + 1e-13 * max_abs(&hm);
-                assert!((m - expected).abs() <= tolerance, "component {i}: {m:e} vs {expected:e}");
+                assert!(
+                    (m - expected).abs() <= tolerance,
+                    "component {i}: {m:e} vs {expected:e}"
+                );
             }
         }
     }
@@ -355,15 +395,18 @@ fn a_tangent_on_a_key_without_a_second_derivative_is_unsupported() {
     // excitation term would fall back to differences of VJPs); the same lattice with the tangent
     // elsewhere is served exactly.
     let mut config: Value = serde_json::from_str(IPF_CONFIG).unwrap();
-    config["inputs"].as_array_mut().unwrap().push(json!("Q1.length"));
+    config["inputs"]
+        .as_array_mut()
+        .unwrap()
+        .push(json!("Q1.length"));
     let mut plant = BeamlinePlant::from_config(&config).unwrap();
     let Dims { nu, ny, ntheta, .. } = plant.dims();
     let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
     let c = vec![1.0; ny];
     let mut u_dot = vec![0.0; nu];
     u_dot[nu - 1] = 1.0;
-    let error = hessian_vector(&mut plant, (&u, &theta), (&u_dot, &vec![0.0; ntheta]), &c)
-        .unwrap_err();
+    let error =
+        hessian_vector(&mut plant, (&u, &theta), (&u_dot, &vec![0.0; ntheta]), &c).unwrap_err();
     assert!(
         matches!(&error, Error::Unsupported(m) if m.contains("Q1") && m.contains("length")),
         "{error}"
@@ -394,7 +437,14 @@ impl Plant for WithoutSecondOrder {
     fn initial_state(&mut self) -> Result<Vec<f64>> {
         self.0.initial_state()
     }
-    fn step(&mut self, x: &[f64], u: &[f64], theta: &[f64], xn: &mut [f64], y: &mut [f64]) -> Result<()> {
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        xn: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
         self.0.step(x, u, theta, xn, y)
     }
     fn step_vjp(
@@ -441,7 +491,11 @@ fn the_excitation_gradient_on_the_ipf_with_the_exact_rule_matches_differences_of
         .collect();
     let theta = THETA_TRUE.to_vec();
     let output_scale = vec![1000.0; ny];
-    for variant in [ExcitationVariant::LogDet, ExcitationVariant::MinEig, ExcitationVariant::Trace] {
+    for variant in [
+        ExcitationVariant::LogDet,
+        ExcitationVariant::MinEig,
+        ExcitationVariant::Trace,
+    ] {
         let spec = ExcitationSpec {
             variant,
             epsilon: 1e-6,
@@ -463,7 +517,9 @@ fn the_excitation_gradient_on_the_ipf_with_the_exact_rule_matches_differences_of
         // Richardson-extrapolated central differences of the term, per plan entry.
         let mut loss_at = |plan: &[f64]| -> f64 {
             let input = ExcitationInput { plan, ..input };
-            evaluate_excitation(&mut plant, &spec, &input, false, &mut None).unwrap().loss
+            evaluate_excitation(&mut plant, &spec, &input, false, &mut None)
+                .unwrap()
+                .loss
         };
         let mut fd = vec![0.0; n * nu];
         for (i, g) in fd.iter_mut().enumerate() {
@@ -479,8 +535,15 @@ fn the_excitation_gradient_on_the_ipf_with_the_exact_rule_matches_differences_of
         }
         let diff: Vec<f64> = e.u_bar.iter().zip(&fd).map(|(a, b)| a - b).collect();
         let relative = max_abs(&diff) / max_abs(&fd);
-        eprintln!("{variant:?}: term {:.6e}, gradient vs differences of the term {relative:.2e}", e.loss);
-        assert!(relative <= 1e-6, "{variant:?}: {relative:e}\n exact {:?}\n FD    {fd:?}", e.u_bar);
+        eprintln!(
+            "{variant:?}: term {:.6e}, gradient vs differences of the term {relative:.2e}",
+            e.loss
+        );
+        assert!(
+            relative <= 1e-6,
+            "{variant:?}: {relative:e}\n exact {:?}\n FD    {fd:?}",
+            e.u_bar
+        );
         // The fallback (differences of VJPs inside the gradient) agrees with the exact rule.
         let mut fallback = WithoutSecondOrder(ipf_plant());
         let mut mode = None;

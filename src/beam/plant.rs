@@ -603,9 +603,9 @@ impl BeamlinePlant {
             let tangent = if dots.is_empty() {
                 None
             } else {
-                let r_dot = dots
-                    .iter()
-                    .fold(Map7::zeros(), |acc, &(k, _, dot)| acc + derivatives[k] * dot);
+                let r_dot = dots.iter().fold(Map7::zeros(), |acc, &(k, _, dot)| {
+                    acc + derivatives[k] * dot
+                });
                 let mut second = Vec::with_capacity(slot.keys.len());
                 for &(a, _) in &slot.keys {
                     let mut acc = Map7::zeros();

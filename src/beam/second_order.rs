@@ -28,8 +28,8 @@ use super::{Map7, Vec7};
 /// The propagation as the second-order rule walks it.
 #[derive(Debug, Clone)]
 pub(crate) enum Item {
-    /// A run of fixed elements, multiplied once.
-    Fixed(Map7),
+    /// A run of fixed elements, multiplied once (its index in [`Chain::fixed`]).
+    Fixed(usize),
     /// The element of varied-key slot `slot`.
     Varied(usize),
     /// The measurements read at this point (indices into the lattice's measurements).
@@ -40,6 +40,7 @@ pub(crate) enum Item {
 #[derive(Debug, Clone)]
 pub(crate) struct Chain {
     items: Vec<Item>,
+    fixed: Vec<Map7>,
 }
 
 impl Chain {
@@ -47,11 +48,13 @@ impl Chain {
     /// at the lattice's current values (they never change).
     pub(crate) fn new(lattice: &Lattice, slot_of: &[Option<usize>]) -> Chain {
         let mut items = vec![];
+        let mut fixed = vec![];
         let mut run: Option<Map7> = None;
         for (e, named) in lattice.elements.iter().enumerate() {
             if let Some(slot) = slot_of[e] {
                 if let Some(m) = run.take() {
-                    items.push(Item::Fixed(m));
+                    items.push(Item::Fixed(fixed.len()));
+                    fixed.push(m);
                 }
                 items.push(Item::Varied(slot));
             } else {
@@ -63,12 +66,13 @@ impl Chain {
                 .collect();
             if !read.is_empty() {
                 if let Some(m) = run.take() {
-                    items.push(Item::Fixed(m));
+                    items.push(Item::Fixed(fixed.len()));
+                    fixed.push(m);
                 }
                 items.push(Item::Read(read));
             }
         }
-        Chain { items }
+        Chain { items, fixed }
     }
 }
 
@@ -107,7 +111,7 @@ pub(crate) fn hessian_vector(
         entering.push((mu, cov, mu_dot, cov_dot));
         let (r, r_dot) = match item {
             Item::Read(_) => continue,
-            Item::Fixed(m) => (m, None),
+            Item::Fixed(f) => (&chain.fixed[*f], None),
             Item::Varied(s) => (&varied[*s].map, varied[*s].tangent.as_ref().map(|t| &t.0)),
         };
         let r_cov = r * cov;
@@ -136,11 +140,20 @@ pub(crate) fn hessian_vector(
                 // The moments at a read-out point are those entering the next item, which are
                 // those this (identity) item saw.
                 for &m in reads {
-                    seed(lattice, m, c[m], &cov, &cov_dot, &mut mu_bar, &mut cov_bar, &mut cov_bar_dot);
+                    seed(
+                        lattice,
+                        m,
+                        c[m],
+                        &cov,
+                        &cov_dot,
+                        &mut mu_bar,
+                        &mut cov_bar,
+                        &mut cov_bar_dot,
+                    );
                 }
                 continue;
             }
-            Item::Fixed(m) => (m, None),
+            Item::Fixed(f) => (&chain.fixed[*f], None),
             Item::Varied(s) => (&varied[*s].map, Some(*s)),
         };
         let r_dot = slot.and_then(|s| varied[s].tangent.as_ref().map(|t| &t.0));
@@ -156,7 +169,10 @@ pub(crate) fn hessian_vector(
             }
             r_bar_dot += sym_bar * inner;
             let v = &varied[s];
-            let r_bar = v.tangent.as_ref().map(|_| mu_bar * mu.transpose() + sym_bar * r_cov);
+            let r_bar = v
+                .tangent
+                .as_ref()
+                .map(|_| mu_bar * mu.transpose() + sym_bar * r_cov);
             for (k, d) in v.derivatives.iter().enumerate() {
                 let mut value = r_bar_dot.dot(d);
                 if let (Some((_, second)), Some(rb)) = (&v.tangent, &r_bar) {
