@@ -26,8 +26,9 @@
 //!   The linear and beamline plants have the exact rule (the beamline's: forward-over-reverse
 //!   through the moments, `beam/second_order.rs`). On the IPF (θ ~ 1e-3 m beside u ~ 3 m⁻², so
 //!   h is ~1 % of θ) the fallback's term gradient is ≈ 1e-4 off, the exact rule's ≈ 1e-10, at
-//!   ≈ 10× the cost (`examples/beam_timing.rs`: 515 µs vs 50 µs for the term and its gradient,
-//!   N = 5; one `step_jvp_vjp` 26 µs vs two VJPs 1 µs, which record linearisations make cheap).
+//!   ≈ 6× the cost (`examples/beam_timing.rs`, CPU time: 287 µs vs 50 µs for the term and its
+//!   gradient, N = 5; one `step_jvp_vjp` 12.6 µs vs the fallback's two VJPs 0.84 µs, which the
+//!   plant's record linearisations make cheap).
 //!   A plant without `step_jvp` cannot give J_k: the term is then a configuration error that
 //!   names the plant.
 //!
