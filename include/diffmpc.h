@@ -1150,6 +1150,20 @@ enum DmpcStatus dmpc_mpc_solve(struct DmpcMpc *m, const double *x_hat, size_t nx
 enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len);
 
 /**
+ * The information about theta that the plan `u_seq` (horizon × nu values, row-major) would
+ * carry, rolled out from the state estimate `x_hat` (nx values; `(NULL, 0)` for a static plant)
+ * at `theta_hat` (ntheta): F = eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the plan,
+ * as the objective's first excitation term sees it (its eps and output weights, the
+ * objective's output scales). Written row-major to `info`, which must hold exactly
+ * ntheta × ntheta values. An objective without an excitation term is
+ * `DMPC_ERROR_INVALID_ARGUMENT` (nothing written); the plant needs a forward-mode rule.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
+ */
+enum DmpcStatus dmpc_mpc_plan_information(struct DmpcMpc *m, const double *x_hat, size_t nx, const double *theta_hat, size_t ntheta, const double *u_seq, size_t len, double *info, size_t ninfo);
+
+/**
  * Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
  * stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
  * `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on

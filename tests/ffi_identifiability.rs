@@ -1,7 +1,8 @@
 //! The identifiability calls of the C ABI (`dmpc_estimator_information`,
 //! `dmpc_estimator_diagnostics`) give exactly what the Rust API gives, report a singular
 //! information matrix with DMPC_OK in finite numbers (rank, reciprocal condition 0, standard
-//! error −1), and refuse bad pointers, lengths and struct sizes; an MPC created through the ABI with an excitation term gives the Rust MPC's plan.
+//! error −1), and refuse bad pointers, lengths and struct sizes; an MPC created through the ABI with an excitation term gives the Rust MPC's plan, and `dmpc_mpc_plan_information` the Rust
+//! `Mpc::plan_information`.
 
 use std::ffi::CString;
 use std::ptr::{null, null_mut};
@@ -314,6 +315,110 @@ fn an_excitation_objective_through_the_abi_plans_as_the_rust_mpc() {
     assert_eq!(u.to_vec(), want);
     // The term moved the plan off the set point (0.5, 0.5), where plain MPC stays.
     assert!((u[0] - u[1]).abs() > 1e-3, "u = {u:?}");
+    unsafe {
+        dmpc_mpc_free(m);
+        dmpc_plant_free(p);
+    }
+}
+
+#[test]
+fn plan_information_through_the_abi_is_the_rust_one_and_refuses_bad_calls() {
+    let objective = r#"{"terms":[{"type":"track","outputs":[0],"reference":2.0,"weight":10.0},
+        {"type":"excitation","variant":"log_det","weight":0.05,"epsilon":1e-3,
+         "output_weights":[0.5,1.0]}]}"#;
+    let p = plant();
+    let json = CString::new(objective).unwrap();
+    let mut m = null_mut();
+    assert_eq!(
+        unsafe { dmpc_mpc_create(p, null(), json.as_ptr(), &mut m) },
+        DMPC_OK,
+        "{}",
+        last_error()
+    );
+    let mut rust = Mpc::new(
+        plant_from_json(PLANT).unwrap(),
+        MpcOptions::default(),
+        Objective::from_json(objective, 2, 2).unwrap(),
+    )
+    .unwrap();
+    let horizon = MpcOptions::default().horizon;
+    let plan: Vec<f64> = (0..2 * horizon).map(|i| (0.7 * i as f64).sin()).collect();
+    let (x, theta) = ([1.0, -0.5], [1.2, 0.8]);
+    let call = |plan: &[f64], f: &mut [f64]| unsafe {
+        dmpc_mpc_plan_information(
+            m,
+            x.as_ptr(),
+            2,
+            theta.as_ptr(),
+            2,
+            plan.as_ptr(),
+            plan.len(),
+            f.as_mut_ptr(),
+            f.len(),
+        )
+    };
+    let mut f = [0.0; 4];
+    assert_eq!(call(&plan, &mut f), DMPC_OK, "{}", last_error());
+    let want = rust.plan_information(&x, &theta, &plan).unwrap().unwrap();
+    for i in 0..2 {
+        for j in 0..2 {
+            assert_eq!(f[2 * i + j], want[(i, j)]);
+        }
+    }
+    // ε I is there and the plan adds to it: the information is above ε in both directions.
+    assert!(f[0] > 1e-3 && f[3] > 1e-3 && f[1] == f[2], "{f:?}");
+    // Wrong lengths, NULLs and a non-finite plan are refused, naming the argument; nothing
+    // is written.
+    let mut untouched = [7.0; 4];
+    assert_eq!(call(&plan, &mut untouched[..3]), DMPC_ERROR_LENGTH_MISMATCH);
+    assert!(last_error().contains("info"), "{}", last_error());
+    assert_eq!(call(&plan[1..], &mut untouched), DMPC_ERROR_LENGTH_MISMATCH);
+    assert!(last_error().contains("plan"), "{}", last_error());
+    let mut bad = plan.clone();
+    bad[3] = f64::NAN;
+    assert_ne!(call(&bad, &mut untouched), DMPC_OK);
+    assert_eq!(untouched, [7.0; 4]);
+    assert_eq!(
+        unsafe {
+            dmpc_mpc_plan_information(
+                null_mut(),
+                x.as_ptr(),
+                2,
+                theta.as_ptr(),
+                2,
+                plan.as_ptr(),
+                plan.len(),
+                untouched.as_mut_ptr(),
+                4,
+            )
+        },
+        DMPC_ERROR_NULL_POINTER
+    );
+    unsafe { dmpc_mpc_free(m) };
+    // Without an excitation term there is no information to report.
+    let plain =
+        CString::new(r#"{"terms":[{"type":"track","outputs":[0],"reference":2.0}]}"#).unwrap();
+    let mut m = null_mut();
+    assert_eq!(
+        unsafe { dmpc_mpc_create(p, null(), plain.as_ptr(), &mut m) },
+        DMPC_OK
+    );
+    let status = unsafe {
+        dmpc_mpc_plan_information(
+            m,
+            x.as_ptr(),
+            2,
+            theta.as_ptr(),
+            2,
+            plan.as_ptr(),
+            plan.len(),
+            untouched.as_mut_ptr(),
+            4,
+        )
+    };
+    assert_eq!(status, DMPC_ERROR_INVALID_ARGUMENT);
+    assert!(last_error().contains("excitation"), "{}", last_error());
+    assert_eq!(untouched, [7.0; 4]);
     unsafe {
         dmpc_mpc_free(m);
         dmpc_plant_free(p);

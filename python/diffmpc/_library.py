@@ -168,6 +168,7 @@ FUNCTIONS = {
     "dmpc_mpc_solve": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, POINTER(DmpcSolveInfo)]),
     "dmpc_mpc_plan": (_s, [_p, _d, _z]),
     "dmpc_mpc_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
+    "dmpc_mpc_plan_information": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z]),
     "dmpc_estimator_options_default": (_s, [POINTER(DmpcEstimatorOptions)]),
     "dmpc_estimator_create": (_s, [_p, POINTER(DmpcEstimatorOptions), POINTER(_p)]),
     "dmpc_estimator_free": (None, [_p]),

@@ -868,6 +868,53 @@ pub unsafe extern "C" fn dmpc_mpc_plan(
     })
 }
 
+/// The information about theta that the plan `u_seq` (horizon × nu values, row-major) would
+/// carry, rolled out from the state estimate `x_hat` (nx values; `(NULL, 0)` for a static plant)
+/// at `theta_hat` (ntheta): F = eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the plan,
+/// as the objective's first excitation term sees it (its eps and output weights, the
+/// objective's output scales). Written row-major to `info`, which must hold exactly
+/// ntheta × ntheta values. An objective without an excitation term is
+/// `DMPC_ERROR_INVALID_ARGUMENT` (nothing written); the plant needs a forward-mode rule.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; arrays NULL or of the given length.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn dmpc_mpc_plan_information(
+    m: *mut DmpcMpc,
+    x_hat: *const f64,
+    nx: usize,
+    theta_hat: *const f64,
+    ntheta: usize,
+    u_seq: *const f64,
+    len: usize,
+    info: *mut f64,
+    ninfo: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_plan_information", || unsafe {
+        let x_hat = input("x_hat", x_hat, nx)?;
+        let theta_hat = input("theta_hat", theta_hat, ntheta)?;
+        let u_seq = input("u_seq", u_seq, len)?;
+        let info = Output::new("info", info, ninfo)?;
+        let mut state = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        let p = state.mpc.dims().ntheta;
+        info.expect(p * p, "ntheta × ntheta of the plant")?;
+        let Some(f) = state.mpc.plan_information(x_hat, theta_hat, u_seq)? else {
+            return Err(Failure::invalid(
+                "the objective has no excitation term, whose eps and output weights define \
+                 the plan's information",
+            ));
+        };
+        let values: Vec<f64> = (0..p)
+            .flat_map(|i| (0..p).map(move |j| (i, j)))
+            .map(|(i, j)| f[(i, j)])
+            .collect();
+        require_finite("info", &values)?;
+        info.write(&values);
+        Ok(())
+    })
+}
+
 /// Copies the loss at every iteration of the last solve into `buf` (at most `len` values) and
 /// stores the full history length in `*written` (so `(NULL, 0)` asks for the length; a
 /// `*written > len` means the copy was truncated). Empty before the first solve. Thread-safe on
