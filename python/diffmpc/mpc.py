@@ -229,6 +229,20 @@ class Mpc(Handle):
         check(lib.dmpc_mpc_plan(self._handle, *pointer(out)))
         return out
 
+    def plan_information(self, x_hat: Optional[ArrayLike], theta_hat: ArrayLike,
+                         plan: ArrayLike) -> np.ndarray:
+        """The information about theta that ``plan`` (horizon x nu) would carry, rolled out from
+        ``x_hat`` (None for a static plant) at ``theta_hat``: eps I + sum_k J_k^T R J_k as the
+        objective's first excitation term sees it (``dmpc_mpc_plan_information``; ntheta x
+        ntheta). An objective without an excitation term raises :class:`DiffmpcError`."""
+        p = self.dims.ntheta
+        out = np.empty((p, p))
+        u_seq = sequence(plan, "plan", self.dims.nu, "nu")
+        check(lib.dmpc_mpc_plan_information(
+            self._handle, *pointer(optional_vector(x_hat, "x_hat")),
+            *pointer(vector(theta_hat, "theta_hat")), *pointer(u_seq), *pointer(out)))
+        return out
+
     @property
     def loss_history(self) -> np.ndarray:
         """The loss at every iteration of the last solve (empty before the first)."""

@@ -50,3 +50,28 @@ def test_the_excitation_term_moves_the_plan_off_a_rank_one_set_point():
                                    "output_weights": [0.0, 1.0]}])
     np.testing.assert_array_equal(plain, [0.5, 0.5])
     assert abs(excited[0] - excited[1]) > 1e-3
+
+
+def test_plan_information_is_the_sum_over_the_plan_of_the_output_sensitivities():
+    # dy_1/dtheta = x_k along the rolled-out plan (A, B do not depend on theta), y_0 none:
+    # F = eps I + sum_k r_1 x_k x_k^T.
+    eps, r1 = 1e-3, 0.8
+    excitation = {"type": "excitation", "weight": 0.05, "epsilon": eps,
+                  "output_weights": [0.3, r1]}
+    mpc = diffmpc.Mpc(diffmpc.Plant(PLANT), {"terms": [excitation]}, {"horizon": 4})
+    plan = np.array([[0.2, -0.4], [0.7, 0.1], [-0.3, 0.5], [0.0, 0.9]])
+    x = np.array([1.0, -0.5])
+    expected = eps * np.eye(2)
+    for u in plan:
+        expected += r1 * np.outer(x, x)
+        x = 0.5 * x + u
+    f = mpc.plan_information([1.0, -0.5], [1.2, 0.8], plan)
+    np.testing.assert_allclose(f, expected, rtol=1e-12, atol=1e-15)
+    plain = diffmpc.Mpc(diffmpc.Plant(PLANT), {"terms": [{"type": "smooth", "weight": 1.0}]},
+                        {"horizon": 4})
+    try:
+        plain.plan_information([1.0, -0.5], [1.2, 0.8], plan)
+    except diffmpc.DiffmpcError as error:
+        assert "excitation" in str(error)
+    else:
+        raise AssertionError("an objective without an excitation term has no plan information")
