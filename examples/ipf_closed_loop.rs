@@ -39,7 +39,7 @@ const OBJECTIVE_SOFT: &str = r#"{"output_scale": 1000.0, "terms": [
 
 /// diffmpc's variant: the limit as a hard constraint with a 0.1 mm margin, and the end of the
 /// horizon weighted as well as every stage. With the stage costs alone the plan spends its first
-/// stages on the constraint and σ_D dips to 3 mm (σx, step 2) and 4 mm (σy, step 3) before it
+/// stages on the constraint and σ_D dips to 3.1 mm (σx, step 2) and 4.7 mm (σy, step 3) before it
 /// settles at step 5; the terminal weight makes the plan land σ_D on 10 mm at the first step
 /// and stay there (the `quality` table of `main`).
 const OBJECTIVE_HARD: &str = r#"{"output_scale": 1000.0, "terms": [
