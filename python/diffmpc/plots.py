@@ -270,6 +270,53 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     return written
 
 
+CY_PARAMETERS = (("eta_0", r"$\eta_0$"), ("lambda", r"$\lambda$"), ("n", r"$n$"))
+
+
+def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike] = None,
+                      formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """Simultaneous Carreau–Yasuda estimation (``examples/swimmer_cy.rs``), one line per run
+    (``swimmer_cy_<grid>_<variant>.csv``): (a) the condition number of the estimator's
+    information over the cycles, (b) the largest relative error of (η0, λ, n) with the 5 % band,
+    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV."""
+    plt = _pyplot()
+    paths = [pathlib.Path(p) for p in csv_paths]
+    out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
+    out.mkdir(parents=True, exist_ok=True)
+    grid = paths[0].stem[len("swimmer_cy_"):].split("_")[0]
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.6), sharex=True,
+                                  gridspec_kw={"hspace": 0.28})
+    outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
+    for k, path in enumerate(paths):
+        data = read_csv(path)
+        label = _variant_title(path.stem, f"swimmer_cy_{grid}_")
+        cycle, colour = data["cycle"], f"C{k}"
+        finite = np.isfinite(data["condition"])
+        a.plot(cycle[finite], data["condition"][finite], marker="o", markersize=3,
+               color=colour, label=label)
+        worst = np.max(np.abs(np.vstack([data[f"rel_{name}"] for name, _ in CY_PARAMETERS])),
+                       axis=0)
+        b.plot(cycle, worst, marker="o", markersize=3, color=colour, label=label)
+        c.plot(cycle, data["E"], marker="o", markersize=3, color=colour, label=label)
+    a.set_yscale("log")
+    a.set_ylabel(r"cond($J_\theta^\top J_\theta$)")
+    a.set_title(r"(a) condition number of the information in $\theta$ = (log $\eta_0$, "
+                r"log $\lambda$, $n$)", loc="left")
+    a.legend(**outside)
+    b.axhline(0.05, color="black", linestyle=":", linewidth=1.2, label="5 %")
+    b.set_yscale("log")
+    b.set_ylabel(r"max relative error of $\hat\eta_0, \hat\lambda, \hat n$")
+    b.set_title("(b) parameter error", loc="left")
+    b.legend(**outside)
+    c.set_ylabel(r"$E = P_\mathrm{thrust} / P_\mathrm{osc}$")
+    c.set_title("(c) swimming efficiency", loc="left")
+    c.set_xlabel("MPC cycle (one estimator update each)")
+    c.legend(**outside)
+    written = _save(fig, out / f"swimmer_cy_{grid}", formats)
+    plt.close(fig)
+    return written
+
+
 def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
          offline_e: Optional[float] = None,
          formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
@@ -279,7 +326,16 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     for path in map(pathlib.Path, paths):
         files += sorted(path.glob("*.csv")) if path.is_dir() else [path]
     written: List[pathlib.Path] = []
+    # Carreau–Yasuda runs of one grid share a figure.
+    cy: Dict[str, List[pathlib.Path]] = {}
     for file in files:
+        if file.stem.startswith("swimmer_cy_"):
+            cy.setdefault(file.stem.split("_")[2], []).append(file)
+    for runs in cy.values():
+        written += swimmer_cy_figure(runs, out_dir=out_dir, formats=formats)
+    for file in files:
+        if file.stem.startswith("swimmer_cy_"):
+            continue
         name = file.stem
         # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv).
         if name.endswith("_loss_history") or name.endswith("_offline") \

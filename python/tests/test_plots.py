@@ -74,3 +74,27 @@ def test_the_command_line_draws_every_csv_of_a_directory(tmp_path):
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(f"{stem}.{fmt}" for fmt in ("png", "svg") for stem in (
         "ipf_paper_python_setpoints_sizes", "ipf_paper_python_losses", "swimmer_paper-adam"))
+
+
+def write_swimmer_cy_csv(path, cycles=10, rate=0.5):
+    fields = ["cycle", "E", "eta_0", "lambda", "n", "rel_eta_0", "rel_lambda", "rel_n",
+              "condition", "min_eigenvalue", "mpc_s", "estimation_s", "diagnostics_s"]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for t in range(cycles):
+            rel = np.exp(-rate * t) * np.array([0.5, -1.0, 0.3])
+            cond = "inf" if t == 0 else 1e6 * np.exp(-rate * t)
+            w.writerow([t, 0.01 * t, 2e-3 * (1 + rel[0]), 1 + rel[1], 0.6 * (1 + rel[2]),
+                        *rel, cond, 1e-3 * t, 1.0, 1.0, 1.0])
+
+
+def test_the_carreau_yasuda_runs_of_one_grid_share_one_figure(tmp_path):
+    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_plain.csv", rate=0.1)
+    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_excitation.csv", rate=0.5)
+    written = plots.draw([tmp_path])
+    assert sorted(p.name for p in written) == ["swimmer_cy_reduced.png", "swimmer_cy_reduced.svg"]
+    for path in written:
+        assert_figure(path)
+    svg = (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
+    assert b"plain" in svg and b"excitation" in svg  # one legend entry per run
