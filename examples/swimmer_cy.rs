@@ -204,12 +204,12 @@ fn run() -> Result<()> {
         let started = Instant::now();
         let theta_hat = closed_loop.theta_hat().to_vec();
         // A window with no more residuals than parameters has no condition number yet.
-        let (condition, min_eigenvalue) =
-            match closed_loop.estimator_mut().diagnostics(&theta_hat) {
-                Ok(diag) => (diag.condition_number, diag.min_eigenvalue),
-                Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0),
-                Err(e) => return Err(e),
-            };
+        let estimator = closed_loop.estimator_mut();
+        let (condition, min_eigenvalue) = match estimator.diagnostics(&theta_hat) {
+            Ok(diag) => (diag.condition_number, diag.min_eigenvalue),
+            Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0),
+            Err(e) => return Err(e),
+        };
         let diagnostics_s = started.elapsed().as_secs_f64();
         let estimate = [theta_hat[0].exp(), theta_hat[1].exp(), theta_hat[2]];
         let rel: Vec<f64> = (0..3).map(|k| estimate[k] / TRUTH[k] - 1.0).collect();
