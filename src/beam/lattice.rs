@@ -14,6 +14,7 @@ use super::element::{unknown_key_message, Element};
 use super::import;
 use super::moments::{beam_moments, Beam, BeamKey};
 use super::optics::Key;
+use super::particles::config::ParticleBeamConfig;
 use super::species::{Relativistic, Species};
 use super::{Map7, Vec7};
 use crate::core::config::ConfigObject;
@@ -90,6 +91,9 @@ pub struct Lattice {
     /// Off, results do not depend on what was evaluated before, so a controller restored from a
     /// snapshot into a fresh process continues bit for bit.
     pub record_linearisation: bool,
+    /// `beam.kind = "particles"`: the plant tracks N particles drawn from the beam's Gaussian
+    /// ([`super::particles::plant`]); `None` for the moment beam.
+    pub particle_beam: Option<ParticleBeamConfig>,
 }
 
 impl Lattice {
@@ -105,6 +109,7 @@ impl Lattice {
         let mut beam_obj = top
             .object("beam")?
             .ok_or_else(|| top.error("beam", "required key is missing"))?;
+        let particle_beam = ParticleBeamConfig::from_beam_config(&mut beam_obj)?;
         let beam = Beam::from_config(&mut beam_obj)?;
         beam_obj.finish()?;
 
@@ -177,6 +182,7 @@ impl Lattice {
             parameters: vec![],
             measurements: vec![],
             record_linearisation: true,
+            particle_beam,
         };
         let mut seen: HashMap<Path, String> = HashMap::new();
         for list in ["inputs", "parameters"] {

@@ -62,6 +62,11 @@ pub type Vec7 = nalgebra::SVector<f64, 7>;
 pub const IPF_CONFIG: &str = include_str!("../../data/ipf/plant.json");
 
 /// The plant of a `"kind": "beamline"` config.
+/// `beam.kind` picks the moment plant (the default) or the particle plant.
 pub fn plant_from_config(config: &Value) -> Result<Box<dyn Plant>> {
-    Ok(Box::new(BeamlinePlant::from_config(config)?))
+    let lattice = Lattice::from_config(config)?;
+    if lattice.particle_beam.is_some() {
+        return Ok(Box::new(particles::plant::ParticlePlant::new(lattice)?));
+    }
+    Ok(Box::new(BeamlinePlant::new(lattice)?))
 }

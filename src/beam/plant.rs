@@ -112,6 +112,11 @@ impl BeamlinePlant {
     }
 
     pub fn new(lattice: Lattice) -> Result<BeamlinePlant> {
+        if lattice.particle_beam.is_some() {
+            return Err(Error::InvalidArgument(
+                "beamline: beam.kind is \"particles\": that is the particle plant (beam::particles::plant::ParticlePlant, or beam::plant_from_config)".into(),
+            ));
+        }
         let nominal_input: Vec<f64> = lattice.inputs.iter().map(|p| lattice.get(p)).collect();
         let nominal_theta: Vec<f64> = lattice.parameters.iter().map(|p| lattice.get(p)).collect();
         let sources = lattice

@@ -12,9 +12,12 @@
 //!
 //! Particles are stored row-major, one `[f64; 7]` per particle, as Cheetah's `(N, 7)` tensor.
 
+pub mod config;
 pub mod drift_kick_drift;
 pub mod histogram;
 pub mod linear;
+pub mod plant;
+pub mod sampling;
 mod scalar;
 pub mod second_order;
 pub mod space_charge;
@@ -127,9 +130,9 @@ impl ParticleBeam {
 
     /// `n` particles drawn from the Gaussian with mean `mu` and covariance `cov` (rows/columns
     /// 0..6; row 6 of `mu` must be 1): x = mu + L z with L the Cholesky factor of cov and z standard
-    /// normal from a fixed-seed generator (SplitMix64 + Box–Muller), so a seed gives the same
-    /// particles on every machine. Cheetah's `from_parameters` draws from torch's generator instead;
-    /// fixtures therefore carry their particles.
+    /// normal from a fixed-seed generator ([`sampling`]), so a seed gives the same particles on
+    /// every machine. Cheetah's `from_parameters` draws from torch's generator instead; fixtures
+    /// therefore carry their particles.
     pub fn gaussian(
         mu: &Vec7,
         cov: &Map7,
@@ -137,53 +140,10 @@ impl ParticleBeam {
         seed: u64,
         species: &Species,
     ) -> Result<ParticleBeam> {
-        let l = cov
-            .fixed_view::<6, 6>(0, 0)
-            .into_owned()
-            .cholesky()
-            .ok_or_else(|| {
-                Error::InvalidArgument("gaussian particles: cov is not positive definite".into())
-            })?
-            .l();
-        let mut rng = SplitMix64(seed);
-        let mut particles = Vec::with_capacity(n);
-        for _ in 0..n {
-            let mut z = nalgebra::SVector::<f64, 6>::zeros();
-            for k in 0..6 {
-                z[k] = rng.normal();
-            }
-            let x = l * z;
-            let mut p = [0.0; 7];
-            for k in 0..6 {
-                p[k] = mu[k] + x[k];
-            }
-            p[6] = 1.0;
-            particles.push(p);
-        }
-        ParticleBeam::new(particles, species)
-    }
-}
-
-/// SplitMix64 (Steele, Lea, Flood 2014): a small, well-mixed, seedable generator.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform on (0, 1]: 53 random bits, never 0 (the log below).
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) + 1) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Standard normal (Box–Muller, the cosine branch only: simple, and speed is irrelevant here).
-    fn normal(&mut self) -> f64 {
-        let r = (-2.0 * self.uniform().ln()).sqrt();
-        r * (2.0 * std::f64::consts::PI * self.uniform()).cos()
+        let l = sampling::cholesky(&sampling::block(cov)).ok_or_else(|| {
+            Error::InvalidArgument("gaussian particles: cov is not positive definite".into())
+        })?;
+        let normals = sampling::standard_normals(n, seed);
+        ParticleBeam::new(sampling::sample(mu, &l, &normals), species)
     }
 }
