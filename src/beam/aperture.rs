@@ -2,7 +2,8 @@
 //! `x_max`/`y_max` only for particle beams; a `ParameterBeam` passes unchanged (with a
 //! `PhysicsWarning`). The moment plant does the same, silently but documented (docs/config.md):
 //! a Gaussian moment beam has no notion of lost particles, and truncating it would be neither
-//! Cheetah's result nor differentiable at the edge. The limits are kept for particle tracking.
+//! Cheetah's result nor differentiable at the edge. The limits are kept for particle tracking,
+//! where [`crate::beam::particles::aperture`] marks the particles outside as lost.
 
 use super::optics::{key_table, Key, Optics};
 use super::species::Relativistic;
@@ -22,6 +23,8 @@ pub struct Aperture {
     pub x_max: f64,
     pub y_max: f64,
     pub shape: ApertureShape,
+    /// Whether it blocks particles (Cheetah's `is_active`, default true).
+    pub is_active: bool,
 }
 
 impl Aperture {
@@ -45,10 +48,12 @@ impl Aperture {
                 ))
             }
         };
+        let is_active = obj.bool_or("is_active", true)?;
         Ok(Aperture {
             x_max,
             y_max,
             shape,
+            is_active,
         })
     }
 }

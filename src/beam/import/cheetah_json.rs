@@ -147,7 +147,7 @@ const CLASSES: &[(&str, &str, Features)] = &[
             ("x_max", Key("x_max")),
             ("y_max", Key("y_max")),
             ("shape", Key("shape")),
-            ("is_active", Ignored),
+            ("is_active", Key("is_active")),
         ],
     ),
     ("Marker", "marker", &[]),

@@ -12,6 +12,7 @@
 //!
 //! Particles are stored row-major, one `[f64; 7]` per particle, as Cheetah's `(N, 7)` tensor.
 
+pub mod aperture;
 pub mod config;
 pub mod drift_kick_drift;
 pub mod histogram;

@@ -76,6 +76,13 @@ pub fn moments_of(particles: &[Particle], survival: &[f64]) -> (Vec7, Map7) {
     (mu, cov)
 }
 
+/// Whether weights define the statistics: Σw > 0 and c = 1 − Σw²/(Σw)² > 0 (more than one
+/// particle's worth of weight).
+pub fn survivor_weights_usable(survival: &[f64]) -> bool {
+    let (wsum, w2) = weight_sums(survival);
+    wsum > 0.0 && 1.0 - w2 / (wsum * wsum) > 0.0
+}
+
 /// (Σ w, Σ w²).
 fn weight_sums(survival: &[f64]) -> (f64, f64) {
     survival

@@ -25,6 +25,8 @@ use super::second_order::{
 use super::space_charge::SpaceChargeKick;
 use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
 use super::{Particle, ParticleBeam};
+use super::aperture::apply_aperture;
+use crate::beam::aperture::Aperture;
 use crate::beam::element::Element;
 use crate::beam::lattice::{Lattice, Path};
 use crate::beam::{Map7, Vec7};
@@ -107,6 +109,8 @@ pub struct ParticleGradient {
 /// One element's action at the current key values.
 enum Stage<'a> {
     Identity,
+    /// An active aperture: coordinates unchanged, survival of those outside set to 0.
+    Aperture(&'a Aperture),
     Linear(Box<Map7>),
     SecondOrder(Box<Tensor7>),
     DriftKickDrift {
@@ -119,7 +123,7 @@ enum Stage<'a> {
 impl Stage<'_> {
     fn apply(&self, particles: &mut [Particle]) {
         match self {
-            Stage::Identity => {}
+            Stage::Identity | Stage::Aperture(_) => {}
             Stage::Linear(r) => track_linear(r, particles),
             Stage::SecondOrder(t) => track_second_order(t, particles),
             Stage::DriftKickDrift {
@@ -254,6 +258,7 @@ impl ParticleTracker {
         lattice: &Lattice,
         element: usize,
         beam: &ParticleBeam,
+        survival: &[f64],
         particles: &mut Vec<Particle>,
         mut record: Option<&mut Vec<Vec<Particle>>>,
     ) -> Result<()> {
@@ -261,7 +266,7 @@ impl ParticleTracker {
             if let Some(r) = record.as_deref_mut() {
                 r.push(particles.clone());
             }
-            let mut b = with_particles(beam, std::mem::take(particles));
+            let mut b = with_particles(beam, survival, std::mem::take(particles));
             let done = kick.apply(&mut b, &lattice.rel, &lattice.species);
             *particles = b.particles;
             done?;
@@ -275,7 +280,13 @@ impl ParticleTracker {
             .iter()
             .zip(&self.methods)
             .map(|(e, method)| {
-                if e.element.is_identity() {
+                if let Element::Aperture(a) = &e.element {
+                    if a.is_active {
+                        Stage::Aperture(a)
+                    } else {
+                        Stage::Identity
+                    }
+                } else if e.element.is_identity() {
                     Stage::Identity
                 } else {
                     match method {
@@ -307,15 +318,26 @@ impl ParticleTracker {
         beam: &ParticleBeam,
         mut observe: impl FnMut(usize, &[Particle]),
     ) -> Result<ParticleBeam> {
+        self.track_observing(lattice, beam, |i, particles, _| observe(i, particles))
+    }
+
+    /// [`ParticleTracker::track`], `observe` also seeing the survival probabilities.
+    pub fn track_observing(
+        &self,
+        lattice: &Lattice,
+        beam: &ParticleBeam,
+        mut observe: impl FnMut(usize, &[Particle], &[f64]),
+    ) -> Result<ParticleBeam> {
         self.check(lattice, beam)?;
         self.check_space_charge(lattice)?;
         let mut out = beam.clone();
         for (i, stage) in self.stages(lattice).iter().enumerate() {
             stage.apply(&mut out.particles);
+            lose(stage, lattice, i, &out.particles, &mut out.survival)?;
             for (_, kick) in self.space_charge.iter().filter(|(at, _)| *at == i) {
                 kick.apply(&mut out, &lattice.rel, &lattice.species)?;
             }
-            observe(i, &out.particles);
+            observe(i, &out.particles, &out.survival);
         }
         Ok(out)
     }
@@ -328,14 +350,14 @@ impl ParticleTracker {
         measurements: &[ParticleMeasurement],
     ) -> Result<Vec<f64>> {
         let mut y = vec![0.0; measurements.len()];
-        self.track(lattice, beam, |i, particles| {
+        self.track_observing(lattice, beam, |i, particles, survival| {
             let mut at = measurements
                 .iter()
                 .enumerate()
                 .filter(|(_, m)| m.element == i)
                 .peekable();
             if at.peek().is_some() {
-                let (mu, cov) = moments_of(particles, &beam.survival);
+                let (mu, cov) = moments_of(particles, survival);
                 for (k, m) in at {
                     y[k] = m.quantity.evaluate(&mu, &cov, &lattice.rel);
                 }
@@ -375,18 +397,27 @@ impl ParticleTracker {
         let stages = self.stages(lattice);
         let n_elements = stages.len();
         let k = self.checkpoint_every;
-        let survival = &beam.survival;
 
-        // Forward: the particles entering elements 0, k, 2k, ….
+        // Forward: the particles entering elements 0, k, 2k, …, and the survival probabilities
+        // after each aperture (`levels[level_at[e]]` holds at element e's exit; the derivative
+        // treats them as fixed, see `super::aperture`).
         let mut checkpoints: Vec<Vec<Particle>> = Vec::with_capacity(n_elements.div_ceil(k));
+        let mut levels: Vec<Vec<f64>> = vec![beam.survival.clone()];
+        let mut level_at: Vec<usize> = Vec::with_capacity(n_elements);
         let mut current = beam.particles.clone();
         for (i, stage) in stages.iter().enumerate() {
             if i % k == 0 {
                 checkpoints.push(current.clone());
             }
+            if let Stage::Aperture(_) = stage {
+                let mut survival = levels.last().expect("the beam's").clone();
+                lose(stage, lattice, i, &current, &mut survival)?;
+                levels.push(survival);
+            }
+            level_at.push(levels.len() - 1);
             if i + 1 < n_elements {
                 stage.apply(&mut current);
-                self.apply_kicks(lattice, i, beam, &mut current, None)?;
+                self.apply_kicks(lattice, i, beam, &levels[level_at[i]], &mut current, None)?;
             }
         }
         drop(current);
@@ -412,10 +443,18 @@ impl ParticleTracker {
                 next.extend_from_slice(&done[j]);
                 stage.apply(next);
                 kick_inputs[j].clear();
-                self.apply_kicks(lattice, start + j, beam, next, Some(&mut kick_inputs[j]))?;
+                self.apply_kicks(
+                    lattice,
+                    start + j,
+                    beam,
+                    &levels[level_at[start + j]],
+                    next,
+                    Some(&mut kick_inputs[j]),
+                )?;
             }
             for e in (start..end).rev() {
                 let exiting = &segment[e - start + 1];
+                let survival = &levels[level_at[e]];
                 let mut mu_bar = Vec7::zeros();
                 let mut cov_bar = Map7::zeros();
                 let mut any = false;
@@ -444,13 +483,13 @@ impl ParticleTracker {
                     .zip(kick_inputs[e - start].drain(..))
                     .rev()
                 {
-                    let b = with_particles(beam, entering);
+                    let b = with_particles(beam, survival, entering);
                     kick.apply_vjp(&b, &lattice.rel, &lattice.species, &mut bar)?;
                 }
                 let entering = &segment[e - start];
                 let element = &lattice.elements[e].element;
                 match &stages[e] {
-                    Stage::Identity => {}
+                    Stage::Identity | Stage::Aperture(_) => {}
                     Stage::Linear(r) => {
                         let r_bar = track_linear_vjp(r, entering, &mut bar);
                         for (slot, path) in path_bar.iter_mut().zip(paths) {
@@ -524,6 +563,7 @@ impl ParticleTracker {
             )));
         }
         let mut x = beam.particles.clone();
+        let mut survival = beam.survival.clone();
         let mut dot = particle_dots.to_vec();
         let mut y_dot = vec![0.0; measurements.len()];
         for (e, stage) in self.stages(lattice).iter().enumerate() {
@@ -538,7 +578,7 @@ impl ParticleTracker {
                 })
                 .collect();
             match stage {
-                Stage::Identity => {}
+                Stage::Identity | Stage::Aperture(_) => {}
                 Stage::Linear(r) => {
                     let r_dot = element.optics().map_jvp(&lattice.rel, &dots);
                     track_linear_jvp(r, &r_dot, &x, &mut dot);
@@ -566,15 +606,16 @@ impl ParticleTracker {
                 }
             }
             stage.apply(&mut x);
+            lose(stage, lattice, e, &x, &mut survival)?;
             for kick in self.kicks_at(e) {
-                let mut b = with_particles(beam, std::mem::take(&mut x));
+                let mut b = with_particles(beam, &survival, std::mem::take(&mut x));
                 kick.apply_jvp(&b, &lattice.rel, &lattice.species, &mut dot)?;
                 kick.apply(&mut b, &lattice.rel, &lattice.species)?;
                 x = b.particles;
             }
             if measurements.iter().any(|m| m.element == e) {
-                let (mu, cov) = moments_of(&x, &beam.survival);
-                let (mu_dot, cov_dot) = moments_jvp(&x, &beam.survival, &mu, &dot);
+                let (mu, cov) = moments_of(&x, &survival);
+                let (mu_dot, cov_dot) = moments_jvp(&x, &survival, &mu, &dot);
                 for (slot, m) in y_dot.iter_mut().zip(measurements) {
                     if m.element == e {
                         *slot = m
@@ -588,11 +629,27 @@ impl ParticleTracker {
     }
 }
 
-/// `beam`'s charges and survival with other particles.
-fn with_particles(beam: &ParticleBeam, particles: Vec<Particle>) -> ParticleBeam {
+/// `beam`'s charges with other particles and survival probabilities.
+fn with_particles(beam: &ParticleBeam, survival: &[f64], particles: Vec<Particle>) -> ParticleBeam {
     ParticleBeam {
         particles,
         charges_c: beam.charges_c.clone(),
-        survival: beam.survival.clone(),
+        survival: survival.to_vec(),
     }
+}
+
+/// An aperture stage's particle loss on `survival` (element `e`); nothing for other stages.
+fn lose(
+    stage: &Stage,
+    lattice: &Lattice,
+    e: usize,
+    particles: &[Particle],
+    survival: &mut [f64],
+) -> Result<()> {
+    if let Stage::Aperture(aperture) = stage {
+        apply_aperture(aperture, particles, survival).map_err(|why| {
+            Error::InvalidArgument(format!("element {}: {why}", lattice.elements[e].name))
+        })?;
+    }
+    Ok(())
 }
