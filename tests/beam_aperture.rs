@@ -30,10 +30,7 @@ fn rows(v: &Value) -> Vec<Vec<f64>> {
 }
 
 fn particles(v: &Value) -> Vec<Particle> {
-    rows(v)
-        .into_iter()
-        .map(|r| r.try_into().unwrap())
-        .collect()
+    rows(v).into_iter().map(|r| r.try_into().unwrap()).collect()
 }
 
 /// The fixture's line as a lattice (a marker at the end for the measurements).
@@ -100,7 +97,10 @@ fn survival_and_weighted_statistics_match_cheetah() {
                     _ => want.abs(),
                 };
                 let err = (got - want).abs() / scale;
-                assert!(err <= 1e-12, "{name}.{key}: {got:e} vs Cheetah {want:e} ({err:e})");
+                assert!(
+                    err <= 1e-12,
+                    "{name}.{key}: {got:e} vs Cheetah {want:e} ({err:e})"
+                );
             }
         })
         .unwrap();
@@ -127,11 +127,16 @@ fn derivatives_hold_the_survival_set_fixed_and_match_central_differences() {
     let lattice = fixture_lattice(&fixture);
     let beam = ParticleBeam::new(particles(&fixture["particles"]), &lattice.species).unwrap();
     let tracker = ParticleTracker::new(&lattice);
-    let measurements: Vec<ParticleMeasurement> =
-        ["END.sigma_x", "END.sigma_y", "END.mu_x", "END.emittance_y", "D4.cov_x_px"]
-            .iter()
-            .map(|t| ParticleMeasurement::parse(&lattice, t).unwrap())
-            .collect();
+    let measurements: Vec<ParticleMeasurement> = [
+        "END.sigma_x",
+        "END.sigma_y",
+        "END.mu_x",
+        "END.emittance_y",
+        "D4.cov_x_px",
+    ]
+    .iter()
+    .map(|t| ParticleMeasurement::parse(&lattice, t).unwrap())
+    .collect();
     let q = |name: &str, key| Path::Element {
         index: lattice.element_index(name).unwrap(),
         key,
@@ -139,7 +144,11 @@ fn derivatives_hold_the_survival_set_fixed_and_match_central_differences() {
     // Q1 sits before every aperture (it moves particles across their edges), Q2 after the first.
     let paths = [q("Q1", Key::K1), q("Q2", Key::K1), q("D3", Key::Length)];
     let y = tracker.measure(&lattice, &beam, &measurements).unwrap();
-    let y_bar: Vec<f64> = y.iter().enumerate().map(|(i, v)| (1.0 + i as f64) / v).collect();
+    let y_bar: Vec<f64> = y
+        .iter()
+        .enumerate()
+        .map(|(i, v)| (1.0 + i as f64) / v)
+        .collect();
     let grad = tracker
         .measure_vjp(&lattice, &beam, &measurements, &y_bar, &paths)
         .unwrap();
@@ -152,7 +161,12 @@ fn derivatives_hold_the_survival_set_fixed_and_match_central_differences() {
             let mut l = lattice.clone();
             l.set(path, v);
             // Small enough that no particle crosses an edge: the derivative is of a fixed set.
-            assert_eq!(survival_at(&l), reference, "{}: a step crossed an edge", lattice.path_name(path));
+            assert_eq!(
+                survival_at(&l),
+                reference,
+                "{}: a step crossed an edge",
+                lattice.path_name(path)
+            );
             let y = tracker.measure(&l, &beam, &measurements).unwrap();
             y.iter().zip(&y_bar).map(|(a, b)| a * b).sum::<f64>()
         };
@@ -171,10 +185,25 @@ fn derivatives_hold_the_survival_set_fixed_and_match_central_differences() {
         .particles
         .iter()
         .enumerate()
-        .map(|(n, _)| std::array::from_fn(|k| if k < 6 { ((n * 7 + k) as f64).sin() * 1e-4 } else { 0.0 }))
+        .map(|(n, _)| {
+            std::array::from_fn(|k| {
+                if k < 6 {
+                    ((n * 7 + k) as f64).sin() * 1e-4
+                } else {
+                    0.0
+                }
+            })
+        })
         .collect();
     let y_dot = tracker
-        .measure_jvp(&lattice, &beam, &measurements, &paths, &path_dots, &particle_dots)
+        .measure_jvp(
+            &lattice,
+            &beam,
+            &measurements,
+            &paths,
+            &path_dots,
+            &particle_dots,
+        )
         .unwrap();
     let lhs: f64 = y_bar.iter().zip(&y_dot).map(|(a, b)| a * b).sum();
     let mut rhs: f64 = grad.paths.iter().zip(&path_dots).map(|(a, b)| a * b).sum();
@@ -189,7 +218,10 @@ fn derivatives_hold_the_survival_set_fixed_and_match_central_differences() {
     assert!(reference.iter().filter(|w| **w == 0.0).count() > 100);
     for (n, b) in grad.particles.iter().enumerate() {
         if reference[n] == 0.0 {
-            assert!(b.iter().all(|v| *v == 0.0), "lost particle {n} has cotangent {b:?}");
+            assert!(
+                b.iter().all(|v| *v == 0.0),
+                "lost particle {n} has cotangent {b:?}"
+            );
         }
     }
 }
@@ -205,7 +237,9 @@ fn an_aperture_that_leaves_fewer_than_two_particles_is_an_error_naming_it() {
     let beam = ParticleBeam::new(particles(&fixture["particles"]), &lattice.species).unwrap();
     let tracker = ParticleTracker::new(&lattice);
     match tracker.track(&lattice, &beam, |_, _| {}) {
-        Err(Error::InvalidArgument(m)) => assert!(m.contains("A1") && m.contains("survivors"), "{m}"),
+        Err(Error::InvalidArgument(m)) => {
+            assert!(m.contains("A1") && m.contains("survivors"), "{m}")
+        }
         other => panic!("expected an error naming A1, got {other:?}"),
     }
 }
@@ -229,5 +263,10 @@ fn a_particle_plant_loses_particles_at_an_aperture_the_moment_beam_passes() {
     let (mut ym, mut yp) = (vec![0.0; 8], vec![0.0; 8]);
     moment.step(&[], &u, &theta, &mut [], &mut ym).unwrap();
     particle.step(&[], &u, &theta, &mut [], &mut yp).unwrap();
-    assert!(yp[0] < 0.9 * ym[0], "σx at DIAG_A: {} (particles) vs {} (moments)", yp[0], ym[0]);
+    assert!(
+        yp[0] < 0.9 * ym[0],
+        "σx at DIAG_A: {} (particles) vs {} (moments)",
+        yp[0],
+        ym[0]
+    );
 }

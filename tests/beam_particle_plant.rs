@@ -48,11 +48,21 @@ fn gradient_config(count: usize) -> Value {
     );
     config["inputs"] = json!(["Q1.k1", "Q3.k1", "Q5.k1", "Q6.misalignment_x"]);
     config["parameters"] = json!([
-        "beam.sigma_x", "beam.sigma_py", "beam.mu_x", "beam.cov_x_px", "beam.cov_y_py",
-        "beam.cov_x_p", "beam.cov_px_p", "beam.sigma_p"
+        "beam.sigma_x",
+        "beam.sigma_py",
+        "beam.mu_x",
+        "beam.cov_x_px",
+        "beam.cov_y_py",
+        "beam.cov_x_p",
+        "beam.cov_px_p",
+        "beam.sigma_p"
     ]);
     config["measurements"] = json!([
-        "DIAG_A.sigma_x", "DIAG_B.sigma_y", "DIAG_B.mu_x", "DIAG_C.cov_x_px", "DIAG_D.sigma_x",
+        "DIAG_A.sigma_x",
+        "DIAG_B.sigma_y",
+        "DIAG_B.mu_x",
+        "DIAG_C.cov_x_px",
+        "DIAG_D.sigma_x",
         "DIAG_D.mu_x"
     ]);
     config
@@ -137,7 +147,10 @@ fn outputs_equal_the_moment_beam_to_sampling_error() {
     let tolerance = 5.0 / (2.0 * n as f64).sqrt();
     for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
         let err = (g / e - 1.0).abs();
-        assert!(err <= tolerance, "y[{i}]: {g} vs {e} ({err:.2e} > {tolerance:.2e})");
+        assert!(
+            err <= tolerance,
+            "y[{i}]: {g} vs {e} ({err:.2e} > {tolerance:.2e})"
+        );
     }
 }
 
@@ -203,7 +216,13 @@ fn gradients_match_central_differences_and_jvp_vjp_agree() {
     let u: Vec<f64> = u
         .iter()
         .zip(&r)
-        .map(|(v, r)| if *v == 0.0 { 1e-4 * r } else { v * (1.0 + 0.05 * r) })
+        .map(|(v, r)| {
+            if *v == 0.0 {
+                1e-4 * r
+            } else {
+                v * (1.0 + 0.05 * r)
+            }
+        })
         .collect();
     let theta: Vec<f64> = theta
         .iter()
@@ -214,7 +233,11 @@ fn gradients_match_central_differences_and_jvp_vjp_agree() {
     let mut columns: Vec<Vec<f64>> = vec![];
     for k in 0..dims.nu + dims.ntheta {
         let (mut u_dot, mut theta_dot) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-        let value = if k < dims.nu { u[k] } else { theta[k - dims.nu] };
+        let value = if k < dims.nu {
+            u[k]
+        } else {
+            theta[k - dims.nu]
+        };
         let h = 1e-5 * value.abs().max(1e-4);
         let (mut up, mut tp, mut um, mut tm) = (u.clone(), theta.clone(), u.clone(), theta.clone());
         if k < dims.nu {
@@ -256,7 +279,16 @@ fn gradients_match_central_differences_and_jvp_vjp_agree() {
             .unwrap();
         let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         plant
-            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+            .step_vjp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
             .unwrap();
         let lhs = dot(&y_bar, &jvp);
         let rhs = dot(&u_bar, u_dot) + dot(&theta_bar, theta_dot);
@@ -297,7 +329,16 @@ fn the_first_order_remainder_falls_as_the_square_of_the_step() {
     let y0 = eval(plant.as_mut(), &u, &theta);
     let mut jvp = vec![0.0; dims.ny];
     plant
-        .step_jvp(&[], &u, &theta, &[], &d[..dims.nu], &d[dims.nu..], &mut [], &mut jvp)
+        .step_jvp(
+            &[],
+            &u,
+            &theta,
+            &[],
+            &d[..dims.nu],
+            &d[dims.nu..],
+            &mut [],
+            &mut jvp,
+        )
         .unwrap();
     let remainder = |h: f64, plant: &mut dyn Plant| {
         let xh: Vec<f64> = x.iter().zip(&d).map(|(a, b)| a + h * b).collect();
@@ -335,9 +376,18 @@ fn config_errors_name_the_key() {
     assert!(message(ipf_particles(1, json!({}))).contains("beam.count"));
     let m = message(ipf_particles(100, json!({"tracking": "exact"})));
     assert!(m.contains("beam.tracking"), "{m}");
-    let m = message(ipf_particles(100, json!({"tracking_elements": {"B1": "second_order"}})));
-    assert!(m.contains("tracking_elements.B1") && m.contains("dipole"), "{m}");
-    let m = message(ipf_particles(100, json!({"tracking_elements": {"QX": "linear"}})));
+    let m = message(ipf_particles(
+        100,
+        json!({"tracking_elements": {"B1": "second_order"}}),
+    ));
+    assert!(
+        m.contains("tracking_elements.B1") && m.contains("dipole"),
+        "{m}"
+    );
+    let m = message(ipf_particles(
+        100,
+        json!({"tracking_elements": {"QX": "linear"}}),
+    ));
     assert!(m.contains("QX"), "{m}");
     let mut c = ipf();
     c["beam"]["count"] = json!(100);

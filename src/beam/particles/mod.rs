@@ -8,7 +8,11 @@
 //!   sextupole in Cheetah 0.8.4), for drift, quadrupole and sextupole;
 //! - [`statistics`]: weighted centroids, covariances (Cheetah's unbiased weighted estimator),
 //!   sizes and emittances of a particle beam, each with its VJP; [`histogram`]: screen images;
-//! - [`tracker`]: the fold over a [`super::Lattice`] and the reverse sweep with checkpoints.
+//! - [`aperture`]: particle loss at an aperture (survival 0 outside, as Cheetah 0.8.4);
+//! - [`tracker`]: the fold over a [`super::Lattice`] and the reverse sweep with checkpoints;
+//! - [`sampling`]: the incoming particles μ + L z from the beam keys, and the Cholesky factor's
+//!   forward and reverse rules; [`config`]: the `beam.kind = "particles"` keys; [`plant`]: the
+//!   particle beam as a [`crate::core::plant::Plant`].
 //!
 //! Particles are stored row-major, one `[f64; 7]` per particle, as Cheetah's `(N, 7)` tensor.
 

@@ -13,6 +13,7 @@
 //! line and 10⁵ particles, 13 × 5.6 MB ≈ 73 MB instead of 31 × 5.6 MB ≈ 174 MB — for one extra
 //! forward pass. k = 1 stores every entrance and recomputes nothing.
 
+use super::aperture::apply_aperture;
 use super::drift_kick_drift::{
     check_drift_kick_drift, track_drift_kick_drift, track_drift_kick_drift_jvp,
     track_drift_kick_drift_vjp, Reference,
@@ -25,7 +26,6 @@ use super::second_order::{
 use super::space_charge::SpaceChargeKick;
 use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
 use super::{Particle, ParticleBeam};
-use super::aperture::apply_aperture;
 use crate::beam::aperture::Aperture;
 use crate::beam::element::Element;
 use crate::beam::lattice::{Lattice, Path};
