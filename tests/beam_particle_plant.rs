@@ -378,7 +378,7 @@ fn config_errors_name_the_key() {
     assert!(m.contains("beam.tracking"), "{m}");
     let m = message(ipf_particles(
         100,
-        json!({"tracking_elements": {"B1": "second_order"}}),
+        json!({"tracking_elements": {"B1": "drift_kick_drift"}}),
     ));
     assert!(
         m.contains("tracking_elements.B1") && m.contains("dipole"),

@@ -152,7 +152,7 @@ impl ParticleBeamConfig {
                         .err()
                         .unwrap_or_default(),
                     _ => format!(
-                        "a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole and sextupole)",
+                        "a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole, sextupole and dipole)",
                         element.type_name()
                     ),
                 };

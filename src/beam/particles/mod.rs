@@ -5,7 +5,7 @@
 //! - [`linear`]: x' = R x with each element's own first-order map ([`super::optics::Optics::map`],
 //!   not a copy), and its VJP x̄ = Rᵀ x̄', R̄ = Σₙ x̄'ₙ xₙᵀ;
 //! - [`second_order`]: Cheetah's `second_order` method, x'ᵢ = Σⱼₖ Tᵢⱼₖ xⱼ xₖ (the default of a
-//!   sextupole in Cheetah 0.8.4), for drift, quadrupole and sextupole;
+//!   sextupole in Cheetah 0.8.4), for drift, quadrupole, sextupole and dipole (`second_order_dipole`);
 //! - [`statistics`]: weighted centroids, covariances (Cheetah's unbiased weighted estimator),
 //!   sizes and emittances of a particle beam, each with its VJP; [`histogram`]: screen images;
 //! - [`aperture`]: particle loss at an aperture (survival 0 outside, as Cheetah 0.8.4);
@@ -25,6 +25,7 @@ pub mod plant;
 pub mod sampling;
 mod scalar;
 pub mod second_order;
+mod second_order_dipole;
 pub mod space_charge;
 pub mod statistics;
 pub mod tracker;

@@ -1,5 +1,6 @@
 //! Cheetah's `second_order` tracking method (`Element._track_second_order`) for drift,
-//! quadrupole and sextupole:
+//! quadrupole and sextupole (a dipole's, with curvature and pole faces, is
+//! `second_order_dipole.rs`; dispatched from here):
 //!
 //!     x'ᵢ = Σⱼₖ Tᵢⱼₖ xⱼ xₖ,   T = R_exit ∘ T_body ∘ (R_entry, R_entry)
 //!
@@ -26,7 +27,9 @@
 use rayon::prelude::*;
 
 use super::scalar::{Dual, Scalar};
+use super::second_order_dipole::{dipole_tensor, DipoleParams};
 use super::{Particle, CHUNK};
+use crate::beam::dipole::Dipole;
 use crate::beam::element::Element;
 use crate::beam::optics::Key;
 use crate::beam::species::Relativistic;
@@ -49,7 +52,7 @@ struct Params<S> {
 pub fn supports_second_order(element: &Element) -> bool {
     matches!(
         element,
-        Element::Drift(_) | Element::Quadrupole(_) | Element::Sextupole(_)
+        Element::Drift(_) | Element::Quadrupole(_) | Element::Sextupole(_) | Element::Dipole(_)
     )
 }
 
@@ -87,11 +90,17 @@ fn params(element: &Element) -> Params<f64> {
 /// T of a drift, quadrupole or sextupole (panics for other types: check
 /// [`supports_second_order`]).
 pub fn second_order_tensor(element: &Element, rel: &Relativistic) -> Tensor7 {
+    if let Element::Dipole(d) = element {
+        return dipole_tensor(&DipoleParams::of(d), d.rbend, rel);
+    }
     build(&params(element), rel)
 }
 
 /// ∂T/∂key.
 pub fn second_order_tensor_derivative(element: &Element, rel: &Relativistic, key: Key) -> Tensor7 {
+    if let Element::Dipole(d) = element {
+        return dipole_tensor_derivative(d, rel, key);
+    }
     let p = params(element);
     let c = Dual::constant;
     let mut d = Params {
@@ -116,6 +125,45 @@ pub fn second_order_tensor_derivative(element: &Element, rel: &Relativistic, key
         ),
     }
     let t = build(&d, rel);
+    std::array::from_fn(|i| std::array::from_fn(|j| std::array::from_fn(|k| t[i][j][k].d)))
+}
+
+/// ∂T/∂key of a dipole. `fint` also moves the exit face while `fint_exit` follows it.
+fn dipole_tensor_derivative(d: &Dipole, rel: &Relativistic, key: Key) -> Tensor7 {
+    let p = DipoleParams::of(d);
+    let c = Dual::constant;
+    let mut q = DipoleParams {
+        length: c(p.length),
+        angle: c(p.angle),
+        k1: c(p.k1),
+        e1: c(p.e1),
+        e2: c(p.e2),
+        fint: c(p.fint),
+        fint_exit: c(p.fint_exit),
+        gap: c(p.gap),
+        tilt: c(p.tilt),
+    };
+    match key {
+        Key::Length => q.length = Dual::variable(p.length),
+        Key::Angle => q.angle = Dual::variable(p.angle),
+        Key::K1 => q.k1 = Dual::variable(p.k1),
+        Key::E1 => q.e1 = Dual::variable(p.e1),
+        Key::E2 => q.e2 = Dual::variable(p.e2),
+        Key::Fint => {
+            q.fint = Dual::variable(p.fint);
+            if d.fint_exit.is_none() {
+                q.fint_exit = Dual::variable(p.fint_exit);
+            }
+        }
+        Key::FintExit => q.fint_exit = Dual::variable(p.fint_exit),
+        Key::Gap => q.gap = Dual::variable(p.gap),
+        Key::Tilt => q.tilt = Dual::variable(p.tilt),
+        other => panic!(
+            "a dipole has no key {} in second-order tracking",
+            other.name()
+        ),
+    }
+    let t = dipole_tensor(&q, d.rbend, rel);
     std::array::from_fn(|i| std::array::from_fn(|j| std::array::from_fn(|k| t[i][j][k].d)))
 }
 
@@ -223,7 +271,17 @@ fn build<S: Scalar>(p: &Params<S>, rel: &Relativistic) -> [[[S; 7]; 7]; 7] {
     exit[0][6] = p.dx;
     exit[2][6] = p.dy;
 
-    // T'ᵢₙₘ = Σⱼₖₗ exitᵢⱼ Tⱼₖₗ entryₖₙ entryₗₘ, one index at a time.
+    compose(&exit, &t, &entry)
+}
+
+/// T'ᵢₙₘ = Σⱼₖₗ exitᵢⱼ Tⱼₖₗ entryₖₙ entryₗₘ (Cheetah's einsum `ij,jkl,kn,lm->inm`), one index
+/// at a time.
+pub(super) fn compose<S: Scalar>(
+    exit: &[[S; 7]; 7],
+    t: &[[[S; 7]; 7]; 7],
+    entry: &[[S; 7]; 7],
+) -> [[[S; 7]; 7]; 7] {
+    let zero = S::constant(0.0);
     let mut a = [[[zero; 7]; 7]; 7];
     for j in 0..7 {
         for k in 0..7 {

@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 pub enum TrackingMethod {
     /// The first-order map (Cheetah's `"linear"`).
     Linear,
-    /// Cheetah's `"second_order"` (drift, quadrupole, sextupole).
+    /// Cheetah's `"second_order"` (drift, quadrupole, sextupole, dipole/rbend).
     SecondOrder,
     /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift and quadrupole here), with the quadrupole's
     /// `num_steps` (Cheetah's default 1; a drift ignores it).
@@ -180,7 +180,7 @@ impl ParticleTracker {
         let element = &lattice.elements[index].element;
         if method == TrackingMethod::SecondOrder && !supports_second_order(element) {
             return Err(Error::InvalidArgument(format!(
-                "element {name}: a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole and sextupole)",
+                "element {name}: a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole, sextupole and dipole)",
                 element.type_name()
             )));
         }
