@@ -145,6 +145,12 @@ fn outputs_equal_the_moment_beam_to_sampling_error() {
     // A size estimated from N Gaussian samples has relative standard deviation 1/√(2N) (0.5% at
     // N = 20 000): five of them.
     let tolerance = 5.0 / (2.0 * n as f64).sqrt();
+    let worst = got
+        .iter()
+        .zip(&expected)
+        .map(|(g, e)| (g / e - 1.0).abs())
+        .fold(0.0, f64::max);
+    eprintln!("largest relative size error {worst:.2e} (tolerance {tolerance:.2e})");
     for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
         let err = (g / e - 1.0).abs();
         assert!(
@@ -433,6 +439,7 @@ fn an_mpc_solve_with_a_particle_beam_matches_the_moment_beam_solution_to_samplin
             y_moment[i]
         );
         let err = (y_particles[i] / y_moment[i] - 1.0).abs();
+        eprintln!("y[{i}] of the particle solution: {err:.2e} from the moment solution's");
         assert!(
             err <= tolerance,
             "y[{i}]: {} (particle solution) vs {} ({err:.2e} > {tolerance:.2e})",
