@@ -9,7 +9,7 @@
 //!
 //!     cargo run --release --example swimmer_cy -- --cycles 20 --excitation 0.05 --csv out.csv
 //!
-//! `--grid reduced` (default) is the 32² swimmer of `tests/swimmer_carreau_yasuda.rs` (h = 0.1 m,
+//! `--grid reduced` (default) is the 32² swimmer of `tests/suite/swimmer_carreau_yasuda.rs` (h = 0.1 m,
 //! f = 2 Hz, one period per control step); `--grid small` is `swimmer-small` (64², dt = 4 ms, two
 //! periods per step). One line per cycle on stdout and in the CSV: the three estimates, their
 //! relative errors, the condition number and smallest eigenvalue of the estimator's information

@@ -13,13 +13,16 @@ mod support;
 #[allow(dead_code)]
 mod ipf;
 
+mod beam_aperture;
 mod beam_cheetah;
 mod beam_config;
+mod beam_dipole_second_order;
 mod beam_elements;
 mod beam_gradients;
 mod beam_import;
 mod beam_ipf_closed_loop;
 mod beam_ipf_excitation;
+mod beam_particle_plant;
 mod beam_particles;
 mod beam_physics;
 mod closed_loop_linear;
@@ -49,6 +52,7 @@ mod rollout_gradients;
 mod self_contained;
 mod snapshot;
 mod solve_contracts;
+mod swimmer_carreau_yasuda;
 mod swimmer_closed_loop;
 mod swimmer_mhe;
 mod user_plant;
