@@ -58,6 +58,10 @@ impl Optics for Aperture {
     fn map(&self, _rel: &Relativistic) -> Map7 {
         Map7::identity()
     }
+    fn map_energy_derivative(&self, _rel: &Relativistic) -> Map7 {
+        // Energy-independent.
+        Map7::zeros()
+    }
     fn map_derivative(&self, _rel: &Relativistic, key: Key) -> Map7 {
         unreachable!("an aperture has no key {}", key.name())
     }

@@ -118,6 +118,28 @@ pub fn body_map(length: f64, k1: f64, hx: f64, rel: &Relativistic) -> Map7 {
     r
 }
 
+/// d(body_map)/dE: only the dispersion entries (1/β), R56 (1/β², 1/γ²) read the energy.
+pub fn body_map_energy_derivative(length: f64, k1: f64, hx: f64, rel: &Relativistic) -> Map7 {
+    let kx2 = k1 + hx * hx;
+    let l2 = length * length;
+    let cx = stumpff(kx2 * l2);
+    let beta = rel.beta;
+    let d = rel.energy_tangent();
+    // d(1/β) = −dβ/β², d(1/β²) = −2 dβ/β³.
+    let d_inv_beta = -d.beta / (beta * beta);
+    let d_inv_beta2 = -2.0 * d.beta / (beta * beta * beta);
+    let mut r = Map7::zeros();
+    let dispersion = hx * l2 * cx[2] * d_inv_beta;
+    let bend_sine = hx * length * cx[1] * d_inv_beta;
+    r[(0, 5)] = dispersion;
+    r[(1, 5)] = bend_sine;
+    r[(4, 0)] = bend_sine;
+    r[(4, 1)] = dispersion;
+    r[(4, 5)] = hx * hx * l2 * length * cx[3] * d_inv_beta2
+        - length * (d.igamma2 / (beta * beta) + rel.igamma2 * d_inv_beta2);
+    r
+}
+
 /// The directional derivative of [`body_map`] along (d_length, d_k1, d_hx).
 pub fn body_map_jvp(
     length: f64,

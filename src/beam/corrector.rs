@@ -70,6 +70,10 @@ impl Optics for Corrector {
     fn map(&self, rel: &Relativistic) -> Map7 {
         corrector_map(self, rel)
     }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        // A drift in τ at first order: only its R56 reads the energy.
+        super::drift::drift_map_energy_derivative(self.length, rel)
+    }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         corrector_map_derivative(self, rel, key)
     }

@@ -80,6 +80,10 @@ impl Optics for CustomMap {
     fn map(&self, _rel: &Relativistic) -> Map7 {
         *self.map
     }
+    fn map_energy_derivative(&self, _rel: &Relativistic) -> Map7 {
+        // Energy-independent.
+        Map7::zeros()
+    }
     fn map_derivative(&self, _rel: &Relativistic, key: Key) -> Map7 {
         match key {
             Key::Length => Map7::zeros(),

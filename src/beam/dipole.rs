@@ -7,7 +7,7 @@
 //! the full gap, at both faces). An rbend is this dipole with pole faces e1 + angle/2 and
 //! e2 + angle/2. `fint_exit`, when not given, *is* `fint` (it follows `fint` when `fint` varies).
 
-use super::body::{body_map, body_map_jvp};
+use super::body::{body_map, body_map_energy_derivative, body_map_jvp};
 use super::optics::{key_table, read_length, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{tilted, tilted_jvp, tilted_tilt_derivative};
@@ -202,6 +202,15 @@ impl Optics for Dipole {
     }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         dipole_map_derivative(self, rel, key)
+    }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        // The edges are energy-independent, the tilt linear: E2 · dB/dE · E1, tilted.
+        let hx = self.hx();
+        let (e1, e2) = self.faces();
+        let d_inner = edge_map(hx, e2, self.fint_exit(), self.gap)
+            * body_map_energy_derivative(self.length, self.k1, hx, rel)
+            * edge_map(hx, e1, self.fint, self.gap);
+        tilted_jvp(&d_inner, self.tilt)
     }
     fn couples_planes(&self, variable: &[Key]) -> bool {
         self.tilt != 0.0 || variable.contains(&Key::Tilt)

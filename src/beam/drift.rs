@@ -29,6 +29,15 @@ pub fn drift_map(length: f64, rel: &Relativistic) -> Map7 {
     r
 }
 
+/// d(drift_map)/dE: R56 = −L γ⁻² β⁻².
+pub fn drift_map_energy_derivative(length: f64, rel: &Relativistic) -> Map7 {
+    let d = rel.energy_tangent();
+    let beta2 = rel.beta * rel.beta;
+    let mut r = Map7::zeros();
+    r[(4, 5)] = -length * (d.igamma2 / beta2 - 2.0 * rel.igamma2 * d.beta / (beta2 * rel.beta));
+    r
+}
+
 /// d(drift_map)/dL (the map is linear in L).
 pub fn drift_map_length_derivative(rel: &Relativistic) -> Map7 {
     let mut r = Map7::zeros();
@@ -47,6 +56,9 @@ impl Optics for Drift {
     }
     fn map_derivative(&self, rel: &Relativistic, _key: Key) -> Map7 {
         drift_map_length_derivative(rel)
+    }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        drift_map_energy_derivative(self.length, rel)
     }
     fn couples_planes(&self, _variable: &[Key]) -> bool {
         false

@@ -2,6 +2,7 @@
 //! [`Optics`] (the contract lives in [`super::optics`], apart from this dispatcher).
 
 use super::aperture::Aperture;
+use super::cavity::Cavity;
 use super::combined_corrector::CombinedCorrector;
 use super::corrector::{Corrector, CorrectorPlane};
 use super::custom_map::CustomMap;
@@ -30,10 +31,11 @@ pub enum Element {
     Undulator(Undulator),
     CustomMap(CustomMap),
     Aperture(Aperture),
+    Cavity(Cavity),
 }
 
 /// The element types a config may name.
-pub const ELEMENT_TYPES: [&str; 15] = [
+pub const ELEMENT_TYPES: [&str; 16] = [
     "drift",
     "quadrupole",
     "dipole",
@@ -49,16 +51,11 @@ pub const ELEMENT_TYPES: [&str; 15] = [
     "undulator",
     "custom_transfer_map",
     "aperture",
+    "cavity",
 ];
 
 /// Element types Cheetah 0.8.4 has that the moment plant refuses, and why (docs/config.md).
-pub const REFUSED_TYPES: [(&str, &str); 3] = [
-    (
-        "cavity",
-        "an accelerating cavity changes the reference energy and p = ΔE/(P₀c); the moment plant \
-         keeps the energy fixed along the line and p invariant, so it has no cavity yet (not a \
-         drift in disguise: refused so that no energy gain is silently dropped)",
-    ),
+pub const REFUSED_TYPES: [(&str, &str); 2] = [
     (
         "transverse_deflecting_cavity",
         "Cheetah 0.8.4 tracks a transverse deflecting cavity only for particle beams \
@@ -96,6 +93,7 @@ impl Element {
             "undulator" => Element::Undulator(Undulator::from_config(obj)?),
             "custom_transfer_map" => Element::CustomMap(CustomMap::from_config(obj)?),
             "aperture" => Element::Aperture(Aperture::from_config(obj)?),
+            "cavity" => Element::Cavity(Cavity::from_config(obj)?),
             other => {
                 if let Some((_, why)) = REFUSED_TYPES.iter().find(|(t, _)| *t == other) {
                     return Err(obj.error("type", format!("\"{other}\": {why}")));
@@ -132,6 +130,7 @@ impl Element {
             Element::Undulator(_) => "undulator",
             Element::CustomMap(_) => "custom_transfer_map",
             Element::Aperture(_) => "aperture",
+            Element::Cavity(_) => "cavity",
         }
     }
 
@@ -148,6 +147,7 @@ impl Element {
             Element::Undulator(e) => e,
             Element::CustomMap(e) => e,
             Element::Aperture(e) => e,
+            Element::Cavity(e) => e,
         }
     }
 
@@ -164,6 +164,7 @@ impl Element {
             Element::Undulator(e) => e,
             Element::CustomMap(e) => e,
             Element::Aperture(e) => e,
+            Element::Cavity(e) => e,
         }
     }
 

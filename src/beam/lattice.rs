@@ -4,7 +4,8 @@
 //! read at the exit of that element.
 //!
 //! [`Lattice::track`] is the plain reference propagation, element by element on full 7×7 moments
-//! (mu' = R mu, cov' = R cov Rᵀ): what Cheetah does, and the oracle the fast plant is tested against.
+//! (mu' = R mu, cov' = R cov Rᵀ, the reference energy carried through cavities:
+//! [`super::tracking`]): what Cheetah does, and the oracle the fast plant is tested against.
 
 use std::collections::HashMap;
 
@@ -15,6 +16,7 @@ use super::import;
 use super::moments::{beam_moments, Beam, BeamKey};
 use super::optics::Key;
 use super::species::{Relativistic, Species};
+use super::tracking::{self, Tracked};
 use super::{Map7, Vec7};
 use crate::core::config::ConfigObject;
 use crate::error::{Error, Result};
@@ -304,7 +306,15 @@ impl Lattice {
         }
     }
 
-    /// Every element's map at the current values.
+    /// Whether an element changes the reference energy (a cavity).
+    pub fn changes_energy(&self) -> bool {
+        self.elements
+            .iter()
+            .any(|e| e.element.optics().changes_energy())
+    }
+
+    /// Every element's map at the current values, at the line's energy (a cavity's energy gain
+    /// is not applied here: see [`Lattice::track_energy`]).
     pub fn maps(&self) -> Vec<Map7> {
         self.elements
             .iter()
@@ -312,17 +322,17 @@ impl Lattice {
             .collect()
     }
 
-    /// The beam moments (mu, cov) at the exit of every element, propagated element by element.
-    pub fn track(&self) -> Vec<(Vec7, Map7)> {
-        let (mut mu, mut cov) = beam_moments(&self.beam);
-        self.maps()
-            .iter()
-            .map(|r| {
-                mu = r * mu;
-                cov = r * cov * r.transpose();
-                (mu, cov)
-            })
-            .collect()
+    /// The beam moments and reference energy at every element boundary.
+    pub fn track_energy(&self) -> Result<Tracked> {
+        let (mu, cov) = beam_moments(&self.beam);
+        tracking::forward(self, self.elements.len(), mu, cov)
+    }
+
+    /// The beam moments (mu, cov) at the exit of every element, propagated element by element;
+    /// an error only where a cavity takes the energy below the rest energy.
+    pub fn track(&self) -> Result<Vec<(Vec7, Map7)>> {
+        let t = self.track_energy()?;
+        Ok(t.mu.into_iter().zip(t.cov).skip(1).collect())
     }
 
     /// The measurements from a [`Lattice::track`] result.

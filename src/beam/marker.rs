@@ -63,6 +63,10 @@ impl Optics for Marker {
     fn map(&self, _rel: &Relativistic) -> Map7 {
         Map7::identity()
     }
+    fn map_energy_derivative(&self, _rel: &Relativistic) -> Map7 {
+        // Energy-independent.
+        Map7::zeros()
+    }
     fn map_derivative(&self, _rel: &Relativistic, key: Key) -> Map7 {
         unreachable!("a {} has no key {}", self.kind.type_name(), key.name())
     }

@@ -23,6 +23,7 @@
 
 pub mod aperture;
 pub mod body;
+pub mod cavity;
 pub mod combined_corrector;
 pub mod corrector;
 pub mod custom_map;
@@ -31,6 +32,7 @@ pub mod drift;
 pub mod element;
 pub mod engine;
 pub mod import;
+pub mod jet;
 pub mod lattice;
 pub mod marker;
 pub mod moments;
@@ -42,6 +44,7 @@ mod records;
 pub mod sextupole;
 pub mod solenoid;
 pub mod species;
+pub mod tracking;
 pub mod transform;
 pub mod undulator;
 

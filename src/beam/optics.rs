@@ -49,6 +49,9 @@ keys! {
     Period => "period",
     Kx => "kx",
     Ky => "ky",
+    Voltage => "voltage",
+    Phase => "phase",
+    Frequency => "frequency",
 }
 
 impl Key {
@@ -112,6 +115,14 @@ pub trait Optics {
     fn map(&self, rel: &Relativistic) -> Map7;
     /// dR/d(key) at the current values.
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7;
+    /// dR/dE: how the map moves with the reference energy at its entrance, which a cavity
+    /// upstream changes (through γ, 1/γ², β: [`Relativistic::energy_tangent`]).
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7;
+    /// Whether the element changes the reference energy (a cavity): the plant then carries the
+    /// energy element to element ([`super::tracking`]) instead of its fixed-energy planes.
+    fn changes_energy(&self) -> bool {
+        false
+    }
     /// Whether R, or dR/dk for any k in `variable`, can mix the (x, px, p) and (y, py) planes.
     fn couples_planes(&self, variable: &[Key]) -> bool;
     /// Ok, or the key whose value makes the map undefined and why.

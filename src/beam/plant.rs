@@ -1,12 +1,15 @@
 //! The beamline as a static plant (paper §VI, SPEC §3): nx = 0 and y = h(u; θ), with u and θ any
 //! element or beam keys and y any moments at read-out points. `step_vjp` and `step_jvp` are exact:
 //! the propagation's reverse/forward sweeps ([`super::engine`]) composed with each element's map
-//! derivative and the beam moments' derivative.
+//! derivative and the beam moments' derivative. A line with a cavity (the reference energy
+//! changes along it) runs the full 7-D propagation with the energy carried instead
+//! ([`super::tracking`]), with its own reverse and forward sweeps.
 
 use serde_json::Value;
 
 use super::engine::Engine;
 use super::lattice::{Lattice, Path};
+use super::tracking;
 use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
 use super::optics::Key;
 use super::{Map7, Vec7};
@@ -59,13 +62,18 @@ enum Propagation {
     Planes(Engine<3, 2>),
     /// One (x, px, y, py, p) plane (tilted magnets or solenoids).
     Coupled(Engine<5, 0>),
+    /// Full 7-D moments with the reference energy carried (a line with a cavity): no frames,
+    /// memos or record linearisations; every call propagates.
+    Energy,
 }
 
+/// Every use sits behind a check that the propagation is not [`Propagation::Energy`].
 macro_rules! with_engine {
     ($prop:expr, $e:ident => $body:expr) => {
         match $prop {
             Propagation::Planes($e) => $body,
             Propagation::Coupled($e) => $body,
+            Propagation::Energy => unreachable!("the energy-carrying propagation has no engine"),
         }
     };
 }
@@ -153,7 +161,9 @@ impl BeamlinePlant {
         let n = slots.len();
         let slot_keys: Vec<usize> = slots.iter().map(|s| s.keys.len()).collect();
         let key_len = lattice.inputs.len() + lattice.parameters.len();
-        let mut propagation = if coupled {
+        let mut propagation = if lattice.changes_energy() {
+            Propagation::Energy
+        } else if coupled {
             Propagation::Coupled(Engine::new(
                 &lattice,
                 &slot_of,
@@ -182,7 +192,9 @@ impl BeamlinePlant {
             BeamCheck::Cholesky
         };
         let (mu, cov) = beam_moments(&lattice.beam);
-        with_engine!(&mut propagation, e => e.load_beam_everywhere(&mu, &cov));
+        if !matches!(propagation, Propagation::Energy) {
+            with_engine!(&mut propagation, e => e.load_beam_everywhere(&mu, &cov));
+        }
         let pairs: usize = slots.iter().map(|s| s.keys.len()).sum();
         Ok(BeamlinePlant {
             dims: Dims {
@@ -234,7 +246,7 @@ impl BeamlinePlant {
     pub fn set_record_linearisation(&mut self, on: bool) {
         self.linearise = on;
         self.last_linearised = None;
-        if !on {
+        if !on && !self.carries_energy() {
             with_engine!(&mut self.propagation, e => e.drop_records());
         }
     }
@@ -242,6 +254,9 @@ impl BeamlinePlant {
     /// How many record linearisations are kept (see [`super::records`]); for tests and
     /// benchmarks.
     pub fn linearised_records(&self) -> usize {
+        if self.carries_energy() {
+            return 0;
+        }
         with_engine!(&self.propagation, e => e.records_kept())
     }
 
@@ -262,6 +277,73 @@ impl BeamlinePlant {
             .collect()
     }
 
+    /// Whether the propagation carries the reference energy (the line has a cavity).
+    pub fn carries_energy(&self) -> bool {
+        matches!(self.propagation, Propagation::Energy)
+    }
+
+    /// Writes u and θ into the lattice, checks the varied elements and the beam, and runs the
+    /// energy-carrying propagation up to the last read element.
+    fn track_energy(&mut self, u: &[f64], theta: &[f64]) -> Result<tracking::Tracked> {
+        for slot in &self.slots {
+            let named = &mut self.lattice.elements[slot.element];
+            let optics = named.element.optics_mut();
+            for &(key, source) in &slot.keys {
+                optics.set(key, source.read(u, theta));
+            }
+            if let Err((key, why)) = optics.validate() {
+                return Err(Error::InvalidArgument(format!(
+                    "beamline: {}.{}: {why}",
+                    named.name,
+                    key.name()
+                )));
+            }
+        }
+        for &(key, source) in &self.beam_keys {
+            self.lattice.beam.set(key, source.read(u, theta));
+        }
+        self.check_beam()?;
+        let count = 1 + self
+            .lattice
+            .measurements
+            .iter()
+            .map(|m| m.element)
+            .max()
+            .expect("a plant has measurements");
+        let (mu, cov) = beam_moments(&self.lattice.beam);
+        tracking::forward(&self.lattice, count, mu, cov)
+    }
+
+    /// [`Plant::step_vjp`] on the energy-carrying propagation.
+    fn energy_vjp(
+        &mut self,
+        t: &tracking::Tracked,
+        y_bar: &[f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        u_bar.fill(0.0);
+        theta_bar.fill(0.0);
+        let n = self.lattice.elements.len();
+        let mut keys = vec![vec![]; n];
+        let mut bars = vec![vec![]; n];
+        for slot in &self.slots {
+            keys[slot.element] = slot.keys.iter().map(|&(k, _)| k).collect();
+            bars[slot.element] = vec![0.0; slot.keys.len()];
+        }
+        let beam_bar = tracking::reverse(&self.lattice, t, y_bar, &keys, &mut bars)?;
+        for slot in &self.slots {
+            for (&(_, source), &bar) in slot.keys.iter().zip(&bars[slot.element]) {
+                write(source, bar, u_bar, theta_bar);
+            }
+        }
+        for &(key, source) in &self.beam_keys {
+            let bar = beam_moments_vjp(&self.lattice.beam, &beam_bar.0, &beam_bar.1, key);
+            write(source, bar, u_bar, theta_bar);
+        }
+        Ok(())
+    }
+
     /// Whether the propagation runs as separate (x, px, p) and (y, py) planes.
     pub fn planes_decoupled(&self) -> bool {
         matches!(self.propagation, Propagation::Planes(_))
@@ -280,6 +362,9 @@ impl BeamlinePlant {
     /// [`BeamlinePlant::prepare`] runs the propagation). The elements themselves are not written:
     /// nothing on this path reads them.
     fn linearised(&mut self, u: &[f64], theta: &[f64]) -> Result<Option<usize>> {
+        if self.carries_energy() {
+            return Ok(None);
+        }
         if let Some(record) = self.last_linearised {
             let same =
                 |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
@@ -502,6 +587,10 @@ impl BeamlinePlant {
             }
             return Ok(());
         }
+        if self.carries_energy() {
+            let t = self.track_energy(u, theta)?;
+            return self.energy_vjp(&t, y_bar, u_bar, theta_bar);
+        }
         let frame = self.prepare(u, theta)?;
         self.reverse(frame, y_bar, u_bar, theta_bar, false)
     }
@@ -516,6 +605,21 @@ impl BeamlinePlant {
         j_theta: &mut [f64],
     ) -> Result<()> {
         let Dims { nu, ny, ntheta, .. } = self.dims;
+        if self.carries_energy() {
+            let t = self.track_energy(u, theta)?;
+            let mut unit = vec![0.0; ny];
+            for i in 0..ny {
+                unit.fill(0.0);
+                unit[i] = 1.0;
+                self.energy_vjp(
+                    &t,
+                    &unit,
+                    &mut j_u[i * nu..(i + 1) * nu],
+                    &mut j_theta[i * ntheta..(i + 1) * ntheta],
+                )?;
+            }
+            return Ok(());
+        }
         let frame = self.prepare(u, theta)?;
         self.fill_derivatives();
         let mut unit = std::mem::take(&mut self.unit);
@@ -580,6 +684,11 @@ impl Plant for BeamlinePlant {
             self.subtract_offsets(y);
             return Ok(());
         }
+        if self.carries_energy() {
+            let t = self.track_energy(u, theta)?;
+            tracking::measure(&self.lattice.measurements, &t, y);
+            return Ok(());
+        }
         let frame = self.prepare(u, theta)?;
         with_engine!(&self.propagation, e => e.outputs(frame, y));
         self.subtract_offsets(y);
@@ -625,6 +734,26 @@ impl Plant for BeamlinePlant {
         _x_next_dot: &mut [f64],
         y_dot: &mut [f64],
     ) -> Result<()> {
+        if self.carries_energy() {
+            let t = self.track_energy(u, theta)?;
+            let mut dots = vec![vec![]; self.lattice.elements.len()];
+            for slot in &self.slots {
+                dots[slot.element] = slot
+                    .keys
+                    .iter()
+                    .map(|&(key, source)| (key, source.read(u_dot, theta_dot)))
+                    .collect();
+            }
+            let mut beam_dot = (Vec7::zeros(), Map7::zeros());
+            for &(key, source) in &self.beam_keys {
+                let (mu, cov) = beam_moments_derivative(&self.lattice.beam, key);
+                let dot = source.read(u_dot, theta_dot);
+                beam_dot.0 += mu * dot;
+                beam_dot.1 += cov * dot;
+            }
+            tracking::tangent(&self.lattice, &t, &dots, &beam_dot, y_dot);
+            return Ok(());
+        }
         let frame = self.prepare(u, theta)?;
         let rel = self.lattice.rel;
         for (s, slot) in self.slots.iter().enumerate() {

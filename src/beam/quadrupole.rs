@@ -4,7 +4,7 @@
 //!
 //! k1 > 0 focuses x. tilt = π/4 makes a skew quadrupole.
 
-use super::body::{body_map, body_map_jvp};
+use super::body::{body_map, body_map_energy_derivative, body_map_jvp};
 use super::optics::{key_table, read_length, read_misalignment, Key, Optics};
 use super::species::Relativistic;
 use super::transform::{
@@ -91,6 +91,12 @@ impl Optics for Quadrupole {
     }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         quadrupole_map_derivative(self, rel, key)
+    }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        // Tilt and misalignment are linear in the body map.
+        let [dx, dy] = self.misalignment;
+        let d_body = body_map_energy_derivative(self.length, self.k1, 0.0, rel);
+        misaligned_jvp(&tilted_jvp(&d_body, self.tilt), dx, dy)
     }
     fn couples_planes(&self, variable: &[Key]) -> bool {
         self.tilt != 0.0 || variable.contains(&Key::Tilt)

@@ -55,6 +55,10 @@ impl Optics for Sextupole {
     fn map(&self, rel: &Relativistic) -> Map7 {
         sextupole_map(self, rel)
     }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        // A drift in τ at first order: only its R56 reads the energy.
+        super::drift::drift_map_energy_derivative(self.length, rel)
+    }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         sextupole_map_derivative(self, rel, key)
     }

@@ -77,6 +77,19 @@ pub struct Relativistic {
     pub gamma: f64,
     pub igamma2: f64,
     pub beta: f64,
+    /// The species' rest energy (eV) and charge (e): a cavity's energy gain is charge × voltage,
+    /// and the energy it hands downstream needs the mass for its γ.
+    pub mass_ev: f64,
+    pub charge_e: f64,
+}
+
+/// d(γ, 1/γ², β)/dE at one energy: how a map that reads the relativistic factors moves when a
+/// cavity upstream changes the reference energy (`Optics::map_energy_derivative`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnergyTangent {
+    pub gamma: f64,
+    pub igamma2: f64,
+    pub beta: f64,
 }
 
 impl Relativistic {
@@ -96,7 +109,28 @@ impl Relativistic {
             gamma,
             igamma2,
             beta,
+            mass_ev: species.mass_ev,
+            charge_e: species.charge_e,
         })
+    }
+
+    /// The species of these factors.
+    pub fn species(&self) -> Species {
+        Species {
+            mass_ev: self.mass_ev,
+            charge_e: self.charge_e,
+        }
+    }
+
+    /// dγ/dE = 1/m, d(1/γ²)/dE = −2/(γ³ m), dβ/dE = 1/(β γ³ m).
+    pub fn energy_tangent(&self) -> EnergyTangent {
+        let d_gamma = 1.0 / self.mass_ev;
+        let d_igamma2 = -2.0 * self.igamma2 / self.gamma * d_gamma;
+        EnergyTangent {
+            gamma: d_gamma,
+            igamma2: d_igamma2,
+            beta: -0.5 * d_igamma2 / self.beta,
+        }
     }
 
     /// Reads exactly one of `energy_ev` (total) or `kinetic_energy_ev` from the top-level config.

@@ -122,6 +122,25 @@ pub fn undulator_map_derivative(u: &Undulator, rel: &Relativistic, key: Key) -> 
     r
 }
 
+/// d(undulator_map)/dE: ω = k √2π/(λu γ β) moves by dω = −ω (dγ/γ + dβ/β), R56 through 1/γ²
+/// and 1/β².
+pub fn undulator_map_energy_derivative(u: &Undulator, rel: &Relativistic) -> Map7 {
+    let d = rel.energy_tangent();
+    let f = u.spatial_frequency(rel);
+    let df = -f * (d.gamma / rel.gamma + d.beta / rel.beta);
+    let (_, dw_x) = plane_derivatives(f * u.kx, u.length);
+    let (_, dw_y) = plane_derivatives(f * u.ky, u.length);
+    let scale = |p: [f64; 3], s: f64| [p[0] * s, p[1] * s, p[2] * s];
+    let mut r = Map7::zeros();
+    put_plane(&mut r, 0, scale(dw_y, u.ky * df));
+    put_plane(&mut r, 2, scale(dw_x, u.kx * df));
+    let beta3 = rel.beta * rel.beta * rel.beta;
+    r[(4, 5)] = -u.length
+        * (d.igamma2 * (1.0 / (rel.beta * rel.beta) + 0.5 * (u.kx * u.kx + u.ky * u.ky))
+            - rel.igamma2 * 2.0 * d.beta / beta3);
+    r
+}
+
 impl Optics for Undulator {
     key_table!("undulator" {
         Length => length,
@@ -134,6 +153,9 @@ impl Optics for Undulator {
     }
     fn map_derivative(&self, rel: &Relativistic, key: Key) -> Map7 {
         undulator_map_derivative(self, rel, key)
+    }
+    fn map_energy_derivative(&self, rel: &Relativistic) -> Map7 {
+        undulator_map_energy_derivative(self, rel)
     }
     fn couples_planes(&self, _variable: &[Key]) -> bool {
         false
