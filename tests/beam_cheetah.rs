@@ -214,7 +214,7 @@ fn full_beam_moments_at_the_diagnostics_match_cheetah() {
     let mut lattice = Lattice::from_config(&plant_config()).unwrap();
     for case in cases() {
         lattice.load(&vector(&case["u"]), &vector(&case["theta"]));
-        let tracked = lattice.track();
+        let tracked = lattice.track().unwrap();
         for (name, moments) in case["moments"].as_object().unwrap() {
             let (mu, cov) = &tracked[lattice.element_index(name).unwrap()];
             let expected_cov = matrix(&moments["cov"]);

@@ -404,7 +404,7 @@ fn the_fast_plant_equals_the_plain_propagation_with_screen_offsets() {
         let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
         let y = eval(&mut plant, &u, &theta);
         let lattice = Lattice::from_config(&config).unwrap();
-        let tracked = lattice.track();
+        let tracked = lattice.track().unwrap();
         let plain = lattice.measure(&tracked);
         for (i, (a, b)) in y.iter().zip(&plain).enumerate() {
             assert!(

@@ -396,7 +396,7 @@ fn assert_coverage(covered: &BTreeSet<(String, String)>, coupled: bool) {
 fn reference_outputs(case: &Case, u: &[f64], theta: &[f64]) -> Vec<f64> {
     let mut lattice = Lattice::from_config(&case.config).unwrap();
     lattice.load(u, theta);
-    lattice.measure(&lattice.track())
+    lattice.measure(&lattice.track().unwrap())
 }
 
 #[test]

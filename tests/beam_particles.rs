@@ -84,7 +84,7 @@ fn tracked_sizes_match_the_moment_beam_to_sampling_error() {
     let tracker = ParticleTracker::new(&lattice);
     let measurements = ParticleMeasurement::from_lattice(&lattice);
     let y = tracker.measure(&lattice, &beam, &measurements).unwrap();
-    let expected = lattice.measure(&lattice.track());
+    let expected = lattice.measure(&lattice.track().unwrap());
     // The sample standard deviation of a Gaussian has relative standard error 1/√(2(N−1)); each
     // size is a fixed linear combination of the Gaussian initial coordinates, so the same holds.
     // 5 standard errors: a false alarm once in ~10⁶ runs, but a wrong map (or a missed 1/β) is off

@@ -179,10 +179,15 @@ impl Cavity {
                 let (sin_a, cos_a) = (alpha.sin(), alpha.cos());
                 let cos_phi = phi.cos();
                 let sqrt2 = std::f64::consts::SQRT_2;
+                // Cheetah: 1 + k L β0 tan φ (γ0 γ1 (β0 β1 − 1) + 1)/(β1 γ1 dγ), 1 where dγ = 0.
+                // Its numerator cancels to O(dγ²) (it is 0 at dγ = 0): with p = βγ,
+                // (γ0γ1 − 1)² − p0²p1² = (γ0 − γ1)², so γ0γ1(β0β1 − 1) + 1 = −dγ²/(p0 p1 + γ0γ1 − 1)
+                // exactly, and the quotient is −dγ/(p0 p1 + γ0γ1 − 1) with no cancellation. Cheetah's
+                // float64 form loses up to ~1e-8 of this entry's derivatives (checked at 60 digits);
+                // this form keeps the value to rounding and the derivatives exact.
                 let r55 = if de.v != 0.0 {
-                    // Cheetah: `.where(dE != 0.0, 0.0)` (its TODO: no limit at dE = 0).
-                    1.0 + k * length * beta0 * phi.tan() * (ei * ef * (beta0 * beta1 - 1.0) + 1.0)
-                        / (beta1 * ef * de)
+                    let momenta = beta0 * ei * beta1 * ef + ei * ef - 1.0;
+                    1.0 - k * length * beta0 * phi.tan() * de / (beta1 * ef * momenta)
                 } else {
                     Jet::constant(1.0)
                 };
@@ -272,29 +277,29 @@ impl Cavity {
         let p_scale = energy * beta0 / (energy_out * beta1);
         let p_offset = voltage * beta0 / (energy_out * beta1);
         let (t566, t556, t555) = if delta_energy.v > 0.0 {
+            // Cheetah's T566, T556, T555 divide differences that vanish with dγ = γ1 − γ0 by
+            // powers of dγ (its numerators are O(dγ), O(dγ²), O(dγ³)), losing up to ~1e-6 in
+            // float64 for 150 MeV electrons. With p = βγ the differences factor exactly:
+            //   p0³ − p1³ = (γ0 − γ1)(γ0 + γ1)(p0² + p0p1 + p1²)/(p0 + p1),
+            //   p1³ + β0(γ0 − γ1³) = (γ0 − γ1)² (γ0 + γ1)(p0γ1 + γ0p1 + p1γ1)/(γ0 (p0 + p1)(p0γ1 + γ0p1)),
+            //   2γ0γ1³(β0β1³ − 1) + γ0² + 3γ1² − 2 = (γ0 − γ1)³ (p1(γ0 + γ1)/(p0 + p1) + γ1)/(p0p1 + γ0γ1 − 1),
+            //   γ1γ0(β1β0 − 1) + 1 = −(γ0 − γ1)²/(p0p1 + γ0γ1 − 1),
+            // so each coefficient is Cheetah's quotient with the powers of dγ cancelled: the same
+            // numbers to Cheetah's rounding, exact derivatives (checked at 60 digits in tests).
             let dgamma = voltage / m;
-            let (b0g0_3, b1g1_3) = (
-                beta0.powi(3) * gamma0.powi(3),
-                beta1.powi(3) * gamma1.powi(3),
-            );
-            let dg = gamma0 - gamma1;
-            let t566 = length * (b0g0_3 - b1g1_3)
-                / (beta0 * beta1.powi(3) * gamma0 * dg * gamma1.powi(3) * 2.0);
-            let t556 = beta0 * k * length * dgamma * gamma0
-                * (b1g1_3 + beta0 * (gamma0 - gamma1.powi(3)))
-                * phi.sin()
-                / (b1g1_3 * dg.square());
+            let (a, b) = (gamma0, gamma1);
+            let (p0, p1) = (beta0 * gamma0, beta1 * gamma1);
+            let p1_3 = p1.powi(3);
+            let sum = p0 + p1;
+            let cross = p0 * b + a * p1;
+            let pair = p0 * p1 + a * b - 1.0;
+            let t566 = length * (a + b) * (p0.square() + p0 * p1 + p1.square())
+                / (beta0 * p1_3 * a * sum * 2.0);
+            let t556 = beta0 * k * length * dgamma * phi.sin() * (a + b) * (cross + p1 * b)
+                / (sum * cross * p1_3);
             let t555 = beta0.square() * k.square() * length * dgamma / 2.0
-                * (dgamma
-                    * (gamma0 * gamma1.powi(3) * (beta0 * beta1.powi(3) - 1.0) * 2.0
-                        + gamma0.square()
-                        + gamma1.square() * 3.0
-                        - 2.0)
-                    / (b1g1_3 * dg.powi(3))
-                    * phi.sin().square()
-                    - (gamma1 * gamma0 * (beta1 * beta0 - 1.0) + 1.0)
-                        / (beta1 * gamma1 * dg.square())
-                        * phi.cos());
+                * (dgamma * (p1 * (a + b) / sum + b) / (pair * p1_3) * phi.sin().square()
+                    + (beta1 * gamma1 * pair).recip() * phi.cos());
             (t566, t556, t555)
         } else {
             (

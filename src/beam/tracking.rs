@@ -201,10 +201,29 @@ pub fn tangent(
     beam_dot: &(Vec7, Map7),
     y_dot: &mut [f64],
 ) {
+    let at_exit = tangent_states(lattice, t, dots, beam_dot);
+    for (out, m) in y_dot.iter_mut().zip(&lattice.measurements) {
+        let (mu_d, cov_d, _) = &at_exit[m.element];
+        let cov = &t.cov[m.element + 1];
+        *out = match m.quantity {
+            Quantity::Sigma(j) => 0.5 * cov_d[(j, j)] / cov[(j, j)].sqrt(),
+            Quantity::Mu(j) => mu_d[j],
+            Quantity::Cov(j, k) => cov_d[(j, k)],
+        };
+    }
+}
+
+/// The tangents (μ̇, Ċ, Ė) at the exit of every tracked element.
+pub fn tangent_states(
+    lattice: &Lattice,
+    t: &Tracked,
+    dots: &[Vec<(Key, f64)>],
+    beam_dot: &(Vec7, Map7),
+) -> Vec<(Vec7, Map7, f64)> {
     let count = t.mu.len() - 1;
     let (mut mu_dot, mut cov_dot) = *beam_dot;
     let mut energy_dot = 0.0;
-    let mut at_exit: Vec<(Vec7, Map7)> = Vec::with_capacity(count);
+    let mut at_exit: Vec<(Vec7, Map7, f64)> = Vec::with_capacity(count);
     for e in 0..count {
         let element = &lattice.elements[e].element;
         if !element.is_identity() {
@@ -243,15 +262,7 @@ pub fn tangent(
             mu_dot = mu1;
             cov_dot = cov1;
         }
-        at_exit.push((mu_dot, cov_dot));
+        at_exit.push((mu_dot, cov_dot, energy_dot));
     }
-    for (out, m) in y_dot.iter_mut().zip(&lattice.measurements) {
-        let (mu_d, cov_d) = &at_exit[m.element];
-        let cov = &t.cov[m.element + 1];
-        *out = match m.quantity {
-            Quantity::Sigma(j) => 0.5 * cov_d[(j, j)] / cov[(j, j)].sqrt(),
-            Quantity::Mu(j) => mu_d[j],
-            Quantity::Cov(j, k) => cov_d[(j, k)],
-        };
-    }
+    at_exit
 }
