@@ -620,3 +620,58 @@ fn cavity_config_errors_name_the_key() {
     let e = plant.step(&[], &u, &theta, &mut [], &mut y).unwrap_err().to_string();
     assert!(e.contains("cavity C") && e.contains("rest energy"), "{e}");
 }
+
+#[test]
+fn cheetah_json_and_elegant_rfca_cavities_import_and_track_as_cheetah() {
+    // tests/data/beam/cavity.lte read by Cheetah's Segment.from_elegant (RFCA, RFCW: phase −90°)
+    // and written by to_lattice_json; both files read here must track as Cheetah did.
+    let data = fixture();
+    let imported = &data["imported"];
+    let dir = format!("{}/tests/data/beam", env!("CARGO_MANIFEST_DIR"));
+    // Cheetah lower-cases Elegant's names; diffmpc's Elegant reader keeps them as written.
+    for (lattice, q1, q2) in [
+        (
+            json!({"format": "cheetah_json", "file": format!("{dir}/cavity_cheetah_lattice.json")}),
+            "q1",
+            "q2",
+        ),
+        (
+            json!({"format": "elegant", "file": format!("{dir}/cavity.lte"), "line": "CAVLINE"}),
+            "Q1",
+            "Q2",
+        ),
+    ] {
+        let config = json!({
+            "kind": "beamline", "species": "electron", "energy_ev": imported["energy_ev"],
+            "beam": imported["beam"], "lattice": lattice,
+            "inputs": [format!("{q1}.k1")], "measurements": [format!("{q2}.sigma_x")],
+        });
+        let format = config["lattice"]["format"].as_str().unwrap().to_string();
+        let lattice = Lattice::from_config(&config).unwrap_or_else(|e| panic!("{format}: {e}"));
+        let t = lattice.track_energy().unwrap();
+        let after = imported["after"].as_array().unwrap();
+        assert_eq!(lattice.elements.len(), after.len());
+        for (e, a) in after.iter().enumerate() {
+            let w = format!("{format} after {}", a["name"]);
+            assert_eq!(
+                lattice.elements[e].name.to_lowercase(),
+                a["name"].as_str().unwrap(),
+                "{w}"
+            );
+            assert_moments(
+                &t.mu[e + 1],
+                &t.cov[e + 1],
+                &vector(&a["mu"]),
+                &matrix(&a["cov"]),
+                1e-12,
+                &w,
+            );
+            let e_ref = a["energy"].as_f64().unwrap();
+            assert!((t.rel[e + 1].energy_ev - e_ref).abs() <= 1e-15 * e_ref, "{w}: energy");
+        }
+        // Elegant's 80° is 10° before Cheetah's crest: the gain is V cos 10°.
+        let gain = t.rel[3].energy_ev - t.rel[2].energy_ev;
+        assert!((gain - 2.5e7 * 10f64.to_radians().cos()).abs() < 1e-6, "{gain}");
+    }
+}
+

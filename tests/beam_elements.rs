@@ -448,9 +448,8 @@ fn custom_maps_the_moment_plant_cannot_carry_are_config_errors() {
 }
 
 #[test]
-fn cavities_deflectors_and_space_charge_are_refused_with_a_reason() {
+fn deflectors_and_space_charge_are_refused_with_a_reason() {
     for (t, words) in [
-        ("cavity", "reference energy"),
         ("transverse_deflecting_cavity", "particle beams"),
         ("space_charge_kick", "particle beams"),
     ] {

@@ -329,11 +329,9 @@ fn unsupported_elegant_input_is_a_config_error_naming_the_element_and_the_line()
         e.contains("WIGGLER") && e.contains("element W") && e.contains("line L1"),
         "{e}"
     );
-    let e = elegant("Q1: QUAD, L=0.1\nC: RFCA, L=1, VOLT=1e6\nL1: LINE=(Q1, C)\n").unwrap_err();
-    assert!(
-        e.contains("element C") && e.contains("reference energy"),
-        "{e}"
-    );
+    let e = elegant("Q1: QUAD, L=0.1\nC: RFCA, L=1, VOLT=1e6, CHANGE_P0=1\nL1: LINE=(Q1, C)\n")
+        .unwrap_err();
+    assert!(e.contains("element C") && e.contains("CHANGE_P0"), "{e}");
     let e = elegant("Q1: QUAD, L=0.1, K2=3\nL1: LINE=(Q1)\n").unwrap_err();
     assert!(e.contains("K2") && e.contains("Q1"), "{e}");
     let e = elegant("Q1: QUAD, L=0.1\nL1: LINE=(Q1, NOPE)\n").unwrap_err();
@@ -353,13 +351,13 @@ fn cheetah_doc(elements: Value, lattices: Value) -> Value {
 fn unsupported_cheetah_input_is_a_config_error_naming_the_element_and_the_line() {
     let q = json!(["Quadrupole", {"length": 0.1, "k1": 1.0, "metadata": {}}]);
     let doc = cheetah_doc(
-        json!({"Q1": q, "C1": ["Cavity", {"length": 1.0, "voltage": 1e6, "phase": 0.0,
-               "frequency": 1.3e9, "cavity_type": "standing_wave"}]}),
+        json!({"Q1": q, "C1": ["TransverseDeflectingCavity", {"length": 1.0, "voltage": 1e6,
+               "phase": 0.0, "frequency": 1.3e9}]}),
         json!({"cell": ["Q1", "sub"], "sub": ["C1"]}),
     );
     let e = lattice_of(json!({"format": "cheetah_json", "json": doc})).unwrap_err();
     assert!(
-        e.contains("cell > sub") && e.contains("C1") && e.contains("reference energy"),
+        e.contains("cell > sub") && e.contains("C1") && e.contains("particle beams"),
         "{e}"
     );
     let doc = cheetah_doc(

@@ -150,6 +150,17 @@ const CLASSES: &[(&str, &str, Features)] = &[
             ("is_active", Ignored),
         ],
     ),
+    (
+        "Cavity",
+        "cavity",
+        &[
+            ("length", Key("length")),
+            ("voltage", Key("voltage")),
+            ("phase", Key("phase")),
+            ("frequency", Key("frequency")),
+            ("cavity_type", Key("cavity_type")),
+        ],
+    ),
     ("Marker", "marker", &[]),
     ("BPM", "bpm", &[("is_active", Ignored)]),
     (
@@ -187,8 +198,7 @@ const DIPOLE: Features = &[
 ];
 
 /// Cheetah classes the moment plant refuses, and the diffmpc type whose reason is given.
-const REFUSED_CLASSES: [(&str, &str); 3] = [
-    ("Cavity", "cavity"),
+const REFUSED_CLASSES: [(&str, &str); 2] = [
     ("TransverseDeflectingCavity", "transverse_deflecting_cavity"),
     ("SpaceChargeKick", "space_charge_kick"),
 ];
@@ -292,7 +302,7 @@ fn convert(name: &str, entry: &Value, origin: &str) -> Result<Value> {
         let known: Vec<&str> = CLASSES.iter().map(|(c, _, _)| *c).collect();
         return Err(fail(format!(
             "Cheetah class \"{class}\" is not supported (supported: {}; refused with a reason: \
-             Cavity, TransverseDeflectingCavity, SpaceChargeKick)",
+             TransverseDeflectingCavity, SpaceChargeKick)",
             known.join(", ")
         )));
     };

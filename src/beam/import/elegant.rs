@@ -16,7 +16,8 @@
 //! `NAME_postdrift`) when L > 0, as Cheetah; EMATRIX (L, ORDER = 1, C1..C6, R11..R66, R starting
 //! at zero as in Elegant and Cheetah) → custom_transfer_map; SOLE/SOLENOID (L, KS) → solenoid with
 //! k = KS/2 (Elegant's KS = B/(Bρ), diffmpc's k = B/(2Bρ); Cheetah's converter drops KS);
-//! RFCA/RFCW → cavity, which the moment plant refuses with its reason. A reversed line `-NAME`
+//! RFCA/RFCW (L, VOLT, PHASE, FREQ = 500 MHz) → cavity with phase = PHASE − 90° (Elegant's crest
+//! is 90°, Cheetah's 0°, as Cheetah's converter). A reversed line `-NAME`
 //! reverses the order only (as Cheetah; the elements are not flipped). Values are numbers or
 //! quoted RPN expressions of numbers and `+ - * /`. `GROUP` is ignored, as Cheetah does; anything
 //! else (other types, parameters, variables, `%` statements) is a config error naming the element
@@ -27,7 +28,6 @@ use std::collections::HashMap;
 use serde_json::{Map, Value};
 
 use super::{element, too_deep, too_many, Imported, MAX_DEPTH, MAX_ELEMENTS};
-use crate::beam::element::REFUSED_TYPES;
 use crate::error::{Error, Result};
 
 /// A definition: an element `(type, parameters)` or a line of items.
@@ -445,11 +445,31 @@ fn convert(
         })
     };
     if ["rfca", "rfcw"].contains(&type_name) {
-        let why = REFUSED_TYPES[0].1;
-        return Err(fail(format!(
-            "{} (cavity): {why}",
-            type_name.to_uppercase()
-        )));
+        // As Cheetah's converter: Elegant's phase is 90° on crest (energy gain V sin φ for an
+        // electron), Cheetah's 0° (gain −q V cos φ), so phase = PHASE − 90; VOLT in V; FREQ
+        // defaults to 500 MHz; a standing-wave cavity.
+        let mut keys = Map::new();
+        keys.insert("frequency".into(), Value::from(500e6));
+        keys.insert("phase".into(), Value::from(-90.0));
+        for (p, v) in parameters {
+            let x = value(v).map_err(|m| fail(format!("{}: {m}", p.to_uppercase())))?;
+            let (key, x) = match p.as_str() {
+                "l" => ("length", x),
+                "volt" => ("voltage", x),
+                "phase" => ("phase", x - 90.0),
+                "freq" => ("frequency", x),
+                _ => {
+                    return Err(fail(format!(
+                        "{} parameter \"{}\" is not understood (understood: L, VOLT, PHASE, FREQ)",
+                        type_name.to_uppercase(),
+                        p.to_uppercase()
+                    )))
+                }
+            };
+            keys.insert(key.into(), Value::from(x));
+        }
+        push(out, element(name, "cavity", keys));
+        return Ok(());
     }
     if type_name == "watch" {
         // WATCH writes particle files in Elegant; here (as in Cheetah) it is a marker.
@@ -537,7 +557,7 @@ fn convert(
     else {
         return Err(fail(format!(
             "Elegant type \"{}\" is not supported (supported: DRIF, QUAD, SBEN/CSBEND, RBEN, \
-             HKICK, VKICK, KICKER, SEXT, MARK, WATCH, MONI, SOLE, EMATRIX; RFCA refused with a reason)",
+             HKICK, VKICK, KICKER, SEXT, MARK, WATCH, MONI, SOLE, EMATRIX, RFCA/RFCW)",
             type_name.to_uppercase()
         )));
     };
