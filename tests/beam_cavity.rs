@@ -85,10 +85,6 @@ const TAU_VALUE_TOLERANCE: f64 = 2e-8;
 
 /// |a − b| ≤ tol · scale for every entry, scale = max |b| over the matrix (or 1e-300); with
 /// `tau`, entries in τ's row or column (index 4) are held to [`TAU_TOLERANCE`] instead.
-fn assert_close(a: &Map7, b: &Map7, tol: f64, what: &str) -> f64 {
-    assert_close_tau(a, b, tol, false, what)
-}
-
 fn assert_close_tau(a: &Map7, b: &Map7, tol: f64, tau: bool, what: &str) -> f64 {
     let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
     let (mut err, mut at) = (0.0f64, (0, 0));
@@ -124,21 +120,52 @@ fn assert_close_tau(a: &Map7, b: &Map7, tol: f64, tau: bool, what: &str) -> f64 
 
 /// Moments compared entry by entry on their natural scale: mu_i against σ_i (and 1 for the
 /// affine 1), cov_ij against σ_i σ_j of the reference.
-fn assert_moments(mu: &Vec7, cov: &Map7, mu_ref: &Vec7, cov_ref: &Map7, tol: f64, what: &str) -> f64 {
+fn assert_moments(
+    mu: &Vec7,
+    cov: &Map7,
+    mu_ref: &Vec7,
+    cov_ref: &Map7,
+    tol: f64,
+    what: &str,
+) -> f64 {
     // Cheetah's cavity sets C44 to T566 C55² + … (not a variance): |C44| and |C_ij| keep the
     // scale meaningful.
-    let sigma = |i: usize| if i == 6 { 1.0 } else { cov_ref[(i, i)].abs().sqrt() };
+    let sigma = |i: usize| {
+        if i == 6 {
+            1.0
+        } else {
+            cov_ref[(i, i)].abs().sqrt()
+        }
+    };
     let mut worst = 0.0f64;
     for i in 0..7 {
         let e = (mu[i] - mu_ref[i]).abs() / sigma(i).max(mu_ref[i].abs()).max(1e-300);
-        let tol_i = if i == 4 { tol.max(TAU_VALUE_TOLERANCE) } else { tol };
-        assert!(e <= tol_i, "{what}: mu[{i}] {} vs {} ({e:e})", mu[i], mu_ref[i]);
+        let tol_i = if i == 4 {
+            tol.max(TAU_VALUE_TOLERANCE)
+        } else {
+            tol
+        };
+        assert!(
+            e <= tol_i,
+            "{what}: mu[{i}] {} vs {} ({e:e})",
+            mu[i],
+            mu_ref[i]
+        );
         worst = worst.max(e);
         for j in 0..7 {
             let s = (sigma(i) * sigma(j)).max(cov_ref[(i, j)].abs()).max(1e-300);
             let e = (cov[(i, j)] - cov_ref[(i, j)]).abs() / s;
-            let tol_ij = if i == 4 || j == 4 { tol.max(TAU_VALUE_TOLERANCE) } else { tol };
-            assert!(e <= tol_ij, "{what}: cov[{i}][{j}] {} vs {} ({e:e})", cov[(i, j)], cov_ref[(i, j)]);
+            let tol_ij = if i == 4 || j == 4 {
+                tol.max(TAU_VALUE_TOLERANCE)
+            } else {
+                tol
+            };
+            assert!(
+                e <= tol_ij,
+                "{what}: cov[{i}][{j}] {} vs {} ({e:e})",
+                cov[(i, j)],
+                cov_ref[(i, j)]
+            );
             worst = worst.max(e);
         }
     }
@@ -177,7 +204,10 @@ fn cavity_maps_and_their_derivatives_match_cheetah_to_1e_12() {
         if standing {
             let r55 = optics.map(&rel)[(4, 4)];
             let want = exact["value"].as_f64().unwrap();
-            assert!((r55 - want).abs() <= 1e-14 * want.abs(), "{what}: R55 {r55} vs {want}");
+            assert!(
+                (r55 - want).abs() <= 1e-14 * want.abs(),
+                "{what}: R55 {r55} vs {want}"
+            );
         }
         let mut check = |ours: Map7, name: &str| {
             let want = matrix(&case["map_derivatives"][name]);
@@ -200,7 +230,11 @@ fn cavity_maps_and_their_derivatives_match_cheetah_to_1e_12() {
                     key => case["keys"][key].as_f64().unwrap(),
                 };
                 let d_phi = exact["phase"].as_f64().unwrap() * 180.0 / std::f64::consts::PI;
-                let floor = if want == 0.0 { 1e-14 * (d_phi / value).abs() } else { 0.0 };
+                let floor = if want == 0.0 {
+                    1e-14 * (d_phi / value).abs()
+                } else {
+                    0.0
+                };
                 assert!(
                     (got - want).abs() <= 1e-12 * want.abs() + floor,
                     "{what}: dR55/d{name} {got} vs {want} (60 digits)"
@@ -240,16 +274,26 @@ fn a_cavity_tracks_moments_and_energy_as_cheetah_with_the_same_jacobian() {
         let lattice = alone_lattice(case);
         let t = lattice.track_energy().unwrap();
         let (mu_ref, cov_ref) = (vector(&case["out_mu"]), matrix(&case["out_cov"]));
-        worst = worst.max(assert_moments(&t.mu[1], &t.cov[1], &mu_ref, &cov_ref, 1e-12, &what));
+        worst = worst.max(assert_moments(
+            &t.mu[1], &t.cov[1], &mu_ref, &cov_ref, 1e-12, &what,
+        ));
         let e_ref = case["out_energy"].as_f64().unwrap();
-        assert!((t.rel[1].energy_ev - e_ref).abs() <= 1e-15 * e_ref, "{what}: energy");
+        assert!(
+            (t.rel[1].energy_ev - e_ref).abs() <= 1e-15 * e_ref,
+            "{what}: energy"
+        );
         // d(mu, cov, E)/d(key) by the forward sweep against Cheetah's autograd.
         for key in [Key::Length, Key::Voltage, Key::Phase, Key::Frequency] {
             let dots = vec![vec![(key, 1.0)]];
             let s = tracking::tangent_states(&lattice, &t, &dots, &(Vec7::zeros(), Map7::zeros()));
             let (mu_d, cov_d, e_d) = s[0];
             let col = &case["out_jacobian"][key.name()];
-            let want: Vec<f64> = col.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let want: Vec<f64> = col
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
             let mu_w = Vec7::from_fn(|i, _| want[i]);
             let cov_w = Map7::from_fn(|i, j| want[7 + 7 * i + j]);
             let w = &format!("{what} d/d{}", key.name());
@@ -337,7 +381,10 @@ fn lines_with_a_cavity_match_cheetah_after_every_element_and_in_their_jacobian()
                 &w,
             ));
             let e_ref = after["energy"].as_f64().unwrap();
-            assert!((t.rel[e + 1].energy_ev - e_ref).abs() <= 1e-15 * e_ref, "{w}: energy");
+            assert!(
+                (t.rel[e + 1].energy_ev - e_ref).abs() <= 1e-15 * e_ref,
+                "{w}: energy"
+            );
         }
         let screen = 5;
         for (name, element, key) in [
@@ -405,7 +452,11 @@ fn every_element_map_energy_derivative_matches_central_differences() {
         json!({"type": "marker"}),
     ];
     for sp in [Species::ELECTRON, Species::PROTON] {
-        let energy = if sp == Species::ELECTRON { 8e7 } else { sp.mass_ev + 1e8 };
+        let energy = if sp == Species::ELECTRON {
+            8e7
+        } else {
+            sp.mass_ev + 1e8
+        };
         for config in &configs {
             let e = element(config);
             let rel = Relativistic::new(energy, &sp).unwrap();
@@ -432,8 +483,10 @@ fn every_element_map_energy_derivative_matches_central_differences() {
 fn plant_line(kind: &str) -> Value {
     let mut measurements = vec![];
     for at in ["B", "SCR"] {
-        for q in ["sigma_x", "sigma_px", "sigma_y", "sigma_py", "mu_x", "mu_px", "mu_y", "mu_py",
-                  "cov_x_px", "cov_y_py"] {
+        for q in [
+            "sigma_x", "sigma_px", "sigma_y", "sigma_py", "mu_x", "mu_px", "mu_y", "mu_py",
+            "cov_x_px", "cov_y_py",
+        ] {
             measurements.push(format!("{at}.{q}"));
         }
     }
@@ -498,7 +551,9 @@ fn vjp_and_jvp_through_a_cavity_satisfy_the_dot_product_identity_and_taylor_orde
         let x: Vec<f64> = u.iter().chain(&theta).copied().collect();
         let mut seed = 0x5eed_u64;
         let mut uniform = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         };
         let v: Vec<f64> = x
@@ -509,11 +564,29 @@ fn vjp_and_jvp_through_a_cavity_satisfy_the_dot_product_identity_and_taylor_orde
         let y_bar: Vec<f64> = (0..dims.ny).map(|_| uniform()).collect();
         let mut jv = vec![0.0; dims.ny];
         plant
-            .step_jvp(&[], &u, &theta, &[], &v[..dims.nu], &v[dims.nu..], &mut [], &mut jv)
+            .step_jvp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &v[..dims.nu],
+                &v[dims.nu..],
+                &mut [],
+                &mut jv,
+            )
             .unwrap();
         let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         plant
-            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+            .step_vjp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
             .unwrap();
         let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| p * q).sum::<f64>();
         let lhs = dot(&y_bar, &jv);
@@ -576,10 +649,22 @@ fn the_plant_through_a_cavity_equals_the_reference_propagation_and_its_jacobian(
         y_bar[i] = 1.0;
         let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
         plant
-            .step_vjp(&[], &u, &theta, &[], &y_bar, &mut [], &mut u_bar, &mut theta_bar)
+            .step_vjp(
+                &[],
+                &u,
+                &theta,
+                &[],
+                &y_bar,
+                &mut [],
+                &mut u_bar,
+                &mut theta_bar,
+            )
             .unwrap();
         assert_eq!(&j_u[i * dims.nu..(i + 1) * dims.nu], &u_bar[..]);
-        assert_eq!(&j_theta[i * dims.ntheta..(i + 1) * dims.ntheta], &theta_bar[..]);
+        assert_eq!(
+            &j_theta[i * dims.ntheta..(i + 1) * dims.ntheta],
+            &theta_bar[..]
+        );
     }
 }
 
@@ -609,7 +694,10 @@ fn cavity_config_errors_name_the_key() {
     let e = error(json!({"type": "cavity", "length": 0.0, "voltage": 1e6}));
     assert!(e.contains("length") && e.contains("> 0"), "{e}");
     let e = error(json!({"type": "cavity", "length": 1.0, "cavity_type": "sideways"}));
-    assert!(e.contains("cavity_type") && e.contains("standing_wave"), "{e}");
+    assert!(
+        e.contains("cavity_type") && e.contains("standing_wave"),
+        "{e}"
+    );
     // A decelerating cavity that would stop the beam is a runtime error naming it.
     let mut config = plant_line("standing_wave");
     config["elements"][2]["voltage"] = json!(1e9);
@@ -617,7 +705,10 @@ fn cavity_config_errors_name_the_key() {
     let mut plant = BeamlinePlant::from_config(&config).unwrap();
     let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
     let mut y = vec![0.0; plant.dims().ny];
-    let e = plant.step(&[], &u, &theta, &mut [], &mut y).unwrap_err().to_string();
+    let e = plant
+        .step(&[], &u, &theta, &mut [], &mut y)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("cavity C") && e.contains("rest energy"), "{e}");
 }
 
@@ -667,11 +758,31 @@ fn cheetah_json_and_elegant_rfca_cavities_import_and_track_as_cheetah() {
                 &w,
             );
             let e_ref = a["energy"].as_f64().unwrap();
-            assert!((t.rel[e + 1].energy_ev - e_ref).abs() <= 1e-15 * e_ref, "{w}: energy");
+            assert!(
+                (t.rel[e + 1].energy_ev - e_ref).abs() <= 1e-15 * e_ref,
+                "{w}: energy"
+            );
         }
         // Elegant's 80° is 10° before Cheetah's crest: the gain is V cos 10°.
         let gain = t.rel[3].energy_ev - t.rel[2].energy_ev;
-        assert!((gain - 2.5e7 * 10f64.to_radians().cos()).abs() < 1e-6, "{gain}");
+        assert!(
+            (gain - 2.5e7 * 10f64.to_radians().cos()).abs() < 1e-6,
+            "{gain}"
+        );
     }
 }
 
+#[test]
+fn particle_tracking_refuses_a_cavity_instead_of_tracking_it_at_a_fixed_energy() {
+    use diffmpc::beam::moments::beam_moments;
+    use diffmpc::beam::particles::{ParticleBeam, ParticleTracker};
+    let lattice = Lattice::from_config(&plant_line("standing_wave")).unwrap();
+    let (mu, cov) = beam_moments(&lattice.beam);
+    let beam = ParticleBeam::gaussian(&mu, &cov, 100, 3, &lattice.species).unwrap();
+    let tracker = ParticleTracker::new(&lattice);
+    let e = tracker
+        .track(&lattice, &beam, |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("element C") && e.contains("cavity"), "{e}");
+}

@@ -196,7 +196,7 @@ impl<const N: usize> Mul<Jet<N>> for f64 {
 impl<const N: usize> Div<Jet<N>> for f64 {
     type Output = Jet<N>;
     fn div(self, o: Jet<N>) -> Jet<N> {
-        o.recip() * self
+        Jet::constant(self) / o
     }
 }
 
@@ -213,7 +213,11 @@ mod tests {
             let j = f(Jet::variable(x0, 0));
             let h = 1e-6;
             let fd = (f(Jet::constant(x0 + h)).v - f(Jet::constant(x0 - h)).v) / (2.0 * h);
-            assert!((j.g[0] - fd).abs() < 1e-8 * fd.abs().max(1.0), "{x0}: {} vs {fd}", j.g[0]);
+            assert!(
+                (j.g[0] - fd).abs() < 1e-8 * fd.abs().max(1.0),
+                "{x0}: {} vs {fd}",
+                j.g[0]
+            );
         }
     }
 }

@@ -9,7 +9,8 @@
 //! - one file per element type, each with its map and the map's derivative with respect to every
 //!   key: [`drift`], [`quadrupole`], [`dipole`] (sector bend and rbend, edges and fringe),
 //!   [`corrector`], [`combined_corrector`], [`solenoid`], [`sextupole`], [`undulator`],
-//!   [`custom_map`] (a user's 7×7), [`aperture`] (identity on moments), [`marker`]
+//!   [`custom_map`] (a user's 7×7), [`aperture`] (identity on moments), [`cavity`] (energy
+//!   gain; its coefficients over a [`jet`]), [`marker`]
 //!   (marker/screen/bpm), sharing
 //!   [`body`] (Cheetah's `base_rmatrix`) and [`transform`] (tilt, misalignment);
 //! - [`optics`]: the keys and the map/derivative/VJP contract every element type meets;
@@ -17,6 +18,7 @@
 //! - [`moments`]: the incoming beam (mu, cov) and its derivative;
 //! - [`import`]: Cheetah's lattice JSON and an Elegant `.lte` subset as element lists;
 //! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
+//! - [`tracking`]: full 7-D moments with the reference energy carried (lines with a cavity);
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
 //!   the incoming beam while the element keys stay put).

@@ -9,9 +9,9 @@ use serde_json::Value;
 
 use super::engine::Engine;
 use super::lattice::{Lattice, Path};
-use super::tracking;
 use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
 use super::optics::Key;
+use super::tracking;
 use super::{Map7, Vec7};
 use crate::core::plant::{Dims, Plant};
 use crate::error::{Error, Result};

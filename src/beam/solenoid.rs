@@ -155,8 +155,8 @@ impl Optics for Solenoid {
         // Only R56 = L/(1 − γ²) reads the energy; the misalignment shifts do not touch τ's row.
         let g2 = rel.gamma * rel.gamma;
         let mut d_body = Map7::zeros();
-        d_body[(4, 5)] = self.length * 2.0 * rel.gamma * rel.energy_tangent().gamma
-            / ((1.0 - g2) * (1.0 - g2));
+        d_body[(4, 5)] =
+            self.length * 2.0 * rel.gamma * rel.energy_tangent().gamma / ((1.0 - g2) * (1.0 - g2));
         let [dx, dy] = self.misalignment;
         misaligned_jvp(&d_body, dx, dy)
     }

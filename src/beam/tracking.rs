@@ -42,11 +42,7 @@ fn active_cavity(element: &Element) -> Option<&Cavity> {
 }
 
 fn corrections(c: &Cavity, rel: &Relativistic, mu: &Vec7, cov: &Map7) -> Corrections {
-    c.corrections(
-        rel,
-        [mu[4], mu[5]],
-        [cov[(4, 4)], cov[(4, 5)], cov[(5, 5)]],
-    )
+    c.corrections(rel, [mu[4], mu[5]], [cov[(4, 4)], cov[(4, 5)], cov[(5, 5)]])
 }
 
 /// Propagates the beam (μ0, C0) through elements `0..count` of `lattice` from its energy.
@@ -60,7 +56,11 @@ pub fn forward(lattice: &Lattice, count: usize, mu0: Vec7, cov0: Map7) -> Result
     t.cov.push(cov0);
     t.rel.push(lattice.rel);
     for named in lattice.elements.iter().take(count) {
-        let (mu, cov, rel) = (*t.mu.last().unwrap(), *t.cov.last().unwrap(), *t.rel.last().unwrap());
+        let (mu, cov, rel) = (
+            *t.mu.last().unwrap(),
+            *t.cov.last().unwrap(),
+            *t.rel.last().unwrap(),
+        );
         let element = &named.element;
         if element.is_identity() {
             t.mu.push(mu);
@@ -97,7 +97,10 @@ pub fn forward(lattice: &Lattice, count: usize, mu0: Vec7, cov0: Map7) -> Result
 /// The measurements of a [`forward`] result (exit of each measured element, less its offset).
 pub fn measure(measurements: &[Measurement], t: &Tracked, y: &mut [f64]) {
     for (out, m) in y.iter_mut().zip(measurements) {
-        *out = m.quantity.evaluate(&t.mu[m.element + 1], &t.cov[m.element + 1]) - m.offset;
+        *out = m
+            .quantity
+            .evaluate(&t.mu[m.element + 1], &t.cov[m.element + 1])
+            - m.offset;
     }
 }
 

@@ -194,6 +194,19 @@ impl ParticleTracker {
     }
 
     fn check(&self, lattice: &Lattice, beam: &ParticleBeam) -> Result<()> {
+        // Every stage here is built at the line's one energy; a cavity changes it downstream
+        // (the moment plant carries it: beam::tracking). Refused rather than tracked wrongly.
+        if let Some(c) = lattice
+            .elements
+            .iter()
+            .find(|e| e.element.optics().changes_energy())
+        {
+            return Err(Error::Unsupported(format!(
+                "element {}: particle tracking through a cavity (a changing reference energy) is \
+                 not implemented yet; the moment plant tracks cavities",
+                c.name
+            )));
+        }
         if self.methods.len() != lattice.elements.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle tracker has {} methods for a lattice of {} elements",
