@@ -403,7 +403,7 @@ fn the_fast_plant_equals_the_plain_propagation_with_screen_offsets() {
         let (u, theta) = (plant.nominal_input(), plant.nominal_theta());
         let y = eval(&mut plant, &u, &theta);
         let lattice = Lattice::from_config(&config).unwrap();
-        let tracked = lattice.track();
+        let tracked = lattice.track().unwrap();
         let plain = lattice.measure(&tracked);
         for (i, (a, b)) in y.iter().zip(&plain).enumerate() {
             assert!(
@@ -447,9 +447,8 @@ fn custom_maps_the_moment_plant_cannot_carry_are_config_errors() {
 }
 
 #[test]
-fn cavities_deflectors_and_space_charge_are_refused_with_a_reason() {
+fn deflectors_and_space_charge_are_refused_with_a_reason() {
     for (t, words) in [
-        ("cavity", "reference energy"),
         ("transverse_deflecting_cavity", "particle beams"),
         ("space_charge_kick", "particle beams"),
     ] {
