@@ -14,6 +14,7 @@ mod support;
 mod ipf;
 
 mod beam_aperture;
+mod beam_cavity;
 mod beam_cheetah;
 mod beam_config;
 mod beam_dipole_second_order;

@@ -20,8 +20,7 @@ use diffmpc::beam::{BeamlinePlant, Lattice, Map7, Vec7};
 use diffmpc::core::config::{parse_json, ConfigObject};
 use diffmpc::Plant;
 
-#[path = "support/beam_jacobian.rs"]
-mod beam_jacobian;
+use crate::support::beam_jacobian;
 use beam_jacobian::{check_against_central_differences, eval};
 use serde_json::{json, Value};
 
