@@ -19,7 +19,8 @@ use diffmpc::optim::levenberg_marquardt::{
 use diffmpc::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
 use diffmpc::optim::problem::{BoxBounds, Deadline, Problem, Solution, Termination};
 use diffmpc::optim::qp::{solve_qp, Constraint};
-use diffmpc::optim::sqp::{quasi_newton, QuasiNewtonOptions};
+use diffmpc::optim::qp_dual::solve_qp_dual;
+use diffmpc::optim::sqp::{euclidean_projection, quasi_newton, QuasiNewtonOptions};
 use diffmpc::Result;
 use faer::Mat;
 use nalgebra::DMatrix;
@@ -646,4 +647,142 @@ fn the_active_set_qp_matches_the_implementation_it_replaced() {
         active_total > 100,
         "only {active_total} constraints active in all"
     );
+}
+
+/// [`random_plan_qp`] plus general rows: per stage, two random rows over all of its inputs
+/// (a linear constraint coupling a stage's inputs, as the MPC's input-only JSON constraints give),
+/// with right-hand sides the start satisfies with a small random margin, so about half of them
+/// bind at the solution.
+fn random_plan_qp_with_rows(
+    rng: &mut SplitMix,
+    stages: usize,
+    inputs: usize,
+) -> (DMatrix<f64>, Vec<f64>, Vec<Constraint>, Vec<f64>) {
+    let (h, g, mut constraints, start) = random_plan_qp(rng, stages, inputs);
+    for k in 0..stages {
+        for _ in 0..2 {
+            let terms: Vec<(usize, f64)> = (0..inputs)
+                .map(|j| (k * inputs + j, rng.symmetric()))
+                .collect();
+            let row = Constraint::row(terms, 0.0);
+            let rhs = row.dot(&start) - 0.1 * rng.uniform();
+            constraints.push(Constraint::row(row.terms().to_vec(), rhs));
+        }
+    }
+    (h, g, constraints, start)
+}
+
+#[test]
+fn the_active_set_qp_with_general_rows_matches_the_reference_implementation() {
+    // General rows go through the same range-space arithmetic as box and rate rows (only the
+    // number of terms differs), so the primal method and the reference agree to round-off of the
+    // KKT solves with the same active sets and iteration counts, as on the sparse problems.
+    let mut rng = SplitMix(0x5eed_0021);
+    let mut worst = 0.0f64;
+    let mut rows_active = 0;
+    for (trial, (stages, inputs)) in [(5, 7), (3, 2), (10, 4), (6, 3), (1, 9)]
+        .into_iter()
+        .cycle()
+        .take(20)
+        .enumerate()
+    {
+        let (h, g, constraints, start) = random_plan_qp_with_rows(&mut rng, stages, inputs);
+        let h_faer = Mat::from_fn(h.nrows(), h.ncols(), |i, j| h[(i, j)]);
+        let (mut p_new, mut w_new) = (start.clone(), Vec::new());
+        let it_new = solve_qp(&h_faer, &g, &constraints, &mut p_new, &mut w_new).unwrap();
+        let (mut p_old, mut w_old) = (start.clone(), Vec::new());
+        let it_old =
+            qp_reference::reference_solve_qp(&h, &g, &constraints, &mut p_old, &mut w_old).unwrap();
+        worst = worst.max(max_error(&p_new, &p_old));
+        assert_eq!(w_new, w_old, "trial {trial}: active sets differ");
+        assert_eq!(it_new, it_old, "trial {trial}: iteration counts differ");
+        for (i, c) in constraints.iter().enumerate() {
+            assert!(c.slack(&p_new) >= -1e-12, "trial {trial}: {i} violated");
+        }
+        rows_active += w_new.iter().filter(|&&i| constraints[i].terms().len() > 2).count();
+    }
+    eprintln!("general rows vs reference: {worst:e}, {rows_active} rows active");
+    assert!(worst <= 1e-12, "largest difference {worst:e}");
+    assert!(rows_active > 20, "only {rows_active} general rows active in all");
+}
+
+#[test]
+fn the_dual_qp_needs_no_feasible_start_and_matches_the_primal_solution() {
+    // The dual method starts at the unconstrained minimiser (infeasible here: the gradient pushes
+    // half the limits active) and reaches the unique minimiser the primal method finds from a
+    // feasible start, on sparse-only and on general-row problems, with H the random SPD model and
+    // with H = I (the Euclidean projection the MPC starts from).
+    let mut rng = SplitMix(0x5eed_0022);
+    let mut worst = 0.0f64;
+    let mut worst_violation = 0.0f64;
+    for (trial, (stages, inputs)) in [(5, 7), (3, 2), (10, 4), (6, 3), (1, 9)]
+        .into_iter()
+        .cycle()
+        .take(20)
+        .enumerate()
+    {
+        let (h, g, constraints, start) = if trial % 2 == 0 {
+            random_plan_qp(&mut rng, stages, inputs)
+        } else {
+            random_plan_qp_with_rows(&mut rng, stages, inputs)
+        };
+        let n = start.len();
+        for identity in [false, true] {
+            let h_faer = if identity {
+                Mat::<f64>::identity(n, n)
+            } else {
+                Mat::from_fn(n, n, |i, j| h[(i, j)])
+            };
+            let mut primal = start.clone();
+            solve_qp(&h_faer, &g, &constraints, &mut primal, &mut Vec::new()).unwrap();
+            let (dual, active) = solve_qp_dual(&h_faer, &g, &constraints).unwrap();
+            worst = worst.max(max_error(&primal, &dual));
+            for c in &constraints {
+                worst_violation = worst_violation.max(-c.slack(&dual));
+            }
+            for &i in &active {
+                assert!(constraints[i].slack(&dual).abs() <= 1e-12, "trial {trial}");
+            }
+        }
+    }
+    eprintln!("dual vs primal: {worst:e}, violation {worst_violation:e}");
+    assert!(worst <= 1e-10, "largest difference {worst:e}");
+    assert!(worst_violation <= 1e-12, "largest violation {worst_violation:e}");
+}
+
+#[test]
+fn an_empty_polytope_is_an_error_naming_a_constraint_not_a_hang() {
+    // Three entries each in [−1, 0.5] whose sum must reach 2 (at most 1.5 is possible), and a
+    // pair of parallel rows that exclude each other; the projection from an infeasible start
+    // reports it too.
+    let mut constraints: Vec<Constraint> = (0..3)
+        .flat_map(|i| {
+            [
+                Constraint::single(i, 1.0, -1.0),
+                Constraint::single(i, -1.0, -0.5),
+            ]
+        })
+        .collect();
+    constraints.push(Constraint::row(vec![(0, 1.0), (1, 1.0), (2, 1.0)], 2.0));
+    let h = Mat::<f64>::identity(3, 3);
+    let message = solve_qp_dual(&h, &[0.3, -0.2, 0.1], &constraints)
+        .unwrap_err()
+        .to_string();
+    assert!(message.contains("admit no point"), "{message}");
+    let message = euclidean_projection(&[0.0; 3], vec![0.0; 3], &constraints)
+        .unwrap_err()
+        .to_string();
+    assert!(message.contains("admit no point"), "{message}");
+    let parallel = [
+        Constraint::row(vec![(0, 1.0), (1, 2.0)], 1.0),
+        Constraint::row(vec![(0, -2.0), (1, -4.0)], 0.0),
+    ];
+    let message = solve_qp_dual(&h, &[0.0; 3], &parallel)
+        .unwrap_err()
+        .to_string();
+    assert!(message.contains("admit no point"), "{message}");
+    // Feasible but tight: the sum must reach 1.5 exactly, the only point is (0.5, 0.5, 0.5).
+    constraints.last_mut().unwrap().rhs = 1.5;
+    let (p, _) = solve_qp_dual(&h, &[0.3, -0.2, 0.1], &constraints).unwrap();
+    assert!(max_error(&p, &[0.5; 3]) <= 1e-15, "{p:?}");
 }

@@ -11,7 +11,9 @@
 //! - [`augmented_lagrangian`]: the outer loop for inequality constraints around any of them;
 //! - [`levenberg_marquardt`]: box-projected LM on stacked residuals;
 //! - [`line_search`]: the one Armijo rule they share;
-//! - [`qp`]: the dense convex QP; [`projection`]: MPC plan bounds and their VJP; [`adam`]: Adam's
+//! - [`qp`]: the dense convex QP (primal active set, from a feasible point); [`qp_dual`]: the
+//!   same QP by the dual method, from no feasible point (phase 1 and projection in one);
+//!   [`projection`]: MPC plan bounds and their VJP; [`adam`]: Adam's
 //!   moments.
 
 pub mod adam;
@@ -25,4 +27,5 @@ pub mod line_search;
 pub mod problem;
 pub mod projection;
 pub mod qp;
+pub mod qp_dual;
 pub mod sqp;

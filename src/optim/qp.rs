@@ -4,8 +4,11 @@
 //!
 //! G symmetric positive definite and given through its inverse H, by the primal active-set method
 //! (Nocedal & Wright, Alg. 16.3) from a feasible start, each equality subproblem solved in range
-//! space (only a |W| × |W| system per iteration). Each constraint touches at most two variables
-//! (box and rate limits), so they are stored sparsely. The working set's reduced matrix A H Aᵀ is
+//! space (only a |W| × |W| system per iteration). Most constraints touch one or two variables
+//! (box and rate limits) and are stored inline; general rows (linear constraints coupling the
+//! inputs of a stage) are stored by their non-zeros. A start that is not feasible (general rows
+//! are not satisfied by clamping) is the job of the dual method of [`crate::optim::qp_dual`],
+//! which shares the factor updates below. The working set's reduced matrix A H Aᵀ is
 //! kept Cholesky-factored and updated as constraints enter (a row appended) and leave (a row
 //! deleted, a rank-one update), and the independence test of a blocking constraint projects onto
 //! a Gram–Schmidt basis kept alongside, so an iteration costs O(n² + n|W| + |W|²) rather than a
@@ -14,45 +17,73 @@
 //! the factor updates are written here (faer offers rank-r updates, not row insertion/deletion).
 
 use faer::linalg::solvers::Solve;
+use std::sync::Arc;
+
 use faer::{Col, ColRef, Mat, Side};
 
 use crate::error::{Error, Result};
 
-/// aᵀp ≥ b with a having one or two non-zeros.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// aᵀp ≥ b. Box and rate limits, the bulk of every plan's polytope, have one or two non-zeros and
+/// are stored inline (no allocation, no indirection on the hot path); a general row (a linear
+/// constraint coupling several inputs of a stage) is shared behind an `Arc`, so the shifted copies
+/// the SQP makes every iteration cost a reference count, not a row.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Constraint {
-    pub terms: [(usize, f64); 2],
-    pub count: usize,
+    terms: Terms,
     pub rhs: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Terms {
+    Inline([(usize, f64); 2], usize),
+    Row(Arc<[(usize, f64)]>),
 }
 
 impl Constraint {
     pub fn single(i: usize, a: f64, rhs: f64) -> Self {
         Constraint {
-            terms: [(i, a), (0, 0.0)],
-            count: 1,
+            terms: Terms::Inline([(i, a), (0, 0.0)], 1),
             rhs,
         }
     }
 
     pub fn pair(i: usize, a: f64, j: usize, b: f64, rhs: f64) -> Self {
         Constraint {
-            terms: [(i, a), (j, b)],
-            count: 2,
+            terms: Terms::Inline([(i, a), (j, b)], 2),
             rhs,
         }
     }
 
+    /// A general row Σ a_i p_i ≥ rhs from its (index, coefficient) terms (an index may not
+    /// repeat; zero coefficients may be left out).
+    pub fn row(terms: Vec<(usize, f64)>, rhs: f64) -> Self {
+        Constraint {
+            terms: Terms::Row(terms.into()),
+            rhs,
+        }
+    }
+
+    /// The non-zeros (index, coefficient) of a.
+    #[inline]
+    pub fn terms(&self) -> &[(usize, f64)] {
+        match &self.terms {
+            Terms::Inline(terms, count) => &terms[..*count],
+            Terms::Row(terms) => terms,
+        }
+    }
+
     pub fn dot(&self, p: &[f64]) -> f64 {
-        self.terms[..self.count]
-            .iter()
-            .map(|&(i, a)| a * p[i])
-            .sum()
+        self.terms().iter().map(|&(i, a)| a * p[i]).sum()
     }
 
     /// How far the constraint is satisfied (≥ 0 when feasible).
     pub fn slack(&self, p: &[f64]) -> f64 {
         self.dot(p) - self.rhs
+    }
+
+    /// ‖a‖₂.
+    pub fn norm(&self) -> f64 {
+        self.terms().iter().map(|(_, a)| a * a).sum::<f64>().sqrt()
     }
 }
 
@@ -192,7 +223,7 @@ fn as_slice(c: ColRef<'_, f64>) -> &[f64] {
         .as_slice()
 }
 
-fn amax(c: ColRef<'_, f64>) -> f64 {
+pub(crate) fn amax(c: ColRef<'_, f64>) -> f64 {
     c.iter().fold(0.0f64, |m, v| m.max(v.abs()))
 }
 
@@ -206,7 +237,7 @@ fn constraint_combination(
     let mut out = Col::zeros(n);
     for (&ci, &l) in working.iter().zip(lambda) {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             out[i] += l * a;
         }
     }
@@ -218,7 +249,7 @@ fn constraint_combination(
 /// order). Adding a constraint appends a row to L (one triangular solve, O(|W|²)); removing one
 /// deletes its row and column and restores the trailing block by a rank-one update (O(|W|²));
 /// neither refactors, and H Aᵀ is formed once per constraint, not once per iteration.
-struct ReducedKkt {
+pub(crate) struct ReducedKkt {
     n: usize,
     /// H a_w for each working constraint, one length-n column after another.
     ha: Vec<f64>,
@@ -228,7 +259,7 @@ struct ReducedKkt {
 }
 
 impl ReducedKkt {
-    fn new(n: usize) -> Self {
+    pub(crate) fn new(n: usize) -> Self {
         ReducedKkt {
             n,
             ha: Vec::with_capacity(n * n),
@@ -238,7 +269,7 @@ impl ReducedKkt {
     }
 
     /// Appends constraint c after the working constraints `working` (the current factor's order).
-    fn push(
+    pub(crate) fn push(
         &mut self,
         h: &Mat<f64>,
         constraints: &[Constraint],
@@ -249,7 +280,7 @@ impl ReducedKkt {
         debug_assert_eq!(working.len(), m);
         let start = self.ha.len();
         self.ha.resize(start + n, 0.0);
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             for (out, v) in self.ha[start..].iter_mut().zip(as_slice(h.col(i))) {
                 *out += a * v;
             }
@@ -277,7 +308,7 @@ impl ReducedKkt {
 
     /// Removes the w-th working constraint: with L = [L₁₁ 0 0; l₂₁ᵀ d 0; L₃₁ l₃₂ L₃₃], the factor
     /// without row and column w is [L₁₁ 0; L₃₁ L̃₃₃] where L̃₃₃ L̃₃₃ᵀ = L₃₃ L₃₃ᵀ + l₃₂ l₃₂ᵀ.
-    fn remove(&mut self, w: usize) {
+    pub(crate) fn remove(&mut self, w: usize) {
         let (n, m) = (self.n, self.m);
         self.ha.drain(w * n..(w + 1) * n);
         let mut v: Vec<f64> = (w + 1..m).map(|i| self.l[(i, w)]).collect();
@@ -310,7 +341,7 @@ impl ReducedKkt {
     }
 
     /// L Lᵀ x = b in place.
-    fn solve(&self, b: &mut [f64]) {
+    pub(crate) fn solve(&self, b: &mut [f64]) {
         let m = self.m;
         for i in 0..m {
             let mut x = b[i];
@@ -329,7 +360,7 @@ impl ReducedKkt {
     }
 
     /// Adds Σ_w coefficients_w · H a_w to `out`.
-    fn add_ha_times(&self, coefficients: &[f64], scale: f64, out: &mut [f64]) {
+    pub(crate) fn add_ha_times(&self, coefficients: &[f64], scale: f64, out: &mut [f64]) {
         for (column, &c) in self.ha.chunks_exact(self.n).zip(coefficients) {
             for (o, v) in out.iter_mut().zip(column) {
                 *o += scale * c * v;
@@ -388,7 +419,7 @@ impl ReducedKkt {
 /// An orthonormal basis of the working set's normals, by Gram–Schmidt in working-set order, kept
 /// up to date as constraints enter and leave (one O(|W|·n) projection per test), so the
 /// independence test of a blocking candidate no longer rebuilds the basis of the whole working set.
-struct NormalBasis {
+pub(crate) struct NormalBasis {
     n: usize,
     /// |W| vectors of length n, row after row.
     vectors: Vec<f64>,
@@ -396,7 +427,7 @@ struct NormalBasis {
 }
 
 impl NormalBasis {
-    fn new(n: usize) -> Self {
+    pub(crate) fn new(n: usize) -> Self {
         NormalBasis {
             n,
             vectors: Vec::new(),
@@ -408,7 +439,7 @@ impl NormalBasis {
     fn project(&mut self, c: &Constraint) -> (f64, f64) {
         let v = &mut self.residual;
         v.iter_mut().for_each(|x| *x = 0.0);
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             v[i] += a;
         }
         let original: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -423,13 +454,13 @@ impl NormalBasis {
     }
 
     /// Whether the normal is outside the span of the basis (relative threshold 1e-10).
-    fn is_independent(&mut self, c: &Constraint) -> bool {
+    pub(crate) fn is_independent(&mut self, c: &Constraint) -> bool {
         let (rest, original) = self.project(c);
         rest > 1e-10 * original
     }
 
     /// Adds the normal if it is independent of the basis; returns whether it was added.
-    fn try_push(&mut self, c: &Constraint) -> bool {
+    pub(crate) fn try_push(&mut self, c: &Constraint) -> bool {
         let (rest, original) = self.project(c);
         if rest > 1e-10 * original {
             self.vectors.extend(self.residual.iter().map(|x| x / rest));
@@ -440,7 +471,7 @@ impl NormalBasis {
     }
 
     /// Keeps the first `len` basis vectors.
-    fn truncate(&mut self, len: usize) {
+    pub(crate) fn truncate(&mut self, len: usize) {
         self.vectors.truncate(len * self.n);
     }
 }
@@ -520,7 +551,7 @@ mod tests {
 
     fn dense(c: &Constraint, n: usize) -> Vec<f64> {
         let mut v = vec![0.0; n];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             v[i] += a;
         }
         v

@@ -12,6 +12,7 @@ use crate::optim::dense::{all_finite, dot, norm_inf};
 use crate::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
 use crate::optim::problem::{Deadline, Problem, Solution, Termination};
 use crate::optim::qp::{solve_qp, Constraint};
+use crate::optim::qp_dual::solve_qp_dual;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct QuasiNewtonOptions {
@@ -125,18 +126,26 @@ pub fn quasi_newton(
     })
 }
 
-/// argmin ‖x − z‖² over the polytope, from a feasible `start`.
+/// argmin ‖x − z‖² over the polytope. From a feasible `start` (the sequential clamp, when the
+/// polytope holds only box and rate limits) the primal active-set method runs as it always has;
+/// from an infeasible one (general rows, which clamping does not satisfy) the dual method of
+/// [`crate::optim::qp_dual`] needs no start and reports an empty polytope as an error.
 pub fn euclidean_projection(
     z: &[f64],
     start: Vec<f64>,
     constraints: &[Constraint],
 ) -> Result<Vec<f64>> {
     let len = z.len();
-    let mut x = start;
     let identity = Mat::<f64>::identity(len, len);
     let linear: Vec<f64> = z.iter().map(|v| -v).collect();
-    solve_qp(&identity, &linear, constraints, &mut x, &mut Vec::new())?;
-    Ok(x)
+    // The primal method's own acceptance test of a start.
+    let scale = 1.0 + start.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if constraints.iter().all(|c| c.slack(&start) >= -1e-9 * scale) {
+        let mut x = start;
+        solve_qp(&identity, &linear, constraints, &mut x, &mut Vec::new())?;
+        return Ok(x);
+    }
+    Ok(solve_qp_dual(&identity, &linear, constraints)?.0)
 }
 
 /// The BFGS update of the inverse Hessian, H⁺ = (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ with

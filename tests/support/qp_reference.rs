@@ -130,7 +130,7 @@ fn constraint_combination(
     let mut out = DVector::zeros(n);
     for (&ci, &l) in working.iter().zip(lambda) {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             out[i] += l * a;
         }
     }
@@ -151,7 +151,7 @@ fn equality_qp(
     let mut ha = DMatrix::<f64>::zeros(n, m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             ha.column_mut(w).axpy(a, &h.column(i), 1.0);
         }
     }
@@ -163,7 +163,7 @@ fn equality_qp(
     let mut rhs = DVector::<f64>::zeros(m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             for v in 0..m {
                 reduced[(w, v)] += a * ha[(i, v)];
             }
@@ -210,7 +210,7 @@ fn independent_subset(constraints: &[Constraint], candidates: &[usize], n: usize
     for &ci in candidates {
         let c = &constraints[ci];
         let mut v = vec![0.0; n];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             v[i] += a;
         }
         let original: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
