@@ -8,7 +8,7 @@ mod common;
 
 use std::ffi::{c_int, c_void, CString};
 use std::ptr::null_mut;
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 
 use common::{random_linear, Rng};
@@ -20,7 +20,7 @@ use diffmpc::ffi::mpc::*;
 use diffmpc::ffi::plant::*;
 use diffmpc::ffi::status::*;
 use diffmpc::linear::LinearPlant;
-use diffmpc::{Plant, Result};
+use diffmpc::{Dims, Plant, Result};
 use nalgebra::{DMatrix, DVector};
 use DmpcStatus::*;
 
@@ -309,6 +309,9 @@ fn linear_coupled_constraints_match_an_independent_qp() {
     let objective = Objective::from_json(&json, 2, 2).unwrap();
     assert_eq!(objective.constraint_count(n), n + 2);
     let mut mpc = Mpc::new(Box::new(p.plant.clone()), p.options(), objective).unwrap();
+    // A mixed set under the SQP: the input-only constraint became polytope rows, the
+    // output-coupled one stays with the augmented Lagrangian.
+    assert_eq!(mpc.objective_mut().constraint_count(n), n);
     let s = mpc
         .solve(&p.x0, &p.plant.nominal_theta(), &p.u_prev)
         .unwrap();
@@ -324,6 +327,179 @@ fn linear_coupled_constraints_match_an_independent_qp() {
     for (k, (u, e)) in mpc.plan().iter().zip(exact.iter()).enumerate() {
         assert!((u - e).abs() <= 1e-6, "entry {k}: {u} vs QP {e}");
     }
+}
+
+/// The linear plant, recording every input it is stepped with (each stage of each evaluated plan).
+#[derive(Clone)]
+struct Recording {
+    plant: LinearPlant,
+    inputs: Arc<Mutex<Vec<Vec<f64>>>>,
+}
+
+impl Plant for Recording {
+    fn kind(&self) -> &'static str {
+        "recording"
+    }
+    fn dims(&self) -> Dims {
+        self.plant.dims()
+    }
+    fn nominal_input(&self) -> Vec<f64> {
+        self.plant.nominal_input()
+    }
+    fn nominal_theta(&self) -> Vec<f64> {
+        self.plant.nominal_theta()
+    }
+    fn initial_state(&mut self) -> Result<Vec<f64>> {
+        self.plant.initial_state()
+    }
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<()> {
+        self.inputs.lock().unwrap().push(u.to_vec());
+        self.plant.step(x, u, theta, x_next, y)
+    }
+    fn step_vjp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next_bar: &[f64],
+        y_bar: &[f64],
+        x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.plant
+            .step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar)
+    }
+    fn clone_box(&self) -> Box<dyn Plant> {
+        Box::new(self.clone())
+    }
+}
+
+// Input-only constraints of the SQP tests: u0 + u1 ≤ upper at every stage, u0 − u1 ≥ lower at
+// stages 1 and 3.
+const SUM_U: [f64; 2] = [1.0, 1.0];
+
+/// (upper, lower) cut into the unconstrained optimum of `p`, so both bind.
+fn binding_input_bounds(p: &Problem) -> (f64, f64) {
+    let unconstrained = p.hessian.clone().cholesky().unwrap().solve(&(-&p.linear));
+    let sums: Vec<f64> = (0..p.n)
+        .map(|k| unconstrained[2 * k] + unconstrained[2 * k + 1])
+        .collect();
+    let (s_max, s_min) = sums
+        .iter()
+        .fold((f64::MIN, f64::MAX), |(a, b), v| (a.max(*v), b.min(*v)));
+    let differences: Vec<f64> = [1, 3]
+        .iter()
+        .map(|&k| unconstrained[2 * k] - unconstrained[2 * k + 1])
+        .collect();
+    let d_max = differences.iter().fold(f64::MIN, |a, v| a.max(*v));
+    (s_max - 0.4 * (s_max - s_min), d_max + 0.1)
+}
+
+#[test]
+fn the_sqp_holds_input_only_constraints_exactly_with_feasible_iterates() {
+    let p = problem(13, 3, 2, 2, 5);
+    let n = p.n;
+    let (upper, lower) = binding_input_bounds(&p);
+    // The independent QP's rows A U ≥ b.
+    let mut rows: Vec<(Vec<f64>, f64)> = vec![];
+    for k in 0..n {
+        let (row, _) = p.stage_row(&[0.0, 0.0], &SUM_U, k);
+        rows.push((row.iter().map(|v| -v).collect(), -upper));
+    }
+    for k in [1, 3] {
+        let (row, _) = p.stage_row(&[0.0, 0.0], &B_U, k);
+        rows.push((row, lower));
+    }
+    let a = DMatrix::from_fn(rows.len(), n * 2, |i, j| rows[i].0[j]);
+    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| r.1));
+    let exact = brute_force_qp(&p.hessian, &p.linear, &a, &b);
+    let slack = &a * &exact - &b;
+    assert!(
+        (0..n).any(|k| slack[k].abs() < 1e-9) && slack.rows(n, 2).min().abs() < 1e-9,
+        "both constraints must bind somewhere: {slack}"
+    );
+    let json = p.objective_json(&format!(
+        r#"{{"a_u":[{}],"upper":{upper:e}}},
+           {{"a_y":[0,0],"a_u":[{}],"lower":{lower:e},"steps":[1,3]}}"#,
+        list(&SUM_U),
+        list(&B_U)
+    ));
+    // Another solver keeps them in the augmented Lagrangian's list.
+    let adam = MpcOptions {
+        solver: MpcSolver::AdamBacktracking,
+        ..p.options()
+    };
+    let objective = Objective::from_json(&json, 2, 2).unwrap();
+    let mut other = Mpc::new(Box::new(p.plant.clone()), adam, objective).unwrap();
+    assert_eq!(other.objective_mut().constraint_count(n), n + 2);
+
+    let inputs = Arc::new(Mutex::new(Vec::new()));
+    let plant = Recording {
+        plant: p.plant.clone(),
+        inputs: inputs.clone(),
+    };
+    let objective = Objective::from_json(&json, 2, 2).unwrap();
+    let mut mpc = Mpc::new(Box::new(plant), p.options(), objective).unwrap();
+    assert_eq!(mpc.objective_mut().constraint_count(n), 0);
+    let s = mpc
+        .solve(&p.x0, &p.plant.nominal_theta(), &p.u_prev)
+        .unwrap();
+    assert_eq!(s.info.status, SolveStatus::Converged, "{:?}", s.info);
+    assert!(s.info.max_constraint_violation <= 1e-12, "{:?}", s.info);
+    let plan = DVector::from_column_slice(mpc.plan());
+    let violation = (&a * &plan - &b).map(|v| (-v).max(0.0)).max();
+    assert!(violation <= 1e-12, "violation by the QP's rows {violation:e}");
+    let worst = mpc
+        .plan()
+        .iter()
+        .zip(exact.iter())
+        .fold(0.0f64, |m, (u, e)| m.max((u - e).abs()));
+    eprintln!("sqp vs independent QP: {worst:e}, violation {violation:e}");
+    assert!(worst <= 1e-9, "largest difference from the QP {worst:e}");
+    // Every plan the solver evaluated (start, line-search trials, iterates) was feasible: the
+    // every-stage row holds for every input the plant was stepped with.
+    let inputs = inputs.lock().unwrap();
+    assert!(inputs.len() >= 2 * n, "{} steps recorded", inputs.len());
+    for (i, u) in inputs.iter().enumerate() {
+        assert!(u[0] + u[1] <= upper + 1e-12, "step {i}: {u:?}");
+    }
+}
+
+#[test]
+fn an_empty_input_polytope_is_a_clear_error_of_the_sqp() {
+    // |u_j| ≤ 1 cannot meet u0 + u1 ≥ 3.
+    let p = problem(17, 3, 2, 2, 4);
+    let json = p.objective_json(r#"{"a_u":[1,1],"lower":3,"steps":[2]}"#);
+    let objective = Objective::from_json(&json, 2, 2).unwrap();
+    let mut mpc = Mpc::new(Box::new(p.plant.clone()), p.options(), objective).unwrap();
+    mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[f64::INFINITY; 2])
+        .unwrap();
+    let error = mpc
+        .solve(&p.x0, &p.plant.nominal_theta(), &[0.0, 0.0])
+        .unwrap_err();
+    let message = error.to_string();
+    assert!(
+        matches!(error, diffmpc::Error::InvalidArgument(_)) && message.contains("admit no"),
+        "{message}"
+    );
+    // Feasible again once the bound moves inside the box: u0 + u1 ≥ 1.5 at stage 2.
+    mpc.objective_mut()
+        .set_linear_constraint_bounds(0, 1.5, f64::INFINITY)
+        .unwrap();
+    let s = mpc
+        .solve(&p.x0, &p.plant.nominal_theta(), &[0.0, 0.0])
+        .unwrap();
+    let plan = mpc.plan();
+    assert!(plan[4] + plan[5] >= 1.5 - 1e-12, "{plan:?}");
+    assert!(s.info.max_constraint_violation <= 1e-12, "{:?}", s.info);
 }
 
 /// The JSON constraint `a_y·y_k + a_u·u_k ≤ upper` at every stage, as a callback.

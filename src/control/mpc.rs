@@ -16,8 +16,9 @@
 //!
 //! Constraints g ≤ 0 beyond the input box and rate limits (hard output bounds, linear constraints
 //! on outputs and inputs, constraint callbacks: the objective's constraint list, paper eq. 5e)
-//! wrap the chosen solver in [`crate::optim::augmented_lagrangian`]; the solve reports the largest
-//! violation left at the returned plan.
+//! wrap the chosen solver in [`crate::optim::augmented_lagrangian`], except that the SQP holds
+//! the input-only linear constraints (linear in the plan) exactly as rows of its polytope; the
+//! solve reports the largest violation left at the returned plan.
 
 use std::time::Instant;
 
@@ -255,6 +256,11 @@ impl Mpc {
             )));
         }
         objective.check_horizon(options.horizon)?;
+        // The SQP holds input-only linear constraints exactly, as rows of its polytope; the
+        // other solvers' feasible set is the sequential clamp, so they leave them to the
+        // augmented Lagrangian.
+        let mut objective = objective;
+        objective.set_input_constraints_in_polytope(options.solver == MpcSolver::ProjectedQuasiNewton);
         let plan_len = checked_size("mpc: plan (horizon × nu)", options.horizon, dims.nu)?;
         let outputs_len = checked_size("mpc: outputs (horizon × ny)", options.horizon, dims.ny)?;
         Ok(Mpc {
@@ -566,8 +572,10 @@ impl Mpc {
         self.loss_history = solution.history;
         self.plan = solution.x;
         self.has_plan = true;
-        // The violation at the returned plan itself (the last evaluation may have been a trial).
-        let max_constraint_violation = if constrained {
+        // The violation at the returned plan itself (the last evaluation may have been a trial):
+        // the augmented Lagrangian's constraints, and the input-only linear constraints the
+        // polytope holds (b − a·v, in the same units as their g).
+        let mut max_constraint_violation = if constrained {
             let plan = std::mem::take(&mut self.plan);
             let evaluated = self.evaluate(&problem, &plan, None);
             self.plan = plan;
@@ -576,6 +584,9 @@ impl Mpc {
         } else {
             0.0
         };
+        for row in self.objective.input_constraint_rows(n) {
+            max_constraint_violation = max_constraint_violation.max(-row.slack(&self.plan));
+        }
         Ok(MpcSolution {
             u_apply: self.plan[..nu].to_vec(),
             info: SolveInfo {
@@ -703,9 +714,10 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
             adam_backtracking(p, &mut projection, &initial, &options)
         }
         MpcSolver::ProjectedQuasiNewton => {
-            let constraints = projection
+            let mut constraints = projection
                 .bounds
                 .constraints(options.horizon, p.problem.u_prev);
+            constraints.extend(mpc.objective.input_constraint_rows(options.horizon));
             let options = QuasiNewtonOptions {
                 rates,
                 max_iterations: options.max_iterations,
@@ -714,10 +726,16 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
                 deadline,
             };
             // The Euclidean projection onto the polytope, started from the sequential clamp
-            // (which is feasible).
+            // (feasible for the box and rate limits; with input-only linear rows it may not be,
+            // and the projection runs the dual method, which needs no feasible start and
+            // reports an empty polytope).
             let mut clamped = vec![0.0; initial.len()];
             projection.project(&initial, &mut clamped);
-            let start = euclidean_projection(&initial, clamped, &constraints)?;
+            let start = euclidean_projection(&initial, clamped, &constraints).map_err(|e| {
+                e.context(
+                    "mpc solve: the input bounds, rate limits and input-only linear constraints",
+                )
+            })?;
             quasi_newton(p, &constraints, start, &options)
         }
     }

@@ -37,6 +37,7 @@ use crate::control::mpc::MAX_HORIZON;
 use crate::core::config::{f64_array, parse_json, ConfigObject};
 use crate::core::snapshot::{malformed, Fingerprint, Reader, Writer};
 use crate::error::{Error, Result};
+use crate::optim::qp::Constraint;
 
 /// A user-supplied term. `y` are the scaled outputs (N × ny), `u` the plan (N × nu); the term
 /// writes its gradients into the zeroed `y_bar` and `u_bar` and returns its loss.
@@ -92,6 +93,18 @@ struct LinearConstraint {
 impl LinearConstraint {
     fn sides(&self) -> usize {
         self.lower.is_some() as usize + self.upper.is_some() as usize
+    }
+
+    /// No output part: linear in the plan, so a solver over a polytope can hold it exactly.
+    fn is_input_only(&self) -> bool {
+        self.a_y.iter().all(|a| *a == 0.0)
+    }
+
+    fn stage(&self, i: usize) -> usize {
+        match &self.stages {
+            Stages::All => i,
+            Stages::Listed(stages) => stages[i],
+        }
     }
 
     fn stage_count(&self, horizon: usize) -> usize {
@@ -154,6 +167,10 @@ pub struct Objective {
     constraints: Vec<HardConstraint>,
     /// The JSON `constraints`, after the hard output bounds in the constraint list.
     linear_constraints: Vec<LinearConstraint>,
+    /// Whether the input-only linear constraints are the solver's (rows of its polytope, see
+    /// [`Objective::input_constraint_rows`]) rather than the augmented Lagrangian's: then they
+    /// are left out of the constraint list.
+    input_constraints_in_polytope: bool,
     /// Constraint callbacks, last in the constraint list, in the order they were added.
     constraint_functions: Vec<Box<dyn ConstraintFunction>>,
     /// What each term index names, in the order of the JSON `terms` array, custom terms after:
@@ -291,6 +308,7 @@ impl Objective {
             terms: Vec::new(),
             constraints: Vec::new(),
             linear_constraints: Vec::new(),
+            input_constraints_in_polytope: false,
             constraint_functions: Vec::new(),
             entries: Vec::new(),
             multipliers: Vec::new(),
@@ -441,12 +459,96 @@ impl Objective {
         self.nu
     }
 
-    /// Whether any constraint is present: a hard output bound, a linear constraint or a
+    /// Whether any constraint is left for the augmented Lagrangian: a hard output bound, a
+    /// linear constraint with a side (unless the solver holds it in its polytope) or a
     /// constraint callback (the MPC then runs an augmented Lagrangian).
     pub fn has_hard_constraints(&self) -> bool {
         !(self.constraints.is_empty()
-            && self.linear_constraints.is_empty()
+            && self.augmented_linear().all(|c| c.sides() == 0)
             && self.constraint_functions.is_empty())
+    }
+
+    /// The linear constraints of the augmented Lagrangian's constraint list.
+    fn augmented_linear(&self) -> impl Iterator<Item = &LinearConstraint> {
+        let in_polytope = self.input_constraints_in_polytope;
+        self.linear_constraints
+            .iter()
+            .filter(move |c| !(in_polytope && c.is_input_only()))
+    }
+
+    /// Hands the input-only linear constraints (`a_y` absent or zero: linear in the plan) to the
+    /// solver, which holds them as rows of its polytope ([`Objective::input_constraint_rows`]),
+    /// or back to the augmented Lagrangian. The MPC sets this once, for the SQP.
+    pub fn set_input_constraints_in_polytope(&mut self, in_polytope: bool) {
+        self.input_constraints_in_polytope = in_polytope;
+    }
+
+    /// Whether the MPC takes the input-only linear constraints into its polytope.
+    pub fn input_constraints_in_polytope(&self) -> bool {
+        self.input_constraints_in_polytope
+    }
+
+    /// The input-only linear constraints as rows a·v ≥ b of a plan v of `horizon` stages
+    /// (v_{k·nu + j} = u_k[j]): lower ≤ a_u·u_k becomes a_u·u_k ≥ lower and a_u·u_k ≤ upper
+    /// becomes −a_u·u_k ≥ −upper, for each stage the constraint holds at. Empty unless
+    /// [`Objective::set_input_constraints_in_polytope`] is on.
+    pub fn input_constraint_rows(&self, horizon: usize) -> Vec<Constraint> {
+        let nu = self.nu;
+        let mut rows = Vec::new();
+        if !self.input_constraints_in_polytope {
+            return rows;
+        }
+        for c in self.linear_constraints.iter().filter(|c| c.is_input_only()) {
+            for i in 0..c.stage_count(horizon) {
+                let k = c.stage(i);
+                let terms = |sign: f64| -> Vec<(usize, f64)> {
+                    (0..nu)
+                        .filter(|&j| c.a_u[j] != 0.0)
+                        .map(|j| (k * nu + j, sign * c.a_u[j]))
+                        .collect()
+                };
+                if let Some(lower) = c.lower {
+                    rows.push(Constraint::row(terms(1.0), lower));
+                }
+                if let Some(upper) = c.upper {
+                    rows.push(Constraint::row(terms(-1.0), -upper));
+                }
+            }
+        }
+        rows
+    }
+
+    /// Moves the bounds of JSON linear constraint `index` (its position in the `constraints`
+    /// array) at run time, in the plant's units: lower ≤ a_y·y_k + a_u·u_k ≤ upper. An infinite
+    /// side (−∞ lower, +∞ upper) is absent; both absent switch the constraint off. NaN, an
+    /// inverted pair or an empty side (+∞ lower, −∞ upper) is an error and changes nothing.
+    pub fn set_linear_constraint_bounds(
+        &mut self,
+        index: usize,
+        lower: f64,
+        upper: f64,
+    ) -> Result<()> {
+        let count = self.linear_constraints.len();
+        let what = format!("bounds of linear constraint {index}");
+        let Some(c) = self.linear_constraints.get_mut(index) else {
+            return Err(Error::InvalidArgument(format!(
+                "linear constraint {index} does not exist (the objective has {count})"
+            )));
+        };
+        let (lower, upper) = linear_bounds(lower, upper).map_err(|e| e.context(&what))?;
+        c.lower = lower;
+        c.upper = upper;
+        Ok(())
+    }
+
+    /// The bounds (lower, upper) of JSON linear constraint `index`, ∓∞ where absent.
+    pub fn linear_constraint_bounds(&self, index: usize) -> Option<(f64, f64)> {
+        self.linear_constraints.get(index).map(|c| {
+            (
+                c.lower.unwrap_or(f64::NEG_INFINITY),
+                c.upper.unwrap_or(f64::INFINITY),
+            )
+        })
     }
 
     /// The number of constraint instances over a horizon of `n` stages.
@@ -457,8 +559,7 @@ impl Objective {
             .map(|c| c.outputs.len())
             .sum::<usize>();
         let linear: usize = self
-            .linear_constraints
-            .iter()
+            .augmented_linear()
             .map(|c| c.sides() * c.stage_count(n))
             .sum();
         let callbacks: usize = self.constraint_functions.iter().map(|c| c.count()).sum();
@@ -785,12 +886,13 @@ impl Objective {
                 }
             }
         }
+        let in_polytope = self.input_constraints_in_polytope;
         for c in &self.linear_constraints {
+            if in_polytope && c.is_input_only() {
+                continue;
+            }
             for k in 0..c.stage_count(horizon) {
-                let k = match &c.stages {
-                    Stages::All => k,
-                    Stages::Listed(stages) => stages[k],
-                };
+                let k = c.stage(k);
                 if k >= horizon {
                     return Err(Error::InvalidArgument(format!(
                         "a linear constraint holds at stage {k}, outside the horizon of {horizon} \
@@ -996,6 +1098,8 @@ pub(crate) struct ObjectiveState {
     penalty: f64,
     /// Whether each excitation term's schedule has it on, in term order.
     excitation_active: Vec<bool>,
+    /// (lower, upper) of each JSON linear constraint, None where absent.
+    linear_bounds: Vec<(Option<f64>, Option<f64>)>,
 }
 
 /// Save/restore (see [`crate::core::snapshot`]): the structure (term kinds, listed outputs,
@@ -1036,13 +1140,13 @@ impl Objective {
                 }
             }
         }
-        // The JSON linear constraints are structure (no run-time setter moves them); the
-        // callbacks are counted with their sizes (their functions live in the caller).
+        // The JSON linear constraints' rows and stages are structure; their bounds move at run
+        // time (saved in the payload). The callbacks are counted with their sizes (their
+        // functions live in the caller).
         fp.usize(self.linear_constraints.len());
+        fp.usize(usize::from(self.input_constraints_in_polytope));
         for c in &self.linear_constraints {
             fp.str("linear").f64s(&c.a_y).f64s(&c.a_u);
-            fp.f64(c.lower.unwrap_or(f64::NAN))
-                .f64(c.upper.unwrap_or(f64::NAN));
             match &c.stages {
                 Stages::All => fp.str("all"),
                 Stages::Listed(k) => fp.str("listed").usizes(k),
@@ -1067,6 +1171,11 @@ impl Objective {
         w.f64s(&self.multipliers);
         w.f64(self.penalty);
         w.bools(&self.excitation_active());
+        w.usize(self.linear_constraints.len());
+        for i in 0..self.linear_constraints.len() {
+            let (lower, upper) = self.linear_constraint_bounds(i).expect("index in range");
+            w.f64s(&[lower, upper]);
+        }
     }
 
     /// The schedule state of every excitation term, in term order.
@@ -1141,6 +1250,20 @@ impl Objective {
                 self.excitation_active().len()
             )));
         }
+        let l = r.usize("objective: linear constraint count")?;
+        if l != self.linear_constraints.len() {
+            return Err(malformed(format!(
+                "objective: {l} linear constraints, the objective has {}",
+                self.linear_constraints.len()
+            )));
+        }
+        let mut linear_bounds_state = Vec::with_capacity(l);
+        for j in 0..l {
+            let b = r.f64s_of("objective: linear constraint bounds", 2)?;
+            let bounds = linear_bounds(b[0], b[1])
+                .map_err(|e| malformed(format!("objective: linear constraint {j}: {e}")))?;
+            linear_bounds_state.push(bounds);
+        }
         Ok(ObjectiveState {
             weights,
             values,
@@ -1148,6 +1271,7 @@ impl Objective {
             multipliers,
             penalty,
             excitation_active,
+            linear_bounds: linear_bounds_state,
         })
     }
 
@@ -1170,6 +1294,10 @@ impl Objective {
         }
         for (c, b) in self.constraints.iter_mut().zip(state.constraint_bounds) {
             c.bound = b;
+        }
+        for (c, (lower, upper)) in self.linear_constraints.iter_mut().zip(state.linear_bounds) {
+            c.lower = lower;
+            c.upper = upper;
         }
         self.multipliers = state.multipliers;
         self.penalty = state.penalty;
@@ -1219,6 +1347,30 @@ impl ConstraintPass<'_> {
         self.augmented += 0.5 * rho * (shifted * shifted - (lambda / rho).powi(2));
         rho * shifted
     }
+}
+
+/// A linear constraint's run-time bounds: ∓∞ absent, NaN, an inverted pair and an empty side
+/// refused.
+fn linear_bounds(lower: f64, upper: f64) -> Result<(Option<f64>, Option<f64>)> {
+    if lower.is_nan() || upper.is_nan() {
+        return Err(Error::NonFinite(format!(
+            "lower = {lower}, upper = {upper}: NaN is not a bound (±inf leaves a side out)"
+        )));
+    }
+    if lower == f64::INFINITY || upper == f64::NEG_INFINITY {
+        return Err(Error::InvalidArgument(format!(
+            "lower = {lower}, upper = {upper}: no value satisfies this side"
+        )));
+    }
+    if lower > upper {
+        return Err(Error::InvalidArgument(format!(
+            "lower = {lower} is above upper = {upper}"
+        )));
+    }
+    Ok((
+        Some(lower).filter(|v| v.is_finite()),
+        Some(upper).filter(|v| v.is_finite()),
+    ))
 }
 
 /// One entry of the JSON `constraints` array: `{"a_y": [ny], "a_u": [nu], "upper": v,
