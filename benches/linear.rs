@@ -79,5 +79,54 @@ fn bench_mpc(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench_gradient, bench_mpc);
+/// The SQP under an input-only linear constraint coupling the two inputs of every stage
+/// (u_k0 − u_k1 ≤ 0.05, binding): polytope rows held exactly since the SQP takes them into its
+/// QP; an augmented Lagrangian of outer SQP solves before.
+fn bench_mpc_input_constraint(c: &mut Criterion) {
+    let objective = r#"{"terms":[{"type":"track","outputs":[0,1],"reference":[0.2,-0.1]},
+                       {"type":"smooth","weight":1e-2}],
+                       "constraints":[{"a_u":[1,-1],"upper":0.05}]}"#;
+    let mut p = plant();
+    let x0 = p.initial_state().unwrap();
+    let theta = p.nominal_theta();
+    let options = MpcOptions {
+        horizon: 10,
+        solver: MpcSolver::ProjectedQuasiNewton,
+        max_iterations: 100,
+        learning_rate: 0.05,
+        warm_start: false,
+        tolerance: 1e-9,
+        ..MpcOptions::default()
+    };
+    let mut mpc = Mpc::new(
+        Box::new(p.clone()),
+        options,
+        Objective::from_json(objective, 2, 2).unwrap(),
+    )
+    .unwrap();
+    mpc.set_bounds(&[-1.0, -1.0], &[1.0, 1.0], &[0.2, 0.2])
+        .unwrap();
+    let s = mpc.solve(&x0, &theta, &[0.0, 0.0]).unwrap();
+    let binding = mpc
+        .plan()
+        .chunks(2)
+        .filter(|u| (u[0] - u[1] - 0.05).abs() < 1e-6)
+        .count();
+    eprintln!(
+        "input-constrained sqp: {:?}, iterations {}, loss evaluations {}, violation {:e}, \
+         {binding} of 10 stages binding",
+        s.info.status, s.info.iterations, s.info.loss_evaluations, s.info.max_constraint_violation
+    );
+    c.bench_function(
+        "linear mpc solve N=10 projected_quasi_newton input-only constraint",
+        |b| b.iter(|| mpc.solve(&x0, &theta, black_box(&[0.0, 0.0])).unwrap()),
+    );
+}
+
+criterion_group!(
+    benches,
+    bench_gradient,
+    bench_mpc,
+    bench_mpc_input_constraint
+);
 criterion_main!(benches);

@@ -456,7 +456,10 @@ fn the_sqp_holds_input_only_constraints_exactly_with_feasible_iterates() {
     assert!(s.info.max_constraint_violation <= 1e-12, "{:?}", s.info);
     let plan = DVector::from_column_slice(mpc.plan());
     let violation = (&a * &plan - &b).map(|v| (-v).max(0.0)).max();
-    assert!(violation <= 1e-12, "violation by the QP's rows {violation:e}");
+    assert!(
+        violation <= 1e-12,
+        "violation by the QP's rows {violation:e}"
+    );
     let worst = mpc
         .plan()
         .iter()

@@ -699,11 +699,17 @@ fn the_active_set_qp_with_general_rows_matches_the_reference_implementation() {
         for (i, c) in constraints.iter().enumerate() {
             assert!(c.slack(&p_new) >= -1e-12, "trial {trial}: {i} violated");
         }
-        rows_active += w_new.iter().filter(|&&i| constraints[i].terms().len() > 2).count();
+        rows_active += w_new
+            .iter()
+            .filter(|&&i| constraints[i].terms().len() > 2)
+            .count();
     }
     eprintln!("general rows vs reference: {worst:e}, {rows_active} rows active");
     assert!(worst <= 1e-12, "largest difference {worst:e}");
-    assert!(rows_active > 20, "only {rows_active} general rows active in all");
+    assert!(
+        rows_active > 20,
+        "only {rows_active} general rows active in all"
+    );
 }
 
 #[test]
@@ -747,7 +753,10 @@ fn the_dual_qp_needs_no_feasible_start_and_matches_the_primal_solution() {
     }
     eprintln!("dual vs primal: {worst:e}, violation {worst_violation:e}");
     assert!(worst <= 1e-10, "largest difference {worst:e}");
-    assert!(worst_violation <= 1e-12, "largest violation {worst_violation:e}");
+    assert!(
+        worst_violation <= 1e-12,
+        "largest violation {worst_violation:e}"
+    );
 }
 
 #[test]

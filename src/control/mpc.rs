@@ -260,7 +260,8 @@ impl Mpc {
         // other solvers' feasible set is the sequential clamp, so they leave them to the
         // augmented Lagrangian.
         let mut objective = objective;
-        objective.set_input_constraints_in_polytope(options.solver == MpcSolver::ProjectedQuasiNewton);
+        objective
+            .set_input_constraints_in_polytope(options.solver == MpcSolver::ProjectedQuasiNewton);
         let plan_len = checked_size("mpc: plan (horizon × nu)", options.horizon, dims.nu)?;
         let outputs_len = checked_size("mpc: outputs (horizon × ny)", options.horizon, dims.ny)?;
         Ok(Mpc {

@@ -80,10 +80,7 @@ pub fn solve_qp_dual(
                     *out += a * v;
                 }
             }
-            let mut r: Vec<f64> = working
-                .iter()
-                .map(|&w| constraints[w].dot(&ha))
-                .collect();
+            let mut r: Vec<f64> = working.iter().map(|&w| constraints[w].dot(&ha)).collect();
             kkt.solve(&mut r);
             let independent = basis.is_independent(c);
             let mut a_z = 0.0;
