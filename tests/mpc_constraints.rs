@@ -505,6 +505,67 @@ fn an_empty_input_polytope_is_a_clear_error_of_the_sqp() {
     assert!(s.info.max_constraint_violation <= 1e-12, "{:?}", s.info);
 }
 
+#[test]
+fn moved_linear_constraint_bounds_equal_a_fresh_controller_and_survive_save_and_restore() {
+    // An input-only constraint (polytope rows of the SQP) and an output-coupled one (augmented
+    // Lagrangian), both moved at run time.
+    let p = problem(19, 3, 2, 2, 5);
+    let theta = p.plant.nominal_theta();
+    let (upper, _) = binding_input_bounds(&p);
+    let coupled = binding_upper(&p);
+    let json = |sum_upper: f64, coupled_upper: f64| {
+        p.objective_json(&format!(
+            r#"{{"a_u":[{}],"upper":{sum_upper:e}}},
+               {{"a_y":[{}],"a_u":[{}],"upper":{coupled_upper:e},"lower":-50}}"#,
+            list(&SUM_U),
+            list(&A_Y),
+            list(&A_U)
+        ))
+    };
+    let controller = |text: &str| {
+        let objective = Objective::from_json(text, 2, 2).unwrap();
+        Mpc::new(Box::new(p.plant.clone()), p.options(), objective).unwrap()
+    };
+    let (new_sum, new_coupled) = (upper - 0.05, coupled - 0.02);
+    let mut moved = controller(&json(upper + 1.0, coupled + 1.0));
+    let first = moved.solve(&p.x0, &theta, &p.u_prev).unwrap();
+    let objective = moved.objective_mut();
+    objective
+        .set_linear_constraint_bounds(0, f64::NEG_INFINITY, new_sum)
+        .unwrap();
+    objective
+        .set_linear_constraint_bounds(1, -50.0, new_coupled)
+        .unwrap();
+    let s = moved.solve(&p.x0, &theta, &p.u_prev).unwrap();
+    let mut fresh = controller(&json(new_sum, new_coupled));
+    let f = fresh.solve(&p.x0, &theta, &p.u_prev).unwrap();
+    assert_eq!(s.info.status, SolveStatus::Converged, "{:?}", s.info);
+    assert!(s.info.max_constraint_violation <= 1e-9, "{:?}", s.info);
+    assert_ne!(first.u_apply, s.u_apply, "the move must change the plan");
+    assert_eq!(moved.plan(), fresh.plan());
+    assert_eq!(s.info.iterations, f.info.iterations);
+    // A controller built with the old bounds takes the moved ones from the snapshot.
+    let blob = moved.save();
+    let mut restored = controller(&json(upper + 1.0, coupled + 1.0));
+    restored.restore(&blob).unwrap();
+    assert_eq!(
+        restored.objective_mut().linear_constraint_bounds(0),
+        Some((f64::NEG_INFINITY, new_sum))
+    );
+    let r = restored.solve(&p.x0, &theta, &p.u_prev).unwrap();
+    let again = moved.solve(&p.x0, &theta, &p.u_prev).unwrap();
+    assert_eq!(restored.plan(), moved.plan());
+    assert_eq!(r.info.iterations, again.info.iterations);
+    // The rows are structure: a controller with another a_u refuses the blob.
+    let other = p.objective_json(&format!(
+        r#"{{"a_u":[1,2],"upper":{upper:e}}},
+           {{"a_y":[{}],"a_u":[{}],"upper":{coupled:e},"lower":-50}}"#,
+        list(&A_Y),
+        list(&A_U)
+    ));
+    assert!(controller(&other).restore(&blob).is_err());
+}
+
 /// The JSON constraint `a_y·y_k + a_u·u_k ≤ upper` at every stage, as a callback.
 struct Twin {
     upper: f64,
@@ -1109,6 +1170,60 @@ fn a_v1_solve_info_gets_every_field_but_the_violation() {
     }
     unsafe {
         dmpc_mpc_free(m);
+        dmpc_plant_free(p);
+    }
+}
+
+#[test]
+fn c_set_linear_constraint_bounds_equals_the_json_and_refuses_nan() {
+    let p = c_plant();
+    let moved = c_mpc(p, &c_objective(r#"{"a_u":[1,1],"upper":5}"#));
+    let built = c_mpc(p, &c_objective(r#"{"a_u":[1,1],"upper":0.4,"lower":-0.3}"#));
+    let set =
+        |m, i, lower, upper| unsafe { dmpc_mpc_set_linear_constraint_bounds(m, i, lower, upper) };
+    assert_eq!(set(moved, 0, -0.3, 0.4), DMPC_OK);
+    let (mut a, mut b) = (
+        new_info(size_of::<DmpcSolveInfo>()),
+        new_info(size_of::<DmpcSolveInfo>()),
+    );
+    assert_eq!(c_solve(moved, &mut a).0, DMPC_OK);
+    assert_eq!(c_solve(built, &mut b).0, DMPC_OK);
+    assert_eq!(plan_of(moved), plan_of(built));
+    assert!(plan_of(moved)
+        .chunks(2)
+        .any(|u| (u[0] + u[1] - 0.4).abs() < 1e-12));
+    assert!(
+        a.max_constraint_violation <= 1e-12,
+        "{}",
+        a.max_constraint_violation
+    );
+    for (status, lower, upper, needle) in [
+        (DMPC_ERROR_NON_FINITE, f64::NAN, 1.0, "NaN"),
+        (DMPC_ERROR_INVALID_ARGUMENT, 1.0, 0.0, "above upper"),
+        (
+            DMPC_ERROR_INVALID_ARGUMENT,
+            f64::INFINITY,
+            f64::INFINITY,
+            "no value",
+        ),
+    ] {
+        assert_eq!(set(moved, 0, lower, upper), status);
+        let message = last_error();
+        assert!(
+            message.contains("dmpc_mpc_set_linear_constraint_bounds") && message.contains(needle),
+            "{message}"
+        );
+    }
+    assert_eq!(set(moved, 1, 0.0, 1.0), DMPC_ERROR_INVALID_ARGUMENT);
+    assert!(last_error().contains("does not exist"), "{}", last_error());
+    assert_eq!(set(null_mut(), 0, 0.0, 1.0), DMPC_ERROR_NULL_POINTER);
+    // Nothing changed: the next (warm-started) solves agree again.
+    assert_eq!(c_solve(moved, &mut a).0, DMPC_OK);
+    assert_eq!(c_solve(built, &mut b).0, DMPC_OK);
+    assert_eq!(plan_of(moved), plan_of(built));
+    unsafe {
+        dmpc_mpc_free(moved);
+        dmpc_mpc_free(built);
         dmpc_plant_free(p);
     }
 }

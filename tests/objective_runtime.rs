@@ -175,3 +175,91 @@ fn a_trajectory_set_for_another_horizon_is_an_error_at_evaluation() {
     let err = obj.evaluate(&y, &u, &u_prev, &mut yb, &mut ub).unwrap_err();
     assert!(err.to_string().contains("trajectory of 5 stages"), "{err}");
 }
+
+fn constrained(constraints: &str) -> Objective {
+    let json = format!(
+        r#"{{"output_scale": [1000, 1000, 2], "terms": [
+            {{"type": "track", "outputs": [0, 2], "reference": [0.01, 0.012]}},
+            {{"type": "smooth", "weight": 1e-3}}],
+            "constraints": [{constraints}]}}"#
+    );
+    Objective::from_json(&json, NY, NU).unwrap()
+}
+
+fn evaluate_constrained(obj: &mut Objective, seed: u64) -> (f64, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (y, u, u_prev) = sample(seed);
+    // Multipliers and a penalty that make every augmented-Lagrangian term count.
+    let m = obj.constraint_count(N);
+    let multipliers: Vec<f64> = (0..m).map(|i| 0.1 + 0.05 * i as f64).collect();
+    obj.set_augmented_lagrangian(&multipliers, 30.0);
+    let (mut yb, mut ub) = (vec![0.0; y.len()], vec![0.0; u.len()]);
+    let e = obj.evaluate(&y, &u, &u_prev, &mut yb, &mut ub).unwrap();
+    (e.loss, yb, ub, e.constraint_values)
+}
+
+#[test]
+fn set_linear_constraint_bounds_gives_the_json_objective() {
+    // Two constraints; the second's bounds move, one side at a time and both.
+    let first = r#"{"a_y": [1, 0, -0.5], "a_u": [0.2, 0], "upper": 0.02}"#;
+    let second = |bounds: &str| {
+        format!(r#"{first}, {{"a_y": [0, 3, 0], "a_u": [1, -1], {bounds}, "steps": [0, 2]}}"#)
+    };
+    let mut moved = constrained(&second(r#""lower": -0.5, "upper": 0.5"#));
+    for (lower, upper, json) in [
+        (-0.2, 0.3, r#""lower": -0.2, "upper": 0.3"#),
+        (f64::NEG_INFINITY, 0.1, r#""upper": 0.1"#),
+        (-0.4, f64::INFINITY, r#""lower": -0.4"#),
+        (0.05, 0.05, r#""lower": 0.05, "upper": 0.05"#),
+    ] {
+        moved.set_linear_constraint_bounds(1, lower, upper).unwrap();
+        assert_eq!(moved.linear_constraint_bounds(1), Some((lower, upper)));
+        let mut built = constrained(&second(json));
+        assert_eq!(moved.constraint_count(N), built.constraint_count(N));
+        assert_eq!(
+            evaluate_constrained(&mut moved, 9),
+            evaluate_constrained(&mut built, 9),
+            "{json}"
+        );
+    }
+    // Both sides absent: the constraint is off, as if it were not there.
+    moved
+        .set_linear_constraint_bounds(1, f64::NEG_INFINITY, f64::INFINITY)
+        .unwrap();
+    let mut without = constrained(first);
+    assert_eq!(moved.constraint_count(N), without.constraint_count(N));
+    assert_eq!(
+        evaluate_constrained(&mut moved, 10),
+        evaluate_constrained(&mut without, 10)
+    );
+}
+
+#[test]
+fn linear_constraint_bounds_are_checked_and_an_error_changes_nothing() {
+    let mut obj = constrained(r#"{"a_u": [1, 1], "lower": -1, "upper": 1}"#);
+    let cases = [
+        (obj.set_linear_constraint_bounds(0, f64::NAN, 1.0), "NaN"),
+        (obj.set_linear_constraint_bounds(0, 0.0, f64::NAN), "NaN"),
+        (obj.set_linear_constraint_bounds(0, 2.0, 1.0), "above upper"),
+        (
+            obj.set_linear_constraint_bounds(0, f64::INFINITY, f64::INFINITY),
+            "no value satisfies",
+        ),
+        (
+            obj.set_linear_constraint_bounds(0, f64::NEG_INFINITY, f64::NEG_INFINITY),
+            "no value satisfies",
+        ),
+        (
+            obj.set_linear_constraint_bounds(1, 0.0, 1.0),
+            "does not exist",
+        ),
+    ];
+    for (result, needle) in cases {
+        let message = result.unwrap_err().to_string();
+        assert!(message.contains(needle), "{message} lacks {needle}");
+    }
+    assert!(matches!(
+        obj.set_linear_constraint_bounds(0, f64::NAN, 1.0),
+        Err(Error::NonFinite(_))
+    ));
+    assert_eq!(obj.linear_constraint_bounds(0), Some((-1.0, 1.0)));
+}

@@ -201,6 +201,15 @@ class Mpc(Handle):
         """Changes the weight of objective term ``term`` (finite, >= 0)."""
         check(lib.dmpc_mpc_set_term_weight(self._handle, int(term), float(weight)))
 
+    def set_linear_constraint_bounds(self, index: int, lower: float = -np.inf,
+                                     upper: float = np.inf) -> None:
+        """Moves the bounds of linear constraint ``index`` (its position in the objective's
+        ``constraints``): ``lower <= a_y . y_k + a_u . u_k <= upper``, plant units. An infinite
+        side (``-inf`` lower, ``inf`` upper) is absent; NaN or ``lower > upper`` raises and
+        changes nothing. Saved by :meth:`save`."""
+        check(lib.dmpc_mpc_set_linear_constraint_bounds(self._handle, int(index), float(lower),
+                                                        float(upper)))
+
     def solve(self, x_hat: Optional[ArrayLike], theta_hat: ArrayLike,
               u_prev: ArrayLike) -> Tuple[np.ndarray, SolveInfo]:
         """One receding-horizon solve at the state estimate ``x_hat`` (nx values; None for a

@@ -704,6 +704,34 @@ pub unsafe extern "C" fn dmpc_mpc_set_term_weight(
     })
 }
 
+/// Moves the bounds of linear constraint `index` (its position in the objective JSON's
+/// `constraints` array) at run time: `lower` ≤ a_y·y_k + a_u·u_k ≤ `upper` at the stages it
+/// lists, in the plant's units. `lower` = −INFINITY or `upper` = +INFINITY leaves that side
+/// out (both: the constraint is off until a later call gives it a side); NaN is
+/// `DMPC_ERROR_NON_FINITE`; `lower` > `upper`, `lower` = +INFINITY or `upper` = −INFINITY is
+/// `DMPC_ERROR_INVALID_ARGUMENT`; an error changes nothing. The rows a_y, a_u and the stages
+/// stay as configured. The next solve uses the new bounds (the SQP as exact polytope rows where
+/// a_y is zero, otherwise the augmented Lagrangian); `dmpc_mpc_save` carries them.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_linear_constraint_bounds(
+    m: *mut DmpcMpc,
+    index: usize,
+    lower: f64,
+    upper: f64,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_linear_constraint_bounds", || unsafe {
+        let mut guard = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        guard
+            .mpc
+            .objective_mut()
+            .set_linear_constraint_bounds(index, lower, upper)?;
+        Ok(())
+    })
+}
+
 /// Adds a constraint g(Y, U) ≤ 0 of `m` values over the horizon (paper eq. 5e) to the
 /// controller's constraint list, after the objective's hard output bounds and linear
 /// `constraints` and the constraint callbacks added before. `value` computes g, `vjp` its
