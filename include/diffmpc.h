@@ -1104,6 +1104,21 @@ enum DmpcStatus dmpc_mpc_set_bound(struct DmpcMpc *m, size_t term, const double 
 enum DmpcStatus dmpc_mpc_set_term_weight(struct DmpcMpc *m, size_t term, double weight);
 
 /**
+ * Moves the bounds of linear constraint `index` (its position in the objective JSON's
+ * `constraints` array) at run time: `lower` ≤ a_y·y_k + a_u·u_k ≤ `upper` at the stages it
+ * lists, in the plant's units. `lower` = −INFINITY or `upper` = +INFINITY leaves that side
+ * out (both: the constraint is off until a later call gives it a side); NaN is
+ * `DMPC_ERROR_NON_FINITE`; `lower` > `upper`, `lower` = +INFINITY or `upper` = −INFINITY is
+ * `DMPC_ERROR_INVALID_ARGUMENT`; an error changes nothing. The rows a_y, a_u and the stages
+ * stay as configured. The next solve uses the new bounds (the SQP as exact polytope rows where
+ * a_y is zero, otherwise the augmented Lagrangian); `dmpc_mpc_save` carries them.
+ *
+ * # Safety
+ * `m` NULL or a live controller used by no other call.
+ */
+enum DmpcStatus dmpc_mpc_set_linear_constraint_bounds(struct DmpcMpc *m, size_t index, double lower, double upper);
+
+/**
  * Adds a constraint g(Y, U) ≤ 0 of `m` values over the horizon (paper eq. 5e) to the
  * controller's constraint list, after the objective's hard output bounds and linear
  * `constraints` and the constraint callbacks added before. `value` computes g, `vjp` its
