@@ -74,3 +74,30 @@ def test_add_constraint_refuses_zero_values():
             mpc.add_constraint(value, vjp, 0)
     assert info.value.status == diffmpc.Status.ERROR_INVALID_ARGUMENT
     assert "1 ≤ m" in info.value.message
+
+
+def test_linear_constraint_bounds_move_at_run_time_and_are_saved():
+    # An input-only limit u_k <= upper: under projected_quasi_newton a row of the SQP's
+    # polytope, so it holds exactly; moved at run time it equals the JSON with the new bound.
+    def controller(upper):
+        return diffmpc.Mpc(plant, {"terms": TERMS, "constraints": [
+            {"a_u": [1.0], "upper": upper}]}, OPTIONS)
+
+    with diffmpc.Plant(LINEAR) as plant:
+        moved, built = controller(5.0), controller(0.3)
+        moved.set_linear_constraint_bounds(0, -np.inf, 0.3)
+        moved_plan, moved_info = solve(moved)
+        built_plan, _ = solve(built)
+        np.testing.assert_array_equal(moved_plan, built_plan)
+        assert np.max(moved_plan) == pytest.approx(0.3, abs=1e-12), "the limit must bind"
+        assert moved_info.max_constraint_violation <= 1e-12
+        for lower, upper, status, needle in [
+                (np.nan, 1.0, diffmpc.Status.ERROR_NON_FINITE, "NaN"),
+                (1.0, 0.0, diffmpc.Status.ERROR_INVALID_ARGUMENT, "above upper")]:
+            with pytest.raises(diffmpc.DiffmpcError) as info:
+                moved.set_linear_constraint_bounds(0, lower, upper)
+            assert info.value.status == status
+            assert needle in info.value.message
+        restored = controller(5.0)
+        restored.restore(moved.save())
+        np.testing.assert_array_equal(solve(restored)[0], solve(moved)[0])
