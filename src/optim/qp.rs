@@ -29,27 +29,29 @@ use crate::error::{Error, Result};
 /// the SQP makes every iteration cost a reference count, not a row.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Constraint {
-    terms: Terms,
+    /// The one or two non-zeros of an inline row; unused for a general row.
+    inline: [(usize, f64); 2],
+    /// The inline count (1 or 2), or 0 for a general row.
+    count: usize,
+    row: Option<Arc<[(usize, f64)]>>,
     pub rhs: f64,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-enum Terms {
-    Inline([(usize, f64); 2], usize),
-    Row(Arc<[(usize, f64)]>),
 }
 
 impl Constraint {
     pub fn single(i: usize, a: f64, rhs: f64) -> Self {
         Constraint {
-            terms: Terms::Inline([(i, a), (0, 0.0)], 1),
+            inline: [(i, a), (0, 0.0)],
+            count: 1,
+            row: None,
             rhs,
         }
     }
 
     pub fn pair(i: usize, a: f64, j: usize, b: f64, rhs: f64) -> Self {
         Constraint {
-            terms: Terms::Inline([(i, a), (j, b)], 2),
+            inline: [(i, a), (j, b)],
+            count: 2,
+            row: None,
             rhs,
         }
     }
@@ -58,25 +60,29 @@ impl Constraint {
     /// repeat; zero coefficients may be left out).
     pub fn row(terms: Vec<(usize, f64)>, rhs: f64) -> Self {
         Constraint {
-            terms: Terms::Row(terms.into()),
+            inline: [(0, 0.0); 2],
+            count: 0,
+            row: Some(terms.into()),
             rhs,
         }
     }
 
     /// The non-zeros (index, coefficient) of a.
-    #[inline]
+    #[inline(always)]
     pub fn terms(&self) -> &[(usize, f64)] {
-        match &self.terms {
-            Terms::Inline(terms, count) => &terms[..*count],
-            Terms::Row(terms) => terms,
+        match &self.row {
+            None => &self.inline[..self.count],
+            Some(row) => row,
         }
     }
 
+    #[inline]
     pub fn dot(&self, p: &[f64]) -> f64 {
         self.terms().iter().map(|&(i, a)| a * p[i]).sum()
     }
 
     /// How far the constraint is satisfied (≥ 0 when feasible).
+    #[inline]
     pub fn slack(&self, p: &[f64]) -> f64 {
         self.dot(p) - self.rhs
     }
@@ -269,6 +275,7 @@ impl ReducedKkt {
     }
 
     /// Appends constraint c after the working constraints `working` (the current factor's order).
+    #[inline]
     pub(crate) fn push(
         &mut self,
         h: &Mat<f64>,
@@ -308,6 +315,7 @@ impl ReducedKkt {
 
     /// Removes the w-th working constraint: with L = [L₁₁ 0 0; l₂₁ᵀ d 0; L₃₁ l₃₂ L₃₃], the factor
     /// without row and column w is [L₁₁ 0; L₃₁ L̃₃₃] where L̃₃₃ L̃₃₃ᵀ = L₃₃ L₃₃ᵀ + l₃₂ l₃₂ᵀ.
+    #[inline]
     pub(crate) fn remove(&mut self, w: usize) {
         let (n, m) = (self.n, self.m);
         self.ha.drain(w * n..(w + 1) * n);
@@ -341,6 +349,7 @@ impl ReducedKkt {
     }
 
     /// L Lᵀ x = b in place.
+    #[inline]
     pub(crate) fn solve(&self, b: &mut [f64]) {
         let m = self.m;
         for i in 0..m {
@@ -360,6 +369,7 @@ impl ReducedKkt {
     }
 
     /// Adds Σ_w coefficients_w · H a_w to `out`.
+    #[inline]
     pub(crate) fn add_ha_times(&self, coefficients: &[f64], scale: f64, out: &mut [f64]) {
         for (column, &c) in self.ha.chunks_exact(self.n).zip(coefficients) {
             for (o, v) in out.iter_mut().zip(column) {
@@ -454,12 +464,14 @@ impl NormalBasis {
     }
 
     /// Whether the normal is outside the span of the basis (relative threshold 1e-10).
+    #[inline]
     pub(crate) fn is_independent(&mut self, c: &Constraint) -> bool {
         let (rest, original) = self.project(c);
         rest > 1e-10 * original
     }
 
     /// Adds the normal if it is independent of the basis; returns whether it was added.
+    #[inline]
     pub(crate) fn try_push(&mut self, c: &Constraint) -> bool {
         let (rest, original) = self.project(c);
         if rest > 1e-10 * original {
@@ -471,6 +483,7 @@ impl NormalBasis {
     }
 
     /// Keeps the first `len` basis vectors.
+    #[inline]
     pub(crate) fn truncate(&mut self, len: usize) {
         self.vectors.truncate(len * self.n);
     }
