@@ -1,5 +1,6 @@
 //! The active-set QP as it was before the rewrite for speed (commit 6a7bbea, `src/optim/qp.rs`),
-//! kept verbatim but for its name and error type: the oracle the new solver is compared against
+//! kept verbatim but for its name, error type and the row accessor (`c.terms()`, which
+//! also serves general rows): the oracle the new solver is compared against
 //! to round-off (tests/optim_solvers.rs), and the "before" number beside it in benches/optim.rs.
 //! It rebuilds a Gram–Schmidt basis of the working set's normals for every blocking candidate,
 //! O(m·n·|W|²) per iteration.
