@@ -80,8 +80,9 @@ fn bench_mpc(c: &mut Criterion) {
 }
 
 /// The SQP under an input-only linear constraint coupling the two inputs of every stage
-/// (u_k0 − u_k1 ≤ 0.05, binding): polytope rows held exactly since the SQP takes them into its
-/// QP; an augmented Lagrangian of outer SQP solves before.
+/// (u_k0 − u_k1 ≤ 0.05; it shapes the iterates but, as the line printed before the run says, binds
+/// at no stage of the solution to 1e-6): polytope rows held exactly since the SQP takes them into
+/// its QP; an augmented Lagrangian of outer SQP solves before.
 fn bench_mpc_input_constraint(c: &mut Criterion) {
     let objective = r#"{"terms":[{"type":"track","outputs":[0,1],"reference":[0.2,-0.1]},
                        {"type":"smooth","weight":1e-2}],
