@@ -1,5 +1,6 @@
 //! The active-set QP as it was before the rewrite for speed (commit 6a7bbea, `src/optim/qp.rs`),
-//! kept verbatim but for its name and error type: the oracle the new solver is compared against
+//! kept verbatim but for its name, error type and the row accessor (`c.terms()`, which
+//! also serves general rows): the oracle the new solver is compared against
 //! to round-off (tests/suite/optim_solvers.rs), and the "before" number beside it in benches/optim.rs.
 //! It rebuilds a Gram–Schmidt basis of the working set's normals for every blocking candidate,
 //! O(m·n·|W|²) per iteration.
@@ -130,7 +131,7 @@ fn constraint_combination(
     let mut out = DVector::zeros(n);
     for (&ci, &l) in working.iter().zip(lambda) {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             out[i] += l * a;
         }
     }
@@ -151,7 +152,7 @@ fn equality_qp(
     let mut ha = DMatrix::<f64>::zeros(n, m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             ha.column_mut(w).axpy(a, &h.column(i), 1.0);
         }
     }
@@ -163,7 +164,7 @@ fn equality_qp(
     let mut rhs = DVector::<f64>::zeros(m);
     for (w, &ci) in working.iter().enumerate() {
         let c = &constraints[ci];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             for v in 0..m {
                 reduced[(w, v)] += a * ha[(i, v)];
             }
@@ -210,7 +211,7 @@ fn independent_subset(constraints: &[Constraint], candidates: &[usize], n: usize
     for &ci in candidates {
         let c = &constraints[ci];
         let mut v = vec![0.0; n];
-        for &(i, a) in &c.terms[..c.count] {
+        for &(i, a) in c.terms() {
             v[i] += a;
         }
         let original: f64 = v.iter().map(|x| x * x).sum::<f64>().sqrt();
