@@ -2,7 +2,7 @@
 //! shared machine where criterion's wall-clock medians include time spent descheduled. Same
 //! operations as `benches/beam.rs`; each is run `--repeat` times and the median is printed.
 //!
-//!     cargo run --release --example beam_timing [-- --repeat 5]
+//!     cargo run --release --example beam_timing [-- --repeat 5] [--estimation-only on|off]
 
 use diffmpc::beam::BeamlinePlant;
 use diffmpc::control::estimation::{
@@ -126,48 +126,64 @@ fn main() -> Result<()> {
         mpc.solve(&[], &theta_guess, &u0).unwrap();
     });
 
-    let mut estimator = Estimator::new(
-        Box::new(plant.clone()),
-        EstimatorOptions {
-            window: 0,
-            solver: EstimatorSolver::Adam,
-            max_iterations: 50,
-            learning_rate: 1e-3,
-            output_scale: 1000.0,
-            ..EstimatorOptions::default()
-        },
-    )?;
-    estimator.set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])?;
-    estimator.set_reparameterization(&theta_guess.map(Reparameterization::Scale))?;
     let theta_true = [0.005, 0.001, 0.0045, 0.0009];
+    let mut records = vec![];
     for u in us.iter().take(11) {
         plant.step(&[], u, &theta_true, &mut [], &mut y)?;
-        estimator.push(&[], u, &y)?;
+        records.push((*u, y));
+    }
+    let paper_estimator = |plant: &BeamlinePlant, batching: bool| -> Result<Estimator> {
+        let mut estimator = Estimator::new(
+            Box::new(plant.clone()),
+            EstimatorOptions {
+                window: 0,
+                solver: EstimatorSolver::Adam,
+                max_iterations: 50,
+                learning_rate: 1e-3,
+                output_scale: 1000.0,
+                ..EstimatorOptions::default()
+            },
+        )?;
+        estimator.set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])?;
+        estimator.set_reparameterization(&theta_guess.map(Reparameterization::Scale))?;
+        estimator.set_record_batching(batching);
+        for (u, y) in &records {
+            estimator.push(&[], u, y)?;
+        }
+        Ok(estimator)
+    };
+    let mut estimator = paper_estimator(&plant, true)?;
+    let mut unbatched = paper_estimator(&plant, false)?;
+    // `--estimation-only on|off`: 200 estimates of one path and nothing else (for callgrind:
+    // `valgrind --tool=callgrind --toggle-collect='*Estimator*estimate*'`).
+    if let Some(path) = args
+        .iter()
+        .position(|a| a == "--estimation-only")
+        .and_then(|i| args.get(i + 1))
+    {
+        let estimator = if path == "off" {
+            &mut unbatched
+        } else {
+            &mut estimator
+        };
+        for _ in 0..200 {
+            let mut th = theta_guess;
+            estimator.estimate(&mut th)?;
+        }
+        return Ok(());
     }
     let estimation = time(repeat, 200, |_| {
         let mut th = theta_guess;
         estimator.estimate(&mut th).unwrap();
     });
+    let estimation_unbatched = time(repeat, 200, |_| {
+        let mut th = theta_guess;
+        unbatched.estimate(&mut th).unwrap();
+    });
     // The same estimation with every evaluation propagating the beam (no record linearisations).
     let mut propagating_plant = plant.clone();
     propagating_plant.set_record_linearisation(false);
-    let mut propagating = Estimator::new(
-        Box::new(propagating_plant),
-        EstimatorOptions {
-            window: 0,
-            solver: EstimatorSolver::Adam,
-            max_iterations: 50,
-            learning_rate: 1e-3,
-            output_scale: 1000.0,
-            ..EstimatorOptions::default()
-        },
-    )?;
-    propagating.set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])?;
-    propagating.set_reparameterization(&theta_guess.map(Reparameterization::Scale))?;
-    for u in us.iter().take(11) {
-        plant.step(&[], u, &theta_true, &mut [], &mut y)?;
-        propagating.push(&[], u, &y)?;
-    }
+    let mut propagating = paper_estimator(&propagating_plant, true)?;
     let propagation_only = time(repeat, 200, |_| {
         let mut th = theta_guess;
         propagating.estimate(&mut th).unwrap();
@@ -180,6 +196,7 @@ fn main() -> Result<()> {
     println!("  Jacobian 8×11                        {jacobian:9.3} µs");
     println!("  paper MPC step (Adam 50, N = 5)      {mpc_step:9.1} µs");
     println!("  paper estimation (Adam 50, W = 11)   {estimation:9.1} µs");
+    println!("    the same, record batching off      {estimation_unbatched:9.1} µs");
     println!("    the same, propagation only         {propagation_only:9.1} µs");
     Ok(())
 }

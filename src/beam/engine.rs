@@ -27,6 +27,7 @@ use std::ops::Range;
 
 use nalgebra::{SMatrix, SVector};
 
+use super::batch::Batch;
 use super::lattice::{Lattice, Quantity};
 use super::records::Record;
 use super::{Map7, Vec7};
@@ -414,6 +415,8 @@ pub struct Engine<const NA: usize, const NB: usize> {
     slot_pairs: Vec<Range<usize>>,
     /// The incoming beam of the last [`Engine::load_record_beam`], per plane.
     record_beam: (Moments<NA>, Moments<NB>),
+    /// An estimation window's records as one linear function of the beam (see [`Batch`]).
+    batch: Batch<NA, NB>,
     /// Whether any measurement is a centroid. If none is, mu is not propagated at all: at first
     /// order the covariance never sees the mean, so no output depends on it.
     track_mu: bool,
@@ -451,6 +454,7 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
             sightings: PointCache::new(RECORDS, pairs, || ()),
             slot_pairs,
             record_beam: (Moments::zeros(), Moments::zeros()),
+            batch: Batch::default(),
             track_mu: lattice
                 .measurements
                 .iter()
@@ -666,6 +670,75 @@ impl<const NA: usize, const NB: usize> Engine<NA, NB> {
         *beam_bar = (Vec7::zeros(), Map7::zeros());
         bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
         bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
+        Ok(())
+    }
+
+    /// Empties the record batch.
+    pub fn batch_clear(&mut self) {
+        self.batch.clear();
+    }
+
+    /// Appends record linearisation `e` to the batch (measurements `ny` wide).
+    pub fn batch_push(&mut self, e: usize, ny: usize) {
+        let record = self.records.value(e);
+        self.batch.push(&record.a, &record.b, ny);
+    }
+
+    pub fn batch_len(&self) -> usize {
+        self.batch.len()
+    }
+
+    /// The incoming beam the batch is evaluated for.
+    pub fn batch_load_beam(&mut self, mu7: &Vec7, cov7: &Map7) {
+        self.batch.load_beam(
+            &Moments::extract(mu7, cov7, &self.a.idx),
+            &Moments::extract(mu7, cov7, &self.b.idx),
+        );
+    }
+
+    /// Whether [`Engine::batch_outputs`] ran at the loaded beam.
+    pub fn batch_evaluated(&self) -> bool {
+        self.batch.evaluated()
+    }
+
+    /// Every batch record's measurements, record-major.
+    pub fn batch_outputs(&mut self, y: &mut [f64]) {
+        self.batch.outputs(y);
+    }
+
+    /// Reverse rule of [`Engine::batch_outputs`] (after it, at the same beam): the incoming
+    /// beam's (mū, cov̄) from every record's ȳ, summed.
+    pub fn batch_vjp(&self, y_bar: &[f64]) -> Result<(Vec7, Map7)> {
+        let mut bar_a = Moments::<NA>::zeros();
+        let mut bar_b = Moments::<NB>::zeros();
+        self.batch.vjp(y_bar, &mut bar_a, &mut bar_b)?;
+        let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+        bar_a.scatter(&self.a.idx, &mut beam_bar.0, &mut beam_bar.1);
+        bar_b.scatter(&self.b.idx, &mut beam_bar.0, &mut beam_bar.1);
+        Ok(beam_bar)
+    }
+
+    /// Each batch output's gradient with respect to the incoming beam, as `row(at, mū, cov̄)`
+    /// (`at` its place in the record-major y).
+    pub fn batch_jacobian(&self, mut row: impl FnMut(usize, &Vec7, &Map7)) -> Result<()> {
+        let (idx_a, idx_b) = (&self.a.idx, &self.b.idx);
+        let mut row_a = |at: usize, bar: &Moments<NA>| {
+            let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+            bar.scatter(idx_a, &mut beam_bar.0, &mut beam_bar.1);
+            row(at, &beam_bar.0, &beam_bar.1);
+        };
+        let mut rows = vec![];
+        self.batch.jacobian(
+            |at, bar| row_a(at, bar),
+            |at, bar: &Moments<NB>| {
+                let mut beam_bar = (Vec7::zeros(), Map7::zeros());
+                bar.scatter(idx_b, &mut beam_bar.0, &mut beam_bar.1);
+                rows.push((at, beam_bar));
+            },
+        )?;
+        for (at, (mu, cov)) in &rows {
+            row(at.to_owned(), mu, cov);
+        }
         Ok(())
     }
 

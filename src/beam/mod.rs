@@ -22,6 +22,7 @@
 //!   the incoming beam while the element keys stay put).
 
 pub mod aperture;
+mod batch;
 pub mod body;
 pub mod combined_corrector;
 pub mod corrector;

@@ -7,7 +7,7 @@ use serde_json::Value;
 
 use super::engine::Engine;
 use super::lattice::{Lattice, Path};
-use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, BeamKey};
+use super::moments::{beam_moments, beam_moments_derivative, beam_moments_vjp, Beam, BeamKey};
 use super::optics::Key;
 use super::{Map7, Vec7};
 use crate::core::plant::{Dims, Plant};
@@ -93,6 +93,11 @@ pub struct BeamlinePlant {
     /// the lookup and the beam checks. Cleared by anything that changes the engine's records.
     last_linearised: Option<usize>,
     last_call: Vec<f64>,
+    /// The record batch ([`Plant::batch_prepare`]): whether one is prepared, the beam it was
+    /// last evaluated for (θ's beam keys written into the config's beam) and that θ.
+    batch_ready: bool,
+    batch_beam: Beam,
+    batch_theta: Option<Vec<f64>>,
     // Scratch, sized once.
     key: Vec<f64>,
     /// This call's element-key values; their bars on the linearised path.
@@ -204,6 +209,9 @@ impl BeamlinePlant {
                 .collect(),
             last_linearised: None,
             last_call: Vec::with_capacity(key_len),
+            batch_ready: false,
+            batch_beam: lattice.beam.clone(),
+            batch_theta: None,
             element_values: Vec::with_capacity(pairs),
             pair_bars: vec![0.0; pairs],
             element_sources: slots
@@ -235,6 +243,7 @@ impl BeamlinePlant {
         self.linearise = on;
         self.last_linearised = None;
         if !on {
+            self.batch_ready = false;
             with_engine!(&mut self.propagation, e => e.drop_records());
         }
     }
@@ -320,11 +329,16 @@ impl BeamlinePlant {
 
     /// The runtime beam's sizes and covariance, when beam keys vary.
     fn check_beam(&self) -> Result<()> {
+        self.check_beam_of(&self.lattice.beam)
+    }
+
+    /// [`BeamlinePlant::check_beam`] of a beam held elsewhere (the record batch's).
+    fn check_beam_of(&self, beam: &Beam) -> Result<()> {
         if self.beam_keys.is_empty() {
             return Ok(());
         }
         for &(key, source) in &self.beam_keys {
-            let value = self.lattice.beam.get(key);
+            let value = beam.get(key);
             if matches!(key, BeamKey::Sigma(_)) && (value.is_nan() || value <= 0.0) {
                 return Err(Error::InvalidArgument(format!(
                     "beamline: {} ({}) = {value}: a beam size must be > 0",
@@ -334,9 +348,7 @@ impl BeamlinePlant {
             }
         }
         if self.beam_check == BeamCheck::Cholesky {
-            self.lattice
-                .beam
-                .check_positive_definite()
+            beam.check_positive_definite()
                 .map_err(|why| Error::InvalidArgument(format!("beamline: beam: {why}")))?;
         }
         Ok(())
@@ -506,6 +518,99 @@ impl BeamlinePlant {
         self.reverse(frame, y_bar, u_bar, theta_bar, false)
     }
 
+    /// Whether a record batch can serve these parameters: θ only beam keys (then every map of a
+    /// record is fixed by its u), and no beam key an input (then the incoming beam is one for
+    /// every record). Off when record linearisations are (their promise: every call propagates).
+    fn batchable(&self) -> bool {
+        self.linearise
+            && self
+                .element_sources
+                .iter()
+                .all(|s| matches!(s, Source::Input(_)))
+            && self
+                .beam_keys
+                .iter()
+                .all(|(_, s)| matches!(s, Source::Parameter(_)))
+    }
+
+    /// [`Plant::batch_prepare`]: each record's linearisation, from the engine's cache or built
+    /// now (one propagation at (u, θ)), copied into the batch.
+    fn prepare_batch(&mut self, inputs: &[&[f64]], theta: &[f64]) -> Result<bool> {
+        self.batch_ready = false;
+        self.batch_theta = None;
+        if !self.batchable() {
+            return Ok(false);
+        }
+        with_engine!(&mut self.propagation, e => e.batch_clear());
+        let ny = self.dims.ny;
+        let mut values = Vec::with_capacity(self.element_sources.len());
+        for u in inputs {
+            values.clear();
+            values.extend(self.element_sources.iter().map(|s| s.read(u, theta)));
+            let found = with_engine!(&self.propagation, e => e.record(&values));
+            let record = match found {
+                Some(record) => record,
+                None => {
+                    // `prepare` writes this record's values into the elements, which
+                    // `fill_derivatives` reads.
+                    let frame = self.prepare(u, theta)?;
+                    match with_engine!(&self.propagation, e => e.record(&values)) {
+                        Some(record) => record,
+                        None => {
+                            self.fill_derivatives();
+                            with_engine!(&mut self.propagation, e => {
+                                e.linearise(frame, &values, &self.derivatives);
+                                e.record(&values).expect("a record just linearised")
+                            })
+                        }
+                    }
+                }
+            };
+            with_engine!(&mut self.propagation, e => e.batch_push(record, ny));
+        }
+        self.batch_ready = true;
+        Ok(true)
+    }
+
+    /// [`BeamlinePlant::batch_beam_at`], and the batch's outputs evaluated there (the reverse
+    /// rules read their sizes).
+    fn batch_evaluated_at(&mut self, theta: &[f64]) -> Result<()> {
+        self.batch_beam_at(theta)?;
+        if !with_engine!(&self.propagation, e => e.batch_evaluated()) {
+            let n = with_engine!(&self.propagation, e => e.batch_len());
+            let mut y = vec![0.0; n * self.dims.ny];
+            with_engine!(&mut self.propagation, e => e.batch_outputs(&mut y));
+        }
+        Ok(())
+    }
+
+    /// Writes θ's beam keys into the batch's beam, checks it and loads it (once per θ: the
+    /// forward and the VJP of one iteration share it).
+    fn batch_beam_at(&mut self, theta: &[f64]) -> Result<()> {
+        if !self.batch_ready {
+            return Err(Error::InvalidArgument(
+                "beamline: no record batch is prepared (batch_prepare first)".into(),
+            ));
+        }
+        let same = self.batch_theta.as_ref().is_some_and(|last| {
+            last.iter()
+                .zip(theta)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        });
+        if same {
+            return Ok(());
+        }
+        self.batch_theta = None;
+        for &(key, source) in &self.beam_keys {
+            self.batch_beam.set(key, source.read(&[], theta));
+        }
+        self.check_beam_of(&self.batch_beam)?;
+        let (mu, cov) = beam_moments(&self.batch_beam);
+        with_engine!(&mut self.propagation, e => e.batch_load_beam(&mu, &cov));
+        self.batch_theta = Some(theta.to_vec());
+        Ok(())
+    }
+
     /// The Jacobians dy/du (ny × nu) and dy/dθ (ny × ntheta), row-major: one forward pass, the
     /// element derivatives once, then one reverse sweep per measurement.
     pub fn jacobian(
@@ -612,6 +717,54 @@ impl Plant for BeamlinePlant {
         theta_bar: &mut [f64],
     ) -> Result<()> {
         self.vjp(u, theta, y_bar, true, u_bar, theta_bar)
+    }
+
+    fn batch_prepare(
+        &mut self,
+        _x_starts: &[&[f64]],
+        inputs: &[&[f64]],
+        theta: &[f64],
+    ) -> Result<bool> {
+        self.prepare_batch(inputs, theta)
+    }
+
+    fn batch_outputs(&mut self, theta: &[f64], y: &mut [f64]) -> Result<()> {
+        self.batch_beam_at(theta)?;
+        with_engine!(&mut self.propagation, e => e.batch_outputs(y));
+        for y in y.chunks_exact_mut(self.dims.ny) {
+            self.subtract_offsets(y);
+        }
+        Ok(())
+    }
+
+    fn batch_vjp_theta(
+        &mut self,
+        theta: &[f64],
+        y_bar: &[f64],
+        theta_bar: &mut [f64],
+    ) -> Result<()> {
+        self.batch_evaluated_at(theta)?;
+        let (mu_bar, cov_bar) = with_engine!(&self.propagation, e => e.batch_vjp(y_bar))?;
+        // θ is beam keys only (`batchable`).
+        theta_bar.fill(0.0);
+        for &(key, source) in &self.beam_keys {
+            let bar = beam_moments_vjp(&self.batch_beam, &mu_bar, &cov_bar, key);
+            write(source, bar, &mut [], theta_bar);
+        }
+        Ok(())
+    }
+
+    fn batch_jacobian_theta(&mut self, theta: &[f64], jacobian: &mut [f64]) -> Result<()> {
+        self.batch_evaluated_at(theta)?;
+        let ntheta = self.dims.ntheta;
+        jacobian.fill(0.0);
+        let (beam, keys) = (&self.batch_beam, &self.beam_keys);
+        with_engine!(&self.propagation, e => e.batch_jacobian(|at, mu_bar, cov_bar| {
+            let row = &mut jacobian[at * ntheta..(at + 1) * ntheta];
+            for &(key, source) in keys {
+                write(source, beam_moments_vjp(beam, mu_bar, cov_bar, key), &mut [], row);
+            }
+        }))
     }
 
     fn step_jvp(

@@ -207,3 +207,14 @@ impl<const N: usize> Lines<N> {
         Ok(())
     }
 }
+
+impl<const N: usize> Lines<N> {
+    /// Each output's (measurement index, quantity, m_i, m_j, c_i), for the record batch.
+    pub(super) fn each_output(
+        &self,
+    ) -> impl Iterator<Item = (usize, Quantity, &SVector<f64, N>, &SVector<f64, N>, f64)> {
+        self.lines
+            .iter()
+            .map(|l| (l.output, l.quantity, &l.m_i, &l.m_j, l.c_i))
+    }
+}

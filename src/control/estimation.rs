@@ -32,7 +32,7 @@ use crate::optim::first_order::{
 use crate::optim::levenberg_marquardt::{
     levenberg_marquardt, sum_of_squares, LeastSquares, LevenbergMarquardtOptions,
 };
-use crate::optim::problem::{validate_time_limit, BoxBounds, Deadline, Problem};
+use crate::optim::problem::{validate_time_limit, BoxBounds, Deadline, Problem, Solution};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EstimatorSolver {
@@ -165,6 +165,14 @@ pub struct Estimator {
     has_jvp: Option<bool>,
     evaluations: usize,
     gradients: usize,
+    /// Whether estimates may run on the plant's record batch ([`Plant::batch_prepare`]).
+    record_batching: bool,
+    /// Whether the estimate in progress runs on it (the plant accepted the window).
+    batched: bool,
+    /// The batch's outputs, their cotangents and its Jacobian, window-major.
+    batch_y: Vec<f64>,
+    batch_y_bar: Vec<f64>,
+    batch_jacobian: Vec<f64>,
 }
 
 impl Estimator {
@@ -218,6 +226,11 @@ impl Estimator {
             has_jvp: None,
             evaluations: 0,
             gradients: 0,
+            record_batching: true,
+            batched: false,
+            batch_y: vec![],
+            batch_y_bar: vec![],
+            batch_jacobian: vec![],
             plant,
             dims,
             options,
@@ -367,6 +380,41 @@ impl Estimator {
         Ok(())
     }
 
+    /// Whether estimates run on the plant's record batch where the plant offers one (on by
+    /// default): the window's records are handed to the plant once per estimate and every
+    /// iteration evaluates them together ([`Plant::batch_prepare`]; the beamline's, when θ is
+    /// only beam keys). Off, every evaluation is one [`Plant::step`] per record. The results
+    /// agree to rounding.
+    pub fn set_record_batching(&mut self, on: bool) {
+        self.record_batching = on;
+    }
+
+    /// Hands the window to the plant as a record batch, if batching is on and the plant
+    /// accepts it; sizes the batch buffers.
+    fn prepare_batch(&mut self, theta: &[f64]) -> Result<bool> {
+        if !self.record_batching {
+            return Ok(false);
+        }
+        let window = self.window();
+        let x_starts: Vec<&[f64]> = window
+            .clone()
+            .map(|k| self.records[k].x_start.as_slice())
+            .collect();
+        let inputs: Vec<&[f64]> = window
+            .clone()
+            .map(|k| self.records[k].u.as_slice())
+            .collect();
+        if !self.plant.batch_prepare(&x_starts, &inputs, theta)? {
+            return Ok(false);
+        }
+        let n = window.len();
+        self.batch_y.resize(n * self.dims.ny, 0.0);
+        self.batch_y_bar.resize(n * self.dims.ny, 0.0);
+        self.batch_jacobian
+            .resize(n * self.dims.ny * self.dims.ntheta, 0.0);
+        Ok(true)
+    }
+
     /// Records stored.
     pub fn len(&self) -> usize {
         self.records.len()
@@ -410,6 +458,13 @@ impl Estimator {
 
     /// The stacked weighted residuals r(θ) (data rows, then prior rows when λ > 0).
     fn residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
+        if self.batched {
+            // A failing batch evaluation is redone record by record, which reports the
+            // failure as every evaluation does (with its record).
+            if let Ok(r) = self.batch_residuals(theta) {
+                return Ok(r);
+            }
+        }
         let ny = self.dims.ny;
         let s = self.options.output_scale;
         let mut r = Vec::new();
@@ -429,17 +484,95 @@ impl Estimator {
                 });
             }
         }
+        self.push_prior_residuals(theta, &mut r);
+        Ok(r)
+    }
+
+    /// [`Estimator::residuals`] on the record batch.
+    fn batch_residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
+        let ny = self.dims.ny;
+        let s = self.options.output_scale;
+        self.plant.batch_outputs(theta, &mut self.batch_y)?;
+        let window = self.window();
+        self.evaluations += window.len();
+        let mut r = Vec::with_capacity(self.batch_y.len() + self.dims.ntheta);
+        for (k, y_hat) in window.zip(self.batch_y.chunks_exact(ny)) {
+            let record = &self.records[k];
+            for o in 0..ny {
+                r.push(if record.valid[o] {
+                    self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
+                } else {
+                    0.0
+                });
+            }
+        }
+        self.push_prior_residuals(theta, &mut r);
+        Ok(r)
+    }
+
+    fn push_prior_residuals(&self, theta: &[f64], r: &mut Vec<f64>) {
         if let Some((theta_bar, lambda)) = &self.prior {
             if *lambda > 0.0 {
                 let sl = lambda.sqrt();
                 r.extend(theta.iter().zip(theta_bar).map(|(t, b)| sl * (t - b)));
             }
         }
-        Ok(r)
+    }
+
+    /// The prior's share of the cost, added into `cost` and `grad`.
+    fn add_prior(&self, theta: &[f64], cost: &mut f64, grad: &mut [f64]) {
+        if let Some((theta_bar, lambda)) = &self.prior {
+            if *lambda > 0.0 {
+                let sl = lambda.sqrt();
+                for i in 0..theta.len() {
+                    let d = theta[i] - theta_bar[i];
+                    let r = sl * d;
+                    *cost += r * r;
+                    grad[i] += 2.0 * lambda * d;
+                }
+            }
+        }
+    }
+
+    /// [`Estimator::cost_and_gradient`] on the record batch: the plant sums the records' θ̄.
+    fn batch_cost_and_gradient(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<f64> {
+        let ny = self.dims.ny;
+        let s = self.options.output_scale;
+        self.plant.batch_outputs(theta, &mut self.batch_y)?;
+        let window = self.window();
+        let mut cost = 0.0;
+        let blocks = self
+            .batch_y
+            .chunks_exact(ny)
+            .zip(self.batch_y_bar.chunks_exact_mut(ny));
+        for (k, (y_hat, y_bar)) in window.clone().zip(blocks) {
+            let record = &self.records[k];
+            for o in 0..ny {
+                if !record.valid[o] {
+                    y_bar[o] = 0.0;
+                    continue;
+                }
+                let e = s * (y_hat[o] - record.y[o]);
+                let r = self.weights[o].sqrt() * s * (y_hat[o] - record.y[o]);
+                cost += r * r;
+                y_bar[o] = 2.0 * self.weights[o] * s * e;
+            }
+        }
+        self.plant.batch_vjp_theta(theta, &self.batch_y_bar, grad)?;
+        self.evaluations += window.len();
+        self.gradients += window.len();
+        self.add_prior(theta, &mut cost, grad);
+        Ok(cost)
     }
 
     /// Cost and its gradient w.r.t. θ by one VJP per record.
     fn cost_and_gradient(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<f64> {
+        if self.batched {
+            // As in `residuals`: a failure is reported by the record-by-record path.
+            if let Ok(cost) = self.batch_cost_and_gradient(theta, grad) {
+                return Ok(cost);
+            }
+        }
         let Dims { nx, ny, ntheta, .. } = self.dims;
         let s = self.options.output_scale;
         grad.fill(0.0);
@@ -481,22 +614,48 @@ impl Estimator {
                 *g += t;
             }
         }
-        if let Some((theta_bar, lambda)) = &self.prior {
-            if *lambda > 0.0 {
-                let sl = lambda.sqrt();
+        self.add_prior(theta, &mut cost, grad);
+        Ok(cost)
+    }
+
+    /// [`Estimator::jacobian`] on the record batch (the plant's ∂y/∂θ of every record at once).
+    fn batch_jacobian(&mut self, theta: &[f64]) -> Result<Mat<f64>> {
+        let Dims { ny, ntheta, .. } = self.dims;
+        let s = self.options.output_scale;
+        let window = self.window();
+        let prior_rows = match &self.prior {
+            Some((_, l)) if *l > 0.0 => ntheta,
+            _ => 0,
+        };
+        self.plant
+            .batch_jacobian_theta(theta, &mut self.batch_jacobian)?;
+        let mut jac = Mat::<f64>::zeros(window.len() * ny + prior_rows, ntheta);
+        for (row_block, k) in window.clone().enumerate() {
+            for o in (0..ny).filter(|&o| self.records[k].valid[o]) {
+                let row = (row_block * ny + o) * ntheta;
                 for i in 0..ntheta {
-                    let d = theta[i] - theta_bar[i];
-                    let r = sl * d;
-                    cost += r * r;
-                    grad[i] += 2.0 * lambda * d;
+                    jac[(row_block * ny + o, i)] =
+                        self.weights[o].sqrt() * s * self.batch_jacobian[row + i];
                 }
             }
         }
-        Ok(cost)
+        self.gradients += window.len();
+        if prior_rows > 0 {
+            let sl = self.prior.as_ref().map(|(_, l)| l.sqrt()).unwrap_or(0.0);
+            for i in 0..ntheta {
+                jac[(window.len() * ny + i, i)] = sl;
+            }
+        }
+        Ok(jac)
     }
 
     /// The Jacobian of [`Estimator::residuals`] w.r.t. θ (rows × ntheta, row-major).
     fn jacobian(&mut self, theta: &[f64]) -> Result<Mat<f64>> {
+        if self.batched {
+            if let Ok(jac) = self.batch_jacobian(theta) {
+                return Ok(jac);
+            }
+        }
         let Dims { nx, nu, ny, ntheta } = self.dims;
         let s = self.options.output_scale;
         let window = self.window();
@@ -616,6 +775,35 @@ impl Estimator {
             .enumerate()
             .map(|(i, (t, r))| r.to_phi(*t).clamp(lo[i], hi[i]))
             .collect();
+        let theta_start = self.theta_of(&phi);
+        // A window the plant cannot batch (or fails to: its records are then evaluated one by
+        // one, which reports the failure as usual) runs record by record.
+        self.batched = self.prepare_batch(&theta_start).unwrap_or(false);
+        let result = self.solve_from(phi, lo, hi, deadline);
+        self.batched = false;
+        let solution = result?;
+        self.loss_history = solution.history;
+        theta.copy_from_slice(&self.theta_of(&solution.x));
+        Ok(SolveInfo {
+            status: solution.termination.into(),
+            iterations: solution.iterations,
+            loss_evaluations: self.evaluations,
+            gradient_evaluations: self.gradients,
+            final_loss: solution.loss,
+            optimality: solution.optimality,
+            solve_time_s: start.elapsed().as_secs_f64(),
+            max_constraint_violation: 0.0,
+        })
+    }
+
+    /// The configured solver from φ in the box [lo, hi].
+    fn solve_from(
+        &mut self,
+        phi: Vec<f64>,
+        lo: Vec<f64>,
+        hi: Vec<f64>,
+        deadline: Deadline,
+    ) -> Result<Solution> {
         let n = phi.len();
         let max_iterations = self.options.max_iterations;
         let tolerance = self.options.tolerance;
@@ -654,18 +842,7 @@ impl Estimator {
                 }
             }
         };
-        self.loss_history = solution.history;
-        theta.copy_from_slice(&self.theta_of(&solution.x));
-        Ok(SolveInfo {
-            status: solution.termination.into(),
-            iterations: solution.iterations,
-            loss_evaluations: self.evaluations,
-            gradient_evaluations: self.gradients,
-            final_loss: solution.loss,
-            optimality: solution.optimality,
-            solve_time_s: start.elapsed().as_secs_f64(),
-            max_constraint_violation: 0.0,
-        })
+        Ok(solution)
     }
 
     /// Asymptotic standard errors of θ at `theta` (Gauss–Newton covariance σ² (JᵀJ)⁻¹ of the data

@@ -139,6 +139,55 @@ pub trait Plant: Send {
         )))
     }
 
+    /// Record batches: an estimator re-evaluates the same records (x_start, u) at a new θ every
+    /// iteration. A plant whose outputs, for fixed records, are a cheap function of θ (the
+    /// beamline when θ is only beam keys: each record's maps are fixed, its outputs a fixed
+    /// function of the incoming beam's moments) can build that function once per record here,
+    /// and [`Plant::batch_outputs`] / [`Plant::batch_vjp_theta`] then serve every record at
+    /// once. `Ok(false)`: no batch here for these records (θ moves the maps, a dynamic plant,
+    /// the plant's default); the caller steps record by record. A batch stays valid, whatever
+    /// else is called in between, until the next `batch_prepare`; its results equal
+    /// [`Plant::step`] / [`Plant::step_vjp_theta`] on the same records to rounding.
+    /// `theta` is a point at which building may evaluate the plant.
+    fn batch_prepare(
+        &mut self,
+        _x_starts: &[&[f64]],
+        _inputs: &[&[f64]],
+        _theta: &[f64],
+    ) -> Result<bool> {
+        Ok(false)
+    }
+
+    /// Every prepared record's y at θ, record after record (records × ny values).
+    fn batch_outputs(&mut self, _theta: &[f64], _y: &mut [f64]) -> Result<()> {
+        Err(Error::Unsupported(format!(
+            "the {} plant has no record batch",
+            self.kind()
+        )))
+    }
+
+    /// θ̄ = Σ_k (∂y_k/∂θ)ᵀ ȳ_k over the prepared records at θ, `y_bar` holding the records' ȳ
+    /// one after the other (records × ny): the gradient of an estimator's data term in one call.
+    fn batch_vjp_theta(
+        &mut self,
+        _theta: &[f64],
+        _y_bar: &[f64],
+        _theta_bar: &mut [f64],
+    ) -> Result<()> {
+        Err(Error::Unsupported(format!(
+            "the {} plant has no record batch",
+            self.kind()
+        )))
+    }
+
+    /// ∂y_k/∂θ of every prepared record at θ: (records × ny) rows of ntheta, row-major.
+    fn batch_jacobian_theta(&mut self, _theta: &[f64], _jacobian: &mut [f64]) -> Result<()> {
+        Err(Error::Unsupported(format!(
+            "the {} plant has no record batch",
+            self.kind()
+        )))
+    }
+
     /// An independent copy (own scratch buffers), so an MPC and an estimator each own theirs.
     fn clone_box(&self) -> Box<dyn Plant>;
 
