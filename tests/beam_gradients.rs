@@ -757,3 +757,157 @@ fn linearised_records_match_the_propagation() {
         }
     }
 }
+
+#[test]
+fn record_batch_matches_the_plant_record_by_record() {
+    // Random lattices (decoupled and coupled planes, sizes, centroids and moments measured), θ
+    // the beam keys: the batch (`Plant::batch_prepare`) of a few records gives each record's
+    // outputs, the summed θ̄ and the θ-Jacobian of the plant's own calls to rounding; its VJP
+    // and Jacobian satisfy the dot-product identity and match central differences of its
+    // outputs; and nothing evaluated in between (more records than the plant keeps) moves it.
+    let mut checked = 0;
+    for seed in 0..8u64 {
+        for coupled in [false, true] {
+            let case = random_case(500 + seed, coupled);
+            let mut plant = BeamlinePlant::from_config(&case.config).unwrap();
+            let dims = plant.dims();
+            if dims.ntheta == 0 {
+                continue;
+            }
+            let label = format!("seed {} coupled {coupled}", 500 + seed);
+            let u0 = plant.nominal_input();
+            let records: Vec<Vec<f64>> = (0..4)
+                .map(|k| {
+                    u0.iter()
+                        .enumerate()
+                        .map(|(i, v)| v * (1.0 + 0.01 * ((k * 7 + i) % 5) as f64))
+                        .collect()
+                })
+                .collect();
+            let theta: Vec<f64> = plant
+                .nominal_theta()
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v * (1.0 + 0.03 * (i as f64 * 0.7).sin()))
+                .collect();
+            let n = records.len();
+            let starts: Vec<&[f64]> = vec![&[]; n];
+            let inputs: Vec<&[f64]> = records.iter().map(|u| u.as_slice()).collect();
+            assert!(
+                plant.batch_prepare(&starts, &inputs, &theta).unwrap(),
+                "{label}: θ is beam keys only"
+            );
+            let ny = dims.ny;
+            let mut y = vec![0.0; n * ny];
+            plant.batch_outputs(&theta, &mut y).unwrap();
+            let y_bar: Vec<f64> = (0..n * ny).map(|i| (i as f64 * 0.37).cos()).collect();
+            let mut theta_bar = vec![0.0; dims.ntheta];
+            plant
+                .batch_vjp_theta(&theta, &y_bar, &mut theta_bar)
+                .unwrap();
+            let mut jacobian = vec![0.0; n * ny * dims.ntheta];
+            plant.batch_jacobian_theta(&theta, &mut jacobian).unwrap();
+
+            // Record by record on a fresh plant (every call propagates).
+            let mut fresh = BeamlinePlant::from_config(&case.config).unwrap();
+            fresh.set_record_linearisation(false);
+            let mut summed = vec![0.0; dims.ntheta];
+            let (mut j_u, mut j_theta) = (vec![0.0; ny * dims.nu], vec![0.0; ny * dims.ntheta]);
+            for (k, u) in records.iter().enumerate() {
+                let y_k = eval(&mut fresh, u, &theta);
+                assert_close(
+                    &y[k * ny..(k + 1) * ny],
+                    &y_k,
+                    &format!("{label} record {k}: y"),
+                );
+                let (mut u_bar, mut t_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+                fresh
+                    .step_vjp_theta(
+                        &[],
+                        u,
+                        &theta,
+                        &[],
+                        &y_bar[k * ny..(k + 1) * ny],
+                        &mut [],
+                        &mut u_bar,
+                        &mut t_bar,
+                    )
+                    .unwrap();
+                summed.iter_mut().zip(&t_bar).for_each(|(s, t)| *s += t);
+                fresh.jacobian(u, &theta, &mut j_u, &mut j_theta).unwrap();
+                let rows = &jacobian[k * ny * dims.ntheta..(k + 1) * ny * dims.ntheta];
+                assert_close(rows, &j_theta, &format!("{label} record {k}: ∂y/∂θ"));
+            }
+            assert_close(&theta_bar, &summed, &format!("{label}: θ̄"));
+
+            // ⟨ȳ, J v⟩ = ⟨θ̄, v⟩, and J v against central differences of the batch's outputs.
+            let v: Vec<f64> = (0..dims.ntheta)
+                .map(|i| theta[i].abs().max(1e-6) * (1.3 * i as f64 + 0.4).sin())
+                .collect();
+            let jv: Vec<f64> = (0..n * ny)
+                .map(|r| {
+                    (0..dims.ntheta)
+                        .map(|i| jacobian[r * dims.ntheta + i] * v[i])
+                        .sum()
+                })
+                .collect();
+            let lhs: f64 = y_bar.iter().zip(&jv).map(|(a, b)| a * b).sum();
+            let rhs: f64 = theta_bar.iter().zip(&v).map(|(a, b)| a * b).sum();
+            let scale = y_bar
+                .iter()
+                .zip(&jv)
+                .map(|(a, b)| (a * b).abs())
+                .sum::<f64>();
+            assert!(
+                (lhs - rhs).abs() <= 1e-12 * scale,
+                "{label}: ⟨ȳ, Jv⟩ = {lhs:e}, ⟨θ̄, v⟩ = {rhs:e}"
+            );
+            let h = 1e-4;
+            let shifted = |plant: &mut BeamlinePlant, sign: f64| {
+                let t: Vec<f64> = theta
+                    .iter()
+                    .zip(&v)
+                    .map(|(t, d)| t + sign * h * d)
+                    .collect();
+                let mut y = vec![0.0; n * ny];
+                plant.batch_outputs(&t, &mut y).unwrap();
+                y
+            };
+            let (plus, minus) = (shifted(&mut plant, 1.0), shifted(&mut plant, -1.0));
+            let fd: Vec<f64> = plus
+                .iter()
+                .zip(&minus)
+                .map(|(p, m)| (p - m) / (2.0 * h))
+                .collect();
+            let fd_scale = max_abs(&jv).max(f64::MIN_POSITIVE);
+            let fd_gap = fd
+                .iter()
+                .zip(&jv)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                fd_gap <= 1e-6 * fd_scale,
+                "{label}: J v vs central differences: {fd_gap:e} of {fd_scale:e}"
+            );
+
+            // More records evaluated in between than the plant keeps linearisations of: the
+            // batch holds its own copy.
+            for k in 0..70 {
+                let u: Vec<f64> = u0.iter().map(|v| v * (1.0 + 1e-4 * k as f64)).collect();
+                for _ in 0..2 {
+                    eval(&mut plant, &u, &theta);
+                }
+            }
+            let mut again = vec![0.0; n * ny];
+            plant.batch_outputs(&theta, &mut again).unwrap();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&again),
+                bits(&y),
+                "{label}: the batch after other calls"
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 12, "only {checked} cases had beam parameters");
+}
