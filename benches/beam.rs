@@ -12,8 +12,10 @@
 //! - `paper_mpc_step`: one receding-horizon solve as in the paper (projected Adam, 50 iterations,
 //!   horizon 5, losses in mm), from a cold plan;
 //! - `paper_estimation_adam50_window11`: one estimation as in the paper (Adam, 50 iterations,
-//!   θ/θ_guess, 11 records: "ipf estimation 50 Adam × 11 records"), on the record linearisations;
-//!   `…_propagation_only` the same with them off (every evaluation propagates the beam).
+//!   θ/θ_guess, 11 records: "ipf estimation 50 Adam × 11 records"), on the record batch (the
+//!   window as one linear function of the incoming beam); `…_record_batching_off` one
+//!   linearised record at a time; `…_propagation_only` without linearisations (every
+//!   evaluation propagates the beam).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use diffmpc::beam::BeamlinePlant;
@@ -193,6 +195,38 @@ fn bench_paper_loop(c: &mut Criterion) {
             black_box(theta[0])
         })
     });
+    // The same with the record batch off: one linearised record at a time (the path before it).
+    let mut single = Estimator::new(
+        Box::new(ipf()),
+        EstimatorOptions {
+            window: 0,
+            solver: EstimatorSolver::Adam,
+            max_iterations: 50,
+            learning_rate: 1e-3,
+            output_scale: 1000.0,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    single
+        .set_bounds(&[1e-4, 1e-5, 1e-4, 1e-5], &[0.05, 0.01, 0.05, 0.01])
+        .unwrap();
+    single.set_reparameterization(&scale).unwrap();
+    single.set_record_batching(false);
+    for u in inputs().iter().take(11) {
+        truth.step(&[], u, &theta_true, &mut [], &mut y).unwrap();
+        single.push(&[], u, &y).unwrap();
+    }
+    c.bench_function(
+        "beam/paper_estimation_adam50_window11_record_batching_off",
+        |b| {
+            b.iter(|| {
+                let mut theta = theta_guess;
+                single.estimate(&mut theta).unwrap();
+                black_box(theta[0])
+            })
+        },
+    );
     // The same without record linearisations: every evaluation propagates the beam (the path
     // before them, bit for bit).
     let mut plant = ipf();

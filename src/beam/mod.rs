@@ -19,7 +19,8 @@
 //! - [`lattice`]: the config, paths, and the plain 7×7 reference propagation;
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
-//!   the incoming beam while the element keys stay put).
+//!   the incoming beam while the element keys stay put); `batch`: an estimation window's records
+//!   as one such function, evaluated and differentiated for all records at once.
 
 pub mod aperture;
 mod batch;
