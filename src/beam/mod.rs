@@ -22,9 +22,11 @@
 //! - [`engine`], [`plant`]: the fast static plant (precomputed fixed stages, decoupled planes)
 //!   and its exact VJP/JVP; `records`: per-record linearisations (outputs as a fixed function of
 //!   the incoming beam while the element keys stay put); `second_order`: the plant's
-//!   `step_jvp_vjp`, forward-over-reverse through the moments.
+//!   `step_jvp_vjp`, forward-over-reverse through the moments; `batch`: an estimation window's
+//!   records as one such function, evaluated and differentiated for all records at once.
 
 pub mod aperture;
+mod batch;
 pub mod body;
 pub mod cavity;
 pub mod combined_corrector;
