@@ -19,6 +19,7 @@ mod beam_cheetah;
 mod beam_config;
 mod beam_dipole_second_order;
 mod beam_elements;
+mod beam_estimation_batch;
 mod beam_gradients;
 mod beam_import;
 mod beam_ipf_closed_loop;
