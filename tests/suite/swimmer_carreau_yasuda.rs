@@ -19,7 +19,7 @@ const LAMBDA: f64 = 1.0;
 const N: f64 = 0.6;
 
 /// 32² cells of h = 0.1 m, dt = 2 ms, f = 2 Hz: 250 steps per period, 2 periods per control step,
-/// the second measured (the reduced swimmer of `tests/fluid_gradients.rs`), in a
+/// the second measured (the reduced swimmer of `tests/suite/fluid_gradients.rs`), in a
 /// Carreau–Yasuda fluid.
 fn config(advection: &str, parameters: Value, periods: usize) -> Value {
     json!({"kind": "swimmer",
