@@ -630,6 +630,11 @@ enum Op {
     /// augmented Lagrangian whatever the rest of the case made; frees both after.
     ConstrainedSolve(Hostility, u8, u8),
     MpcSetPlan(u8, u8, Arr),
+    /// Moves linear constraint `index` (mostly absent: the fuzzed objectives rarely have one)
+    /// to [lower, upper], NaN, ±inf and inverted pairs included.
+    MpcLinearConstraintBounds(u8, u8, Num, Num),
+    /// The plan's information about θ (an excitation term's matrix; an error without one).
+    MpcPlanInformation(u8, Option<Arr>, Arr, u8, Arr, Len),
     MpcSolve(u8, Option<Arr>, Arr, Arr, Len),
     MpcPlan(u8, Len),
     MpcHistory(u8, u8),
@@ -1198,6 +1203,42 @@ impl World {
                     dmpc_mpc_set_learning_rates(self.mpcs[slot(k)], rates.ptr(), rates.len())
                 };
                 self.check("dmpc_mpc_set_learning_rates", status, &[]);
+            }
+            Op::MpcLinearConstraintBounds(k, index, lower, upper) => {
+                let status = unsafe {
+                    dmpc_mpc_set_linear_constraint_bounds(
+                        self.mpcs[slot(k)],
+                        *index as usize % 4,
+                        lower.value(),
+                        upper.value(),
+                    )
+                };
+                self.check("dmpc_mpc_set_linear_constraint_bounds", status, &[]);
+            }
+            Op::MpcPlanInformation(k, x, theta, horizon, plan, out) => {
+                let d = self.dims(0);
+                let (u0, t0) = self.nominal(0, d);
+                let x_now = self.state(0, d);
+                let x = x.as_ref().map(|a| input(a, d.nx, &x_now));
+                let theta = input(theta, d.ntheta, &t0);
+                let steps = *horizon as usize % 6 + 1;
+                let nominal_plan: Vec<f64> = (0..steps).flat_map(|_| u0.iter().copied()).collect();
+                let plan = input(plan, d.nu * steps, &nominal_plan);
+                let mut info = output(*out, d.ntheta * d.ntheta);
+                let status = unsafe {
+                    dmpc_mpc_plan_information(
+                        self.mpcs[slot(k)],
+                        x.as_ref().map_or(null(), |b| b.ptr()),
+                        x.as_ref().map_or(0, |b| b.len()),
+                        theta.ptr(),
+                        theta.len(),
+                        plan.ptr(),
+                        plan.len(),
+                        info.mut_ptr(),
+                        info.len(),
+                    )
+                };
+                self.check("dmpc_mpc_plan_information", status, &[&info]);
             }
             Op::MpcSetPlan(k, horizon, plan) => {
                 let k = slot(k);
