@@ -30,21 +30,3 @@ pub fn try_filled<T: Clone>(what: &str, len: usize, value: T) -> Result<Vec<T>> 
 pub fn try_zeros(what: &str, len: usize) -> Result<Vec<f64>> {
     try_filled(what, len, 0.0)
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn an_impossible_buffer_is_an_error_not_an_abort() {
-        assert!(matches!(
-            try_zeros("y", usize::MAX / 8),
-            Err(Error::OutOfMemory(_))
-        ));
-        assert!(matches!(
-            checked_size("plan", 1 << 40, 1 << 40),
-            Err(Error::OutOfMemory(_))
-        ));
-        assert_eq!(try_zeros("y", 3).unwrap(), vec![0.0; 3]);
-    }
-}

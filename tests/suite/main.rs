@@ -57,5 +57,6 @@ mod solve_contracts;
 mod swimmer_carreau_yasuda;
 mod swimmer_closed_loop;
 mod swimmer_mhe;
+mod unit;
 mod user_plant;
 mod user_plant_reentry;

@@ -118,6 +118,25 @@ fn every_test_file_is_a_module_of_the_suite() {
         missing.is_empty(),
         "tests/suite/main.rs does not declare: {missing:?}"
     );
+    // The same inside each module folder (`unit/`, `support/`, `common/`): its mod.rs lists its files.
+    for entry in std::fs::read_dir(root.join("tests/suite")).unwrap() {
+        let dir = entry.unwrap().path();
+        let Ok(index) = std::fs::read_to_string(dir.join("mod.rs")) else {
+            continue;
+        };
+        for file in std::fs::read_dir(&dir).unwrap() {
+            let path = file.unwrap().path();
+            let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
+            let declared = index.contains(&format!("mod {stem};"));
+            if path.extension().is_some_and(|e| e == "rs") && stem != "mod" && !declared {
+                missing.push(format!("{}/{stem}", dir.display()));
+            }
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "module folders do not declare: {missing:?}"
+    );
     let stray: Vec<_> = std::fs::read_dir(root.join("tests"))
         .unwrap()
         .map(|e| e.unwrap().path())

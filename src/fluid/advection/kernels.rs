@@ -3,6 +3,7 @@
 //! AVX2, chosen at run time).
 
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::{face_flux, face_flux_partials, Scheme};
 use crate::fluid::grid::{row_at, Grid};
@@ -165,6 +166,23 @@ fn x_face_fluxes<T: Real, const S: u8>(
     flux_row::<T, S>(courant, ys, [x0, shifted(pad_x, 1)], yx);
 }
 
+/// Whether the AVX2 compilation of the blocks may be dispatched to (where the CPU has AVX2).
+static WIDE: AtomicBool = AtomicBool::new(true);
+
+/// Allows (`true`, the default) or forbids the AVX2 compilation of the advection blocks and
+/// returns the previous setting. Both compilations compute the same bits (the same source, only
+/// the vector width differs), so this changes speed only; it exists so that a test (and a user
+/// who doubts it on their machine) can run both paths through the public operators.
+#[doc(hidden)]
+pub fn set_wide_kernels(allowed: bool) -> bool {
+    WIDE.swap(allowed, Ordering::Relaxed)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn wide_kernels() -> bool {
+    WIDE.load(Ordering::Relaxed) && is_x86_feature_detected!("avx2")
+}
+
 /// out_c += scale · A_c(u) for c = x, y.
 #[allow(clippy::too_many_arguments)]
 pub fn advect<T: Real>(
@@ -224,7 +242,7 @@ fn advect_with<T: Real, const S: u8>(
         .for_each(|(task, ((bx, by), rows))| {
             let first = task * block / ny;
             #[cfg(target_arch = "x86_64")]
-            if is_x86_feature_detected!("avx2") {
+            if wide_kernels() {
                 // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
                 // the target-feature function.
                 return unsafe { forward_block_avx2::<T, S>(&f, first, bx, by, rows) };
@@ -459,7 +477,7 @@ fn advect_vjp_with<const S: u8>(
         .for_each(|(task, ((bx, by), rows))| {
             let first = task * block / ny;
             #[cfg(target_arch = "x86_64")]
-            if is_x86_feature_detected!("avx2") {
+            if wide_kernels() {
                 // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
                 // the target-feature function.
                 return unsafe { adjoint_block_avx2::<S>(&b, first, bx, by, rows) };
@@ -692,101 +710,5 @@ fn partials_and_gather<const S: u8>(
             + t6[j]
             + 0.5 * (v0[j] + v1[j])
             + 0.5 * (v2[j] + v3[j]);
-    }
-}
-
-// Both compilations only exist on x86-64.
-#[cfg(all(test, target_arch = "x86_64"))]
-mod tests {
-    use super::*;
-    use crate::fluid::real::Dual;
-
-    fn random(n: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed.wrapping_mul(6364136223846793005) | 1;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-            })
-            .collect()
-    }
-
-    fn bits<T: Real>(v: &[T]) -> Vec<[u64; 2]> {
-        v.iter()
-            .map(|x| [x.part(0).to_bits(), x.part(T::PARTS - 1).to_bits()])
-            .collect()
-    }
-
-    /// The integration tests check the kernels against a reference on whatever path this CPU
-    /// dispatches to; here both compilations of each block are run side by side.
-    fn forward_paths_agree<T: Real, const S: u8>(g: &Grid, ux: &[T], uy: &[T]) {
-        let f = Forward {
-            g: *g,
-            courant: 0.3,
-            c: 0.7 / g.h,
-            ux,
-            uy,
-        };
-        let mut rows = AdvectionScratch::<T>::new(g).tasks.swap_remove(0);
-        let start: Vec<T> = random(g.cells(), 9).into_iter().map(T::cst).collect();
-        let (mut gx, mut gy) = (start.clone(), start.clone());
-        forward_block::<T, S>(&f, 0, &mut gx, &mut gy, &mut rows);
-        let (mut wx, mut wy) = (start.clone(), start);
-        // SAFETY: only run where the CPU has AVX2.
-        unsafe { forward_block_avx2::<T, S>(&f, 0, &mut wx, &mut wy, &mut rows) };
-        assert_eq!(bits(&gx), bits(&wx));
-        assert_eq!(bits(&gy), bits(&wy));
-    }
-
-    fn adjoint_paths_agree<const S: u8>(b: &Adjoint) {
-        let mut rows = AdvectionScratch::<f64>::new(&b.g).tasks.swap_remove(0);
-        let start = random(b.g.cells(), 7);
-        let (mut gx, mut gy) = (start.clone(), start.clone());
-        adjoint_block::<S>(b, 0, &mut gx, &mut gy, &mut rows);
-        let (mut wx, mut wy) = (start.clone(), start);
-        // SAFETY: only run where the CPU has AVX2.
-        unsafe { adjoint_block_avx2::<S>(b, 0, &mut wx, &mut wy, &mut rows) };
-        assert_eq!(bits(&gx), bits(&wx));
-        assert_eq!(bits(&gy), bits(&wy));
-    }
-
-    #[test]
-    fn generic_and_avx2_blocks_agree_bit_for_bit() {
-        if !is_x86_feature_detected!("avx2") {
-            return;
-        }
-        for (nx, ny) in [(6, 4), (9, 13), (16, 24)] {
-            let g = Grid::new(nx, ny, 0.1 * nx as f64, 0.1 * ny as f64);
-            let (ux, uy) = (random(g.cells(), 1), random(g.cells(), 2));
-            let (dx, dy): (Vec<Dual>, Vec<Dual>) = (
-                ux.iter()
-                    .zip(random(g.cells(), 3))
-                    .map(|(&v, d)| Dual::new(v, d))
-                    .collect(),
-                uy.iter()
-                    .zip(random(g.cells(), 4))
-                    .map(|(&v, d)| Dual::new(v, d))
-                    .collect(),
-            );
-            forward_paths_agree::<f64, 0>(&g, &ux, &uy);
-            forward_paths_agree::<f64, 1>(&g, &ux, &uy);
-            forward_paths_agree::<f64, 2>(&g, &ux, &uy);
-            forward_paths_agree::<Dual, 1>(&g, &dx, &dy);
-            let (obx, oby) = (random(g.cells(), 5), random(g.cells(), 6));
-            let b = Adjoint {
-                g,
-                courant: 0.3,
-                c: 0.7 / g.h,
-                ux: &ux,
-                uy: &uy,
-                obx: &obx,
-                oby: &oby,
-            };
-            adjoint_paths_agree::<0>(&b);
-            adjoint_paths_agree::<1>(&b);
-            adjoint_paths_agree::<2>(&b);
-        }
     }
 }
