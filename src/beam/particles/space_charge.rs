@@ -102,6 +102,19 @@ struct Forward {
     mass_kg: f64,
 }
 
+impl Forward {
+    /// A particle's SI coordinates after the kick: p += F(x) L/(β c), positions unchanged.
+    fn kicked(&self, s: &[f64; 6]) -> [f64; 6] {
+        let Grid { n, half, cell, .. } = self.grid;
+        let f = interpolate(&self.field, n, half, cell, [s[0], s[2], s[4]]);
+        let mut out = *s;
+        out[1] += f[0] * self.dt;
+        out[3] += f[1] * self.dt;
+        out[5] += f[2] * self.dt;
+        out
+    }
+}
+
 impl SpaceChargeKick {
     fn forward(
         &self,
@@ -182,17 +195,11 @@ impl SpaceChargeKick {
         species: &Species,
     ) -> Result<()> {
         let fw = self.forward(beam, rel, species)?;
-        let Grid { n, half, cell, .. } = fw.grid;
         beam.particles
             .par_iter_mut()
             .zip(fw.si.par_iter())
             .for_each(|(p, s)| {
-                let f = interpolate(&fw.field, n, half, cell, [s[0], s[2], s[4]]);
-                let mut out = *s;
-                out[1] += f[0] * fw.dt;
-                out[3] += f[1] * fw.dt;
-                out[5] += f[2] * fw.dt;
-                *p = from_si(&out, rel, fw.mass_kg);
+                *p = from_si(&fw.kicked(s), rel, fw.mass_kg);
             });
         Ok(())
     }
@@ -288,11 +295,7 @@ impl SpaceChargeKick {
                 let f_dot = interpolate(&field_dot, n, half, cell, pos);
                 let ud = u_dot(pos, [sd[0], sd[2], sd[4]], half, half_dot, n);
                 let df = interpolate_du(field, n, half, cell, pos);
-                let mut out = *s;
-                let f = interpolate(field, n, half, cell, pos);
-                out[1] += f[0] * fw.dt;
-                out[3] += f[1] * fw.dt;
-                out[5] += f[2] * fw.dt;
+                let out = fw.kicked(s);
                 let mut out_dot = *sd;
                 for k in 0..3 {
                     let chain: f64 = (0..3).map(|a| df[k][a] * ud[a]).sum();
@@ -342,12 +345,7 @@ impl SpaceChargeKick {
                 let mut half_bar = [0.0; 3];
                 for ((s, b), sb_out) in si.iter().zip(bar).zip(s_bar.iter_mut()) {
                     let pos = [s[0], s[2], s[4]];
-                    let f = interpolate(&fw.field, n, half, cell, pos);
-                    let mut out = *s;
-                    out[1] += f[0] * fw.dt;
-                    out[3] += f[1] * fw.dt;
-                    out[5] += f[2] * fw.dt;
-                    let j = from_si_jacobian(&out, rel, fw.mass_kg);
+                    let j = from_si_jacobian(&fw.kicked(s), rel, fw.mass_kg);
                     let mut sb: [f64; 6] =
                         std::array::from_fn(|c| (0..7).map(|r| j[r][c] * b[r]).sum());
                     let f_bar = [sb[1] * fw.dt, sb[3] * fw.dt, sb[5] * fw.dt];
