@@ -3,9 +3,12 @@
 //! true plant runs with η_true, and the estimator fits log η to the measured powers.
 //!
 //! Reductions against the paper, so that the loop runs in CI on two cores:
-//! - the 64² `swimmer-small` grid, with dt = 4 ms instead of 2 ms (1000 solver steps per cycle;
-//!   the plant checks the advective Courant and diffusion numbers before every step and would
-//!   fail the test with `Error::Numerical` if the gait made them unstable);
+//! - a 32² grid on a 3.2 m box ([`small_config`]: `swimmer-small`'s cell size, body and 0.5 Hz
+//!   gait on a quarter of its area, 3 gait modes, one gait period per control step), with
+//!   dt = 4 ms instead of 2 ms (500 solver steps per cycle; the plant checks the advective Courant
+//!   and diffusion numbers before every step and would fail the test with `Error::Numerical` if
+//!   the gait made them unstable). The same loop on `swimmer-small` itself is
+//!   `examples/swimmer_closed_loop.rs` (`docs/results/swimmer_small_*`);
 //! - the estimator runs after every cycle (M = 1) over the last W = 5 cycles, instead of every
 //!   5th, so that 10 estimator updates fit in 10 cycles; each update is one Levenberg–Marquardt
 //!   (Gauss–Newton) step, which needs no learning rate tuned to the power scale.
@@ -13,21 +16,29 @@
 //! What is asserted is the paper's qualitative result: η̂ within 1% of η_true within 10
 //! estimator updates (and staying there), the power-prediction residual below 1e-3 of P̄_osc
 //! once η̂ has converged, and a clearly higher efficiency at the end than at the start.
-//! Both tests together: ≈ 3.5 min CPU (≈ 2 min wall on two idle cores).
+//! Both tests together: 22.6 s CPU (`/usr/bin/time` on the test binary; 126 s on `swimmer-small`).
 
 use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions, StepRecord};
 use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
-use diffmpc::plants::{default_config, plant_from_value};
+use diffmpc::plants::plant_from_value;
 use serde_json::{json, Value};
 
 const EFFICIENCY: &str = r#"{"terms":[{"type":"ratio","num":0,"den":1,"maximize":true}]}"#;
 
+/// `swimmer-small` on a quarter of its area: 32² on a 3.2 m box (the same cell size h = 0.1 m,
+/// chord, Reynolds number and 0.5 Hz gait), 3 gait modes instead of 6, one period (500 solver
+/// steps of 4 ms) per control step instead of two — 8× cheaper per cycle.
 fn small_config() -> Value {
-    let mut c: Value = serde_json::from_str(default_config("swimmer-small").unwrap()).unwrap();
-    c["dt"] = json!(4e-3);
-    c
+    json!({"kind": "swimmer",
+        "grid": {"nx": 32, "ny": 32, "lx": 3.2, "ly": 3.2}, "dt": 4e-3,
+        "background_velocity": 1.0, "rheology": {"model": "newtonian", "viscosity": 1e-3},
+        "body": {"semi_major": 0.5, "semi_minor": 0.06, "center": [1.0, 1.6], "markers": 32},
+        "gait": {"frequency": 0.5, "modes": 3, "phase_lag": std::f64::consts::FRAC_PI_2,
+                 "pitch_offset": 0.0, "initial": {"pitch_sin": [0.2], "heave_sin": [0.15]}},
+        "periods_per_step": 1, "measure_periods": 1, "warmup_periods": 1,
+        "advection": "van_leer", "inputs": "gait", "parameters": ["rheology.log_viscosity"]})
 }
 
 /// Per-input Adam rates: pitch coefficients (first half of u) 2e-2, heave 4e-3 (paper §V).
@@ -55,7 +66,7 @@ fn run_loop(
 ) -> Vec<Cycle> {
     let true_plant = plant_from_value(config).unwrap();
     let d = true_plant.dims();
-    assert_eq!((d.ny, d.nu, d.ntheta), (2, 24, 1));
+    assert_eq!((d.ny, d.nu, d.ntheta), (2, 12, 1));
     let objective = Objective::from_json(EFFICIENCY, d.ny, d.nu).unwrap();
     let options = MpcOptions {
         horizon: 1,
