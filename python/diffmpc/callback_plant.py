@@ -24,6 +24,7 @@ does. Copies share the functions: the library calls them one at a time, never co
 from __future__ import annotations
 
 import ctypes
+import functools
 import itertools
 import threading
 from ctypes import byref, c_char_p, c_double, c_void_p
@@ -56,8 +57,19 @@ _LIVE_LOCK = threading.Lock()
 _KEYS = itertools.count(1)
 
 
+@functools.lru_cache(maxsize=None)
+def _array_type(n: int):
+    return ctypes.c_double * n
+
+
 def _view(pointer, n: int) -> np.ndarray:
-    return np.ctypeslib.as_array(pointer, (n,)) if n else np.empty(0)
+    # The library's buffer as a writable numpy array, without a copy. np.ctypeslib.as_array
+    # builds a new ctypes array type on every call (≈ 3× slower): callbacks run thousands of
+    # times per solve, so the type is cached per length.
+    if not n:
+        return np.empty(0)
+    return np.frombuffer(_array_type(n).from_address(ctypes.addressof(pointer.contents)),
+                         dtype=np.float64)
 
 
 def _write(pointer, n: int, values, what: str) -> None:

@@ -27,6 +27,7 @@ control step is 6 s, integrated by 10 explicit Euler sub-steps (the VJP reverses
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -55,49 +56,51 @@ DT_MAX = 28.0               # K: the largest T - T_c the jacket allows
 
 
 def derivative(x, coolant, ua):
-    """f(x, u; theta) and its partial derivatives (Jacobian in x, d/du, d/dtheta)."""
+    """f(x, u; theta) and its partial derivatives (Jacobian in x, d/du, d/dtheta), in plain
+    floats: for a two-state ODE, numpy's per-array overhead would cost more than the arithmetic."""
     concentration, temperature = x
-    k = RATE_CONSTANT * np.exp(-ACTIVATION_TEMPERATURE / temperature)
+    k = RATE_CONSTANT * math.exp(-ACTIVATION_TEMPERATURE / temperature)
     dk_dt = k * ACTIVATION_TEMPERATURE / temperature**2
     a = FLOW / VOLUME
     b = -REACTION_ENTHALPY / (DENSITY * HEAT_CAPACITY)
     c = 1.0 / (VOLUME * DENSITY * HEAT_CAPACITY)
-    f = np.array([a * (FEED_CONCENTRATION - concentration) - k * concentration,
-                  a * (FEED_TEMPERATURE - temperature) + b * k * concentration
-                  + c * ua * (coolant - temperature)])
-    jacobian = np.array([[-a - k, -dk_dt * concentration],
-                         [b * k, -a + b * dk_dt * concentration - c * ua]])
-    return f, jacobian, np.array([0.0, c * ua]), np.array([0.0, c * (coolant - temperature)])
+    f = (a * (FEED_CONCENTRATION - concentration) - k * concentration,
+         a * (FEED_TEMPERATURE - temperature) + b * k * concentration
+         + c * ua * (coolant - temperature))
+    jacobian = ((-a - k, -dk_dt * concentration),
+                (b * k, -a + b * dk_dt * concentration - c * ua))
+    return f, jacobian, (0.0, c * ua), (0.0, c * (coolant - temperature))
 
 
 def substates(x, coolant, ua):
-    """The sub-step states x_0 .. x_M of one control step."""
+    """The sub-step states x_0 .. x_M of one control step, as (C_A, T) pairs."""
     h = CONTROL_STEP_S / SUBSTEPS
-    states = [np.asarray(x, dtype=float)]
+    states = [(float(x[0]), float(x[1]))]
     for _ in range(SUBSTEPS):
-        f, *_ = derivative(states[-1], coolant, ua)
-        states.append(states[-1] + h * f)
+        (f0, f1), *_ = derivative(states[-1], coolant, ua)
+        states.append((states[-1][0] + h * f0, states[-1][1] + h * f1))
     return states
 
 
 def step(x, u, theta):
-    x_next = substates(x, u[0], theta[0])[-1]
+    x_next = np.array(substates(x, u[0], theta[0])[-1])
     return x_next, x_next
 
 
 def step_vjp(x, u, theta, x_next_bar, y_bar):
     """Reverse of the Euler sub-steps x_{j+1} = x_j + h f(x_j): g_j = g_{j+1} + h J_jᵀ g_{j+1}."""
     h = CONTROL_STEP_S / SUBSTEPS
-    states = substates(x, u[0], theta[0])
-    g = x_next_bar + y_bar  # y is x_next
+    coolant, ua = float(u[0]), float(theta[0])
+    states = substates(x, coolant, ua)
+    g0, g1 = (float(v) for v in x_next_bar + y_bar)  # y is x_next
     u_bar = 0.0
     theta_bar = 0.0
     for state in reversed(states[:-1]):
-        _, jacobian, df_du, df_dtheta = derivative(state, u[0], theta[0])
-        u_bar += h * df_du @ g
-        theta_bar += h * df_dtheta @ g
-        g = g + h * jacobian.T @ g
-    return g, [u_bar], [theta_bar]
+        _, ((j00, j01), (j10, j11)), df_du, df_dtheta = derivative(state, coolant, ua)
+        u_bar += h * (df_du[0] * g0 + df_du[1] * g1)
+        theta_bar += h * (df_dtheta[0] * g0 + df_dtheta[1] * g1)
+        g0, g1 = g0 + h * (j00 * g0 + j10 * g1), g1 + h * (j01 * g0 + j11 * g1)
+    return np.array([g0, g1]), [u_bar], [theta_bar]
 
 
 def make_plant(initial_state=(941.01, 315.09)) -> CallbackPlant:
