@@ -6,6 +6,7 @@ use super::cavity::Cavity;
 use super::combined_corrector::CombinedCorrector;
 use super::corrector::{Corrector, CorrectorPlane};
 use super::custom_map::CustomMap;
+use super::deflecting_cavity::TransverseDeflectingCavity;
 use super::dipole::Dipole;
 use super::drift::Drift;
 use super::marker::{Marker, MarkerKind};
@@ -32,10 +33,12 @@ pub enum Element {
     CustomMap(CustomMap),
     Aperture(Aperture),
     Cavity(Cavity),
+    /// Particle beams only (its module doc): the moment beam refuses it.
+    TransverseDeflectingCavity(TransverseDeflectingCavity),
 }
 
 /// The element types a config may name.
-pub const ELEMENT_TYPES: [&str; 16] = [
+pub const ELEMENT_TYPES: [&str; 17] = [
     "drift",
     "quadrupole",
     "dipole",
@@ -52,15 +55,13 @@ pub const ELEMENT_TYPES: [&str; 16] = [
     "custom_transfer_map",
     "aperture",
     "cavity",
+    "transverse_deflecting_cavity",
 ];
 
-/// Element types Cheetah 0.8.4 has that the moment plant refuses, and why (docs/config.md).
-pub const REFUSED_TYPES: [(&str, &str); 2] = [
-    (
-        "transverse_deflecting_cavity",
-        "Cheetah 0.8.4 tracks a transverse deflecting cavity only for particle beams \
-         (drift_kick_drift); it has no map for a moment (parameter) beam, and neither has diffmpc",
-    ),
+/// Element types Cheetah 0.8.4 has that a config may not name, and why (docs/config.md).
+/// (`transverse_deflecting_cavity` is an element, refused by the moment beam only:
+/// [`Element::moment_beam_refusal`].)
+pub const REFUSED_TYPES: [(&str, &str); 1] = [
     (
         "space_charge_kick",
         "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
@@ -94,6 +95,9 @@ impl Element {
             "custom_transfer_map" => Element::CustomMap(CustomMap::from_config(obj)?),
             "aperture" => Element::Aperture(Aperture::from_config(obj)?),
             "cavity" => Element::Cavity(Cavity::from_config(obj)?),
+            "transverse_deflecting_cavity" => Element::TransverseDeflectingCavity(
+                TransverseDeflectingCavity::from_config(obj)?,
+            ),
             other => {
                 if let Some((_, why)) = REFUSED_TYPES.iter().find(|(t, _)| *t == other) {
                     return Err(obj.error("type", format!("\"{other}\": {why}")));
@@ -131,6 +135,7 @@ impl Element {
             Element::CustomMap(_) => "custom_transfer_map",
             Element::Aperture(_) => "aperture",
             Element::Cavity(_) => "cavity",
+            Element::TransverseDeflectingCavity(_) => "transverse_deflecting_cavity",
         }
     }
 
@@ -148,6 +153,7 @@ impl Element {
             Element::CustomMap(e) => e,
             Element::Aperture(e) => e,
             Element::Cavity(e) => e,
+            Element::TransverseDeflectingCavity(e) => e,
         }
     }
 
@@ -165,6 +171,18 @@ impl Element {
             Element::CustomMap(e) => e,
             Element::Aperture(e) => e,
             Element::Cavity(e) => e,
+            Element::TransverseDeflectingCavity(e) => e,
+        }
+    }
+
+    /// Why a moment beam cannot pass this element (it has no first-order map: its
+    /// [`Optics::map`] is never to be evaluated); `None` for every element with a map.
+    pub fn moment_beam_refusal(&self) -> Option<&'static str> {
+        match self {
+            Element::TransverseDeflectingCavity(_) => {
+                Some(super::deflecting_cavity::MOMENT_BEAM_REFUSAL)
+            }
+            _ => None,
         }
     }
 

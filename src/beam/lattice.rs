@@ -168,6 +168,11 @@ impl Lattice {
             obj.required_str("type")?;
             let element = Element::from_config(type_name, &mut obj)?;
             obj.finish()?;
+            if let (None, Some(why)) = (&particle_beam, element.moment_beam_refusal()) {
+                return Err(Error::Config(format!(
+                    "{at}.type: \"{type_name}\" on a moment beam: {why}"
+                )));
+            }
             by_name.insert(name.clone(), i);
             elements.push(NamedElement { name, element });
         }
@@ -319,7 +324,23 @@ impl Lattice {
             .any(|e| e.element.optics().changes_energy())
     }
 
-    /// Every element's map at the current values, at the line's energy (a cavity's energy gain
+    /// An error naming the first element without a first-order map (a transverse deflecting
+    /// cavity, which only a particle beam passes), if any.
+    pub fn check_moment_maps(&self) -> Result<()> {
+        for e in &self.elements {
+            if let Some(why) = e.element.moment_beam_refusal() {
+                return Err(Error::Unsupported(format!(
+                    "element {} ({}): {why}",
+                    e.name,
+                    e.element.type_name()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Every element's map at the current values (every element must have one:
+    /// [`Lattice::check_moment_maps`]), at the line's energy (a cavity's energy gain
     /// is not applied here: see [`Lattice::track_energy`]).
     pub fn maps(&self) -> Vec<Map7> {
         self.elements
@@ -330,6 +351,7 @@ impl Lattice {
 
     /// The beam moments and reference energy at every element boundary.
     pub fn track_energy(&self) -> Result<Tracked> {
+        self.check_moment_maps()?;
         let (mu, cov) = beam_moments(&self.beam);
         tracking::forward(self, self.elements.len(), mu, cov)
     }

@@ -10,7 +10,8 @@
 //!   key: [`drift`], [`quadrupole`], [`dipole`] (sector bend and rbend, edges and fringe),
 //!   [`corrector`], [`combined_corrector`], [`solenoid`], [`sextupole`], [`undulator`],
 //!   [`custom_map`] (a user's 7×7), [`aperture`] (identity on moments), [`cavity`] (energy
-//!   gain; its coefficients over a [`jet`]), [`marker`]
+//!   gain; its coefficients over a [`jet`]), [`deflecting_cavity`] (Cheetah's transverse
+//!   deflecting cavity: particle beams only), [`marker`]
 //!   (marker/screen/bpm), sharing
 //!   [`body`] (Cheetah's `base_rmatrix`) and [`transform`] (tilt, misalignment);
 //! - [`optics`]: the keys and the map/derivative/VJP contract every element type meets;
@@ -32,6 +33,7 @@ pub mod cavity;
 pub mod combined_corrector;
 pub mod corrector;
 pub mod custom_map;
+pub mod deflecting_cavity;
 pub mod dipole;
 pub mod drift;
 pub mod element;

@@ -135,6 +135,7 @@ impl BeamlinePlant {
                 "beamline: beam.kind is \"particles\": that is the particle plant (beam::particles::plant::ParticlePlant, or beam::plant_from_config)".into(),
             ));
         }
+        lattice.check_moment_maps()?;
         let nominal_input: Vec<f64> = lattice.inputs.iter().map(|p| lattice.get(p)).collect();
         let nominal_theta: Vec<f64> = lattice.parameters.iter().map(|p| lattice.get(p)).collect();
         let sources = lattice

@@ -161,6 +161,20 @@ const CLASSES: &[(&str, &str, Features)] = &[
             ("cavity_type", Key("cavity_type")),
         ],
     ),
+    (
+        "TransverseDeflectingCavity",
+        "transverse_deflecting_cavity",
+        &[
+            ("length", Key("length")),
+            ("voltage", Key("voltage")),
+            ("phase", Key("phase")),
+            ("frequency", Key("frequency")),
+            ("misalignment", Key("misalignment")),
+            ("tilt", Key("tilt")),
+            ("num_steps", Key("num_steps")),
+            TRACKING,
+        ],
+    ),
     ("Marker", "marker", &[]),
     ("BPM", "bpm", &[("is_active", Ignored)]),
     (
@@ -197,11 +211,10 @@ const DIPOLE: Features = &[
     TRACKING,
 ];
 
-/// Cheetah classes the moment plant refuses, and the diffmpc type whose reason is given.
-const REFUSED_CLASSES: [(&str, &str); 2] = [
-    ("TransverseDeflectingCavity", "transverse_deflecting_cavity"),
-    ("SpaceChargeKick", "space_charge_kick"),
-];
+/// Cheetah classes a lattice may not hold, and the diffmpc type whose reason is given (a
+/// `TransverseDeflectingCavity` is imported; the moment beam then refuses it, a particle beam
+/// tracks it).
+const REFUSED_CLASSES: [(&str, &str); 1] = [("SpaceChargeKick", "space_charge_kick")];
 
 /// The flattened element list of lattice `line` (default: the document's `root`).
 pub fn elements(document: &Value, line: Option<&str>) -> Result<Vec<Imported>> {
@@ -302,7 +315,7 @@ fn convert(name: &str, entry: &Value, origin: &str) -> Result<Value> {
         let known: Vec<&str> = CLASSES.iter().map(|(c, _, _)| *c).collect();
         return Err(fail(format!(
             "Cheetah class \"{class}\" is not supported (supported: {}; refused with a reason: \
-             TransverseDeflectingCavity, SpaceChargeKick)",
+             SpaceChargeKick)",
             known.join(", ")
         )));
     };

@@ -51,7 +51,10 @@ impl MethodName {
     fn method(self, element: &Element, num_steps: usize) -> Option<TrackingMethod> {
         match self {
             MethodName::Cheetah => Some(TrackingMethod::default_for(element)),
-            MethodName::Linear => Some(TrackingMethod::Linear),
+            MethodName::Linear => element
+                .moment_beam_refusal()
+                .is_none()
+                .then_some(TrackingMethod::Linear),
             MethodName::SecondOrder => {
                 supports_second_order(element).then_some(TrackingMethod::SecondOrder)
             }
@@ -151,6 +154,11 @@ impl ParticleBeamConfig {
                     MethodName::DriftKickDrift => check_drift_kick_drift(element)
                         .err()
                         .unwrap_or_default(),
+                    MethodName::Linear => format!(
+                        "a {} has no linear tracking ({})",
+                        element.type_name(),
+                        element.moment_beam_refusal().unwrap_or_default()
+                    ),
                     _ => format!(
                         "a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole, sextupole and dipole)",
                         element.type_name()

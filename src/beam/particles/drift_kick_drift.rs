@@ -1,5 +1,7 @@
 //! Cheetah's `drift_kick_drift` tracking method (the Bmad-X routines of `cheetah/utils/bmadx.py`,
-//! formerly the `bmadx` method) for drift and quadrupole:
+//! formerly the `bmadx` method) for drift and quadrupole (and the transverse deflecting cavity,
+//! whose only method it is: [`super::deflecting_cavity`], sharing the conversions and the drift
+//! below):
 //!
 //! - Cheetah (τ, p) ↔ Bmad (z, pz): with P0c = √(E0² − m²), E = E0 + p P0c, P = √(E² − m²),
 //!   β = P/E: z = −β τ, pz = P/P0c − 1 (and back);
@@ -18,17 +20,30 @@
 
 use rayon::prelude::*;
 
+use super::deflecting_cavity::{
+    track_deflecting_cavity, track_deflecting_cavity_jvp, track_deflecting_cavity_vjp,
+};
 use super::scalar::{Dual, Scalar};
 use super::{Particle, CHUNK};
 use crate::beam::element::Element;
 use crate::beam::optics::Key;
 use crate::error::{Error, Result};
 
-/// The reference: total energy E0 and rest energy m, eV.
+/// The reference: total energy E0 and rest energy m, eV, and the species' charge in units of
+/// the elementary charge (the sign of a deflecting cavity's kick).
 #[derive(Debug, Clone, Copy)]
 pub struct Reference {
     pub energy_ev: f64,
     pub mass_ev: f64,
+    pub charge_e: f64,
+}
+
+impl Reference {
+    /// P0 c = √(E0² − m²), eV.
+    pub fn p0c(&self) -> f64 {
+        let (e0, mc2) = (self.energy_ev, self.mass_ev);
+        (e0 * e0 - mc2 * mc2).sqrt()
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -46,12 +61,13 @@ pub fn check_drift_kick_drift(element: &Element) -> std::result::Result<(), Stri
     match element {
         Element::Drift(_) => Ok(()),
         Element::Quadrupole(q) if q.length > 0.0 => Ok(()),
+        Element::TransverseDeflectingCavity(_) => Ok(()),
         Element::Quadrupole(_) => Err(
             "a quadrupole of length 0 has no drift_kick_drift map (Cheetah's strength k1·L/L is 0/0)"
                 .into(),
         ),
         other => Err(format!(
-            "a {} has no drift_kick_drift map here (implemented for drift and quadrupole; Cheetah 0.8.4 also has one for dipoles)",
+            "a {} has no drift_kick_drift map here (implemented for drift, quadrupole and transverse deflecting cavity; Cheetah 0.8.4 also has one for dipoles)",
             other.type_name()
         )),
     }
@@ -123,31 +139,12 @@ fn track_one<S: Scalar>(
 ) -> [S; 6] {
     let c = S::constant;
     let mc2 = reference.mass_ev;
-    let e0 = reference.energy_ev;
-    let p0c = (e0 * e0 - mc2 * mc2).sqrt();
+    let p0c = reference.p0c();
     let [mut x, mut px, mut y, mut py, tau, delta] = v;
-    // Cheetah → Bmad.
-    let energy = c(e0) + delta.scale(p0c);
-    let pmom = (energy * energy - c(mc2 * mc2)).sqrt();
-    let beta = pmom / energy;
-    let mut z = -(beta * tau);
-    let pz = (pmom - c(p0c)) / c(p0c);
+    let (mut z, pz) = cheetah_to_bmad(tau, delta, reference);
 
     if !quadrupole {
-        let l = p.length;
-        let big_p = c(1.0) + pz;
-        let bpx = px / big_p;
-        let bpy = py / big_p;
-        let pxy2 = bpx * bpx + bpy * bpy;
-        let pl = (c(1.0) - pxy2).sqrt();
-        let dz = l
-            * (sqrt_one(
-                (pz.scale(2.0) + pz * pz).scale(mc2 * mc2)
-                    / ((big_p * big_p).scale(p0c * p0c) + c(mc2 * mc2)),
-            ) + sqrt_one(-pxy2) / pl);
-        x = x + l * bpx / pl;
-        y = y + l * bpy / pl;
-        z = z + dz;
+        (x, y, z) = track_a_drift(p.length, x, px, y, py, z, pz, reference);
     } else {
         let (sn, cs) = p.tilt.sin_cos();
         let xi = x - p.dx;
@@ -187,14 +184,65 @@ fn track_one<S: Scalar>(
         py = pxe * sn + pye * cs;
     }
 
-    // Bmad → Cheetah.
+    let (tau, delta) = bmad_to_cheetah(z, pz, reference);
+    [x, px, y, py, tau, delta]
+}
+
+/// Cheetah (τ, p) → Bmad (z, pz) (Bmad-X's `cheetah_to_bmad_z_pz`).
+pub(super) fn cheetah_to_bmad<S: Scalar>(tau: S, delta: S, reference: &Reference) -> (S, S) {
+    let c = S::constant;
+    let mc2 = reference.mass_ev;
+    let p0c = reference.p0c();
+    let energy = c(reference.energy_ev) + delta.scale(p0c);
+    let pmom = (energy * energy - c(mc2 * mc2)).sqrt();
+    let beta = pmom / energy;
+    let z = -(beta * tau);
+    let pz = (pmom - c(p0c)) / c(p0c);
+    (z, pz)
+}
+
+/// Bmad (z, pz) → Cheetah (τ, p) (Bmad-X's `bmad_to_cheetah_z_pz`; the reference energy it
+/// returns is the incoming one).
+pub(super) fn bmad_to_cheetah<S: Scalar>(z: S, pz: S, reference: &Reference) -> (S, S) {
+    let c = S::constant;
+    let mc2 = reference.mass_ev;
+    let p0c = reference.p0c();
     let ref_energy = (p0c * p0c + mc2 * mc2).sqrt();
     let pmom = (c(1.0) + pz).scale(p0c);
     let energy = (pmom * pmom + c(mc2 * mc2)).sqrt();
     let beta = pmom / energy;
     let tau = -(z / beta);
     let delta = (energy - c(ref_energy)).scale(1.0 / p0c);
-    [x, px, y, py, tau, delta]
+    (tau, delta)
+}
+
+/// Bmad's exact drift of length `l` (Bmad-X's `track_a_drift`): new (x, y, z).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn track_a_drift<S: Scalar>(
+    l: S,
+    x: S,
+    px: S,
+    y: S,
+    py: S,
+    z: S,
+    pz: S,
+    reference: &Reference,
+) -> (S, S, S) {
+    let c = S::constant;
+    let mc2 = reference.mass_ev;
+    let p0c = reference.p0c();
+    let big_p = c(1.0) + pz;
+    let bpx = px / big_p;
+    let bpy = py / big_p;
+    let pxy2 = bpx * bpx + bpy * bpy;
+    let pl = (c(1.0) - pxy2).sqrt();
+    // z + L (β/β0 − 1/Pl) without the cancellation.
+    let dz = l
+        * (sqrt_one(
+            (pz.scale(2.0) + pz * pz).scale(mc2 * mc2)
+                / ((big_p * big_p).scale(p0c * p0c) + c(mc2 * mc2)),
+        ) + sqrt_one(-pxy2) / pl);
+    (x + l * bpx / pl, y + l * bpy / pl, z + dz)
 }
 
 /// Bmad-X's `calculate_quadrupole_coefficients(k1, L, rel_p)`: the 2×2 map (a11, a12, a21, a22)
@@ -239,6 +287,10 @@ pub fn track_drift_kick_drift(
     particles: &mut [Particle],
 ) -> Result<()> {
     check_drift_kick_drift(element).map_err(Error::InvalidArgument)?;
+    if let Element::TransverseDeflectingCavity(t) = element {
+        track_deflecting_cavity(t, reference, particles);
+        return Ok(());
+    }
     let (quad, p) = params(element);
     particles.par_chunks_mut(CHUNK).for_each(|chunk| {
         for x in chunk {
@@ -260,6 +312,9 @@ pub fn track_drift_kick_drift_vjp(
     entering: &[Particle],
     bar: &mut [Particle],
 ) -> Vec<f64> {
+    if let Element::TransverseDeflectingCavity(t) = element {
+        return track_deflecting_cavity_vjp(t, reference, entering, bar);
+    }
     let (quad, p) = params(element);
     let keys = keys(element);
     let partial: Vec<Vec<f64>> = entering
@@ -314,6 +369,9 @@ pub fn track_drift_kick_drift_jvp(
     entering: &[Particle],
     dot: &mut [Particle],
 ) {
+    if let Element::TransverseDeflectingCavity(t) = element {
+        return track_deflecting_cavity_jvp(t, reference, dots, entering, dot);
+    }
     let (quad, p) = params(element);
     let mut d = seeded(&p, None);
     for &(key, v) in dots {

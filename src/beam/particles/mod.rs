@@ -6,6 +6,8 @@
 //!   not a copy), and its VJP x̄ = Rᵀ x̄', R̄ = Σₙ x̄'ₙ xₙᵀ;
 //! - [`second_order`]: Cheetah's `second_order` method, x'ᵢ = Σⱼₖ Tᵢⱼₖ xⱼ xₖ (the default of a
 //!   sextupole in Cheetah 0.8.4), for drift, quadrupole, sextupole and dipole (`second_order_dipole`);
+//! - [`deflecting_cavity`]: Cheetah's transverse deflecting cavity (its one method,
+//!   `drift_kick_drift`; the moment beam refuses the element);
 //! - [`statistics`]: weighted centroids, covariances (Cheetah's unbiased weighted estimator),
 //!   sizes and emittances of a particle beam, each with its VJP; [`histogram`]: screen images;
 //! - [`aperture`]: particle loss at an aperture (survival 0 outside, as Cheetah 0.8.4);
@@ -18,6 +20,7 @@
 
 pub mod aperture;
 pub mod config;
+pub mod deflecting_cavity;
 pub mod drift_kick_drift;
 pub mod histogram;
 pub mod linear;

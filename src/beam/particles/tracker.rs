@@ -3,8 +3,9 @@
 //!
 //! Each element is tracked with its [`TrackingMethod`]: `Linear` applies the element's own 7×7
 //! map ([`crate::beam::optics::Optics::map`], the moment beam's map), `SecondOrder` Cheetah's
-//! T tensor. Defaults are Cheetah 0.8.4's: a sextupole tracks at second order, every other element
-//! linearly. Markers, screens and BPMs are identities and are skipped.
+//! T tensor, `DriftKickDrift` Bmad-X. Defaults are Cheetah 0.8.4's: a sextupole tracks at second
+//! order, a transverse deflecting cavity with drift_kick_drift (its only method), every other
+//! element linearly. Markers, screens and BPMs are identities and are skipped.
 //!
 //! **Memory of the reverse sweep.** The particles entering every `checkpoint_every`-th element
 //! are kept from the forward pass (⌈E/k⌉ copies of N×7 f64); the reverse sweep re-tracks one
@@ -39,8 +40,9 @@ pub enum TrackingMethod {
     Linear,
     /// Cheetah's `"second_order"` (drift, quadrupole, sextupole, dipole/rbend).
     SecondOrder,
-    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift and quadrupole here), with the quadrupole's
-    /// `num_steps` (Cheetah's default 1; a drift ignores it).
+    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift, quadrupole and transverse deflecting cavity
+    /// here), with the quadrupole's `num_steps` (Cheetah's default 1; a drift and a deflecting
+    /// cavity ignore it, as Cheetah 0.8.4 does).
     DriftKickDrift { num_steps: usize },
 }
 
@@ -49,6 +51,10 @@ impl TrackingMethod {
     pub fn default_for(element: &Element) -> TrackingMethod {
         match element {
             Element::Sextupole(_) => TrackingMethod::SecondOrder,
+            // Its only method in Cheetah 0.8.4 (it has no first-order map).
+            Element::TransverseDeflectingCavity(t) => TrackingMethod::DriftKickDrift {
+                num_steps: t.num_steps,
+            },
             _ => TrackingMethod::Linear,
         }
     }
@@ -178,6 +184,11 @@ impl ParticleTracker {
             Error::InvalidArgument(format!("tracking method: no element named \"{name}\""))
         })?;
         let element = &lattice.elements[index].element;
+        if let (TrackingMethod::Linear, Some(why)) = (method, element.moment_beam_refusal()) {
+            return Err(Error::InvalidArgument(format!(
+                "element {name}: no linear tracking ({why})"
+            )));
+        }
         if method == TrackingMethod::SecondOrder && !supports_second_order(element) {
             return Err(Error::InvalidArgument(format!(
                 "element {name}: a {} has no second-order map (Cheetah 0.8.4 has one for drift, quadrupole, sextupole and dipole)",
@@ -220,7 +231,10 @@ impl ParticleTracker {
         }
         for (e, method) in lattice.elements.iter().zip(&self.methods) {
             let ok = match method {
-                TrackingMethod::Linear => Ok(()),
+                TrackingMethod::Linear => match e.element.moment_beam_refusal() {
+                    Some(why) => Err(format!("no linear tracking ({why})")),
+                    None => Ok(()),
+                },
                 TrackingMethod::SecondOrder if supports_second_order(&e.element) => Ok(()),
                 TrackingMethod::SecondOrder => Err(format!(
                     "a {} has no second-order map",
@@ -314,6 +328,7 @@ impl ParticleTracker {
                             reference: Reference {
                                 energy_ev: lattice.rel.energy_ev,
                                 mass_ev: lattice.species.mass_ev,
+                                charge_e: lattice.species.charge_e,
                             },
                             num_steps: *num_steps,
                         },
