@@ -61,12 +61,10 @@ pub const ELEMENT_TYPES: [&str; 17] = [
 /// Element types Cheetah 0.8.4 has that a config may not name, and why (docs/config.md).
 /// (`transverse_deflecting_cavity` is an element, refused by the moment beam only:
 /// [`Element::moment_beam_refusal`].)
-pub const REFUSED_TYPES: [(&str, &str); 1] = [
-    (
-        "space_charge_kick",
-        "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
-    ),
-];
+pub const REFUSED_TYPES: [(&str, &str); 1] = [(
+    "space_charge_kick",
+    "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
+)];
 
 impl Element {
     /// Reads the keys of an element of type `type_name` (the object's `type` and `name` are
@@ -95,9 +93,9 @@ impl Element {
             "custom_transfer_map" => Element::CustomMap(CustomMap::from_config(obj)?),
             "aperture" => Element::Aperture(Aperture::from_config(obj)?),
             "cavity" => Element::Cavity(Cavity::from_config(obj)?),
-            "transverse_deflecting_cavity" => Element::TransverseDeflectingCavity(
-                TransverseDeflectingCavity::from_config(obj)?,
-            ),
+            "transverse_deflecting_cavity" => {
+                Element::TransverseDeflectingCavity(TransverseDeflectingCavity::from_config(obj)?)
+            }
             other => {
                 if let Some((_, why)) = REFUSED_TYPES.iter().find(|(t, _)| *t == other) {
                     return Err(obj.error("type", format!("\"{other}\": {why}")));

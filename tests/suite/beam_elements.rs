@@ -447,14 +447,13 @@ fn custom_maps_the_moment_plant_cannot_carry_are_config_errors() {
 }
 
 #[test]
-fn deflectors_and_space_charge_are_refused_with_a_reason() {
-    for (t, words) in [
-        ("transverse_deflecting_cavity", "particle beams"),
-        ("space_charge_kick", "particle beams"),
-    ] {
-        let e = element_error(&json!({"type": t, "length": 1.0}));
-        assert!(e.contains(t) && e.contains(words), "{t}: {e}");
-    }
+fn space_charge_is_refused_with_a_reason() {
+    // (A transverse deflecting cavity is an element; the moment beam refuses it: beam_tdc.rs.)
+    let e = element_error(&json!({"type": "space_charge_kick", "length": 1.0}));
+    assert!(
+        e.contains("space_charge_kick") && e.contains("particle beams"),
+        "{e}"
+    );
 }
 
 #[test]

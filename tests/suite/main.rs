@@ -27,6 +27,7 @@ mod beam_ipf_excitation;
 mod beam_particle_plant;
 mod beam_particles;
 mod beam_physics;
+mod beam_tdc;
 mod closed_loop_linear;
 mod estimation_linear;
 mod estimation_masks;
