@@ -333,8 +333,11 @@ fn the_particle_jacobian_matches_central_differences_at_random_points() {
             .collect();
         let mut tangent = direction.clone();
         track_drift_kick_drift_jvp(element, &reference, 1, &key_dots, &incoming, &mut tangent);
-        // Central differences along the same direction, h relative to the direction's scale.
-        let h = 1e-5;
+        // Central differences along the same direction, h relative to the direction's scale:
+        // truncation ~h² (the map is smooth on this scale: the direction moves the RF phase by
+        // ~1e-2 rad), rounding ~1e-16 |x'|/h where a tangent component is small beside its
+        // coordinate (px after a kick).
+        let h = 1e-4;
         let moved = |sign: f64| {
             let mut l = lattice.clone();
             for &(key, d) in &key_dots {
