@@ -8,6 +8,8 @@
 //!   sextupole in Cheetah 0.8.4), for drift, quadrupole, sextupole and dipole (`second_order_dipole`);
 //! - [`statistics`]: weighted centroids, covariances (Cheetah's unbiased weighted estimator),
 //!   sizes and emittances of a particle beam, each with its VJP; [`histogram`]: screen images;
+//! - [`cavity`]: Cheetah's `Cavity.track` on particles (R, then p re-expressed for the new
+//!   reference energy and τ's second-order terms); the tracker carries the energy downstream;
 //! - [`aperture`]: particle loss at an aperture (survival 0 outside, as Cheetah 0.8.4);
 //! - [`tracker`]: the fold over a [`super::Lattice`] and the reverse sweep with checkpoints;
 //! - [`sampling`]: the incoming particles μ + L z from the beam keys, and the Cholesky factor's
@@ -17,6 +19,7 @@
 //! Particles are stored row-major, one `[f64; 7]` per particle, as Cheetah's `(N, 7)` tensor.
 
 pub mod aperture;
+pub mod cavity;
 pub mod config;
 pub mod drift_kick_drift;
 pub mod histogram;

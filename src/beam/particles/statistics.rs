@@ -251,6 +251,17 @@ impl ParticleQuantity {
         mu_bar.dot(mu_dot) + cov_bar.dot(cov_dot)
     }
 
+    /// ∂y/∂E at fixed (μ, Σ), E the reference energy: only a normalized emittance reads it
+    /// (βγ = √(γ² − 1), d(βγ)/dE = 1/(β m)); a cavity upstream moves E.
+    pub fn energy_partial(self, mu: &Vec7, cov: &Map7, rel: &Relativistic) -> f64 {
+        match self {
+            ParticleQuantity::NormalizedEmittance(plane) => {
+                ParticleQuantity::Emittance(plane).evaluate(mu, cov, rel) / (rel.beta * rel.mass_ev)
+            }
+            _ => 0.0,
+        }
+    }
+
     /// Reverse rule: adds ȳ ∂y/∂(μ, Σ) to (μ̄, Σ̄).
     pub fn evaluate_vjp(
         self,

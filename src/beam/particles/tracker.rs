@@ -14,6 +14,7 @@
 //! forward pass. k = 1 stores every entrance and recomputes nothing.
 
 use super::aperture::apply_aperture;
+use super::cavity::{track_cavity, track_cavity_jvp, track_cavity_vjp};
 use super::drift_kick_drift::{
     check_drift_kick_drift, track_drift_kick_drift, track_drift_kick_drift_jvp,
     track_drift_kick_drift_vjp, Reference,
@@ -27,8 +28,11 @@ use super::space_charge::SpaceChargeKick;
 use super::statistics::{moments_jvp, moments_of, moments_vjp_at, ParticleQuantity};
 use super::{Particle, ParticleBeam};
 use crate::beam::aperture::Aperture;
+use crate::beam::cavity::{self, TrackCoefficients};
 use crate::beam::element::Element;
 use crate::beam::lattice::{Lattice, Path};
+use crate::beam::optics::Key;
+use crate::beam::species::Relativistic;
 use crate::beam::{Map7, Vec7};
 use crate::error::{Error, Result};
 
@@ -112,6 +116,12 @@ enum Stage<'a> {
     /// An active aperture: coordinates unchanged, survival of those outside set to 0.
     Aperture(&'a Aperture),
     Linear(Box<Map7>),
+    /// An active cavity (Cheetah's `Cavity.track` beyond R, [`super::cavity`]); an inactive
+    /// one is `Linear` (only R acts, as Cheetah skips it).
+    Cavity {
+        r: Box<Map7>,
+        coefficients: Box<TrackCoefficients<5>>,
+    },
     SecondOrder(Box<Tensor7>),
     DriftKickDrift {
         element: &'a Element,
@@ -125,6 +135,7 @@ impl Stage<'_> {
         match self {
             Stage::Identity | Stage::Aperture(_) => {}
             Stage::Linear(r) => track_linear(r, particles),
+            Stage::Cavity { r, coefficients } => track_cavity(r, coefficients, particles),
             Stage::SecondOrder(t) => track_second_order(t, particles),
             Stage::DriftKickDrift {
                 element,
@@ -198,19 +209,6 @@ impl ParticleTracker {
     }
 
     fn check(&self, lattice: &Lattice, beam: &ParticleBeam) -> Result<()> {
-        // Every stage here is built at the line's one energy; a cavity changes it downstream
-        // (the moment plant carries it: beam::tracking). Refused rather than tracked wrongly.
-        if let Some(c) = lattice
-            .elements
-            .iter()
-            .find(|e| e.element.optics().changes_energy())
-        {
-            return Err(Error::Unsupported(format!(
-                "element {}: particle tracking through a cavity (a changing reference energy) is \
-                 not implemented yet; the moment plant tracks cavities",
-                c.name
-            )));
-        }
         if self.methods.len() != lattice.elements.len() {
             return Err(Error::InvalidArgument(format!(
                 "particle tracker has {} methods for a lattice of {} elements",
@@ -265,10 +263,13 @@ impl ParticleTracker {
     }
 
     /// Applies the kicks at element `element`'s exit to `particles` (charges and survival of
-    /// `beam`); with `record`, the particles entering each kick are pushed to it first.
+    /// `beam`, reference energy `rel`, the element's exit energy); with `record`, the particles
+    /// entering each kick are pushed to it first.
+    #[allow(clippy::too_many_arguments)]
     fn apply_kicks(
         &self,
         lattice: &Lattice,
+        rel: &Relativistic,
         element: usize,
         beam: &ParticleBeam,
         survival: &[f64],
@@ -280,19 +281,22 @@ impl ParticleTracker {
                 r.push(particles.clone());
             }
             let mut b = with_particles(beam, survival, std::mem::take(particles));
-            let done = kick.apply(&mut b, &lattice.rel, &lattice.species);
+            let done = kick.apply(&mut b, rel, &lattice.species);
             *particles = b.particles;
             done?;
         }
         Ok(())
     }
 
-    fn stages<'a>(&self, lattice: &'a Lattice) -> Vec<Stage<'a>> {
+    /// Each element's stage, built at the reference energy at its entrance (`rels[e]`, from
+    /// [`reference_energies`]).
+    fn stages<'a>(&self, lattice: &'a Lattice, rels: &[Relativistic]) -> Vec<Stage<'a>> {
         lattice
             .elements
             .iter()
             .zip(&self.methods)
-            .map(|(e, method)| {
+            .zip(rels)
+            .map(|((e, method), rel)| {
                 if let Element::Aperture(a) = &e.element {
                     if a.is_active {
                         Stage::Aperture(a)
@@ -302,25 +306,88 @@ impl ParticleTracker {
                 } else if e.element.is_identity() {
                     Stage::Identity
                 } else {
-                    match method {
-                        TrackingMethod::Linear => {
-                            Stage::Linear(Box::new(e.element.optics().map(&lattice.rel)))
+                    match (method, &e.element) {
+                        (TrackingMethod::Linear, Element::Cavity(c)) if c.is_active() => {
+                            Stage::Cavity {
+                                r: Box::new(e.element.optics().map(rel)),
+                                coefficients: Box::new(c.particle_coefficients(rel)),
+                            }
                         }
-                        TrackingMethod::SecondOrder => Stage::SecondOrder(Box::new(
-                            second_order_tensor(&e.element, &lattice.rel),
+                        (TrackingMethod::Linear, _) => {
+                            Stage::Linear(Box::new(e.element.optics().map(rel)))
+                        }
+                        (TrackingMethod::SecondOrder, _) => Stage::SecondOrder(Box::new(
+                            second_order_tensor(&e.element, rel),
                         )),
-                        TrackingMethod::DriftKickDrift { num_steps } => Stage::DriftKickDrift {
-                            element: &e.element,
-                            reference: Reference {
-                                energy_ev: lattice.rel.energy_ev,
-                                mass_ev: lattice.species.mass_ev,
-                            },
-                            num_steps: *num_steps,
-                        },
+                        (TrackingMethod::DriftKickDrift { num_steps }, _) => {
+                            Stage::DriftKickDrift {
+                                element: &e.element,
+                                reference: Reference {
+                                    energy_ev: rel.energy_ev,
+                                    mass_ev: lattice.species.mass_ev,
+                                },
+                                num_steps: *num_steps,
+                            }
+                        }
                     }
                 }
             })
             .collect()
+    }
+
+    /// Whether the reference energy at each element boundary (index e: entrance of element e,
+    /// e + 1 its exit) moves with one of `paths` (a voltage or phase of an active cavity
+    /// upstream), and an error naming the first stage or kick whose energy dependence has no
+    /// derivative here: second-order and drift_kick_drift maps and space-charge kicks are
+    /// differentiated at a fixed energy only.
+    fn energy_live(
+        &self,
+        lattice: &Lattice,
+        rels: &[Relativistic],
+        stages: &[Stage],
+        paths: &[Path],
+    ) -> Result<Vec<bool>> {
+        let mut live = Vec::with_capacity(stages.len() + 1);
+        live.push(false);
+        for (e, stage) in stages.iter().enumerate() {
+            let here = live[e];
+            let name = &lattice.elements[e].name;
+            if here {
+                let method = match stage {
+                    Stage::SecondOrder(_) => Some("second_order"),
+                    Stage::DriftKickDrift { .. } => Some("drift_kick_drift"),
+                    _ => None,
+                };
+                if let Some(method) = method {
+                    return Err(Error::Unsupported(format!(
+                        "element {name}: its {method} map has no derivative in the reference \
+                         energy, which a requested cavity key upstream changes (track it linearly, \
+                         or differentiate that cavity's voltage and phase through the moment plant)"
+                    )));
+                }
+            }
+            let moves = match (&lattice.elements[e].element, stage) {
+                (Element::Cavity(c), Stage::Cavity { .. }) => {
+                    let g = c.particle_coefficients(&rels[e]).energy_out.g;
+                    paths.iter().any(|p| match *p {
+                        Path::Element { index, key } if index == e => {
+                            g[cavity::key_input(key)] != 0.0
+                        }
+                        _ => false,
+                    })
+                }
+                _ => false,
+            };
+            let next = here || moves;
+            if next && self.kicks_at(e).next().is_some() {
+                return Err(Error::Unsupported(format!(
+                    "space-charge kick after element {name}: it has no derivative in the reference \
+                     energy, which a requested cavity key upstream changes"
+                )));
+            }
+            live.push(next);
+        }
+        Ok(live)
     }
 
     /// Tracks `beam` through every element; `observe(index, particles)` sees the particles at the
@@ -343,12 +410,13 @@ impl ParticleTracker {
     ) -> Result<ParticleBeam> {
         self.check(lattice, beam)?;
         self.check_space_charge(lattice)?;
+        let rels = reference_energies(lattice)?;
         let mut out = beam.clone();
-        for (i, stage) in self.stages(lattice).iter().enumerate() {
+        for (i, stage) in self.stages(lattice, &rels).iter().enumerate() {
             stage.apply(&mut out.particles);
             lose(stage, lattice, i, &out.particles, &mut out.survival)?;
-            for (_, kick) in self.space_charge.iter().filter(|(at, _)| *at == i) {
-                kick.apply(&mut out, &lattice.rel, &lattice.species)?;
+            for kick in self.kicks_at(i) {
+                kick.apply(&mut out, &rels[i + 1], &lattice.species)?;
             }
             observe(i, &out.particles, &out.survival);
         }
@@ -363,6 +431,8 @@ impl ParticleTracker {
         measurements: &[ParticleMeasurement],
     ) -> Result<Vec<f64>> {
         let mut y = vec![0.0; measurements.len()];
+        // The reference energy at each exit (normalized emittances read it).
+        let rels = reference_energies(lattice)?;
         self.track_observing(lattice, beam, |i, particles, survival| {
             let mut at = measurements
                 .iter()
@@ -372,7 +442,7 @@ impl ParticleTracker {
             if at.peek().is_some() {
                 let (mu, cov) = moments_of(particles, survival);
                 for (k, m) in at {
-                    y[k] = m.quantity.evaluate(&mu, &cov, &lattice.rel);
+                    y[k] = m.quantity.evaluate(&mu, &cov, &rels[i + 1]);
                 }
             }
         })?;
@@ -407,7 +477,9 @@ impl ParticleTracker {
                 )));
             }
         }
-        let stages = self.stages(lattice);
+        let rels = reference_energies(lattice)?;
+        let stages = self.stages(lattice, &rels);
+        let live = self.energy_live(lattice, &rels, &stages, paths)?;
         let n_elements = stages.len();
         let k = self.checkpoint_every;
 
@@ -430,13 +502,24 @@ impl ParticleTracker {
             level_at.push(levels.len() - 1);
             if i + 1 < n_elements {
                 stage.apply(&mut current);
-                self.apply_kicks(lattice, i, beam, &levels[level_at[i]], &mut current, None)?;
+                self.apply_kicks(
+                    lattice,
+                    &rels[i + 1],
+                    i,
+                    beam,
+                    &levels[level_at[i]],
+                    &mut current,
+                    None,
+                )?;
             }
         }
         drop(current);
 
         let mut bar = vec![[0.0; 7]; beam.len()];
         let mut path_bar = vec![0.0; paths.len()];
+        // The cotangent of the reference energy at the current boundary (only read where it
+        // moves with a path: `live`).
+        let mut energy_bar = 0.0;
         // Allocated once per call and refilled per segment (fresh allocations of this size are
         // page faults on every call).
         let mut segment: Vec<Vec<Particle>> = vec![Vec::new(); k.min(n_elements) + 1];
@@ -458,6 +541,7 @@ impl ParticleTracker {
                 kick_inputs[j].clear();
                 self.apply_kicks(
                     lattice,
+                    &rels[start + j + 1],
                     start + j,
                     beam,
                     &levels[level_at[start + j]],
@@ -479,11 +563,14 @@ impl ParticleTracker {
                         m.quantity.evaluate_vjp(
                             &mu,
                             &cov,
-                            &lattice.rel,
+                            &rels[e + 1],
                             *yb,
                             &mut mu_bar,
                             &mut cov_bar,
                         );
+                        if live[e + 1] {
+                            energy_bar += yb * m.quantity.energy_partial(&mu, &cov, &rels[e + 1]);
+                        }
                         any = true;
                     }
                 }
@@ -497,10 +584,11 @@ impl ParticleTracker {
                     .rev()
                 {
                     let b = with_particles(beam, survival, entering);
-                    kick.apply_vjp(&b, &lattice.rel, &lattice.species, &mut bar)?;
+                    kick.apply_vjp(&b, &rels[e + 1], &lattice.species, &mut bar)?;
                 }
                 let entering = &segment[e - start];
                 let element = &lattice.elements[e].element;
+                let rel = &rels[e];
                 match &stages[e] {
                     Stage::Identity | Stage::Aperture(_) => {}
                     Stage::Linear(r) => {
@@ -508,9 +596,32 @@ impl ParticleTracker {
                         for (slot, path) in path_bar.iter_mut().zip(paths) {
                             if let Path::Element { index, key } = *path {
                                 if index == e {
-                                    *slot += element.optics().map_vjp(&lattice.rel, &r_bar, key);
+                                    *slot += element.optics().map_vjp(rel, &r_bar, key);
                                 }
                             }
+                        }
+                        if live[e] {
+                            energy_bar += r_bar.dot(&element.optics().map_energy_derivative(rel));
+                        }
+                    }
+                    Stage::Cavity { r, coefficients } => {
+                        let (r_bar, mut input_bar) =
+                            track_cavity_vjp(r, coefficients, entering, &mut bar);
+                        // E1 = E + ΔE(V, φ): the exit energy's cotangent goes to its inputs.
+                        for (slot, g) in input_bar.iter_mut().zip(coefficients.energy_out.g) {
+                            *slot += energy_bar * g;
+                        }
+                        for (slot, path) in path_bar.iter_mut().zip(paths) {
+                            if let Path::Element { index, key } = *path {
+                                if index == e {
+                                    *slot += element.optics().map_vjp(rel, &r_bar, key)
+                                        + input_bar[cavity::key_input(key)];
+                                }
+                            }
+                        }
+                        energy_bar = input_bar[cavity::ENERGY];
+                        if live[e] {
+                            energy_bar += r_bar.dot(&element.optics().map_energy_derivative(rel));
                         }
                     }
                     Stage::SecondOrder(t) => {
@@ -518,8 +629,7 @@ impl ParticleTracker {
                         for (slot, path) in path_bar.iter_mut().zip(paths) {
                             if let Path::Element { index, key } = *path {
                                 if index == e {
-                                    let dt =
-                                        second_order_tensor_derivative(element, &lattice.rel, key);
+                                    let dt = second_order_tensor_derivative(element, rel, key);
                                     *slot += tensor_dot(&t_bar, &dt);
                                 }
                             }
@@ -579,9 +689,15 @@ impl ParticleTracker {
         let mut survival = beam.survival.clone();
         let mut dot = particle_dots.to_vec();
         let mut y_dot = vec![0.0; measurements.len()];
-        for (e, stage) in self.stages(lattice).iter().enumerate() {
+        let rels = reference_energies(lattice)?;
+        let stages = self.stages(lattice, &rels);
+        self.energy_live(lattice, &rels, &stages, paths)?;
+        // The tangent of the reference energy at the current boundary.
+        let mut energy_dot = 0.0;
+        for (e, stage) in stages.iter().enumerate() {
             let element = &lattice.elements[e].element;
-            let dots: Vec<(crate::beam::optics::Key, f64)> = paths
+            let rel = &rels[e];
+            let dots: Vec<(Key, f64)> = paths
                 .iter()
                 .zip(path_dots)
                 .filter_map(|(p, &d)| match *p {
@@ -593,13 +709,35 @@ impl ParticleTracker {
             match stage {
                 Stage::Identity | Stage::Aperture(_) => {}
                 Stage::Linear(r) => {
-                    let r_dot = element.optics().map_jvp(&lattice.rel, &dots);
+                    let mut r_dot = element.optics().map_jvp(rel, &dots);
+                    if energy_dot != 0.0 {
+                        r_dot += element.optics().map_energy_derivative(rel) * energy_dot;
+                    }
                     track_linear_jvp(r, &r_dot, &x, &mut dot);
+                }
+                Stage::Cavity { r, coefficients } => {
+                    let mut r_dot = element.optics().map_jvp(rel, &dots);
+                    if energy_dot != 0.0 {
+                        r_dot += element.optics().map_energy_derivative(rel) * energy_dot;
+                    }
+                    let mut input_dot = [0.0; 5];
+                    input_dot[cavity::ENERGY] = energy_dot;
+                    for &(key, d) in &dots {
+                        input_dot[cavity::key_input(key)] += d;
+                    }
+                    track_cavity_jvp(r, &r_dot, coefficients, &input_dot, &x, &mut dot);
+                    energy_dot = coefficients
+                        .energy_out
+                        .g
+                        .iter()
+                        .zip(&input_dot)
+                        .map(|(g, d)| g * d)
+                        .sum();
                 }
                 Stage::SecondOrder(t) => {
                     let mut t_dot: Tensor7 = [[[0.0; 7]; 7]; 7];
                     for &(key, d) in &dots {
-                        let dt = second_order_tensor_derivative(element, &lattice.rel, key);
+                        let dt = second_order_tensor_derivative(element, rel, key);
                         for i in 0..7 {
                             for j in 0..7 {
                                 for k in 0..7 {
@@ -622,8 +760,8 @@ impl ParticleTracker {
             lose(stage, lattice, e, &x, &mut survival)?;
             for kick in self.kicks_at(e) {
                 let mut b = with_particles(beam, &survival, std::mem::take(&mut x));
-                kick.apply_jvp(&b, &lattice.rel, &lattice.species, &mut dot)?;
-                kick.apply(&mut b, &lattice.rel, &lattice.species)?;
+                kick.apply_jvp(&b, &rels[e + 1], &lattice.species, &mut dot)?;
+                kick.apply(&mut b, &rels[e + 1], &lattice.species)?;
                 x = b.particles;
             }
             if measurements.iter().any(|m| m.element == e) {
@@ -631,9 +769,9 @@ impl ParticleTracker {
                 let (mu_dot, cov_dot) = moments_jvp(&x, &survival, &mu, &dot);
                 for (slot, m) in y_dot.iter_mut().zip(measurements) {
                     if m.element == e {
-                        *slot = m
-                            .quantity
-                            .evaluate_jvp(&mu, &cov, &lattice.rel, &mu_dot, &cov_dot);
+                        let exit = &rels[e + 1];
+                        *slot = m.quantity.evaluate_jvp(&mu, &cov, exit, &mu_dot, &cov_dot)
+                            + m.quantity.energy_partial(&mu, &cov, exit) * energy_dot;
                     }
                 }
             }
@@ -665,4 +803,30 @@ fn lose(
         })?;
     }
     Ok(())
+}
+
+/// The reference energy at every element boundary: index e is the entrance of element e, e + 1
+/// its exit. Only an active cavity changes it (to E + ΔE, Cheetah's `outgoing_energy`); an energy
+/// not above the rest energy is an error naming the cavity.
+pub fn reference_energies(lattice: &Lattice) -> Result<Vec<Relativistic>> {
+    let mut rels = Vec::with_capacity(lattice.elements.len() + 1);
+    rels.push(lattice.rel);
+    for named in &lattice.elements {
+        let rel = *rels.last().expect("the line's");
+        let next = match &named.element {
+            Element::Cavity(c) if c.is_active() => {
+                let energy = c.particle_coefficients(&rel).energy_out.v;
+                Relativistic::new(energy, &rel.species()).map_err(|_| {
+                    Error::InvalidArgument(format!(
+                        "cavity {} takes the reference energy from {} eV to {energy} eV, not above \
+                         the rest energy {} eV",
+                        named.name, rel.energy_ev, rel.mass_ev
+                    ))
+                })?
+            }
+            _ => rel,
+        };
+        rels.push(next);
+    }
+    Ok(rels)
 }
