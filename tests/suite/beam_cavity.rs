@@ -770,18 +770,3 @@ fn cheetah_json_and_elegant_rfca_cavities_import_and_track_as_cheetah() {
         );
     }
 }
-
-#[test]
-fn particle_tracking_refuses_a_cavity_instead_of_tracking_it_at_a_fixed_energy() {
-    use diffmpc::beam::moments::beam_moments;
-    use diffmpc::beam::particles::{ParticleBeam, ParticleTracker};
-    let lattice = Lattice::from_config(&plant_line("standing_wave")).unwrap();
-    let (mu, cov) = beam_moments(&lattice.beam);
-    let beam = ParticleBeam::gaussian(&mu, &cov, 100, 3, &lattice.species).unwrap();
-    let tracker = ParticleTracker::new(&lattice);
-    let e = tracker
-        .track(&lattice, &beam, |_, _| {})
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("element C") && e.contains("cavity"), "{e}");
-}

@@ -15,6 +15,7 @@ mod ipf;
 
 mod beam_aperture;
 mod beam_cavity;
+mod beam_cavity_particles;
 mod beam_cheetah;
 mod beam_config;
 mod beam_dipole_second_order;
