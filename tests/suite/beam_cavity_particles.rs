@@ -84,11 +84,11 @@ fn column_errors(ours: &[Particle], theirs: &[Particle]) -> [f64; 7] {
 
 /// Cheetah's float64 τ after an active cavity carries the rounding of its T566, T556, T555 (and
 /// the standing wave's R55), whose numerators cancel to O(dγ), O(dγ²), O(dγ³) before dividing by
-/// the same powers (CONVENTIONS §"Cavity"; `src/beam/cavity.rs` cancels them exactly). On
-/// particles that loss stays below 1e-12 of τ's spread (the T terms are second order in τ and
-/// p, and R55's error of ~1e-8 is in the moment beam's derivatives, not its value at this
-/// level), so τ is held to 1e-12 against Cheetah as every other column, and also against the
-/// 60-digit values; the worst of each is printed.
+/// the same powers (CONVENTIONS §"Cavity"; `src/beam/cavity.rs` cancels them exactly). On these
+/// particles Cheetah's τ after the cavity is off its 60-digit value by up to 8.3e-13 of τ's
+/// column scale (lines[4], 100 MeV protons on crest; measured by the generator's data), which
+/// still fits 1e-12: τ is held to 1e-12 against Cheetah as every other column, and ours also to
+/// 1e-12 against the 60-digit values (where it is ~1e-14); the worst of each is printed.
 const TAU_VS_CHEETAH: f64 = 1e-12;
 
 #[test]
@@ -131,7 +131,11 @@ fn a_cavity_tracks_particles_and_energy_as_cheetah() {
             .collect();
         let err = column_errors(&out.particles, &exact);
         for k in [4, 5] {
-            assert!(err[k] <= 1e-12, "{what}: column {k} vs 60 digits {:e}", err[k]);
+            assert!(
+                err[k] <= 1e-12,
+                "{what}: column {k} vs 60 digits {:e}",
+                err[k]
+            );
             worst_exact = worst_exact.max(err[k]);
         }
         let energy = reference_energies(&lattice).unwrap()[1].energy_ev;
@@ -151,7 +155,7 @@ fn a_cavity_tracks_particles_and_energy_as_cheetah() {
 fn lines_with_a_cavity_track_particles_as_cheetah_with_the_energy_carried() {
     let data = fixture();
     let (mut worst, mut worst_tau, mut worst_property) = (0.0f64, 0.0f64, 0.0f64);
-    let mut worst_kappa = 0.0f64;
+    let (mut worst_kappa, mut worst_exact) = (0.0f64, 0.0f64);
     for (n, case) in data["lines"].as_array().unwrap().iter().enumerate() {
         let what = format!(
             "lines[{n}] {} {} {}",
@@ -183,22 +187,43 @@ fn lines_with_a_cavity_track_particles_as_cheetah_with_the_energy_carried() {
                 }
             }
         };
+        let exact: Vec<[f64; 2]> = case["exact_tau_p_after_cavity"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|tp| [tp[0].as_f64().unwrap(), tp[1].as_f64().unwrap()])
+            .collect();
+        let mut exact_err = [0.0f64; 2];
         let mut seen = 0;
         let out = tracker
             .track(&lattice, &beam, |i, ours| {
+                if lattice.elements[i].name == "C" {
+                    for (slot, k) in exact_err.iter_mut().zip([4, 5]) {
+                        let scale = exact.iter().fold(0.0f64, |m, e| m.max(e[k - 4].abs()));
+                        *slot = ours
+                            .iter()
+                            .zip(&exact)
+                            .fold(0.0f64, |m, (a, e)| m.max((a[k] - e[k - 4]).abs() / scale));
+                    }
+                }
                 if let Some(theirs) = after[i].get("particles") {
-                    check(
-                        after[i]["name"].as_str().unwrap(),
-                        ours,
-                        &particles(theirs),
-                    );
+                    check(after[i]["name"].as_str().unwrap(), ours, &particles(theirs));
                     seen += 1;
                 }
             })
             .unwrap();
         assert_eq!(seen, 2, "{what}: after C and SCR");
+        assert!(
+            exact_err[0] <= 1e-12 && exact_err[1] <= 1e-12,
+            "{what}: (τ, p) after the cavity vs 60 digits {exact_err:?}"
+        );
+        worst_exact = worst_exact.max(exact_err[0]).max(exact_err[1]);
         let segment = &case["segment"];
-        check("Segment.track", &out.particles, &particles(&segment["particles"]));
+        check(
+            "Segment.track",
+            &out.particles,
+            &particles(&segment["particles"]),
+        );
         // The screen's beam properties, normalized emittances at the energy after the cavity.
         let names = [
             "sigma_x",
@@ -253,7 +278,7 @@ fn lines_with_a_cavity_track_particles_as_cheetah_with_the_energy_carried() {
         }
     }
     eprintln!(
-        "cavity lines: worst column error vs Cheetah {worst:e} (τ {worst_tau:e}); screen properties {worst_property:e} of 1e-12 × their bound (emittance conditioning κ ≤ {worst_kappa:.1})"
+        "cavity lines: worst column error vs Cheetah {worst:e} (τ {worst_tau:e}); τ, p after the cavity vs 60 digits {worst_exact:e}; screen properties {worst_property:e} of 1e-12 × their bound (emittance conditioning κ ≤ {worst_kappa:.1})"
     );
 }
 
@@ -376,7 +401,9 @@ fn step(path: &Path, value: f64) -> f64 {
             key: Key::Frequency,
             ..
         } => 1e8,
-        Path::Element { key: Key::Phase, .. } => 1.0,
+        Path::Element {
+            key: Key::Phase, ..
+        } => 1.0,
         _ => 0.1,
     };
     1e-4 * value.abs().max(typical)
@@ -479,7 +506,9 @@ fn vjp_and_jvp_through_cavities_satisfy_the_dot_product_identity() {
             err <= 1e-12,
             "{species}: ⟨ȳ, J v⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ = {rhs:e} (error {err:e})"
         );
-        eprintln!("{species}: dot-product identity {err:e} (keys {keys:e}, particles {coordinates:e})");
+        eprintln!(
+            "{species}: dot-product identity {err:e} (keys {keys:e}, particles {coordinates:e})"
+        );
     }
 }
 
@@ -496,7 +525,15 @@ fn particle_gradients_through_cavities_match_central_differences_at_taylor_order
     let (_, cov) = moments(&beam);
     let r = noise(9, beam.len() * 6);
     let direction: Vec<Particle> = (0..beam.len())
-        .map(|n| std::array::from_fn(|k| if k < 6 { r[6 * n + k] * cov[(k, k)].sqrt() } else { 0.0 }))
+        .map(|n| {
+            std::array::from_fn(|k| {
+                if k < 6 {
+                    r[6 * n + k] * cov[(k, k)].sqrt()
+                } else {
+                    0.0
+                }
+            })
+        })
         .collect();
     let slope: f64 = grad
         .particles
@@ -528,7 +565,10 @@ fn particle_gradients_through_cavities_match_central_differences_at_taylor_order
     let h = 1e-5;
     let fd = (moved(h) - moved(-h)) / (2.0 * h);
     let err = (fd - slope).abs() / slope.abs();
-    assert!(err <= 1e-6, "∇L·d {slope:e} vs central difference {fd:e} ({err:e})");
+    assert!(
+        err <= 1e-6,
+        "∇L·d {slope:e} vs central difference {fd:e} ({err:e})"
+    );
 }
 
 #[test]
@@ -573,12 +613,23 @@ fn energy_derivatives_without_a_rule_are_refused_and_fixed_energy_ones_still_wor
         assert!(e.contains("element S"), "{e}");
     }
     let paths = [
-        Path::Element { index: c, key: Key::Length },
-        Path::Element { index: c, key: Key::Frequency },
-        Path::Element { index: s, key: Key::K2 },
+        Path::Element {
+            index: c,
+            key: Key::Length,
+        },
+        Path::Element {
+            index: c,
+            key: Key::Frequency,
+        },
+        Path::Element {
+            index: s,
+            key: Key::K2,
+        },
     ];
     let yb = [1.0 / 1e-3, 1.0 / 1e-6];
-    let grad = tracker.measure_vjp(&lattice, &beam, &m, &yb, &paths).unwrap();
+    let grad = tracker
+        .measure_vjp(&lattice, &beam, &m, &yb, &paths)
+        .unwrap();
     for (path, g) in paths.iter().zip(&grad.paths) {
         let value = lattice.get(path);
         let h = step(path, value);
@@ -596,7 +647,10 @@ fn energy_derivatives_without_a_rule_are_refused_and_fixed_energy_ones_still_wor
     config["elements"][1] = json!({"type": "quadrupole", "name": "S", "length": 0.3, "k1": 2.0});
     let lattice = Lattice::from_config(&config).unwrap();
     let tracker = ParticleTracker::new(&lattice);
-    let path = Path::Element { index: c, key: Key::Voltage };
+    let path = Path::Element {
+        index: c,
+        key: Key::Voltage,
+    };
     assert!(tracker
         .measure_vjp(&lattice, &beam, &m, &yb, &[path])
         .is_ok());

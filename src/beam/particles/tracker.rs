@@ -316,9 +316,9 @@ impl ParticleTracker {
                         (TrackingMethod::Linear, _) => {
                             Stage::Linear(Box::new(e.element.optics().map(rel)))
                         }
-                        (TrackingMethod::SecondOrder, _) => Stage::SecondOrder(Box::new(
-                            second_order_tensor(&e.element, rel),
-                        )),
+                        (TrackingMethod::SecondOrder, _) => {
+                            Stage::SecondOrder(Box::new(second_order_tensor(&e.element, rel)))
+                        }
                         (TrackingMethod::DriftKickDrift { num_steps }, _) => {
                             Stage::DriftKickDrift {
                                 element: &e.element,
