@@ -13,9 +13,10 @@ use serde_json::Value;
 
 use super::element::{unknown_key_message, Element};
 use super::import;
+use super::marker::{Marker, MarkerKind};
 use super::moments::{beam_moments, Beam, BeamKey};
 use super::optics::Key;
-use super::particles::config::ParticleBeamConfig;
+use super::particles::config::{space_charge_kick_from_config, ParticleBeamConfig};
 use super::species::{Relativistic, Species};
 use super::tracking::{self, Tracked};
 use super::{Map7, Vec7};
@@ -111,7 +112,7 @@ impl Lattice {
         let mut beam_obj = top
             .object("beam")?
             .ok_or_else(|| top.error("beam", "required key is missing"))?;
-        let particle_beam = ParticleBeamConfig::from_beam_config(&mut beam_obj)?;
+        let mut particle_beam = ParticleBeamConfig::from_beam_config(&mut beam_obj)?;
         let beam = Beam::from_config(&mut beam_obj)?;
         beam_obj.finish()?;
 
@@ -166,7 +167,16 @@ impl Lattice {
             let mut obj = ConfigObject::new(at, item)?;
             obj.required_str("name")?;
             obj.required_str("type")?;
-            let element = Element::from_config(type_name, &mut obj)?;
+            let element = match (&mut particle_beam, type_name) {
+                // A particle beam's space-charge kick: a read-out point in the line, the kick
+                // at its exit (on a moment beam Element::from_config refuses it with the reason).
+                (Some(particles), "space_charge_kick") => {
+                    let kick = space_charge_kick_from_config(&mut obj)?;
+                    particles.space_charge.push((i, kick));
+                    Element::Marker(Marker::new(MarkerKind::SpaceChargeKick))
+                }
+                _ => Element::from_config(type_name, &mut obj)?,
+            };
             obj.finish()?;
             by_name.insert(name.clone(), i);
             elements.push(NamedElement { name, element });

@@ -14,6 +14,9 @@ pub enum MarkerKind {
     Marker,
     Screen,
     Bpm,
+    /// Where a `space_charge_kick` sits in a particle-beam line: the identity here; the kick
+    /// itself acts at this point's exit (`beam::particles::config`, the tracker's `space_charge`).
+    SpaceChargeKick,
 }
 
 impl MarkerKind {
@@ -22,6 +25,7 @@ impl MarkerKind {
             MarkerKind::Marker => "marker",
             MarkerKind::Screen => "screen",
             MarkerKind::Bpm => "bpm",
+            MarkerKind::SpaceChargeKick => "space_charge_kick",
         }
     }
 }

@@ -384,10 +384,10 @@ fn config_errors_name_the_key() {
     assert!(m.contains("beam.tracking"), "{m}");
     let m = message(ipf_particles(
         100,
-        json!({"tracking_elements": {"B1": "drift_kick_drift"}}),
+        json!({"tracking_elements": {"DIAG_A": "drift_kick_drift"}}),
     ));
     assert!(
-        m.contains("tracking_elements.B1") && m.contains("dipole"),
+        m.contains("tracking_elements.DIAG_A") && m.contains("marker"),
         "{m}"
     );
     let m = message(ipf_particles(

@@ -161,6 +161,19 @@ const CLASSES: &[(&str, &str, Features)] = &[
             ("cavity_type", Key("cavity_type")),
         ],
     ),
+    // Space charge acts on particle beams only: a particle-beam lattice reads it as a kick
+    // (beam::particles::config), a moment-beam lattice refuses it with the reason.
+    (
+        "SpaceChargeKick",
+        "space_charge_kick",
+        &[
+            ("effect_length", Key("effect_length")),
+            ("grid_shape", Key("grid_shape")),
+            ("grid_extent_x", Key("grid_extent_x")),
+            ("grid_extent_y", Key("grid_extent_y")),
+            ("grid_extent_tau", Key("grid_extent_tau")),
+        ],
+    ),
     ("Marker", "marker", &[]),
     ("BPM", "bpm", &[("is_active", Ignored)]),
     (
@@ -198,10 +211,8 @@ const DIPOLE: Features = &[
 ];
 
 /// Cheetah classes the moment plant refuses, and the diffmpc type whose reason is given.
-const REFUSED_CLASSES: [(&str, &str); 2] = [
-    ("TransverseDeflectingCavity", "transverse_deflecting_cavity"),
-    ("SpaceChargeKick", "space_charge_kick"),
-];
+const REFUSED_CLASSES: [(&str, &str); 1] =
+    [("TransverseDeflectingCavity", "transverse_deflecting_cavity")];
 
 /// The flattened element list of lattice `line` (default: the document's `root`).
 pub fn elements(document: &Value, line: Option<&str>) -> Result<Vec<Imported>> {
@@ -302,7 +313,7 @@ fn convert(name: &str, entry: &Value, origin: &str) -> Result<Value> {
         let known: Vec<&str> = CLASSES.iter().map(|(c, _, _)| *c).collect();
         return Err(fail(format!(
             "Cheetah class \"{class}\" is not supported (supported: {}; refused with a reason: \
-             TransverseDeflectingCavity, SpaceChargeKick)",
+             TransverseDeflectingCavity)",
             known.join(", ")
         )));
     };

@@ -1,15 +1,24 @@
 //! The config keys that make a beamline's beam a particle beam (docs/config.md):
 //!
 //!     "beam": {"kind": "particles", "count": N, "seed": S, "tracking": "cheetah",
-//!              "tracking_elements": {"S1": "linear"}, "num_steps": 1, …the moment keys…}
+//!              "tracking_elements": {"S1": "linear"}, "num_steps": 1,
+//!              "total_charge_c": 1e-9, …the moment keys…}
 //!
 //! The moment keys (σ's, means, correlations) still define the incoming Gaussian; `kind`
 //! `"moments"` (the default) keeps the moment beam, on which none of the other keys here exist.
+//!
+//! Space charge is an element of the line, as Cheetah's `SpaceChargeKick` sits in a `Segment`:
+//! `{"type": "space_charge_kick", "name": "SC1", "effect_length": 0.5, "grid_shape": [32, 32, 32],
+//! "grid_extent_x": 3, "grid_extent_y": 3, "grid_extent_tau": 3}` (Cheetah's feature names, so
+//! an imported Cheetah lattice maps onto it key for key). The lattice reads it with
+//! [`space_charge_kick_from_config`] into an identity read-out point plus a kick at that point's
+//! exit ([`ParticleBeamConfig::space_charge`]); on a moment beam it stays a config error.
 
 use serde_json::Value;
 
 use super::drift_kick_drift::check_drift_kick_drift;
 use super::second_order::supports_second_order;
+use super::space_charge::SpaceChargeKick;
 use super::tracker::{ParticleTracker, TrackingMethod};
 use crate::beam::element::Element;
 use crate::beam::lattice::Lattice;
@@ -75,6 +84,85 @@ pub struct ParticleBeamConfig {
     pub tracking_elements: Vec<(String, MethodName)>,
     /// Steps of a drift_kick_drift quadrupole (Cheetah's `num_steps`, default 1).
     pub num_steps: usize,
+    /// `total_charge_c`: the bunch's charge Q, C, shared equally, Q/N per macro-particle (as
+    /// Cheetah's `ParticleBeam.from_parameters(total_charge=Q)`); `None`, Cheetah's default of
+    /// the species' charge per particle. Only space-charge kicks read charges.
+    pub total_charge_c: Option<f64>,
+    /// The `space_charge_kick` elements of the line: (element index, kick), in line order,
+    /// filled by the lattice as it reads its elements.
+    pub space_charge: Vec<(usize, SpaceChargeKick)>,
+}
+
+/// The most cells a space-charge grid may have (128³: the padded (2n)³ complex FFT buffers are
+/// then ≈ 270 MB each). A config sizes buffers with it, so an absurd grid is a config error
+/// rather than an allocation that aborts the process.
+pub const MAX_SPACE_CHARGE_CELLS: usize = 128 * 128 * 128;
+
+/// A `space_charge_kick` element's keys (its `name` and `type` taken by the caller; `finish`
+/// left to it): Cheetah 0.8.4's `SpaceChargeKick` features and defaults — `effect_length` [m]
+/// (required, ≥ 0), `grid_shape` (default [32, 32, 32], each ≥ 3, at most
+/// [`MAX_SPACE_CHARGE_CELLS`] cells), `grid_extent_x`, `grid_extent_y`, `grid_extent_tau`
+/// (half-widths in beam sizes, default 3, > 0).
+pub fn space_charge_kick_from_config(obj: &mut ConfigObject) -> Result<SpaceChargeKick> {
+    let effect_length_m = obj.required_f64("effect_length")?;
+    if effect_length_m < 0.0 {
+        return Err(obj.error(
+            "effect_length",
+            format!("must be ≥ 0, got {effect_length_m}"),
+        ));
+    }
+    let grid_shape = match obj.value("grid_shape") {
+        None => [32, 32, 32],
+        Some(v) => {
+            let cells: Option<Vec<usize>> = v
+                .as_array()
+                .map(|a| a.iter().map(|n| n.as_u64().map(|n| n as usize)).collect())
+                .unwrap_or(None);
+            match cells.as_deref() {
+                Some(&[nx, ny, nz]) => [nx, ny, nz],
+                _ => {
+                    return Err(obj.error(
+                        "grid_shape",
+                        format!("expected three cell counts [nx, ny, nz], got {v}"),
+                    ))
+                }
+            }
+        }
+    };
+    if grid_shape.iter().any(|&n| n < 3) {
+        return Err(obj.error(
+            "grid_shape",
+            format!("{grid_shape:?}: at least 3 cells per axis (central differences)"),
+        ));
+    }
+    let cells = grid_shape
+        .iter()
+        .try_fold(1usize, |acc, &n| acc.checked_mul(n))
+        .unwrap_or(usize::MAX);
+    if cells > MAX_SPACE_CHARGE_CELLS {
+        return Err(obj.error(
+            "grid_shape",
+            format!(
+                "{grid_shape:?} is {cells} cells, more than the {MAX_SPACE_CHARGE_CELLS} (128³) a grid may have"
+            ),
+        ));
+    }
+    let mut grid_extent_sigmas = [0.0; 3];
+    for (slot, key) in
+        grid_extent_sigmas
+            .iter_mut()
+            .zip(["grid_extent_x", "grid_extent_y", "grid_extent_tau"])
+    {
+        *slot = obj.f64_or(key, 3.0)?;
+        if *slot <= 0.0 {
+            return Err(obj.error(key, format!("must be > 0 (beam sizes), got {slot}")));
+        }
+    }
+    Ok(SpaceChargeKick {
+        effect_length_m,
+        grid_shape,
+        grid_extent_sigmas,
+    })
 }
 
 impl ParticleBeamConfig {
@@ -122,18 +210,22 @@ impl ParticleBeamConfig {
         if num_steps == 0 {
             return Err(obj.error("num_steps", "must be ≥ 1"));
         }
+        let total_charge_c = obj.f64("total_charge_c")?;
         Ok(Some(ParticleBeamConfig {
             count,
             seed,
             tracking,
             tracking_elements,
             num_steps,
+            total_charge_c,
+            space_charge: vec![],
         }))
     }
 
     /// The tracker these settings describe on `lattice` (config errors name the element).
     pub fn tracker(&self, lattice: &Lattice) -> Result<ParticleTracker> {
         let mut tracker = ParticleTracker::new(lattice);
+        tracker.space_charge = self.space_charge.clone();
         for (method, e) in tracker.methods.iter_mut().zip(&lattice.elements) {
             *method = self
                 .tracking

@@ -1,5 +1,5 @@
 //! Cheetah's `drift_kick_drift` tracking method (the Bmad-X routines of `cheetah/utils/bmadx.py`,
-//! formerly the `bmadx` method) for drift and quadrupole:
+//! formerly the `bmadx` method) for drift, quadrupole and dipole/rbend:
 //!
 //! - Cheetah (τ, p) ↔ Bmad (z, pz): with P0c = √(E0² − m²), E = E0 + p P0c, P = √(E² − m²),
 //!   β = P/E: z = −β τ, pz = P/P0c − 1 (and back);
@@ -7,7 +7,9 @@
 //!   Px = px/(1 + pz), and z advanced by L (β/β0 − 1/Pl) in its cancellation-free form;
 //! - quadrupole: misalignment/tilt into the magnet frame, `num_steps` thick-lens steps with the
 //!   chromatic strength k1/(1 + pz) and the second-order path-length terms of z plus the
-//!   low-energy correction of z, then back to the lab frame.
+//!   low-energy correction of z, then back to the lab frame;
+//! - dipole and rbend: tilt into the bend frame, Cheetah's linear edge kicks at both faces, the
+//!   exact sector-bend body ([`super::drift_kick_drift_dipole`]), back to the lab frame.
 //!
 //! Nonlinear in every coordinate, so the map of a particle is a function, not a matrix. The
 //! particle-level function is written once, generic over [`Scalar`]; its derivatives (the 6×6
@@ -18,6 +20,7 @@
 
 use rayon::prelude::*;
 
+use super::drift_kick_drift_dipole::dipole;
 use super::scalar::{Dual, Scalar};
 use super::{Particle, CHUNK};
 use crate::beam::element::Element;
@@ -31,17 +34,38 @@ pub struct Reference {
     pub mass_ev: f64,
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Params<S> {
-    length: S,
-    k1: S,
-    tilt: S,
-    dx: S,
-    dy: S,
+/// Which body a particle goes through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Drift,
+    Quadrupole,
+    /// A sector bend; `rbend` adds angle/2 to each pole face (Cheetah's `RBend`).
+    Dipole {
+        rbend: bool,
+    },
 }
 
-/// Ok for a drift, or a quadrupole of non-zero length (Cheetah divides by it); an error naming
-/// the element type otherwise.
+/// Every key a drift_kick_drift element reads (the others' are 0 and never seeded). A dipole's
+/// `fint_exit` is `fint` until given (as the element's own: [`crate::beam::dipole`]), so a
+/// tangent of `fint` then moves both faces.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Params<S> {
+    pub length: S,
+    pub k1: S,
+    pub tilt: S,
+    pub dx: S,
+    pub dy: S,
+    pub angle: S,
+    pub e1: S,
+    pub e2: S,
+    pub fint: S,
+    pub fint_exit: S,
+    pub gap: S,
+}
+
+/// Ok for a drift, a quadrupole of non-zero length (Cheetah divides by it), or a dipole/rbend
+/// of non-zero length without k1 (Cheetah 0.8.4's drift_kick_drift bend body has no k1 term: it
+/// would drop it silently); an error naming the element type otherwise.
 pub fn check_drift_kick_drift(element: &Element) -> std::result::Result<(), String> {
     match element {
         Element::Drift(_) => Ok(()),
@@ -50,34 +74,74 @@ pub fn check_drift_kick_drift(element: &Element) -> std::result::Result<(), Stri
             "a quadrupole of length 0 has no drift_kick_drift map (Cheetah's strength k1·L/L is 0/0)"
                 .into(),
         ),
+        Element::Dipole(d) if d.length <= 0.0 => Err(format!(
+            "a {} of length 0 has no drift_kick_drift map (its curvature angle/length is undefined)",
+            element.type_name()
+        )),
+        Element::Dipole(d) if d.k1 != 0.0 => Err(format!(
+            "a {} with k1 = {} has no drift_kick_drift map: Cheetah 0.8.4's drift_kick_drift bend \
+             body ignores k1 (a combined-function bend tracks linear or second_order)",
+            element.type_name(),
+            d.k1
+        )),
+        Element::Dipole(_) => Ok(()),
         other => Err(format!(
-            "a {} has no drift_kick_drift map here (implemented for drift and quadrupole; Cheetah 0.8.4 also has one for dipoles)",
+            "a {} has no drift_kick_drift map here (implemented for drift, quadrupole, dipole and rbend)",
             other.type_name()
         )),
     }
 }
 
-fn params(element: &Element) -> (bool, Params<f64>) {
+fn params(element: &Element) -> (Kind, Params<f64>, bool) {
+    let zero = Params {
+        length: 0.0,
+        k1: 0.0,
+        tilt: 0.0,
+        dx: 0.0,
+        dy: 0.0,
+        angle: 0.0,
+        e1: 0.0,
+        e2: 0.0,
+        fint: 0.0,
+        fint_exit: 0.0,
+        gap: 0.0,
+    };
     match element {
         Element::Drift(d) => (
-            false,
+            Kind::Drift,
             Params {
                 length: d.length,
-                k1: 0.0,
-                tilt: 0.0,
-                dx: 0.0,
-                dy: 0.0,
+                ..zero
             },
+            false,
         ),
         Element::Quadrupole(q) => (
-            true,
+            Kind::Quadrupole,
             Params {
                 length: q.length,
                 k1: q.k1,
                 tilt: q.tilt,
                 dx: q.misalignment[0],
                 dy: q.misalignment[1],
+                ..zero
             },
+            false,
+        ),
+        Element::Dipole(d) => (
+            Kind::Dipole { rbend: d.rbend },
+            Params {
+                length: d.length,
+                k1: d.k1,
+                tilt: d.tilt,
+                angle: d.angle,
+                e1: d.e1,
+                e2: d.e2,
+                fint: d.fint,
+                fint_exit: d.fint_exit.unwrap_or(d.fint),
+                gap: d.gap,
+                ..zero
+            },
+            d.fint_exit.is_none(),
         ),
         other => panic!("a {} has no drift_kick_drift map", other.type_name()),
     }
@@ -88,22 +152,50 @@ fn keys(element: &Element) -> &'static [Key] {
     element.optics().keys()
 }
 
-fn seeded(p: &Params<f64>, key: Option<Key>) -> Params<Dual> {
-    let mut d = Params {
-        length: Dual::constant(p.length),
-        k1: Dual::constant(p.k1),
-        tilt: Dual::constant(p.tilt),
-        dx: Dual::constant(p.dx),
-        dy: Dual::constant(p.dy),
-    };
+/// `p` as constants with tangent `v` added on `key`'s entry (`fint_follows`: fint_exit is fint).
+fn add_tangent(d: &mut Params<Dual>, key: Key, v: f64, fint_follows: bool) {
     match key {
-        None => {}
-        Some(Key::Length) => d.length.d = 1.0,
-        Some(Key::K1) => d.k1.d = 1.0,
-        Some(Key::Tilt) => d.tilt.d = 1.0,
-        Some(Key::MisalignmentX) => d.dx.d = 1.0,
-        Some(Key::MisalignmentY) => d.dy.d = 1.0,
-        Some(other) => panic!("drift_kick_drift has no key {}", other.name()),
+        Key::Length => d.length.d += v,
+        Key::K1 => d.k1.d += v,
+        Key::Tilt => d.tilt.d += v,
+        Key::MisalignmentX => d.dx.d += v,
+        Key::MisalignmentY => d.dy.d += v,
+        Key::Angle => d.angle.d += v,
+        Key::E1 => d.e1.d += v,
+        Key::E2 => d.e2.d += v,
+        Key::Fint => {
+            d.fint.d += v;
+            if fint_follows {
+                d.fint_exit.d += v;
+            }
+        }
+        Key::FintExit => d.fint_exit.d += v,
+        Key::Gap => d.gap.d += v,
+        other => panic!("drift_kick_drift has no key {}", other.name()),
+    }
+}
+
+fn constants(p: &Params<f64>) -> Params<Dual> {
+    let c = Dual::constant;
+    Params {
+        length: c(p.length),
+        k1: c(p.k1),
+        tilt: c(p.tilt),
+        dx: c(p.dx),
+        dy: c(p.dy),
+        angle: c(p.angle),
+        e1: c(p.e1),
+        e2: c(p.e2),
+        fint: c(p.fint),
+        fint_exit: c(p.fint_exit),
+        gap: c(p.gap),
+    }
+}
+
+fn seeded(p: &Params<f64>, key: Option<Key>, fint_follows: bool) -> Params<Dual> {
+    let mut d = constants(p);
+    if let Some(key) = key {
+        add_tangent(&mut d, key, 1.0, fint_follows);
     }
     d
 }
@@ -115,7 +207,7 @@ fn sqrt_one<S: Scalar>(x: S) -> S {
 
 /// One particle through the element.
 fn track_one<S: Scalar>(
-    quadrupole: bool,
+    kind: Kind,
     p: &Params<S>,
     v: [S; 6],
     reference: &Reference,
@@ -133,7 +225,9 @@ fn track_one<S: Scalar>(
     let mut z = -(beta * tau);
     let pz = (pmom - c(p0c)) / c(p0c);
 
-    if !quadrupole {
+    if let Kind::Dipole { rbend } = kind {
+        [x, px, y, py, z] = dipole(p, rbend, [x, px, y, py, z], pz, p0c, mc2);
+    } else if kind == Kind::Drift {
         let l = p.length;
         let big_p = c(1.0) + pz;
         let bpx = px / big_p;
@@ -239,11 +333,11 @@ pub fn track_drift_kick_drift(
     particles: &mut [Particle],
 ) -> Result<()> {
     check_drift_kick_drift(element).map_err(Error::InvalidArgument)?;
-    let (quad, p) = params(element);
+    let (kind, p, _) = params(element);
     particles.par_chunks_mut(CHUNK).for_each(|chunk| {
         for x in chunk {
             let v: [f64; 6] = std::array::from_fn(|k| x[k]);
-            let out = track_one(quad, &p, v, reference, num_steps);
+            let out = track_one(kind, &p, v, reference, num_steps);
             x[..6].copy_from_slice(&out);
         }
     });
@@ -260,14 +354,14 @@ pub fn track_drift_kick_drift_vjp(
     entering: &[Particle],
     bar: &mut [Particle],
 ) -> Vec<f64> {
-    let (quad, p) = params(element);
+    let (kind, p, follows) = params(element);
     let keys = keys(element);
     let partial: Vec<Vec<f64>> = entering
         .par_chunks(CHUNK)
         .zip(bar.par_chunks_mut(CHUNK))
         .map(|(xs, bars)| {
             let mut key_bar = vec![0.0; keys.len()];
-            let constant = seeded(&p, None);
+            let constant = constants(&p);
             for (x, b) in xs.iter().zip(bars.iter_mut()) {
                 let input = |seed: Option<usize>| -> [Dual; 6] {
                     std::array::from_fn(|k| Dual {
@@ -277,13 +371,13 @@ pub fn track_drift_kick_drift_vjp(
                 };
                 let mut back = [0.0; 7];
                 for (j, slot) in back.iter_mut().enumerate().take(6) {
-                    let col = track_one(quad, &constant, input(Some(j)), reference, num_steps);
+                    let col = track_one(kind, &constant, input(Some(j)), reference, num_steps);
                     *slot = (0..6).map(|i| b[i] * col[i].d).sum();
                 }
                 for (slot, &key) in key_bar.iter_mut().zip(keys) {
                     let col = track_one(
-                        quad,
-                        &seeded(&p, Some(key)),
+                        kind,
+                        &seeded(&p, Some(key), follows),
                         input(None),
                         reference,
                         num_steps,
@@ -314,24 +408,17 @@ pub fn track_drift_kick_drift_jvp(
     entering: &[Particle],
     dot: &mut [Particle],
 ) {
-    let (quad, p) = params(element);
-    let mut d = seeded(&p, None);
+    let (kind, p, follows) = params(element);
+    let mut d = constants(&p);
     for &(key, v) in dots {
-        match key {
-            Key::Length => d.length.d += v,
-            Key::K1 => d.k1.d += v,
-            Key::Tilt => d.tilt.d += v,
-            Key::MisalignmentX => d.dx.d += v,
-            Key::MisalignmentY => d.dy.d += v,
-            other => panic!("drift_kick_drift has no key {}", other.name()),
-        }
+        add_tangent(&mut d, key, v, follows);
     }
     dot.par_chunks_mut(CHUNK)
         .zip(entering.par_chunks(CHUNK))
         .for_each(|(dots, xs)| {
             for (t, x) in dots.iter_mut().zip(xs) {
                 let v: [Dual; 6] = std::array::from_fn(|k| Dual { v: x[k], d: t[k] });
-                let out = track_one(quad, &d, v, reference, num_steps);
+                let out = track_one(kind, &d, v, reference, num_steps);
                 for k in 0..6 {
                     t[k] = out[k].d;
                 }

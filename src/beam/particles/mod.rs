@@ -19,6 +19,7 @@
 pub mod aperture;
 pub mod config;
 pub mod drift_kick_drift;
+mod drift_kick_drift_dipole;
 pub mod histogram;
 pub mod linear;
 pub mod plant;

@@ -55,6 +55,8 @@ pub struct ParticlePlant {
     offsets: Vec<f64>,
     /// The fixed standard normal samples, one per particle.
     normals: Vec<Normal6>,
+    /// `beam.total_charge_c` (None: the species' charge per particle).
+    total_charge_c: Option<f64>,
     dims: Dims,
     nominal_input: Vec<f64>,
     nominal_theta: Vec<f64>,
@@ -113,6 +115,7 @@ impl ParticlePlant {
             measurements,
             offsets,
             normals,
+            total_charge_c: settings.total_charge_c,
             dims,
             nominal_input,
             nominal_theta,
@@ -172,7 +175,12 @@ impl ParticlePlant {
             Error::InvalidArgument(format!("beamline: beam: {why}"))
         })?;
         let particles = sample(&mu, &l, &self.normals);
-        let beam = ParticleBeam::new(particles, &self.lattice.species)?;
+        let mut beam = ParticleBeam::new(particles, &self.lattice.species)?;
+        if let Some(q) = self.total_charge_c {
+            // Q/N each, as Cheetah's from_parameters(total_charge=Q); constants of the plant.
+            let each = q / beam.len() as f64;
+            beam.charges_c.fill(each);
+        }
         Ok((beam, mu, l))
     }
 }

@@ -26,6 +26,26 @@ pub(crate) trait Scalar:
     fn sqrt(self) -> Self;
     /// The value (for branches, which follow the value as the forward code does).
     fn value(&self) -> f64;
+    fn asin(self) -> Self;
+    /// atan2(self, x), the angle of (x, self).
+    fn atan2(self, x: Self) -> Self;
+    /// sin(x)/x, 1 at 0 (torch's `sinc(x/π)`, Bmad-X's `sinc`).
+    fn sinc(self) -> Self;
+}
+
+/// sin(x)/x and its derivative (x cos x − sin x)/x², by their Taylor series near 0 where the
+/// quotients cancel (below |x| = 1e-3 the series' first omitted terms are < 1e-19).
+fn sinc_and_derivative(x: f64) -> (f64, f64) {
+    if x.abs() < 1e-3 {
+        let x2 = x * x;
+        (
+            1.0 - x2 / 6.0 * (1.0 - x2 / 20.0),
+            -x / 3.0 * (1.0 - x2 / 10.0),
+        )
+    } else {
+        let (s, c) = x.sin_cos();
+        (s / x, (x * c - s) / (x * x))
+    }
 }
 
 impl Scalar for f64 {
@@ -50,6 +70,15 @@ impl Scalar for f64 {
     }
     fn value(&self) -> f64 {
         *self
+    }
+    fn asin(self) -> f64 {
+        f64::asin(self)
+    }
+    fn atan2(self, x: f64) -> f64 {
+        f64::atan2(self, x)
+    }
+    fn sinc(self) -> f64 {
+        sinc_and_derivative(self).0
     }
 }
 
@@ -160,5 +189,21 @@ impl Scalar for Dual {
     }
     fn value(&self) -> f64 {
         self.v
+    }
+    fn asin(self) -> Dual {
+        Dual {
+            v: self.v.asin(),
+            d: self.d / (1.0 - self.v * self.v).sqrt(),
+        }
+    }
+    fn atan2(self, x: Dual) -> Dual {
+        Dual {
+            v: self.v.atan2(x.v),
+            d: (x.v * self.d - self.v * x.d) / (x.v * x.v + self.v * self.v),
+        }
+    }
+    fn sinc(self) -> Dual {
+        let (v, dv) = sinc_and_derivative(self.v);
+        Dual { v, d: dv * self.d }
     }
 }
