@@ -63,7 +63,8 @@ pub const REFUSED_TYPES: [(&str, &str); 2] = [
     ),
     (
         "space_charge_kick",
-        "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
+        "space charge acts on particle beams only (Cheetah 0.8.4 likewise): with \
+         beam.kind \"particles\" this element is Cheetah's SpaceChargeKick",
     ),
 ];
 

@@ -43,6 +43,11 @@ fn rows(v: &Value) -> Vec<Particle> {
 
 /// The fixture case as a one-bend line `E` (then a marker), at the fixture's energy.
 fn lattice(case: &Value, energy_ev: f64) -> Lattice {
+    lattice_with(case, energy_ev, true)
+}
+
+/// [`lattice`], without `fint_exit` unless `fint_exit` (it then follows `fint`).
+fn lattice_with(case: &Value, energy_ev: f64, fint_exit: bool) -> Lattice {
     let mut element = json!({"name": "E", "type": case["type"]});
     for key in [
         "length",
@@ -54,7 +59,9 @@ fn lattice(case: &Value, energy_ev: f64) -> Lattice {
         "gap",
         "tilt",
     ] {
-        element[key] = case[key].clone();
+        if key != "fint_exit" || fint_exit {
+            element[key] = case[key].clone();
+        }
     }
     Lattice::from_config(&json!({
         "kind": "beamline",
@@ -127,6 +134,7 @@ fn the_keys_derivative_matches_cheetahs_autograd() {
     let energy_ev = fixture["energy_ev"].as_f64().unwrap();
     let incoming = rows(&fixture["particles"]);
     let weights = rows(&fixture["weights"]);
+    let mut worst: f64 = 0.0;
     for (c, case) in fixture["cases"].as_array().unwrap().iter().enumerate() {
         let lattice = lattice(case, energy_ev);
         let element = &lattice.elements[0].element;
@@ -157,6 +165,7 @@ fn the_keys_derivative_matches_cheetahs_autograd() {
             let ours = key_bar[keys.iter().position(|k| *k == key).unwrap()];
             let expected = theirs[name].as_f64().unwrap();
             let err = (ours - expected).abs() / (expected.abs() + 1e-6 * scale);
+            worst = worst.max(err);
             assert!(
                 err <= 1e-10,
                 "case {c} ({}) ∂s/∂{name}: ours {ours:e}, Cheetah's autograd {expected:e} ({err:e})",
@@ -169,6 +178,7 @@ fn the_keys_derivative_matches_cheetahs_autograd() {
             0.0
         );
     }
+    eprintln!("key gradients vs Cheetah's autograd: worst relative error {worst:e}");
 }
 
 #[test]
@@ -177,8 +187,15 @@ fn particle_derivatives_match_central_differences_and_jvp_vjp_agree() {
     let energy_ev = fixture["energy_ev"].as_f64().unwrap();
     let incoming = rows(&fixture["particles"]);
     let mut rng = common::Rng(7);
-    for case in fixture["cases"].as_array().unwrap() {
-        let lattice = lattice(case, energy_ev);
+    let (mut worst_fd, mut worst_dot): (f64, f64) = (0.0, 0.0);
+    // Each case as given, and with fint_exit following fint (one tangent moving both faces).
+    for (case, fint_exit) in fixture["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|c| [(c, true), (c, false)])
+    {
+        let lattice = lattice_with(case, energy_ev, fint_exit);
         let element = &lattice.elements[0].element;
         let reference = reference(&lattice);
         let spread: [f64; 6] = [1e-3, 1e-3, 1e-3, 8e-4, 5e-4, 2e-3];
@@ -218,7 +235,8 @@ fn particle_derivatives_match_central_differences_and_jvp_vjp_agree() {
             track_drift_kick_drift(&l.elements[0].element, &reference, 1, &mut x).unwrap();
             x
         };
-        let h = 1e-6;
+        // Rounding of the differences, not truncation, limits smaller steps.
+        let h = 1e-5;
         let (plus, minus) = (shifted(h), shifted(-h));
         for k in 0..6 {
             let fd: Vec<f64> = plus
@@ -229,6 +247,7 @@ fn particle_derivatives_match_central_differences_and_jvp_vjp_agree() {
             let scale = fd.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
             for (n, (a, b)) in jv.iter().zip(&fd).enumerate() {
                 let err = (a[k] - b).abs() / scale;
+                worst_fd = worst_fd.max(err);
                 assert!(
                     err <= 1e-6,
                     "{} particle {n}[{k}]: JVP {:e}, central difference {b:e} ({err:e})",
@@ -265,12 +284,16 @@ fn particle_derivatives_match_central_differences_and_jvp_vjp_agree() {
             rhs += key_bar[keys.iter().position(|k| *k == key).unwrap()] * d;
         }
         let err = (lhs - rhs).abs() / magnitude;
+        worst_dot = worst_dot.max(err);
         assert!(
             err <= 1e-12,
             "{}: ⟨ȳ, Jv⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ = {rhs:e} ({err:e})",
             case["type"]
         );
     }
+    eprintln!(
+        "JVP vs central differences: worst {worst_fd:e}; dot-product identity: worst {worst_dot:e}"
+    );
 }
 
 #[test]

@@ -39,8 +39,8 @@ pub enum TrackingMethod {
     Linear,
     /// Cheetah's `"second_order"` (drift, quadrupole, sextupole, dipole/rbend).
     SecondOrder,
-    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift and quadrupole here), with the quadrupole's
-    /// `num_steps` (Cheetah's default 1; a drift ignores it).
+    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift, quadrupole, dipole/rbend), with the
+    /// quadrupole's `num_steps` (Cheetah's default 1; a drift and a dipole ignore it).
     DriftKickDrift { num_steps: usize },
 }
 
