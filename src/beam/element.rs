@@ -58,12 +58,14 @@ pub const ELEMENT_TYPES: [&str; 17] = [
     "transverse_deflecting_cavity",
 ];
 
-/// Element types Cheetah 0.8.4 has that a config may not name, and why (docs/config.md).
-/// (`transverse_deflecting_cavity` is an element, refused by the moment beam only:
-/// [`Element::moment_beam_refusal`].)
+/// Element types Cheetah 0.8.4 has that the moment plant refuses, and why (docs/config.md): a
+/// particle-beam lattice reads `space_charge_kick` as Cheetah's `SpaceChargeKick`
+/// (`beam::particles::config`). (`transverse_deflecting_cavity` is an element, refused by the
+/// moment beam only: [`Element::moment_beam_refusal`].)
 pub const REFUSED_TYPES: [(&str, &str); 1] = [(
     "space_charge_kick",
-    "space charge acts on particle beams only (Cheetah 0.8.4 likewise)",
+    "space charge acts on particle beams only (Cheetah 0.8.4 likewise): with \
+     beam.kind \"particles\" this element is Cheetah's SpaceChargeKick",
 )];
 
 impl Element {

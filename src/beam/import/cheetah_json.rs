@@ -14,7 +14,6 @@
 use serde_json::{Map, Value};
 
 use super::{element, too_deep, too_many, Imported, MAX_DEPTH, MAX_ELEMENTS};
-use crate::beam::element::REFUSED_TYPES;
 use crate::core::config::parse_json;
 use crate::error::{Error, Result};
 
@@ -175,6 +174,19 @@ const CLASSES: &[(&str, &str, Features)] = &[
             TRACKING,
         ],
     ),
+    // Space charge acts on particle beams only: a particle-beam lattice reads it as a kick
+    // (beam::particles::config), a moment-beam lattice refuses it with the reason.
+    (
+        "SpaceChargeKick",
+        "space_charge_kick",
+        &[
+            ("effect_length", Key("effect_length")),
+            ("grid_shape", Key("grid_shape")),
+            ("grid_extent_x", Key("grid_extent_x")),
+            ("grid_extent_y", Key("grid_extent_y")),
+            ("grid_extent_tau", Key("grid_extent_tau")),
+        ],
+    ),
     ("Marker", "marker", &[]),
     ("BPM", "bpm", &[("is_active", Ignored)]),
     (
@@ -210,11 +222,6 @@ const DIPOLE: Features = &[
     ("fringe_type", Ignored),
     TRACKING,
 ];
-
-/// Cheetah classes a lattice may not hold, and the diffmpc type whose reason is given (a
-/// `TransverseDeflectingCavity` is imported; the moment beam then refuses it, a particle beam
-/// tracks it).
-const REFUSED_CLASSES: [(&str, &str); 1] = [("SpaceChargeKick", "space_charge_kick")];
 
 /// The flattened element list of lattice `line` (default: the document's `root`).
 pub fn elements(document: &Value, line: Option<&str>) -> Result<Vec<Imported>> {
@@ -304,18 +311,10 @@ fn convert(name: &str, entry: &Value, origin: &str) -> Result<Value> {
         Some([Value::String(class), Value::Object(features)]) => (class.as_str(), features),
         _ => return Err(fail("expected [class, {features}]".into())),
     };
-    if let Some((_, type_name)) = REFUSED_CLASSES.iter().find(|(c, _)| *c == class) {
-        let why = REFUSED_TYPES
-            .iter()
-            .find(|(t, _)| t == type_name)
-            .map_or("", |(_, why)| why);
-        return Err(fail(format!("{class}: {why}")));
-    }
     let Some((_, type_name, table)) = CLASSES.iter().find(|(c, _, _)| *c == class) else {
         let known: Vec<&str> = CLASSES.iter().map(|(c, _, _)| *c).collect();
         return Err(fail(format!(
-            "Cheetah class \"{class}\" is not supported (supported: {}; refused with a reason: \
-             SpaceChargeKick)",
+            "Cheetah class \"{class}\" is not supported (supported: {})",
             known.join(", ")
         )));
     };

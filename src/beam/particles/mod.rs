@@ -25,6 +25,7 @@ pub mod cavity;
 pub mod config;
 pub mod deflecting_cavity;
 pub mod drift_kick_drift;
+mod drift_kick_drift_dipole;
 pub mod histogram;
 pub mod linear;
 pub mod plant;

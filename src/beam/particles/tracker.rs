@@ -44,9 +44,9 @@ pub enum TrackingMethod {
     Linear,
     /// Cheetah's `"second_order"` (drift, quadrupole, sextupole, dipole/rbend).
     SecondOrder,
-    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift, quadrupole and transverse deflecting cavity
-    /// here), with the quadrupole's `num_steps` (Cheetah's default 1; a drift and a deflecting
-    /// cavity ignore it, as Cheetah 0.8.4 does).
+    /// Cheetah's `"drift_kick_drift"` (Bmad-X; drift, quadrupole, dipole/rbend and transverse
+    /// deflecting cavity here), with the quadrupole's `num_steps` (Cheetah's default 1; a drift, a
+    /// dipole and a deflecting cavity ignore it, as Cheetah 0.8.4 does).
     DriftKickDrift { num_steps: usize },
 }
 
