@@ -306,6 +306,7 @@ fn main() -> Result<()> {
         output_weights: vec![1.0; 8],
         active_below_min_eig: None,
         active: true,
+        prior: None,
     };
     let plan: Vec<f64> = us.iter().take(5).flatten().copied().collect();
     let excitation_input = ExcitationInput {

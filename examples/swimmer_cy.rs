@@ -9,6 +9,13 @@
 //!
 //!     cargo run --release --example swimmer_cy -- --cycles 20 --excitation 0.05 --csv out.csv
 //!
+//! `--excitation-prior` gives the term the window's information as its prior: after every update
+//! F₀ = J_θᵀJ_θ of the estimator at θ̂ (the diagnostics' matrix; estimator and objective share the
+//! output scale 100 and unit weights, so F₀ is in the units of the plan's JᵀJ), and the term
+//! becomes −W log det(F₀ + ε I + JᵀJ): it rewards the planned step for information in the
+//! directions the window lacks, where without F₀ it rewards whatever the step alone informs
+//! (rank ≤ 2 in 3 parameters with the step's two powers).
+//!
 //! `--grid reduced` (default) is the 32² swimmer of `tests/suite/swimmer_carreau_yasuda.rs` (h = 0.1 m,
 //! f = 2 Hz, one period per control step); `--grid small` is `swimmer-small` (64², dt = 4 ms, two
 //! periods per step). One line per cycle on stdout and in the CSV: the three estimates, their
@@ -36,6 +43,7 @@ struct Args {
     grid: String,
     cycles: usize,
     excitation: f64,
+    excitation_prior: bool,
     csv: Option<String>,
     gait_steps: usize,
     window: usize,
@@ -45,7 +53,8 @@ struct Args {
 
 fn usage() -> ! {
     eprintln!(
-        "usage: swimmer_cy [--grid reduced|small] [--cycles N] [--excitation W] [--csv FILE] \
+        "usage: swimmer_cy [--grid reduced|small] [--cycles N] [--excitation W] [--excitation-prior] \
+         [--csv FILE] \
          [--gait-steps S] [--window W] [--lm-iterations K] [--threads T]"
     );
     std::process::exit(2)
@@ -56,6 +65,7 @@ fn parse_args() -> Args {
         grid: "reduced".into(),
         cycles: 20,
         excitation: 0.0,
+        excitation_prior: false,
         csv: None,
         gait_steps: 3,
         window: 5,
@@ -70,6 +80,7 @@ fn parse_args() -> Args {
             "--grid" => a.grid = value(),
             "--cycles" => a.cycles = number(value()) as usize,
             "--excitation" => a.excitation = number(value()),
+            "--excitation-prior" => a.excitation_prior = true,
             "--csv" => a.csv = Some(value()),
             "--gait-steps" => a.gait_steps = number(value()) as usize,
             "--window" => a.window = number(value()) as usize,
@@ -195,21 +206,53 @@ fn run() -> Result<()> {
         None => None,
     };
     println!(
-        "# swimmer_cy: grid {}, excitation weight {}, {} cycles, {} Adam steps per cycle, \
+        "# swimmer_cy: grid {}, excitation weight {}{}, {} cycles, {} Adam steps per cycle, \
          LM {} iterations over the last {} records",
-        args.grid, args.excitation, args.cycles, args.gait_steps, args.lm_iterations, args.window
+        args.grid,
+        args.excitation,
+        if args.excitation_prior {
+            " with the window's information as prior"
+        } else {
+            ""
+        },
+        args.cycles,
+        args.gait_steps,
+        args.lm_iterations,
+        args.window
     );
+    if args.excitation_prior && args.excitation <= 0.0 {
+        return Err(Error::InvalidArgument(
+            "--excitation-prior needs an excitation term (--excitation W > 0)".into(),
+        ));
+    }
     for cycle in 0..args.cycles {
         let record = closed_loop.step()?;
         let started = Instant::now();
         let theta_hat = closed_loop.theta_hat().to_vec();
         // A window with no more residuals than parameters has no condition number yet.
         let estimator = closed_loop.estimator_mut();
-        let (condition, min_eigenvalue) = match estimator.diagnostics(&theta_hat) {
-            Ok(diag) => (diag.condition_number, diag.min_eigenvalue),
-            Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0),
+        let (condition, min_eigenvalue, information) = match estimator.diagnostics(&theta_hat) {
+            Ok(diag) => (
+                diag.condition_number,
+                diag.min_eigenvalue,
+                Some(diag.information),
+            ),
+            Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0, None),
             Err(e) => return Err(e),
         };
+        if args.excitation_prior {
+            // The next plan is scored against what the window already knows at θ̂ (the
+            // excitation term is objective term 1). Before the window has more residuals than
+            // parameters the diagnostics refuse; its information is still the prior.
+            let prior = match information {
+                Some(f) => f,
+                None => estimator.information(&theta_hat)?,
+            };
+            closed_loop
+                .mpc_mut()
+                .objective_mut()
+                .set_excitation_prior(1, Some(&prior))?;
+        }
         let diagnostics_s = started.elapsed().as_secs_f64();
         let estimate = [theta_hat[0].exp(), theta_hat[1].exp(), theta_hat[2]];
         let rel: Vec<f64> = (0..3).map(|k| estimate[k] / TRUTH[k] - 1.0).collect();

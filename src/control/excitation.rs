@@ -5,7 +5,17 @@
 //!     term = −w log det F   (`log_det`),   −w λ_min(F)   (`min_eig`),   −w tr F   (`trace`),
 //!
 //! with ỹ = s ∘ y the objective's scaled outputs, R = diag(output_weights) and the plan rolled out
-//! from the current x̂ at the current θ̂. J_k is the total derivative through the states:
+//! from the current x̂ at the current θ̂. With a prior information matrix F₀ (set at run time by
+//! [`crate::control::objective::Objective::set_excitation_prior`], typically the estimator's window
+//! information `Estimator::information` at θ̂, in the same scaled units) the term scores
+//!
+//!     F(U) = F₀ + ε I + Σ_k J_kᵀ R J_k:
+//!
+//! log det then rewards information in the directions the window lacks (the gradient
+//! −w F⁻¹ weighs a direction by the inverse of what F₀ already holds there), where without F₀ it
+//! rewards whatever the plan alone informs (with horizon 1 and ny < p, a rank-deficient F whose
+//! missing directions only ε fills). F₀ does not depend on the plan, so the gradient below is
+//! unchanged in form: G is simply evaluated at the larger F. J_k is the total derivative through the states:
 //! S_{k+1} = ∂x_{k+1}/∂θ and J_k come from one plant JVP per parameter per stage along the tangent
 //! (ẋ, u̇, θ̇) = (S_k, 0, e_i), S_0 = 0 (x̂ is given). (The estimator's one-step residuals hold
 //! each record's x_start fixed, so its information is Σ of the same J_k with S_k = 0; the two agree
@@ -81,6 +91,10 @@ pub struct ExcitationSpec {
     pub active_below_min_eig: Option<f64>,
     /// Whether the schedule has the term on now (always true without a schedule).
     pub active: bool,
+    /// F₀, the information the estimator already holds (ntheta × ntheta, symmetric positive
+    /// semidefinite, in the units of Σ JᵀRJ), added inside F; None = no prior. Run-time state
+    /// (not in the JSON): set by [`crate::control::objective::Objective::set_excitation_prior`].
+    pub prior: Option<DMatrix<f64>>,
 }
 
 /// How the second-order part is computed (learned from the plant on first use).
@@ -192,6 +206,17 @@ pub fn evaluate_excitation(
     }
     let r = &spec.output_weights;
     let mut information = DMatrix::<f64>::identity(p, p) * spec.epsilon;
+    if let Some(prior) = &spec.prior {
+        if prior.shape() != (p, p) {
+            return Err(Error::LengthMismatch(format!(
+                "excitation term: the prior information is {}×{}, the {} plant has ntheta = {p}",
+                prior.nrows(),
+                prior.ncols(),
+                plant.kind()
+            )));
+        }
+        information += prior;
+    }
     for j_k in &jac {
         let rj = DMatrix::from_fn(ny, p, |o, i| r[o] * j_k[(o, i)]);
         information += j_k.transpose() * rj;
@@ -201,7 +226,9 @@ pub fn evaluate_excitation(
     let (value, g) = match spec.variant {
         ExcitationVariant::LogDet => {
             let chol = information.clone().cholesky().ok_or_else(|| {
-                Error::Numerical("excitation term: ε I + Σ JᵀRJ is not positive definite".into())
+                Error::Numerical(
+                    "excitation term: F₀ + ε I + Σ JᵀRJ is not positive definite".into(),
+                )
             })?;
             let log_det: f64 = 2.0 * chol.l().diagonal().iter().map(|d| d.ln()).sum::<f64>();
             (-log_det, chol.inverse() * -w)

@@ -11,8 +11,9 @@
 //! - `soft_upper` / `soft_lower`: Σ_k ‖max(0, ±(ỹ_k[o] − b))‖²   (eq. 22)
 //! - `ratio`:    ∓(1/N) Σ_k ỹ_k[num] / ỹ_k[den]   (eq. 25; minus when maximising)
 //! - `custom`:   a callback returning its loss and gradients.
-//! - `excitation`: −w log det(ε I + Σ_k J_kᵀ R J_k) (or λ_min, trace), J_k = ∂ỹ_k/∂θ along the
-//!   plan. It needs the plant and θ̂, so the objective only parses it and the MPC evaluates it
+//! - `excitation`: −w log det(F₀ + ε I + Σ_k J_kᵀ R J_k) (or λ_min, trace), J_k = ∂ỹ_k/∂θ along
+//!   the plan, F₀ an optional prior information set at run time
+//!   ([`Objective::set_excitation_prior`]; 0 by default). It needs the plant and θ̂, so the objective only parses it and the MPC evaluates it
 //!   ([`crate::control::excitation`]); here it contributes 0.
 //!
 //! The paper's generic constraints g(x, u) ≤ 0 (eq. 5e) are not part of J. They form one list,
@@ -30,6 +31,7 @@
 //! gradient is Σ ρ max(0, g + λ/ρ) ∇g, which a callback supplies as the VJP of g with the
 //! cotangent ρ max(0, g + λ/ρ).
 
+use nalgebra::DMatrix;
 use serde_json::Value;
 
 use crate::control::excitation::{ExcitationSpec, ExcitationVariant};
@@ -640,6 +642,48 @@ impl Objective {
         }
     }
 
+    /// Sets (`Some`) or clears (`None`) the prior information F₀ of the excitation term at
+    /// position `term` (indexed as [`Objective::set_term_weight`]): the term then scores
+    /// F₀ + ε I + Σ_k J_kᵀ R J_k, so log det rewards the directions F₀ lacks. F₀ is typically the
+    /// estimator's window information at θ̂ (`Estimator::information`, or
+    /// `Diagnostics::information`), refreshed after every update; it must be in the units of
+    /// Σ JᵀRJ (the objective's output scale and `output_weights`), which the estimator's
+    /// information is when both use the same output scale and R = its output weights. Square,
+    /// finite, symmetric to 1e-10 of its largest entry (stored symmetrised) and positive
+    /// semidefinite to the same tolerance; its size is checked against ntheta when the term is
+    /// evaluated.
+    pub fn set_excitation_prior(
+        &mut self,
+        term: usize,
+        prior: Option<&DMatrix<f64>>,
+    ) -> Result<()> {
+        let j = self.excitation_index(term)?;
+        let prior = prior.map(checked_prior).transpose()?;
+        if let Term::Excitation(spec) = &mut self.terms[j].1 {
+            spec.prior = prior;
+        }
+        Ok(())
+    }
+
+    /// The prior information F₀ of the excitation term at position `term` (None: no prior).
+    pub fn excitation_prior(&self, term: usize) -> Result<Option<&DMatrix<f64>>> {
+        let j = self.excitation_index(term)?;
+        match &self.terms[j].1 {
+            Term::Excitation(spec) => Ok(spec.prior.as_ref()),
+            _ => unreachable!("excitation_index returns excitation terms"),
+        }
+    }
+
+    /// The position in `terms` of the excitation term that the caller indexes as `term`.
+    fn excitation_index(&self, term: usize) -> Result<usize> {
+        match self.entry(term)? {
+            Entry::Term(j) if matches!(self.terms[j].1, Term::Excitation(_)) => Ok(j),
+            _ => Err(Error::InvalidArgument(format!(
+                "objective term {term} is not an excitation term: it takes no prior information"
+            ))),
+        }
+    }
+
     /// Adds a custom term with a weight.
     pub fn add_custom(&mut self, weight: f64, term: Box<dyn CustomTerm>) -> Result<()> {
         if !(weight.is_finite() && weight >= 0.0) {
@@ -1039,7 +1083,46 @@ fn excitation_spec(obj: &mut ConfigObject, ny: usize) -> Result<ExcitationSpec> 
         output_weights,
         active_below_min_eig,
         active: true,
+        prior: None,
     })
+}
+
+/// F₀ validated for [`Objective::set_excitation_prior`] (and a snapshot restore): square,
+/// finite, symmetric and positive semidefinite to 1e-10 of its largest entry (a JᵀJ formed in
+/// floating point may miss exact symmetry, or have a rank-deficient direction at −1e-16 ‖F‖,
+/// by rounding); returned symmetrised so that the Cholesky factorisation sees one matrix.
+fn checked_prior(prior: &DMatrix<f64>) -> Result<DMatrix<f64>> {
+    let (r, c) = prior.shape();
+    if r != c || r == 0 {
+        return Err(Error::LengthMismatch(format!(
+            "excitation prior information must be a non-empty square matrix, got {r}×{c}"
+        )));
+    }
+    if let Some(i) = prior.iter().position(|a| !a.is_finite()) {
+        return Err(Error::InvalidArgument(format!(
+            "excitation prior information entry [{}][{}] is {} (must be finite)",
+            i % r,
+            i / r,
+            prior[i]
+        )));
+    }
+    let tolerance = 1e-10 * prior.amax();
+    let asymmetry = (prior - prior.transpose()).amax();
+    if asymmetry > tolerance {
+        return Err(Error::InvalidArgument(format!(
+            "excitation prior information must be symmetric: max |F₀ − F₀ᵀ| = {asymmetry:e} \
+             (tolerance {tolerance:e})"
+        )));
+    }
+    let symmetric = (prior + prior.transpose()) * 0.5;
+    let min_eigenvalue = symmetric.symmetric_eigenvalues().min();
+    if min_eigenvalue < -tolerance {
+        return Err(Error::InvalidArgument(format!(
+            "excitation prior information must be positive semidefinite: smallest eigenvalue \
+             {min_eigenvalue:e} (tolerance −{tolerance:e})"
+        )));
+    }
+    Ok(symmetric)
 }
 
 /// Plant-unit values for the listed outputs, in the scaled units the terms compare against.
@@ -1098,6 +1181,8 @@ pub(crate) struct ObjectiveState {
     penalty: f64,
     /// Whether each excitation term's schedule has it on, in term order.
     excitation_active: Vec<bool>,
+    /// Each excitation term's prior information F₀ (validated), in term order.
+    excitation_priors: Vec<Option<DMatrix<f64>>>,
     /// (lower, upper) of each JSON linear constraint, None where absent.
     linear_bounds: Vec<(Option<f64>, Option<f64>)>,
 }
@@ -1176,6 +1261,23 @@ impl Objective {
             let (lower, upper) = self.linear_constraint_bounds(i).expect("index in range");
             w.f64s(&[lower, upper]);
         }
+        // F₀ of each excitation term: its p² entries (column-major), none for no prior.
+        let priors = self.excitation_priors();
+        w.usize(priors.len());
+        for prior in priors {
+            w.f64s(prior.map_or(&[][..], |f| f.as_slice()));
+        }
+    }
+
+    /// The prior information of every excitation term, in term order.
+    fn excitation_priors(&self) -> Vec<Option<&DMatrix<f64>>> {
+        self.terms
+            .iter()
+            .filter_map(|(_, t)| match t {
+                Term::Excitation(spec) => Some(spec.prior.as_ref()),
+                _ => None,
+            })
+            .collect()
     }
 
     /// The schedule state of every excitation term, in term order.
@@ -1264,6 +1366,31 @@ impl Objective {
                 .map_err(|e| malformed(format!("objective: linear constraint {j}: {e}")))?;
             linear_bounds_state.push(bounds);
         }
+        let count = r.usize("objective: excitation prior count")?;
+        if count != excitation_active.len() {
+            return Err(malformed(format!(
+                "objective: {count} excitation priors, the objective has {} excitation terms",
+                excitation_active.len()
+            )));
+        }
+        let mut excitation_priors = Vec::with_capacity(count);
+        for j in 0..count {
+            let v = r.f64s("objective: excitation prior")?;
+            if v.is_empty() {
+                excitation_priors.push(None);
+                continue;
+            }
+            let p = (v.len() as f64).sqrt().round() as usize;
+            if p * p != v.len() {
+                return Err(malformed(format!(
+                    "objective: excitation prior {j} has {} values, not a square",
+                    v.len()
+                )));
+            }
+            let prior = checked_prior(&DMatrix::from_vec(p, p, v))
+                .map_err(|e| malformed(format!("objective: excitation prior {j}: {e}")))?;
+            excitation_priors.push(Some(prior));
+        }
         Ok(ObjectiveState {
             weights,
             values,
@@ -1271,6 +1398,7 @@ impl Objective {
             multipliers,
             penalty,
             excitation_active,
+            excitation_priors,
             linear_bounds: linear_bounds_state,
         })
     }
@@ -1287,9 +1415,11 @@ impl Objective {
             }
         }
         let mut active = state.excitation_active.into_iter();
+        let mut priors = state.excitation_priors.into_iter();
         for (_, term) in &mut self.terms {
             if let Term::Excitation(spec) = term {
                 spec.active = active.next().unwrap_or(spec.active);
+                spec.prior = priors.next().unwrap_or(None);
             }
         }
         for (c, b) in self.constraints.iter_mut().zip(state.constraint_bounds) {

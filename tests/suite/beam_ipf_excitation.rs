@@ -500,6 +500,7 @@ fn the_excitation_gradient_on_the_ipf_with_the_exact_rule_matches_differences_of
             output_weights: (0..ny).map(|_| 0.5 + rng.uniform()).collect(),
             active_below_min_eig: None,
             active: true,
+            prior: None,
         };
         let input = ExcitationInput {
             x0: &[],

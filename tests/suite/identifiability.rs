@@ -745,6 +745,7 @@ fn excitation_plant_calls_are_as_documented() {
         output_weights: vec![1.0, 1.0],
         active_below_min_eig: None,
         active: true,
+        prior: None,
     };
     let (x0, plan, theta) = (
         rng.vector(3, -1.0, 1.0),
