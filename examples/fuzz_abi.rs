@@ -513,7 +513,7 @@ struct TermSpec {
     weight: Option<Num>,
 }
 
-const TERM_TYPES: [&str; 9] = [
+const TERM_TYPES: [&str; 10] = [
     "track",
     "terminal",
     "smooth",
@@ -522,6 +522,7 @@ const TERM_TYPES: [&str; 9] = [
     "hard_upper",
     "hard_lower",
     "ratio",
+    "excitation",
     "bogus",
 ];
 
@@ -635,6 +636,10 @@ enum Op {
     MpcLinearConstraintBounds(u8, u8, Num, Num),
     /// The plan's information about θ (an excitation term's matrix; an error without one).
     MpcPlanInformation(u8, Option<Arr>, Arr, u8, Arr, Len),
+    /// F₀ of objective term `term` (mostly not an excitation term): the fuzzed values as they
+    /// are (asymmetric, indefinite, NaN, wrong lengths, NULL), or, with `gram`, AᵀA of them
+    /// (symmetric positive semidefinite, the success path); None clears it.
+    MpcExcitationPrior(u8, u8, Option<Arr>, bool),
     MpcSolve(u8, Option<Arr>, Arr, Arr, Len),
     MpcPlan(u8, Len),
     MpcHistory(u8, u8),
@@ -1239,6 +1244,31 @@ impl World {
                     )
                 };
                 self.check("dmpc_mpc_plan_information", status, &[&info]);
+            }
+            Op::MpcExcitationPrior(k, term, prior, gram) => {
+                let p = self.dims(0).ntheta;
+                let prior = prior.as_ref().map(|a| {
+                    let mut b = input(a, p * p, &[]);
+                    if *gram && b.null_len.is_none() && b.data.len() == p * p {
+                        let a = b.data.clone();
+                        for i in 0..p {
+                            for j in 0..p {
+                                b.data[i * p + j] =
+                                    (0..p).map(|r| a[r * p + i] * a[r * p + j]).sum();
+                            }
+                        }
+                    }
+                    b
+                });
+                let status = unsafe {
+                    dmpc_mpc_set_excitation_prior(
+                        self.mpcs[slot(k)],
+                        *term as usize % 6,
+                        prior.as_ref().map_or(null(), |b| b.ptr()),
+                        prior.as_ref().map_or(0, |b| b.len()),
+                    )
+                };
+                self.check("dmpc_mpc_set_excitation_prior", status, &[]);
             }
             Op::MpcSetPlan(k, horizon, plan) => {
                 let k = slot(k);

@@ -191,6 +191,7 @@ FUNCTIONS = {
     "dmpc_mpc_set_reference": (_s, [_p, _z, _d, _z]),
     "dmpc_mpc_set_bound": (_s, [_p, _z, _d, _z]),
     "dmpc_mpc_set_term_weight": (_s, [_p, _z, c_double]),
+    "dmpc_mpc_set_excitation_prior": (_s, [_p, _z, _d, _z]),
     "dmpc_mpc_set_linear_constraint_bounds": (_s, [_p, _z, c_double, c_double]),
     "dmpc_mpc_add_constraint": (_s, [_p, DmpcConstraintFn, DmpcConstraintVjpFn, _z, c_void_p]),
     "dmpc_estimator_set_window": (_s, [_p, _z]),

@@ -201,6 +201,22 @@ class Mpc(Handle):
         """Changes the weight of objective term ``term`` (finite, >= 0)."""
         check(lib.dmpc_mpc_set_term_weight(self._handle, int(term), float(weight)))
 
+    def set_excitation_prior(self, term: int, prior: Optional[ArrayLike]) -> None:
+        """Sets the prior information F0 (ntheta x ntheta, symmetric positive semidefinite) of
+        the excitation term ``term``: the term then scores log det(F0 + eps I + sum_k J_k^T R
+        J_k), rewarding information in the directions F0 lacks. Typically
+        ``Estimator.information(theta_hat)`` after each update (same output scale in both).
+        ``None`` clears it. Saved by :meth:`save`."""
+        if prior is None:
+            check(lib.dmpc_mpc_set_excitation_prior(self._handle, int(term), None, 0))
+            return
+        p = self.dims.ntheta
+        f = np.ascontiguousarray(prior, dtype=np.float64)
+        if f.shape != (p, p):
+            raise ValueError(f"prior must be {p} x {p} (ntheta x ntheta), got shape {f.shape}")
+        check(lib.dmpc_mpc_set_excitation_prior(self._handle, int(term),
+                                                *pointer(f.reshape(-1))))
+
     def set_linear_constraint_bounds(self, index: int, lower: float = -np.inf,
                                      upper: float = np.inf) -> None:
         """Moves the bounds of linear constraint ``index`` (its position in the objective's

@@ -75,3 +75,26 @@ def test_plan_information_is_the_sum_over_the_plan_of_the_output_sensitivities()
         assert "excitation" in str(error)
     else:
         raise AssertionError("an objective without an excitation term has no plan information")
+
+
+def test_a_prior_that_knows_theta_0_steers_the_plan_to_excite_theta_1():
+    # The window already determines theta_0 (F0 = diag(c, 0)): the term's log det(F0 + eps I +
+    # sum x_k x_k^T) then rewards sum x_1^2, so the plan drives x_1 (tests/suite/excitation_prior.rs).
+    track = {"type": "track", "outputs": [0], "reference": 2.0, "weight": 10.0}
+    excitation = {"type": "excitation", "weight": 0.05, "epsilon": 1e-3,
+                  "output_weights": [0.0, 1.0]}
+    mpc = diffmpc.Mpc(diffmpc.Plant(PLANT), {"terms": [track, excitation]},
+                      {"horizon": 5, "solver": "projected_quasi_newton", "learning_rate": 0.05,
+                       "max_iterations": 100})
+    mpc.set_bounds([0.0, 0.0], [1.0, 1.0], [np.inf, np.inf])
+    # What a window of six records with x_1 = 0, x_0 = 0.4 ... 0.9 holds: sum x_0^2 = 2.71.
+    mpc.set_excitation_prior(1, np.diag([2.71, 0.0]))
+    u = mpc.solve([1.0, 1.0], [1.0, 1.0], [0.5, 0.5])[0]
+    assert u[1] > u[0] + 0.5, u
+    mpc.set_excitation_prior(1, None)
+    try:
+        mpc.set_excitation_prior(1, [[1.0, 2.0], [2.0, 1.0]])
+    except diffmpc.DiffmpcError as error:
+        assert "semidefinite" in str(error)
+    else:
+        raise AssertionError("an indefinite prior must be refused")

@@ -704,6 +704,54 @@ pub unsafe extern "C" fn dmpc_mpc_set_term_weight(
     })
 }
 
+/// Sets the prior information F0 of the excitation term `term` (as in `dmpc_mpc_set_reference`):
+/// the term then scores F0 + eps I + sum_k J_kᵀ R J_k, so its log det rewards information in the
+/// directions F0 lacks. `prior` holds ntheta × ntheta values, row-major, symmetric and positive
+/// semidefinite (to 1e-10 of its largest entry), in the units of J_kᵀ R J_k (the objective's
+/// output scales and the term's output weights) — typically `dmpc_estimator_information` at
+/// theta_hat after each update, with the estimator and the objective on the same output scale.
+/// `(NULL, 0)` clears it. A term that is not an excitation term, or a matrix that is not
+/// symmetric positive semidefinite, is `DMPC_ERROR_INVALID_ARGUMENT`; another length is
+/// `DMPC_ERROR_LENGTH_MISMATCH`; NaN or infinity is `DMPC_ERROR_NON_FINITE`; an error changes
+/// nothing. `dmpc_mpc_save` carries F0.
+///
+/// # Safety
+/// `m` NULL or a live controller used by no other call; `prior` NULL or `len` doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_set_excitation_prior(
+    m: *mut DmpcMpc,
+    term: usize,
+    prior: *const f64,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_set_excitation_prior", || unsafe {
+        let prior = optional_input("prior", prior, len)?;
+        let mut guard = handle_ref(m.cast_const(), "mpc")?.handle.lock()?;
+        let Some(values) = prior else {
+            guard.mpc.objective_mut().set_excitation_prior(term, None)?;
+            return Ok(());
+        };
+        let p = guard.mpc.dims().ntheta;
+        if values.len() != p * p {
+            return Err(Failure::new(
+                DmpcStatus::DMPC_ERROR_LENGTH_MISMATCH,
+                format!(
+                    "prior has length {}, expected {} (ntheta × ntheta of the plant)",
+                    values.len(),
+                    p * p
+                ),
+            ));
+        }
+        check_finite("prior", values)?;
+        let f = nalgebra::DMatrix::from_row_slice(p, p, values);
+        guard
+            .mpc
+            .objective_mut()
+            .set_excitation_prior(term, Some(&f))?;
+        Ok(())
+    })
+}
+
 /// Moves the bounds of linear constraint `index` (its position in the objective JSON's
 /// `constraints` array) at run time: `lower` ≤ a_y·y_k + a_u·u_k ≤ `upper` at the stages it
 /// lists, in the plant's units. `lower` = −INFINITY or `upper` = +INFINITY leaves that side

@@ -30,6 +30,7 @@ mod beam_physics;
 mod closed_loop_linear;
 mod estimation_linear;
 mod estimation_masks;
+mod excitation_prior;
 mod exports;
 mod ffi;
 mod ffi_hostile;
