@@ -80,6 +80,7 @@ fn reference(lattice: &Lattice) -> Reference {
     Reference {
         energy_ev: lattice.rel.energy_ev,
         mass_ev: lattice.species.mass_ev,
+        charge_e: lattice.species.charge_e,
     }
 }
 

@@ -45,7 +45,19 @@ struct Case {
 }
 
 fn case(advection: &str, parameters: Value) -> Case {
-    let mut plant = SwimmerPlant::from_config(&config(advection, parameters)).unwrap();
+    case_from(&config(advection, parameters))
+}
+
+/// [`case`] with one gait period (250 solver steps) per control step, for the tests of the
+/// sweep's bookkeeping, which do not need two.
+fn short_case(advection: &str, parameters: Value) -> Case {
+    let mut config = config(advection, parameters);
+    config["periods_per_step"] = json!(1);
+    case_from(&config)
+}
+
+fn case_from(config: &Value) -> Case {
+    let mut plant = SwimmerPlant::from_config(config).unwrap();
     let x = plant.initial_state().unwrap();
     // A gait away from the nominal one, so no coefficient sits at a symmetric point.
     let u: Vec<f64> = plant
@@ -253,7 +265,7 @@ fn van_leer_log_viscosity_derivative_matches_central_differences() {
 
 #[test]
 fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
-    let mut c = case("van_leer", json!(["rheology.log_viscosity"]));
+    let mut c = short_case("van_leer", json!(["rheology.log_viscosity"]));
     let d = c.plant.dims();
     let x_next_bar = state_direction(&c, 31);
     c.plant.set_memory_budget(MemoryBudget::StoreAll);
@@ -285,7 +297,7 @@ fn checkpointed_and_stored_sweeps_give_the_same_gradient() {
 
 #[test]
 fn a_gradient_right_after_the_forward_step_reuses_its_checkpoints_and_is_bitwise_the_same() {
-    let mut c = case("van_leer", json!(["rheology.log_viscosity"]));
+    let mut c = short_case("van_leer", json!(["rheology.log_viscosity"]));
     let x_next_bar = state_direction(&c, 37);
     for budget in [MemoryBudget::Auto, MemoryBudget::States(5)] {
         c.plant.set_memory_budget(budget);

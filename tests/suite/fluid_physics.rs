@@ -417,7 +417,9 @@ fn carreau_yasuda_kolmogorov_flow_matches_the_independent_1d_profile() {
     for ny in [32, 64] {
         let grid = Grid::new(8, ny, TAU * 8.0 / ny as f64, TAU);
         let h = grid.h;
-        let dt = 0.1 * h * h / eta_0;
+        // Explicit diffusion is stable below η dt/h² = 1/4 in 2-D and η ≤ η0; the steady profile
+        // of the forward-Euler step (its fixed point) does not depend on dt.
+        let dt = 0.2 * h * h / eta_0;
         let rheology = Rheology::CarreauYasuda {
             eta_0,
             eta_inf,
