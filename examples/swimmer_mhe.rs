@@ -30,6 +30,7 @@ use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver}
 use diffmpc::control::mhe::{Mhe, MheOptions, MheSolver};
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
+use diffmpc::fluid::prior::SmoothVelocityPrior;
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::default_config;
 use diffmpc::{Error, Plant, Result};
@@ -56,11 +57,23 @@ struct Args {
     power_sigma: f64,
     /// σ of the arrival prior per velocity / pressure cell: P = 1/σ².
     field_sigma: f64,
+    /// `diagonal` (P = 1/σ² per cell) or `smooth` (correlated over `prior_passes` binomial
+    /// passes, fluid::prior::SmoothVelocityPrior, σ_P = `pressure_sigma` on the pressure).
+    prior: String,
+    prior_passes: usize,
+    pressure_sigma: Option<f64>,
     /// σ of the pose scalars (t, x_c, y_c, ψ_end), which the swimmer knows.
     pose_sigma: f64,
     gait_steps: usize,
     eta_factor: f64,
     eta_sigma: f64,
+    /// The probe lattice: from `probe_start` to `probe_start + probe_length` semi-major axes
+    /// behind the body's centre, within ±`probe_width` semi-major axes of its axis.
+    probe_start: f64,
+    probe_length: f64,
+    probe_width: f64,
+    /// `--run solve`: how many solves of `--iterations` each are chained.
+    chunks: usize,
     threads: usize,
     out: Option<String>,
 }
@@ -69,8 +82,10 @@ fn usage() -> ! {
     eprintln!(
         "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|both] \
          [--cycles N] [--window L] [--iterations K] [--probes 8..16] [--sampling end|mean] \
-         [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--pose-sigma S] [--gait-steps S] \
-         [--eta-factor F] [--eta-sigma S] [--threads T] [--out PREFIX]"
+         [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--prior diagonal|smooth] [--prior-passes K] [--pressure-sigma S] \
+         [--pose-sigma S] [--gait-steps S] \
+         [--eta-factor F] [--eta-sigma S] [--probe-start A] [--probe-length A] [--probe-width A] \
+         [--chunks C] [--threads T] [--out PREFIX]"
     );
     std::process::exit(2)
 }
@@ -88,10 +103,17 @@ fn parse_args() -> Args {
         probe_sigma: 1e-2,
         power_sigma: 1e-2,
         field_sigma: 1.0,
+        prior: "diagonal".into(),
+        prior_passes: 18,
+        pressure_sigma: None,
         pose_sigma: 1e-6,
         gait_steps: 5,
         eta_factor: 2.0,
         eta_sigma: 10.0,
+        probe_start: 1.5,
+        probe_length: 3.5,
+        probe_width: 1.2,
+        chunks: 4,
         threads: 0,
         out: None,
     };
@@ -111,16 +133,26 @@ fn parse_args() -> Args {
             "--probe-sigma" => a.probe_sigma = number(value()),
             "--power-sigma" => a.power_sigma = number(value()),
             "--field-sigma" => a.field_sigma = number(value()),
+            "--prior" => a.prior = value(),
+            "--prior-passes" => a.prior_passes = number(value()) as usize,
+            "--pressure-sigma" => a.pressure_sigma = Some(number(value())),
             "--pose-sigma" => a.pose_sigma = number(value()),
             "--gait-steps" => a.gait_steps = number(value()) as usize,
             "--eta-factor" => a.eta_factor = number(value()),
             "--eta-sigma" => a.eta_sigma = number(value()),
+            "--probe-start" => a.probe_start = number(value()),
+            "--probe-length" => a.probe_length = number(value()),
+            "--probe-width" => a.probe_width = number(value()),
+            "--chunks" => a.chunks = number(value()) as usize,
             "--threads" => a.threads = number(value()) as usize,
             "--out" => a.out = Some(value()),
             _ => usage(),
         }
     }
-    if !(1..=64).contains(&a.probes) || !["loop", "coupled", "both"].contains(&a.run.as_str()) {
+    if !(1..=64).contains(&a.probes)
+        || !["loop", "coupled", "both", "solve"].contains(&a.run.as_str())
+        || !["diagonal", "smooth"].contains(&a.prior.as_str())
+    {
         usage()
     }
     a
@@ -157,8 +189,8 @@ fn model_config(args: &Args) -> Result<Value> {
                 break 'lattice;
             }
             let along = c as f64 / (columns.max(2) - 1) as f64;
-            let x = centre[0] + a * (1.5 + 3.5 * along);
-            let y = centre[1] + a * 1.2 * (r as f64 / 1.5 - 1.0);
+            let x = centre[0] + a * (args.probe_start + args.probe_length * along);
+            let y = centre[1] + a * args.probe_width * (r as f64 / 1.5 - 1.0);
             // Off the grid lines by an irrational fraction of the box.
             points.push(json!([
                 (x + 0.0137 * lx).rem_euclid(lx),
@@ -229,6 +261,19 @@ fn build_mhe(
         *w = 1.0 / (args.pose_sigma * args.pose_sigma);
     }
     mhe.set_arrival_prior(&prior, &weights)?;
+    if args.prior == "smooth" {
+        let grid = &model.config().solver.grid;
+        let sigma_p = args.pressure_sigma.unwrap_or(args.field_sigma);
+        let s = SmoothVelocityPrior::new(
+            grid.nx,
+            grid.ny,
+            args.field_sigma,
+            sigma_p,
+            args.prior_passes,
+            dims.nx,
+        )?;
+        mhe.set_arrival_square_root(Some(Box::new(s)))?;
+    }
     let mut r = vec![1.0 / (args.probe_sigma * args.probe_sigma); dims.ny];
     for (k, p) in powers.iter().enumerate() {
         let s = args.power_sigma * p.abs().max(1e-12);
@@ -241,7 +286,12 @@ fn build_mhe(
 /// Bounds that hold the window start's pose (the trailing scalars) at the swimmer's known pose
 /// and leave the fields free. The pose does not depend on the flow, so this is exact; it also keeps
 /// L-BFGS from the ill-conditioning a stiff pose prior next to a soft field prior would cause.
-fn fix_pose(mhe: &mut Mhe, pose: &[f64]) -> Result<()> {
+/// The smooth prior holds the pose at the prior's (the true pose, moved by the model, which does
+/// not depend on the flow) through its zero rows instead: no bounds.
+fn fix_pose(args: &Args, mhe: &mut Mhe, pose: &[f64]) -> Result<()> {
+    if args.prior == "smooth" {
+        return Ok(());
+    }
     let nx = mhe.dims().nx;
     let fields = nx - pose.len();
     let (mut lower, mut upper) = (vec![f64::NEG_INFINITY; nx], vec![f64::INFINITY; nx]);
@@ -308,7 +358,7 @@ fn run() -> Result<()> {
     println!(
         "# swimmer_mhe {}: {} cells, {} solver steps per cycle, {} probes ({} sampling) + 2 powers, \
          window L = {}, L-BFGS ≤ {} iterations, σ_probe = {} m/s, σ_power = {} (rel), σ_field = {}, \
-         σ_pose = {}",
+         σ_pose = {}, prior {} ({} passes)",
         args.config.as_deref().unwrap_or(&args.plant),
         cells,
         model.solver_steps(),
@@ -319,7 +369,9 @@ fn run() -> Result<()> {
         args.probe_sigma,
         args.power_sigma,
         args.field_sigma,
-        args.pose_sigma
+        args.pose_sigma,
+        args.prior,
+        args.prior_passes
     );
     println!("# {}", model.output_layout());
     let x_model = model.initial_state()?;
@@ -341,6 +393,9 @@ fn run() -> Result<()> {
     let (mut xn, mut y0) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
     model.step(&x_model, &u0, &theta_true, &mut xn, &mut y0)?;
     let powers = [y0[0], y0[1]];
+    if args.run == "solve" {
+        return solve_experiment(&args, &model, truth, powers, cells, background);
+    }
     if args.run != "coupled" {
         loop_experiment(&args, &model, truth.clone(), powers, cells, background)?;
     }
@@ -436,7 +491,7 @@ fn loop_experiment(
         // This step's solve will have the window start at cycle s = max(0, cycle + 1 − L).
         let start = (cycle + 1).saturating_sub(args.window);
         if let Some(mhe) = estimated.state_estimator_mut() {
-            fix_pose(mhe, &poses[start])?;
+            fix_pose(args, mhe, &poses[start])?;
         }
         let cpu0 = cpu_seconds();
         let r = estimated.step()?;
@@ -554,7 +609,11 @@ fn coupled_experiment(
         std::mem::swap(&mut x, &mut x_next);
         poses.push(x[3 * cells..].to_vec());
         mhe.push(&u, &y, None)?;
-        fix_pose(&mut mhe, &poses[(cycle + 1).saturating_sub(args.window)])?;
+        fix_pose(
+            args,
+            &mut mhe,
+            &poses[(cycle + 1).saturating_sub(args.window)],
+        )?;
         let cpu0 = cpu_seconds();
         let info = mhe.estimate(&mut theta)?;
         let cpu = cpu_seconds() - cpu0;
@@ -574,6 +633,61 @@ fn coupled_experiment(
             .map_err(io)?;
             f.flush().map_err(io)?;
         }
+    }
+    Ok(())
+}
+
+/// `--run solve`: the diagnosis of one window problem. The true plant runs one control step at the
+/// nominal gait; the MHE (window 1) solves that window `--chunks` times with `--iterations`
+/// each (each solve restarts L-BFGS from the last ẑ, the prior unchanged), and after each J,
+/// the error of ẑ against the true start state and of x̂ against the true end state are printed.
+fn solve_experiment(
+    args: &Args,
+    model: &SwimmerPlant,
+    mut truth: SwimmerPlant,
+    powers: [f64; 2],
+    cells: usize,
+    background: f64,
+) -> Result<()> {
+    let dims = model.dims();
+    let theta = [ETA_TRUE.ln()];
+    let x0 = truth.initial_state()?;
+    let pose = x0[3 * cells..].to_vec();
+    let u = model.nominal_input();
+    let (mut x1, mut y) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
+    truth.step(&x0, &u, &theta, &mut x1, &mut y)?;
+    let mut args = args.clone();
+    args.window = 1;
+    let mut mhe = build_mhe(&args, model, powers, &pose, false)?;
+    fix_pose(&args, &mut mhe, &pose)?;
+    mhe.push(&u, &y, None)?;
+    let prior = mhe.arrival_prior().to_vec();
+    let mut open = model.clone();
+    let mut x_open = vec![0.0; dims.nx];
+    let mut y_open = vec![0.0; dims.ny];
+    open.step(&prior, &u, &theta, &mut x_open, &mut y_open)?;
+    println!(
+        "# solve: prior err(z) {:.4}, open-loop err(x1) {:.4}",
+        field_error(&prior, &x0, cells, background),
+        field_error(&x_open, &x1, cells, background)
+    );
+    println!("iterations  J_before    J_after     err(ẑ)   err(x̂)   |∇|        cpu (s)");
+    let mut done = 0;
+    let mut th = theta;
+    for _ in 0..args.chunks {
+        let cpu0 = cpu_seconds();
+        let info = mhe.estimate(&mut th)?;
+        let cpu = cpu_seconds() - cpu0;
+        done += info.iterations;
+        let h = mhe.loss_history();
+        println!(
+            "{done:10}  {:.4e}  {:.4e}  {:.4}   {:.4}   {:.3e}  {cpu:.1}",
+            h.first().copied().unwrap_or(f64::NAN),
+            info.final_loss,
+            field_error(mhe.window_start_estimate(), &x0, cells, background),
+            field_error(mhe.state_estimate(), &x1, cells, background),
+            info.optimality
+        );
     }
     Ok(())
 }

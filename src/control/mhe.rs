@@ -8,6 +8,11 @@
 //! x̂_{t|t} = z_t, the rollout's final state. P and R are diagonal (a 256² field needs that);
 //! masked outputs of a record (a retracted screen, a dead probe) contribute nothing.
 //!
+//! A correlated arrival prior (a field's smoothness; [`Mhe::set_arrival_square_root`]) is given
+//! by a square root S of its covariance instead of P: the window problem is then solved over the
+//! whitened w with z = x̄ + S w and the arrival cost ‖w‖², which is also the preconditioning
+//! the L-BFGS solve of a field state needs (see [`crate::core::prior`]).
+//!
 //! The arrival prior moves with the window in the standard way: when the window slides past a
 //! record, the prior x̄ of the new first state is the best estimate of it available — the last
 //! solve's trajectory through that record, x̄_{t−L+1} = f(ẑ_{t−L}, u_{t−L}; θ̂) — while P stays the
@@ -25,6 +30,7 @@ use faer::Mat;
 use crate::control::{SolveInfo, SolveStatus};
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
+pub use crate::core::prior::PriorSquareRoot;
 use crate::core::rollout::{rollout, rollout_jvp, rollout_vjp};
 use crate::core::snapshot::{
     malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
@@ -106,6 +112,10 @@ pub struct Mhe {
     arrival_weights: Vec<f64>,
     /// R's diagonal.
     output_weights: Vec<f64>,
+    /// S of a correlated arrival prior (P unused while set) and the whitened ŵ of the last solve
+    /// (zero whenever the prior is set or moved, i.e. ẑ = x̄).
+    square_root: Option<Box<dyn PriorSquareRoot>>,
+    whitened_start: Vec<f64>,
     state_lower: Vec<f64>,
     state_upper: Vec<f64>,
     theta_lower: Vec<f64>,
@@ -140,6 +150,8 @@ impl Mhe {
             prior,
             arrival_weights,
             output_weights: vec![1.0; dims.ny],
+            square_root: None,
+            whitened_start: Vec::new(),
             state_lower: vec![f64::NEG_INFINITY; dims.nx],
             state_upper: vec![f64::INFINITY; dims.nx],
             theta_lower: vec![f64::NEG_INFINITY; dims.ntheta],
@@ -174,6 +186,39 @@ impl Mhe {
         self.prior = state.to_vec();
         self.start_estimate = state.to_vec();
         self.arrival_weights = weights;
+        self.whitened_start.fill(0.0);
+        Ok(())
+    }
+
+    /// A correlated arrival prior: covariance S Sᵀ around x̄ (the prior state stays the one set by
+    /// [`Mhe::set_arrival_prior`] and moves with the window as before), replacing P; `None` goes
+    /// back to P. The window problem is solved over w, z = x̄ + S w, with the arrival cost ‖w‖²:
+    /// only the L-BFGS solver, and no finite state bounds (they are not boxes in w; a state held
+    /// at its prior is one S does not move, a zero row of S). θ bounds stay as they are.
+    pub fn set_arrival_square_root(
+        &mut self,
+        square_root: Option<Box<dyn PriorSquareRoot>>,
+    ) -> Result<()> {
+        if let Some(s) = &square_root {
+            if self.options.solver != MheSolver::Lbfgsb {
+                return Err(Error::Unsupported(
+                    "MHE: a correlated arrival prior (square root) needs the L-BFGS solver".into(),
+                ));
+            }
+            // A probe of the operator's lengths: S maps w (its whitened_len) onto the state.
+            let m = s.whitened_len();
+            let mut dz = vec![0.0; self.dims.nx];
+            s.apply(&vec![0.0; m], &mut dz);
+            if dz.iter().any(|v| *v != 0.0) {
+                return Err(Error::InvalidArgument(
+                    "MHE arrival square root: S·0 must be 0 (S is linear)".into(),
+                ));
+            }
+            self.whitened_start = vec![0.0; m];
+        } else {
+            self.whitened_start.clear();
+        }
+        self.square_root = square_root;
         Ok(())
     }
 
@@ -258,6 +303,7 @@ impl Mhe {
                 .map_err(|e| e.context("MHE: moving the arrival prior"))?;
             std::mem::swap(&mut self.start_estimate, &mut x_next);
             self.prior.clone_from(&self.start_estimate);
+            self.whitened_start.fill(0.0);
         }
         Ok(())
     }
@@ -267,7 +313,7 @@ impl Mhe {
     /// the solve ended; the state estimate is [`Mhe::state_estimate`].
     pub fn estimate(&mut self, theta: &mut [f64]) -> Result<SolveInfo> {
         let start = Instant::now();
-        let Dims { nx, ntheta, .. } = self.dims;
+        let Dims { ntheta, .. } = self.dims;
         check_vector("MHE: theta", theta, ntheta)?;
         if self.records.is_empty() {
             return Err(Error::InvalidArgument(
@@ -276,16 +322,43 @@ impl Mhe {
         }
         self.slide(theta)?;
         let coupled = self.options.estimate_theta && ntheta > 0;
-        let mut start_point = self.start_estimate.clone();
-        clamp_into(&mut start_point, &self.state_lower, &self.state_upper);
-        let (mut lower, mut upper) = (self.state_lower.clone(), self.state_upper.clone());
+        let whitened = self.square_root.is_some();
+        let (mut start_point, mut lower, mut upper) = if whitened {
+            if self
+                .state_lower
+                .iter()
+                .chain(&self.state_upper)
+                .any(|b| b.is_finite())
+            {
+                return Err(Error::InvalidArgument(
+                    "MHE: state bounds cannot be kept with a correlated arrival prior (hold a \
+                     state at its prior with a zero row of S instead)"
+                        .into(),
+                ));
+            }
+            let m = self.whitened_start.len();
+            (
+                self.whitened_start.clone(),
+                vec![f64::NEG_INFINITY; m],
+                vec![f64::INFINITY; m],
+            )
+        } else {
+            let mut start_point = self.start_estimate.clone();
+            clamp_into(&mut start_point, &self.state_lower, &self.state_upper);
+            (
+                start_point,
+                self.state_lower.clone(),
+                self.state_upper.clone(),
+            )
+        };
+        let state_len = start_point.len();
         if coupled {
             start_point.extend_from_slice(theta);
             let n = start_point.len();
             lower.extend_from_slice(&self.theta_lower);
             upper.extend_from_slice(&self.theta_upper);
             clamp_into(
-                &mut start_point[nx..n],
+                &mut start_point[state_len..n],
                 &self.theta_lower,
                 &self.theta_upper,
             );
@@ -336,13 +409,13 @@ impl Mhe {
         let (loss_evaluations, gradient_evaluations) =
             (problem.loss_evaluations, problem.gradient_evaluations);
         let u_seq = std::mem::take(&mut problem.u_seq);
-        let z = &solution.x[..nx];
+        let z = problem.state_of(&solution.x);
         let theta_hat: Vec<f64> = if coupled {
-            solution.x[nx..].to_vec()
+            solution.x[state_len..].to_vec()
         } else {
             theta.to_vec()
         };
-        let trajectory = rollout(self.plant.as_mut(), z, &u_seq, &theta_hat)
+        let trajectory = rollout(self.plant.as_mut(), &z, &u_seq, &theta_hat)
             .map_err(|e| e.context("MHE: the estimate's rollout"))?;
         if let Some(i) = trajectory.x_final.iter().position(|v| !v.is_finite()) {
             return Err(Error::Numerical(format!(
@@ -350,7 +423,10 @@ impl Mhe {
                 trajectory.x_final[i]
             )));
         }
-        self.start_estimate = z.to_vec();
+        if whitened {
+            self.whitened_start = solution.x[..state_len].to_vec();
+        }
+        self.start_estimate = z;
         self.estimate = trajectory.x_final;
         theta.copy_from_slice(&theta_hat);
         self.theta_estimate = theta_hat;
@@ -475,7 +551,8 @@ fn clamp_into(x: &mut [f64], lower: &[f64], upper: &[f64]) {
     }
 }
 
-/// The window problem over the decision vector [z (nx) | θ (ntheta), coupled only].
+/// The window problem over the decision vector [z (nx), or w (m) with a square root | θ (ntheta),
+/// coupled only].
 struct WindowProblem<'a> {
     mhe: &'a mut Mhe,
     u_seq: Vec<f64>,
@@ -488,32 +565,61 @@ struct WindowProblem<'a> {
 }
 
 impl WindowProblem<'_> {
+    /// The state part's length: nx, or m of the whitened variable.
+    fn state_len(&self) -> usize {
+        match &self.mhe.square_root {
+            Some(s) => s.whitened_len(),
+            None => self.mhe.dims.nx,
+        }
+    }
+
+    /// (state part, θ) of the decision vector.
     fn split<'v>(&'v self, v: &'v [f64]) -> (&'v [f64], &'v [f64]) {
-        let nx = self.mhe.dims.nx;
+        let n = self.state_len();
         if self.coupled {
-            (&v[..nx], &v[nx..])
+            (&v[..n], &v[n..])
         } else {
             (v, &self.theta_bar)
         }
     }
 
+    /// z: the state part itself, or x̄ + S w.
+    fn state_of(&self, v: &[f64]) -> Vec<f64> {
+        let (part, _) = self.split(v);
+        match &self.mhe.square_root {
+            Some(s) => {
+                let mut z = vec![0.0; self.mhe.dims.nx];
+                s.apply(part, &mut z);
+                for (zi, p) in z.iter_mut().zip(&self.mhe.prior) {
+                    *zi += p;
+                }
+                z
+            }
+            None => part.to_vec(),
+        }
+    }
+
     /// ŷ over the window from (z, θ).
     fn predict(&mut self, v: &[f64]) -> Result<Vec<f64>> {
-        let (z, theta) = self.split(v);
-        let (z, theta) = (z.to_vec(), theta.to_vec());
+        let z = self.state_of(v);
+        let theta = self.split(v).1.to_vec();
         self.loss_evaluations += 1;
         let trajectory = rollout(self.mhe.plant.as_mut(), &z, &self.u_seq, &theta)?;
         Ok(trajectory.y)
     }
 
-    /// Weighted residuals [√P (z − x̄) | √R (ŷ − y) for valid readings | √λ (θ − θ̄)].
+    /// Weighted residuals [√P (z − x̄), or w | √R (ŷ − y) for valid readings | √λ (θ − θ̄)].
     fn residuals_of(&self, v: &[f64], y_hat: &[f64]) -> Vec<f64> {
         let mhe = &*self.mhe;
         let (z, theta) = self.split(v);
         let ny = mhe.dims.ny;
         let mut r = Vec::with_capacity(z.len() + y_hat.len() + theta.len());
-        for i in 0..z.len() {
-            r.push(mhe.arrival_weights[i].sqrt() * (z[i] - mhe.prior[i]));
+        if mhe.square_root.is_some() {
+            r.extend_from_slice(z);
+        } else {
+            for i in 0..z.len() {
+                r.push(mhe.arrival_weights[i].sqrt() * (z[i] - mhe.prior[i]));
+            }
         }
         for (k, record) in mhe.records.iter().enumerate() {
             for j in 0..ny {
@@ -553,6 +659,12 @@ impl LeastSquares for WindowProblem<'_> {
     /// by column from JVPs when the decision vector is shorter than the readings (and the plant
     /// has a forward rule), row by row from VJPs otherwise.
     fn jacobian(&mut self, v: &[f64]) -> Result<Mat<f64>> {
+        if self.mhe.square_root.is_some() {
+            // set_arrival_square_root admits only the L-BFGS solver.
+            return Err(Error::Unsupported(
+                "MHE: Gauss–Newton with a correlated arrival prior".into(),
+            ));
+        }
         let Dims { nx, ny, .. } = self.mhe.dims;
         let records = self.mhe.records.len();
         let readings = records * ny;
@@ -658,7 +770,8 @@ impl Problem for WindowProblem<'_> {
     fn loss_and_gradient(&mut self, v: &[f64], gradient: &mut [f64]) -> Result<f64> {
         let y_hat = self.predict(v)?;
         let r = self.residuals_of(v, &y_hat);
-        let Dims { nx, ny, .. } = self.mhe.dims;
+        let ny = self.mhe.dims.ny;
+        let nx = self.state_len();
         let records = self.mhe.records.len();
         let mut y_bar = vec![0.0; records * ny];
         for k in 0..records {
@@ -667,8 +780,8 @@ impl Problem for WindowProblem<'_> {
                 y_bar[k * ny + j] = 2.0 * w * r[nx + k * ny + j];
             }
         }
-        let (z, theta) = self.split(v);
-        let (z, theta) = (z.to_vec(), theta.to_vec());
+        let z = self.state_of(v);
+        let theta = self.split(v).1.to_vec();
         let g = rollout_vjp(
             self.mhe.plant.as_mut(),
             &z,
@@ -679,8 +792,19 @@ impl Problem for WindowProblem<'_> {
             self.mhe.options.memory_budget,
         )?;
         self.gradient_evaluations += 1;
-        for i in 0..nx {
-            gradient[i] = 2.0 * self.mhe.arrival_weights[i].sqrt() * r[i] + g.x0_bar[i];
+        match &self.mhe.square_root {
+            // ∂/∂w of ‖w‖² + data(x̄ + S w) = 2 w + Sᵀ z̄.
+            Some(s) => {
+                s.apply_transpose(&g.x0_bar, &mut gradient[..nx]);
+                for i in 0..nx {
+                    gradient[i] += 2.0 * r[i];
+                }
+            }
+            None => {
+                for i in 0..nx {
+                    gradient[i] = 2.0 * self.mhe.arrival_weights[i].sqrt() * r[i] + g.x0_bar[i];
+                }
+            }
         }
         if self.coupled {
             let s = self.mhe.options.theta_weight.sqrt();
@@ -697,7 +821,9 @@ impl Problem for WindowProblem<'_> {
 /// window with their masks, the arrival prior and P, R, the state and θ bounds, the last
 /// solve's window-start state, x̂ and θ̂, its loss history and solve info. The solvers start
 /// afresh each estimate (from the saved window-start state), so this is everything the next
-/// estimate reads. The options must match.
+/// estimate reads. The options must match. A correlated prior's S is set up, not saved (set it
+/// again after restore); its whitened ŵ is not saved either: a restored MHE starts the next
+/// solve from w = 0 (z = x̄), as every solve does after a new record slid the window.
 impl Mhe {
     fn snapshot_fingerprints(&self) -> (u64, u64) {
         let setup = Fingerprint::new()
@@ -839,6 +965,7 @@ impl Mhe {
         self.theta_estimate = theta_estimate;
         self.history = history;
         self.info = info;
+        self.whitened_start.fill(0.0);
         Ok(())
     }
 }

@@ -7,5 +7,6 @@ pub mod config;
 pub mod gradient_check;
 pub mod plant;
 pub mod point_cache;
+pub mod prior;
 pub mod rollout;
 pub mod snapshot;

@@ -27,6 +27,7 @@ pub mod grid;
 pub mod immersed;
 pub mod plant;
 pub mod pressure;
+pub mod prior;
 pub mod probes;
 pub mod real;
 pub mod rheology;

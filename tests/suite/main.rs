@@ -40,6 +40,7 @@ mod fluid_gradients;
 mod fluid_operators;
 mod fluid_physics;
 mod fluid_plant;
+mod fluid_prior;
 mod fluid_probes;
 mod fluid_reference;
 mod header;

@@ -425,3 +425,135 @@ fn mhe_misuse_is_an_error_with_a_message() {
         .to_string();
     assert!(err.contains("static"), "{err}");
 }
+
+/// S as a dense n × m matrix, applied row-major (the test's correlated prior).
+struct DenseSquareRoot {
+    s: DMatrix<f64>,
+}
+
+impl diffmpc::control::mhe::PriorSquareRoot for DenseSquareRoot {
+    fn whitened_len(&self) -> usize {
+        self.s.ncols()
+    }
+    fn apply(&self, w: &[f64], dz: &mut [f64]) {
+        let v = &self.s * DVector::from_column_slice(w);
+        dz.copy_from_slice(v.as_slice());
+    }
+    fn apply_transpose(&self, z_bar: &[f64], w_bar: &mut [f64]) {
+        let v = self.s.transpose() * DVector::from_column_slice(z_bar);
+        w_bar.copy_from_slice(v.as_slice());
+    }
+}
+
+/// The window's solution in the whitened variable, from the matrices: z = x̄ + S w with
+/// (I + Σ (Φ_k S)ᵀ R (Φ_k S)) w = Σ (Φ_k S)ᵀ R (y_k − c_k − Φ_k x̄), Φ_k = C A^k; returns (z, x̂_t).
+fn whitened_batch_solution(
+    s: &System,
+    data: &Data,
+    prior: &DVector<f64>,
+    root: &DMatrix<f64>,
+    r: &[f64],
+) -> (DVector<f64>, DVector<f64>) {
+    let m = root.ncols();
+    let weights = DMatrix::from_diagonal(&DVector::from_column_slice(r));
+    let mut normal = DMatrix::<f64>::identity(m, m);
+    let mut rhs = DVector::<f64>::zeros(m);
+    let mut power = DMatrix::<f64>::identity(NX, NX);
+    let mut forced = DVector::<f64>::zeros(NX);
+    for k in 0..L {
+        let u = DVector::from_column_slice(&data.u[k]);
+        let phi = &s.c * &power;
+        let offset = &s.c * &forced + &s.d * &u;
+        let y = DVector::from_column_slice(&data.y[k]);
+        let phi_s = &phi * root;
+        normal += phi_s.transpose() * &weights * &phi_s;
+        rhs += phi_s.transpose() * &weights * (y - offset - &phi * prior);
+        forced = &s.a * forced + &s.b * &u;
+        power = &s.a * power;
+    }
+    let w = normal.cholesky().expect("positive definite").solve(&rhs);
+    let z = prior + root * w;
+    let x_final = power * &z + forced;
+    (z, x_final)
+}
+
+/// A correlated arrival prior Σ = S Sᵀ (dense S, full Σ) solved in the whitened variable equals
+/// the batch least-squares solution with P = Σ⁻¹ (a square S) and the closed form in w (an
+/// n × 2 S: the direction S leaves out is held at the prior); LM is refused, and so are finite
+/// state bounds, with a message.
+#[test]
+fn a_correlated_arrival_prior_equals_the_batch_solution_with_the_full_covariance() {
+    let s = system(5);
+    let mut rng = Rng(6);
+    let z_true = DVector::from_vec(rng.vector(NX, -1.0, 1.0));
+    let data = simulate(&s, z_true, &[0.05, 0.02], &mut rng);
+    let prior = DVector::from_vec(rng.vector(NX, -1.0, 1.0));
+    let r = [400.0, 2500.0];
+    // Square S with strong correlations: the P-form batch solution with P = (S Sᵀ)⁻¹.
+    let square = DMatrix::from_row_slice(NX, NX, &[0.8, 0.0, 0.0, 0.5, 0.4, 0.0, -0.3, 0.6, 0.2]);
+    let p_full = (&square * square.transpose()).try_inverse().unwrap();
+    let mut normal = p_full.clone();
+    let mut rhs = &p_full * &prior;
+    let (mut power, mut forced) = (DMatrix::<f64>::identity(NX, NX), DVector::zeros(NX));
+    let weights = DMatrix::from_diagonal(&DVector::from_column_slice(&r));
+    for k in 0..L {
+        let u = DVector::from_column_slice(&data.u[k]);
+        let phi = &s.c * &power;
+        let offset = &s.c * &forced + &s.d * &u;
+        normal += phi.transpose() * &weights * &phi;
+        rhs += phi.transpose() * &weights * (DVector::from_column_slice(&data.y[k]) - offset);
+        forced = &s.a * forced + &s.b * &u;
+        power = &s.a * power;
+    }
+    let z_p = normal.cholesky().unwrap().solve(&rhs);
+    let (z_w, _) = whitened_batch_solution(&s, &data, &prior, &square, &r);
+    for i in 0..NX {
+        assert!(
+            rel_err(z_w[i], z_p[i], 1.0) < 1e-12,
+            "closed forms disagree"
+        );
+    }
+    let thin = DMatrix::from_row_slice(NX, 2, &[0.9, 0.1, -0.4, 0.7, 0.3, -0.5]);
+    for root in [square, thin] {
+        let (z, x_final) = whitened_batch_solution(&s, &data, &prior, &root, &r);
+        let mut mhe = mhe_for(&s, MheSolver::Lbfgsb, &prior, &[1.0], &r);
+        mhe.set_arrival_square_root(Some(Box::new(DenseSquareRoot { s: root.clone() })))
+            .unwrap();
+        for k in 0..L {
+            mhe.push(&data.u[k], &data.y[k], None).unwrap();
+        }
+        let mut theta = s.theta.clone();
+        let info = mhe.estimate(&mut theta).unwrap();
+        for i in 0..NX {
+            let e_start = rel_err(mhe.window_start_estimate()[i], z[i], 1.0);
+            let e_final = rel_err(mhe.state_estimate()[i], x_final[i], 1.0);
+            assert!(
+                e_start < 1e-7 && e_final < 1e-7,
+                "{}×{}: x[{i}] start {e_start:e} final {e_final:e} ({info:?})",
+                root.nrows(),
+                root.ncols()
+            );
+        }
+        // J at the optimum is ‖ŵ‖² + the readings' misfit, and the history starts at w = 0.
+        assert!(mhe.loss_history()[0] >= info.final_loss);
+    }
+    let mut lm = mhe_for(&s, MheSolver::LevenbergMarquardt, &prior, &[1.0], &r);
+    let root = DMatrix::<f64>::identity(NX, NX);
+    let err = lm
+        .set_arrival_square_root(Some(Box::new(DenseSquareRoot { s: root.clone() })))
+        .unwrap_err();
+    assert!(err.to_string().contains("L-BFGS"), "{err}");
+    let mut bounded = mhe_for(&s, MheSolver::Lbfgsb, &prior, &[1.0], &r);
+    bounded
+        .set_arrival_square_root(Some(Box::new(DenseSquareRoot { s: root })))
+        .unwrap();
+    bounded
+        .set_state_bounds(
+            &[-1.0, f64::NEG_INFINITY, f64::NEG_INFINITY],
+            &[f64::INFINITY; NX],
+        )
+        .unwrap();
+    bounded.push(&data.u[0], &data.y[0], None).unwrap();
+    let err = bounded.estimate(&mut s.theta.clone()).unwrap_err();
+    assert!(err.to_string().contains("state bounds"), "{err}");
+}
