@@ -11,7 +11,15 @@
 //!   measurements used) and E = P̄_thrust / P̄_osc of both loops;
 //! - `coupled`: (x, log η) estimated together by one MHE from the probes and the powers, the
 //!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
-//! - `both`: `loop` then `coupled`.
+//! - `both`: `loop` then `coupled`;
+//! - `solve`: the diagnosis of one window problem (the first control step, L = 1), solved
+//!   `--chunks` times with `--iterations` each: J, the error of ẑ (window start) and of x̂.
+//!
+//! `--prior smooth` replaces the diagonal arrival weight P = 1/σ_field² per cell by a correlated
+//! prior (fluid::prior::SmoothVelocityPrior: σ_field per velocity cell, `--pressure-sigma` per
+//! pressure cell, correlated over `--prior-passes` binomial passes, √(k/2) cells), solved in the
+//! whitened variable; `--probe-start/--probe-length/--probe-width` move the probe lattice (in
+//! semi-major axes behind the body's centre; default 1.5, 3.5, ±1.2).
 //!
 //! Run as
 //!
