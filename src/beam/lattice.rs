@@ -32,9 +32,24 @@ pub struct NamedElement {
 /// What an input or parameter path names.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Path {
-    Element { index: usize, key: Key },
+    Element {
+        index: usize,
+        key: Key,
+    },
     Beam(BeamKey),
+    /// `beam.energy_ev`: the reference (total) energy at the entrance of the line, eV. A moment
+    /// beam's plant then carries the energy element to element ([`super::tracking`]).
+    Energy,
 }
+
+/// The path of the entrance reference energy.
+pub const ENERGY_PATH: &str = "beam.energy_ev";
+
+/// Why a particle beam refuses [`ENERGY_PATH`].
+pub const PARTICLE_ENERGY_REFUSAL: &str =
+    "beam.energy_ev is a path of the moment beam only (the particle \
+     tracker builds its maps and kicks at the configured energy and has no derivative with respect \
+     to the entrance energy; give energy_ev as a constant, or use beam.kind \"moments\")";
 
 /// A measured quantity of the beam moments (phase-space indices x 0, px 1, y 2, py 3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -209,6 +224,9 @@ impl Lattice {
             for (i, text) in texts.iter().enumerate() {
                 let at = format!("{list}[{i}]");
                 let path = lattice.parse_path(&at, text, &by_name)?;
+                if path == Path::Energy && lattice.particle_beam.is_some() {
+                    return Err(Error::Config(format!("{at}: {PARTICLE_ENERGY_REFUSAL}")));
+                }
                 if let Some(other) = seen.insert(path, at.clone()) {
                     return Err(Error::Config(format!(
                         "{at}: \"{text}\" is already {other} (each path may appear once)"
@@ -265,11 +283,21 @@ impl Lattice {
                 "{at}: \"{text}\" is not a path ELEMENT.key or beam.key"
             ))
         })?;
+        if owner == "beam" && key == "energy_ev" {
+            return Ok(Path::Energy);
+        }
+        if owner == "beam" && key == "kinetic_energy_ev" {
+            // One path per quantity: the total energy's derivative is the kinetic energy's
+            // (E = T + mc², mc² constant), so a second spelling would only duplicate it.
+            return Err(Error::Config(format!(
+                "{at}: \"{text}\": the kinetic energy is not a path; vary the total energy \"{ENERGY_PATH}\" (E = T + mc², the same derivative)"
+            )));
+        }
         if owner == "beam" {
             return BeamKey::from_name(key).map(Path::Beam).ok_or_else(|| {
                 let known: Vec<String> = BeamKey::all().iter().map(|k| k.name()).collect();
                 Error::Config(format!(
-                    "{at}: \"{text}\": the beam has no key \"{key}\" (its keys: {})",
+                    "{at}: \"{text}\": the beam has no key \"{key}\" (its keys: {}, and the reference energy energy_ev)",
                     known.join(", ")
                 ))
             });
@@ -291,16 +319,43 @@ impl Lattice {
         match *path {
             Path::Element { index, key } => self.elements[index].element.optics().get(key),
             Path::Beam(key) => self.beam.get(key),
+            Path::Energy => self.rel.energy_ev,
         }
     }
 
+    /// Writes one path's value.
+    ///
+    /// # Panics
+    /// On [`Path::Energy`] with an energy not above the rest energy (there are no relativistic
+    /// factors to write): a caller with a value from outside uses [`Lattice::set_energy`], which
+    /// returns the error, as the plant does.
     pub fn set(&mut self, path: &Path, value: f64) {
         match *path {
             Path::Element { index, key } => {
                 self.elements[index].element.optics_mut().set(key, value)
             }
             Path::Beam(key) => self.beam.set(key, value),
+            Path::Energy => {
+                if let Err(e) = self.set_energy(value) {
+                    panic!("Lattice::set: {e}");
+                }
+            }
         }
+    }
+
+    /// The entrance reference energy (total, eV) and its relativistic factors.
+    pub fn set_energy(&mut self, energy_ev: f64) -> Result<()> {
+        self.rel = Relativistic::new(energy_ev, &self.species)
+            .map_err(|e| Error::InvalidArgument(format!("beamline: {ENERGY_PATH}: {e}")))?;
+        Ok(())
+    }
+
+    /// Whether `beam.energy_ev` is an input or a parameter.
+    pub fn varies_energy(&self) -> bool {
+        self.inputs
+            .iter()
+            .chain(&self.parameters)
+            .any(|p| *p == Path::Energy)
     }
 
     /// `"Q1.k1"` / `"beam.sigma_x"`.
@@ -308,6 +363,7 @@ impl Lattice {
         match *path {
             Path::Element { index, key } => format!("{}.{}", self.elements[index].name, key.name()),
             Path::Beam(key) => format!("beam.{}", key.name()),
+            Path::Energy => ENERGY_PATH.into(),
         }
     }
 
@@ -315,7 +371,7 @@ impl Lattice {
         self.elements.iter().position(|e| e.name == name)
     }
 
-    /// Writes u and θ into the lattice.
+    /// Writes u and θ into the lattice (panics as [`Lattice::set`] does).
     pub fn load(&mut self, u: &[f64], theta: &[f64]) {
         for (i, &v) in u.iter().enumerate().take(self.inputs.len()) {
             let path = self.inputs[i];

@@ -5,7 +5,10 @@
 //! excitation term uses) is exact too: forward-over-reverse through the moments
 //! ([`super::second_order`]). A line with a cavity (the reference energy changes along it) runs
 //! the full 7-D propagation with the energy carried instead ([`super::tracking`]), with its own
-//! reverse and forward sweeps (and no exact second-order rule yet).
+//! reverse and forward sweeps (and no exact second-order rule yet). So does a line whose entrance
+//! energy is a path (`beam.energy_ev` an input or parameter): every cache of the fast planes
+//! (frames, memos, record linearisations, the record batch) holds maps built at one energy, and
+//! that propagation keeps none; the entrance energy's cotangent/tangent is the path's derivative.
 
 use serde_json::Value;
 
@@ -65,8 +68,9 @@ enum Propagation {
     Planes(Engine<3, 2>),
     /// One (x, px, y, py, p) plane (tilted magnets or solenoids).
     Coupled(Engine<5, 0>),
-    /// Full 7-D moments with the reference energy carried (a line with a cavity): no frames,
-    /// memos or record linearisations; every call propagates.
+    /// Full 7-D moments with the reference energy carried (a line with a cavity, or the
+    /// entrance energy a path): no frames, memos or record linearisations; every call
+    /// propagates.
     Energy,
 }
 
@@ -92,6 +96,8 @@ pub struct BeamlinePlant {
     /// The source of every element key, slot by slot (the order of the engine's element keys).
     element_sources: Vec<Source>,
     beam_keys: Vec<(BeamKey, Source)>,
+    /// The source of `beam.energy_ev`, when it is a path.
+    energy: Option<Source>,
     beam_check: BeamCheck,
     propagation: Propagation,
     /// The propagation as the second-order rule walks it (fixed runs multiplied once).
@@ -153,6 +159,7 @@ impl BeamlinePlant {
         let mut slots: Vec<Slot> = vec![];
         let mut slot_of = vec![None; lattice.elements.len()];
         let mut beam_keys = vec![];
+        let mut energy = None;
         for (path, source) in sources {
             match path {
                 Path::Element { index, key } => {
@@ -166,6 +173,7 @@ impl BeamlinePlant {
                     slots[slot].keys.push((key, source));
                 }
                 Path::Beam(key) => beam_keys.push((key, source)),
+                Path::Energy => energy = Some(source),
             }
         }
         let coupled = lattice.elements.iter().enumerate().any(|(e, named)| {
@@ -177,7 +185,7 @@ impl BeamlinePlant {
         let n = slots.len();
         let slot_keys: Vec<usize> = slots.iter().map(|s| s.keys.len()).collect();
         let key_len = lattice.inputs.len() + lattice.parameters.len();
-        let mut propagation = if lattice.changes_energy() {
+        let mut propagation = if lattice.changes_energy() || energy.is_some() {
             Propagation::Energy
         } else if coupled {
             Propagation::Coupled(Engine::new(
@@ -249,6 +257,7 @@ impl BeamlinePlant {
             unit: vec![0.0; lattice.measurements.len()],
             slots,
             beam_keys,
+            energy,
             propagation,
             chain,
             lattice,
@@ -301,7 +310,8 @@ impl BeamlinePlant {
             .collect()
     }
 
-    /// Whether the propagation carries the reference energy (the line has a cavity).
+    /// Whether the propagation carries the reference energy (the line has a cavity, or
+    /// `beam.energy_ev` is a path).
     pub fn carries_energy(&self) -> bool {
         matches!(self.propagation, Propagation::Energy)
     }
@@ -327,6 +337,11 @@ impl BeamlinePlant {
             self.lattice.beam.set(key, source.read(u, theta));
         }
         self.check_beam()?;
+        if let Some(source) = self.energy {
+            self.lattice
+                .set_energy(source.read(u, theta))
+                .map_err(|e| Error::InvalidArgument(format!("{e} ({})", source.name())))?;
+        }
         let count = 1 + self
             .lattice
             .measurements
@@ -355,7 +370,12 @@ impl BeamlinePlant {
             keys[slot.element] = slot.keys.iter().map(|&(k, _)| k).collect();
             bars[slot.element] = vec![0.0; slot.keys.len()];
         }
-        let beam_bar = tracking::reverse(&self.lattice, t, y_bar, &keys, &mut bars)?;
+        let (mu_bar, cov_bar, energy_bar) =
+            tracking::reverse_with_energy(&self.lattice, t, y_bar, &keys, &mut bars)?;
+        let beam_bar = (mu_bar, cov_bar);
+        if let Some(source) = self.energy {
+            write(source, energy_bar, u_bar, theta_bar);
+        }
         for slot in &self.slots {
             for (&(_, source), &bar) in slot.keys.iter().zip(&bars[slot.element]) {
                 write(source, bar, u_bar, theta_bar);
@@ -784,10 +804,11 @@ impl BeamlinePlant {
         theta_bar: &mut [f64],
     ) -> Result<()> {
         if matches!(self.propagation, Propagation::Energy) {
-            // The rule multiplies fixed-energy maps; a cavity's energy change is not in it.
+            // The rule multiplies fixed-energy maps; a cavity's energy change, or a varied
+            // entrance energy, is not in it.
             return Err(Error::Unsupported(
                 "beamline: the exact second-order rule of a line whose energy changes (a cavity) \
-                 is not derived"
+                 or is a path (beam.energy_ev) is not derived"
                     .into(),
             ));
         }
@@ -1050,7 +1071,8 @@ impl Plant for BeamlinePlant {
                 beam_dot.0 += mu * dot;
                 beam_dot.1 += cov * dot;
             }
-            tracking::tangent(&self.lattice, &t, &dots, &beam_dot, y_dot);
+            let energy_dot = self.energy.map_or(0.0, |s| s.read(u_dot, theta_dot));
+            tracking::tangent_with_energy(&self.lattice, &t, &dots, &beam_dot, energy_dot, y_dot);
             return Ok(());
         }
         let frame = self.prepare(u, theta)?;

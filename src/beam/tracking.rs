@@ -113,6 +113,19 @@ pub fn reverse(
     keys: &[Vec<Key>],
     key_bars: &mut [Vec<f64>],
 ) -> Result<(Vec7, Map7)> {
+    reverse_with_energy(lattice, t, y_bar, keys, key_bars).map(|(mu, cov, _)| (mu, cov))
+}
+
+/// [`reverse`], and the cotangent Ē of the reference energy at the entrance of the line (the
+/// derivative with respect to the `beam.energy_ev` path): what is left of the energy cotangent
+/// once the sweep has passed element 0.
+pub fn reverse_with_energy(
+    lattice: &Lattice,
+    t: &Tracked,
+    y_bar: &[f64],
+    keys: &[Vec<Key>],
+    key_bars: &mut [Vec<f64>],
+) -> Result<(Vec7, Map7, f64)> {
     let count = t.mu.len() - 1;
     let mut mu_bar = Vec7::zeros();
     let mut cov_bar = Map7::zeros();
@@ -192,7 +205,7 @@ pub fn reverse(
             cov_bar[(5, 5)] += direct[cavity::COV_P_P];
         }
     }
-    Ok((mu_bar, cov_bar))
+    Ok((mu_bar, cov_bar, energy_bar))
 }
 
 /// Forward-mode sweep: ẏ from each element's key tangents `dots[e]` (pairs key, k̇) and the
@@ -204,7 +217,20 @@ pub fn tangent(
     beam_dot: &(Vec7, Map7),
     y_dot: &mut [f64],
 ) {
-    let at_exit = tangent_states(lattice, t, dots, beam_dot);
+    tangent_with_energy(lattice, t, dots, beam_dot, 0.0, y_dot)
+}
+
+/// [`tangent`] with the tangent Ė of the reference energy at the entrance of the line (the
+/// `beam.energy_ev` path's).
+pub fn tangent_with_energy(
+    lattice: &Lattice,
+    t: &Tracked,
+    dots: &[Vec<(Key, f64)>],
+    beam_dot: &(Vec7, Map7),
+    energy_dot: f64,
+    y_dot: &mut [f64],
+) {
+    let at_exit = tangent_states_from(lattice, t, dots, beam_dot, energy_dot);
     for (out, m) in y_dot.iter_mut().zip(&lattice.measurements) {
         let (mu_d, cov_d, _) = &at_exit[m.element];
         let cov = &t.cov[m.element + 1];
@@ -223,9 +249,20 @@ pub fn tangent_states(
     dots: &[Vec<(Key, f64)>],
     beam_dot: &(Vec7, Map7),
 ) -> Vec<(Vec7, Map7, f64)> {
+    tangent_states_from(lattice, t, dots, beam_dot, 0.0)
+}
+
+/// [`tangent_states`] from an entrance energy tangent `energy_dot`.
+pub fn tangent_states_from(
+    lattice: &Lattice,
+    t: &Tracked,
+    dots: &[Vec<(Key, f64)>],
+    beam_dot: &(Vec7, Map7),
+    energy_dot: f64,
+) -> Vec<(Vec7, Map7, f64)> {
     let count = t.mu.len() - 1;
     let (mut mu_dot, mut cov_dot) = *beam_dot;
-    let mut energy_dot = 0.0;
+    let mut energy_dot = energy_dot;
     let mut at_exit: Vec<(Vec7, Map7, f64)> = Vec::with_capacity(count);
     for e in 0..count {
         let element = &lattice.elements[e].element;

@@ -21,6 +21,7 @@ mod beam_config;
 mod beam_dipole_drift_kick_drift;
 mod beam_dipole_second_order;
 mod beam_elements;
+mod beam_energy_path;
 mod beam_estimation_batch;
 mod beam_gradients;
 mod beam_import;

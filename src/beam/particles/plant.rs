@@ -99,6 +99,12 @@ impl ParticlePlant {
                     element_sources.push(source);
                 }
                 Path::Beam(key) => beam_keys.push((key, source)),
+                Path::Energy => {
+                    return Err(Error::InvalidArgument(format!(
+                        "particle plant: {}",
+                        crate::beam::lattice::PARTICLE_ENERGY_REFUSAL
+                    )))
+                }
             }
         }
         let dims = Dims {
@@ -141,6 +147,7 @@ impl ParticlePlant {
     /// Writes (u, θ) into the lattice, checks the varied values, and returns the incoming beam,
     /// its mean and the Cholesky factor of its covariance.
     fn prepare(&mut self, u: &[f64], theta: &[f64]) -> Result<(ParticleBeam, Vec7, Mat6)> {
+        // The lattice holds no energy path (refused in `new`), so this cannot panic.
         self.lattice.load(u, theta);
         for path in &self.element_paths {
             let Path::Element { index, .. } = *path else {

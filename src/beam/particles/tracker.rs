@@ -717,7 +717,7 @@ impl ParticleTracker {
                 .zip(path_dots)
                 .filter_map(|(p, &d)| match *p {
                     Path::Element { index, key } if index == e => Some((key, d)),
-                    Path::Beam(_) => None,
+                    Path::Beam(_) | Path::Energy => None,
                     _ => None,
                 })
                 .collect();
