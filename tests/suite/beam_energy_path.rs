@@ -209,7 +209,13 @@ fn check_gradients(config: &Value, energy_index: usize, seed: u64, spread: f64) 
     let (nu, ny, ntheta) = (dims.nu, dims.ny, dims.ntheta);
     let mut rng = Rng(seed);
     let (u0, theta0) = (p.nominal_input(), p.nominal_theta());
-    let (mut worst_fd, mut worst_dot) = (0.0f64, 0.0f64);
+    let names: Vec<String> = p
+        .input_names()
+        .into_iter()
+        .chain(p.parameter_names())
+        .collect();
+    assert_eq!(names[energy_index], "beam.energy_ev");
+    let (mut worst_fd, mut worst_dot, mut worst_energy) = (0.0f64, 0.0f64, 0.0f64);
     for _ in 0..3 {
         let mut x: Vec<f64> = u0.iter().chain(&theta0).copied().collect();
         for (i, v) in x.iter_mut().enumerate() {
@@ -247,7 +253,14 @@ fn check_gradients(config: &Value, energy_index: usize, seed: u64, spread: f64) 
             row[nu..].copy_from_slice(&theta_bar);
         }
         for c in 0..nu + ntheta {
-            let h = 1e-6 * x[c].abs();
+            // Steps of 1e-6 of the value, but 1e-5 for a beam size: its 1e-6 step is ~1e-9
+            // absolute, where the readings' rounding shows at ~4e-7 of the column (the sizes
+            // enter the covariance quadratically: the larger step's truncation is nil).
+            let h = if names[c].starts_with("beam.sigma") {
+                1e-5
+            } else {
+                1e-6
+            } * x[c].abs();
             let mut at = |sign: f64| {
                 let mut xs = x.clone();
                 xs[c] += sign * h;
@@ -261,6 +274,9 @@ fn check_gradients(config: &Value, energy_index: usize, seed: u64, spread: f64) 
                 let fd = (plus[r] - minus[r]) / (2.0 * h);
                 let err = (fd - jvp[c][r]).abs() / scale;
                 worst_fd = worst_fd.max(err);
+                if c == energy_index {
+                    worst_energy = worst_energy.max(err);
+                }
                 assert!(
                     err <= 1e-6,
                     "column {c} row {r}: central differences {fd:e}, step_jvp {:e} ({err:e})",
@@ -319,6 +335,7 @@ fn check_gradients(config: &Value, energy_index: usize, seed: u64, spread: f64) 
             "⟨ȳ, Jv⟩ = {lhs:e}, ⟨Jᵀȳ, v⟩ = {rhs:e} ({err:e})"
         );
     }
+    eprintln!("  worst central-difference error of the energy column {worst_energy:e}");
     (worst_fd, worst_dot)
 }
 
