@@ -31,6 +31,7 @@ use diffmpc::ffi::estimator::*;
 use diffmpc::ffi::mpc::*;
 use diffmpc::ffi::plant::*;
 use diffmpc::ffi::status::*;
+use diffmpc::fluid::config::{MAX_STEPS_PER_CONTROL_STEP, MAX_WARMUP_STEPS};
 
 /// Bytes per case: enough for a long call sequence; `arbitrary` reads zeros past the end.
 const CASE_BYTES: usize = 4096;
@@ -449,8 +450,13 @@ impl SwimmerSpec {
                 "markers": self.markers.json(24, 64, 100_000)},
             "gait": {"frequency": 5.0, "modes": self.modes.json(1, 4, 1000),
                 "initial": {"pitch_sin": [0.05], "heave_sin": [0.02]}},
-            "periods_per_step": self.periods.json(1, 3, 100_000), "measure_periods": 1,
-            "warmup_periods": self.warmup.json(0, 2, 10_000_000),
+            // Past-the-limit counts must be past the config's limits for every dt: those are in
+            // solver steps (periods × steps per period ≥ periods), so a count above the step
+            // limit is refused whatever the period. (A warm-up of 10⁷ + 1 periods of 2 steps
+            // was valid — 20 M steps of real work — and read as a hang.)
+            "periods_per_step": self.periods.json(1, 3, MAX_STEPS_PER_CONTROL_STEP as u64),
+            "measure_periods": 1,
+            "warmup_periods": self.warmup.json(0, 2, MAX_WARMUP_STEPS as u64),
             "threads": self.threads.json(1, 3, 1024),
             "advection": advection})
     }
