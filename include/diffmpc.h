@@ -1184,8 +1184,9 @@ enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len
 /**
  * The information about theta that the plan `u_seq` (horizon × nu values, row-major) would
  * carry, rolled out from the state estimate `x_hat` (nx values; `(NULL, 0)` for a static plant)
- * at `theta_hat` (ntheta): F = eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the plan,
- * as the objective's first excitation term sees it (its eps and output weights, the
+ * at `theta_hat` (ntheta): F = F0 + eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the
+ * plan, as the objective's first excitation term sees it (its prior F0 from
+ * `dmpc_mpc_set_excitation_prior`, zero when none is set; its eps and output weights; the
  * objective's output scales). Written row-major to `info`, which must hold exactly
  * ntheta × ntheta values. An objective without an excitation term is
  * `DMPC_ERROR_INVALID_ARGUMENT` (nothing written); the plant needs a forward-mode rule.
