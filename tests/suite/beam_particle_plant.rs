@@ -3,6 +3,7 @@
 //! propagation of the sample's own moments), its derivatives (Cholesky rule, central differences,
 //! JVP/VJP dot products, Taylor order) and an MPC solve against the moment beam's.
 
+use crate::common;
 use diffmpc::beam::moments::beam_moments;
 use diffmpc::beam::particles::plant::ParticlePlant;
 use diffmpc::beam::particles::sampling::{
@@ -72,10 +73,6 @@ fn eval(plant: &mut dyn Plant, u: &[f64], theta: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; plant.dims().ny];
     plant.step(&[], u, theta, &mut [], &mut y).unwrap();
     y
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// A deterministic pseudo-random sequence in [−1, 1) (no generator crate in the tests).
@@ -278,45 +275,7 @@ fn gradients_match_central_differences_and_jvp_vjp_agree() {
     for seed in 0..3 {
         let y_bar = randoms(dims.ny, 10 + seed);
         let x_dot = randoms(dims.nu + dims.ntheta, 20 + seed);
-        let (u_dot, theta_dot) = x_dot.split_at(dims.nu);
-        let mut jvp = vec![0.0; dims.ny];
-        plant
-            .step_jvp(&[], &u, &theta, &[], u_dot, theta_dot, &mut [], &mut jvp)
-            .unwrap();
-        let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-        plant
-            .step_vjp(
-                &[],
-                &u,
-                &theta,
-                &[],
-                &y_bar,
-                &mut [],
-                &mut u_bar,
-                &mut theta_bar,
-            )
-            .unwrap();
-        let lhs = dot(&y_bar, &jvp);
-        let rhs = dot(&u_bar, u_dot) + dot(&theta_bar, theta_dot);
-        let magnitude: f64 = y_bar
-            .iter()
-            .zip(&jvp)
-            .map(|(a, b)| (a * b).abs())
-            .sum::<f64>();
-        assert!(
-            (lhs - rhs).abs() <= 1e-12 * magnitude,
-            "⟨ȳ, Jẋ⟩ = {lhs:e}, ⟨Jᵀȳ, ẋ⟩ = {rhs:e}"
-        );
-        let bars: Vec<f64> = u_bar.iter().chain(&theta_bar).copied().collect();
-        for (k, column) in columns.iter().enumerate() {
-            let row = dot(&y_bar, column);
-            let scale: f64 = y_bar.iter().zip(column).map(|(a, b)| (a * b).abs()).sum();
-            assert!(
-                (bars[k] - row).abs() <= 1e-12 * scale.max(f64::MIN_POSITIVE),
-                "key {k}: VJP {} vs ⟨ȳ, column⟩ {row}",
-                bars[k]
-            );
-        }
+        common::assert_vjp_agrees_with_jvp(plant.as_mut(), &u, &theta, &columns, &y_bar, &x_dot);
     }
 }
 

@@ -16,7 +16,7 @@ use diffmpc::core::config::parse_json;
 use diffmpc::core::plant::Plant;
 use serde_json::{json, Value};
 
-use crate::common::{dot, Rng};
+use crate::common::{self, Rng};
 
 fn read(path: &str) -> Value {
     let path = format!("{}/{path}", env!("CARGO_MANIFEST_DIR"));
@@ -521,45 +521,10 @@ fn particle_plant_gradients_through_the_cavity_match_central_differences_and_jvp
         }
         columns.push(jvp);
     }
-    for seed in 0..3 {
+    for _ in 0..3 {
         let y_bar = rng.vector(dims.ny, -1.0, 1.0);
         let x_dot = rng.vector(dims.nu + dims.ntheta, -1.0, 1.0);
-        let _ = seed;
-        let (u_dot, theta_dot) = x_dot.split_at(dims.nu);
-        let mut jvp = vec![0.0; dims.ny];
-        plant
-            .step_jvp(&[], &u, &theta, &[], u_dot, theta_dot, &mut [], &mut jvp)
-            .unwrap();
-        let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
-        plant
-            .step_vjp(
-                &[],
-                &u,
-                &theta,
-                &[],
-                &y_bar,
-                &mut [],
-                &mut u_bar,
-                &mut theta_bar,
-            )
-            .unwrap();
-        let lhs = dot(&y_bar, &jvp);
-        let rhs = dot(&u_bar, u_dot) + dot(&theta_bar, theta_dot);
-        let magnitude: f64 = y_bar.iter().zip(&jvp).map(|(a, b)| (a * b).abs()).sum();
-        assert!(
-            (lhs - rhs).abs() <= 1e-12 * magnitude,
-            "⟨ȳ, Jẋ⟩ = {lhs:e}, ⟨Jᵀȳ, ẋ⟩ = {rhs:e}"
-        );
-        let bars: Vec<f64> = u_bar.iter().chain(&theta_bar).copied().collect();
-        for (k, column) in columns.iter().enumerate() {
-            let row = dot(&y_bar, column);
-            let scale: f64 = y_bar.iter().zip(column).map(|(a, b)| (a * b).abs()).sum();
-            assert!(
-                (bars[k] - row).abs() <= 1e-12 * scale.max(f64::MIN_POSITIVE),
-                "key {k}: VJP {} vs ⟨ȳ, column⟩ {row}",
-                bars[k]
-            );
-        }
+        common::assert_vjp_agrees_with_jvp(plant.as_mut(), &u, &theta, &columns, &y_bar, &x_dot);
     }
 }
 

@@ -59,3 +59,53 @@ pub fn add_scaled(a: &[f64], t: f64, d: &[f64]) -> Vec<f64> {
 pub fn rel_err(a: f64, b: f64, floor: f64) -> f64 {
     (a - b).abs() / a.abs().max(b.abs()).max(floor)
 }
+
+/// A stateless plant's reverse rule against its forward rule at (u, θ): the dot-product identity
+/// ⟨ȳ, J ẋ⟩ = ⟨Jᵀ ȳ, ẋ⟩ for ẋ = `x_dot` (u̇ then θ̇) to 1e-12 of Σ |ȳᵢ (J ẋ)ᵢ|, and every entry of
+/// Jᵀ ȳ against ⟨ȳ, column⟩ of the JVP `columns` (one per input, then per parameter) to 1e-12 of
+/// its own Σ |ȳᵢ columnᵢ|.
+pub fn assert_vjp_agrees_with_jvp<P: diffmpc::Plant + ?Sized>(
+    plant: &mut P,
+    u: &[f64],
+    theta: &[f64],
+    columns: &[Vec<f64>],
+    y_bar: &[f64],
+    x_dot: &[f64],
+) {
+    let dims = plant.dims();
+    let (u_dot, theta_dot) = x_dot.split_at(dims.nu);
+    let mut jvp = vec![0.0; dims.ny];
+    plant
+        .step_jvp(&[], u, theta, &[], u_dot, theta_dot, &mut [], &mut jvp)
+        .unwrap();
+    let (mut u_bar, mut theta_bar) = (vec![0.0; dims.nu], vec![0.0; dims.ntheta]);
+    plant
+        .step_vjp(
+            &[],
+            u,
+            theta,
+            &[],
+            y_bar,
+            &mut [],
+            &mut u_bar,
+            &mut theta_bar,
+        )
+        .unwrap();
+    let lhs = dot(y_bar, &jvp);
+    let rhs = dot(&u_bar, u_dot) + dot(&theta_bar, theta_dot);
+    let magnitude: f64 = y_bar.iter().zip(&jvp).map(|(a, b)| (a * b).abs()).sum();
+    assert!(
+        (lhs - rhs).abs() <= 1e-12 * magnitude,
+        "⟨ȳ, Jẋ⟩ = {lhs:e}, ⟨Jᵀȳ, ẋ⟩ = {rhs:e}"
+    );
+    let bars: Vec<f64> = u_bar.iter().chain(&theta_bar).copied().collect();
+    for (k, column) in columns.iter().enumerate() {
+        let row = dot(y_bar, column);
+        let scale: f64 = y_bar.iter().zip(column).map(|(a, b)| (a * b).abs()).sum();
+        assert!(
+            (bars[k] - row).abs() <= 1e-12 * scale.max(f64::MIN_POSITIVE),
+            "key {k}: VJP {} vs ⟨ȳ, column⟩ {row}",
+            bars[k]
+        );
+    }
+}
