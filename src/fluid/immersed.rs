@@ -89,6 +89,35 @@ fn axis<T: Real>(
     }
 }
 
+/// For every row a, the run lo..hi of points b with dy[b]² ≤ r² − dx[a]² ((0, 0) when there is
+/// none). dy grows with b, so the points inside are one run around dy = 0 and the points before
+/// it are exactly the outside ones with dy < 0: counting both gives the run a scan for its two
+/// ends would find, without data-dependent branches (a 16 × 16 comparison that vectorises; the
+/// scan's mispredicted exits were most of the stencil's cost, and this runs for every marker in
+/// every step).
+#[inline(always)]
+fn inside_runs(
+    dx: &[f64; STENCIL],
+    dy: &[f64; STENCIL],
+    radius2: f64,
+    lo: &mut [u8; STENCIL],
+    hi: &mut [u8; STENCIL],
+) {
+    let dy2: [f64; STENCIL] = std::array::from_fn(|b| dy[b] * dy[b]);
+    for a in 0..STENCIL {
+        let room = radius2 - dx[a] * dx[a];
+        let (mut count, mut below) = (0u8, 0u8);
+        for b in 0..STENCIL {
+            let inside = dy2[b] <= room;
+            count += inside as u8;
+            below += (!inside && dy[b] < 0.0) as u8;
+        }
+        let any = count > 0;
+        lo[a] = if any { below } else { 0 };
+        hi[a] = if any { below + count } else { 0 };
+    }
+}
+
 impl<T: Real> Stencil<T> {
     pub fn new(grid: &Grid, component: usize, x: T, y: T) -> Self {
         let (ox, oy) = OFFSETS[component];
@@ -100,20 +129,7 @@ impl<T: Real> Stencil<T> {
             y, grid.ly, grid.ny, grid.h, oy, &mut s.j, &mut s.wy, &mut s.dy,
         );
         let radius2 = (CUTOFF_CELLS * grid.h) * (CUTOFF_CELLS * grid.h);
-        for a in 0..STENCIL {
-            let room = radius2 - s.dx[a] * s.dx[a];
-            // dy grows with b, so the points inside form one run: find its two ends.
-            let inside = |b: usize| s.dy[b] * s.dy[b] <= room;
-            let (lo, hi) = match (0..STENCIL).find(|&b| inside(b)) {
-                Some(lo) => (
-                    lo,
-                    (lo..STENCIL).rev().find(|&b| inside(b)).unwrap_or(lo) + 1,
-                ),
-                None => (0, 0),
-            };
-            s.lo[a] = lo as u8;
-            s.hi[a] = hi as u8;
-        }
+        inside_runs(&s.dx, &s.dy, radius2, &mut s.lo, &mut s.hi);
         s
     }
 
