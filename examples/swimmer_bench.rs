@@ -8,7 +8,7 @@ use std::time::Instant;
 use diffmpc::fluid::config::SwimmerConfig;
 use diffmpc::fluid::grid::Grid;
 use diffmpc::fluid::immersed::Forces;
-use diffmpc::fluid::step::{ControlsBar, Solver, SolverState};
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepTape};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::default_config;
 use diffmpc::Plant;
@@ -115,13 +115,42 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
         bwd.push(t.elapsed().as_secs_f64());
         bwd_cpu.push(cpu_seconds() - c);
     }
+    // The adjoint as the checkpointed sweep runs it: u* and the forcing taped by its recomputation.
+    let mut tape = StepTape::new(&grid, c.solver.body.as_ref().map_or(0, |b| b.len()));
+    solver
+        .step_taped(&s, &controls, &mut next, Some(&mut tape))
+        .unwrap();
+    let mut kept = vec![];
+    let mut kept_cpu = vec![];
+    for _ in 0..100 {
+        let (t, c) = (Instant::now(), cpu_seconds());
+        solver
+            .step_vjp_taped(
+                &s,
+                &controls,
+                Some(&tape),
+                Forces {
+                    fx: 1.0,
+                    fy: 0.0,
+                    p_osc: 1.0,
+                },
+                &mut adjoint,
+                &mut cb,
+            )
+            .unwrap();
+        kept.push(t.elapsed().as_secs_f64());
+        kept_cpu.push(cpu_seconds() - c);
+    }
     println!(
         "solver step forward: median wall {:.3} ms, CPU (all threads) {:.3} ms; adjoint step (incl. its \
-         recomputation): median wall {:.3} ms, CPU {:.3} ms",
+         recomputation): median wall {:.3} ms, CPU {:.3} ms; adjoint step taped (as in the \
+         sweep): median wall {:.3} ms, CPU {:.3} ms",
         1e3 * median(fwd),
         1e3 * median(fwd_cpu),
         1e3 * median(bwd),
-        1e3 * median(bwd_cpu)
+        1e3 * median(bwd_cpu),
+        1e3 * median(kept),
+        1e3 * median(kept_cpu)
     );
 }
 

@@ -15,7 +15,7 @@ use crate::error::{Error, Result};
 use super::immersed::Forces;
 use super::probes::Probes;
 use super::real::Real;
-use super::step::{ControlsBar, Solver, SolverState, StepControls};
+use super::step::{ControlsBar, Solver, SolverState, StepControls, StepTape};
 
 /// Which steps a run takes and which it measures: steps `window_start..steps` are averaged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -166,29 +166,29 @@ fn run_visiting<T: Real>(
     Ok(means)
 }
 
-/// u* of recently run steps, keyed by step index, so a step's adjoint need not recompute its
-/// explicit terms. It keeps the highest indices (the reverse sweep consumes from the top) and
-/// drops an entry once used; recomputed steps are bitwise identical, so any entry is exact.
-struct PredictorCache {
-    entries: Vec<(usize, Vec<f64>, Vec<f64>)>,
-    spare: Vec<(Vec<f64>, Vec<f64>)>,
+/// The tapes ([`StepTape`]) of recently run steps, keyed by step index, so a step's adjoint need
+/// not recompute its explicit terms and marker interpolation. It keeps the highest indices (the
+/// reverse sweep consumes from the top) and drops an entry once used; recomputed steps are
+/// bitwise identical, so any entry is exact.
+struct TapeCache {
+    entries: Vec<(usize, StepTape<f64>)>,
+    spare: Vec<StepTape<f64>>,
     capacity: usize,
 }
 
-impl PredictorCache {
+impl TapeCache {
     fn new(capacity: usize) -> Self {
-        PredictorCache {
+        TapeCache {
             entries: Vec::with_capacity(capacity),
             spare: Vec::new(),
             capacity,
         }
     }
 
-    /// A buffer pair for step `index`, or None if every held entry is more urgent.
-    fn slot(&mut self, index: usize, cells: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+    /// A tape for step `index`, or None if every held entry is more urgent.
+    fn slot(&mut self, index: usize, solver: &Solver<f64>) -> Option<StepTape<f64>> {
         if let Some(k) = self.entries.iter().position(|e| e.0 == index) {
-            let (_, x, y) = self.entries.swap_remove(k);
-            return Some((x, y));
+            return Some(self.entries.swap_remove(k).1);
         }
         if self.entries.len() >= self.capacity {
             let (k, lowest) = self
@@ -200,34 +200,31 @@ impl PredictorCache {
             if lowest > index {
                 return None;
             }
-            let (_, x, y) = self.entries.swap_remove(k);
-            return Some((x, y));
+            return Some(self.entries.swap_remove(k).1);
         }
-        Some(
-            self.spare
-                .pop()
-                .unwrap_or_else(|| (vec![0.0; cells], vec![0.0; cells])),
-        )
+        Some(self.spare.pop().unwrap_or_else(|| {
+            let config = &solver.config;
+            StepTape::new(&config.grid, config.body.as_ref().map_or(0, |b| b.len()))
+        }))
     }
 
-    fn store(&mut self, index: usize, buffers: (Vec<f64>, Vec<f64>)) {
-        self.entries.push((index, buffers.0, buffers.1));
+    fn store(&mut self, index: usize, tape: StepTape<f64>) {
+        self.entries.push((index, tape));
     }
 
-    fn take(&mut self, index: usize) -> Option<(Vec<f64>, Vec<f64>)> {
+    fn take(&mut self, index: usize) -> Option<StepTape<f64>> {
         let k = self.entries.iter().position(|e| e.0 == index)?;
-        let (_, x, y) = self.entries.swap_remove(k);
-        Some((x, y))
+        Some(self.entries.swap_remove(k).1)
     }
 
-    fn release(&mut self, buffers: (Vec<f64>, Vec<f64>)) {
-        self.spare.push(buffers);
+    fn release(&mut self, tape: StepTape<f64>) {
+        self.spare.push(tape);
     }
 }
 
 /// The reverse sweep's chain: forward is one solver step, backward one step's adjoint.
 struct Chain<'a> {
-    cache: PredictorCache,
+    cache: TapeCache,
     solver: &'a mut Solver<f64>,
     controls: &'a StepControls<f64>,
     plan: RunPlan,
@@ -257,15 +254,12 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
         next: &mut SolverState<f64>,
     ) -> Result<()> {
         self.tick()?;
-        match self.cache.slot(index, state.ux.len()) {
-            Some((mut x, mut y)) => {
-                let r = self.solver.step_keeping_predictor(
-                    state,
-                    self.controls,
-                    next,
-                    Some((&mut x, &mut y)),
-                );
-                self.cache.store(index, (x, y));
+        match self.cache.slot(index, self.solver) {
+            Some(mut tape) => {
+                let r = self
+                    .solver
+                    .step_taped(state, self.controls, next, Some(&mut tape));
+                self.cache.store(index, tape);
                 r.map(|_| ())
             }
             None => self.solver.step(state, self.controls, next).map(|_| ()),
@@ -285,16 +279,16 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
             Forces::default()
         };
         match self.cache.take(index) {
-            Some(buffers) => {
-                let r = self.solver.step_vjp_with_predictor(
+            Some(tape) => {
+                let r = self.solver.step_vjp_taped(
                     state,
                     self.controls,
-                    Some((&buffers.0, &buffers.1)),
+                    Some(&tape),
                     forces_bar,
                     &mut self.adjoint,
                     &mut self.controls_bar,
                 );
-                self.cache.release(buffers);
+                self.cache.release(tape);
                 r
             }
             None => self.solver.step_vjp(
@@ -354,7 +348,8 @@ pub fn run_vjp_sampling(
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     let weight = 1.0 / plan.window_len().max(1) as f64;
-    // u* of one checkpoint segment (≈ √steps fields), so no reverse step recomputes its own.
+    // The tapes of one checkpoint segment (≈ √steps), so no reverse step recomputes its own
+    // explicit terms or marker interpolation.
     let starts = first_pass_checkpoints(plan.steps, budget)?;
     let segment = match starts.get(1) {
         Some(&length) => length,
@@ -363,7 +358,7 @@ pub fn run_vjp_sampling(
     let capacity = segment.min((plan.steps as f64).sqrt().ceil() as usize * 2) + 2;
     let passes = if checkpoints.is_some() { 2 } else { 3 };
     let mut chain = Chain {
-        cache: PredictorCache::new(capacity),
+        cache: TapeCache::new(capacity),
         solver,
         controls,
         plan,

@@ -138,6 +138,27 @@ pub struct StepRecord<T> {
     pub pose: Pose<T>,
 }
 
+/// What a step's adjoint can reuse from the forward run of that step instead of recomputing it:
+/// u* (the explicit terms, the forcing's input) and the forcing's marker stencils, interpolated
+/// velocities and forces. Recomputed steps are bitwise identical, so a tape from the checkpointed
+/// sweep's recomputation is exact.
+#[derive(Debug, Clone)]
+pub struct StepTape<T> {
+    pub ustar_x: Vec<T>,
+    pub ustar_y: Vec<T>,
+    pub forcing: ForcingWork<T>,
+}
+
+impl<T: Real> StepTape<T> {
+    pub fn new(grid: &Grid, markers: usize) -> Self {
+        StepTape {
+            ustar_x: vec![T::default(); grid.cells()],
+            ustar_y: vec![T::default(); grid.cells()],
+            forcing: ForcingWork::new(markers),
+        }
+    }
+}
+
 /// The solver: configuration, FFT plans and every scratch buffer (allocated once).
 #[derive(Clone)]
 pub struct Solver<T: Real> {
@@ -272,32 +293,37 @@ impl<T: Real> Solver<T> {
         controls: &StepControls<T>,
         next: &mut SolverState<T>,
     ) -> Result<StepRecord<T>> {
-        self.step_keeping_predictor(state, controls, next, None)
+        self.step_taped(state, controls, next, None)
     }
 
-    /// [`Solver::step`], also copying u* (the input of the forcing) into `predictor`, which lets
-    /// the adjoint of this step skip recomputing it.
-    pub fn step_keeping_predictor(
+    /// [`Solver::step`], also recording into `tape` what the adjoint of this step would
+    /// otherwise recompute ([`StepTape`]). The forcing's work is exchanged with the tape's, not
+    /// copied: the solver's own is rewritten by every step anyway.
+    pub fn step_taped(
         &mut self,
         state: &SolverState<T>,
         controls: &StepControls<T>,
         next: &mut SolverState<T>,
-        predictor: Option<(&mut [T], &mut [T])>,
+        mut tape: Option<&mut StepTape<T>>,
     ) -> Result<StepRecord<T>> {
         let config = Arc::clone(&self.config);
         let g = config.grid;
         let dt = config.dt;
         let SolverState { ux, uy, p, .. } = next;
         self.predictor(state, &controls.rheology, ux, uy);
-        if let Some((px, py)) = predictor {
-            px.copy_from_slice(ux);
-            py.copy_from_slice(uy);
+        if let Some(tape) = tape.as_deref_mut() {
+            tape.ustar_x.copy_from_slice(ux);
+            tape.ustar_y.copy_from_slice(uy);
         }
         let (pose, _) = self.pose(state, controls);
         let forces = match &config.body {
             Some(body) => {
                 place_markers(body, &pose, &mut self.markers);
-                immersed_boundary(&g, &self.markers, dt, ux, uy, &mut self.forcing)
+                let forces = immersed_boundary(&g, &self.markers, dt, ux, uy, &mut self.forcing);
+                if let Some(tape) = tape {
+                    std::mem::swap(&mut self.forcing, &mut tape.forcing);
+                }
+                forces
             }
             None => Forces::default(),
         };
@@ -477,16 +503,16 @@ impl Solver<f64> {
         adjoint: &mut SolverState<f64>,
         controls_bar: &mut ControlsBar,
     ) -> Result<()> {
-        self.step_vjp_with_predictor(state, controls, None, forces_bar, adjoint, controls_bar)
+        self.step_vjp_taped(state, controls, None, forces_bar, adjoint, controls_bar)
     }
 
-    /// [`Solver::step_vjp`] with u* of this step supplied (from
-    /// [`Solver::step_keeping_predictor`]) instead of recomputed.
-    pub fn step_vjp_with_predictor(
+    /// [`Solver::step_vjp`] with what the forward run of this step recorded
+    /// ([`Solver::step_taped`]) instead of recomputing it.
+    pub fn step_vjp_taped(
         &mut self,
         state: &SolverState<f64>,
         controls: &StepControls<f64>,
-        predictor: Option<(&[f64], &[f64])>,
+        tape: Option<&StepTape<f64>>,
         forces_bar: Forces<f64>,
         adjoint: &mut SolverState<f64>,
         controls_bar: &mut ControlsBar,
@@ -506,9 +532,13 @@ impl Solver<f64> {
             markers_bar: MarkersBar::new(self.markers.len()),
             viscous: ViscousScratch::new(&g, &controls.rheology),
         });
-        // Forward recomputation up to the forcing's interpolation.
-        let (ustar_x, ustar_y): (&[f64], &[f64]) = match predictor {
-            Some(p) => p,
+        // Forward recomputation up to the forcing's interpolation, unless taped.
+        let (pose, _) = self.pose(state, controls);
+        if let Some(body) = &config.body {
+            place_markers(body, &pose, &mut self.markers);
+        }
+        let (ustar_x, ustar_y, forcing): (&[f64], &[f64], &ForcingWork<f64>) = match tape {
+            Some(t) => (&t.ustar_x, &t.ustar_y, &t.forcing),
             None => {
                 self.predictor(
                     state,
@@ -516,14 +546,19 @@ impl Solver<f64> {
                     &mut scratch.ustar_x,
                     &mut scratch.ustar_y,
                 );
-                (&scratch.ustar_x, &scratch.ustar_y)
+                if config.body.is_some() {
+                    interpolate_markers(
+                        &g,
+                        &self.markers,
+                        dt,
+                        &scratch.ustar_x,
+                        &scratch.ustar_y,
+                        &mut self.forcing,
+                    );
+                }
+                (&scratch.ustar_x, &scratch.ustar_y, &self.forcing)
             }
         };
-        let (pose, _) = self.pose(state, controls);
-        if let Some(body) = &config.body {
-            place_markers(body, &pose, &mut self.markers);
-            interpolate_markers(&g, &self.markers, dt, ustar_x, ustar_y, &mut self.forcing);
-        }
 
         // Station keeping: ū_x ← ū_x − ⟨ū_x⟩.
         let [sum, ..] = row_sums(&mut self.rows, |i| {
@@ -564,7 +599,7 @@ impl Solver<f64> {
                 dt,
                 ustar_x,
                 ustar_y,
-                &self.forcing,
+                forcing,
                 forces_bar,
                 &mut adjoint.ux,
                 &mut adjoint.uy,

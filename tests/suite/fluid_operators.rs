@@ -13,12 +13,14 @@ use diffmpc::fluid::gait::{Gait, Kinematics};
 use diffmpc::fluid::grid::Grid;
 use diffmpc::fluid::immersed::{
     immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
-    ForcingWork, Markers, MarkersBar,
+    ForcingWork, Markers, MarkersBar, Stencil, CUTOFF_CELLS, STENCIL,
 };
 use diffmpc::fluid::pressure::Projection;
 use diffmpc::fluid::real::{Dual, Real};
 use diffmpc::fluid::rheology::{viscous, viscous_vjp, Rheology, ViscousScratch};
-use diffmpc::fluid::step::{ControlsBar, Solver, SolverConfig, SolverState, StepControls};
+use diffmpc::fluid::step::{
+    ControlsBar, Solver, SolverConfig, SolverState, StepControls, StepTape,
+};
 
 fn grid() -> Grid {
     Grid::new(20, 16, 2.0, 1.6)
@@ -281,6 +283,50 @@ fn projection_adjoint_satisfies_the_dot_product_identity() {
     assert_identity("projection", lhs, rhs);
 }
 
+/// The kernel's cut-off runs (lo..hi per stencil row) are what a scan of all 16 points with the
+/// exact test finds, on the paper's 256² grid and a coarse one, at random positions (including
+/// ones that wrap around the box) and at positions exactly on grid lines and cell centres.
+#[test]
+fn kernel_cut_off_runs_equal_a_full_scan_of_the_stencil() {
+    for g in [Grid::new(256, 256, 8.0, 8.0), grid()] {
+        let radius2 = (CUTOFF_CELLS * g.h) * (CUTOFF_CELLS * g.h);
+        let xs = random(4000, 91);
+        let ys = random(4000, 92);
+        let mut points: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(&ys)
+            .map(|(&x, &y)| (1.5 * x * g.lx, 1.5 * y * g.ly))
+            .collect();
+        for k in 0..40 {
+            let on_line = k as f64 * g.h;
+            points.push((on_line, on_line + 0.5 * g.h));
+            points.push((on_line + 0.5 * g.h, on_line));
+        }
+        for &(x, y) in &points {
+            for component in 0..2 {
+                let s = Stencil::<f64>::new(&g, component, x, y);
+                for a in 0..STENCIL {
+                    // The test as the stencil states it: dy² ≤ r² − dx².
+                    let room = radius2 - s.dx[a] * s.dx[a];
+                    let scan: Vec<usize> = (0..STENCIL)
+                        .filter(|&b| s.dy[b] * s.dy[b] <= room)
+                        .collect();
+                    let expected = match (scan.first(), scan.last()) {
+                        (Some(&lo), Some(&hi)) => (lo, hi + 1),
+                        _ => (0, 0),
+                    };
+                    assert_eq!(
+                        (s.lo[a] as usize, s.hi[a] as usize),
+                        expected,
+                        "marker ({x}, {y}), component {component}, row {a}"
+                    );
+                    assert_eq!(scan.len(), expected.1 - expected.0, "the run is contiguous");
+                }
+            }
+        }
+    }
+}
+
 fn marker_case(g: &Grid) -> Markers<f64> {
     let body = Ellipse::new(0.4, 0.05, 24);
     let pose = Pose {
@@ -512,9 +558,37 @@ fn solver_step_adjoint_satisfies_the_dot_product_identity_for_every_scheme_and_r
                 centre_y: w_scalars[2],
             };
             let mut cb = ControlsBar::new(8);
+            let adjoint_in = adjoint.clone();
             solver
                 .step_vjp(&state, &controls, wf, &mut adjoint, &mut cb)
                 .unwrap();
+            // The taped pair (the forward recording u* and the forcing, the adjoint reading them
+            // instead of recomputing) gives the same step and the same adjoint, bit for bit,
+            // also after another step has rewritten the solver's own scratch.
+            let mut taped = Solver::<f64>::new(Arc::clone(&config), &rheology);
+            let mut tape = StepTape::new(&g, 28);
+            let (mut next_taped, mut next_plain) = (SolverState::zeros(&g), SolverState::zeros(&g));
+            let record_taped = taped
+                .step_taped(&state, &controls, &mut next_taped, Some(&mut tape))
+                .unwrap();
+            let record_plain = solver.step(&state, &controls, &mut next_plain).unwrap();
+            assert_eq!(next_taped, next_plain);
+            assert_eq!(record_taped.forces, record_plain.forces);
+            taped.step(&next_plain, &controls, &mut next_taped).unwrap();
+            let mut adjoint_taped = adjoint_in;
+            let mut cb_taped = ControlsBar::new(8);
+            taped
+                .step_vjp_taped(
+                    &state,
+                    &controls,
+                    Some(&tape),
+                    wf,
+                    &mut adjoint_taped,
+                    &mut cb_taped,
+                )
+                .unwrap();
+            assert_eq!(adjoint_taped, adjoint, "{scheme:?}: taped adjoint");
+            assert_eq!(cb_taped, cb, "{scheme:?}: taped control cotangents");
             let mut rhs = dot(&adjoint.ux, &v_fields[0])
                 + dot(&adjoint.uy, &v_fields[1])
                 + dot(&adjoint.p, &v_fields[2])
