@@ -13,7 +13,7 @@ use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 
-use super::grid::{divergence_part, par_rows3, row_at, Grid};
+use super::grid::{divergence_part, par_rows, par_rows3, row_at, Grid};
 use super::real::Real;
 
 /// Edge of the square tiles the transposes move (8 complex numbers = two cache lines).
@@ -224,9 +224,11 @@ impl Projection {
         p_bar: &[f64],
     ) {
         divergence_part(grid, ux_bar, uy_bar, 0, &mut self.rhs);
-        for (r, pb) in self.rhs.iter_mut().zip(p_bar) {
-            *r += *pb;
-        }
+        par_rows(grid, &mut self.rhs, |i, row| {
+            for (r, pb) in row.iter_mut().zip(row_at(p_bar, grid, i, 0)) {
+                *r += *pb;
+            }
+        });
         self.solver.solve(&mut self.rhs, &mut self.q);
         subtract_gradient_part(grid, &self.q, 0, ux_bar, uy_bar, None);
     }

@@ -12,7 +12,7 @@ use std::sync::Arc;
 use super::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use super::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use super::gait::{Gait, Kinematics};
-use super::grid::{divergence_part, par_rows2, row_at, row_sums, Grid};
+use super::grid::{divergence_part, par_rows, par_rows2, row_at, row_sums, Grid};
 use super::immersed::{
     immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
     ForcingWork, Markers, MarkersBar,
@@ -312,8 +312,10 @@ impl<T: Real> Solver<T> {
         let SolverState { ux, uy, p, .. } = next;
         self.predictor(state, &controls.rheology, ux, uy);
         if let Some(tape) = tape.as_deref_mut() {
-            tape.ustar_x.copy_from_slice(ux);
-            tape.ustar_y.copy_from_slice(uy);
+            par_rows2(&g, &mut tape.ustar_x, &mut tape.ustar_y, |i, tx, ty| {
+                tx.copy_from_slice(row_at(ux, &g, i, 0));
+                ty.copy_from_slice(row_at(uy, &g, i, 0));
+            });
         }
         let (pose, _) = self.pose(state, controls);
         let forces = match &config.body {
@@ -327,7 +329,7 @@ impl<T: Real> Solver<T> {
             }
             None => Forces::default(),
         };
-        p.copy_from_slice(&state.p);
+        par_rows(&g, p, |i, row| row.copy_from_slice(row_at(&state.p, &g, i, 0)));
         self.projection.project(&g, ux, uy, p);
         next.time = state.time + dt;
         next.centre_x = state.centre_x;
@@ -571,9 +573,13 @@ impl Solver<f64> {
             ]
         });
         let mean = sum / g.cells() as f64;
-        for v in adjoint.ux.iter_mut() {
-            *v -= mean;
-        }
+        // The element-wise passes run over rows in parallel too: on two threads a serial pass
+        // over a 256² field costs as much as a parallel operator's share.
+        par_rows(&g, &mut adjoint.ux, |_, row| {
+            for v in row {
+                *v -= mean;
+            }
+        });
         // Clock and body: y_cⁿ⁺¹ = y_cⁿ + Δt ḣ(tⁿ + Δt).
         let mut time_bar = adjoint.time;
         let new_time = state.time + dt;
@@ -623,8 +629,10 @@ impl Solver<f64> {
             time_bar += t_bar;
         }
         // Predictor: ūⁿ = ū* + Δt (∂A + ∂∇·τ)ᵀ ū*, P̄ⁿ = P̄ⁿ⁺¹ + div ū*.
-        scratch.bar_x.copy_from_slice(&adjoint.ux);
-        scratch.bar_y.copy_from_slice(&adjoint.uy);
+        par_rows2(&g, &mut scratch.bar_x, &mut scratch.bar_y, |i, bx, by| {
+            bx.copy_from_slice(row_at(&adjoint.ux, &g, i, 0));
+            by.copy_from_slice(row_at(&adjoint.uy, &g, i, 0));
+        });
         advect_vjp(
             &g,
             config.advection,
@@ -658,9 +666,11 @@ impl Solver<f64> {
             0,
             &mut scratch.divergence,
         );
-        for (p, d) in adjoint.p.iter_mut().zip(&scratch.divergence) {
-            *p += *d;
-        }
+        par_rows(&g, &mut adjoint.p, |i, row| {
+            for (p, d) in row.iter_mut().zip(row_at(&scratch.divergence, &g, i, 0)) {
+                *p += *d;
+            }
+        });
         adjoint.time = time_bar;
         self.adjoint = Some(scratch);
         Ok(())
