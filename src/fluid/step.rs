@@ -329,7 +329,9 @@ impl<T: Real> Solver<T> {
             }
             None => Forces::default(),
         };
-        par_rows(&g, p, |i, row| row.copy_from_slice(row_at(&state.p, &g, i, 0)));
+        par_rows(&g, p, |i, row| {
+            row.copy_from_slice(row_at(&state.p, &g, i, 0))
+        });
         self.projection.project(&g, ux, uy, p);
         next.time = state.time + dt;
         next.centre_x = state.centre_x;
