@@ -99,30 +99,29 @@ pub fn face_flux_partials(
         Scheme::Upwind => ([0.0, a * wp, a * wn, 0.0], c0 * wp + c1 * wn),
         Scheme::Central => ([0.0, 0.5 * a, 0.5 * a, 0.0], 0.5 * (c0 + c1)),
         Scheme::VanLeer => {
-            let sign = if a < 0.0 { -1.0 } else { 1.0 };
             let magnitude = a.abs();
             let prefactor = 0.5 * magnitude * (1.0 - magnitude * courant);
-            let prefactor_da = 0.5 * sign * (1.0 - 2.0 * magnitude * courant);
+            let slope_da = 0.5 * (1.0 - 2.0 * magnitude * courant);
+            let prefactor_da = if a < 0.0 { -slope_da } else { slope_da };
             // vl(p, q) = 2pq/(p+q): ∂p = 2q²/(p+q)², ∂q = 2p²/(p+q)²; p is the upstream jump.
             let p = if positive { c0 - cm1 } else { c2 - c1 };
             let q = c1 - c0;
-            // Selects, not a 0/1 factor: p + q may be 0 (then pq ≤ 0 and the slope is 0).
-            let inv = 1.0 / (p + q);
-            let active = p * q > 0.0;
-            let vl = if active { 2.0 * p * q * inv } else { 0.0 };
-            let dp = if active { 2.0 * q * q * inv * inv } else { 0.0 };
-            let dq = if active { 2.0 * p * p * inv * inv } else { 0.0 };
+            // 1/(p + q) where the limiter is active and 0 where it is not, so vl and both
+            // partials vanish with it (a select, not a 0/1 factor: p + q may be 0 there).
+            let inv = if p * q > 0.0 { 1.0 / (p + q) } else { 0.0 };
+            let (q_inv, p_inv) = (q * inv, p * inv);
+            let vl = 2.0 * p * q_inv;
+            let (kp, kq) = (
+                prefactor * (2.0 * q_inv * q_inv),
+                prefactor * (2.0 * p_inv * p_inv),
+            );
             // Positive: p = c0 − c₋₁. Negative: p = c2 − c1. Both: q = c1 − c0.
-            let (kp, kq) = (prefactor * dp, prefactor * dq);
-            (
-                [
-                    -kp * wp,
-                    a * wp + kp * wp - kq,
-                    a * wn - kp * wn + kq,
-                    kp * wn,
-                ],
-                c0 * wp + c1 * wn + prefactor_da * vl,
-            )
+            let (partials, upwind) = if positive {
+                ([-kp, a + kp - kq, kq, 0.0], c0)
+            } else {
+                ([0.0, -kq, a - kp + kq, kp], c1)
+            };
+            (partials, upwind + prefactor_da * vl)
         }
     }
 }
