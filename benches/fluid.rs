@@ -1,5 +1,6 @@
 //! Criterion benchmarks of the swimmer's hot paths at the paper's 256² resolution: one solver
-//! step (van Leer, 298 markers), its adjoint, the operators that make it up, and a whole
+//! step (van Leer, 298 markers), its adjoint (with its own recomputation, and taped as the
+//! checkpointed sweep runs it), the operators that make it up, and a whole
 //! swimmer-small control step with its gradient. The 4000-step 256² control-step gradient and
 //! its peak memory are measured by `examples/swimmer_bench.rs` (one run takes a minute).
 
@@ -10,7 +11,7 @@ use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use diffmpc::fluid::body::place_markers;
 use diffmpc::fluid::immersed::{immersed_boundary, Forces, ForcingWork, Markers};
 use diffmpc::fluid::pressure::Projection;
-use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls};
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls, StepTape};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::{default_config, default_plant};
 use diffmpc::Plant;
@@ -58,6 +59,26 @@ fn solver_step(c: &mut Criterion) {
         b.iter(|| {
             solver
                 .step_vjp(&s, &controls, forces_bar, &mut adjoint, &mut bar)
+                .unwrap()
+        })
+    });
+    // The adjoint as the checkpointed sweep runs it: u* and the forcing taped by the step's
+    // recomputation.
+    let mut tape = StepTape::new(&grid, solver.config.body.as_ref().map_or(0, |b| b.len()));
+    solver
+        .step_taped(&s, &controls, &mut next, Some(&mut tape))
+        .unwrap();
+    group.bench_function("solver_step_adjoint_taped", |b| {
+        b.iter(|| {
+            solver
+                .step_vjp_taped(
+                    &s,
+                    &controls,
+                    Some(&tape),
+                    forces_bar,
+                    &mut adjoint,
+                    &mut bar,
+                )
                 .unwrap()
         })
     });
