@@ -80,8 +80,13 @@ struct Args {
     probe_start: f64,
     probe_length: f64,
     probe_width: f64,
-    /// `--run solve`: how many solves of `--iterations` each are chained.
+    /// `--run solve`: how many solves of `--iterations` each are chained (or, `--fresh`, solved
+    /// afresh from the prior with 1, 2, … × `--iterations`).
     chunks: usize,
+    fresh: bool,
+    /// L-BFGS in the prior-scaled variables (`--precondition on|off`) and its memory.
+    precondition: bool,
+    memory: usize,
     threads: usize,
     out: Option<String>,
 }
@@ -93,7 +98,7 @@ fn usage() -> ! {
          [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--prior diagonal|smooth] [--prior-passes K] [--pressure-sigma S] \
          [--pose-sigma S] [--gait-steps S] \
          [--eta-factor F] [--eta-sigma S] [--probe-start A] [--probe-length A] [--probe-width A] \
-         [--chunks C] [--threads T] [--out PREFIX]"
+         [--chunks C] [--fresh] [--precondition on|off] [--memory M] [--threads T] [--out PREFIX]"
     );
     std::process::exit(2)
 }
@@ -122,6 +127,9 @@ fn parse_args() -> Args {
         probe_length: 3.5,
         probe_width: 1.2,
         chunks: 4,
+        fresh: false,
+        precondition: true,
+        memory: 10,
         threads: 0,
         out: None,
     };
@@ -152,6 +160,15 @@ fn parse_args() -> Args {
             "--probe-length" => a.probe_length = number(value()),
             "--probe-width" => a.probe_width = number(value()),
             "--chunks" => a.chunks = number(value()) as usize,
+            "--fresh" => a.fresh = true,
+            "--precondition" => {
+                a.precondition = match value().as_str() {
+                    "on" => true,
+                    "off" => false,
+                    _ => usage(),
+                }
+            }
+            "--memory" => a.memory = number(value()) as usize,
             "--threads" => a.threads = number(value()) as usize,
             "--out" => a.out = Some(value()),
             _ => usage(),
@@ -261,6 +278,8 @@ fn build_mhe(
         ..MheOptions::default()
     };
     let mut mhe = Mhe::new(model.clone_box(), options)?;
+    mhe.set_preconditioning(args.precondition);
+    mhe.set_lbfgs_memory(args.memory)?;
     let mut prior = mhe.arrival_prior().to_vec();
     let fields = dims.nx - pose.len();
     prior[fields..].copy_from_slice(pose);
@@ -366,7 +385,7 @@ fn run() -> Result<()> {
     println!(
         "# swimmer_mhe {}: {} cells, {} solver steps per cycle, {} probes ({} sampling) + 2 powers, \
          window L = {}, L-BFGS ≤ {} iterations, σ_probe = {} m/s, σ_power = {} (rel), σ_field = {}, \
-         σ_pose = {}, prior {} ({} passes)",
+         σ_pose = {}, prior {} ({} passes), L-BFGS memory {}, prior-scaled variables {}",
         args.config.as_deref().unwrap_or(&args.plant),
         cells,
         model.solver_steps(),
@@ -379,7 +398,9 @@ fn run() -> Result<()> {
         args.field_sigma,
         args.pose_sigma,
         args.prior,
-        args.prior_passes
+        args.prior_passes,
+        args.memory,
+        if args.precondition { "on" } else { "off" }
     );
     println!("# {}", model.output_layout());
     let x_model = model.initial_state()?;
@@ -647,8 +668,11 @@ fn coupled_experiment(
 
 /// `--run solve`: the diagnosis of one window problem. The true plant runs one control step at the
 /// nominal gait; the MHE (window 1) solves that window `--chunks` times with `--iterations`
-/// each (each solve restarts L-BFGS from the last ẑ, the prior unchanged), and after each J,
-/// the error of ẑ against the true start state and of x̂ against the true end state are printed.
+/// each (each solve restarts L-BFGS from the last ẑ, the prior unchanged; with `--fresh` each
+/// solve starts afresh from the prior with 1, 2, … × `--iterations`, i.e. the points of one
+/// uninterrupted solve, since L-BFGS is deterministic), and after each J, its readings' part
+/// (J − the arrival term), the error of ẑ against the true start state and of x̂ against the
+/// true end state are printed.
 fn solve_experiment(
     args: &Args,
     model: &SwimmerPlant,
@@ -666,9 +690,15 @@ fn solve_experiment(
     truth.step(&x0, &u, &theta, &mut x1, &mut y)?;
     let mut args = args.clone();
     args.window = 1;
-    let mut mhe = build_mhe(&args, model, powers, &pose, false)?;
-    fix_pose(&args, &mut mhe, &pose)?;
-    mhe.push(&u, &y, None)?;
+    let fresh_mhe = |iterations: usize| -> Result<Mhe> {
+        let mut a = args.clone();
+        a.iterations = iterations;
+        let mut mhe = build_mhe(&a, model, powers, &pose, false)?;
+        fix_pose(&a, &mut mhe, &pose)?;
+        mhe.push(&u, &y, None)?;
+        Ok(mhe)
+    };
+    let mut mhe = fresh_mhe(args.iterations)?;
     let prior = mhe.arrival_prior().to_vec();
     let mut open = model.clone();
     let mut x_open = vec![0.0; dims.nx];
@@ -679,17 +709,41 @@ fn solve_experiment(
         field_error(&prior, &x0, cells, background),
         field_error(&x_open, &x1, cells, background)
     );
-    println!("iterations  J_before    J_after     err(ẑ)   err(x̂)   |∇|        cpu (s)");
+    // R as build_mhe sets it, for the readings' part of J.
+    let mut r = vec![1.0 / (args.probe_sigma * args.probe_sigma); dims.ny];
+    for (k, p) in powers.iter().enumerate() {
+        let s = args.power_sigma * p.abs().max(1e-12);
+        r[k] = 1.0 / (s * s);
+    }
+    println!(
+        "iterations  J_before    J_after     J_readings  err(ẑ)   err(x̂)   |∇|        cpu (s)"
+    );
     let mut done = 0;
     let mut th = theta;
-    for _ in 0..args.chunks {
+    for chunk in 1..=args.chunks {
+        if args.fresh {
+            mhe = fresh_mhe(chunk * args.iterations)?;
+        }
         let cpu0 = cpu_seconds();
         let info = mhe.estimate(&mut th)?;
         let cpu = cpu_seconds() - cpu0;
-        done += info.iterations;
+        done = if args.fresh {
+            info.iterations
+        } else {
+            done + info.iterations
+        };
         let h = mhe.loss_history();
+        let mut y_hat = vec![0.0; dims.ny];
+        open.step(
+            mhe.window_start_estimate(),
+            &u,
+            &theta,
+            &mut x_open,
+            &mut y_hat,
+        )?;
+        let readings: f64 = (0..dims.ny).map(|j| r[j] * (y_hat[j] - y[j]).powi(2)).sum();
         println!(
-            "{done:10}  {:.4e}  {:.4e}  {:.4}   {:.4}   {:.3e}  {cpu:.1}",
+            "{done:10}  {:.4e}  {:.4e}  {readings:.4e}  {:.4}   {:.4}   {:.3e}  {cpu:.1}",
             h.first().copied().unwrap_or(f64::NAN),
             info.final_loss,
             field_error(mhe.window_start_estimate(), &x0, cells, background),

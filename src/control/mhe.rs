@@ -21,6 +21,19 @@
 //! Solvers: Levenberg–Marquardt (Gauss–Newton with the Jacobian assembled exactly from JVPs or
 //! VJPs) for small states, a matrix-free projected L-BFGS with the state's box bounds for field
 //! states, both from [`crate::optim`].
+//!
+//! L-BFGS starts from H₀ = γ I, one scale for every unknown, so it is slow when the unknowns'
+//! natural scales differ (a field in m/s next to a log-viscosity, a pose held to 1e-6 next to a
+//! field free to 1). It therefore iterates in prior-scaled variables (by default; see
+//! [`Mhe::set_preconditioning`]): z = x̄ + σ ⊙ v with σ_i = 1/√P_i (1 where P_i = 0), and in the
+//! coupled problem θ = θ̄ + τ ⊙ v_θ with τ_j = 1/√(λ + Σ R (∂ŷ/∂θ_j)²), the Gauss–Newton
+//! curvature of θ_j's own direction (one JVP each; 1/√λ, the prior σ, where the readings hardly
+//! see θ_j). A field's prior is scaled by its prior σ alone because a few readings inform a few
+//! directions of thousands: its whitened Hessian is I plus a term of low rank, which L-BFGS
+//! resolves in about that many iterations, where a P spread over decades leaves it a spread
+//! spectrum. θ has few entries, each usually well informed, so a weak prior's σ would stretch
+//! it. With a square root S the state part is already whitened (z = x̄ + S w) and only θ is
+//! scaled. Box bounds stay boxes, and the minimiser is the same: only the path to it changes.
 
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -31,7 +44,7 @@ use crate::control::{SolveInfo, SolveStatus};
 use crate::core::checkpoint::MemoryBudget;
 use crate::core::plant::{Dims, Plant};
 pub use crate::core::prior::PriorSquareRoot;
-use crate::core::rollout::{rollout, rollout_jvp, rollout_vjp};
+use crate::core::rollout::{rollout, rollout_jvp, rollout_vjp, Trajectory};
 use crate::core::snapshot::{
     malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
 };
@@ -116,6 +129,10 @@ pub struct Mhe {
     /// (zero whenever the prior is set or moved, i.e. ẑ = x̄).
     square_root: Option<Box<dyn PriorSquareRoot>>,
     whitened_start: Vec<f64>,
+    /// Whether L-BFGS iterates in the prior-scaled variables (see the module doc), and the
+    /// curvature pairs it keeps.
+    precondition: bool,
+    lbfgs_memory: usize,
     state_lower: Vec<f64>,
     state_upper: Vec<f64>,
     theta_lower: Vec<f64>,
@@ -152,6 +169,8 @@ impl Mhe {
             output_weights: vec![1.0; dims.ny],
             square_root: None,
             whitened_start: Vec::new(),
+            precondition: true,
+            lbfgs_memory: LbfgsbOptions::default().memory,
             state_lower: vec![f64::NEG_INFINITY; dims.nx],
             state_upper: vec![f64::INFINITY; dims.nx],
             theta_lower: vec![f64::NEG_INFINITY; dims.ntheta],
@@ -219,6 +238,28 @@ impl Mhe {
             self.whitened_start.clear();
         }
         self.square_root = square_root;
+        Ok(())
+    }
+
+    /// Whether the L-BFGS solve iterates in the scaled variables of the module doc (z = x̄ + σ ⊙ v,
+    /// σ_i = 1/√P_i; θ = θ̄ + τ ⊙ v_θ, τ from θ's Gauss–Newton curvature; on by default). The
+    /// minimiser is the same either way; off is the plain solve over (z, θ), kept to compare
+    /// against. Levenberg–Marquardt is not affected (its Marquardt damping is its own scaling).
+    pub fn set_preconditioning(&mut self, enabled: bool) {
+        self.precondition = enabled;
+    }
+
+    /// The curvature pairs (s, y) the L-BFGS solve keeps (default 10). In the whitened variables
+    /// the Hessian is I plus a term of rank ≤ the readings in the window, which L-BFGS resolves
+    /// in about as many iterations when it keeps that many pairs (as conjugate gradients would);
+    /// each pair costs two vectors of the decision vector's length.
+    pub fn set_lbfgs_memory(&mut self, memory: usize) -> Result<()> {
+        if memory == 0 || memory > 10_000 {
+            return Err(Error::InvalidArgument(format!(
+                "MHE: the L-BFGS memory must be between 1 and 10000 pairs, got {memory}"
+            )));
+        }
+        self.lbfgs_memory = memory;
         Ok(())
     }
 
@@ -323,6 +364,10 @@ impl Mhe {
         self.slide(theta)?;
         let coupled = self.options.estimate_theta && ntheta > 0;
         let whitened = self.square_root.is_some();
+        let scaled = self.precondition && self.options.solver == MheSolver::Lbfgsb;
+        // σ of a diagonal prior's state part and τ of θ: the prior-scaled variables (a square
+        // root's w is already whitened).
+        let state_scale = (scaled && !whitened).then(|| prior_scales(&self.arrival_weights));
         let (mut start_point, mut lower, mut upper) = if whitened {
             if self
                 .state_lower
@@ -345,36 +390,61 @@ impl Mhe {
         } else {
             let mut start_point = self.start_estimate.clone();
             clamp_into(&mut start_point, &self.state_lower, &self.state_upper);
-            (
-                start_point,
-                self.state_lower.clone(),
-                self.state_upper.clone(),
-            )
+            let (mut lower, mut upper) = (self.state_lower.clone(), self.state_upper.clone());
+            if let Some(sigma) = &state_scale {
+                for v in [&mut start_point, &mut lower, &mut upper] {
+                    to_scaled(v, &self.prior, sigma);
+                }
+            }
+            (start_point, lower, upper)
         };
-        let state_len = start_point.len();
+        let u_seq: Vec<f64> = self.records.iter().flat_map(|r| r.u.clone()).collect();
+        let mut theta_scale = None;
         if coupled {
-            start_point.extend_from_slice(theta);
-            let n = start_point.len();
-            lower.extend_from_slice(&self.theta_lower);
-            upper.extend_from_slice(&self.theta_upper);
-            clamp_into(
-                &mut start_point[state_len..n],
-                &self.theta_lower,
-                &self.theta_upper,
-            );
+            let mut theta_start = theta.to_vec();
+            clamp_into(&mut theta_start, &self.theta_lower, &self.theta_upper);
+            if scaled {
+                let z_start = match &self.square_root {
+                    Some(s) => {
+                        let mut z = vec![0.0; self.dims.nx];
+                        s.apply(&self.whitened_start, &mut z);
+                        z.iter_mut().zip(&self.prior).for_each(|(zi, p)| *zi += p);
+                        z
+                    }
+                    None => {
+                        let mut z = self.start_estimate.clone();
+                        clamp_into(&mut z, &self.state_lower, &self.state_upper);
+                        z
+                    }
+                };
+                theta_scale = Some(self.theta_scales(&z_start, &u_seq, &theta_start)?);
+            }
+            let (mut theta_lower, mut theta_upper) =
+                (self.theta_lower.clone(), self.theta_upper.clone());
+            if let Some(tau) = &theta_scale {
+                for v in [&mut theta_start, &mut theta_lower, &mut theta_upper] {
+                    to_scaled(v, theta, tau);
+                }
+            }
+            start_point.extend_from_slice(&theta_start);
+            lower.extend_from_slice(&theta_lower);
+            upper.extend_from_slice(&theta_upper);
         }
         let deadline = Deadline::after(start, self.options.time_limit_s);
-        let u_seq: Vec<f64> = self.records.iter().flat_map(|r| r.u.clone()).collect();
-        let (solver, max_iterations, tolerance) = (
+        let (solver, max_iterations, tolerance, memory) = (
             self.options.solver,
             self.options.max_iterations,
             self.options.tolerance,
+            self.lbfgs_memory,
         );
         let mut problem = WindowProblem {
             mhe: self,
             u_seq,
             theta_bar: theta.to_vec(),
             coupled,
+            state_scale,
+            theta_scale,
+            last_rollout: None,
             loss_evaluations: 0,
             gradient_evaluations: 0,
             has_jvp: None,
@@ -393,6 +463,7 @@ impl Mhe {
             )?,
             MheSolver::Lbfgsb => {
                 let options = LbfgsbOptions {
+                    memory,
                     max_iterations,
                     gradient_tolerance: tolerance,
                     deadline,
@@ -406,17 +477,14 @@ impl Mhe {
                 )?
             }
         };
+        let z = problem.state_of(&solution.x);
+        let theta_hat = problem.theta_of(&solution.x);
+        // Usually the last gradient's rollout, kept: no further pass.
+        let trajectory = problem
+            .trajectory(&solution.x)
+            .map_err(|e| e.context("MHE: the estimate's rollout"))?;
         let (loss_evaluations, gradient_evaluations) =
             (problem.loss_evaluations, problem.gradient_evaluations);
-        let u_seq = std::mem::take(&mut problem.u_seq);
-        let z = problem.state_of(&solution.x);
-        let theta_hat: Vec<f64> = if coupled {
-            solution.x[state_len..].to_vec()
-        } else {
-            theta.to_vec()
-        };
-        let trajectory = rollout(self.plant.as_mut(), &z, &u_seq, &theta_hat)
-            .map_err(|e| e.context("MHE: the estimate's rollout"))?;
         if let Some(i) = trajectory.x_final.iter().position(|v| !v.is_finite()) {
             return Err(Error::Numerical(format!(
                 "MHE: the estimated state x̂[{i}] is {}",
@@ -424,7 +492,7 @@ impl Mhe {
             )));
         }
         if whitened {
-            self.whitened_start = solution.x[..state_len].to_vec();
+            self.whitened_start = solution.x[..self.whitened_start.len()].to_vec();
         }
         self.start_estimate = z;
         self.estimate = trajectory.x_final;
@@ -443,6 +511,51 @@ impl Mhe {
         };
         self.info = Some(info.clone());
         Ok(info)
+    }
+
+    /// τ_j = 1/√(λ + Σ_k Σ_i R_i (∂ŷ_ki/∂θ_j)²) at the solve's start: θ_j scaled by the
+    /// Gauss–Newton curvature of its own direction (one rollout JVP per parameter), so that a θ
+    /// the readings determine well is not stretched by a weak prior's σ = 1/√λ (which L-BFGS's
+    /// single H₀ = γ I then has to undo), while a θ the readings hardly see keeps σ. A plant
+    /// without a forward rule falls back to σ; an entry with no curvature at all to 1.
+    fn theta_scales(&mut self, z: &[f64], u_seq: &[f64], theta: &[f64]) -> Result<Vec<f64>> {
+        let Dims { nx, ny, ntheta, .. } = self.dims;
+        let lambda = self.options.theta_weight;
+        let (x_dot, u_dot) = (vec![0.0; nx], vec![0.0; u_seq.len()]);
+        let mut scales = Vec::with_capacity(ntheta);
+        for j in 0..ntheta {
+            let mut theta_dot = vec![0.0; ntheta];
+            theta_dot[j] = 1.0;
+            let curvature = match rollout_jvp(
+                self.plant.as_mut(),
+                z,
+                u_seq,
+                theta,
+                &x_dot,
+                &u_dot,
+                &theta_dot,
+            ) {
+                Ok(t) => {
+                    let mut c = lambda;
+                    for (k, record) in self.records.iter().enumerate() {
+                        for i in 0..ny {
+                            if record.valid[i] {
+                                c += self.output_weights[i] * t.y[k * ny + i].powi(2);
+                            }
+                        }
+                    }
+                    c
+                }
+                Err(Error::Unsupported(_)) => lambda,
+                Err(e) => return Err(e.context("MHE: the θ scaling's JVP")),
+            };
+            scales.push(if curvature.is_finite() && curvature > 0.0 {
+                1.0 / curvature.sqrt()
+            } else {
+                1.0
+            });
+        }
+        Ok(scales)
     }
 
     /// x̂_{t|t}: the state after the last record, from the last solve (the prior before any).
@@ -551,13 +664,36 @@ fn clamp_into(x: &mut [f64], lower: &[f64], upper: &[f64]) {
     }
 }
 
-/// The window problem over the decision vector [z (nx), or w (m) with a square root | θ (ntheta),
-/// coupled only].
+/// σ_i = 1/√P_i of a prior weight, 1 where the weight is 0 (no prior: nothing to scale by).
+fn prior_scales(weights: &[f64]) -> Vec<f64> {
+    weights
+        .iter()
+        .map(|&p| if p > 0.0 { 1.0 / p.sqrt() } else { 1.0 })
+        .collect()
+}
+
+/// x ← (x − centre) / scale, entry by entry (±∞ stays ±∞).
+fn to_scaled(x: &mut [f64], centre: &[f64], scale: &[f64]) {
+    for ((v, c), s) in x.iter_mut().zip(centre).zip(scale) {
+        *v = (*v - c) / s;
+    }
+}
+
+/// The window problem over the decision vector [state part | θ part, coupled only]: the state
+/// part is z itself, v with z = x̄ + σ ⊙ v (prior-scaled), or w with z = x̄ + S w (a square
+/// root); the θ part is θ itself or v_θ with θ = θ̄ + τ ⊙ v_θ.
 struct WindowProblem<'a> {
     mhe: &'a mut Mhe,
     u_seq: Vec<f64>,
     theta_bar: Vec<f64>,
     coupled: bool,
+    /// σ of the prior-scaled state part (diagonal prior only) and τ of the θ part.
+    state_scale: Option<Vec<f64>>,
+    theta_scale: Option<Vec<f64>>,
+    /// The last rollout and the decision vector it ran from: the line search's accepted trial is
+    /// the next gradient's point and the solution the last gradient's, so keeping it saves one
+    /// forward pass per iteration and the estimate's final pass.
+    last_rollout: Option<(Vec<f64>, Trajectory)>,
     loss_evaluations: usize,
     gradient_evaluations: usize,
     /// Whether the plant has a forward-mode rule (found out on first use).
@@ -573,50 +709,78 @@ impl WindowProblem<'_> {
         }
     }
 
-    /// (state part, θ) of the decision vector.
-    fn split<'v>(&'v self, v: &'v [f64]) -> (&'v [f64], &'v [f64]) {
-        let n = self.state_len();
-        if self.coupled {
-            (&v[..n], &v[n..])
-        } else {
-            (v, &self.theta_bar)
-        }
+    /// The state part of the decision vector.
+    fn state_part<'v>(&self, v: &'v [f64]) -> &'v [f64] {
+        &v[..self.state_len()]
     }
 
-    /// z: the state part itself, or x̄ + S w.
+    /// z: the state part itself, x̄ + σ ⊙ v (kept in the state bounds, which it leaves by a
+    /// rounding at most), or x̄ + S w.
     fn state_of(&self, v: &[f64]) -> Vec<f64> {
-        let (part, _) = self.split(v);
-        match &self.mhe.square_root {
-            Some(s) => {
-                let mut z = vec![0.0; self.mhe.dims.nx];
+        let part = self.state_part(v);
+        let mhe = &*self.mhe;
+        match (&mhe.square_root, &self.state_scale) {
+            (Some(s), _) => {
+                let mut z = vec![0.0; mhe.dims.nx];
                 s.apply(part, &mut z);
-                for (zi, p) in z.iter_mut().zip(&self.mhe.prior) {
+                for (zi, p) in z.iter_mut().zip(&mhe.prior) {
                     *zi += p;
                 }
                 z
             }
+            (None, Some(sigma)) => {
+                let mut z: Vec<f64> = (0..part.len())
+                    .map(|i| mhe.prior[i] + sigma[i] * part[i])
+                    .collect();
+                clamp_into(&mut z, &mhe.state_lower, &mhe.state_upper);
+                z
+            }
+            (None, None) => part.to_vec(),
+        }
+    }
+
+    /// θ: θ̄ when not coupled, else the θ part itself or θ̄ + τ ⊙ v_θ.
+    fn theta_of(&self, v: &[f64]) -> Vec<f64> {
+        if !self.coupled {
+            return self.theta_bar.clone();
+        }
+        let part = &v[self.state_len()..];
+        match &self.theta_scale {
+            Some(tau) => (0..part.len())
+                .map(|i| self.theta_bar[i] + tau[i] * part[i])
+                .collect(),
             None => part.to_vec(),
         }
     }
 
-    /// ŷ over the window from (z, θ).
-    fn predict(&mut self, v: &[f64]) -> Result<Vec<f64>> {
-        let z = self.state_of(v);
-        let theta = self.split(v).1.to_vec();
+    /// The window's rollout from (z, θ) of v (the last one again if v is its point).
+    fn trajectory(&mut self, v: &[f64]) -> Result<Trajectory> {
+        if let Some((at, trajectory)) = &self.last_rollout {
+            if at.as_slice() == v {
+                return Ok(trajectory.clone());
+            }
+        }
+        let (z, theta) = (self.state_of(v), self.theta_of(v));
         self.loss_evaluations += 1;
         let trajectory = rollout(self.mhe.plant.as_mut(), &z, &self.u_seq, &theta)?;
-        Ok(trajectory.y)
+        self.last_rollout = Some((v.to_vec(), trajectory.clone()));
+        Ok(trajectory)
+    }
+
+    /// ŷ over the window from (z, θ).
+    fn predict(&mut self, v: &[f64]) -> Result<Vec<f64>> {
+        Ok(self.trajectory(v)?.y)
     }
 
     /// Weighted residuals [√P (z − x̄), or w | √R (ŷ − y) for valid readings | √λ (θ − θ̄)].
     fn residuals_of(&self, v: &[f64], y_hat: &[f64]) -> Vec<f64> {
         let mhe = &*self.mhe;
-        let (z, theta) = self.split(v);
         let ny = mhe.dims.ny;
-        let mut r = Vec::with_capacity(z.len() + y_hat.len() + theta.len());
+        let mut r = Vec::with_capacity(v.len() + y_hat.len());
         if mhe.square_root.is_some() {
-            r.extend_from_slice(z);
+            r.extend_from_slice(self.state_part(v));
         } else {
+            let z = self.state_of(v);
             for i in 0..z.len() {
                 r.push(mhe.arrival_weights[i].sqrt() * (z[i] - mhe.prior[i]));
             }
@@ -632,7 +796,7 @@ impl WindowProblem<'_> {
         }
         if self.coupled {
             let s = mhe.options.theta_weight.sqrt();
-            for (t, b) in theta.iter().zip(&self.theta_bar) {
+            for (t, b) in self.theta_of(v).iter().zip(&self.theta_bar) {
                 r.push(s * (t - b));
             }
         }
@@ -665,6 +829,8 @@ impl LeastSquares for WindowProblem<'_> {
                 "MHE: Gauss–Newton with a correlated arrival prior".into(),
             ));
         }
+        // Only L-BFGS iterates in prior-scaled variables: LM's columns are ∂r/∂(z, θ).
+        debug_assert!(self.state_scale.is_none() && self.theta_scale.is_none());
         let Dims { nx, ny, .. } = self.mhe.dims;
         let records = self.mhe.records.len();
         let readings = records * ny;
@@ -680,8 +846,7 @@ impl LeastSquares for WindowProblem<'_> {
                 jac[(nx + readings + i, nx + i)] = s;
             }
         }
-        let (z, theta) = self.split(v);
-        let (z, theta) = (z.to_vec(), theta.to_vec());
+        let (z, theta) = (self.state_of(v), self.theta_of(v));
         let plant = self.mhe.plant.as_mut();
         let ntheta = theta.len();
         let by_columns = n <= readings && self.has_jvp != Some(false);
@@ -780,8 +945,7 @@ impl Problem for WindowProblem<'_> {
                 y_bar[k * ny + j] = 2.0 * w * r[nx + k * ny + j];
             }
         }
-        let z = self.state_of(v);
-        let theta = self.split(v).1.to_vec();
+        let (z, theta) = (self.state_of(v), self.theta_of(v));
         let g = rollout_vjp(
             self.mhe.plant.as_mut(),
             &z,
@@ -804,13 +968,20 @@ impl Problem for WindowProblem<'_> {
                 for i in 0..nx {
                     gradient[i] = 2.0 * self.mhe.arrival_weights[i].sqrt() * r[i] + g.x0_bar[i];
                 }
+                // ∂/∂v = σ ⊙ ∂/∂z.
+                if let Some(sigma) = &self.state_scale {
+                    for i in 0..nx {
+                        gradient[i] *= sigma[i];
+                    }
+                }
             }
         }
         if self.coupled {
             let s = self.mhe.options.theta_weight.sqrt();
             let offset = nx + records * ny;
             for i in 0..theta.len() {
-                gradient[nx + i] = 2.0 * s * r[offset + i] + g.theta_bar[i];
+                let tau = self.theta_scale.as_ref().map_or(1.0, |t| t[i]);
+                gradient[nx + i] = tau * (2.0 * s * r[offset + i] + g.theta_bar[i]);
             }
         }
         Ok(r.iter().map(|x| x * x).sum())
@@ -822,7 +993,7 @@ impl Problem for WindowProblem<'_> {
 /// solve's window-start state, x̂ and θ̂, its loss history and solve info. The solvers start
 /// afresh each estimate (from the saved window-start state), so this is everything the next
 /// estimate reads. The options must match. A correlated prior's S is set up, not saved (set it
-/// again after restore); its whitened ŵ is not saved either: a restored MHE starts the next
+/// again after restore, with the preconditioning switch and the L-BFGS memory); its whitened ŵ is not saved either: a restored MHE starts the next
 /// solve from w = 0 (z = x̄), as every solve does after a new record slid the window.
 impl Mhe {
     fn snapshot_fingerprints(&self) -> (u64, u64) {

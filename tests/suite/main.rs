@@ -52,6 +52,7 @@ mod fluid_reference;
 mod header;
 mod identifiability;
 mod mhe_linear;
+mod mhe_preconditioning;
 mod mpc_constraints;
 mod mpc_linear;
 mod objective_gradients;
