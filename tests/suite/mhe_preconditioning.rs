@@ -98,6 +98,7 @@ fn batch_solution(w: &Window, prior: &[f64], p: &[f64], r: &[f64]) -> (DVector<f
     (z, x_final)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn solve(
     w: &Window,
     options: MheOptions,
