@@ -16,6 +16,17 @@
 //! directions the window lacks, where without F₀ it rewards whatever the step alone informs
 //! (rank ≤ 2 in 3 parameters with the step's two powers).
 //!
+//! `--noise SIGMA` adds seeded Gaussian noise (`--seed S`, default 1) to what the true plant
+//! reports before the estimator sees it; the plant's state, and the E printed, stay noise-free.
+//! Both powers get the same standard deviation σ = SIGMA · |P̄_osc(u₀)|, P̄_osc of the true plant's
+//! first step under the initial gait (one extra plant step): the thrust power is small and changes
+//! sign, so noise relative to each power's own magnitude would leave it almost noise-free; one σ
+//! for both keeps the estimator's unit weights the maximum-likelihood ones, so its standard errors
+//! are the spread to expect. Per cycle the CSV then also has the standard errors of
+//! θ = (log η0, log λ, n): `se_*` as `Estimator::diagnostics` gives them (σ̂² = SSR/(m − p) from
+//! the window's residuals) and `se_known_*` from the noise σ actually applied,
+//! σ · ((J_θᵀJ_θ)⁻¹)_ii^½ (both in θ's units: a log's standard error is a relative one).
+//!
 //! `--grid reduced` (default) is the 32² swimmer of `tests/suite/swimmer_carreau_yasuda.rs` (h = 0.1 m,
 //! f = 2 Hz, one period per control step); `--grid small` is `swimmer-small` (64², dt = 4 ms, two
 //! periods per step). One line per cycle on stdout and in the CSV: the three estimates, their
@@ -27,6 +38,7 @@ use std::time::Instant;
 
 use diffmpc::control::closed_loop::{ClosedLoop, ClosedLoopOptions};
 use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
+use diffmpc::control::identifiability::Diagnostics;
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
 use diffmpc::plants::{default_config, plant_from_value};
@@ -49,13 +61,15 @@ struct Args {
     window: usize,
     lm_iterations: usize,
     threads: usize,
+    noise: f64,
+    seed: u64,
 }
 
 fn usage() -> ! {
     eprintln!(
         "usage: swimmer_cy [--grid reduced|small] [--cycles N] [--excitation W] [--excitation-prior] \
          [--csv FILE] \
-         [--gait-steps S] [--window W] [--lm-iterations K] [--threads T]"
+         [--noise SIGMA] [--seed S] [--gait-steps S] [--window W] [--lm-iterations K] [--threads T]"
     );
     std::process::exit(2)
 }
@@ -71,6 +85,8 @@ fn parse_args() -> Args {
         window: 5,
         lm_iterations: 2,
         threads: 0,
+        noise: 0.0,
+        seed: 1,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -86,6 +102,8 @@ fn parse_args() -> Args {
             "--window" => a.window = number(value()) as usize,
             "--lm-iterations" => a.lm_iterations = number(value()) as usize,
             "--threads" => a.threads = number(value()) as usize,
+            "--noise" => a.noise = number(value()),
+            "--seed" => a.seed = value().parse().unwrap_or_else(|_| usage()),
             _ => usage(),
         }
     }
@@ -180,6 +198,17 @@ fn run() -> Result<()> {
         &[1e-2f64.ln(), 1e2f64.ln(), 1.0],
     )?;
     let u0 = true_plant.nominal_input();
+    // One σ for both powers, from the true plant's first step under the initial gait (see the
+    // module comment for why not each power's own magnitude).
+    let noise_abs = if args.noise > 0.0 {
+        let mut probe = true_plant.clone_box();
+        let x0 = probe.initial_state()?;
+        let (mut x1, mut y0) = (vec![0.0; d.nx], vec![0.0; d.ny]);
+        probe.step(&x0, &u0, &theta_of(TRUTH), &mut x1, &mut y0)?;
+        args.noise * y0[1].abs()
+    } else {
+        0.0
+    };
     let mut closed_loop = ClosedLoop::new(
         true_plant,
         &theta_of(TRUTH),
@@ -189,7 +218,12 @@ fn run() -> Result<()> {
         &u0,
         ClosedLoopOptions {
             estimate_every: 1,
-            ..ClosedLoopOptions::default()
+            noise_std: if noise_abs > 0.0 {
+                vec![noise_abs; d.ny]
+            } else {
+                Vec::new()
+            },
+            seed: args.seed,
         },
     )?;
     let mut csv = match &args.csv {
@@ -198,7 +232,8 @@ fn run() -> Result<()> {
             writeln!(
                 f,
                 "cycle,E,eta_0,lambda,n,rel_eta_0,rel_lambda,rel_n,condition,min_eigenvalue,\
-                 mpc_s,estimation_s,diagnostics_s"
+                 se_log_eta_0,se_log_lambda,se_n,se_known_log_eta_0,se_known_log_lambda,\
+                 se_known_n,mpc_s,estimation_s,diagnostics_s"
             )
             .map_err(io)?;
             Some(f)
@@ -207,7 +242,7 @@ fn run() -> Result<()> {
     };
     println!(
         "# swimmer_cy: grid {}, excitation weight {}{}, {} cycles, {} Adam steps per cycle, \
-         LM {} iterations over the last {} records",
+         LM {} iterations over the last {} records, noise {} x |P_osc(u0)| = {:.4e} (seed {})",
         args.grid,
         args.excitation,
         if args.excitation_prior {
@@ -218,7 +253,10 @@ fn run() -> Result<()> {
         args.cycles,
         args.gait_steps,
         args.lm_iterations,
-        args.window
+        args.window,
+        args.noise,
+        noise_abs,
+        args.seed
     );
     if args.excitation_prior && args.excitation <= 0.0 {
         return Err(Error::InvalidArgument(
@@ -231,15 +269,23 @@ fn run() -> Result<()> {
         let theta_hat = closed_loop.theta_hat().to_vec();
         // A window with no more residuals than parameters has no condition number yet.
         let estimator = closed_loop.estimator_mut();
-        let (condition, min_eigenvalue, information) = match estimator.diagnostics(&theta_hat) {
-            Ok(diag) => (
-                diag.condition_number,
-                diag.min_eigenvalue,
-                Some(diag.information),
-            ),
-            Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0, None),
-            Err(e) => return Err(e),
-        };
+        let unknown = [f64::INFINITY; 3];
+        let (condition, min_eigenvalue, se, se_known, information) =
+            match estimator.diagnostics(&theta_hat) {
+                Ok(diag) => (
+                    diag.condition_number,
+                    diag.min_eigenvalue,
+                    [
+                        diag.standard_errors[0],
+                        diag.standard_errors[1],
+                        diag.standard_errors[2],
+                    ],
+                    known_noise_standard_errors(&diag, 100.0 * noise_abs),
+                    Some(diag.information),
+                ),
+                Err(Error::InvalidArgument(_)) => (f64::INFINITY, 0.0, unknown, unknown, None),
+                Err(e) => return Err(e),
+            };
         if args.excitation_prior {
             // The next plan is scored against what the window already knows at θ̂ (the
             // excitation term is objective term 1). Before the window has more residuals than
@@ -260,6 +306,7 @@ fn run() -> Result<()> {
         println!(
             "cycle {cycle:3}: E = {e:.5}, {} = {:.4e} ({:+.2}%), {} = {:.4} ({:+.2}%), {} = {:.4} \
              ({:+.2}%), cond = {condition:.3e}, min eig = {min_eigenvalue:.3e}, \
+             se = ({:.2e}, {:.2e}, {:.2e}), se(known sigma) = ({:.2e}, {:.2e}, {:.2e}), \
              mpc {:.1} s, est {:.1} s, diag {diagnostics_s:.1} s",
             NAMES[0],
             estimate[0],
@@ -270,6 +317,12 @@ fn run() -> Result<()> {
             NAMES[2],
             estimate[2],
             100.0 * rel[2],
+            se[0],
+            se[1],
+            se[2],
+            se_known[0],
+            se_known[1],
+            se_known[2],
             record.time_mpc_s,
             record.time_estimation_s,
         );
@@ -277,13 +330,20 @@ fn run() -> Result<()> {
             writeln!(
                 f,
                 "{cycle},{e:.10e},{:.10e},{:.10e},{:.10e},{:.6e},{:.6e},{:.6e},{condition:.6e},\
-                 {min_eigenvalue:.6e},{:.3},{:.3},{diagnostics_s:.3}",
+                 {min_eigenvalue:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.6e},{:.3},{:.3},\
+                 {diagnostics_s:.3}",
                 estimate[0],
                 estimate[1],
                 estimate[2],
                 rel[0],
                 rel[1],
                 rel[2],
+                se[0],
+                se[1],
+                se[2],
+                se_known[0],
+                se_known[1],
+                se_known[2],
                 record.time_mpc_s,
                 record.time_estimation_s
             )
@@ -291,6 +351,26 @@ fn run() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// σ ((J_θᵀJ_θ)⁻¹)_ii^½ for the σ actually applied (in the residuals' scaled units), from F's
+/// eigen-decomposition: (F⁻¹)_ii = Σ_j v_ij² / λ_j. The diagnostics' own standard errors use
+/// σ̂ from the window's 10 residuals (7 degrees of freedom), a noisy estimate of this σ.
+fn known_noise_standard_errors(diag: &Diagnostics, sigma: f64) -> [f64; 3] {
+    let mut se = [0.0; 3];
+    for (i, s) in se.iter_mut().enumerate() {
+        let mut inverse_ii = 0.0;
+        for (j, lambda) in diag.eigenvalues.iter().enumerate() {
+            let v = diag.eigenvectors[(i, j)];
+            inverse_ii += if *lambda > 0.0 {
+                v * v / lambda
+            } else {
+                f64::INFINITY
+            };
+        }
+        *s = sigma * inverse_ii.sqrt();
+    }
+    se
 }
 
 fn io(e: std::io::Error) -> Error {

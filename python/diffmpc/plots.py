@@ -319,12 +319,15 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     """Simultaneous Carreau–Yasuda estimation (``examples/swimmer_cy.rs``), one line per run
     (``swimmer_cy_<grid>_<variant>.csv``): (a) the condition number of the estimator's
     information over the cycles, (b) the largest relative error of (η0, λ, n) with the 5 % band,
-    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV."""
+    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV; noisy runs
+    (``swimmer_cy_<grid>_noise_<variant>.csv``) get their own ``swimmer_cy_<grid>_noise`` figure,
+    and where a CSV has the standard errors for the applied noise (``se_known_*``), panel (b)
+    draws the largest predicted relative spread dashed beside the error."""
     plt = _pyplot()
     paths = [pathlib.Path(p) for p in csv_paths]
     out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
     out.mkdir(parents=True, exist_ok=True)
-    grid = paths[0].stem[len("swimmer_cy_"):].split("_")[0]
+    grid = _cy_group(paths[0])
     fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.6), sharex=True,
                                   gridspec_kw={"hspace": 0.28})
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
@@ -338,6 +341,14 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
         worst = np.max(np.abs(np.vstack([data[f"rel_{name}"] for name, _ in CY_PARAMETERS])),
                        axis=0)
         b.plot(cycle, worst, marker="o", markersize=3, color=colour, label=label)
+        if "se_known_n" in data:
+            # Standard errors of (log η0, log λ, n): a log's is already relative; n's over n̂.
+            spread = np.max(np.vstack([data["se_known_log_eta_0"], data["se_known_log_lambda"],
+                                       data["se_known_n"] / np.abs(data["n"])]), axis=0)
+            shown = np.isfinite(spread) & (spread > 0)
+            if shown.any():
+                b.plot(cycle[shown], spread[shown], linestyle="--", linewidth=1.0,
+                       color=colour, label=f"{label}: predicted spread")
         c.plot(cycle, data["E"], marker="o", markersize=3, color=colour, label=label)
     a.set_yscale("log")
     a.set_ylabel(r"cond($J_\theta^\top J_\theta$)")
@@ -356,6 +367,12 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     written = _save(fig, out / f"swimmer_cy_{grid}", formats)
     plt.close(fig)
     return written
+
+
+def _cy_group(path: pathlib.Path) -> str:
+    """A Carreau–Yasuda run's figure: its grid, with ``_noise`` for noisy runs."""
+    parts = path.stem[len("swimmer_cy_"):].split("_")
+    return f"{parts[0]}_noise" if len(parts) > 2 and parts[1] == "noise" else parts[0]
 
 
 def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
@@ -381,7 +398,7 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     cy: Dict[str, List[pathlib.Path]] = {}
     for file in files:
         if file.stem.startswith("swimmer_cy_"):
-            cy.setdefault(file.stem.split("_")[2], []).append(file)
+            cy.setdefault(_cy_group(file), []).append(file)
     for runs in cy.values():
         written += swimmer_cy_figure(runs, out_dir=out_dir, formats=formats)
     for file in files:

@@ -87,17 +87,22 @@ def test_both_ipf_variants_in_a_directory_give_the_side_by_side_figure(tmp_path)
     assert b"paper solvers" in svg and b"diffmpc solvers" in svg
 
 
-def write_swimmer_cy_csv(path, cycles=10, rate=0.5):
+def write_swimmer_cy_csv(path, cycles=10, rate=0.5, standard_errors=False):
     fields = ["cycle", "E", "eta_0", "lambda", "n", "rel_eta_0", "rel_lambda", "rel_n",
-              "condition", "min_eigenvalue", "mpc_s", "estimation_s", "diagnostics_s"]
+              "condition", "min_eigenvalue"]
+    if standard_errors:
+        fields += ["se_log_eta_0", "se_log_lambda", "se_n", "se_known_log_eta_0",
+                   "se_known_log_lambda", "se_known_n"]
+    fields += ["mpc_s", "estimation_s", "diagnostics_s"]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(fields)
         for t in range(cycles):
             rel = np.exp(-rate * t) * np.array([0.5, -1.0, 0.3])
             cond = "inf" if t == 0 else 1e6 * np.exp(-rate * t)
+            se = ["inf"] * 6 if t == 0 else [0.02, 0.05, 0.01, 0.03, 0.06, 0.012]
             w.writerow([t, 0.01 * t, 2e-3 * (1 + rel[0]), 1 + rel[1], 0.6 * (1 + rel[2]),
-                        *rel, cond, 1e-3 * t, 1.0, 1.0, 1.0])
+                        *rel, cond, 1e-3 * t, *(se if standard_errors else []), 1.0, 1.0, 1.0])
 
 
 def test_the_carreau_yasuda_runs_of_one_grid_share_one_figure(tmp_path):
@@ -109,3 +114,19 @@ def test_the_carreau_yasuda_runs_of_one_grid_share_one_figure(tmp_path):
         assert_figure(path)
     svg = (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
     assert b"plain" in svg and b"excitation" in svg  # one legend entry per run
+
+
+def test_noisy_carreau_yasuda_runs_get_their_own_figure_with_the_predicted_spread(tmp_path):
+    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_plain.csv")
+    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_noise_plain_s1.csv", standard_errors=True)
+    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_noise_excitation_s1.csv",
+                         standard_errors=True)
+    written = plots.draw([tmp_path])
+    assert sorted(p.name for p in written) == [
+        "swimmer_cy_reduced.png", "swimmer_cy_reduced.svg",
+        "swimmer_cy_reduced_noise.png", "swimmer_cy_reduced_noise.svg"]
+    for path in written:
+        assert_figure(path)
+    noisy = (tmp_path / "swimmer_cy_reduced_noise.svg").read_bytes()
+    assert b"plain s1: predicted spread" in noisy and b"excitation s1" in noisy
+    assert b"predicted spread" not in (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
