@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import pathlib
+import re
 import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Union
 
@@ -319,10 +320,11 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     """Simultaneous Carreau–Yasuda estimation (``examples/swimmer_cy.rs``), one line per run
     (``swimmer_cy_<grid>_<variant>.csv``): (a) the condition number of the estimator's
     information over the cycles, (b) the largest relative error of (η0, λ, n) with the 5 % band,
-    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV; noisy runs
-    (``swimmer_cy_<grid>_noise_<variant>.csv``) get their own ``swimmer_cy_<grid>_noise`` figure,
-    and where a CSV has the standard errors for the applied noise (``se_known_*``), panel (b)
-    draws the largest predicted relative spread dashed beside the error."""
+    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV. Noisy runs
+    (``swimmer_cy_<grid>_noise_<level>_<variant>_s<seed>.csv``) get one figure per noise level,
+    ``swimmer_cy_<grid>_noise_<level>``: one colour per variant, one marker per seed, and where
+    a CSV has the standard errors for the applied noise (``se_known_*``), panel (b) draws the
+    largest predicted relative spread dashed beside the error."""
     plt = _pyplot()
     paths = [pathlib.Path(p) for p in csv_paths]
     out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
@@ -331,16 +333,24 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.6), sharex=True,
                                   gridspec_kw={"hspace": 0.28})
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
-    for k, path in enumerate(paths):
+    variants: List[str] = []
+    seeds: Dict[str, int] = {}
+    for path in paths:
         data = read_csv(path)
         label = _variant_title(path.stem, f"swimmer_cy_{grid}_")
-        cycle, colour = data["cycle"], f"C{k}"
+        # Seeds of one variant share its colour (a noisy run is one draw of several).
+        variant = re.sub(r" s\d+$", "", label)
+        if variant not in variants:
+            variants.append(variant)
+        marker = "osv^D<>"[seeds.get(variant, 0) % 7]
+        seeds[variant] = seeds.get(variant, 0) + 1
+        cycle, colour = data["cycle"], f"C{variants.index(variant)}"
         finite = np.isfinite(data["condition"])
-        a.plot(cycle[finite], data["condition"][finite], marker="o", markersize=3,
+        a.plot(cycle[finite], data["condition"][finite], marker=marker, markersize=3,
                color=colour, label=label)
         worst = np.max(np.abs(np.vstack([data[f"rel_{name}"] for name, _ in CY_PARAMETERS])),
                        axis=0)
-        b.plot(cycle, worst, marker="o", markersize=3, color=colour, label=label)
+        b.plot(cycle, worst, marker=marker, markersize=3, color=colour, label=label)
         if "se_known_n" in data:
             # Standard errors of (log η0, log λ, n): a log's is already relative; n's over n̂.
             spread = np.max(np.vstack([data["se_known_log_eta_0"], data["se_known_log_lambda"],
@@ -370,9 +380,11 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
 
 
 def _cy_group(path: pathlib.Path) -> str:
-    """A Carreau–Yasuda run's figure: its grid, with ``_noise`` for noisy runs."""
+    """A Carreau–Yasuda run's figure: its grid, with ``_noise_<level>`` for noisy runs."""
     parts = path.stem[len("swimmer_cy_"):].split("_")
-    return f"{parts[0]}_noise" if len(parts) > 2 and parts[1] == "noise" else parts[0]
+    if len(parts) > 3 and parts[1] == "noise":
+        return "_".join(parts[:3])
+    return parts[0]
 
 
 def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,

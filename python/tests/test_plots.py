@@ -116,17 +116,20 @@ def test_the_carreau_yasuda_runs_of_one_grid_share_one_figure(tmp_path):
     assert b"plain" in svg and b"excitation" in svg  # one legend entry per run
 
 
-def test_noisy_carreau_yasuda_runs_get_their_own_figure_with_the_predicted_spread(tmp_path):
+def test_noisy_carreau_yasuda_runs_get_one_figure_per_noise_level_with_the_predicted_spread(
+        tmp_path):
     write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_plain.csv")
-    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_noise_plain_s1.csv", standard_errors=True)
-    write_swimmer_cy_csv(tmp_path / "swimmer_cy_reduced_noise_excitation_s1.csv",
-                         standard_errors=True)
+    for run in ("1e-5_plain_s1", "1e-5_plain_s2", "1e-5_excitation_s1", "1e-4_plain_s1"):
+        write_swimmer_cy_csv(tmp_path / f"swimmer_cy_reduced_noise_{run}.csv",
+                             standard_errors=True)
     written = plots.draw([tmp_path])
     assert sorted(p.name for p in written) == [
         "swimmer_cy_reduced.png", "swimmer_cy_reduced.svg",
-        "swimmer_cy_reduced_noise.png", "swimmer_cy_reduced_noise.svg"]
+        "swimmer_cy_reduced_noise_1e-4.png", "swimmer_cy_reduced_noise_1e-4.svg",
+        "swimmer_cy_reduced_noise_1e-5.png", "swimmer_cy_reduced_noise_1e-5.svg"]
     for path in written:
         assert_figure(path)
-    noisy = (tmp_path / "swimmer_cy_reduced_noise.svg").read_bytes()
-    assert b"plain s1: predicted spread" in noisy and b"excitation s1" in noisy
+    noisy = (tmp_path / "swimmer_cy_reduced_noise_1e-5.svg").read_bytes()
+    assert b"plain s2: predicted spread" in noisy and b"excitation s1" in noisy
+    assert b"plain s2" not in (tmp_path / "swimmer_cy_reduced_noise_1e-4.svg").read_bytes()
     assert b"predicted spread" not in (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
