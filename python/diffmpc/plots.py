@@ -330,7 +330,10 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
     out.mkdir(parents=True, exist_ok=True)
     grid = _cy_group(paths[0])
-    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.6), sharex=True,
+    # Tall enough for panel (b)'s legend (at most a line per run, one per predicted spread, 5 %).
+    entries = len(paths) * (2 if "se_known_n" in read_csv(paths[0]) else 1) + 1
+    height = max(7.6, 1.8 + 3 * 0.19 * entries)
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, height), sharex=True,
                                   gridspec_kw={"hspace": 0.28})
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
     variants: List[str] = []
@@ -357,8 +360,10 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
                                        data["se_known_n"] / np.abs(data["n"])]), axis=0)
             shown = np.isfinite(spread) & (spread > 0)
             if shown.any():
+                # One legend entry per variant: its seeds' spreads share the colour.
                 b.plot(cycle[shown], spread[shown], linestyle="--", linewidth=1.0,
-                       color=colour, label=f"{label}: predicted spread")
+                       color=colour, label=f"{variant}: predicted spread"
+                       if seeds[variant] == 1 else "_nolegend_")
         c.plot(cycle, data["E"], marker="o", markersize=3, color=colour, label=label)
     a.set_yscale("log")
     a.set_ylabel(r"cond($J_\theta^\top J_\theta$)")

@@ -130,6 +130,7 @@ def test_noisy_carreau_yasuda_runs_get_one_figure_per_noise_level_with_the_predi
     for path in written:
         assert_figure(path)
     noisy = (tmp_path / "swimmer_cy_reduced_noise_1e-5.svg").read_bytes()
-    assert b"plain s2: predicted spread" in noisy and b"excitation s1" in noisy
+    assert b"plain s2" in noisy and b"excitation s1" in noisy
+    assert noisy.count(b"plain: predicted spread") == 1  # one entry for the variant's seeds
     assert b"plain s2" not in (tmp_path / "swimmer_cy_reduced_noise_1e-4.svg").read_bytes()
     assert b"predicted spread" not in (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
