@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import pathlib
+import re
 import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Union
 
@@ -319,25 +320,50 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     """Simultaneous Carreau–Yasuda estimation (``examples/swimmer_cy.rs``), one line per run
     (``swimmer_cy_<grid>_<variant>.csv``): (a) the condition number of the estimator's
     information over the cycles, (b) the largest relative error of (η0, λ, n) with the 5 % band,
-    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV."""
+    (c) E. Written as ``swimmer_cy_<grid>.png``/``.svg`` beside the first CSV. Noisy runs
+    (``swimmer_cy_<grid>_noise_<level>_<variant>_s<seed>.csv``) get one figure per noise level,
+    ``swimmer_cy_<grid>_noise_<level>``: one colour per variant, one marker per seed, and where
+    a CSV has the standard errors for the applied noise (``se_known_*``), panel (b) draws the
+    largest predicted relative spread dashed beside the error."""
     plt = _pyplot()
     paths = [pathlib.Path(p) for p in csv_paths]
     out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
     out.mkdir(parents=True, exist_ok=True)
-    grid = paths[0].stem[len("swimmer_cy_"):].split("_")[0]
-    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, 7.6), sharex=True,
+    grid = _cy_group(paths[0])
+    # Tall enough for panel (b)'s legend (at most a line per run, one per predicted spread, 5 %).
+    entries = len(paths) * (2 if "se_known_n" in read_csv(paths[0]) else 1) + 1
+    height = max(7.6, 1.8 + 3 * 0.19 * entries)
+    fig, (a, b, c) = plt.subplots(3, 1, figsize=(7.6, height), sharex=True,
                                   gridspec_kw={"hspace": 0.28})
     outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
-    for k, path in enumerate(paths):
+    variants: List[str] = []
+    seeds: Dict[str, int] = {}
+    for path in paths:
         data = read_csv(path)
         label = _variant_title(path.stem, f"swimmer_cy_{grid}_")
-        cycle, colour = data["cycle"], f"C{k}"
+        # Seeds of one variant share its colour (a noisy run is one draw of several).
+        variant = re.sub(r" s\d+$", "", label)
+        if variant not in variants:
+            variants.append(variant)
+        marker = "osv^D<>"[seeds.get(variant, 0) % 7]
+        seeds[variant] = seeds.get(variant, 0) + 1
+        cycle, colour = data["cycle"], f"C{variants.index(variant)}"
         finite = np.isfinite(data["condition"])
-        a.plot(cycle[finite], data["condition"][finite], marker="o", markersize=3,
+        a.plot(cycle[finite], data["condition"][finite], marker=marker, markersize=3,
                color=colour, label=label)
         worst = np.max(np.abs(np.vstack([data[f"rel_{name}"] for name, _ in CY_PARAMETERS])),
                        axis=0)
-        b.plot(cycle, worst, marker="o", markersize=3, color=colour, label=label)
+        b.plot(cycle, worst, marker=marker, markersize=3, color=colour, label=label)
+        if "se_known_n" in data:
+            # Standard errors of (log η0, log λ, n): a log's is already relative; n's over n̂.
+            spread = np.max(np.vstack([data["se_known_log_eta_0"], data["se_known_log_lambda"],
+                                       data["se_known_n"] / np.abs(data["n"])]), axis=0)
+            shown = np.isfinite(spread) & (spread > 0)
+            if shown.any():
+                # One legend entry per variant: its seeds' spreads share the colour.
+                b.plot(cycle[shown], spread[shown], linestyle="--", linewidth=1.0,
+                       color=colour, label=f"{variant}: predicted spread"
+                       if seeds[variant] == 1 else "_nolegend_")
         c.plot(cycle, data["E"], marker="o", markersize=3, color=colour, label=label)
     a.set_yscale("log")
     a.set_ylabel(r"cond($J_\theta^\top J_\theta$)")
@@ -356,6 +382,14 @@ def swimmer_cy_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike]
     written = _save(fig, out / f"swimmer_cy_{grid}", formats)
     plt.close(fig)
     return written
+
+
+def _cy_group(path: pathlib.Path) -> str:
+    """A Carreau–Yasuda run's figure: its grid, with ``_noise_<level>`` for noisy runs."""
+    parts = path.stem[len("swimmer_cy_"):].split("_")
+    if len(parts) > 3 and parts[1] == "noise":
+        return "_".join(parts[:3])
+    return parts[0]
 
 
 def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
@@ -381,7 +415,7 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
     cy: Dict[str, List[pathlib.Path]] = {}
     for file in files:
         if file.stem.startswith("swimmer_cy_"):
-            cy.setdefault(file.stem.split("_")[2], []).append(file)
+            cy.setdefault(_cy_group(file), []).append(file)
     for runs in cy.values():
         written += swimmer_cy_figure(runs, out_dir=out_dir, formats=formats)
     for file in files:
