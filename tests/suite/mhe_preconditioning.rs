@@ -121,6 +121,41 @@ fn solve(
     (mhe, info.iterations)
 }
 
+/// The coupled problem's options (θ estimated, a weak θ prior) and its Levenberg–Marquardt
+/// solution from θ = `theta0`: the Gauss–Newton reference the L-BFGS solves must reach.
+fn coupled_gauss_newton(
+    w: &Window,
+    records: usize,
+    prior: &[f64],
+    p: &[f64],
+    r: &[f64],
+    theta0: f64,
+) -> (MheOptions, Mhe, Vec<f64>) {
+    let base = MheOptions {
+        window: records,
+        estimate_theta: true,
+        theta_weight: 1e-4,
+        ..MheOptions::default()
+    };
+    let mut reference = vec![theta0];
+    let (lm, _) = solve(
+        w,
+        MheOptions {
+            solver: MheSolver::LevenbergMarquardt,
+            max_iterations: 50,
+            tolerance: 1e-15,
+            ..base.clone()
+        },
+        true,
+        prior,
+        p,
+        r,
+        &mut reference,
+        |_| {},
+    );
+    (base, lm, reference)
+}
+
 /// 40 states with P_i log-uniform over 1e-2 … 1e4, 6 readings: the scaled L-BFGS reaches the
 /// batch solution to 1e-9, the plain one to 1e-5 only (thousands of iterations in, it ends at
 /// the float floor of its badly scaled problem), and the scaled one in a fraction of the
@@ -200,28 +235,7 @@ fn the_prior_scaled_coupled_solve_equals_gauss_newton() {
         .map(|_| 10f64.powf(rng.uniform(-2.0, 3.0)))
         .collect();
     let r = [400.0, 2500.0];
-    let base = MheOptions {
-        window: records,
-        estimate_theta: true,
-        theta_weight: 1e-4,
-        ..MheOptions::default()
-    };
-    let mut reference = vec![w.theta[0] * 1.4];
-    let (lm, _) = solve(
-        &w,
-        MheOptions {
-            solver: MheSolver::LevenbergMarquardt,
-            max_iterations: 50,
-            tolerance: 1e-15,
-            ..base.clone()
-        },
-        true,
-        &prior,
-        &p,
-        &r,
-        &mut reference,
-        |_| {},
-    );
+    let (base, lm, reference) = coupled_gauss_newton(&w, records, &prior, &p, &r, w.theta[0] * 1.4);
     let lbfgs = MheOptions {
         solver: MheSolver::Lbfgsb,
         max_iterations: 5_000,
@@ -291,28 +305,7 @@ fn a_square_root_prior_with_a_scaled_theta_equals_gauss_newton_with_its_diagonal
     let prior = rng.vector(nx, -1.0, 1.0);
     let p = [2e2, 3.0, 5e-2, 10.0];
     let r = [400.0, 2500.0];
-    let base = MheOptions {
-        window: records,
-        estimate_theta: true,
-        theta_weight: 1e-4,
-        ..MheOptions::default()
-    };
-    let mut reference = vec![w.theta[0] * 0.7];
-    let (lm, _) = solve(
-        &w,
-        MheOptions {
-            solver: MheSolver::LevenbergMarquardt,
-            max_iterations: 50,
-            tolerance: 1e-15,
-            ..base.clone()
-        },
-        true,
-        &prior,
-        &p,
-        &r,
-        &mut reference,
-        |_| {},
-    );
+    let (base, lm, reference) = coupled_gauss_newton(&w, records, &prior, &p, &r, w.theta[0] * 0.7);
     let root: Vec<f64> = p.iter().map(|v| 1.0 / v.sqrt()).collect();
     for precondition in [true, false] {
         let mut theta = vec![w.theta[0] * 0.7];
