@@ -31,16 +31,7 @@ struct System {
 
 fn system(seed: u64) -> System {
     let mut rng = Rng(seed);
-    let mut a = rng.vector(NX * NX, -1.0, 1.0);
-    let max_row = (0..NX)
-        .map(|i| a[i * NX..(i + 1) * NX].iter().map(|v| v.abs()).sum::<f64>())
-        .fold(0.0, f64::max);
-    for v in a.iter_mut() {
-        *v *= 0.95 / max_row;
-    }
-    let b = rng.vector(NX * NU, -1.0, 1.0);
-    let c = rng.vector(NY * NX, -1.0, 1.0);
-    let d = rng.vector(NY * NU, -0.3, 0.3);
+    let [a, b, c, d] = common::random_stable_blocks(&mut rng, NX, NU, NY, 0.95);
     let plant = LinearPlant::new(
         a.clone(),
         b.clone(),

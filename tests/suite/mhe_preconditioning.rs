@@ -27,16 +27,7 @@ struct Window {
 
 fn window(seed: u64, nx: usize, nu: usize, ny: usize, records: usize, noise: f64) -> Window {
     let mut rng = Rng(seed);
-    let mut a = rng.vector(nx * nx, -1.0, 1.0);
-    let max_row = (0..nx)
-        .map(|i| a[i * nx..(i + 1) * nx].iter().map(|v| v.abs()).sum::<f64>())
-        .fold(0.0, f64::max);
-    for v in a.iter_mut() {
-        *v *= 0.95 / max_row;
-    }
-    let b = rng.vector(nx * nu, -1.0, 1.0);
-    let c = rng.vector(ny * nx, -1.0, 1.0);
-    let d = rng.vector(ny * nu, -0.3, 0.3);
+    let [a, b, c, d] = common::random_stable_blocks(&mut rng, nx, nu, ny, 0.95);
     let plant = LinearPlant::new(
         a.clone(),
         b.clone(),

@@ -27,19 +27,32 @@ impl Rng {
     }
 }
 
-/// A random stable-ish LTI plant (spectral radius < 1 by scaling) with theta entries in every block.
-pub fn random_linear(rng: &mut Rng, nx: usize, nu: usize, ny: usize) -> LinearPlant {
+/// Random LTI blocks (A, B, C, D), row-major, drawn in that order: A scaled so that its largest
+/// absolute row sum, and so its spectral radius, is at most `radius`; B, C in [−1, 1], D in
+/// [−0.3, 0.3].
+pub fn random_stable_blocks(
+    rng: &mut Rng,
+    nx: usize,
+    nu: usize,
+    ny: usize,
+    radius: f64,
+) -> [Vec<f64>; 4] {
     let mut a = rng.vector(nx * nx, -1.0, 1.0);
-    // Row-sum scaling bounds the spectral radius by 0.9.
     let max_row = (0..nx)
         .map(|i| a[i * nx..(i + 1) * nx].iter().map(|v| v.abs()).sum::<f64>())
         .fold(0.0, f64::max);
     for v in a.iter_mut() {
-        *v *= 0.9 / max_row;
+        *v *= radius / max_row;
     }
     let b = rng.vector(nx * nu, -1.0, 1.0);
     let c = rng.vector(ny * nx, -1.0, 1.0);
     let d = rng.vector(ny * nu, -0.3, 0.3);
+    [a, b, c, d]
+}
+
+/// A random stable-ish LTI plant (spectral radius < 1 by scaling) with theta entries in every block.
+pub fn random_linear(rng: &mut Rng, nx: usize, nu: usize, ny: usize) -> LinearPlant {
+    let [a, b, c, d] = random_stable_blocks(rng, nx, nu, ny, 0.9);
     let d_entry = if ny > 1 { "D.1.0" } else { "D.0.0" };
     let parameters = ["A.0.1", "A.1.1", "B.0.0", "C.0.1", d_entry, "w.1"];
     let plant = LinearPlant::new(a, b, c, d, nx, nu, ny, &parameters).unwrap();
