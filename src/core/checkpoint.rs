@@ -3,8 +3,9 @@
 //! The reverse sweep needs every s_i, in reverse order. Storing all n costs O(n) states; instead we
 //! store m checkpoints on a first forward pass, then recompute each segment (storing all of its
 //! states) just before its reverse pass. With m ≈ √n segments of length ≈ √n the peak is ≈ 2√n
-//! states at the price of one extra forward pass. When a budget is tighter than that, segments are
-//! split recursively (each level one more forward pass), the classical trade of recursive
+//! states at the price of one extra forward pass; a larger budget buys more, shorter segments and
+//! so fewer recomputed steps (n − m). When a budget is tighter than that, segments are split
+//! recursively (each level one more forward pass), the classical trade of recursive
 //! checkpointing. Horizons of a plant and the solver sub-steps inside a plant both use this.
 
 use crate::error::{Error, Result};
@@ -45,13 +46,30 @@ pub fn reverse_sweep<S: Clone>(
     s0: &S,
     budget: MemoryBudget,
 ) -> Result<SweepStats> {
+    reverse_sweep_pooled(chain, n, s0, budget, &mut Vec::new())
+}
+
+/// [`reverse_sweep`] that takes its state buffers from `buffers` (contents ignored) before
+/// allocating any, and leaves every buffer it used there on return (see
+/// [`reverse_sweep_reusing`]).
+pub fn reverse_sweep_pooled<S: Clone>(
+    chain: &mut dyn ReverseSweep<S>,
+    n: usize,
+    s0: &S,
+    budget: MemoryBudget,
+    buffers: &mut Vec<S>,
+) -> Result<SweepStats> {
     if n == 0 {
         return Ok(SweepStats::default());
     }
     let limit = state_limit(n, budget)?;
     let mut sweeper = Sweeper::new(chain);
-    let first = sweeper.take(s0);
-    sweeper.segment(0, n, first, limit - 1)?;
+    sweeper.pool = std::mem::take(buffers);
+    let mut first = sweeper.take(s0);
+    first.clone_from(s0);
+    let result = sweeper.segment(0, n, first, limit - 1);
+    *buffers = std::mem::take(&mut sweeper.pool);
+    result?;
     Ok(sweeper.stats)
 }
 
@@ -77,7 +95,21 @@ pub fn first_pass_checkpoints(n: usize, budget: MemoryBudget) -> Result<Vec<usiz
 pub fn reverse_sweep_from_checkpoints<S: Clone>(
     chain: &mut dyn ReverseSweep<S>,
     n: usize,
-    checkpoints: Vec<S>,
+    mut checkpoints: Vec<S>,
+    budget: MemoryBudget,
+) -> Result<SweepStats> {
+    reverse_sweep_reusing(chain, n, &mut checkpoints, budget)
+}
+
+/// [`reverse_sweep_from_checkpoints`] that hands the buffers back: `checkpoints` holds the
+/// checkpoints on entry and every state buffer the sweep used on return (their contents are
+/// stale), so the next forward run can keep its checkpoints in them. A large budget is hundreds
+/// of megabytes of states; allocated afresh for every run, each run would pay the page faults of
+/// touching them again (≈ 10 % of a 256² swimmer forward at 500 states).
+pub fn reverse_sweep_reusing<S: Clone>(
+    chain: &mut dyn ReverseSweep<S>,
+    n: usize,
+    checkpoints: &mut Vec<S>,
     budget: MemoryBudget,
 ) -> Result<SweepStats> {
     let expected = first_pass_checkpoints(n, budget)?;
@@ -94,21 +126,25 @@ pub fn reverse_sweep_from_checkpoints<S: Clone>(
     let extra = state_limit(n, budget)? - 1;
     let mut sweeper = Sweeper::new(chain);
     let mut held: Vec<S> = Vec::with_capacity(checkpoints.len());
-    for state in checkpoints {
+    for state in checkpoints.drain(..) {
         sweeper.adopt();
         held.push(state);
     }
-    match top_level(n, extra) {
-        TopLevel::Segments(starts) => sweeper.reverse_segments(&starts, n, held, extra)?,
+    let result = match top_level(n, extra) {
+        TopLevel::Segments(starts) => sweeper.reverse_segments(&starts, n, held, extra),
         TopLevel::StoreAll => {
             let first = held.pop().expect("one checkpoint");
-            sweeper.store_all(0, n, first)?
+            sweeper.store_all(0, n, first)
         }
         TopLevel::Peel => {
             let first = held.pop().expect("one checkpoint");
-            sweeper.peel(0, n, first, extra)?
+            sweeper.peel(0, n, first, extra)
         }
-    }
+    };
+    // Every state the sweep consumed went back to its pool (an error may leave a few with the
+    // unwound frames; those are simply dropped).
+    *checkpoints = std::mem::take(&mut sweeper.pool);
+    result?;
     Ok(sweeper.stats)
 }
 
@@ -281,16 +317,21 @@ impl<'c, S: Clone> Sweeper<'c, S> {
 
 /// The number of segments for n steps with `extra` spare states. Two levels need, on the forward
 /// pass, the checkpoints plus two scratch states (m + 1 spare), and on the reverse pass the
-/// checkpoints below the last segment plus that segment stored whole (m − 1 + ⌈n/m⌉ − 1 spare);
-/// the fewest segments that fit win. When none fits, about half the spare states become checkpoints
-/// and the segments recurse with the rest; `None` when not even two checkpoints fit.
+/// checkpoints below the last segment plus that segment stored whole (m − 1 + L − 1 spare, for
+/// segments of L = ⌈n/m⌉ steps). Each segment's first state is a checkpoint and the rest are
+/// recomputed once, so two levels cost n − m recomputed steps: the shortest segments that fit
+/// win, spending the whole budget on fewer recomputations (m + L falls until L ≈ √n and rises
+/// after, so the lengths that fit are an interval). When none fits, about half the spare states
+/// become checkpoints and the segments recurse with the rest; `None` when not even two
+/// checkpoints fit.
 fn segment_count(n: usize, extra: usize) -> Option<usize> {
-    let mut m = 2;
-    while m <= n && m * m <= 4 * n {
-        if m < extra && m + n.div_ceil(m) - 2 <= extra {
+    let longest = 2 * ((n as f64).sqrt().ceil() as usize) + 2;
+    for length in 1..=longest.min(n) {
+        // [`top_level`] cuts segments of ⌈n/m⌉ steps, so m = ⌈n/L⌉ gives length L exactly.
+        let m = n.div_ceil(length);
+        if m >= 2 && m < extra && m + length - 2 <= extra {
             return Some(m);
         }
-        m += 1;
     }
     if extra >= 3 {
         Some(extra.div_ceil(2).clamp(2, extra - 1).min(n))

@@ -74,6 +74,11 @@ impl<V> PointCache<V> {
         (0..self.capacity()).find(|&e| self.first[e] == first && self.holds(e, parts))
     }
 
+    /// An entry that holds no point (its value's storage may still be reused), if any.
+    pub fn stale_entry(&self) -> Option<usize> {
+        self.valid.iter().position(|v| !v)
+    }
+
     /// The next entry to fill (round robin), invalid until [`PointCache::commit`].
     pub fn claim(&mut self) -> usize {
         let e = self.next;

@@ -119,3 +119,95 @@ fn a_sweep_from_the_forward_runs_checkpoints_gives_the_same_adjoint_with_one_pas
     let err = reverse_sweep_from_checkpoints(&mut chain, 10, vec![], MemoryBudget::Auto);
     assert!(matches!(err, Err(Error::InvalidArgument(_))));
 }
+
+/// The sweep of [`run`]'s chain from the checkpoints its forward run keeps.
+fn from_checkpoints(n: usize, budget: MemoryBudget) -> (f64, SweepStats) {
+    let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
+    let keep = first_pass_checkpoints(n, budget).unwrap();
+    let (mut s, mut states) = (0.7, vec![]);
+    for i in 0..n {
+        if keep.contains(&i) {
+            states.push(s);
+        }
+        s = f64::sin(s) + c[i];
+    }
+    let mut chain = SineChain {
+        c,
+        adjoint: 1.0,
+        visited: vec![],
+    };
+    let stats = reverse_sweep_from_checkpoints(&mut chain, n, states, budget).unwrap();
+    (chain.adjoint, stats)
+}
+
+/// The fewest recomputed steps of any two-level schedule (m checkpoints, segments of ⌈n/m⌉)
+/// that fits k states: what the sweep should achieve with a budget between ≈ 2√n and n.
+fn best_two_level_recomputation(n: usize, k: usize) -> usize {
+    let extra = k - 1;
+    // Asking for m segments of ⌈n/m⌉ steps gives ⌈n/⌈n/m⌉⌉ of them.
+    (2..=n)
+        .map(|m| (n.div_ceil(n.div_ceil(m)), n.div_ceil(m)))
+        .filter(|&(count, length)| count < extra && count + length - 2 <= extra)
+        .map(|(count, _)| n - count)
+        .min()
+        .expect("a two-level schedule fits")
+}
+
+#[test]
+fn a_larger_budget_buys_fewer_recomputed_steps_with_the_same_adjoint() {
+    let n = 4000;
+    let (reference, _, _) = run(n, MemoryBudget::StoreAll);
+    let mut last = usize::MAX;
+    for k in [130, 200, 400, 512, 1000, 3000] {
+        let budget = MemoryBudget::States(k);
+        let (adjoint, stats, visited) = run(n, budget);
+        assert_eq!(adjoint, reference, "{k}");
+        assert_eq!(visited, (0..n).rev().collect::<Vec<_>>(), "{k}");
+        assert!(stats.peak_states <= k, "{k}: peak {}", stats.peak_states);
+        // From the forward run's checkpoints, every forward call is a recomputation.
+        let (adjoint, stats) = from_checkpoints(n, budget);
+        assert_eq!(adjoint, reference, "{k}");
+        let recomputed = stats.forward_steps;
+        assert_eq!(recomputed, best_two_level_recomputation(n, k), "{k}");
+        assert!(recomputed < last, "{k}: {recomputed} after {last}");
+        last = recomputed;
+    }
+    // 512 states at n = 4000 (the 256² swimmer at 768 MiB): 500 segments of 8 steps.
+    assert_eq!(best_two_level_recomputation(n, 512), 3500);
+}
+
+#[test]
+fn a_reusing_sweep_hands_every_buffer_back_and_a_pooled_one_uses_them() {
+    let n = 137;
+    let budget = MemoryBudget::States(30);
+    let (reference, full, _) = run(n, budget);
+    let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
+    let keep = first_pass_checkpoints(n, budget).unwrap();
+    let (mut s, mut states) = (0.7, vec![]);
+    for i in 0..n {
+        if keep.contains(&i) {
+            states.push(s);
+        }
+        s = f64::sin(s) + c[i];
+    }
+    let mut chain = SineChain {
+        c: c.clone(),
+        adjoint: 1.0,
+        visited: vec![],
+    };
+    let stats = reverse_sweep_reusing(&mut chain, n, &mut states, budget).unwrap();
+    assert_eq!(chain.adjoint, reference);
+    // Every state the sweep held at its peak is back (none leaked, none invented).
+    assert_eq!(states.len(), stats.peak_states);
+    // A cold sweep from those buffers (contents ignored: poison them) is the same sweep.
+    states.iter_mut().for_each(|v| *v = f64::NAN);
+    let mut chain = SineChain {
+        c,
+        adjoint: 1.0,
+        visited: vec![],
+    };
+    let pooled = reverse_sweep_pooled(&mut chain, n, &0.7, budget, &mut states).unwrap();
+    assert_eq!(chain.adjoint, reference);
+    assert_eq!(pooled, full);
+    assert_eq!(states.len(), full.peak_states);
+}
