@@ -64,7 +64,7 @@ fn solver_step(c: &mut Criterion) {
     });
     // The adjoint as the checkpointed sweep runs it: u* and the forcing taped by the step's
     // recomputation.
-    let mut tape = StepTape::new(&grid, solver.config.body.as_ref().map_or(0, |b| b.len()));
+    let mut tape = StepTape::new(solver.config.body.as_ref().map_or(0, |b| b.len()));
     solver
         .step_taped(&s, &controls, &mut next, Some(&mut tape))
         .unwrap();

@@ -1,6 +1,10 @@
 //! Timing of the swimmer at the paper's 256² resolution: one solver step (forward, adjoint),
 //! a whole 4000-step control step forward, and its gradient with the checkpointed sweep, with
-//! the process's peak memory. `cargo run --release --example swimmer_bench [steps]`.
+//! the process's peak memory.
+//! `cargo run --release --example swimmer_bench [pairs] [checkpoint states]`: `pairs` forward +
+//! gradient pairs after the first (0: the single solver steps only; more than one also prints
+//! the median ratio), and the config's `checkpoint_memory_mib` (default 0: automatic, ≈ 2√n
+//! states).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -48,6 +52,9 @@ fn main() {
     let mut config: serde_json::Value =
         serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
     config["warmup_periods"] = serde_json::json!(0);
+    if let Some(mib) = args.get(2).and_then(|s| s.parse::<usize>().ok()) {
+        config["checkpoint_memory_mib"] = serde_json::json!(mib);
+    }
     let mut plant = SwimmerPlant::from_config(&config).unwrap();
     let c = plant.config().clone();
     let grid = c.solver.grid;
@@ -67,7 +74,7 @@ fn main() {
     let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
     pool.install(|| single_steps(&c, &grid, &u));
     if control_steps > 0 {
-        control_step(&mut plant, &u);
+        control_step(&mut plant, &u, control_steps);
     }
 }
 
@@ -116,7 +123,7 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
         bwd_cpu.push(cpu_seconds() - c);
     }
     // The adjoint as the checkpointed sweep runs it: u* and the forcing taped by its recomputation.
-    let mut tape = StepTape::new(&grid, c.solver.body.as_ref().map_or(0, |b| b.len()));
+    let mut tape = StepTape::new(c.solver.body.as_ref().map_or(0, |b| b.len()));
     solver
         .step_taped(&s, &controls, &mut next, Some(&mut tape))
         .unwrap();
@@ -154,28 +161,16 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
     );
 }
 
-fn control_step(plant: &mut SwimmerPlant, u: &[f64]) {
+fn control_step(plant: &mut SwimmerPlant, u: &[f64], repeats: usize) {
     let x = plant.initial_state().unwrap();
     let d = plant.dims();
     let theta = plant.nominal_theta();
     let mut x_next = vec![0.0; d.nx];
     let mut y = [0.0; 2];
-    let (t, c) = (Instant::now(), cpu_seconds());
-    plant.step(&x, u, &theta, &mut x_next, &mut y).unwrap();
-    let forward = t.elapsed().as_secs_f64();
-    let forward_cpu = cpu_seconds() - c;
-    println!(
-        "control step forward ({} solver steps): {:.2} s wall, {forward_cpu:.2} s CPU, y = {y:?}; peak RSS {:.0} MiB",
-        plant.solver_steps(),
-        forward,
-        peak_rss_mib()
-    );
     let mut xb = vec![0.0; d.nx];
     let mut ub = vec![0.0; d.nu];
     let mut tb = vec![0.0; d.ntheta];
-    // First right after the forward step (how every optimiser asks for it: the forward's
-    // checkpoints are reused), then again at the same point without them.
-    for label in ["after the forward step", "cold (own first pass)"] {
+    let mut gradient = |plant: &mut SwimmerPlant, label: &str, forward: (f64, f64)| {
         let (t, c) = (Instant::now(), cpu_seconds());
         plant
             .step_vjp(
@@ -189,17 +184,56 @@ fn control_step(plant: &mut SwimmerPlant, u: &[f64]) {
                 &mut tb,
             )
             .unwrap();
-        let gradient = t.elapsed().as_secs_f64();
-        let gradient_cpu = cpu_seconds() - c;
+        let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
         let stats = plant.last_sweep();
+        let reported = (wall, cpu);
         println!(
-            "control step gradient, {label}: {gradient:.2} s wall = {:.2}x forward, CPU {gradient_cpu:.2} s = {:.2}x; \
-             {} states held at peak, {} forward steps inside; peak RSS {:.0} MiB",
-            gradient / forward,
-            gradient_cpu / forward_cpu,
+            "control step gradient, {label}: {wall:.2} s wall = {:.2}x forward, CPU {cpu:.2} s = {:.2}x; \
+             {} states held at peak, {} forward steps inside; peak RSS {:.0} MiB; u_bar[..3] = {:?}, theta_bar = {:?}",
+            wall / forward.0,
+            cpu / forward.1,
             stats.peak_states,
             stats.forward_steps,
+            peak_rss_mib(),
+            &ub[..3],
+            tb
+        );
+        reported
+    };
+    // The first forward allocates its checkpoints; from the second on they go into the buffers
+    // the last gradient handed back, as in an optimiser's loop (forward, gradient, forward, ...).
+    // Each gradient runs right after its forward step, as every optimiser asks for it: the
+    // forward's checkpoints are reused.
+    let mut forward = (0.0, 0.0);
+    let mut ratios = vec![];
+    for pair in 0..=repeats {
+        let label = if pair == 0 {
+            "first, allocating"
+        } else {
+            "again, reusing the buffers"
+        };
+        let (t, c) = (Instant::now(), cpu_seconds());
+        plant.step(&x, u, &theta, &mut x_next, &mut y).unwrap();
+        forward = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+        println!(
+            "control step forward ({} solver steps), {label}: {:.2} s wall, {:.2} s CPU, y = {y:?}; peak RSS {:.0} MiB",
+            plant.solver_steps(),
+            forward.0,
+            forward.1,
             peak_rss_mib()
         );
+        let (wall, cpu) = gradient(plant, "right after that forward step", forward);
+        if pair > 0 {
+            ratios.push((wall / forward.0, cpu / forward.1));
+        }
     }
+    if repeats > 1 {
+        println!(
+            "median over {repeats} forward + gradient pairs reusing the buffers: gradient = {:.3}x forward (wall), {:.3}x (CPU)",
+            median(ratios.iter().map(|r| r.0).collect()),
+            median(ratios.iter().map(|r| r.1).collect())
+        );
+    }
+    // At the same point without the forward's checkpoints.
+    gradient(plant, "cold (own first pass)", forward);
 }

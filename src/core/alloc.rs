@@ -30,3 +30,16 @@ pub fn try_filled<T: Clone>(what: &str, len: usize, value: T) -> Result<Vec<T>> 
 pub fn try_zeros(what: &str, len: usize) -> Result<Vec<f64>> {
     try_filled(what, len, 0.0)
 }
+
+/// This machine's physical memory in bytes, when the OS says (`sysconf`): the ceiling for a
+/// memory budget a caller names, since a budget beyond it can only end in the OOM killer.
+pub fn physical_memory_bytes() -> Option<u64> {
+    // SAFETY: sysconf only reads system constants; a negative return means "unknown".
+    let (pages, page) = unsafe {
+        (
+            libc::sysconf(libc::_SC_PHYS_PAGES),
+            libc::sysconf(libc::_SC_PAGESIZE),
+        )
+    };
+    (pages > 0 && page > 0).then(|| (pages as u64).saturating_mul(page as u64))
+}

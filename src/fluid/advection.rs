@@ -21,7 +21,7 @@ use super::real::Real;
 
 mod kernels;
 
-pub use kernels::{advect, advect_vjp, set_wide_kernels, AdvectionScratch};
+pub use kernels::{advect, advect_vjp, advect_vjp_onto, set_wide_kernels, AdvectionScratch};
 
 /// The face interpolation of the transported component.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -3,6 +3,8 @@
 
 use serde_json::Value;
 
+use crate::core::alloc::physical_memory_bytes;
+use crate::core::checkpoint::MemoryBudget;
 use crate::core::config::{f64_array, ConfigObject};
 use crate::error::{Error, Result};
 
@@ -37,6 +39,9 @@ pub const MAX_STEPS_PER_CONTROL_STEP: usize = 10_000_000;
 pub const MAX_WARMUP_STEPS: usize = 1_000_000_000;
 /// The most worker threads.
 pub const MAX_THREADS: usize = 1024;
+/// The largest `checkpoint_memory_mib` (1 TiB): beyond any machine, small enough that the state
+/// count it implies cannot overflow.
+pub const MAX_CHECKPOINT_MEMORY_MIB: usize = 1 << 20;
 
 /// One theta entry: which rheology parameter, and whether theta is its logarithm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -60,6 +65,9 @@ pub struct SwimmerConfig {
     pub warmup_periods: usize,
     /// Worker threads (0: one per core).
     pub threads: usize,
+    /// Memory for the states a gradient's checkpointed sweep holds, in MiB (0: automatic,
+    /// ≈ 2√n states); see [`SwimmerConfig::memory_budget`].
+    pub checkpoint_memory_mib: usize,
     /// Velocity and pressure probes read at the end of each control step or as window means
     /// (after y's powers).
     pub probes: ProbeConfig,
@@ -363,6 +371,22 @@ impl SwimmerConfig {
             sampling,
         };
         let threads = top.usize_in("threads", 0, 0, MAX_THREADS)?;
+        let checkpoint_memory_mib =
+            top.usize_in("checkpoint_memory_mib", 0, 0, MAX_CHECKPOINT_MEMORY_MIB)?;
+        // The states are allocated as the sweep needs them, infallibly: a budget the machine
+        // cannot hold must be refused here, not end in the OOM killer mid-gradient.
+        if let Some(bytes) = physical_memory_bytes() {
+            let physical_mib = (bytes >> 20) as usize;
+            if checkpoint_memory_mib > physical_mib {
+                return Err(top.error(
+                    "checkpoint_memory_mib",
+                    format!(
+                        "{checkpoint_memory_mib} MiB exceeds this machine's physical memory \
+                         ({physical_mib} MiB)"
+                    ),
+                ));
+            }
+        }
         top.finish()?;
 
         let courant =
@@ -393,8 +417,23 @@ impl SwimmerConfig {
             measure_periods,
             warmup_periods,
             threads,
+            checkpoint_memory_mib,
             probes,
         })
+    }
+
+    /// The gradient's checkpoint budget: `checkpoint_memory_mib` divided by one solver state
+    /// (three fields; 1.5 MiB at 256²), at least 3 states, or automatic (≈ 2√n) for 0. More
+    /// states than ≈ 2√n buy shorter segments, so fewer of the n steps are recomputed: at 256²
+    /// with 4 000 steps, 768 MiB (512 states) recomputes 3 500 steps where automatic (129
+    /// states) recomputes 3 920.
+    pub fn memory_budget(&self) -> MemoryBudget {
+        if self.checkpoint_memory_mib == 0 {
+            return MemoryBudget::Auto;
+        }
+        let state_bytes = 3 * self.solver.grid.cells() * std::mem::size_of::<f64>();
+        let states = self.checkpoint_memory_mib * (1 << 20) / state_bytes;
+        MemoryBudget::States(states.max(3))
     }
 }
 

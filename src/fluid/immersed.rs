@@ -207,6 +207,9 @@ pub struct ComponentWork<T> {
     pub interpolated: Vec<T>,
     /// F_l = (U_l − ũ_l)/Δt.
     pub force: Vec<T>,
+    /// h²·∂ũ_l/∂(X_l, Y_l) ([`position_sums`]): all the adjoint needs of u*. Filled by
+    /// [`interpolate_markers`] and [`immersed_boundary_taped`], not by the plain forward.
+    pub position_sums: Vec<[f64; 2]>,
 }
 
 /// Scratch of the forcing for both components.
@@ -221,6 +224,7 @@ impl<T: Real> ForcingWork<T> {
             stencils: vec![Stencil::default(); markers],
             interpolated: vec![T::default(); markers],
             force: vec![T::default(); markers],
+            position_sums: vec![[0.0; 2]; markers],
         };
         ForcingWork {
             components: [c(), c()],
@@ -251,6 +255,28 @@ fn interpolate_one<T: Real>(field: &[T], s: &Stencil<T>, ny: usize, h2: f64) -> 
         acc += line * s.wx[a];
     }
     acc * h2
+}
+
+/// Σ_a φ_a (x_a − X) Σ_b u_ab φ_b and Σ_a φ_a Σ_b u_ab φ_b (y_b − Y) over the stencil, i.e.
+/// h²·∂ũ/∂(X, Y) of the interpolation (∂φ(x − X)/∂X = φ·(x − X)/h²): what the interpolation's
+/// adjoint needs of the field. One function for the tape and the recomputing adjoint, so both
+/// give the same bits.
+#[inline(always)]
+fn position_sums<T: Real>(field: &[T], s: &Stencil<T>, ny: usize) -> [f64; 2] {
+    let (mut sum_dx, mut sum_dy) = (0.0, 0.0);
+    for a in 0..STENCIL {
+        let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
+        let (mut line, mut line_dy) = (0.0, 0.0);
+        for b in s.range(a) {
+            let v = row[s.j[b]].value() * s.wy[b].value();
+            line += v;
+            line_dy += v * s.dy[b];
+        }
+        let wx = s.wx[a].value();
+        sum_dx += line * wx * s.dx[a];
+        sum_dy += line_dy * wx;
+    }
+    [sum_dx, sum_dy]
 }
 
 /// field += coefficient · φ(x − X)φ(y − Y) over the stencil.
@@ -284,12 +310,16 @@ fn interpolate_component<T: Real>(
     dt: f64,
     field: &[T],
     work: &mut ComponentWork<T>,
+    with_position_sums: bool,
 ) {
     let h = grid.h;
     let velocity = markers.velocity(component);
     for l in 0..markers.len() {
         let s = Stencil::new(grid, component, markers.x[l], markers.y[l]);
         let u = interpolate_one(field, &s, grid.ny, h * h);
+        if with_position_sums {
+            work.position_sums[l] = position_sums(field, &s, grid.ny);
+        }
         work.stencils[l] = s;
         work.interpolated[l] = u;
         work.force[l] = (velocity[l] - u) / dt;
@@ -313,7 +343,8 @@ fn spread_component<T: Real>(
     }
 }
 
-/// The interpolation half of [`immersed_boundary`] (what its adjoint recomputes).
+/// The interpolation half of [`immersed_boundary`] (what its adjoint recomputes), with the
+/// position sums its adjoint reads.
 pub fn interpolate_markers<T: Real>(
     grid: &Grid,
     markers: &Markers<T>,
@@ -324,8 +355,8 @@ pub fn interpolate_markers<T: Real>(
 ) {
     let [wx, wy] = &mut work.components;
     rayon::join(
-        || interpolate_component(grid, 0, markers, dt, ux, wx),
-        || interpolate_component(grid, 1, markers, dt, uy, wy),
+        || interpolate_component(grid, 0, markers, dt, ux, wx, true),
+        || interpolate_component(grid, 1, markers, dt, uy, wy, true),
     );
 }
 
@@ -338,14 +369,28 @@ pub fn immersed_boundary<T: Real>(
     uy: &mut [T],
     work: &mut ForcingWork<T>,
 ) -> Forces<T> {
+    immersed_boundary_taped(grid, markers, dt, ux, uy, work, false)
+}
+
+/// [`immersed_boundary`], also filling `work`'s position sums when `for_adjoint` (before u* is
+/// overwritten): `work` then holds all its adjoint needs, and u* need not be kept.
+pub fn immersed_boundary_taped<T: Real>(
+    grid: &Grid,
+    markers: &Markers<T>,
+    dt: f64,
+    ux: &mut [T],
+    uy: &mut [T],
+    work: &mut ForcingWork<T>,
+    for_adjoint: bool,
+) -> Forces<T> {
     let [wx, wy] = &mut work.components;
     rayon::join(
         || {
-            interpolate_component(grid, 0, markers, dt, ux, wx);
+            interpolate_component(grid, 0, markers, dt, ux, wx, for_adjoint);
             spread_component(grid, markers, dt, ux, wx);
         },
         || {
-            interpolate_component(grid, 1, markers, dt, uy, wy);
+            interpolate_component(grid, 1, markers, dt, uy, wy, for_adjoint);
             spread_component(grid, markers, dt, uy, wy);
         },
     );
@@ -411,15 +456,15 @@ impl ForcingBarWork {
     }
 }
 
-/// Adjoint of interpolation + spreading of one component: `field_bar` enters as ū** and leaves as ū*; `field` is u*
-/// (the forcing's input) and `work` holds the forward pass's stencils and forces.
+/// Adjoint of interpolation + spreading of one component: `field_bar` enters as ū** and leaves
+/// as ū*; `work` holds the forward pass's stencils, forces and position sums (u* itself is not
+/// needed).
 #[allow(clippy::too_many_arguments)]
 fn force_component_vjp(
     grid: &Grid,
     component: usize,
     markers: &Markers<f64>,
     dt: f64,
-    field: &[f64],
     work: &ComponentWork<f64>,
     forces_bar: (f64, f64),
     field_bar: &mut [f64],
@@ -462,22 +507,15 @@ fn force_component_vjp(
         let s = &work.stencils[l];
         let force_bar = f_marker_bar[l];
         let interp_bar = -force_bar / dt;
-        let (mut sum_dx, mut sum_dy) = (0.0, 0.0);
         let w = interp_bar * h * h;
         for a in 0..STENCIL {
             let wa = w * s.wx[a];
             let row_bar = &mut field_bar[s.i[a] * ny..(s.i[a] + 1) * ny];
-            let row = &field[s.i[a] * ny..(s.i[a] + 1) * ny];
-            let (mut line, mut line_dy) = (0.0, 0.0);
             for b in s.range(a) {
                 row_bar[s.j[b]] += wa * s.wy[b];
-                let v = row[s.j[b]] * s.wy[b];
-                line += v;
-                line_dy += v * s.dy[b];
             }
-            sum_dx += line * s.wx[a] * s.dx[a];
-            sum_dy += line_dy * s.wx[a];
         }
+        let [sum_dx, sum_dy] = work.position_sums[l];
         bar.x[l] += w * sum_dx * inv_h2;
         bar.y[l] += w * sum_dy * inv_h2;
         // U_l enters F directly and P_osc through G·U.
@@ -487,14 +525,13 @@ fn force_component_vjp(
 }
 
 /// The adjoint of [`immersed_boundary`]: ū** → ū* in place, marker cotangents written into
-/// `markers_bar` (overwritten). `ux`, `uy` are u* and `work` the forward pass's scratch.
+/// `markers_bar` (overwritten). `work` is the forward pass's scratch with its position sums
+/// ([`interpolate_markers`] or [`immersed_boundary_taped`] for the adjoint).
 #[allow(clippy::too_many_arguments)]
 pub fn immersed_boundary_vjp(
     grid: &Grid,
     markers: &Markers<f64>,
     dt: f64,
-    ux: &[f64],
-    uy: &[f64],
     work: &ForcingWork<f64>,
     forces_bar: Forces<f64>,
     ux_bar: &mut [f64],
@@ -511,7 +548,6 @@ pub fn immersed_boundary_vjp(
                 0,
                 markers,
                 dt,
-                ux,
                 wx,
                 (forces_bar.fx, forces_bar.p_osc),
                 ux_bar,
@@ -524,7 +560,6 @@ pub fn immersed_boundary_vjp(
                 1,
                 markers,
                 dt,
-                uy,
                 wy,
                 (forces_bar.fy, forces_bar.p_osc),
                 uy_bar,

@@ -25,7 +25,7 @@ use super::immersed::Forces;
 use super::probes::{ProbeSampling, Probes};
 use super::real::{Dual, Real};
 use super::rheology::Rheology;
-use super::rollout::{run, run_keeping, run_sampling, run_vjp_sampling, RunPlan};
+use super::rollout::{run, run_keeping, run_sampling, run_vjp_sampling, RunPlan, SweepStart};
 use super::step::{Solver, SolverConfig, SolverState, StepControls};
 
 /// Values of the state after the three fields.
@@ -89,7 +89,7 @@ impl SwimmerPlant {
             state: SolverState::zeros(&grid),
             scratch: SolverState::zeros(&grid),
             progress: None,
-            budget: MemoryBudget::Auto,
+            budget: config.memory_budget(),
             last_sweep: SweepStats::default(),
             memo: ForwardMemo::new(1, memo_key_len, Vec::new),
             config,
@@ -115,7 +115,8 @@ impl SwimmerPlant {
         }
     }
 
-    /// How many solver states the internal reverse sweep may hold (default: ≈ 2√steps).
+    /// How many solver states the internal reverse sweep may hold (default: the config's
+    /// `checkpoint_memory_mib`, [`SwimmerConfig::memory_budget`]; automatic, ≈ 2√steps, without it).
     pub fn set_memory_budget(&mut self, budget: MemoryBudget) {
         // The kept checkpoints were placed for the old budget.
         if budget != self.budget {
@@ -417,14 +418,20 @@ impl Plant for SwimmerPlant {
             p_osc: y_bar[1],
         };
         let plan = self.plan();
-        let checkpoints = self.memo.find(&[x, u, theta]).map(|entry| {
+        // The forward's checkpoints if it ran at this point, else the buffers of a stale memo
+        // slot as spare; the sweep hands them (and its own) back into the same vector, which
+        // returns to that (now stale) slot for the next forward to fill. A slot that holds
+        // another point's checkpoints is left alone.
+        let hit = self.memo.find(&[x, u, theta]);
+        let slot = hit.or_else(|| self.memo.stale_entry());
+        let mut buffers = slot.map_or_else(Vec::new, |entry| {
             self.memo.invalidate(entry);
             std::mem::take(self.memo.value_mut(entry))
         });
         let (solver, budget, progress) = (&mut self.solver, self.budget, &self.progress);
         let probe_bar =
             (window_probes && !self.probes.is_empty()).then(|| (&*self.probes, &y_bar[POWERS..]));
-        let (mut adjoint0, controls_bar, stats) = self.pool.install(|| {
+        let sweep = self.pool.install(|| {
             run_vjp_sampling(
                 solver,
                 &state0,
@@ -434,10 +441,17 @@ impl Plant for SwimmerPlant {
                 final_bar,
                 probe_bar,
                 budget,
-                checkpoints,
+                match hit {
+                    Some(_) => SweepStart::Checkpoints(&mut buffers),
+                    None => SweepStart::Cold(&mut buffers),
+                },
                 progress,
             )
-        })?;
+        });
+        if let Some(entry) = slot {
+            *self.memo.value_mut(entry) = buffers;
+        }
+        let (mut adjoint0, controls_bar, stats) = sweep?;
         self.last_sweep = stats;
         let offset_bar = controls_bar.pitch_continuity + psi_end_bar;
         for k in 0..d.nu {

@@ -6,7 +6,7 @@
 //! forces, on the state after each of its sub-steps.
 
 use crate::core::checkpoint::{
-    first_pass_checkpoints, reverse_sweep, reverse_sweep_from_checkpoints, MemoryBudget,
+    first_pass_checkpoints, reverse_sweep_pooled, reverse_sweep_reusing, MemoryBudget,
     ReverseSweep, SweepStats,
 };
 use crate::core::plant::Progress;
@@ -204,7 +204,7 @@ impl TapeCache {
         }
         Some(self.spare.pop().unwrap_or_else(|| {
             let config = &solver.config;
-            StepTape::new(&config.grid, config.body.as_ref().map_or(0, |b| b.len()))
+            StepTape::new(config.body.as_ref().map_or(0, |b| b.len()))
         }))
     }
 
@@ -302,10 +302,21 @@ impl ReverseSweep<SolverState<f64>> for Chain<'_> {
     }
 }
 
+/// Where a reverse sweep starts, and the state buffers it works in. Either way the vector holds
+/// every state buffer the sweep used on return (contents stale), for the next [`run_keeping`]
+/// to keep its checkpoints in: at a large budget these are hundreds of megabytes, and touching
+/// fresh ones costs every run their page faults.
+pub enum SweepStart<'a> {
+    /// From state0, with the sweep's own first forward pass; the buffers (contents ignored) are
+    /// used before any is allocated.
+    Cold(&'a mut Vec<SolverState<f64>>),
+    /// From the states at [`first_pass_checkpoints`]`(plan.steps, budget)` of a forward run at
+    /// this very point ([`run_keeping`]): the sweep skips its own first forward pass.
+    Checkpoints(&'a mut Vec<SolverState<f64>>),
+}
+
 /// The adjoint of [`run`] at (state0, controls): from the cotangents of the window means and of
-/// the final state, the cotangents of state0 and of the controls. `checkpoints`, when given, are
-/// the states at [`first_pass_checkpoints`]`(plan.steps, budget)` of a forward run at this very
-/// point ([`run_keeping`]): the sweep then skips its own first forward pass.
+/// the final state, the cotangents of state0 and of the controls.
 #[allow(clippy::too_many_arguments)]
 pub fn run_vjp(
     solver: &mut Solver<f64>,
@@ -315,20 +326,11 @@ pub fn run_vjp(
     means_bar: Forces<f64>,
     final_bar: SolverState<f64>,
     budget: MemoryBudget,
-    checkpoints: Option<Vec<SolverState<f64>>>,
+    start: SweepStart<'_>,
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     run_vjp_sampling(
-        solver,
-        state0,
-        controls,
-        plan,
-        means_bar,
-        final_bar,
-        None,
-        budget,
-        checkpoints,
-        progress,
+        solver, state0, controls, plan, means_bar, final_bar, None, budget, start, progress,
     )
 }
 
@@ -344,7 +346,7 @@ pub fn run_vjp_sampling(
     final_bar: SolverState<f64>,
     probe_bar: Option<(&Probes, &[f64])>,
     budget: MemoryBudget,
-    checkpoints: Option<Vec<SolverState<f64>>>,
+    start: SweepStart<'_>,
     progress: &Option<Progress>,
 ) -> Result<(SolverState<f64>, ControlsBar, SweepStats)> {
     let weight = 1.0 / plan.window_len().max(1) as f64;
@@ -356,7 +358,10 @@ pub fn run_vjp_sampling(
         None => plan.steps,
     };
     let capacity = segment.min((plan.steps as f64).sqrt().ceil() as usize * 2) + 2;
-    let passes = if checkpoints.is_some() { 2 } else { 3 };
+    let passes = match start {
+        SweepStart::Checkpoints(_) => 2,
+        SweepStart::Cold(_) => 3,
+    };
     let mut chain = Chain {
         cache: TapeCache::new(capacity),
         solver,
@@ -377,9 +382,13 @@ pub fn run_vjp_sampling(
         // recomputation) and the backward pass.
         total_calls: passes * plan.steps,
     };
-    let stats = match checkpoints {
-        Some(states) => reverse_sweep_from_checkpoints(&mut chain, plan.steps, states, budget)?,
-        None => reverse_sweep(&mut chain, plan.steps, state0, budget)?,
+    let stats = match start {
+        SweepStart::Checkpoints(states) => {
+            reverse_sweep_reusing(&mut chain, plan.steps, states, budget)?
+        }
+        SweepStart::Cold(spare) => {
+            reverse_sweep_pooled(&mut chain, plan.steps, state0, budget, spare)?
+        }
     };
     Ok((chain.adjoint, chain.controls_bar, stats))
 }

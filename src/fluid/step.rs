@@ -9,12 +9,12 @@
 
 use std::sync::Arc;
 
-use super::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
+use super::advection::{advect, advect_vjp_onto, AdvectionScratch, Scheme};
 use super::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use super::gait::{Gait, Kinematics};
 use super::grid::{divergence_part, par_rows, par_rows2, row_at, row_sums, Grid};
 use super::immersed::{
-    immersed_boundary, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
+    immersed_boundary_taped, immersed_boundary_vjp, interpolate_markers, Forces, ForcingBarWork,
     ForcingWork, Markers, MarkersBar,
 };
 use super::pressure::Projection;
@@ -46,7 +46,7 @@ pub struct SolverConfig {
 }
 
 /// The solver's state (ux, uy, P fields; t; body centre).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct SolverState<T> {
     pub ux: Vec<T>,
     pub uy: Vec<T>,
@@ -54,6 +54,30 @@ pub struct SolverState<T> {
     pub time: T,
     pub centre_x: T,
     pub centre_y: T,
+}
+
+/// By hand for `clone_from`: the derived one allocates a fresh state, and the checkpoints a
+/// forward run keeps are copied into the buffers of the last gradient's sweep (megabytes each).
+impl<T: Clone> Clone for SolverState<T> {
+    fn clone(&self) -> Self {
+        SolverState {
+            ux: self.ux.clone(),
+            uy: self.uy.clone(),
+            p: self.p.clone(),
+            time: self.time.clone(),
+            centre_x: self.centre_x.clone(),
+            centre_y: self.centre_y.clone(),
+        }
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        self.ux.clone_from(&source.ux);
+        self.uy.clone_from(&source.uy);
+        self.p.clone_from(&source.p);
+        self.time.clone_from(&source.time);
+        self.centre_x.clone_from(&source.centre_x);
+        self.centre_y.clone_from(&source.centre_y);
+    }
 }
 
 impl<T: Real> SolverState<T> {
@@ -139,21 +163,18 @@ pub struct StepRecord<T> {
 }
 
 /// What a step's adjoint can reuse from the forward run of that step instead of recomputing it:
-/// u* (the explicit terms, the forcing's input) and the forcing's marker stencils, interpolated
-/// velocities and forces. Recomputed steps are bitwise identical, so a tape from the checkpointed
-/// sweep's recomputation is exact.
+/// the forcing's marker stencils, interpolated velocities, forces and the interpolation's
+/// position sums (all the forcing's adjoint reads of u*, so u* itself, two fields, is not kept).
+/// Recomputed steps are bitwise identical, so a tape from the checkpointed sweep's recomputation
+/// is exact.
 #[derive(Debug, Clone)]
 pub struct StepTape<T> {
-    pub ustar_x: Vec<T>,
-    pub ustar_y: Vec<T>,
     pub forcing: ForcingWork<T>,
 }
 
 impl<T: Real> StepTape<T> {
-    pub fn new(grid: &Grid, markers: usize) -> Self {
+    pub fn new(markers: usize) -> Self {
         StepTape {
-            ustar_x: vec![T::default(); grid.cells()],
-            ustar_y: vec![T::default(); grid.cells()],
             forcing: ForcingWork::new(markers),
         }
     }
@@ -304,24 +325,26 @@ impl<T: Real> Solver<T> {
         state: &SolverState<T>,
         controls: &StepControls<T>,
         next: &mut SolverState<T>,
-        mut tape: Option<&mut StepTape<T>>,
+        tape: Option<&mut StepTape<T>>,
     ) -> Result<StepRecord<T>> {
         let config = Arc::clone(&self.config);
         let g = config.grid;
         let dt = config.dt;
         let SolverState { ux, uy, p, .. } = next;
         self.predictor(state, &controls.rheology, ux, uy);
-        if let Some(tape) = tape.as_deref_mut() {
-            par_rows2(&g, &mut tape.ustar_x, &mut tape.ustar_y, |i, tx, ty| {
-                tx.copy_from_slice(row_at(ux, &g, i, 0));
-                ty.copy_from_slice(row_at(uy, &g, i, 0));
-            });
-        }
         let (pose, _) = self.pose(state, controls);
         let forces = match &config.body {
             Some(body) => {
                 place_markers(body, &pose, &mut self.markers);
-                let forces = immersed_boundary(&g, &self.markers, dt, ux, uy, &mut self.forcing);
+                let forces = immersed_boundary_taped(
+                    &g,
+                    &self.markers,
+                    dt,
+                    ux,
+                    uy,
+                    &mut self.forcing,
+                    tape.is_some(),
+                );
                 if let Some(tape) = tape {
                     std::mem::swap(&mut self.forcing, &mut tape.forcing);
                 }
@@ -541,16 +564,17 @@ impl Solver<f64> {
         if let Some(body) = &config.body {
             place_markers(body, &pose, &mut self.markers);
         }
-        let (ustar_x, ustar_y, forcing): (&[f64], &[f64], &ForcingWork<f64>) = match tape {
-            Some(t) => (&t.ustar_x, &t.ustar_y, &t.forcing),
+        let forcing: &ForcingWork<f64> = match tape {
+            Some(t) => &t.forcing,
             None => {
-                self.predictor(
-                    state,
-                    &controls.rheology,
-                    &mut scratch.ustar_x,
-                    &mut scratch.ustar_y,
-                );
+                // u* is only the forcing's input: without a body nothing reads it.
                 if config.body.is_some() {
+                    self.predictor(
+                        state,
+                        &controls.rheology,
+                        &mut scratch.ustar_x,
+                        &mut scratch.ustar_y,
+                    );
                     interpolate_markers(
                         &g,
                         &self.markers,
@@ -560,7 +584,7 @@ impl Solver<f64> {
                         &mut self.forcing,
                     );
                 }
-                (&scratch.ustar_x, &scratch.ustar_y, &self.forcing)
+                &self.forcing
             }
         };
 
@@ -605,8 +629,6 @@ impl Solver<f64> {
                 &g,
                 &self.markers,
                 dt,
-                ustar_x,
-                ustar_y,
                 forcing,
                 forces_bar,
                 &mut adjoint.ux,
@@ -631,11 +653,11 @@ impl Solver<f64> {
             time_bar += t_bar;
         }
         // Predictor: ūⁿ = ū* + Δt (∂A + ∂∇·τ)ᵀ ū*, P̄ⁿ = P̄ⁿ⁺¹ + div ū*.
-        par_rows2(&g, &mut scratch.bar_x, &mut scratch.bar_y, |i, bx, by| {
-            bx.copy_from_slice(row_at(&adjoint.ux, &g, i, 0));
-            by.copy_from_slice(row_at(&adjoint.uy, &g, i, 0));
-        });
-        advect_vjp(
+        // ū* moves into the scratch (a swap, not a copy) and the advection adjoint writes
+        // ū* + Δt (∂A)ᵀū* back over the old buffer.
+        std::mem::swap(&mut scratch.bar_x, &mut adjoint.ux);
+        std::mem::swap(&mut scratch.bar_y, &mut adjoint.uy);
+        advect_vjp_onto(
             &g,
             config.advection,
             dt,

@@ -329,6 +329,83 @@ fn a_gradient_right_after_the_forward_step_reuses_its_checkpoints_and_is_bitwise
 }
 
 #[test]
+fn a_larger_checkpoint_budget_recomputes_fewer_steps_and_reused_buffers_change_no_bit() {
+    let mut c = short_case("van_leer", json!(["rheology.log_viscosity"]));
+    let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
+    let x_next_bar = state_direction(&c, 41);
+    let n = c.plant.solver_steps();
+    c.plant.set_memory_budget(MemoryBudget::Auto);
+    output(&mut c, &x, &u, &theta);
+    let reference = vjp(&mut c, [0.7, -0.2], &x_next_bar);
+    let auto = c.plant.last_sweep();
+    // Between automatic (≈ 2√n) and storing everything.
+    let k = n / 3;
+    assert!(
+        k > auto.peak_states + 10,
+        "n = {n}, automatic peak {}",
+        auto.peak_states
+    );
+    c.plant.set_memory_budget(MemoryBudget::States(k));
+    // Three forward + gradient pairs: the first allocates the checkpoints, the later ones keep
+    // them in the buffers the previous gradient handed back. A cold gradient between them uses
+    // those buffers as its spare states.
+    for pair in 0..3 {
+        if pair == 2 {
+            let cold = vjp(&mut c, [0.7, -0.2], &x_next_bar);
+            assert_eq!(cold.u_bar, reference.u_bar, "cold");
+            assert_eq!(cold.x_bar, reference.x_bar, "cold");
+        }
+        output(&mut c, &x, &u, &theta);
+        let g = vjp(&mut c, [0.7, -0.2], &x_next_bar);
+        let stats = c.plant.last_sweep();
+        eprintln!(
+            "pair {pair}: {} states (budget {k}), {} recomputed steps (automatic: {} states, {})",
+            stats.peak_states, stats.forward_steps, auto.peak_states, auto.forward_steps
+        );
+        assert!(stats.peak_states <= k);
+        assert!(stats.forward_steps < auto.forward_steps);
+        assert_eq!(g.u_bar, reference.u_bar, "pair {pair}");
+        assert_eq!(g.theta_bar, reference.theta_bar, "pair {pair}");
+        assert_eq!(g.x_bar, reference.x_bar, "pair {pair}");
+    }
+}
+
+#[test]
+fn checkpoint_memory_in_the_config_sets_the_gradients_state_budget() {
+    let mut config = config("van_leer", json!(["rheology.log_viscosity"]));
+    let at = |config: &Value| {
+        diffmpc::fluid::config::SwimmerConfig::from_value(config)
+            .unwrap()
+            .memory_budget()
+    };
+    assert_eq!(at(&config), MemoryBudget::Auto);
+    // This 32² state is 3·32²·8 bytes = 24 KiB: 1 MiB holds 42 of them.
+    config["checkpoint_memory_mib"] = json!(1);
+    assert_eq!(at(&config), MemoryBudget::States(42));
+    config["checkpoint_memory_mib"] = json!(0);
+    assert_eq!(at(&config), MemoryBudget::Auto);
+    let mut paper: Value =
+        serde_json::from_str(diffmpc::plants::default_config("swimmer").unwrap()).unwrap();
+    paper["checkpoint_memory_mib"] = json!(768);
+    assert_eq!(at(&paper), MemoryBudget::States(512));
+    // Beyond the configurable maximum, and beyond this machine's memory (CI: ≤ 24 GiB).
+    for bad in [
+        json!(-1),
+        json!(1.5),
+        json!("a lot"),
+        json!(1u64 << 40),
+        json!(1 << 20),
+    ] {
+        config["checkpoint_memory_mib"] = bad.clone();
+        let err = diffmpc::fluid::config::SwimmerConfig::from_value(&config).unwrap_err();
+        assert!(
+            err.to_string().contains("checkpoint_memory_mib"),
+            "{bad}: {err}"
+        );
+    }
+}
+
+#[test]
 fn framework_rollout_gradient_over_two_control_steps_satisfies_the_dot_product_identity() {
     // Two control steps with different gaits through the framework's rollout VJP/JVP: the state
     // cotangent crosses a gait switch (the ψ_end continuity offset) between them.

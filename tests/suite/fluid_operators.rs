@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
+use diffmpc::fluid::advection::{advect, advect_vjp, advect_vjp_onto, AdvectionScratch, Scheme};
 use diffmpc::fluid::body::{place_markers, place_markers_vjp, Ellipse, Pose};
 use diffmpc::fluid::gait::{Gait, Kinematics};
 use diffmpc::fluid::grid::Grid;
@@ -382,8 +382,6 @@ fn immersed_boundary_adjoint_satisfies_the_dot_product_identity_in_field_and_mar
         &g,
         &markers,
         dt,
-        &ux,
-        &uy,
         &work64,
         wf,
         &mut bx,
@@ -566,7 +564,7 @@ fn solver_step_adjoint_satisfies_the_dot_product_identity_for_every_scheme_and_r
             // instead of recomputing) gives the same step and the same adjoint, bit for bit,
             // also after another step has rewritten the solver's own scratch.
             let mut taped = Solver::<f64>::new(Arc::clone(&config), &rheology);
-            let mut tape = StepTape::new(&g, 28);
+            let mut tape = StepTape::new(28);
             let (mut next_taped, mut next_plain) = (SolverState::zeros(&g), SolverState::zeros(&g));
             let record_taped = taped
                 .step_taped(&state, &controls, &mut next_taped, Some(&mut tape))
@@ -874,6 +872,30 @@ fn advection_kernels_match_the_cell_by_cell_reference_bit_for_bit() {
                         );
                         assert_bitwise(&format!("advect_vjp x {what}"), &fx, &rx);
                         assert_bitwise(&format!("advect_vjp y {what}"), &fy, &ry);
+
+                        // Onto its own cotangent (the step's form): ō copied into ū, then
+                        // accumulated onto, bit for bit; the output starts as garbage.
+                        let (mut rx, mut ry) = (wx.clone(), wy.clone());
+                        advection_reference::advect_vjp(
+                            &g, scheme, dt, &ux, &uy, scale, &wx, &wy, &mut rx, &mut ry,
+                        );
+                        let (mut fx, mut fy) =
+                            (vec![f64::NAN; g.cells()], vec![f64::NAN; g.cells()]);
+                        advect_vjp_onto(
+                            &g,
+                            scheme,
+                            dt,
+                            &ux,
+                            &uy,
+                            scale,
+                            &wx,
+                            &wy,
+                            &mut fx,
+                            &mut fy,
+                            &mut scratch,
+                        );
+                        assert_bitwise(&format!("advect_vjp_onto x {what}"), &fx, &rx);
+                        assert_bitwise(&format!("advect_vjp_onto y {what}"), &fy, &ry);
                     }
                 }
             }

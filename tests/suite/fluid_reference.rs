@@ -215,7 +215,7 @@ fn forces_and_fields_match_jax_ib_over_600_steps() {
 fn gradients_match_jax_ib_reverse_mode_through_600_steps() {
     use diffmpc::core::checkpoint::MemoryBudget;
     use diffmpc::fluid::immersed::Forces;
-    use diffmpc::fluid::rollout::{run_vjp, RunPlan};
+    use diffmpc::fluid::rollout::{run_vjp, RunPlan, SweepStart};
     let r = reference();
     let g = &r["gradient"];
     let order: Vec<String> = r["run"]["u_order"]
@@ -256,7 +256,7 @@ fn gradients_match_jax_ib_reverse_mode_through_600_steps() {
             bar,
             SolverState::zeros(&grid),
             MemoryBudget::Auto,
-            None,
+            SweepStart::Cold(&mut Vec::new()),
             &None,
         )
         .unwrap();

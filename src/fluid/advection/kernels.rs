@@ -421,13 +421,44 @@ pub fn advect_vjp(
     scratch: &mut AdvectionScratch<f64>,
 ) {
     match scheme {
-        Scheme::Upwind => advect_vjp_with::<0>(
+        Scheme::Upwind => advect_vjp_with::<0, false>(
             grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
         ),
-        Scheme::VanLeer => advect_vjp_with::<1>(
+        Scheme::VanLeer => advect_vjp_with::<1, false>(
             grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
         ),
-        Scheme::Central => advect_vjp_with::<2>(
+        Scheme::Central => advect_vjp_with::<2, false>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
+    }
+}
+
+/// [`advect_vjp`] onto its own cotangent: ū_c = ō_c + (scale·∂A/∂u)ᵀ ō (`ux_bar`, `uy_bar`
+/// overwritten). The step's adjoint needs exactly this (ū = ū* + Δt (∂A)ᵀū*); it saves the copy
+/// of ō into ū that [`advect_vjp`]'s accumulation would need, and gives the same bits (ō + the
+/// same sum, where the copy-then-accumulate computes ō + the same sum too).
+#[allow(clippy::too_many_arguments)]
+pub fn advect_vjp_onto(
+    grid: &Grid,
+    scheme: Scheme,
+    dt: f64,
+    ux: &[f64],
+    uy: &[f64],
+    scale: f64,
+    out_bar_x: &[f64],
+    out_bar_y: &[f64],
+    ux_bar: &mut [f64],
+    uy_bar: &mut [f64],
+    scratch: &mut AdvectionScratch<f64>,
+) {
+    match scheme {
+        Scheme::Upwind => advect_vjp_with::<0, true>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
+        Scheme::VanLeer => advect_vjp_with::<1, true>(
+            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+        ),
+        Scheme::Central => advect_vjp_with::<2, true>(
             grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
         ),
     }
@@ -446,7 +477,7 @@ struct Adjoint<'a> {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn advect_vjp_with<const S: u8>(
+fn advect_vjp_with<const S: u8, const ONTO: bool>(
     grid: &Grid,
     dt: f64,
     ux: &[f64],
@@ -480,23 +511,23 @@ fn advect_vjp_with<const S: u8>(
             if wide_kernels() {
                 // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
                 // the target-feature function.
-                return unsafe { adjoint_block_avx2::<S>(&b, first, bx, by, rows) };
+                return unsafe { adjoint_block_avx2::<S, ONTO>(&b, first, bx, by, rows) };
             }
-            adjoint_block::<S>(&b, first, bx, by, rows)
+            adjoint_block::<S, ONTO>(&b, first, bx, by, rows)
         });
 }
 
 /// [`adjoint_block`] compiled for AVX2, as [`forward_block_avx2`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn adjoint_block_avx2<const S: u8>(
+unsafe fn adjoint_block_avx2<const S: u8, const ONTO: bool>(
     b: &Adjoint,
     first: usize,
     bx: &mut [f64],
     by: &mut [f64],
     rows: &mut TaskRows<f64>,
 ) {
-    adjoint_block::<S>(b, first, bx, by, rows)
+    adjoint_block::<S, ONTO>(b, first, bx, by, rows)
 }
 
 /// Φ̄-weighted partials of the x-faces ((x, x) and (y, x)) of row m.
@@ -539,13 +570,14 @@ fn xy_face_partials<const S: u8>(
     partials_row::<S>(b.courant, b.c, y_stencil(pad_x), a, o, ny, entries(xy, w));
 }
 
-/// The rows `first ..` of ū (`bx`, `by` hold whole rows).
+/// The rows `first ..` of ū (`bx`, `by` hold whole rows; with `ONTO` they are overwritten
+/// with ō + the gather, else the gather is added to them).
 ///
 /// Cell row i gathers the x-families' entries 0..3 from face rows i+1, i, i−1, i−2 and their
 /// entry a from rows i and i−1, so the x-face rows i+1 are computed together with the gather of
 /// row i: entry 0 goes straight into the sum and only entries 1..4 are kept for later rows.
 #[inline(always)]
-fn adjoint_block<const S: u8>(
+fn adjoint_block<const S: u8, const ONTO: bool>(
     b: &Adjoint,
     first: usize,
     bx_block: &mut [f64],
@@ -592,7 +624,7 @@ fn adjoint_block<const S: u8>(
         {
             let [xx_m2, xx_m1, xx_0, xx_p1] = &mut *xx;
             let [_, g1, g2, g3, ga] = entries(xx_p1, w);
-            partials_and_gather::<S>(
+            partials_and_gather::<S, ONTO>(
                 b.courant,
                 b.c,
                 [xm1, x0, xp1, xp2],
@@ -614,13 +646,14 @@ fn adjoint_block<const S: u8>(
                     entry(&yx[2], w, ny, 4, 0),
                     entry(&yx[2], w, ny, 4, -1),
                 ],
+                row_at(b.obx, &g, i, 0),
                 &mut bx[..ny],
             );
         }
         {
             let [yx_m2, yx_m1, yx_0, yx_p1] = &mut *yx;
             let [_, g1, g2, g3, ga] = entries(yx_p1, w);
-            partials_and_gather::<S>(
+            partials_and_gather::<S, ONTO>(
                 b.courant,
                 b.c,
                 ys,
@@ -642,6 +675,7 @@ fn adjoint_block<const S: u8>(
                     entry(yy, w, ny, 4, 0),
                     entry(yy, w, ny, 4, -1),
                 ],
+                row_at(b.oby, &g, i, 0),
                 &mut by[..ny],
             );
             // Row i + 1 gathers yx entry a at column j − 1.
@@ -656,10 +690,11 @@ fn adjoint_block<const S: u8>(
 /// Φ̄·∂Φ/∂(c₋₁, c₀, c₁, c₂, a) at the x-faces of one family in row i + 1 as in
 /// [`partials_row`], entries 1..4 into `next` (padded rows, halo not filled), and the gather
 /// of cell row i, summed left to right:
-/// out[j] += g₀[j] + t₀[j] + … + t₆[j] + ½(a₀ + a₁)[j] + ½(a₂ + a₃)[j].
+/// out[j] += g₀[j] + t₀[j] + … + t₆[j] + ½(a₀ + a₁)[j] + ½(a₂ + a₃)[j], or with `ONTO`
+/// out[j] = base[j] + (the same sum).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn partials_and_gather<const S: u8>(
+fn partials_and_gather<const S: u8, const ONTO: bool>(
     courant: f64,
     scale: f64,
     c: [&[f64]; 4],
@@ -668,9 +703,11 @@ fn partials_and_gather<const S: u8>(
     next: [&mut [f64]; 4],
     terms: [&[f64]; 7],
     advecting: [&[f64]; 4],
+    base: &[f64],
     out: &mut [f64],
 ) {
     let ny = out.len();
+    let base = &base[..ny];
     let (cm1, c0, c1, c2) = (&c[0][..ny], &c[1][..ny], &c[2][..ny], &c[3][..ny]);
     let (a0, a1, o0, o1) = (&a[0][..ny], &a[1][..ny], &o[0][..ny], &o[1][..ny]);
     let [g1, g2, g3, ga] = next;
@@ -700,7 +737,7 @@ fn partials_and_gather<const S: u8>(
         g2[j] = phi_bar * d[2];
         g3[j] = phi_bar * d[3];
         ga[j] = phi_bar * da;
-        out[j] += phi_bar * d[0]
+        let gathered = phi_bar * d[0]
             + t0[j]
             + t1[j]
             + t2[j]
@@ -710,5 +747,7 @@ fn partials_and_gather<const S: u8>(
             + t6[j]
             + 0.5 * (v0[j] + v1[j])
             + 0.5 * (v2[j] + v3[j]);
+        // `x += e` is x + e: ō copied in and accumulated onto gives the same bits.
+        out[j] = if ONTO { base[j] } else { out[j] } + gathered;
     }
 }
