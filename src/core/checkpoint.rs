@@ -37,6 +37,9 @@ pub struct SweepStats {
     pub peak_states: usize,
     /// Calls of `forward`, including recomputation (a plain forward pass is n - 1 or n).
     pub forward_steps: usize,
+    /// Whether a sweep from checkpoints only read them and handed them back intact
+    /// ([`reverse_sweep_reusing`]): another sweep at the same point can start from them again.
+    pub checkpoints_kept: bool,
 }
 
 /// Runs the full reverse sweep of an n-step chain starting at `s0`.
@@ -101,11 +104,19 @@ pub fn reverse_sweep_from_checkpoints<S: Clone>(
     reverse_sweep_reusing(chain, n, &mut checkpoints, budget)
 }
 
-/// [`reverse_sweep_from_checkpoints`] that hands the buffers back: `checkpoints` holds the
-/// checkpoints on entry and every state buffer the sweep used on return (their contents are
-/// stale), so the next forward run can keep its checkpoints in them. A large budget is hundreds
-/// of megabytes of states; allocated afresh for every run, each run would pay the page faults of
-/// touching them again (≈ 10 % of a 256² swimmer forward at 500 states).
+/// [`reverse_sweep_from_checkpoints`] that hands the buffers back, so the next forward run can
+/// keep its checkpoints in them: a large budget is hundreds of megabytes of states, and a run
+/// that allocated them afresh would pay the page faults of touching them every time.
+///
+/// When every segment fits whole in the budget (always at the automatic budget or above) the
+/// sweep only reads the checkpoints: it recomputes each segment from its checkpoint into other
+/// buffers and holds all of them to the end. That is at most one state more than releasing them
+/// as it goes, and within the budget (the first segment reversed, the last in time, held them
+/// all anyway). Then `checkpoints` comes back holding exactly the same checkpoints, and
+/// [`SweepStats::checkpoints_kept`] says so: a second sweep at the same point (another
+/// cotangent) needs no forward pass either. Otherwise (a budget below ≈ 2√n, where segments
+/// recurse) the checkpoints are consumed and `checkpoints` holds every state buffer the sweep
+/// used, contents stale.
 pub fn reverse_sweep_reusing<S: Clone>(
     chain: &mut dyn ReverseSweep<S>,
     n: usize,
@@ -121,22 +132,46 @@ pub fn reverse_sweep_reusing<S: Clone>(
         )));
     }
     if n == 0 {
-        return Ok(SweepStats::default());
+        return Ok(SweepStats {
+            checkpoints_kept: true,
+            ..SweepStats::default()
+        });
     }
     let extra = state_limit(n, budget)? - 1;
     let mut sweeper = Sweeper::new(chain);
-    let mut held: Vec<S> = Vec::with_capacity(checkpoints.len());
-    for state in checkpoints.drain(..) {
+    for _ in checkpoints.iter() {
         sweeper.adopt();
-        held.push(state);
     }
-    let result = match top_level(n, extra) {
-        TopLevel::Segments(starts) => sweeper.reverse_segments(&starts, n, held, extra),
-        TopLevel::StoreAll => {
-            let first = held.pop().expect("one checkpoint");
-            sweeper.store_all(0, n, first)
+    let top = top_level(n, extra);
+    // Segment j (0-based from the start) runs [starts[j], ends[j]) with extra − j spare states.
+    let segments: Option<Vec<(usize, usize)>> = match &top {
+        TopLevel::StoreAll => Some(vec![(0, n)]),
+        TopLevel::Segments(starts) => {
+            let bounds: Vec<(usize, usize)> = starts
+                .iter()
+                .enumerate()
+                .map(|(j, &a)| (a, starts.get(j + 1).copied().unwrap_or(n)))
+                .collect();
+            let whole = bounds
+                .iter()
+                .enumerate()
+                .all(|(j, &(a, b))| matches!(top_level(b - a, extra - j), TopLevel::StoreAll));
+            whole.then_some(bounds)
         }
-        TopLevel::Peel => {
+        TopLevel::Peel => None,
+    };
+    if let Some(segments) = segments {
+        for (j, &(a, b)) in segments.iter().enumerate().rev() {
+            sweeper.store_all_from(a, b, &checkpoints[j])?;
+        }
+        sweeper.stats.checkpoints_kept = true;
+        return Ok(sweeper.stats);
+    }
+    let mut held: Vec<S> = std::mem::take(checkpoints);
+    let result = match top {
+        TopLevel::Segments(starts) => sweeper.reverse_segments(&starts, n, held, extra),
+        TopLevel::StoreAll | TopLevel::Peel => {
+            // (StoreAll kept its checkpoint above.)
             let first = held.pop().expect("one checkpoint");
             sweeper.peel(0, n, first, extra)
         }
@@ -296,6 +331,23 @@ impl<'c, S: Clone> Sweeper<'c, S> {
             end -= 1;
         }
         self.store_all(a, end, s_a)
+    }
+
+    /// [`Sweeper::store_all`] from a state it only reads (a caller's checkpoint, counted live by
+    /// the caller): the same forward and backward calls in the same order.
+    fn store_all_from(&mut self, a: usize, b: usize, s_a: &S) -> Result<()> {
+        let mut states: Vec<S> = Vec::with_capacity(b - a - 1);
+        for i in a..b - 1 {
+            let next = self.advance(i, states.last().unwrap_or(s_a))?;
+            states.push(next);
+        }
+        for i in (a + 1..b).rev() {
+            let state = states.pop().expect("one state per step after the first");
+            let result = self.chain.backward(i, &state);
+            self.give(state);
+            result?;
+        }
+        self.chain.backward(a, s_a)
     }
 
     fn store_all(&mut self, a: usize, b: usize, s_a: S) -> Result<()> {

@@ -419,9 +419,9 @@ impl Plant for SwimmerPlant {
         };
         let plan = self.plan();
         // The forward's checkpoints if it ran at this point, else the buffers of a stale memo
-        // slot as spare; the sweep hands them (and its own) back into the same vector, which
-        // returns to that (now stale) slot for the next forward to fill. A slot that holds
-        // another point's checkpoints is left alone.
+        // slot as spare; the sweep hands them (or its buffers) back into the same vector, which
+        // returns to that slot for the next forward to fill. A slot that holds another point's
+        // checkpoints is left alone.
         let hit = self.memo.find(&[x, u, theta]);
         let slot = hit.or_else(|| self.memo.stale_entry());
         let mut buffers = slot.map_or_else(Vec::new, |entry| {
@@ -450,6 +450,12 @@ impl Plant for SwimmerPlant {
         });
         if let Some(entry) = slot {
             *self.memo.value_mut(entry) = buffers;
+            // A sweep that only read the checkpoints leaves them valid for this point: a second
+            // gradient here (another cotangent: an estimator's Jacobian rows, the excitation
+            // term's VJPs) needs no forward pass either.
+            if hit.is_some() && matches!(&sweep, Ok((_, _, stats)) if stats.checkpoints_kept) {
+                self.memo.commit(entry, &[x, u, theta]);
+            }
         }
         let (mut adjoint0, controls_bar, stats) = sweep?;
         self.last_sweep = stats;

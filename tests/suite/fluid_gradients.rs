@@ -315,9 +315,21 @@ fn a_gradient_right_after_the_forward_step_reuses_its_checkpoints_and_is_bitwise
         assert_eq!(warm.u_bar, cold.u_bar, "{budget:?}");
         assert_eq!(warm.theta_bar, cold.theta_bar, "{budget:?}");
         assert_eq!(warm.x_bar, cold.x_bar, "{budget:?}");
-        // The memo is spent (and a step elsewhere would invalidate it): cold again.
+        // At the automatic budget the sweep only read the checkpoints, so a second gradient at
+        // the point (here the same cotangent, to compare bits) is warm too; a budget below it
+        // consumes them, and the next gradient is cold.
         let again = vjp(&mut c, [0.4, -0.6], &x_next_bar);
-        assert_eq!(c.plant.last_sweep().forward_steps, cold_stats.forward_steps);
+        let expected = if warm_stats.checkpoints_kept {
+            warm_stats.forward_steps
+        } else {
+            cold_stats.forward_steps
+        };
+        assert_eq!(
+            warm_stats.checkpoints_kept,
+            budget == MemoryBudget::Auto,
+            "{budget:?}"
+        );
+        assert_eq!(c.plant.last_sweep().forward_steps, expected, "{budget:?}");
         assert_eq!(again.u_bar, cold.u_bar);
         // A step at another gait leaves no checkpoints for this point.
         let mut other = u.clone();
@@ -347,13 +359,17 @@ fn a_larger_checkpoint_budget_recomputes_fewer_steps_and_reused_buffers_change_n
     );
     c.plant.set_memory_budget(MemoryBudget::States(k));
     // Three forward + gradient pairs: the first allocates the checkpoints, the later ones keep
-    // them in the buffers the previous gradient handed back. A cold gradient between them uses
-    // those buffers as its spare states.
+    // them in the buffers the previous gradient handed back. Before the last, a changed budget
+    // leaves the memo stale with its buffers, and a cold gradient uses them as spare states.
     for pair in 0..3 {
         if pair == 2 {
+            c.plant.set_memory_budget(MemoryBudget::States(k + 1));
             let cold = vjp(&mut c, [0.7, -0.2], &x_next_bar);
+            assert!(!c.plant.last_sweep().checkpoints_kept);
+            assert!(c.plant.last_sweep().forward_steps > n, "cold");
             assert_eq!(cold.u_bar, reference.u_bar, "cold");
             assert_eq!(cold.x_bar, reference.x_bar, "cold");
+            c.plant.set_memory_budget(MemoryBudget::States(k));
         }
         output(&mut c, &x, &u, &theta);
         let g = vjp(&mut c, [0.7, -0.2], &x_next_bar);
@@ -364,9 +380,21 @@ fn a_larger_checkpoint_budget_recomputes_fewer_steps_and_reused_buffers_change_n
         );
         assert!(stats.peak_states <= k);
         assert!(stats.forward_steps < auto.forward_steps);
+        assert!(stats.checkpoints_kept);
         assert_eq!(g.u_bar, reference.u_bar, "pair {pair}");
         assert_eq!(g.theta_bar, reference.theta_bar, "pair {pair}");
         assert_eq!(g.x_bar, reference.x_bar, "pair {pair}");
+        // The checkpoints survived: a second gradient at the point, with another cotangent,
+        // recomputes no more than the first and equals a cold one.
+        let other = vjp(&mut c, [-0.3, 0.9], &x_next_bar);
+        assert_eq!(c.plant.last_sweep().forward_steps, stats.forward_steps);
+        if pair == 0 {
+            c.plant.set_memory_budget(MemoryBudget::Auto);
+            let cold_other = vjp(&mut c, [-0.3, 0.9], &x_next_bar);
+            assert_eq!(other.u_bar, cold_other.u_bar);
+            assert_eq!(other.x_bar, cold_other.x_bar);
+            c.plant.set_memory_budget(MemoryBudget::States(k));
+        }
     }
 }
 

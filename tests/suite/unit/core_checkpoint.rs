@@ -109,7 +109,18 @@ fn a_sweep_from_the_forward_runs_checkpoints_gives_the_same_adjoint_with_one_pas
             full.forward_steps,
             "{n} {budget:?}"
         );
-        assert!(stats.peak_states <= full.peak_states, "{n} {budget:?}");
+        // Within the budget; a sweep that keeps the checkpoints holds all of them to the end,
+        // at most one state more than one that releases them.
+        assert!(stats.peak_states <= full.peak_states + 1, "{n} {budget:?}");
+        let limit = match budget {
+            MemoryBudget::States(k) => k,
+            MemoryBudget::StoreAll => n,
+            MemoryBudget::Auto => {
+                let m = (n as f64).sqrt().ceil() as usize;
+                (m + n.div_ceil(m) + 2).min(n)
+            }
+        };
+        assert!(stats.peak_states <= limit, "{n} {budget:?}");
     }
     let mut chain = SineChain {
         c: vec![0.0; 10],
@@ -195,11 +206,42 @@ fn a_reusing_sweep_hands_every_buffer_back_and_a_pooled_one_uses_them() {
         adjoint: 1.0,
         visited: vec![],
     };
+    let original = states.clone();
     let stats = reverse_sweep_reusing(&mut chain, n, &mut states, budget).unwrap();
     assert_eq!(chain.adjoint, reference);
-    // Every state the sweep held at its peak is back (none leaked, none invented).
-    assert_eq!(states.len(), stats.peak_states);
-    // A cold sweep from those buffers (contents ignored: poison them) is the same sweep.
+    // Above ≈ 2√n every segment fits whole: the checkpoints were only read and come back as
+    // they were, so a second sweep from them (another cotangent) is exact too.
+    assert!(stats.checkpoints_kept);
+    assert_eq!(states, original);
+    let mut again = SineChain {
+        c: c.clone(),
+        adjoint: 1.0,
+        visited: vec![],
+    };
+    let stats_again = reverse_sweep_reusing(&mut again, n, &mut states, budget).unwrap();
+    assert_eq!(again.adjoint, reference);
+    assert_eq!(stats_again, stats);
+    // Below it (segments recurse) they are consumed, and every state the sweep held at its
+    // peak comes back as a buffer (none leaked, none invented).
+    let small = MemoryBudget::States(7);
+    let keep = first_pass_checkpoints(n, small).unwrap();
+    let (mut s, mut few) = (0.7, vec![]);
+    for i in 0..n {
+        if keep.contains(&i) {
+            few.push(s);
+        }
+        s = f64::sin(s) + c[i];
+    }
+    let mut consumed = SineChain {
+        c: c.clone(),
+        adjoint: 1.0,
+        visited: vec![],
+    };
+    let small_stats = reverse_sweep_reusing(&mut consumed, n, &mut few, small).unwrap();
+    assert_eq!(consumed.adjoint, reference);
+    assert!(!small_stats.checkpoints_kept);
+    assert_eq!(few.len(), small_stats.peak_states);
+    // A cold sweep from buffers (contents ignored: poison them) is the same sweep.
     states.iter_mut().for_each(|v| *v = f64::NAN);
     let mut chain = SineChain {
         c,
