@@ -420,17 +420,9 @@ pub fn advect_vjp(
     uy_bar: &mut [f64],
     scratch: &mut AdvectionScratch<f64>,
 ) {
-    match scheme {
-        Scheme::Upwind => advect_vjp_with::<0, false>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-        Scheme::VanLeer => advect_vjp_with::<1, false>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-        Scheme::Central => advect_vjp_with::<2, false>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-    }
+    advect_vjp_scheme::<false>(
+        grid, scheme, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+    )
 }
 
 /// [`advect_vjp`] onto its own cotangent: ū_c = ō_c + (scale·∂A/∂u)ᵀ ō (`ux_bar`, `uy_bar`
@@ -451,17 +443,34 @@ pub fn advect_vjp_onto(
     uy_bar: &mut [f64],
     scratch: &mut AdvectionScratch<f64>,
 ) {
-    match scheme {
-        Scheme::Upwind => advect_vjp_with::<0, true>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-        Scheme::VanLeer => advect_vjp_with::<1, true>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-        Scheme::Central => advect_vjp_with::<2, true>(
-            grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
-        ),
-    }
+    advect_vjp_scheme::<true>(
+        grid, scheme, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+    )
+}
+
+/// One monomorphised adjoint per scheme (and per `ONTO`, see [`advect_vjp_onto`]).
+#[allow(clippy::too_many_arguments)]
+fn advect_vjp_scheme<const ONTO: bool>(
+    grid: &Grid,
+    scheme: Scheme,
+    dt: f64,
+    ux: &[f64],
+    uy: &[f64],
+    scale: f64,
+    out_bar_x: &[f64],
+    out_bar_y: &[f64],
+    ux_bar: &mut [f64],
+    uy_bar: &mut [f64],
+    scratch: &mut AdvectionScratch<f64>,
+) {
+    let with = match scheme {
+        Scheme::Upwind => advect_vjp_with::<0, ONTO>,
+        Scheme::VanLeer => advect_vjp_with::<1, ONTO>,
+        Scheme::Central => advect_vjp_with::<2, ONTO>,
+    };
+    with(
+        grid, dt, ux, uy, scale, out_bar_x, out_bar_y, ux_bar, uy_bar, scratch,
+    )
 }
 
 /// What every task of the adjoint reads.
