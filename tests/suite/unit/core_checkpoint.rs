@@ -26,13 +26,36 @@ impl ReverseSweep<f64> for SineChain {
     }
 }
 
-fn run(n: usize, budget: MemoryBudget) -> (f64, SweepStats, Vec<usize>) {
-    let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
-    let mut chain = SineChain {
-        c,
+/// The coefficients c_i of [`run`]'s chain.
+fn coefficients(n: usize) -> Vec<f64> {
+    (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect()
+}
+
+/// [`run`]'s chain, adjoint seeded with 1.
+fn chain_of(n: usize) -> SineChain {
+    SineChain {
+        c: coefficients(n),
         adjoint: 1.0,
         visited: vec![],
-    };
+    }
+}
+
+/// The states at [`first_pass_checkpoints`]`(n, budget)` of a forward run of [`run`]'s chain.
+fn kept_states(n: usize, budget: MemoryBudget) -> Vec<f64> {
+    let c = coefficients(n);
+    let keep = first_pass_checkpoints(n, budget).unwrap();
+    let (mut s, mut states) = (0.7, vec![]);
+    for i in 0..n {
+        if keep.contains(&i) {
+            states.push(s);
+        }
+        s = f64::sin(s) + c[i];
+    }
+    states
+}
+
+fn run(n: usize, budget: MemoryBudget) -> (f64, SweepStats, Vec<usize>) {
+    let mut chain = chain_of(n);
     let stats = reverse_sweep(&mut chain, n, &0.7, budget).unwrap();
     (chain.adjoint, stats, chain.visited)
 }
@@ -85,21 +108,10 @@ fn a_sweep_from_the_forward_runs_checkpoints_gives_the_same_adjoint_with_one_pas
         (4000, MemoryBudget::Auto),
     ] {
         let (reference, full, visited_full) = run(n, budget);
-        let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
         let keep = first_pass_checkpoints(n, budget).unwrap();
         assert_eq!(keep[0], 0);
-        let (mut s, mut states) = (0.7, vec![]);
-        for i in 0..n {
-            if keep.contains(&i) {
-                states.push(s);
-            }
-            s = f64::sin(s) + c[i];
-        }
-        let mut chain = SineChain {
-            c,
-            adjoint: 1.0,
-            visited: vec![],
-        };
+        let states = kept_states(n, budget);
+        let mut chain = chain_of(n);
         let stats = reverse_sweep_from_checkpoints(&mut chain, n, states, budget).unwrap();
         assert_eq!(chain.visited, visited_full, "{n} {budget:?}");
         assert_eq!(chain.adjoint, reference, "{n} {budget:?}");
@@ -133,20 +145,8 @@ fn a_sweep_from_the_forward_runs_checkpoints_gives_the_same_adjoint_with_one_pas
 
 /// The sweep of [`run`]'s chain from the checkpoints its forward run keeps.
 fn from_checkpoints(n: usize, budget: MemoryBudget) -> (f64, SweepStats) {
-    let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
-    let keep = first_pass_checkpoints(n, budget).unwrap();
-    let (mut s, mut states) = (0.7, vec![]);
-    for i in 0..n {
-        if keep.contains(&i) {
-            states.push(s);
-        }
-        s = f64::sin(s) + c[i];
-    }
-    let mut chain = SineChain {
-        c,
-        adjoint: 1.0,
-        visited: vec![],
-    };
+    let states = kept_states(n, budget);
+    let mut chain = chain_of(n);
     let stats = reverse_sweep_from_checkpoints(&mut chain, n, states, budget).unwrap();
     (chain.adjoint, stats)
 }
@@ -192,20 +192,8 @@ fn a_reusing_sweep_hands_every_buffer_back_and_a_pooled_one_uses_them() {
     let n = 137;
     let budget = MemoryBudget::States(30);
     let (reference, full, _) = run(n, budget);
-    let c: Vec<f64> = (0..n).map(|i| 0.3 + 0.01 * (i as f64).cos()).collect();
-    let keep = first_pass_checkpoints(n, budget).unwrap();
-    let (mut s, mut states) = (0.7, vec![]);
-    for i in 0..n {
-        if keep.contains(&i) {
-            states.push(s);
-        }
-        s = f64::sin(s) + c[i];
-    }
-    let mut chain = SineChain {
-        c: c.clone(),
-        adjoint: 1.0,
-        visited: vec![],
-    };
+    let mut states = kept_states(n, budget);
+    let mut chain = chain_of(n);
     let original = states.clone();
     let stats = reverse_sweep_reusing(&mut chain, n, &mut states, budget).unwrap();
     assert_eq!(chain.adjoint, reference);
@@ -213,41 +201,22 @@ fn a_reusing_sweep_hands_every_buffer_back_and_a_pooled_one_uses_them() {
     // they were, so a second sweep from them (another cotangent) is exact too.
     assert!(stats.checkpoints_kept);
     assert_eq!(states, original);
-    let mut again = SineChain {
-        c: c.clone(),
-        adjoint: 1.0,
-        visited: vec![],
-    };
+    let mut again = chain_of(n);
     let stats_again = reverse_sweep_reusing(&mut again, n, &mut states, budget).unwrap();
     assert_eq!(again.adjoint, reference);
     assert_eq!(stats_again, stats);
     // Below it (segments recurse) they are consumed, and every state the sweep held at its
     // peak comes back as a buffer (none leaked, none invented).
     let small = MemoryBudget::States(7);
-    let keep = first_pass_checkpoints(n, small).unwrap();
-    let (mut s, mut few) = (0.7, vec![]);
-    for i in 0..n {
-        if keep.contains(&i) {
-            few.push(s);
-        }
-        s = f64::sin(s) + c[i];
-    }
-    let mut consumed = SineChain {
-        c: c.clone(),
-        adjoint: 1.0,
-        visited: vec![],
-    };
+    let mut few = kept_states(n, small);
+    let mut consumed = chain_of(n);
     let small_stats = reverse_sweep_reusing(&mut consumed, n, &mut few, small).unwrap();
     assert_eq!(consumed.adjoint, reference);
     assert!(!small_stats.checkpoints_kept);
     assert_eq!(few.len(), small_stats.peak_states);
     // A cold sweep from buffers (contents ignored: poison them) is the same sweep.
     states.iter_mut().for_each(|v| *v = f64::NAN);
-    let mut chain = SineChain {
-        c,
-        adjoint: 1.0,
-        visited: vec![],
-    };
+    let mut chain = chain_of(n);
     let pooled = reverse_sweep_pooled(&mut chain, n, &0.7, budget, &mut states).unwrap();
     assert_eq!(chain.adjoint, reference);
     assert_eq!(pooled, full);
