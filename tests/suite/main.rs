@@ -32,6 +32,7 @@ mod beam_particles;
 mod beam_physics;
 mod beam_space_charge_plant;
 mod beam_tdc;
+mod closed_loop_estimated_state;
 mod closed_loop_linear;
 mod estimation_linear;
 mod estimation_masks;
