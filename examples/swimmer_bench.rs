@@ -12,7 +12,8 @@ use std::time::Instant;
 use diffmpc::fluid::config::SwimmerConfig;
 use diffmpc::fluid::grid::Grid;
 use diffmpc::fluid::immersed::Forces;
-use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepTape};
+use diffmpc::fluid::real::Dual;
+use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls, StepTape};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::default_config;
 use diffmpc::Plant;
@@ -81,7 +82,7 @@ fn main() {
 fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
     let grid = *grid;
     let mut solver = Solver::<f64>::new(Arc::new(c.solver.clone()), &c.rheology);
-    let controls = diffmpc::fluid::step::StepControls {
+    let controls = StepControls {
         gait: u.to_vec(),
         pitch_continuity: 0.0,
         rheology: c.rheology,
@@ -148,6 +149,41 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
         kept.push(t.elapsed().as_secs_f64());
         kept_cpu.push(cpu_seconds() - c);
     }
+    // The forward-mode step the plant's JVP runs: every value a dual number, tangents seeded
+    // from a smooth field so that no branch sees a zero tangent.
+    let lift = |v: &[f64], scale: f64| -> Vec<Dual> {
+        v.iter()
+            .enumerate()
+            .map(|(k, &a)| Dual::new(a, scale * (0.37 * k as f64).sin()))
+            .collect()
+    };
+    let mut dual_solver = Solver::<Dual>::new(Arc::new(c.solver.clone()), &c.rheology);
+    let dual_controls = StepControls {
+        gait: lift(u, 1e-2),
+        pitch_continuity: Dual::new(0.0, 0.0),
+        rheology: c.rheology.map(|v| Dual::new(v, 0.1 * v)),
+    };
+    let mut ds = SolverState::<Dual>::zeros(&grid);
+    ds.ux = lift(&s.ux, 1e-3);
+    ds.uy = lift(&s.uy, 1e-3);
+    ds.p = lift(&s.p, 1e-3);
+    ds.time = Dual::new(s.time, 0.0);
+    ds.centre_x = Dual::new(s.centre_x, 0.0);
+    ds.centre_y = Dual::new(s.centre_y, 0.0);
+    let mut dnext = ds.clone();
+    let mut jvp = vec![];
+    let mut jvp_cpu = vec![];
+    for _ in 0..100 {
+        let (t, c) = (Instant::now(), cpu_seconds());
+        dual_solver.step(&ds, &dual_controls, &mut dnext).unwrap();
+        jvp.push(t.elapsed().as_secs_f64());
+        jvp_cpu.push(cpu_seconds() - c);
+    }
+    println!(
+        "solver step forward mode (dual numbers, as the JVP runs it): median wall {:.3} ms, CPU {:.3} ms",
+        1e3 * median(jvp),
+        1e3 * median(jvp_cpu)
+    );
     println!(
         "solver step forward: median wall {:.3} ms, CPU (all threads) {:.3} ms; adjoint step (incl. its \
          recomputation): median wall {:.3} ms, CPU {:.3} ms; adjoint step taped (as in the \
