@@ -12,6 +12,10 @@
 //! - `coupled`: (x, log η) estimated together by one MHE from the probes and the powers, the
 //!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
 //! - `both`: `loop` then `coupled`;
+//! - `sensitivity`: the same MPC loop planning from the true state moved a relative distance ε
+//!   (each of `--levels`) towards the open-loop prediction x_open (x + α(x_open − x), α set
+//!   so that the velocity error is exactly ε; pose kept), no MHE: what E a state error of a given
+//!   size costs the paper's controller, whoever makes the error;
 //! - `solve`: the diagnosis of one window problem (the first control step, L = 1), solved
 //!   `--chunks` times with `--iterations` each: J, the error of ẑ (window start) and of x̂.
 //!
@@ -73,6 +77,8 @@ struct Args {
     /// σ of the pose scalars (t, x_c, y_c, ψ_end), which the swimmer knows.
     pose_sigma: f64,
     gait_steps: usize,
+    /// Adam's ε in the MPC (the paper: 1e-8, which makes the first steps of every cycle ±rate).
+    adam_epsilon: f64,
     eta_factor: f64,
     eta_sigma: f64,
     /// The probe lattice: from `probe_start` to `probe_start + probe_length` semi-major axes
@@ -89,16 +95,19 @@ struct Args {
     memory: usize,
     threads: usize,
     out: Option<String>,
+    /// `--run sensitivity`: the relative state errors ε planned from.
+    levels: Vec<f64>,
 }
 
 fn usage() -> ! {
     eprintln!(
-        "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|both] \
+        "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|both|sensitivity|solve] \
          [--cycles N] [--window L] [--iterations K] [--probes 8..16] [--sampling end|mean] \
          [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--prior diagonal|smooth] [--prior-passes K] [--pressure-sigma S] \
-         [--pose-sigma S] [--gait-steps S] \
+         [--pose-sigma S] [--gait-steps S] [--adam-epsilon E] \
          [--eta-factor F] [--eta-sigma S] [--probe-start A] [--probe-length A] [--probe-width A] \
-         [--chunks C] [--fresh] [--precondition on|off] [--memory M] [--threads T] [--out PREFIX]"
+         [--chunks C] [--fresh] [--precondition on|off] [--memory M] [--threads T] [--out PREFIX] \
+         [--levels E1,E2,..]"
     );
     std::process::exit(2)
 }
@@ -121,6 +130,7 @@ fn parse_args() -> Args {
         pressure_sigma: None,
         pose_sigma: 1e-6,
         gait_steps: 5,
+        adam_epsilon: 1e-8,
         eta_factor: 2.0,
         eta_sigma: 10.0,
         probe_start: 1.5,
@@ -132,6 +142,7 @@ fn parse_args() -> Args {
         memory: 10,
         threads: 0,
         out: None,
+        levels: vec![0.0, 1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 4e-2],
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -154,6 +165,7 @@ fn parse_args() -> Args {
             "--pressure-sigma" => a.pressure_sigma = Some(number(value())),
             "--pose-sigma" => a.pose_sigma = number(value()),
             "--gait-steps" => a.gait_steps = number(value()) as usize,
+            "--adam-epsilon" => a.adam_epsilon = number(value()),
             "--eta-factor" => a.eta_factor = number(value()),
             "--eta-sigma" => a.eta_sigma = number(value()),
             "--probe-start" => a.probe_start = number(value()),
@@ -171,11 +183,12 @@ fn parse_args() -> Args {
             "--memory" => a.memory = number(value()) as usize,
             "--threads" => a.threads = number(value()) as usize,
             "--out" => a.out = Some(value()),
+            "--levels" => a.levels = value().split(',').map(|v| number(v.to_string())).collect(),
             _ => usage(),
         }
     }
     if !(1..=64).contains(&a.probes)
-        || !["loop", "coupled", "both", "solve"].contains(&a.run.as_str())
+        || !["loop", "coupled", "both", "solve", "sensitivity"].contains(&a.run.as_str())
         || !["diagonal", "smooth"].contains(&a.prior.as_str())
     {
         usage()
@@ -245,6 +258,7 @@ fn build_mpc(args: &Args, plant: Box<dyn Plant>) -> Result<Mpc> {
         horizon: 1,
         solver: MpcSolver::ProjectedAdam,
         max_iterations: args.gait_steps,
+        epsilon: args.adam_epsilon,
         learning_rate: 2e-2,
         tolerance: 0.0,
         ..MpcOptions::default()
@@ -422,6 +436,10 @@ fn run() -> Result<()> {
     let (mut xn, mut y0) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
     model.step(&x_model, &u0, &theta_true, &mut xn, &mut y0)?;
     let powers = [y0[0], y0[1]];
+    if args.run == "sensitivity" {
+        let starts = [x_true.clone(), x_model.clone()];
+        return sensitivity_experiment(&args, &model, truth, starts, cells, background);
+    }
     if args.run == "solve" {
         return solve_experiment(&args, &model, truth, powers, cells, background);
     }
@@ -599,6 +617,113 @@ fn loop_experiment(
         solve_wall.iter().copied().fold(0.0, f64::max),
         solve_wall.len()
     );
+    Ok(())
+}
+
+/// `--run sensitivity`: the MPC loop (θ known, no estimator) planning at every cycle from
+/// x + α(x_open − x), where x is the true state, x_open the model's open-loop prediction from its
+/// own warm-up under the same inputs, and α = ε / err(x_open, x) fixes the velocity error at ε;
+/// the pose is the true one. ε = 0 is the loop on the true state of `--run loop`.
+fn sensitivity_experiment(
+    args: &Args,
+    model: &SwimmerPlant,
+    truth: SwimmerPlant,
+    starts: [Vec<f64>; 2],
+    cells: usize,
+    background: f64,
+) -> Result<()> {
+    let dims = model.dims();
+    let theta = [ETA_TRUE.ln()];
+    let fields = 3 * cells;
+    let [x_true, x_model] = starts;
+    let mut csv = create(args, "sensitivity.csv")?;
+    if let Some(f) = csv.as_mut() {
+        writeln!(f, "level,cycle,E,error_used,error_open,u,gradient").map_err(io)?;
+    }
+    let mut table: Vec<(f64, Vec<f64>)> = Vec::new();
+    for &level in &args.levels {
+        let started = Instant::now();
+        let mut mpc = build_mpc(args, model.clone_box())?;
+        let (mut true_plant, mut open) = (truth.clone(), model.clone());
+        let (mut x, mut x_open) = (x_true.clone(), x_model.clone());
+        let mut u_prev = model.nominal_input();
+        let (mut x_next, mut open_next) = (vec![0.0; dims.nx], vec![0.0; dims.nx]);
+        let (mut y, mut y_open) = (vec![0.0; dims.ny], vec![0.0; dims.ny]);
+        let mut efficiencies = Vec::new();
+        for cycle in 0..args.cycles {
+            let error_open = field_error(&x_open, &x, cells, background);
+            let alpha = if level > 0.0 { level / error_open } else { 0.0 };
+            let mut x_used = x.clone();
+            for k in 0..fields {
+                x_used[k] += alpha * (x_open[k] - x[k]);
+            }
+            let error_used = field_error(&x_used, &x, cells, background);
+            // The objective's gradient where this cycle's solve starts (the last plan), from
+            // the state planned on: its smallest components are what Adam's first, ±rate
+            // steps amplify.
+            let start = if mpc.has_plan() {
+                mpc.plan().to_vec()
+            } else {
+                u_prev.clone()
+            };
+            let mut gradient = vec![0.0; start.len()];
+            mpc.loss_and_gradient(&x_used, &theta, &u_prev, &start, &mut gradient)?;
+            let solution = mpc.solve(&x_used, &theta, &u_prev)?;
+            true_plant.step(&x, &solution.u_apply, &theta, &mut x_next, &mut y)?;
+            open.step(
+                &x_open,
+                &solution.u_apply,
+                &theta,
+                &mut open_next,
+                &mut y_open,
+            )?;
+            let e = y[0] / y[1];
+            efficiencies.push(e);
+            if let Some(f) = csv.as_mut() {
+                let join = |v: &[f64]| {
+                    v.iter()
+                        .map(|v| format!("{v:.10e}"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                };
+                writeln!(
+                    f,
+                    "{level:e},{cycle},{e:.10e},{error_used:.6e},{error_open:.6e},{},{}",
+                    join(&solution.u_apply),
+                    join(&gradient)
+                )
+                .map_err(io)?;
+            }
+            std::mem::swap(&mut x, &mut x_next);
+            std::mem::swap(&mut x_open, &mut open_next);
+            u_prev = solution.u_apply;
+        }
+        println!(
+            "# ε = {level:.1e}: E per cycle {:?} ({:.1} s wall)",
+            efficiencies
+                .iter()
+                .map(|e| (e * 1e5).round() / 1e5)
+                .collect::<Vec<_>>(),
+            started.elapsed().as_secs_f64()
+        );
+        table.push((level, efficiencies));
+    }
+    // The same summary as `--run loop`: the mean E over the second half against ε = 0.
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let half = args.cycles / 2;
+    let reference = table
+        .iter()
+        .find(|(l, _)| *l == 0.0)
+        .map(|(_, e)| mean(&e[half..]));
+    println!(
+        "level      mean E (cycles {half}..{})  gap to ε = 0",
+        args.cycles
+    );
+    for (level, e) in &table {
+        let m = mean(&e[half..]);
+        let gap = reference.map_or(f64::NAN, |r| 100.0 * (m - r).abs() / r.abs());
+        println!("{level:9.1e}  {m:9.5}                 {gap:6.1} %");
+    }
     Ok(())
 }
 

@@ -312,6 +312,42 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     return written
 
 
+SENSITIVITY_TAG = "_mpc_sensitivity_"
+
+
+def swimmer_sensitivity_figure(csv_paths: Sequence[PathLike], out_dir: Optional[PathLike] = None,
+                               formats: Sequence[str] = FORMATS) -> List[pathlib.Path]:
+    """The MPC loop planning from a perturbed state (``swimmer_mhe --run sensitivity``), one panel
+    per ``<stem>_mpc_sensitivity_<variant>.csv`` (the variant, e.g. ``adam1e-8``, is the panel's
+    title): E per cycle, one line per relative state error ε. Written as
+    ``<stem>_mpc_sensitivity.png``/``.svg`` beside the first CSV."""
+    plt = _pyplot()
+    paths = [pathlib.Path(p) for p in csv_paths]
+    stem = paths[0].stem.split(SENSITIVITY_TAG)[0] + SENSITIVITY_TAG.rstrip("_")
+    out = pathlib.Path(out_dir) if out_dir is not None else paths[0].parent
+    out.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(len(paths), 1, figsize=(7.6, 2.5 * len(paths)), squeeze=False,
+                             gridspec_kw={"hspace": 0.5})
+    outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "frameon": False}
+    for k, (path, a) in enumerate(zip(paths, axes[:, 0])):
+        data = read_csv(path)
+        levels = sorted(set(data["level"]))
+        for j, level in enumerate(levels):
+            rows = data["level"] == level
+            a.plot(data["cycle"][rows], data["E"][rows], marker="o" if level == 0 else ".",
+                   markersize=3.5, color="black" if level == 0 else f"C{j}",
+                   linewidth=1.8 if level == 0 else 1.0,
+                   label="true state" if level == 0 else f"ε = {level:.0e}")
+        a.set_ylabel(r"$E = P_\mathrm{thrust} / P_\mathrm{osc}$")
+        a.set_xlabel("control step (cycle)")
+        variant = path.stem.split(SENSITIVITY_TAG)[-1].replace("_", " ")
+        a.set_title(f"({chr(ord('a') + k)}) planning from x + ε-error, {variant}", loc="left")
+        a.legend(**outside)
+    written = _save(fig, out / stem, formats)
+    plt.close(fig)
+    return written
+
+
 CY_PARAMETERS = (("eta_0", r"$\eta_0$"), ("lambda", r"$\lambda$"), ("n", r"$n$"))
 
 
@@ -418,8 +454,15 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
             cy.setdefault(_cy_group(file), []).append(file)
     for runs in cy.values():
         written += swimmer_cy_figure(runs, out_dir=out_dir, formats=formats)
+    # Sensitivity runs of one stem share a figure too.
+    sensitivity: Dict[str, List[pathlib.Path]] = {}
     for file in files:
-        if file.stem.startswith("swimmer_cy_"):
+        if SENSITIVITY_TAG in file.stem:
+            sensitivity.setdefault(file.stem.split(SENSITIVITY_TAG)[0], []).append(file)
+    for runs in sensitivity.values():
+        written += swimmer_sensitivity_figure(runs, out_dir=out_dir, formats=formats)
+    for file in files:
+        if file.stem.startswith("swimmer_cy_") or SENSITIVITY_TAG in file.stem:
             continue
         name = file.stem
         # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv).

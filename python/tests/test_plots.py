@@ -134,3 +134,24 @@ def test_noisy_carreau_yasuda_runs_get_one_figure_per_noise_level_with_the_predi
     assert noisy.count(b"plain: predicted spread") == 1  # one entry for the variant's seeds
     assert b"plain s2" not in (tmp_path / "swimmer_cy_reduced_noise_1e-4.svg").read_bytes()
     assert b"predicted spread" not in (tmp_path / "swimmer_cy_reduced.svg").read_bytes()
+
+
+def write_sensitivity_csv(path, levels=(0.0, 1e-4, 1e-2), cycles=6):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["level", "cycle", "E", "error_used", "error_open", "u", "gradient"])
+        for level in levels:
+            for t in range(cycles):
+                w.writerow([level, t, 0.01 * t - level, level, 0.4, "0.1 0.2", "1e-2 3e-3"])
+
+
+def test_sensitivity_runs_of_one_stem_share_one_figure_with_a_panel_per_variant(tmp_path):
+    for variant in ("adam1e-8", "adam5e-2"):
+        write_sensitivity_csv(tmp_path / f"swimmer_small_mpc_sensitivity_{variant}.csv")
+    written = plots.draw([tmp_path])
+    assert sorted(p.name for p in written) == ["swimmer_small_mpc_sensitivity.png",
+                                               "swimmer_small_mpc_sensitivity.svg"]
+    for path in written:
+        assert_figure(path)
+    svg = (tmp_path / "swimmer_small_mpc_sensitivity.svg").read_bytes()
+    assert b"adam1e-8" in svg and b"adam5e-2" in svg and b"true state" in svg
