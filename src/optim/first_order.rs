@@ -74,7 +74,13 @@ pub fn projected_first_order(
         } else {
             x.copy_from_slice(&z);
         }
-        let loss = problem.loss_and_gradient(&x, &mut g_x)?;
+        let loss = match problem.loss_and_gradient(&x, &mut g_x) {
+            // An iterate the model cannot evaluate (a simulator that refuses a gait too fast for
+            // its time step) ends the run like a non-finite loss: the last evaluated iterate is
+            // returned. Without one, the start itself failed and the error is the answer.
+            Err(Error::Numerical(_)) if last.is_some() => f64::NAN,
+            evaluated => evaluated?,
+        };
         iterations += 1;
         history.push(loss);
         if !loss.is_finite() || !all_finite(&g_x) {

@@ -286,6 +286,63 @@ fn projected_gradient_descent_and_adam_reach_the_box_qp_solution() {
     assert_loss_is_own(&mut qp, &solution);
 }
 
+/// f(x) = (x − 3)², which the "model" refuses to evaluate beyond x = 1.5 (as the swimmer refuses a
+/// gait too fast for its time step).
+struct RefusesBeyond;
+
+impl Problem for RefusesBeyond {
+    fn loss(&mut self, v: &[f64]) -> Result<f64> {
+        if v[0] > 1.5 {
+            return Err(diffmpc::Error::Numerical(format!(
+                "x = {} is too far",
+                v[0]
+            )));
+        }
+        Ok((v[0] - 3.0).powi(2))
+    }
+
+    fn loss_and_gradient(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        let loss = self.loss(v)?;
+        g[0] = 2.0 * (v[0] - 3.0);
+        Ok(loss)
+    }
+}
+
+#[test]
+fn a_first_order_iterate_the_model_refuses_ends_the_run_with_the_last_evaluated_one() {
+    let mut bounds = diffmpc::optim::problem::BoxBounds::unbounded(1);
+    for step in [
+        StepRule::Gradient,
+        StepRule::Adam(AdamParameters::default()),
+    ] {
+        let options = FirstOrderOptions {
+            step,
+            mode: ProjectionMode::Iterate,
+            rates: vec![if step == StepRule::Gradient { 0.1 } else { 0.4 }],
+            max_iterations: 50,
+            tolerance: 0.0,
+            deadline: Deadline::none(),
+        };
+        let solution =
+            projected_first_order(&mut RefusesBeyond, &mut bounds, vec![0.0], &options).unwrap();
+        assert_eq!(solution.termination, Termination::NonFinite, "{solution:?}");
+        // Gradient steps of 0.1: 0 → 0.6 → 1.08 → 1.464 → 1.7712 (refused). Adam moves by about
+        // the rate: 0 → 0.4 → 0.79 → 1.19 → ≈ 1.58 (refused).
+        if step == StepRule::Gradient {
+            assert!((solution.x[0] - 1.464).abs() < 1e-12, "{solution:?}");
+        }
+        assert!(solution.x[0] <= 1.5 && solution.loss == solution.history[3]);
+        assert_eq!(solution.iterations, 5);
+        assert_loss_is_own(&mut RefusesBeyond, &solution);
+        assert!(solution.history[..4].iter().all(|l| l.is_finite()));
+        assert!(solution.history[4].is_nan());
+        // A start the model refuses has nothing to return: the error is the answer.
+        let error = projected_first_order(&mut RefusesBeyond, &mut bounds, vec![2.0], &options)
+            .unwrap_err();
+        assert!(error.to_string().contains("too far"), "{error}");
+    }
+}
+
 #[test]
 fn adam_backtracking_decreases_monotonically_to_the_box_qp_solution() {
     let mut qp = BoxQp::new(30);
