@@ -111,7 +111,8 @@ typedef enum DmpcSolveStatus {
    */
   DMPC_SOLVE_MAX_ITERATIONS = 1,
   /**
-   * The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+   * The loss or a gradient became NaN/Inf, or the model refused an iterate (a numerical
+   * failure, e.g. a simulator's stability limit); the last finite iterate is returned.
    */
   DMPC_SOLVE_NON_FINITE = 2,
   /**

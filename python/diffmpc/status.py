@@ -59,7 +59,8 @@ class SolveStatus(IntEnum):
     CONVERGED = 0
     #: The iteration limit was reached first; the best iterate is returned.
     MAX_ITERATIONS = 1
-    #: The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+    #: The loss or a gradient became NaN/Inf, or the model refused an iterate (a numerical
+    #: failure, e.g. a simulator's stability limit); the last finite iterate is returned.
     NON_FINITE = 2
     #: The line search could not decrease the loss any further.
     STALLED = 3

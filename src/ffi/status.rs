@@ -128,7 +128,8 @@ pub enum DmpcSolveStatus {
     DMPC_SOLVE_CONVERGED = 0,
     /// The iteration limit was reached first; the best iterate is returned.
     DMPC_SOLVE_MAX_ITERATIONS = 1,
-    /// The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+    /// The loss or a gradient became NaN/Inf, or the model refused an iterate (a numerical
+    /// failure, e.g. a simulator's stability limit); the last finite iterate is returned.
     DMPC_SOLVE_NON_FINITE = 2,
     /// The line search could not decrease the loss any further.
     DMPC_SOLVE_STALLED = 3,

@@ -73,7 +73,8 @@ pub enum Termination {
     /// The iteration limit came first; the last (or, where the loss is monotone, best) iterate
     /// is returned.
     MaxIterations,
-    /// The loss or a gradient became NaN/Inf; the last finite iterate is returned.
+    /// The loss or a gradient became NaN/Inf, or the model refused an iterate (a numerical
+    /// failure, e.g. a simulator's stability limit); the last finite iterate is returned.
     NonFinite,
     /// The line search could not decrease the loss any further.
     Stalled,
