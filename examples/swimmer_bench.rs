@@ -1,6 +1,6 @@
 //! Timing of the swimmer at the paper's 256² resolution: one solver step (forward, adjoint),
-//! a whole 4000-step control step forward, and its gradient with the checkpointed sweep, with
-//! the process's peak memory.
+//! a whole 4000-step control step forward, its gradient with the checkpointed sweep, and its
+//! forward-mode derivative along θ, with the process's peak memory.
 //! `cargo run --release --example swimmer_bench [pairs] [checkpoint states]`: `pairs` forward +
 //! gradient pairs after the first (0: the single solver steps only; more than one also prints
 //! the median ratio), and the config's `checkpoint_memory_mib` (default 0: automatic, ≈ 2√n
@@ -272,4 +272,26 @@ fn control_step(plant: &mut SwimmerPlant, u: &[f64], repeats: usize) {
     }
     // At the same point without the forward's checkpoints.
     gradient(plant, "cold (own first pass)", forward);
+    // The forward-mode derivative along θ, as the estimator's Jacobian asks for it (one JVP per
+    // parameter and record when θ has fewer entries than y).
+    let (mut x_next_dot, mut y_dot) = (vec![0.0; d.nx], [0.0; 2]);
+    let (t, c) = (Instant::now(), cpu_seconds());
+    plant
+        .step_jvp(
+            &x,
+            u,
+            &theta,
+            &vec![0.0; d.nx],
+            &vec![0.0; d.nu],
+            &vec![1.0; d.ntheta],
+            &mut x_next_dot,
+            &mut y_dot,
+        )
+        .unwrap();
+    let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+    println!(
+        "control step JVP along theta: {wall:.2} s wall = {:.2}x forward, CPU {cpu:.2} s = {:.2}x; y_dot = {y_dot:?}",
+        wall / forward.0,
+        cpu / forward.1
+    );
 }
