@@ -47,6 +47,18 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// `repeats` calls of `work`: the median wall and CPU time of one call, in milliseconds.
+fn median_ms(repeats: usize, mut work: impl FnMut()) -> (f64, f64) {
+    let (mut wall, mut cpu) = (vec![], vec![]);
+    for _ in 0..repeats {
+        let (t, c) = (Instant::now(), cpu_seconds());
+        work();
+        wall.push(t.elapsed().as_secs_f64());
+        cpu.push(cpu_seconds() - c);
+    }
+    (1e3 * median(wall), 1e3 * median(cpu))
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let control_steps: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
@@ -93,62 +105,31 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
         solver.step(&s, &controls, &mut next).unwrap();
         std::mem::swap(&mut s, &mut next);
     }
-    let mut fwd = vec![];
-    let mut fwd_cpu = vec![];
-    for _ in 0..300 {
-        let (t, c) = (Instant::now(), cpu_seconds());
+    let forward = median_ms(300, || {
         solver.step(&s, &controls, &mut next).unwrap();
-        fwd.push(t.elapsed().as_secs_f64());
-        fwd_cpu.push(cpu_seconds() - c);
-    }
+    });
     let mut adjoint = SolverState::zeros(&grid);
     let mut cb = ControlsBar::new(u.len());
-    let mut bwd = vec![];
-    let mut bwd_cpu = vec![];
-    for _ in 0..100 {
-        let (t, c) = (Instant::now(), cpu_seconds());
+    let forces = Forces {
+        fx: 1.0,
+        fy: 0.0,
+        p_osc: 1.0,
+    };
+    let recomputing = median_ms(100, || {
         solver
-            .step_vjp(
-                &s,
-                &controls,
-                Forces {
-                    fx: 1.0,
-                    fy: 0.0,
-                    p_osc: 1.0,
-                },
-                &mut adjoint,
-                &mut cb,
-            )
+            .step_vjp(&s, &controls, forces, &mut adjoint, &mut cb)
             .unwrap();
-        bwd.push(t.elapsed().as_secs_f64());
-        bwd_cpu.push(cpu_seconds() - c);
-    }
+    });
     // The adjoint as the checkpointed sweep runs it: u* and the forcing taped by its recomputation.
     let mut tape = StepTape::new(c.solver.body.as_ref().map_or(0, |b| b.len()));
     solver
         .step_taped(&s, &controls, &mut next, Some(&mut tape))
         .unwrap();
-    let mut kept = vec![];
-    let mut kept_cpu = vec![];
-    for _ in 0..100 {
-        let (t, c) = (Instant::now(), cpu_seconds());
+    let taped = median_ms(100, || {
         solver
-            .step_vjp_taped(
-                &s,
-                &controls,
-                Some(&tape),
-                Forces {
-                    fx: 1.0,
-                    fy: 0.0,
-                    p_osc: 1.0,
-                },
-                &mut adjoint,
-                &mut cb,
-            )
+            .step_vjp_taped(&s, &controls, Some(&tape), forces, &mut adjoint, &mut cb)
             .unwrap();
-        kept.push(t.elapsed().as_secs_f64());
-        kept_cpu.push(cpu_seconds() - c);
-    }
+    });
     // The forward-mode step the plant's JVP runs: every value a dual number, tangents seeded
     // from a smooth field so that no branch sees a zero tangent.
     let lift = |v: &[f64], scale: f64| -> Vec<Dual> {
@@ -171,29 +152,18 @@ fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
     ds.centre_x = Dual::new(s.centre_x, 0.0);
     ds.centre_y = Dual::new(s.centre_y, 0.0);
     let mut dnext = ds.clone();
-    let mut jvp = vec![];
-    let mut jvp_cpu = vec![];
-    for _ in 0..100 {
-        let (t, c) = (Instant::now(), cpu_seconds());
+    let dual = median_ms(100, || {
         dual_solver.step(&ds, &dual_controls, &mut dnext).unwrap();
-        jvp.push(t.elapsed().as_secs_f64());
-        jvp_cpu.push(cpu_seconds() - c);
-    }
+    });
     println!(
         "solver step forward mode (dual numbers, as the JVP runs it): median wall {:.3} ms, CPU {:.3} ms",
-        1e3 * median(jvp),
-        1e3 * median(jvp_cpu)
+        dual.0, dual.1
     );
     println!(
         "solver step forward: median wall {:.3} ms, CPU (all threads) {:.3} ms; adjoint step (incl. its \
          recomputation): median wall {:.3} ms, CPU {:.3} ms; adjoint step taped (as in the \
          sweep): median wall {:.3} ms, CPU {:.3} ms",
-        1e3 * median(fwd),
-        1e3 * median(fwd_cpu),
-        1e3 * median(bwd),
-        1e3 * median(bwd_cpu),
-        1e3 * median(kept),
-        1e3 * median(kept_cpu)
+        forward.0, forward.1, recomputing.0, recomputing.1, taped.0, taped.1
     );
 }
 
