@@ -26,14 +26,17 @@
 //! natural scales differ (a field in m/s next to a log-viscosity, a pose held to 1e-6 next to a
 //! field free to 1). It therefore iterates in prior-scaled variables (by default; see
 //! [`Mhe::set_preconditioning`]): z = x̄ + σ ⊙ v with σ_i = 1/√P_i (1 where P_i = 0), and in the
-//! coupled problem θ = θ̄ + τ ⊙ v_θ with τ_j = 1/√(λ + Σ R (∂ŷ/∂θ_j)²), the Gauss–Newton
-//! curvature of θ_j's own direction (one JVP each; 1/√λ, the prior σ, where the readings hardly
-//! see θ_j). A field's prior is scaled by its prior σ alone because a few readings inform a few
-//! directions of thousands: its whitened Hessian is I plus a term of low rank, which L-BFGS
-//! resolves in about that many iterations, where a P spread over decades leaves it a spread
-//! spectrum. θ has few entries, each usually well informed, so a weak prior's σ would stretch
-//! it. With a square root S the state part is already whitened (z = x̄ + S w) and only θ is
-//! scaled. Box bounds stay boxes, and the minimiser is the same: only the path to it changes.
+//! coupled problem θ = θ̄ + τ ⊙ v_θ with τ_j = √(h / c_j): c_j = λ + Σ R (∂ŷ/∂θ_j)² is the
+//! Gauss–Newton curvature of θ_j's own direction (one JVP each) and h the scaled state's along
+//! its steepest descent at the start (one rollout, VJP and JVP), so θ_j has the curvature
+//! L-BFGS's γ is set by. A field's prior is scaled by its prior σ alone because a few readings
+//! inform a few directions of thousands: its whitened Hessian is I plus a term of low rank, which
+//! L-BFGS resolves in about that many iterations, where a P spread over decades leaves it a
+//! spread spectrum. θ is not scaled to curvature 1 (τ = 1/√c_j) like the prior-dominated
+//! directions: γ follows the data-dominated ones, whose curvature is h ≫ 1, and a θ at 1 would
+//! hardly move in a budget of iterations. With a square root S the state part is already
+//! whitened (z = x̄ + S w) and only θ is scaled. Box bounds stay boxes, and the minimiser is the
+//! same: only the path to it changes.
 
 use std::collections::VecDeque;
 use std::time::Instant;
@@ -242,7 +245,7 @@ impl Mhe {
     }
 
     /// Whether the L-BFGS solve iterates in the scaled variables of the module doc (z = x̄ + σ ⊙ v,
-    /// σ_i = 1/√P_i; θ = θ̄ + τ ⊙ v_θ, τ from θ's Gauss–Newton curvature; on by default). The
+    /// σ_i = 1/√P_i; θ = θ̄ + τ ⊙ v_θ, τ from θ's and the state's Gauss–Newton curvatures; on by default). The
     /// minimiser is the same either way; off is the plain solve over (z, θ), kept to compare
     /// against. Levenberg–Marquardt is not affected (its Marquardt damping is its own scaling).
     pub fn set_preconditioning(&mut self, enabled: bool) {
@@ -417,7 +420,17 @@ impl Mhe {
                         z
                     }
                 };
-                theta_scale = Some(self.theta_scales(&z_start, &u_seq, &theta_start)?);
+                let state = StartPoint {
+                    z: &z_start,
+                    variables: &start_point,
+                    pinned: &lower
+                        .iter()
+                        .zip(&upper)
+                        .map(|(l, u)| l >= u)
+                        .collect::<Vec<bool>>(),
+                    scale: state_scale.as_deref(),
+                };
+                theta_scale = Some(self.theta_scales(&state, &u_seq, &theta_start)?);
             }
             let (mut theta_lower, mut theta_upper) =
                 (self.theta_lower.clone(), self.theta_upper.clone());
@@ -513,49 +526,152 @@ impl Mhe {
         Ok(info)
     }
 
-    /// τ_j = 1/√(λ + Σ_k Σ_i R_i (∂ŷ_ki/∂θ_j)²) at the solve's start: θ_j scaled by the
-    /// Gauss–Newton curvature of its own direction (one rollout JVP per parameter), so that a θ
-    /// the readings determine well is not stretched by a weak prior's σ = 1/√λ (which L-BFGS's
-    /// single H₀ = γ I then has to undo), while a θ the readings hardly see keeps σ. A plant
-    /// without a forward rule falls back to σ; an entry with no curvature at all to 1.
-    fn theta_scales(&mut self, z: &[f64], u_seq: &[f64], theta: &[f64]) -> Result<Vec<f64>> {
-        let Dims { nx, ny, ntheta, .. } = self.dims;
+    /// τ_j = √(h / c_j) at the solve's start, where c_j = λ + Σ_k Σ_i R_i (∂ŷ_ki/∂θ_j)² is the
+    /// Gauss–Newton curvature of θ_j's own direction (one rollout JVP per parameter) and h that of
+    /// the scaled state along its steepest descent d, h = 1 + ‖√R ∂ŷ/∂z · S d‖² / ‖d‖² (one
+    /// rollout, one VJP for d and one JVP; S the prior's square root or diag σ): in the scaled
+    /// variables θ_j then has the curvature L-BFGS's first steps measure, and moves at the rate
+    /// its H₀ = γ I sets. Scaled to curvature 1 instead (τ = 1/√c), θ sits far below the
+    /// data-dominated state directions that set γ and hardly moves in a budget of iterations
+    /// (swimmer: η̂ 2.0 → 1.9993 in 20 where the readings call for 1.0). A plant without a forward
+    /// rule falls back to c_j = λ and h = 1 (τ = σ, the prior's); an entry with no curvature at
+    /// all to 1.
+    fn theta_scales(
+        &mut self,
+        state: &StartPoint<'_>,
+        u_seq: &[f64],
+        theta: &[f64],
+    ) -> Result<Vec<f64>> {
+        let Dims { nx, ntheta, .. } = self.dims;
         let lambda = self.options.theta_weight;
         let (x_dot, u_dot) = (vec![0.0; nx], vec![0.0; u_seq.len()]);
         let mut scales = Vec::with_capacity(ntheta);
+        let mut supported = true;
         for j in 0..ntheta {
             let mut theta_dot = vec![0.0; ntheta];
             theta_dot[j] = 1.0;
             let curvature = match rollout_jvp(
                 self.plant.as_mut(),
-                z,
+                state.z,
                 u_seq,
                 theta,
                 &x_dot,
                 &u_dot,
                 &theta_dot,
             ) {
-                Ok(t) => {
-                    let mut c = lambda;
-                    for (k, record) in self.records.iter().enumerate() {
-                        for i in 0..ny {
-                            if record.valid[i] {
-                                c += self.output_weights[i] * t.y[k * ny + i].powi(2);
-                            }
-                        }
-                    }
-                    c
+                Ok(t) => lambda + self.weighted_square(&t.y),
+                Err(Error::Unsupported(_)) => {
+                    supported = false;
+                    lambda
                 }
-                Err(Error::Unsupported(_)) => lambda,
                 Err(e) => return Err(e.context("MHE: the θ scaling's JVP")),
             };
-            scales.push(if curvature.is_finite() && curvature > 0.0 {
-                1.0 / curvature.sqrt()
-            } else {
-                1.0
-            });
+            scales.push(curvature);
         }
-        Ok(scales)
+        let h = if supported {
+            self.state_descent_curvature(state, u_seq, theta)?
+        } else {
+            1.0
+        };
+        Ok(scales
+            .into_iter()
+            .map(|c| {
+                if c.is_finite() && c > 0.0 && h.is_finite() {
+                    (h / c).sqrt()
+                } else {
+                    1.0
+                }
+            })
+            .collect())
+    }
+
+    /// Σ_k Σ_i R_i v_ki² over the window's valid readings (v laid out as ŷ).
+    fn weighted_square(&self, v: &[f64]) -> f64 {
+        let ny = self.dims.ny;
+        let mut sum = 0.0;
+        for (k, record) in self.records.iter().enumerate() {
+            for i in 0..ny {
+                if record.valid[i] {
+                    sum += self.output_weights[i] * v[k * ny + i].powi(2);
+                }
+            }
+        }
+        sum
+    }
+
+    /// h = 1 + ‖√R ∂ŷ/∂z · S d‖² / ‖d‖², the Gauss–Newton curvature (halved) of the window's
+    /// cost in the scaled state variables along d, their steepest descent at the start (the
+    /// prior part of that curvature is 1 in whitened variables). Pinned entries (lower = upper,
+    /// e.g. a known pose) do not move and are left out of d. 1 where d = 0.
+    fn state_descent_curvature(
+        &mut self,
+        state: &StartPoint<'_>,
+        u_seq: &[f64],
+        theta: &[f64],
+    ) -> Result<f64> {
+        let Dims { nx, ny, .. } = self.dims;
+        let trajectory = rollout(self.plant.as_mut(), state.z, u_seq, theta)?;
+        let mut y_bar = vec![0.0; self.records.len() * ny];
+        for (k, record) in self.records.iter().enumerate() {
+            for i in 0..ny {
+                if record.valid[i] {
+                    y_bar[k * ny + i] =
+                        2.0 * self.output_weights[i] * (trajectory.y[k * ny + i] - record.y[i]);
+                }
+            }
+        }
+        let g = rollout_vjp(
+            self.plant.as_mut(),
+            state.z,
+            u_seq,
+            theta,
+            &y_bar,
+            None,
+            self.options.memory_budget,
+        )?;
+        // d = ∂J/∂(state variables) = 2 v + Sᵀ z̄ (the prior's part of J is ‖v‖² or ‖w‖²).
+        let m = state.pinned.len();
+        let mut d = vec![0.0; m];
+        match (&self.square_root, state.scale) {
+            (Some(root), _) => root.apply_transpose(&g.x0_bar, &mut d),
+            (None, Some(sigma)) => {
+                for i in 0..m {
+                    d[i] = sigma[i] * g.x0_bar[i];
+                }
+            }
+            (None, None) => d.copy_from_slice(&g.x0_bar),
+        }
+        for i in 0..m {
+            d[i] = if state.pinned[i] {
+                0.0
+            } else {
+                d[i] + 2.0 * state.variables[i]
+            };
+        }
+        let norm2: f64 = d.iter().map(|v| v * v).sum();
+        if !(norm2 > 0.0 && norm2.is_finite()) {
+            return Ok(1.0);
+        }
+        let mut x_dot = vec![0.0; nx];
+        match (&self.square_root, state.scale) {
+            (Some(root), _) => root.apply(&d, &mut x_dot),
+            (None, Some(sigma)) => {
+                for i in 0..nx {
+                    x_dot[i] = sigma[i] * d[i];
+                }
+            }
+            (None, None) => x_dot.copy_from_slice(&d),
+        }
+        let t = rollout_jvp(
+            self.plant.as_mut(),
+            state.z,
+            u_seq,
+            theta,
+            &x_dot,
+            &vec![0.0; u_seq.len()],
+            &vec![0.0; theta.len()],
+        )?;
+        Ok(1.0 + self.weighted_square(&t.y) / norm2)
     }
 
     /// x̂_{t|t}: the state after the last record, from the last solve (the prior before any).
@@ -670,6 +786,15 @@ fn prior_scales(weights: &[f64]) -> Vec<f64> {
         .iter()
         .map(|&p| if p > 0.0 { 1.0 / p.sqrt() } else { 1.0 })
         .collect()
+}
+
+/// The window's start as the θ scaling reads it: z, its solve variables (v, w or z), which of
+/// them the bounds pin, and σ of a diagonal prior's scaling.
+struct StartPoint<'a> {
+    z: &'a [f64],
+    variables: &'a [f64],
+    pinned: &'a [bool],
+    scale: Option<&'a [f64]>,
 }
 
 /// x ← (x − centre) / scale, entry by entry (±∞ stays ±∞).

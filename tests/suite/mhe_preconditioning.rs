@@ -335,3 +335,39 @@ fn a_square_root_prior_with_a_scaled_theta_equals_gauss_newton_with_its_diagonal
         }
     }
 }
+
+/// The swimmer's regime: a field-like state under a weak prior (σ = 10 on each of 60 states)
+/// seen by precise readings (σ = 0.01), θ started 40 % off. The readings dominate the state's
+/// curvature (γ of L-BFGS follows it), so θ scaled to curvature 1 hardly moved within a budget
+/// of iterations (η̂ 2.0 → 1.9993 in 20 on the reduced swimmer); scaled to the state's curvature
+/// along its steepest descent, 20 iterations close most of the gap to the Gauss–Newton θ̂.
+#[test]
+fn a_budget_of_iterations_moves_a_scaled_theta_against_a_data_dominated_field() {
+    let (nx, records) = (60, 4);
+    let w = window(41, nx, 2, 3, records, 0.01);
+    let prior = Rng(42).vector(nx, -1.0, 1.0);
+    let p = vec![1e-2; nx];
+    let r = [1e4, 1e4, 1e4];
+    let theta0 = w.theta[0] * 1.4;
+    let (base, _, reference) = coupled_gauss_newton(&w, records, &prior, &p, &r, theta0);
+    let mut theta = vec![theta0];
+    let options = MheOptions {
+        solver: MheSolver::Lbfgsb,
+        max_iterations: 20,
+        tolerance: 0.0,
+        ..base
+    };
+    let (_, iterations) = solve(&w, options, true, &prior, &p, &r, &mut theta, |_| {});
+    let closed = 1.0 - (theta[0] - reference[0]).abs() / (theta0 - reference[0]).abs();
+    println!(
+        "θ̂ after {iterations} iterations {} (start {theta0}, Gauss–Newton {}): {:.1} % of the gap closed",
+        theta[0],
+        reference[0],
+        100.0 * closed
+    );
+    assert!(
+        closed > 0.9,
+        "only {:.1} % of the gap closed",
+        100.0 * closed
+    );
+}
