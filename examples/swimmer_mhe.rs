@@ -11,6 +11,9 @@
 //!   measurements used) and E = P̄_thrust / P̄_osc of both loops;
 //! - `coupled`: (x, log η) estimated together by one MHE from the probes and the powers, the
 //!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
+//! - `coupled-loop`: the closed loop of `loop` with the coupled MHE, so the MPC plans from x̂ and
+//!   with η̂ (paper §III-F, fully coupled), η̂_0 = `--eta-factor` · η_true; the reference loop plans
+//!   from the true state with the true η;
 //! - `both`: `loop` then `coupled`;
 //! - `sensitivity`: the same MPC loop planning from the true state moved a relative distance ε
 //!   (each of `--levels`) towards the open-loop prediction x_open (x + α(x_open − x), α set
@@ -101,7 +104,7 @@ struct Args {
 
 fn usage() -> ! {
     eprintln!(
-        "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|both|sensitivity|solve] \
+        "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|coupled-loop|both|sensitivity|solve] \
          [--cycles N] [--window L] [--iterations K] [--probes 8..16] [--sampling end|mean] \
          [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--prior diagonal|smooth] [--prior-passes K] [--pressure-sigma S] \
          [--pose-sigma S] [--gait-steps S] [--adam-epsilon E] \
@@ -188,7 +191,15 @@ fn parse_args() -> Args {
         }
     }
     if !(1..=64).contains(&a.probes)
-        || !["loop", "coupled", "both", "solve", "sensitivity"].contains(&a.run.as_str())
+        || ![
+            "loop",
+            "coupled",
+            "coupled-loop",
+            "both",
+            "solve",
+            "sensitivity",
+        ]
+        .contains(&a.run.as_str())
         || !["diagonal", "smooth"].contains(&a.prior.as_str())
     {
         usage()
@@ -443,8 +454,21 @@ fn run() -> Result<()> {
     if args.run == "solve" {
         return solve_experiment(&args, &model, truth, powers, cells, background);
     }
+    if args.run == "coupled-loop" {
+        loop_experiment(&args, &model, truth, powers, cells, background, true)?;
+        println!("# total wall time {:.1} s", total.elapsed().as_secs_f64());
+        return Ok(());
+    }
     if args.run != "coupled" {
-        loop_experiment(&args, &model, truth.clone(), powers, cells, background)?;
+        loop_experiment(
+            &args,
+            &model,
+            truth.clone(),
+            powers,
+            cells,
+            background,
+            false,
+        )?;
     }
     if args.run != "loop" {
         coupled_experiment(&args, &model, truth, powers, cells, background)?;
@@ -453,7 +477,14 @@ fn run() -> Result<()> {
     Ok(())
 }
 
-fn closed_loop(args: &Args, model: &SwimmerPlant, truth: SwimmerPlant) -> Result<ClosedLoop> {
+/// The loop on `truth` (true η) whose MPC plans with `theta_hat`; the coupled MHE, when one is
+/// attached, moves θ̂ from there.
+fn closed_loop(
+    args: &Args,
+    model: &SwimmerPlant,
+    truth: SwimmerPlant,
+    theta_hat: &[f64],
+) -> Result<ClosedLoop> {
     let estimator = Estimator::new(
         model.clone_box(),
         EstimatorOptions {
@@ -469,10 +500,10 @@ fn closed_loop(args: &Args, model: &SwimmerPlant, truth: SwimmerPlant) -> Result
         &theta,
         build_mpc(args, model.clone_box())?,
         estimator,
-        &theta,
+        theta_hat,
         &model.nominal_input(),
         ClosedLoopOptions {
-            // θ known: this run is about the state.
+            // The parameter estimator is off: θ is known, or the coupled MHE estimates it.
             estimate_every: 0,
             ..ClosedLoopOptions::default()
         },
@@ -486,20 +517,33 @@ fn loop_experiment(
     powers: [f64; 2],
     cells: usize,
     background: f64,
+    coupled: bool,
 ) -> Result<()> {
     let dims = model.dims();
     let theta = [ETA_TRUE.ln()];
-    let mut on_truth = closed_loop(args, model, truth.clone())?;
+    let mut on_truth = closed_loop(args, model, truth.clone(), &theta)?;
     let pose = on_truth.state()[3 * cells..].to_vec();
-    let mhe = build_mhe(args, model, powers, &pose, false)?;
+    let mhe = build_mhe(args, model, powers, &pose, coupled)?;
     let prior = mhe.arrival_prior().to_vec();
-    let mut estimated = closed_loop(args, model, truth)?.with_state_estimator(mhe)?;
+    let theta_hat = if coupled {
+        [(args.eta_factor * ETA_TRUE).ln()]
+    } else {
+        theta
+    };
+    if coupled {
+        println!(
+            "# coupled loop: the MPC plans from x̂ with η̂, η̂_0 = {:.3e}, σ(log η) prior = {}",
+            theta_hat[0].exp(),
+            args.eta_sigma
+        );
+    }
+    let mut estimated = closed_loop(args, model, truth, &theta_hat)?.with_state_estimator(mhe)?;
     let mut csv = create(args, "state.csv")?;
     if let Some(f) = csv.as_mut() {
         writeln!(
             f,
             "cycle,error_mhe,error_open_loop,reduction,E_estimated,E_true_state,mhe_status,\
-             mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s,mpc_wall_s"
+             mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s,mpc_wall_s,eta_used,eta_hat,eta_error"
         )
         .map_err(io)?;
     }
@@ -528,8 +572,10 @@ fn loop_experiment(
             if let Some(f) = csv.as_mut() {
                 writeln!(
                     f,
-                    "{cycle},{err:.8e},{err_open:.8e},{:.6},,,,,,,,",
-                    err_open / err
+                    "{cycle},{err:.8e},{err_open:.8e},{:.6},,,,,,,,,,{:.10e},{:.6e}",
+                    err_open / err,
+                    estimated.theta_hat()[0].exp(),
+                    (estimated.theta_hat()[0].exp() / ETA_TRUE - 1.0).abs()
                 )
                 .map_err(io)?;
             }
@@ -565,6 +611,12 @@ fn loop_experiment(
             );
         }
         let r_true = on_truth.step()?;
+        // η the MPC planned this cycle with, and η̂ after the MHE (the same η_true unless coupled).
+        let (eta_used, eta_hat) = (r.theta_used[0].exp(), r.theta_after[0].exp());
+        let eta_error = (eta_hat / ETA_TRUE - 1.0).abs();
+        if coupled {
+            println!("#   η̂: {eta_used:.6e} -> {eta_hat:.6e} (|η̂/η − 1| = {eta_error:.3e})");
+        }
         let efficiency = |y: &[f64]| y[0] / y[1];
         e_est.push(efficiency(&r.y_true));
         e_true.push(efficiency(&r_true.y_true));
@@ -583,7 +635,8 @@ fn loop_experiment(
         if let Some(f) = csv.as_mut() {
             writeln!(
                 f,
-                "{cycle},{err:.8e},{err_open:.8e},{:.6},{:.10e},{:.10e},{:?},{},{:.8e},{:.3},{:.3},{:.3}",
+                "{cycle},{err:.8e},{err_open:.8e},{:.6},{:.10e},{:.10e},{:?},{},{:.8e},{:.3},{:.3},{:.3},\
+                 {eta_used:.10e},{eta_hat:.10e},{eta_error:.6e}",
                 err_open / err,
                 e_est[cycle],
                 e_true[cycle],

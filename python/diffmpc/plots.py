@@ -256,7 +256,8 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     ``<stem>_state.csv`` (and, when present, the coupled run's ``<stem>_coupled.csv``): (a) the
     relative L2 error of the velocity field of the MHE estimate and of the open-loop model from the
     same prior, (b) E of the loop planning from the estimate and from the true state, (c) the
-    coupled run's viscosity estimate."""
+    coupled run's viscosity estimate, or the coupled loop's (the ``eta_hat`` column of
+    ``<stem>_state.csv``, when its η̂ moved)."""
     plt = _pyplot()
     csv_path = pathlib.Path(csv_path)
     out = pathlib.Path(out_dir) if out_dir is not None else csv_path.parent
@@ -265,6 +266,15 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     coupled_path = csv_path.with_name(stem + "_coupled.csv")
     data = read_csv(csv_path)
     coupled = read_csv(coupled_path) if coupled_path.exists() else None
+    coupled_title = "(c) coupled (x, log η) estimate from the probes"
+    if coupled is None and "eta_error" in data:
+        # A coupled closed loop (``swimmer_mhe --run coupled-loop``) writes η̂ beside the state:
+        # the η̂ after each cycle's MHE solve, the last row the final estimate.
+        eta_error = np.array([float(v) if v != "" else np.nan for v in data["eta_error"]])
+        if np.nanmax(eta_error) > 0:
+            coupled = {"cycle": data["cycle"], "eta_hat": np.array(
+                [float(v) if v != "" else np.nan for v in data["eta_hat"]])}
+            coupled_title = "(c) η̂ of the coupled MHE the MPC plans with"
     panels = 3 if coupled is not None else 2
     fig, axes = plt.subplots(panels, 1, figsize=(7.6, 2.5 * panels), sharex=False,
                              gridspec_kw={"hspace": 0.45})
@@ -305,7 +315,7 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
                   label="±1 %")
         c.set_ylabel(r"$\hat\eta$ [$10^{-3}$ m$^2$/s]")
         c.set_xlabel("control step (cycle)")
-        c.set_title("(c) coupled (x, log η) estimate from the probes", loc="left")
+        c.set_title(coupled_title, loc="left")
         c.legend(**outside)
     written = _save(fig, out / stem, formats)
     plt.close(fig)
@@ -465,9 +475,10 @@ def draw(paths: Iterable[PathLike], out_dir: Optional[PathLike] = None,
         if file.stem.startswith("swimmer_cy_") or SENSITIVITY_TAG in file.stem:
             continue
         name = file.stem
-        # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv).
+        # Side files, drawn with their run (an MHE run's coupled CSV with its _state.csv; a
+        # coupled loop's own _state.csv is a run).
         if name.endswith("_loss_history") or name.endswith("_offline") \
-                or ("_mhe" in name and "_coupled" in name):
+                or ("_mhe" in name and "_coupled" in name and not name.endswith("_state")):
             continue
         if name.endswith("_state") and "_mhe" in name:
             written += swimmer_mhe_figure(file, out_dir=out_dir, formats=formats)

@@ -43,6 +43,35 @@ def test_without_a_coupled_run_the_figure_has_two_panels(tmp_path):
     assert "(b) swimming efficiency" in svg and "(c) coupled" not in svg
 
 
+def test_a_coupled_loops_viscosity_in_the_state_csv_is_the_third_panel(tmp_path):
+    cycles = 4
+    state = ["cycle,error_mhe,error_open_loop,reduction,E_estimated,E_true_state,mhe_status,"
+             "mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s,mpc_wall_s,eta_used,eta_hat,eta_error"]
+    for t in range(cycles):
+        eta = 1e-3 * (1 + 0.5 ** (t + 1))
+        state.append(f"{t},0.1,0.4,4.0,0.01,0.02,MaxIterations,40,1.0,5.0,2.0,3.0,"
+                     f"{1e-3 * (1 + 0.5 ** t)},{eta},{0.5 ** (t + 1)}")
+    state.append(f"{cycles},0.1,0.4,4.0,,,,,,,,,,1.01e-3,1e-2")
+    (tmp_path / "swimmer_small_mhe_coupled_loop_state.csv").write_text("\n".join(state) + "\n")
+    # Through the command line: the coupled loop's _state.csv is a run, not a side file.
+    done = subprocess.run([sys.executable, "-m", "diffmpc.plots", str(tmp_path), "--formats", "svg"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    svg = (tmp_path / "swimmer_small_mhe_coupled_loop.svg").read_text()
+    assert "(c) η̂ of the coupled MHE" in svg
+
+
+def test_a_known_viscosity_in_the_state_csv_adds_no_panel(tmp_path):
+    state = ["cycle,error_mhe,error_open_loop,reduction,E_estimated,E_true_state,mhe_status,"
+             "mhe_iterations,mhe_loss,mhe_wall_s,mhe_cpu_s,mpc_wall_s,eta_used,eta_hat,eta_error",
+             "0,0.1,0.4,4.0,0.01,0.02,MaxIterations,40,1.0,5.0,2.0,3.0,1e-3,1e-3,0.0",
+             "1,0.1,0.4,4.0,,,,,,,,,,1e-3,0.0"]
+    (tmp_path / "swimmer_small_mhe_state.csv").write_text("\n".join(state) + "\n")
+    plots.swimmer_mhe_figure(tmp_path / "swimmer_small_mhe_state.csv", formats=("svg",))
+    svg = (tmp_path / "swimmer_small_mhe.svg").read_text()
+    assert "(b) swimming efficiency" in svg and "(c)" not in svg
+
+
 def test_the_command_line_routes_mhe_csvs_to_the_mhe_figure(tmp_path):
     (tmp_path / "runs").mkdir()
     write_mhe_csvs(tmp_path / "runs")
