@@ -11,9 +11,9 @@
 //!   measurements used) and E = P̄_thrust / P̄_osc of both loops;
 //! - `coupled`: (x, log η) estimated together by one MHE from the probes and the powers, the
 //!   plant run with its nominal gait, η̂_0 = `--eta-factor` · η_true;
-//! - `coupled-loop`: the closed loop of `loop` with the coupled MHE, so the MPC plans from x̂ and
-//!   with η̂ (paper §III-F, fully coupled), η̂_0 = `--eta-factor` · η_true; the reference loop plans
-//!   from the true state with the true η;
+//! - `coupled-loop`: the closed loop of `loop` with the coupled MHE, so the MPC plans from x̂
+//!   and with η̂ (paper §III-F, fully coupled), η̂_0 = `--eta-factor` · η_true; the reference
+//!   loop plans from the true state with the true η;
 //! - `both`: `loop` then `coupled`;
 //! - `sensitivity`: the same MPC loop planning from the true state moved a relative distance ε
 //!   (each of `--levels`) towards the open-loop prediction x_open (x + α(x_open − x), α set

@@ -245,9 +245,10 @@ impl Mhe {
     }
 
     /// Whether the L-BFGS solve iterates in the scaled variables of the module doc (z = x̄ + σ ⊙ v,
-    /// σ_i = 1/√P_i; θ = θ̄ + τ ⊙ v_θ, τ from θ's and the state's Gauss–Newton curvatures; on by default). The
-    /// minimiser is the same either way; off is the plain solve over (z, θ), kept to compare
-    /// against. Levenberg–Marquardt is not affected (its Marquardt damping is its own scaling).
+    /// σ_i = 1/√P_i; θ = θ̄ + τ ⊙ v_θ, τ from θ's and the state's Gauss–Newton curvatures; on by
+    /// default). The minimiser is the same either way; off is the plain solve over (z, θ), kept
+    /// to compare against. Levenberg–Marquardt is not affected (its Marquardt damping is its own
+    /// scaling).
     pub fn set_preconditioning(&mut self, enabled: bool) {
         self.precondition = enabled;
     }

@@ -360,7 +360,8 @@ fn a_budget_of_iterations_moves_a_scaled_theta_against_a_data_dominated_field() 
     let (_, iterations) = solve(&w, options, true, &prior, &p, &r, &mut theta, |_| {});
     let closed = 1.0 - (theta[0] - reference[0]).abs() / (theta0 - reference[0]).abs();
     println!(
-        "θ̂ after {iterations} iterations {} (start {theta0}, Gauss–Newton {}): {:.1} % of the gap closed",
+        "θ̂ after {iterations} iterations {} (start {theta0}, Gauss–Newton {}): {:.1} % of the \
+         gap closed",
         theta[0],
         reference[0],
         100.0 * closed
