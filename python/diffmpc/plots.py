@@ -74,6 +74,11 @@ def read_csv(path: PathLike) -> Dict[str, np.ndarray]:
     return columns
 
 
+def _floats(column: np.ndarray) -> np.ndarray:
+    """A column with empty cells (kept as strings by ``read_csv``) as floats, NaN where empty."""
+    return np.array([float(v) if v != "" else np.nan for v in column])
+
+
 def _save(fig, stem: pathlib.Path, formats: Sequence[str]) -> List[pathlib.Path]:
     paths = []
     for fmt in formats:
@@ -270,10 +275,8 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     if coupled is None and "eta_error" in data:
         # A coupled closed loop (``swimmer_mhe --run coupled-loop``) writes η̂ beside the state:
         # the η̂ after each cycle's MHE solve, the last row the final estimate.
-        eta_error = np.array([float(v) if v != "" else np.nan for v in data["eta_error"]])
-        if np.nanmax(eta_error) > 0:
-            coupled = {"cycle": data["cycle"], "eta_hat": np.array(
-                [float(v) if v != "" else np.nan for v in data["eta_hat"]])}
+        if np.nanmax(_floats(data["eta_error"])) > 0:
+            coupled = {"cycle": data["cycle"], "eta_hat": _floats(data["eta_hat"])}
             coupled_title = "(c) η̂ of the coupled MHE the MPC plans with"
     panels = 3 if coupled is not None else 2
     fig, axes = plt.subplots(panels, 1, figsize=(7.6, 2.5 * panels), sharex=False,
@@ -294,8 +297,7 @@ def swimmer_mhe_figure(csv_path: PathLike, out_dir: Optional[PathLike] = None,
     a.legend(**outside)
     b = axes[1]
     # The last row holds the final estimate only: its E columns are empty.
-    e_hat, e_true = (np.array([float(v) if v != "" else np.nan for v in data[key]])
-                     for key in ("E_estimated", "E_true_state"))
+    e_hat, e_true = (_floats(data[key]) for key in ("E_estimated", "E_true_state"))
     steps = ~np.isnan(e_hat)
     b.plot(cycle[steps], e_hat[steps], marker="o", markersize=3.5, color="C0",
            label=r"MPC on $\hat x$ (MHE)")
