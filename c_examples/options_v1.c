@@ -1,7 +1,8 @@
 /* A caller built against the first released header (layout v1 of the options structs, without
- * the trailing time_limit_s) keeps working with this library: its smaller struct_size is
- * recognised and the missing fields take their defaults. An unknown larger size is refused with
- * a message. The v1 structs below are verbatim copies of that header's definitions. */
+ * the trailing time_limit_s) or the second (v2 of DmpcMpcOptions, without the trailing
+ * warm_start_moments) keeps working with this library: its smaller struct_size is recognised and
+ * the missing fields take their defaults. An unknown larger size is refused with a message. The
+ * structs below are verbatim copies of those headers' definitions. */
 #include <stdint.h>
 #include <string.h>
 
@@ -26,6 +27,11 @@ typedef struct MpcOptionsV1 {
   size_t max_outer_iterations;
   double penalty;
 } MpcOptionsV1;
+
+typedef struct MpcOptionsV2 {
+  MpcOptionsV1 v1;
+  double time_limit_s;
+} MpcOptionsV2;
 
 typedef struct EstimatorOptionsV1 {
   size_t struct_size;
@@ -83,6 +89,21 @@ int main(void) {
   }
   dmpc_mpc_free(m);
 
+  /* v2: the same fields and a time limit. */
+  MpcOptionsV2 mo2;
+  memset(&mo2, 0, sizeof mo2);
+  mo2.v1 = mo;
+  mo2.v1.struct_size = sizeof mo2;
+  mo2.time_limit_s = 10.0;
+  m = NULL;
+  CHECK(dmpc_mpc_create(p, (const DmpcMpcOptions *)&mo2, OBJECTIVE, &m));
+  CHECK(dmpc_mpc_solve(m, x, 1, theta, 1, u_prev, 1, u, 1, &info));
+  if (info.iterations == 0) {
+    fprintf(stderr, "FAIL a v2 controller must run\n");
+    ++failures;
+  }
+  dmpc_mpc_free(m);
+
   EstimatorOptionsV1 eo;
   memset(&eo, 0, sizeof eo);
   eo.struct_size = sizeof eo;
@@ -122,6 +143,6 @@ int main(void) {
   free(message);
 
   dmpc_plant_free(p);
-  if (failures == 0) printf("options_v1: a v1 caller works, an unknown size is refused\n");
+  if (failures == 0) printf("options_v1: v1 and v2 callers work, an unknown size is refused\n");
   return failures == 0 ? EXIT_SUCCESS : EXIT_FAILURE;
 }

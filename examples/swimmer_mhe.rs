@@ -82,6 +82,11 @@ struct Args {
     gait_steps: usize,
     /// Adam's ε in the MPC (the paper: 1e-8, which makes the first steps of every cycle ±rate).
     adam_epsilon: f64,
+    /// Adam's second-moment decay β₂ in the MPC (the paper: 0.999).
+    adam_beta2: f64,
+    /// `--moments carried`: the MPC continues Adam's moments from cycle to cycle
+    /// (`MpcOptions::warm_start_moments`); `fresh` (the paper) restarts them every solve.
+    carry_moments: bool,
     eta_factor: f64,
     eta_sigma: f64,
     /// The probe lattice: from `probe_start` to `probe_start + probe_length` semi-major axes
@@ -107,7 +112,7 @@ fn usage() -> ! {
         "usage: swimmer_mhe [--plant swimmer-small | --config FILE.json] [--run loop|coupled|coupled-loop|both|sensitivity|solve] \
          [--cycles N] [--window L] [--iterations K] [--probes 8..16] [--sampling end|mean] \
          [--probe-sigma S] [--power-sigma S] [--field-sigma S] [--prior diagonal|smooth] [--prior-passes K] [--pressure-sigma S] \
-         [--pose-sigma S] [--gait-steps S] [--adam-epsilon E] \
+         [--pose-sigma S] [--gait-steps S] [--adam-epsilon E] [--adam-beta2 B] [--moments fresh|carried] \
          [--eta-factor F] [--eta-sigma S] [--probe-start A] [--probe-length A] [--probe-width A] \
          [--chunks C] [--fresh] [--precondition on|off] [--memory M] [--threads T] [--out PREFIX] \
          [--levels E1,E2,..]"
@@ -134,6 +139,8 @@ fn parse_args() -> Args {
         pose_sigma: 1e-6,
         gait_steps: 5,
         adam_epsilon: 1e-8,
+        adam_beta2: 0.999,
+        carry_moments: false,
         eta_factor: 2.0,
         eta_sigma: 10.0,
         probe_start: 1.5,
@@ -169,6 +176,14 @@ fn parse_args() -> Args {
             "--pose-sigma" => a.pose_sigma = number(value()),
             "--gait-steps" => a.gait_steps = number(value()) as usize,
             "--adam-epsilon" => a.adam_epsilon = number(value()),
+            "--adam-beta2" => a.adam_beta2 = number(value()),
+            "--moments" => {
+                a.carry_moments = match value().as_str() {
+                    "carried" => true,
+                    "fresh" => false,
+                    _ => usage(),
+                }
+            }
             "--eta-factor" => a.eta_factor = number(value()),
             "--eta-sigma" => a.eta_sigma = number(value()),
             "--probe-start" => a.probe_start = number(value()),
@@ -270,6 +285,8 @@ fn build_mpc(args: &Args, plant: Box<dyn Plant>) -> Result<Mpc> {
         solver: MpcSolver::ProjectedAdam,
         max_iterations: args.gait_steps,
         epsilon: args.adam_epsilon,
+        beta2: args.adam_beta2,
+        warm_start_moments: args.carry_moments,
         learning_rate: 2e-2,
         tolerance: 0.0,
         ..MpcOptions::default()

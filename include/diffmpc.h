@@ -329,6 +329,14 @@ typedef struct DmpcMpcOptions {
    * `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
    */
   double time_limit_s;
+  /**
+   * Non-zero (the Adam solvers, with `warm_start`): carry Adam's moments from one solve into
+   * the next, shifted with the plan, so the controller continues one Adam run across cycles
+   * instead of restarting it (the paper restarts; a restarted Adam's first step is ±rate in
+   * every input, which makes the plan jump when a small gradient component changes sign).
+   * Saved and restored with the controller. Added in layout v3 (a v1/v2 caller gets 0).
+   */
+  uint32_t warm_start_moments;
 } DmpcMpcOptions;
 
 /**
@@ -1213,7 +1221,8 @@ enum DmpcStatus dmpc_mpc_loss_history(const struct DmpcMpc *m, double *buf, size
 
 /**
  * Saves the controller's run-time state (warm-start plan, bounds, learning rates, the
- * objective's current references, bounds and weights, loss history) as a versioned byte blob
+ * objective's current references, bounds and weights, loss history, and with
+ * `warm_start_moments` Adam's carried moments) as a versioned byte blob
  * with a checksum and a fingerprint of the plant, options and objective. `(NULL, 0)` stores the
  * blob's size in `*written` and copies nothing; with a buffer of at least that many bytes the
  * blob is copied and `*written` is its size; a smaller buffer is `DMPC_ERROR_LENGTH_MISMATCH`

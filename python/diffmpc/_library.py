@@ -46,7 +46,7 @@ class DmpcMpcOptions(Structure):
                 ("max_backtracks", c_size_t), ("warm_start", c_uint32),
                 ("checkpoint_states", c_size_t), ("constraint_tolerance", c_double),
                 ("max_outer_iterations", c_size_t), ("penalty", c_double),
-                ("time_limit_s", c_double)]
+                ("time_limit_s", c_double), ("warm_start_moments", c_uint32)]
 
 
 class DmpcEstimatorOptions(Structure):

@@ -32,7 +32,7 @@ def fill(struct: Structure, overrides: Optional[Mapping[str, Any]],
             raise KeyError(f"{what}: unknown option {key!r} (known: {known})")
         if key in enums:
             value = enum_value(enums[key], value, f"{what}: {key}")
-        elif key == "warm_start":
+        elif key in ("warm_start", "warm_start_moments"):
             value = 1 if value else 0
         elif key == "checkpoint_states" and value in ("auto", "all"):
             value = 0 if value == "auto" else SIZE_MAX

@@ -101,3 +101,30 @@ def test_a_nan_in_a_valid_reading_is_refused_by_the_masked_push():
     assert info.value.status == diffmpc.Status.ERROR_NON_FINITE
     estimator.push_masked([0.0, 0.0], [0.1], [np.nan, 0.0], [False, True])
     assert len(estimator) == 1
+
+
+def test_carried_adam_moments_travel_with_a_pickled_controller():
+    """``warm_start_moments``: the moments are part of the controller's state, so a controller
+    pickled after step 3 continues the same Adam run; a restarted one takes another path."""
+    plant = diffmpc.Plant(LINEAR)
+
+    def controller(carry):
+        return diffmpc.Mpc(plant, OBJECTIVE, {"horizon": 3, "max_iterations": 4,
+                                              "tolerance": 0.0, "warm_start_moments": carry})
+
+    def run(mpc, steps, u):
+        applied = []
+        for t in steps:
+            u, _ = mpc.solve(np.array([0.3, -0.2]) + 0.01 * t, [0.1, 0.3], u)
+            applied.append(u.copy())
+        return applied, u
+
+    whole, _ = run(controller(True), range(6), np.zeros(1))
+    first = controller(True)
+    head, u = run(first, range(3), np.zeros(1))
+    revived = pickle.loads(pickle.dumps(first))
+    first.close()
+    tail, _ = run(revived, range(3, 6), u)
+    np.testing.assert_array_equal(np.array(head + tail), np.array(whole))
+    restarted, _ = run(controller(False), range(6), np.zeros(1))
+    assert np.max(np.abs(np.array(restarted[1:]) - np.array(whole[1:]))) > 1e-4

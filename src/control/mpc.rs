@@ -35,14 +35,16 @@ use crate::core::snapshot::{
     malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
 };
 use crate::error::{check_vector, Error, Result};
-use crate::optim::adam::AdamParameters;
+use crate::optim::adam::{Adam, AdamParameters};
 use crate::optim::augmented_lagrangian::{
     augmented_lagrangian, AugmentedLagrangianOptions, Constrained,
 };
-use crate::optim::backtracking::{adam_backtracking, BacktrackingOptions};
+use crate::optim::backtracking::{
+    adam_backtracking, adam_backtracking_continued, BacktrackingOptions,
+};
 use crate::optim::dense::all_finite;
 use crate::optim::first_order::{
-    projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
+    projected_adam_continued, projected_first_order, FirstOrderOptions, ProjectionMode, StepRule,
 };
 use crate::optim::line_search::Armijo;
 use crate::optim::problem::{
@@ -95,6 +97,13 @@ pub struct MpcOptions {
     pub max_backtracks: usize,
     /// Start from the previous plan shifted by one (the paper); otherwise from u_prev repeated.
     pub warm_start: bool,
+    /// The Adam solvers only, with `warm_start`: carry Adam's moments from one solve into the
+    /// next (shifted with the plan), so that the controller continues one Adam run across cycles
+    /// instead of restarting it each solve (the paper restarts). A restarted Adam's first step
+    /// is ±rate in every input whatever the gradient's size, so the plan jumps when a small
+    /// gradient component changes sign; a continued one's step is a continuous function of the
+    /// state planned from.
+    pub warm_start_moments: bool,
     /// States the gradient of a dynamic plant's rollout may hold at once.
     pub memory_budget: MemoryBudget,
     /// Constraints (hard output bounds, linear constraints, constraint callbacks): the largest
@@ -124,6 +133,7 @@ impl Default for MpcOptions {
             backtrack_factor: 0.5,
             max_backtracks: 20,
             warm_start: true,
+            warm_start_moments: false,
             memory_budget: MemoryBudget::Auto,
             constraint_tolerance: 1e-6,
             max_outer_iterations: 20,
@@ -194,6 +204,21 @@ impl MpcOptions {
             return bad(format!("penalty must be > 0, got {}", self.penalty));
         }
         validate_time_limit("mpc options", self.time_limit_s)?;
+        if self.warm_start_moments {
+            if self.solver == MpcSolver::ProjectedQuasiNewton {
+                return bad("warm_start_moments carries Adam's moments, and the \
+                            projected_quasi_newton solver has none (use projected_adam or \
+                            adam_backtracking)"
+                    .into());
+            }
+            if !self.warm_start {
+                return bad(
+                    "warm_start_moments needs warm_start (the moments follow the \
+                            shifted plan)"
+                        .into(),
+                );
+            }
+        }
         if let MemoryBudget::States(k) = self.memory_budget {
             if k < 3 {
                 return bad(format!("memory budget of {k} states is below 3"));
@@ -233,6 +258,9 @@ pub struct Mpc {
     excitation_second_order: Option<SecondOrder>,
     /// Told k / max_iterations after the k-th gradient evaluation of a solve ([`Mpc::set_progress`]).
     progress: Option<Progress>,
+    /// With `warm_start_moments`: Adam's moments where the last solve ended, over its plan
+    /// (None before the first solve, after `reset` and `set_plan`).
+    moments: Option<Adam>,
 }
 
 /// The fixed data of one solve: where the plan starts from.
@@ -277,6 +305,7 @@ impl Mpc {
             constraint_values: Vec::new(),
             excitation_second_order: None,
             progress: None,
+            moments: None,
             plant,
             dims,
             options,
@@ -344,17 +373,26 @@ impl Mpc {
         &self.loss_history
     }
 
-    /// Forgets the warm start.
+    /// Forgets the warm start (and the carried Adam moments).
     pub fn reset(&mut self) {
         self.has_plan = false;
+        self.moments = None;
     }
 
-    /// Replaces the warm-start plan (N × nu), e.g. to seed the first solve.
+    /// Replaces the warm-start plan (N × nu), e.g. to seed the first solve. Carried Adam moments
+    /// belong to the plan they were gathered on and are dropped.
     pub fn set_plan(&mut self, plan: &[f64]) -> Result<()> {
         check_vector("plan", plan, self.plan.len())?;
         self.plan.copy_from_slice(plan);
         self.has_plan = true;
+        self.moments = None;
         Ok(())
+    }
+
+    /// With `warm_start_moments`: Adam's (m, v, steps taken) where the last solve ended, over
+    /// the plan (N × nu each); None before the first solve.
+    pub fn moments(&self) -> Option<(&[f64], &[f64], u64)> {
+        self.moments.as_ref().map(Adam::state)
     }
 
     /// The objective and its gradient at plan `v` (paper: roll the horizon out, evaluate J,
@@ -533,7 +571,8 @@ impl Mpc {
         self.bounds.check_reachable(u_prev)?;
         let n = self.options.horizon;
         let mut initial = vec![0.0; n * nu];
-        if self.options.warm_start && self.has_plan {
+        let warm = self.options.warm_start && self.has_plan;
+        if warm {
             // Receding-horizon shift; the new last stage repeats the old last one.
             initial[..(n - 1) * nu].copy_from_slice(&self.plan[nu..]);
             initial[(n - 1) * nu..].copy_from_slice(&self.plan[(n - 1) * nu..]);
@@ -542,6 +581,16 @@ impl Mpc {
                 stage.copy_from_slice(u_prev);
             }
         }
+        // The moments this solve continues (shifted like the plan), or None: Adam starts afresh.
+        let mut moments = match (&self.moments, self.options.warm_start_moments) {
+            (Some(carried), true) if warm => {
+                let mut carried = carried.clone();
+                carried.shift(nu);
+                Some(carried)
+            }
+            (_, true) => Some(Adam::new(n * nu, self.adam_parameters())),
+            (_, false) => None,
+        };
         self.loss_history.clear();
         self.loss_evaluations = 0;
         self.gradient_evaluations = 0;
@@ -563,12 +612,16 @@ impl Mpc {
                     deadline,
                 };
                 augmented_lagrangian(&mut plan_loss, initial, &options, |p, x| {
-                    run_solver(p, x, deadline)
+                    run_solver(p, x, deadline, moments.as_mut())
                 })?
             } else {
-                run_solver(&mut plan_loss, initial, deadline)?
+                run_solver(&mut plan_loss, initial, deadline, moments.as_mut())?
             }
         };
+        // Only a solve that returns carries its moments on (a failed one leaves the last ones).
+        if moments.is_some() {
+            self.moments = moments;
+        }
         let constrained = self.objective.has_hard_constraints();
         self.loss_history = solution.history;
         self.plan = solution.x;
@@ -680,8 +733,14 @@ impl Projection for PlanProjection<'_> {
     }
 }
 
-/// Runs the configured solver from `initial` (any plan; each solver makes it feasible first).
-fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result<Solution> {
+/// Runs the configured solver from `initial` (any plan; each solver makes it feasible first),
+/// an Adam solver from `moments` when given (and leaving its last moments there).
+fn run_solver(
+    p: &mut PlanLoss,
+    initial: Vec<f64>,
+    deadline: Deadline,
+    moments: Option<&mut Adam>,
+) -> Result<Solution> {
     let mpc = &*p.mpc;
     let rates = mpc.rates_over_plan();
     let options = &mpc.options;
@@ -701,7 +760,12 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
                 tolerance: options.tolerance,
                 deadline,
             };
-            projected_first_order(p, &mut projection, initial, &options)
+            match moments {
+                Some(moments) => {
+                    projected_adam_continued(p, &mut projection, initial, &options, moments)
+                }
+                None => projected_first_order(p, &mut projection, initial, &options),
+            }
         }
         MpcSolver::AdamBacktracking => {
             let options = BacktrackingOptions {
@@ -712,7 +776,12 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
                 armijo: mpc.armijo(),
                 deadline,
             };
-            adam_backtracking(p, &mut projection, &initial, &options)
+            match moments {
+                Some(moments) => {
+                    adam_backtracking_continued(p, &mut projection, &initial, &options, moments)
+                }
+                None => adam_backtracking(p, &mut projection, &initial, &options),
+            }
         }
         MpcSolver::ProjectedQuasiNewton => {
             let mut constraints = projection
@@ -743,10 +812,11 @@ fn run_solver(p: &mut PlanLoss, initial: Vec<f64>, deadline: Deadline) -> Result
 }
 
 /// Save and restore (see [`crate::core::snapshot`]). Saved: the warm-start plan, whether there is
-/// one, the plan bounds, the learning rates, the loss history and the objective's run-time
-/// values (weights, references, bounds, augmented-Lagrangian state). The plant holds no state
-/// between calls that changes a result (its caches only change the cost, ARCHITECTURE.md), and
-/// the solvers start afresh each solve, so this is everything the next solve reads.
+/// one, the plan bounds, the learning rates, the loss history, the objective's run-time values
+/// (weights, references, bounds, augmented-Lagrangian state) and, with `warm_start_moments`,
+/// Adam's carried moments. The plant holds no state between calls that changes a result (its
+/// caches only change the cost, ARCHITECTURE.md), and otherwise the solvers start afresh each
+/// solve, so this is everything the next solve reads.
 impl Mpc {
     fn snapshot_fingerprints(&self) -> (u64, u64) {
         let mut setup = Fingerprint::new();
@@ -766,6 +836,13 @@ impl Mpc {
         w.bool(self.has_plan);
         w.f64s(&self.loss_history);
         self.objective.save_state(&mut w);
+        w.bool(self.moments.is_some());
+        if let Some(moments) = &self.moments {
+            let (m, v, t) = moments.state();
+            w.u64(t);
+            w.f64s(m);
+            w.f64s(v);
+        }
         let (plant, setup) = self.snapshot_fingerprints();
         w.seal(SnapshotKind::Mpc, plant, setup)
     }
@@ -795,6 +872,16 @@ impl Mpc {
         let has_plan = r.bool("mpc: has_plan")?;
         let loss_history = r.f64s("mpc: loss history")?;
         let objective = self.objective.read_state(&mut r)?;
+        let moments = if r.bool("mpc: has moments")? {
+            let t = r.u64("mpc: Adam steps")?;
+            let m = r.f64s_of("mpc: Adam first moments", self.plan.len())?;
+            let v = r.f64s_of("mpc: Adam second moments", self.plan.len())?;
+            let adam = Adam::from_state(self.adam_parameters(), m, v, t)
+                .map_err(|e| malformed(format!("mpc: Adam moments: {e}")))?;
+            Some(adam)
+        } else {
+            None
+        };
         r.finish()?;
         self.learning_rates = learning_rates;
         self.bounds = bounds;
@@ -802,6 +889,7 @@ impl Mpc {
         self.has_plan = has_plan;
         self.loss_history = loss_history;
         self.objective.apply_state(objective);
+        self.moments = moments;
         Ok(())
     }
 

@@ -77,12 +77,19 @@ pub struct DmpcMpcOptions {
     /// When it runs out the solve returns its best feasible plan with
     /// `DMPC_SOLVE_TIME_LIMIT`. Added in layout v2 (a v1 caller gets no limit).
     pub time_limit_s: f64,
+    /// Non-zero (the Adam solvers, with `warm_start`): carry Adam's moments from one solve into
+    /// the next, shifted with the plan, so the controller continues one Adam run across cycles
+    /// instead of restarting it (the paper restarts; a restarted Adam's first step is ±rate in
+    /// every input, which makes the plan jump when a small gradient component changes sign).
+    /// Saved and restored with the controller. Added in layout v3 (a v1/v2 caller gets 0).
+    pub warm_start_moments: u32,
 }
 
 /// `sizeof(DmpcMpcOptions)` of each released layout, oldest first: v1 ends at `penalty`, v2
-/// (this header) adds `time_limit_s`.
-const MPC_OPTIONS_LAYOUTS: [usize; 2] = [
+/// adds `time_limit_s`, v3 (this header) `warm_start_moments`.
+const MPC_OPTIONS_LAYOUTS: [usize; 3] = [
     std::mem::offset_of!(DmpcMpcOptions, time_limit_s),
+    std::mem::offset_of!(DmpcMpcOptions, warm_start_moments),
     std::mem::size_of::<DmpcMpcOptions>(),
 ];
 
@@ -142,6 +149,7 @@ impl From<&MpcOptions> for DmpcMpcOptions {
             max_outer_iterations: o.max_outer_iterations,
             penalty: o.penalty,
             time_limit_s: o.time_limit_s.unwrap_or(0.0),
+            warm_start_moments: o.warm_start_moments as u32,
         }
     }
 }
@@ -166,6 +174,7 @@ impl DmpcMpcOptions {
             max_outer_iterations: self.max_outer_iterations,
             penalty: self.penalty,
             time_limit_s: time_limit("options.time_limit_s", self.time_limit_s)?,
+            warm_start_moments: self.warm_start_moments != 0,
         })
     }
 }
@@ -1022,7 +1031,8 @@ pub unsafe extern "C" fn dmpc_mpc_loss_history(
 }
 
 /// Saves the controller's run-time state (warm-start plan, bounds, learning rates, the
-/// objective's current references, bounds and weights, loss history) as a versioned byte blob
+/// objective's current references, bounds and weights, loss history, and with
+/// `warm_start_moments` Adam's carried moments) as a versioned byte blob
 /// with a checksum and a fingerprint of the plant, options and objective. `(NULL, 0)` stores the
 /// blob's size in `*written` and copies nothing; with a buffer of at least that many bytes the
 /// blob is copied and `*written` is its size; a smaller buffer is `DMPC_ERROR_LENGTH_MISMATCH`

@@ -2,7 +2,7 @@
 //! arc P(x + α Δ) searched by the shared Armijo rule, so every iterate is feasible and the loss
 //! never rises.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::optim::adam::{Adam, AdamParameters};
 use crate::optim::dense::{all_finite, norm_inf};
 use crate::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
@@ -21,15 +21,37 @@ pub struct BacktrackingOptions {
     pub deadline: Deadline,
 }
 
-/// Runs from P(start).
+/// Runs from P(start), Adam's moments starting at zero.
 pub fn adam_backtracking(
     problem: &mut dyn Problem,
     projection: &mut dyn Projection,
     start: &[f64],
     options: &BacktrackingOptions,
 ) -> Result<Solution> {
+    let mut adam = Adam::new(start.len(), options.adam);
+    adam_backtracking_continued(problem, projection, start, options, &mut adam)
+}
+
+/// Runs from P(start) with the moments of an earlier run (a controller's previous solve), and
+/// leaves in `moments` the moments this run ends with. They must cover `start` and have
+/// `options.adam` as their parameters.
+pub fn adam_backtracking_continued(
+    problem: &mut dyn Problem,
+    projection: &mut dyn Projection,
+    start: &[f64],
+    options: &BacktrackingOptions,
+    adam: &mut Adam,
+) -> Result<Solution> {
     let len = start.len();
-    let mut adam = Adam::new(len, options.adam);
+    if adam.parameters() != options.adam || adam.len() != len {
+        return Err(Error::InvalidArgument(format!(
+            "continued Adam: the moments ({} coordinates, {:?}) do not fit the run ({len} \
+             coordinates, {:?})",
+            adam.len(),
+            adam.parameters(),
+            options.adam
+        )));
+    }
     let mut x = vec![0.0; len];
     projection.project(start, &mut x);
     let mut g = vec![0.0; len];

@@ -9,6 +9,10 @@
 //! The loss is not monotone along these iterations, so the last iterate is returned (re-evaluated
 //! once so that the reported loss is its own) except on a deadline, which returns the best
 //! evaluated one.
+//!
+//! [`projected_first_order`] starts Adam afresh; [`projected_adam_continued`] continues the
+//! moments of an earlier run (a controller's previous solve) and leaves them where this run
+//! ends.
 
 use crate::error::{Error, Result};
 use crate::optim::adam::{Adam, AdamParameters};
@@ -44,19 +48,53 @@ pub struct FirstOrderOptions {
     pub deadline: Deadline,
 }
 
-/// Runs the loop from z (feasible in Iterate mode).
+/// Runs the loop from z (feasible in Iterate mode), Adam's moments (if the step rule is Adam)
+/// starting at zero.
 pub fn projected_first_order(
+    problem: &mut dyn Problem,
+    projection: &mut dyn Projection,
+    z: Vec<f64>,
+    options: &FirstOrderOptions,
+) -> Result<Solution> {
+    let mut adam = match options.step {
+        StepRule::Adam(parameters) => Some(Adam::new(z.len(), parameters)),
+        StepRule::Gradient => None,
+    };
+    run(problem, projection, z, options, adam.as_mut())
+}
+
+/// Runs the Adam loop from z with the moments of an earlier run, and leaves in `moments` the
+/// moments this run ends with. `options.step` must be Adam with `moments`' own parameters, and
+/// the moments must cover z.
+pub fn projected_adam_continued(
+    problem: &mut dyn Problem,
+    projection: &mut dyn Projection,
+    z: Vec<f64>,
+    options: &FirstOrderOptions,
+    moments: &mut Adam,
+) -> Result<Solution> {
+    if options.step != StepRule::Adam(moments.parameters()) || moments.len() != z.len() {
+        return Err(Error::InvalidArgument(format!(
+            "continued Adam: the moments ({} coordinates, {:?}) do not fit the run ({} \
+             coordinates, {:?})",
+            moments.len(),
+            moments.parameters(),
+            z.len(),
+            options.step
+        )));
+    }
+    run(problem, projection, z, options, Some(moments))
+}
+
+fn run(
     problem: &mut dyn Problem,
     projection: &mut dyn Projection,
     mut z: Vec<f64>,
     options: &FirstOrderOptions,
+    mut adam: Option<&mut Adam>,
 ) -> Result<Solution> {
     let n = z.len();
     let rates = &options.rates;
-    let mut adam = match options.step {
-        StepRule::Adam(parameters) => Some(Adam::new(n, parameters)),
-        StepRule::Gradient => None,
-    };
     let composite = options.mode == ProjectionMode::Composite;
     let mut x = vec![0.0; n];
     let (mut g_x, mut g_z, mut step, mut next) =

@@ -344,9 +344,11 @@ fn snapshots_carry_the_prior() {
     // A payload whose prior is not square is refused, and the restore changes nothing.
     restored.restore(&blob).unwrap();
     let mut bad = blob.clone();
-    let body = bad.len() - 8;
-    // The last payload field is the prior: a length prefix then p² doubles. Shorten it by one
-    // double (length p² − 1), fix the payload length and the checksum.
+    // The payload ends with the prior (a length prefix then p² doubles) and the one-byte flag
+    // "no carried Adam moments". Shorten the prior by one double (length p² − 1), fix the
+    // payload length and the checksum.
+    assert_eq!(bad[bad.len() - 9], 0, "the moments flag");
+    let body = bad.len() - 8 - 1;
     let prefix = body - 8 * p * p - 8;
     let n = u64::from_le_bytes(bad[prefix..prefix + 8].try_into().unwrap());
     assert_eq!(n as usize, p * p);

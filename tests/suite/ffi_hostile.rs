@@ -902,10 +902,12 @@ fn a_panic_during_a_create_does_not_claim_a_new_handle_is_poisoned() {
 }
 
 #[test]
-fn a_v1_options_layout_is_read_with_defaults_for_the_fields_it_lacks() {
+fn older_options_layouts_are_read_with_defaults_for_the_fields_they_lack() {
     let p = plant(LINEAR);
     let v1 = std::mem::offset_of!(DmpcMpcOptions, time_limit_s);
-    assert_eq!(v1 + 8, std::mem::size_of::<DmpcMpcOptions>());
+    let v2 = std::mem::offset_of!(DmpcMpcOptions, warm_start_moments);
+    assert_eq!(v1 + 8, v2);
+    assert_eq!(v2 + 8, std::mem::size_of::<DmpcMpcOptions>());
     // Bytes past a v1 struct are not the caller's: poison them to show they are not read.
     let mut o = mpc_options();
     o.struct_size = v1;
@@ -913,8 +915,26 @@ fn a_v1_options_layout_is_read_with_defaults_for_the_fields_it_lacks() {
     let (status, m) = mpc_with(p, &o);
     assert_eq!(status, DMPC_OK, "{}", last_error());
     unsafe { dmpc_mpc_free(m) };
-    // The same NaN in a v2 struct is read, and refused.
+    // v2 ends before warm_start_moments: a refused value past it (moments with the quasi-Newton
+    // solver) is not read.
+    o.time_limit_s = 0.0;
+    o.struct_size = v2;
+    o.solver = DmpcMpcSolver::DMPC_MPC_PROJECTED_QUASI_NEWTON as u32;
+    o.warm_start_moments = 1;
+    let (status, m) = mpc_with(p, &o);
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    unsafe { dmpc_mpc_free(m) };
     o.struct_size = std::mem::size_of::<DmpcMpcOptions>();
+    let (status, _) = mpc_with(p, &o);
+    expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "warm_start_moments");
+    o.solver = DmpcMpcSolver::DMPC_MPC_PROJECTED_ADAM as u32;
+    let (status, m) = mpc_with(p, &o);
+    assert_eq!(status, DMPC_OK, "{}", last_error());
+    unsafe { dmpc_mpc_free(m) };
+    o.warm_start_moments = 0;
+    o.time_limit_s = f64::NAN;
+    // The same NaN in a v2 struct is read, and refused.
+    o.struct_size = v2;
     let (status, _) = mpc_with(p, &o);
     expect_error(
         status,
@@ -930,7 +950,13 @@ fn a_v1_options_layout_is_read_with_defaults_for_the_fields_it_lacks() {
         assert_eq!(status, DMPC_OK, "time_limit_s = {ok}: {}", last_error());
         unsafe { dmpc_mpc_free(m) };
     }
-    for bad in [v1 - 8, v1 + 4, std::mem::size_of::<DmpcMpcOptions>() + 8, 0] {
+    for bad in [
+        v1 - 8,
+        v1 + 4,
+        v2 + 4,
+        std::mem::size_of::<DmpcMpcOptions>() + 8,
+        0,
+    ] {
         o.struct_size = bad;
         let (status, _) = mpc_with(p, &o);
         expect_error(status, DMPC_ERROR_INVALID_ARGUMENT, "no released layout");

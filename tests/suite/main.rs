@@ -54,6 +54,7 @@ mod header;
 mod identifiability;
 mod mhe_linear;
 mod mhe_preconditioning;
+mod mpc_carried_moments;
 mod mpc_constraints;
 mod mpc_linear;
 mod objective_gradients;

@@ -382,6 +382,7 @@ fn closed_loop(p: *mut DmpcPlant, solver: DmpcMpcSolver, steps: usize) -> Vec<u6
         max_outer_iterations: 0,
         penalty: 0.0,
         time_limit_s: 0.0,
+        warm_start_moments: 0,
     };
     let mut record = Vec::new();
     unsafe {
