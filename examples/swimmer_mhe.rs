@@ -26,7 +26,10 @@
 //! prior (fluid::prior::SmoothVelocityPrior: σ_field per velocity cell, `--pressure-sigma` per
 //! pressure cell, correlated over `--prior-passes` binomial passes, √(k/2) cells), solved in the
 //! whitened variable; `--probe-start/--probe-length/--probe-width` move the probe lattice (in
-//! semi-major axes behind the body's centre; default 1.5, 3.5, ±1.2).
+//! semi-major axes behind the body's centre; default 1.5, 3.5, ±1.2). The MPC is the paper's
+//! (projected Adam, 5 steps from fresh moments each cycle); `--adam-epsilon` and `--adam-beta2`
+//! change Adam's ε and β₂, and `--moments carried` makes it continue its moments from cycle to
+//! cycle (`MpcOptions::warm_start_moments`).
 //!
 //! Run as
 //!
