@@ -8,6 +8,8 @@
 //! flips; a continued run divides by √v̂ of the gradients seen so far, and its step is a
 //! continuous function of g.
 
+use crate::error::{Error, Result};
+
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamParameters {
@@ -53,7 +55,7 @@ impl Adam {
         m: Vec<f64>,
         v: Vec<f64>,
         t: u64,
-    ) -> Result<Self, String> {
+    ) -> std::result::Result<Self, String> {
         if m.len() != v.len() {
             return Err(format!(
                 "m has {} values and v {}, they must have one per coordinate",
@@ -80,6 +82,19 @@ impl Adam {
 
     pub fn parameters(&self) -> AdamParameters {
         self.parameters
+    }
+
+    /// Ok when these moments can continue a run of `len` coordinates with `parameters`.
+    pub fn check_fits(&self, parameters: AdamParameters, len: usize) -> Result<()> {
+        if self.parameters == parameters && self.m.len() == len {
+            return Ok(());
+        }
+        Err(Error::InvalidArgument(format!(
+            "continued Adam: the moments ({} coordinates, {:?}) do not fit the run ({len} \
+             coordinates, {parameters:?})",
+            self.m.len(),
+            self.parameters
+        )))
     }
 
     /// How many coordinates the moments cover.

@@ -2,7 +2,7 @@
 //! arc P(x + α Δ) searched by the shared Armijo rule, so every iterate is feasible and the loss
 //! never rises.
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::optim::adam::{Adam, AdamParameters};
 use crate::optim::dense::{all_finite, norm_inf};
 use crate::optim::line_search::{armijo, Armijo, LineSearch, SearchPath};
@@ -43,15 +43,7 @@ pub fn adam_backtracking_continued(
     adam: &mut Adam,
 ) -> Result<Solution> {
     let len = start.len();
-    if adam.parameters() != options.adam || adam.len() != len {
-        return Err(Error::InvalidArgument(format!(
-            "continued Adam: the moments ({} coordinates, {:?}) do not fit the run ({len} \
-             coordinates, {:?})",
-            adam.len(),
-            adam.parameters(),
-            options.adam
-        )));
-    }
+    adam.check_fits(options.adam, len)?;
     let mut x = vec![0.0; len];
     projection.project(start, &mut x);
     let mut g = vec![0.0; len];

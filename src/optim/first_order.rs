@@ -73,16 +73,12 @@ pub fn projected_adam_continued(
     options: &FirstOrderOptions,
     moments: &mut Adam,
 ) -> Result<Solution> {
-    if options.step != StepRule::Adam(moments.parameters()) || moments.len() != z.len() {
-        return Err(Error::InvalidArgument(format!(
-            "continued Adam: the moments ({} coordinates, {:?}) do not fit the run ({} \
-             coordinates, {:?})",
-            moments.len(),
-            moments.parameters(),
-            z.len(),
-            options.step
-        )));
-    }
+    let StepRule::Adam(parameters) = options.step else {
+        return Err(Error::InvalidArgument(
+            "continued Adam: the run's step rule is not Adam".into(),
+        ));
+    };
+    moments.check_fits(parameters, z.len())?;
     run(problem, projection, z, options, Some(moments))
 }
 
