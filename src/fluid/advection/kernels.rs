@@ -9,6 +9,8 @@ use super::{face_flux, face_flux_partials, Scheme};
 use crate::fluid::grid::{row_at, Grid};
 use crate::fluid::real::Real;
 
+mod two_part;
+
 /// Wrapped columns kept on each side of a padded row: the y-face stencils reach j − 1 .. j + 2
 /// and the adjoint's gather j − 2 .. j + 1, so with the halo every stencil is a plain offset and
 /// the loops over a row have no wrap-around, no bounds checks and vectorise.
@@ -59,6 +61,8 @@ fn shifted<X>(padded: &[X], k: isize) -> &[X] {
 #[derive(Debug, Clone)]
 pub struct AdvectionScratch<T> {
     tasks: Vec<TaskRows<T>>,
+    /// The forward operator's split storage for two-part reals ([`two_part`]).
+    split: two_part::SplitScratch,
 }
 
 #[derive(Debug, Clone)]
@@ -108,6 +112,7 @@ impl<T: Real> AdvectionScratch<T> {
                     bar_pads: std::array::from_fn(|_| vec![0.0; w]),
                 })
                 .collect(),
+            split: two_part::SplitScratch::default(),
         }
     }
 
@@ -233,7 +238,28 @@ fn advect_with<T: Real, const S: u8>(
         uy,
     };
     let ny = grid.ny;
-    let block = scratch.rows_per_task(grid) * ny;
+    let rows_per_task = scratch.rows_per_task(grid);
+    if T::PARTS == 2 {
+        #[cfg(target_arch = "x86_64")]
+        let wide = wide_kernels();
+        #[cfg(not(target_arch = "x86_64"))]
+        let wide = false;
+        let tasks = scratch.tasks.len();
+        return two_part::advect::<T, S>(
+            grid,
+            dt,
+            ux,
+            uy,
+            scale,
+            out_x,
+            out_y,
+            &mut scratch.split,
+            rows_per_task,
+            tasks,
+            wide,
+        );
+    }
+    let block = rows_per_task * ny;
     out_x
         .par_chunks_mut(block)
         .zip(out_y.par_chunks_mut(block))
