@@ -651,9 +651,40 @@ impl Estimator {
 
     /// The Jacobian of [`Estimator::residuals`] w.r.t. θ (rows × ntheta, row-major).
     fn jacobian(&mut self, theta: &[f64]) -> Result<Mat<f64>> {
+        Ok(self.jacobian_rows(theta, false)?.0)
+    }
+
+    /// [`Estimator::residuals`] and [`Estimator::jacobian`] at θ. Where the Jacobian is
+    /// assembled by JVPs, the first direction's run also gives each record's outputs
+    /// ([`crate::Plant::step_jvp_with_value`]), and the residuals cost no forward runs of their
+    /// own; otherwise they are evaluated as usual, first.
+    fn residuals_and_jacobian(&mut self, theta: &[f64]) -> Result<(Vec<f64>, Mat<f64>)> {
+        if self.batched || !self.assembles_by_jvp() {
+            let r = self.residuals(theta)?;
+            return Ok((r, self.jacobian(theta)?));
+        }
+        match self.jacobian_rows(theta, true)? {
+            (jac, Some(r)) => Ok((r, jac)),
+            (jac, None) => Ok((self.residuals(theta)?, jac)),
+        }
+    }
+
+    /// Whether [`Estimator::jacobian`] takes JVPs (fewer parameters than outputs, and a plant
+    /// not yet found to lack them).
+    fn assembles_by_jvp(&self) -> bool {
+        self.dims.ntheta < self.dims.ny && self.has_jvp != Some(false)
+    }
+
+    /// The Jacobian, and with `with_residuals` the residuals from the JVPs' value parts (None
+    /// where the Jacobian was not assembled by JVPs).
+    fn jacobian_rows(
+        &mut self,
+        theta: &[f64],
+        with_residuals: bool,
+    ) -> Result<(Mat<f64>, Option<Vec<f64>>)> {
         if self.batched {
             if let Ok(jac) = self.batch_jacobian(theta) {
-                return Ok(jac);
+                return Ok((jac, None));
             }
         }
         let Dims { nx, nu, ny, ntheta } = self.dims;
@@ -664,11 +695,13 @@ impl Estimator {
             _ => 0,
         };
         let mut jac = Mat::<f64>::zeros(window.len() * ny + prior_rows, ntheta);
-        let use_jvp = ntheta < ny && self.has_jvp != Some(false);
+        let use_jvp = self.assembles_by_jvp();
         let (zeros_x, mut x_bar, mut u_bar) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nu]);
         let (mut theta_bar, mut y_bar) = (vec![0.0; ntheta], vec![0.0; ny]);
         let (zeros_u, mut theta_dot) = (vec![0.0; nu], vec![0.0; ntheta]);
         let (mut x_next_dot, mut y_dot) = (vec![0.0; nx], vec![0.0; ny]);
+        let (mut x_next, mut y_hat) = (vec![0.0; nx], vec![0.0; ny]);
+        let mut residuals = (with_residuals && use_jvp).then(Vec::new);
         for (row_block, k) in window.clone().enumerate() {
             let record = &self.records[k];
             let mut done = false;
@@ -676,17 +709,47 @@ impl Estimator {
                 for i in 0..ntheta {
                     theta_dot.fill(0.0);
                     theta_dot[i] = 1.0;
-                    match self.plant.step_jvp(
-                        &record.x_start,
-                        &record.u,
-                        theta,
-                        &zeros_x,
-                        &zeros_u,
-                        &theta_dot,
-                        &mut x_next_dot,
-                        &mut y_dot,
-                    ) {
+                    let with_value = i == 0 && residuals.is_some();
+                    let run = if with_value {
+                        self.plant
+                            .step_jvp_with_value(
+                                &record.x_start,
+                                &record.u,
+                                theta,
+                                &zeros_x,
+                                &zeros_u,
+                                &theta_dot,
+                                &mut x_next,
+                                &mut y_hat,
+                                &mut x_next_dot,
+                                &mut y_dot,
+                            )
+                            .map_err(|e| e.context(&format!("estimator record {k}")))
+                    } else {
+                        self.plant.step_jvp(
+                            &record.x_start,
+                            &record.u,
+                            theta,
+                            &zeros_x,
+                            &zeros_u,
+                            &theta_dot,
+                            &mut x_next_dot,
+                            &mut y_dot,
+                        )
+                    };
+                    match run {
                         Ok(()) => {
+                            if let (true, Some(r)) = (with_value, residuals.as_mut()) {
+                                // As in `residuals`, from the same bits of ŷ.
+                                self.evaluations += 1;
+                                for o in 0..ny {
+                                    r.push(if record.valid[o] {
+                                        self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
+                                    } else {
+                                        0.0
+                                    });
+                                }
+                            }
                             self.has_jvp = Some(true);
                             for o in 0..ny {
                                 jac[(row_block * ny + o, i)] = if record.valid[o] {
@@ -706,6 +769,7 @@ impl Estimator {
                 done = self.has_jvp == Some(true);
             }
             if !done {
+                residuals = None;
                 for o in (0..ny).filter(|&o| record.valid[o]) {
                     y_bar.fill(0.0);
                     y_bar[o] = 1.0;
@@ -732,7 +796,10 @@ impl Estimator {
                 jac[(window.len() * ny + i, i)] = sl;
             }
         }
-        Ok(jac)
+        if let Some(r) = residuals.as_mut() {
+            self.push_prior_residuals(theta, r);
+        }
+        Ok((jac, residuals))
     }
 
     /// The fitted loss at θ: Σ r² of [`Estimator::residuals`] over the window (the number every
@@ -980,15 +1047,27 @@ impl LeastSquares for PhiFit<'_> {
 
     fn jacobian(&mut self, phi: &[f64]) -> Result<Mat<f64>> {
         let theta = self.estimator.theta_of(phi);
-        let mut jac = self.estimator.jacobian(&theta)?;
-        // Chain rule into φ: column i times dθ_i/dφ_i.
+        let jac = self.estimator.jacobian(&theta)?;
+        Ok(self.to_phi_columns(phi, jac))
+    }
+
+    fn residuals_and_jacobian(&mut self, phi: &[f64]) -> Result<(Vec<f64>, Mat<f64>)> {
+        let theta = self.estimator.theta_of(phi);
+        let (r, jac) = self.estimator.residuals_and_jacobian(&theta)?;
+        Ok((r, self.to_phi_columns(phi, jac)))
+    }
+}
+
+impl PhiFit<'_> {
+    /// The chain rule into φ: column i of a Jacobian in θ times dθ_i/dφ_i.
+    fn to_phi_columns(&self, phi: &[f64], mut jac: Mat<f64>) -> Mat<f64> {
         for i in 0..phi.len() {
             let d = self.estimator.reparameterization[i].derivative(phi[i]);
             for row in 0..jac.nrows() {
                 jac[(row, i)] *= d;
             }
         }
-        Ok(jac)
+        jac
     }
 }
 

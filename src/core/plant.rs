@@ -112,6 +112,29 @@ pub trait Plant: Send {
         )))
     }
 
+    /// [`Plant::step_jvp`] that also writes the step's value (x_{t+1} into `x_next`, y_t into
+    /// `y`, the same bits [`Plant::step`] writes). A plant whose forward-mode run carries the
+    /// primal (dual numbers) overrides it and gets both for the price of the JVP; the default
+    /// runs `step_jvp`, then `step`. Levenberg–Marquardt's estimator takes its first residuals
+    /// from it.
+    #[allow(clippy::too_many_arguments)]
+    fn step_jvp_with_value(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+        x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+    ) -> Result<()> {
+        self.step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)?;
+        self.step(x, u, theta, x_next, y)
+    }
+
     /// Second-order rule, the reverse mode of [`Plant::step_jvp`] with respect to the primal
     /// point: along the tangent t = (ẋ, u̇, θ̇) and with cotangents c = (ẋ̄', ẏ̄) on the JVP's
     /// outputs, writes ∇_(x,u,θ) ⟨c, ∂step(x, u, θ)·t⟩ = (∂²step[t])ᵀ c into `x_bar`, `u_bar`,

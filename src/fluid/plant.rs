@@ -18,7 +18,7 @@ use serde_json::Value;
 use crate::core::checkpoint::{first_pass_checkpoints, MemoryBudget, SweepStats};
 use crate::core::plant::{Dims, Plant, Progress};
 use crate::core::point_cache::PointCache;
-use crate::error::{check_vector, Error, Result};
+use crate::error::{check_len, check_vector, Error, Result};
 
 use super::config::SwimmerConfig;
 use super::immersed::Forces;
@@ -251,6 +251,99 @@ impl Clone for SwimmerPlant {
         p.progress = self.progress.clone();
         p.budget = self.budget;
         p
+    }
+}
+
+impl SwimmerPlant {
+    /// The forward-mode run on dual numbers: the tangents (ẋ_{t+1}, ẏ_t), and with `value` the
+    /// value parts (x_{t+1}, y_t) as well. The value parts are computed by the same operations
+    /// as [`Plant::step`]'s (every operator is one generic source; the FFT solve and the sums
+    /// run part by part), so they are its bits.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_mode(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        (x_dot, u_dot, theta_dot): (&[f64], &[f64], &[f64]),
+        x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+        value: Option<(&mut [f64], &mut [f64])>,
+    ) -> Result<()> {
+        self.check_inputs(x, u, theta)?;
+
+        let d = self.dims();
+        check_vector("swimmer: x_dot", x_dot, d.nx)?;
+        check_vector("swimmer: u_dot", u_dot, d.nu)?;
+        check_vector("swimmer: theta_dot", theta_dot, d.ntheta)?;
+        let grid = self.solver_config.grid;
+        let dual = |v: &[f64], dv: &[f64]| -> Vec<Dual> {
+            v.iter().zip(dv).map(|(&a, &b)| Dual::new(a, b)).collect()
+        };
+        let (xd, ud, thd) = (dual(x, x_dot), dual(u, u_dot), dual(theta, theta_dot));
+        let mut state = SolverState::<Dual>::zeros(&grid);
+        let psi_end = self.unpack(&xd, &mut state);
+        let controls = self.controls(&ud, &thd, psi_end, state.time);
+        let plan = self.plan();
+        let config = Arc::clone(&self.solver_config);
+        let rheology = self.config.rheology;
+        let pool = Arc::clone(&self.pool);
+        let solver = self
+            .dual_solver
+            .get_or_insert_with(|| pool.install(|| Solver::new(config, &rheology)));
+        let mut scratch = SolverState::<Dual>::zeros(&grid);
+        let window_probes = self.probes.sampling() == ProbeSampling::Mean;
+        let mut probe_means = vec![Dual::default(); self.probes.len()];
+        let means = pool.install(|| {
+            run_sampling(
+                solver,
+                &mut state,
+                &mut scratch,
+                &controls,
+                plan,
+                &self.progress,
+                &self.probes,
+                &mut probe_means,
+            )
+        })?;
+        let y = [
+            means.fx * self.solver_config.background_velocity,
+            means.p_osc,
+        ];
+        y_dot[0] = y[0].d;
+        y_dot[1] = y[1].d;
+        let psi = self
+            .solver_config
+            .gait
+            .kinematics(&ud, controls.pitch_continuity, state.time)
+            .pitch;
+        let mut xn = vec![Dual::default(); d.nx];
+        self.pack(&state, psi, &mut xn);
+        for (o, v) in x_next_dot.iter_mut().zip(&xn) {
+            *o = v.d;
+        }
+        if window_probes {
+            for (o, v) in y_dot[POWERS..].iter_mut().zip(&probe_means) {
+                *o = v.d;
+            }
+        } else {
+            self.probes.sample(x_next_dot, &mut y_dot[POWERS..]);
+        }
+        if let Some((x_next, y_value)) = value {
+            y_value[0] = y[0].v;
+            y_value[1] = y[1].v;
+            for (o, v) in x_next.iter_mut().zip(&xn) {
+                *o = v.v;
+            }
+            if window_probes {
+                for (o, v) in y_value[POWERS..].iter_mut().zip(&probe_means) {
+                    *o = v.v;
+                }
+            } else {
+                self.probes.sample(x_next, &mut y_value[POWERS..]);
+            }
+        }
+        Ok(())
     }
 }
 
@@ -489,65 +582,28 @@ impl Plant for SwimmerPlant {
         x_next_dot: &mut [f64],
         y_dot: &mut [f64],
     ) -> Result<()> {
-        self.check_inputs(x, u, theta)?;
+        let tangents = (x_dot, u_dot, theta_dot);
+        self.forward_mode(x, u, theta, tangents, x_next_dot, y_dot, None)
+    }
+
+    fn step_jvp_with_value(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+        x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+    ) -> Result<()> {
         let d = self.dims();
-        check_vector("swimmer: x_dot", x_dot, d.nx)?;
-        check_vector("swimmer: u_dot", u_dot, d.nu)?;
-        check_vector("swimmer: theta_dot", theta_dot, d.ntheta)?;
-        let grid = self.solver_config.grid;
-        let dual = |v: &[f64], dv: &[f64]| -> Vec<Dual> {
-            v.iter().zip(dv).map(|(&a, &b)| Dual::new(a, b)).collect()
-        };
-        let (xd, ud, thd) = (dual(x, x_dot), dual(u, u_dot), dual(theta, theta_dot));
-        let mut state = SolverState::<Dual>::zeros(&grid);
-        let psi_end = self.unpack(&xd, &mut state);
-        let controls = self.controls(&ud, &thd, psi_end, state.time);
-        let plan = self.plan();
-        let config = Arc::clone(&self.solver_config);
-        let rheology = self.config.rheology;
-        let pool = Arc::clone(&self.pool);
-        let solver = self
-            .dual_solver
-            .get_or_insert_with(|| pool.install(|| Solver::new(config, &rheology)));
-        let mut scratch = SolverState::<Dual>::zeros(&grid);
-        let window_probes = self.probes.sampling() == ProbeSampling::Mean;
-        let mut probe_means = vec![Dual::default(); self.probes.len()];
-        let means = pool.install(|| {
-            run_sampling(
-                solver,
-                &mut state,
-                &mut scratch,
-                &controls,
-                plan,
-                &self.progress,
-                &self.probes,
-                &mut probe_means,
-            )
-        })?;
-        let y = [
-            means.fx * self.solver_config.background_velocity,
-            means.p_osc,
-        ];
-        y_dot[0] = y[0].d;
-        y_dot[1] = y[1].d;
-        let psi = self
-            .solver_config
-            .gait
-            .kinematics(&ud, controls.pitch_continuity, state.time)
-            .pitch;
-        let mut xn = vec![Dual::default(); d.nx];
-        self.pack(&state, psi, &mut xn);
-        for (o, v) in x_next_dot.iter_mut().zip(&xn) {
-            *o = v.d;
-        }
-        if window_probes {
-            for (o, v) in y_dot[POWERS..].iter_mut().zip(&probe_means) {
-                *o = v.d;
-            }
-        } else {
-            self.probes.sample(x_next_dot, &mut y_dot[POWERS..]);
-        }
-        Ok(())
+        check_len("swimmer: x_next", x_next, d.nx)?;
+        check_len("swimmer: y", y, d.ny)?;
+        let tangents = (x_dot, u_dot, theta_dot);
+        self.forward_mode(x, u, theta, tangents, x_next_dot, y_dot, Some((x_next, y)))
     }
 
     fn clone_box(&self) -> Box<dyn Plant> {

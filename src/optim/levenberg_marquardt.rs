@@ -16,6 +16,14 @@ pub trait LeastSquares {
 
     /// J = ∂r/∂x at x (residuals × x.len()).
     fn jacobian(&mut self, x: &[f64]) -> Result<Mat<f64>>;
+
+    /// r(x) and J(x) together: a problem whose Jacobian's evaluation carries the residuals
+    /// (forward mode) overrides it and saves their separate evaluation. The first iteration
+    /// takes its residuals from here.
+    fn residuals_and_jacobian(&mut self, x: &[f64]) -> Result<(Vec<f64>, Mat<f64>)> {
+        let r = self.residuals(x)?;
+        Ok((r, self.jacobian(x)?))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -62,7 +70,22 @@ pub fn levenberg_marquardt(
 ) -> Result<Solution> {
     let n = x.len();
     let mut x = x.to_vec();
-    let mut r = problem.residuals(&x)?;
+    // The first Jacobian comes with the first residuals where it can (and is then not evaluated
+    // again at the top of the first iteration). A failed joint evaluation is redone as the
+    // residuals alone, so a start that is not finite, or a Jacobian that fails, is reported
+    // exactly as without it.
+    let mut first_jacobian = None;
+    let mut r = if options.max_iterations > 0 && !options.deadline.expired() {
+        match problem.residuals_and_jacobian(&x) {
+            Ok((r, jac)) => {
+                first_jacobian = Some(jac);
+                r
+            }
+            Err(_) => problem.residuals(&x)?,
+        }
+    } else {
+        problem.residuals(&x)?
+    };
     let mut cost = sum_of_squares(&r);
     let mut history = vec![cost];
     let finish = |x, termination, iterations, loss, optimality, history| {
@@ -88,7 +111,10 @@ pub fn levenberg_marquardt(
             break;
         }
         iterations += 1;
-        let jac = problem.jacobian(&x)?;
+        let jac = match first_jacobian.take() {
+            Some(jac) => jac,
+            None => problem.jacobian(&x)?,
+        };
         let (jtj, jtr) = normal_equations(&jac, &r);
         if jtr.iter().all(|v| *v == 0.0) {
             termination = Termination::Converged;

@@ -466,3 +466,29 @@ fn framework_rollout_gradient_over_two_control_steps_satisfies_the_dot_product_i
     eprintln!("two-step rollout: {lhs} vs {rhs} (rel {rel:e})");
     assert!(rel <= 1e-10, "{lhs} vs {rhs} ({rel:e})");
 }
+
+#[test]
+fn the_jvp_with_value_writes_the_forward_steps_bits_and_the_jvps_bits() {
+    let mut c = short_case("van_leer", json!(["rheology.log_viscosity"]));
+    let d = c.plant.dims();
+    let (x, u, theta) = (c.x.clone(), c.u.clone(), c.theta.clone());
+    let (du, dx, dth) = (random(d.nu, 31), state_direction(&c, 32), [0.7]);
+    let (y, x_next) = output(&mut c, &x, &u, &theta);
+    let (mut x_next_dot, mut y_dot) = (vec![0.0; d.nx], [0.0; 2]);
+    c.plant
+        .step_jvp(&x, &u, &theta, &dx, &du, &dth, &mut x_next_dot, &mut y_dot)
+        .unwrap();
+    let (mut xv, mut yv) = (vec![f64::NAN; d.nx], [f64::NAN; 2]);
+    let (mut xd, mut yd) = (vec![f64::NAN; d.nx], [f64::NAN; 2]);
+    c.plant
+        .step_jvp_with_value(
+            &x, &u, &theta, &dx, &du, &dth, &mut xv, &mut yv, &mut xd, &mut yd,
+        )
+        .unwrap();
+    let bits = |v: &[f64]| v.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&yv), bits(&y), "y {yv:?} vs {y:?}");
+    assert!(bits(&xv) == bits(&x_next), "x_next differs");
+    assert_eq!(bits(&yd), bits(&y_dot), "y_dot {yd:?} vs {y_dot:?}");
+    assert!(bits(&xd) == bits(&x_next_dot), "x_next_dot differs");
+    assert!(y_dot[0] != 0.0 && y_dot[1] != 0.0, "{y_dot:?}");
+}
