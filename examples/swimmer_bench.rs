@@ -4,7 +4,9 @@
 //! `cargo run --release --example swimmer_bench [pairs] [checkpoint states]`: `pairs` forward +
 //! gradient pairs after the first (0: the single solver steps only; more than one also prints
 //! the median ratio), and the config's `checkpoint_memory_mib` (default 0: automatic, ≈ 2√n
-//! states).
+//! states). `[records]` (default 0: none) then times one Levenberg–Marquardt estimator update
+//! (one iteration, as the closed loop runs it) over that many records of the plant's own
+//! outputs, from η̂ = 2η.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -89,6 +91,50 @@ fn main() {
     if control_steps > 0 {
         control_step(&mut plant, &u, control_steps);
     }
+    if let Some(records) = args.get(3).and_then(|s| s.parse::<usize>().ok()) {
+        if records > 0 {
+            estimator_update(&mut plant, &u, records);
+        }
+    }
+}
+
+/// One estimator update as the 256² closed loop runs it: LM, one iteration, a window of
+/// `records` control steps of the plant's own (noise-free) outputs at the nominal gait.
+fn estimator_update(plant: &mut SwimmerPlant, u: &[f64], records: usize) {
+    use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
+    let d = plant.dims();
+    let theta = plant.nominal_theta();
+    let mut estimator = Estimator::new(
+        plant.clone_box(),
+        EstimatorOptions {
+            window: records,
+            capacity: records,
+            solver: EstimatorSolver::LevenbergMarquardt,
+            max_iterations: 1,
+            tolerance: 0.0,
+            output_scale: 1.0,
+            ..EstimatorOptions::default()
+        },
+    )
+    .unwrap();
+    let mut x = plant.initial_state().unwrap();
+    let (mut x_next, mut y) = (vec![0.0; d.nx], vec![0.0; d.ny]);
+    for _ in 0..records {
+        plant.step(&x, u, &theta, &mut x_next, &mut y).unwrap();
+        estimator.push(&x, u, &y).unwrap();
+        std::mem::swap(&mut x, &mut x_next);
+    }
+    let mut theta_hat: Vec<f64> = theta.iter().map(|t| t + 2f64.ln()).collect();
+    let (t, c) = (Instant::now(), cpu_seconds());
+    let info = estimator.estimate(&mut theta_hat).unwrap();
+    let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+    println!(
+        "estimator update (LM, 1 iteration, {records} records): {wall:.2} s wall, CPU {cpu:.2} s; \
+         {} loss and {} gradient evaluations; eta_hat / eta = {:.6}",
+        info.loss_evaluations,
+        info.gradient_evaluations,
+        (theta_hat[0] - theta[0]).exp()
+    );
 }
 
 fn single_steps(c: &SwimmerConfig, grid: &Grid, u: &[f64]) {
