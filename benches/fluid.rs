@@ -1,6 +1,7 @@
 //! Criterion benchmarks of the swimmer's hot paths at the paper's 256² resolution: one solver
 //! step (van Leer, 298 markers), its adjoint (with its own recomputation, and taped as the
-//! checkpointed sweep runs it), the operators that make it up, and a whole
+//! checkpointed sweep runs it), its forward mode on dual numbers (as the JVP runs it), the
+//! operators that make it up (advection also on dual numbers), and a whole
 //! swimmer-small control step with its gradient. The 4000-step 256² control-step gradient and
 //! its peak memory are measured by `examples/swimmer_bench.rs` (one run takes a minute).
 
@@ -11,6 +12,7 @@ use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
 use diffmpc::fluid::body::place_markers;
 use diffmpc::fluid::immersed::{immersed_boundary, Forces, ForcingWork, Markers};
 use diffmpc::fluid::pressure::Projection;
+use diffmpc::fluid::real::Dual;
 use diffmpc::fluid::step::{ControlsBar, Solver, SolverState, StepControls, StepTape};
 use diffmpc::fluid::SwimmerPlant;
 use diffmpc::plants::{default_config, default_plant};
@@ -119,6 +121,49 @@ fn solver_step(c: &mut Criterion) {
             })
         });
     }
+    // Forward mode: every value a dual number, tangents from a smooth field so that no branch
+    // sees a zero tangent.
+    let lift = |v: &[f64], scale: f64| -> Vec<Dual> {
+        v.iter()
+            .enumerate()
+            .map(|(k, &a)| Dual::new(a, scale * (0.37 * k as f64).sin()))
+            .collect()
+    };
+    let (dux, duy) = (lift(&s.ux, 1e-3), lift(&s.uy, 1e-3));
+    let (mut dox, mut doy) = (vec![Dual::default(); grid.cells()], dux.clone());
+    let mut dual_scratch = AdvectionScratch::<Dual>::new(&grid);
+    group.bench_function("advect_dual_VanLeer", |b| {
+        b.iter(|| {
+            advect(
+                &grid,
+                Scheme::VanLeer,
+                1e-3,
+                &dux,
+                &duy,
+                1e-3,
+                &mut dox,
+                &mut doy,
+                &mut dual_scratch,
+            )
+        })
+    });
+    let mut dual_solver = Solver::<Dual>::new(Arc::clone(&solver.config), &controls.rheology);
+    let dual_controls = StepControls {
+        gait: lift(&controls.gait, 1e-2),
+        pitch_continuity: Dual::default(),
+        rheology: controls.rheology.map(|v| Dual::new(v, 0.1 * v)),
+    };
+    let mut ds = SolverState::<Dual>::zeros(&grid);
+    (ds.ux, ds.uy, ds.p) = (dux.clone(), duy.clone(), lift(&s.p, 1e-3));
+    (ds.time, ds.centre_x, ds.centre_y) = (
+        Dual::new(s.time, 0.0),
+        Dual::new(s.centre_x, 0.0),
+        Dual::new(s.centre_y, 0.0),
+    );
+    let mut dnext = ds.clone();
+    group.bench_function("solver_step_dual", |b| {
+        b.iter(|| dual_solver.step(&ds, &dual_controls, &mut dnext).unwrap())
+    });
     let body = solver.config.body.clone().unwrap();
     let (pose, _) = solver.pose(&s, &controls);
     let mut markers = Markers::new(body.len());
