@@ -289,25 +289,43 @@ fn control_step(plant: &mut SwimmerPlant, u: &[f64], repeats: usize) {
     // At the same point without the forward's checkpoints.
     gradient(plant, "cold (own first pass)", forward);
     // The forward-mode derivative along θ, as the estimator's Jacobian asks for it (one JVP per
-    // parameter and record when θ has fewer entries than y).
+    // parameter and record when θ has fewer entries than y), interleaved with forwards: the VM's
+    // speed drifts within minutes, so each JVP is set against the forward just before it, and
+    // the medians of both are reported as well.
     let (mut x_next_dot, mut y_dot) = (vec![0.0; d.nx], [0.0; 2]);
-    let (t, c) = (Instant::now(), cpu_seconds());
-    plant
-        .step_jvp(
-            &x,
-            u,
-            &theta,
-            &vec![0.0; d.nx],
-            &vec![0.0; d.nu],
-            &vec![1.0; d.ntheta],
-            &mut x_next_dot,
-            &mut y_dot,
-        )
-        .unwrap();
-    let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+    let (mut forwards, mut jvps, mut ratios) = (vec![], vec![], vec![]);
+    for _ in 0..repeats.max(1) {
+        let c = cpu_seconds();
+        plant.step(&x, u, &theta, &mut x_next, &mut y).unwrap();
+        let forward_cpu = cpu_seconds() - c;
+        let (t, c) = (Instant::now(), cpu_seconds());
+        plant
+            .step_jvp(
+                &x,
+                u,
+                &theta,
+                &vec![0.0; d.nx],
+                &vec![0.0; d.nu],
+                &vec![1.0; d.ntheta],
+                &mut x_next_dot,
+                &mut y_dot,
+            )
+            .unwrap();
+        let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+        println!(
+            "control step JVP along theta: {wall:.2} s wall, CPU {cpu:.2} s = {:.2}x the forward just before it \
+             ({forward_cpu:.2} s CPU); y_dot = {y_dot:?}",
+            cpu / forward_cpu
+        );
+        forwards.push(forward_cpu);
+        jvps.push(cpu);
+        ratios.push(cpu / forward_cpu);
+    }
+    let (f, j) = (median(forwards), median(jvps));
     println!(
-        "control step JVP along theta: {wall:.2} s wall = {:.2}x forward, CPU {cpu:.2} s = {:.2}x; y_dot = {y_dot:?}",
-        wall / forward.0,
-        cpu / forward.1
+        "JVP / forward over {} interleaved pairs (CPU): median of the pair ratios {:.3}x; median JVP {j:.2} s / median forward {f:.2} s = {:.3}x",
+        ratios.len(),
+        median(ratios),
+        j / f
     );
 }
