@@ -71,9 +71,10 @@ pub fn levenberg_marquardt(
     let n = x.len();
     let mut x = x.to_vec();
     // The first Jacobian comes with the first residuals where it can (and is then not evaluated
-    // again at the top of the first iteration). A failed joint evaluation is redone as the
-    // residuals alone, so a start that is not finite, or a Jacobian that fails, is reported
-    // exactly as without it.
+    // again at the top of the first iteration). A joint evaluation that fails on the numbers is
+    // redone as the residuals alone, so a start that is not finite is reported as without it; any
+    // other failure (a cancellation, a callback's error) ends the run at once, as it would have
+    // at the first Jacobian.
     let mut first_jacobian = None;
     let mut r = if options.max_iterations > 0 && !options.deadline.expired() {
         match problem.residuals_and_jacobian(&x) {
@@ -81,7 +82,8 @@ pub fn levenberg_marquardt(
                 first_jacobian = Some(jac);
                 r
             }
-            Err(_) => problem.residuals(&x)?,
+            Err(Error::Numerical(_) | Error::NonFinite(_)) => problem.residuals(&x)?,
+            Err(e) => return Err(e),
         }
     } else {
         problem.residuals(&x)?
