@@ -29,8 +29,10 @@ def test_the_package_under_test_is_the_installed_one():
 
 @installed
 def test_the_bundled_library_is_stripped_of_debug_info():
+    # With its debug info the library is ≈ 36 MiB, stripped ≈ 8 MiB (8.1 since the dual-number
+    # advection kernels): the size is a coarse guard, the section list below the real check.
     size = (PACKAGE / "libdiffmpc.so.0").stat().st_size
-    assert size < 8 * 2**20, f"{size / 2**20:.1f} MiB: debug info not stripped"
+    assert size < 16 * 2**20, f"{size / 2**20:.1f} MiB: debug info not stripped"
     sections = subprocess.run(["readelf", "-S", "-W", str(PACKAGE / "libdiffmpc.so.0")],
                               capture_output=True, text=True, check=True).stdout
     assert ".debug_info" not in sections
