@@ -271,7 +271,6 @@ impl SwimmerPlant {
         value: Option<(&mut [f64], &mut [f64])>,
     ) -> Result<()> {
         self.check_inputs(x, u, theta)?;
-
         let d = self.dims();
         check_vector("swimmer: x_dot", x_dot, d.nx)?;
         check_vector("swimmer: u_dot", u_dot, d.nu)?;
