@@ -18,6 +18,11 @@
 //! with `--csv`. `--offline K` first runs K gradient steps on the gait from the warmed-up state with
 //! η known (the paper's dashed reference line) and reports the E they reach.
 //! `--profile` times one forward control step and one gradient (VJP) of it on the model.
+//! `--save FILE` writes the whole loop's state (`ClosedLoop::save`) to FILE after every cycle
+//! (to FILE.tmp, then renamed, so a stop at any moment leaves a whole snapshot); `--resume FILE`
+//! restores it and goes on from the next cycle, bit for bit as the uninterrupted run, with the
+//! same flags. The CSV is then continued: its rows from the resumed cycle on are dropped (a stop
+//! between a row and its snapshot) and new rows appended.
 
 use std::io::Write;
 use std::time::Instant;
@@ -58,6 +63,8 @@ struct Args {
     /// default (the paper states none).
     pitch_bound: f64,
     heave_bound: f64,
+    save: Option<String>,
+    resume: Option<String>,
 }
 
 fn usage() -> ! {
@@ -67,7 +74,7 @@ fn usage() -> ! {
          [--offline K] [--eta-rate R] [--estimate-every M] [--window W] [--pitch-rate R] \
          [--heave-rate R] [--gait-steps S] [--decay-after C] [--threads T] [--profile] \
          [--estimator gradient_descent|adam|levenberg_marquardt] [--eta-iterations K] \
-         [--pitch-bound RAD] [--heave-bound M]"
+         [--pitch-bound RAD] [--heave-bound M] [--save FILE] [--resume FILE]"
     );
     std::process::exit(2)
 }
@@ -93,6 +100,8 @@ fn parse_args() -> Args {
         eta_iterations: 1,
         pitch_bound: f64::INFINITY,
         heave_bound: f64::INFINITY,
+        save: None,
+        resume: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -118,6 +127,8 @@ fn parse_args() -> Args {
             "--eta-iterations" => a.eta_iterations = number(value()) as usize,
             "--pitch-bound" => a.pitch_bound = number(value()),
             "--heave-bound" => a.heave_bound = number(value()),
+            "--save" => a.save = Some(value()),
+            "--resume" => a.resume = Some(value()),
             _ => usage(),
         }
     }
@@ -298,18 +309,20 @@ fn run() -> Result<()> {
         );
     }
 
-    let mut csv = match &args.csv {
+    let first_cycle = match &args.resume {
         Some(path) => {
-            let mut f = std::fs::File::create(path)
-                .map_err(|e| Error::InvalidArgument(format!("{path}: {e}")))?;
-            writeln!(
-                f,
-                "cycle,E,P_thrust,P_osc,eta_hat,eta_used,residual_thrust,residual_osc,\
-                 mpc_predicted_E,estimated,time_mpc_s,time_plant_s,time_estimation_s,time_cycle_s"
-            )
-            .map_err(io)?;
-            Some(f)
+            let blob = std::fs::read(path).map_err(|e| file_error(path, e))?;
+            loop_.0.restore(&blob)?;
+            println!(
+                "# resumed from {path}: {} cycles done",
+                loop_.0.steps_taken()
+            );
+            loop_.0.steps_taken()
         }
+        None => 0,
+    };
+    let mut csv = match &args.csv {
+        Some(path) => Some(open_csv(path, first_cycle)?),
         None => None,
     };
     println!(
@@ -317,7 +330,7 @@ fn run() -> Result<()> {
     );
     let (closed_loop, predictor) = &mut loop_;
     let (mut x_pred, mut y_pred) = (vec![0.0; dims.nx], vec![0.0; dims.ny]);
-    for cycle in 0..args.cycles {
+    for cycle in first_cycle..args.cycles {
         if args.decay_after > 0
             && cycle == args.decay_after
             && mpc_solver != MpcSolver::ProjectedQuasiNewton
@@ -366,6 +379,12 @@ fn run() -> Result<()> {
             .map_err(io)?;
             f.flush().map_err(io)?;
         }
+        if let Some(path) = &args.save {
+            let temporary = format!("{path}.tmp");
+            std::fs::write(&temporary, closed_loop.save())
+                .and_then(|()| std::fs::rename(&temporary, path))
+                .map_err(|e| file_error(path, e))?;
+        }
     }
     println!("# total wall time {:.1} s", total.elapsed().as_secs_f64());
     Ok(())
@@ -387,6 +406,36 @@ fn offline_reference(
     let first = -history.first().copied().unwrap_or(f64::NAN);
     let best = -history.iter().copied().fold(f64::INFINITY, f64::min);
     Ok((first, best))
+}
+
+const CSV_HEADER: &str = "cycle,E,P_thrust,P_osc,eta_hat,eta_used,residual_thrust,residual_osc,\
+     mpc_predicted_E,estimated,time_mpc_s,time_plant_s,time_estimation_s,time_cycle_s";
+
+/// The CSV, new (from cycle 0) or continued at `first_cycle`: the rows of the cycles before it
+/// are kept, later ones (written after the snapshot that was restored) dropped.
+fn open_csv(path: &str, first_cycle: usize) -> Result<std::fs::File> {
+    let mut kept = vec![CSV_HEADER.to_string()];
+    if first_cycle > 0 {
+        let old = std::fs::read_to_string(path).map_err(|e| file_error(path, e))?;
+        kept.extend(
+            old.lines()
+                .skip(1)
+                .filter(|row| {
+                    let cycle = row.split(',').next().and_then(|c| c.parse::<usize>().ok());
+                    cycle.is_some_and(|c| c < first_cycle)
+                })
+                .map(str::to_string),
+        );
+    }
+    let mut f = std::fs::File::create(path).map_err(|e| file_error(path, e))?;
+    for row in kept {
+        writeln!(f, "{row}").map_err(io)?;
+    }
+    Ok(f)
+}
+
+fn file_error(path: &str, e: std::io::Error) -> Error {
+    Error::InvalidArgument(format!("{path}: {e}"))
 }
 
 fn io(e: std::io::Error) -> Error {

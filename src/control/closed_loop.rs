@@ -12,6 +12,9 @@ use crate::control::mhe::Mhe;
 use crate::control::mpc::Mpc;
 use crate::control::SolveInfo;
 use crate::core::plant::Plant;
+use crate::core::snapshot::{
+    malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
+};
 use crate::error::{check_vector, Error, Result};
 
 /// Loop settings.
@@ -269,6 +272,107 @@ impl ClosedLoop {
     /// `steps` steps of the loop.
     pub fn run(&mut self, steps: usize) -> Result<Vec<StepRecord>> {
         (0..steps).map(|_| self.step()).collect()
+    }
+
+    /// How many steps the loop has taken (the next step's index).
+    pub fn steps_taken(&self) -> usize {
+        self.t
+    }
+}
+
+/// Save and restore (see [`crate::core::snapshot`]): a long run (the paper's 100 swimmer cycles
+/// take hours) can stop and go on where it stopped, bit for bit. Saved: the step count, the true
+/// plant's state, θ̂, the last applied input, the noise generator's state, the MHE's estimate,
+/// and the MPC's, the estimator's and the MHE's own blobs, nested whole (each keeps its own
+/// fingerprints and checks). θ_true, the options and whether the state is estimated are the
+/// loop's setup: fingerprinted, not saved.
+impl ClosedLoop {
+    fn snapshot_fingerprints(&self) -> (u64, u64) {
+        let mut setup = Fingerprint::new();
+        setup
+            .str(&format!("{:?}", self.options))
+            .f64s(&self.theta_true)
+            .u64(u64::from(self.state_estimator.is_some()));
+        (plant_fingerprint(self.true_plant.as_ref()), setup.finish())
+    }
+
+    /// The loop's run-time state as a versioned, checksummed blob.
+    pub fn save(&self) -> Vec<u8> {
+        let mut w = Writer::new();
+        w.usize(self.t);
+        w.f64s(&self.x);
+        w.f64s(&self.theta_hat);
+        w.f64s(&self.u_prev);
+        w.u64(self.rng.0);
+        w.bytes(&self.mpc.save());
+        w.bytes(&self.estimator.save());
+        if let Some((mhe, x_hat)) = &self.state_estimator {
+            w.bytes(&mhe.save());
+            w.f64s(x_hat);
+        }
+        let (plant, setup) = self.snapshot_fingerprints();
+        w.seal(SnapshotKind::ClosedLoop, plant, setup)
+    }
+
+    /// Replaces the run-time state with a blob from [`ClosedLoop::save`] of a loop built from the
+    /// same true plant, θ_true and options, with an MPC, estimator and (if any) MHE built as the
+    /// saved loop's were. A truncated, corrupted or foreign blob (the nested ones included) is an
+    /// error and changes nothing.
+    pub fn restore(&mut self, blob: &[u8]) -> Result<()> {
+        let (plant, setup) = self.snapshot_fingerprints();
+        let mut r = open(blob, SnapshotKind::ClosedLoop, plant, setup)?;
+        let dims = self.true_plant.dims();
+        let t = r.usize("closed loop: step count")?;
+        let x = r.f64s_of("closed loop: the true plant's state", dims.nx)?;
+        let theta_hat = r.f64s_of("closed loop: theta_hat", dims.ntheta)?;
+        let u_prev = r.f64s_of("closed loop: the last input", dims.nu)?;
+        let rng = r.u64("closed loop: the noise generator")?;
+        let mpc = r.bytes("closed loop: the MPC")?;
+        let estimator = r.bytes("closed loop: the estimator")?;
+        let state_estimator = match self.state_estimator {
+            Some(_) => Some((
+                r.bytes("closed loop: the MHE")?,
+                r.f64s_of("closed loop: the MHE's estimate", dims.nx)?,
+            )),
+            None => None,
+        };
+        r.finish()?;
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !(finite(&x) && finite(&theta_hat) && finite(&u_prev))
+            || state_estimator
+                .as_ref()
+                .is_some_and(|(_, x_hat)| !finite(x_hat))
+        {
+            return Err(malformed(
+                "closed loop: the state, theta_hat, the last input or the MHE's estimate holds a \
+                 non-finite value"
+                    .into(),
+            ));
+        }
+        // The nested restores each change nothing when they fail; the ones already applied are
+        // rolled back from blobs of their own (which cannot be refused: same object).
+        let before = (self.mpc.save(), self.estimator.save());
+        self.mpc.restore(mpc)?;
+        let nested = self.estimator.restore(estimator).and_then(|()| {
+            match (&mut self.state_estimator, &state_estimator) {
+                (Some((mhe, _)), Some((blob, _))) => mhe.restore(blob),
+                _ => Ok(()),
+            }
+        });
+        if let Err(e) = nested {
+            self.mpc.restore(&before.0)?;
+            self.estimator.restore(&before.1)?;
+            return Err(e);
+        }
+        if let (Some((_, x_hat)), Some((_, saved))) = (&mut self.state_estimator, state_estimator) {
+            *x_hat = saved;
+        }
+        self.t = t;
+        self.x = x;
+        self.theta_hat = theta_hat;
+        self.u_prev = u_prev;
+        self.rng = SplitMix64(rng);
+        Ok(())
     }
 }
 

@@ -1,4 +1,5 @@
-//! Snapshots: the byte blobs that `save` writes and `restore` reads back (MPC, estimator, MHE).
+//! Snapshots: the byte blobs that `save` writes and `restore` reads back (MPC, estimator, MHE,
+//! and a closed loop of them, which nests their blobs).
 //!
 //! One layout for every object, all integers little-endian:
 //!
@@ -6,7 +7,7 @@
 //! | --- | --- |
 //! | 8 | magic `DMPCSNAP` |
 //! | 4 | format version ([`FORMAT_VERSION`]) |
-//! | 4 | kind ([`SnapshotKind`]: 1 MPC, 2 estimator, 3 MHE) |
+//! | 4 | kind ([`SnapshotKind`]: 1 MPC, 2 estimator, 3 MHE, 4 closed loop) |
 //! | 8 | plant fingerprint (FNV-1a 64 of the plant's kind, dims, layouts, nominal input and θ) |
 //! | 8 | setup fingerprint (FNV-1a 64 of the object's options and structure) |
 //! | 8 | payload length p |
@@ -39,6 +40,7 @@ pub enum SnapshotKind {
     Mpc = 1,
     Estimator = 2,
     Mhe = 3,
+    ClosedLoop = 4,
 }
 
 impl SnapshotKind {
@@ -47,6 +49,7 @@ impl SnapshotKind {
             1 => "an MPC controller",
             2 => "a parameter estimator",
             3 => "an MHE",
+            4 => "a closed loop",
             _ => "an unknown object",
         }
     }
@@ -178,6 +181,12 @@ impl Writer {
         }
     }
 
+    /// A length, then the bytes (a nested blob).
+    pub fn bytes(&mut self, v: &[u8]) {
+        self.usize(v.len());
+        self.bytes.extend_from_slice(v);
+    }
+
     /// A length, then one byte per flag.
     pub fn bools(&mut self, v: &[bool]) {
         self.usize(v.len());
@@ -285,8 +294,8 @@ pub struct Reader<'a> {
     pos: usize,
 }
 
-impl Reader<'_> {
-    fn take(&mut self, n: usize, what: &str) -> Result<&[u8]> {
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
         let end = self.pos.checked_add(n).filter(|&e| e <= self.data.len());
         match end {
             Some(end) => {
@@ -346,6 +355,12 @@ impl Reader<'_> {
             )));
         }
         Ok(v)
+    }
+
+    /// A length-prefixed byte string (a nested blob), borrowed from the payload.
+    pub fn bytes(&mut self, what: &str) -> Result<&'a [u8]> {
+        let n = self.usize(what)?;
+        self.take(n, what)
     }
 
     pub fn bools(&mut self, what: &str) -> Result<Vec<bool>> {

@@ -63,6 +63,7 @@ mod optim_solvers;
 mod rollout_gradients;
 mod self_contained;
 mod snapshot;
+mod snapshot_closed_loop;
 mod solve_contracts;
 mod swimmer_carreau_yasuda;
 mod swimmer_closed_loop;

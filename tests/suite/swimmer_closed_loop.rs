@@ -57,13 +57,7 @@ struct Cycle {
 
 /// Runs the loop for `cycles` cycles from θ̂_0 = theta_guess; the model's one-cycle-ahead
 /// prediction at the θ̂ the MPC planned with gives the residual.
-fn run_loop(
-    config: &Value,
-    theta_true: f64,
-    theta_guess: f64,
-    cycles: usize,
-    gait_steps: usize,
-) -> Vec<Cycle> {
+fn build_loop(config: &Value, theta_true: f64, theta_guess: f64, gait_steps: usize) -> ClosedLoop {
     let true_plant = plant_from_value(config).unwrap();
     let d = true_plant.dims();
     assert_eq!((d.ny, d.nu, d.ntheta), (2, 12, 1));
@@ -89,9 +83,8 @@ fn run_loop(
         },
     )
     .unwrap();
-    let mut predictor = true_plant.clone_box();
     let u0 = true_plant.nominal_input();
-    let mut closed_loop = ClosedLoop::new(
+    ClosedLoop::new(
         true_plant,
         &[theta_true],
         mpc,
@@ -103,7 +96,19 @@ fn run_loop(
             ..ClosedLoopOptions::default()
         },
     )
-    .unwrap();
+    .unwrap()
+}
+
+fn run_loop(
+    config: &Value,
+    theta_true: f64,
+    theta_guess: f64,
+    cycles: usize,
+    gait_steps: usize,
+) -> Vec<Cycle> {
+    let mut closed_loop = build_loop(config, theta_true, theta_guess, gait_steps);
+    let mut predictor = plant_from_value(config).unwrap();
+    let d = predictor.dims();
     let (mut x_pred, mut y_pred) = (vec![0.0; d.nx], vec![0.0; d.ny]);
     (0..cycles)
         .map(|t| {
@@ -210,4 +215,41 @@ fn carreau_yasuda_zero_shear_viscosity_converges() {
         "residual {:.3e} with η̂0 converged",
         last.residual
     );
+}
+
+#[test]
+fn a_swimmer_loop_saved_after_one_cycle_and_restored_continues_bit_for_bit() {
+    // What `swimmer_closed_loop --save/--resume` relies on for the paper's 100 cycles: the
+    // plant's caches (step tape, marker interpolation) change the cost of a restored loop's
+    // first solves, never a bit of their results.
+    let eta_true: f64 = 1e-3;
+    let config = small_config();
+    let build = || build_loop(&config, eta_true.ln(), (2.0 * eta_true).ln(), 2);
+    let bits = |r: &StepRecord| {
+        [
+            &r.u,
+            &r.y_true,
+            &r.theta_after,
+            &r.mpc_loss_history,
+            &r.estimation_loss_history,
+        ]
+        .iter()
+        .flat_map(|v| v.iter().map(|x| x.to_bits()))
+        .collect::<Vec<u64>>()
+    };
+    let mut straight = build();
+    let uninterrupted: Vec<_> = (0..3).map(|_| bits(&straight.step().unwrap())).collect();
+    let mut first = build();
+    assert_eq!(bits(&first.step().unwrap()), uninterrupted[0]);
+    let blob = first.save();
+    drop(first);
+    let mut resumed = build();
+    resumed.restore(&blob).unwrap();
+    for (t, expected) in uninterrupted.iter().enumerate().skip(1) {
+        assert_eq!(
+            &bits(&resumed.step().unwrap()),
+            expected,
+            "cycle {t} after the restore"
+        );
+    }
 }
