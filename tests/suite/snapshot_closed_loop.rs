@@ -110,8 +110,8 @@ fn a_restored_closed_loop_continues_bit_for_bit() {
         .collect();
 
     let mut first = build(THETA_TRUE, 6);
-    for t in 0..K {
-        assert_eq!(trace(&first.step().unwrap()), uninterrupted[t]);
+    for expected in &uninterrupted[..K] {
+        assert_eq!(&trace(&first.step().unwrap()), expected);
     }
     let blob = first.save();
     drop(first);
@@ -119,10 +119,10 @@ fn a_restored_closed_loop_continues_bit_for_bit() {
     resumed.restore(&blob).unwrap();
     assert_eq!(resumed.save(), blob, "save ∘ restore is the identity");
     assert_eq!(resumed.steps_taken(), K);
-    for t in K..2 * K {
+    for (t, expected) in uninterrupted.iter().enumerate().skip(K) {
         assert_eq!(
-            trace(&resumed.step().unwrap()),
-            uninterrupted[t],
+            &trace(&resumed.step().unwrap()),
+            expected,
             "step {t} after the restore"
         );
     }
