@@ -342,8 +342,12 @@ fn run() -> Result<()> {
         let started = Instant::now();
         let r = closed_loop.step()?;
         // The model's one-cycle-ahead prediction of what was just measured, at the η̂ the
-        // controller planned with.
-        predictor.step(&x_start, &r.u, &r.theta_used, &mut x_pred, &mut y_pred)?;
+        // controller planned with: the MPC's own rollout of the plan it returned (one stage),
+        // or, if its solver returned a plan it had not evaluated, a rollout here.
+        match closed_loop.mpc().predicted_outputs() {
+            Some(predicted) => y_pred.copy_from_slice(&predicted[..dims.ny]),
+            None => predictor.step(&x_start, &r.u, &r.theta_used, &mut x_pred, &mut y_pred)?,
+        }
         let cycle_s = started.elapsed().as_secs_f64();
         let p_osc = r.y_true[1];
         let efficiency = r.y_true[0] / p_osc;

@@ -261,6 +261,26 @@ pub struct Mpc {
     /// With `warm_start_moments`: Adam's moments where the last solve ended, over its plan
     /// (None before the first solve, after `reset` and `set_plan`).
     moments: Option<Adam>,
+    /// The last and the lowest-loss evaluation of the solve in progress: the returned plan is
+    /// one of them whenever the solver evaluated it (a re-evaluated last step, or the best
+    /// iterate at a time limit).
+    last_evaluated: Option<Evaluated>,
+    best_evaluated: Option<Evaluated>,
+    /// The model's outputs over the horizon at the plan the last solve returned, from the
+    /// solve's own evaluation of that plan (None when it returned a plan it did not evaluate).
+    predicted_outputs: Option<Vec<f64>>,
+}
+
+/// One evaluation of the objective: the plan, the outputs its rollout predicted, the loss.
+#[derive(Debug, Clone)]
+struct Evaluated {
+    plan: Vec<f64>,
+    outputs: Vec<f64>,
+    loss: f64,
+}
+
+fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// The fixed data of one solve: where the plan starts from.
@@ -306,6 +326,9 @@ impl Mpc {
             excitation_second_order: None,
             progress: None,
             moments: None,
+            last_evaluated: None,
+            best_evaluated: None,
+            predicted_outputs: None,
             plant,
             dims,
             options,
@@ -373,10 +396,20 @@ impl Mpc {
         &self.loss_history
     }
 
+    /// The model's outputs y_{t|t}..y_{t+N−1|t} (N × ny, row-major) at the plan the last solve
+    /// returned, from (x̂, θ̂) of that solve: the solve's own rollout of that plan, so the same
+    /// bits as rolling it out again, at no cost. None before the first solve, after a failed
+    /// one, after `set_plan`/`reset`/`restore`, and when the solver returned a plan it had not
+    /// evaluated (then roll it out: `core::rollout::rollout`).
+    pub fn predicted_outputs(&self) -> Option<&[f64]> {
+        self.predicted_outputs.as_deref()
+    }
+
     /// Forgets the warm start (and the carried Adam moments).
     pub fn reset(&mut self) {
         self.has_plan = false;
         self.moments = None;
+        self.predicted_outputs = None;
     }
 
     /// Replaces the warm-start plan (N × nu), e.g. to seed the first solve. Carried Adam moments
@@ -386,6 +419,7 @@ impl Mpc {
         self.plan.copy_from_slice(plan);
         self.has_plan = true;
         self.moments = None;
+        self.predicted_outputs = None;
         Ok(())
     }
 
@@ -451,6 +485,19 @@ impl Mpc {
         let mut evaluation = evaluation;
         let excitation_u_bar = self.add_excitation(p, v, &mut evaluation, gradient.is_some())?;
         self.constraint_values = evaluation.constraint_values;
+        let evaluated = Evaluated {
+            plan: v.to_vec(),
+            outputs: trajectory.y,
+            loss: evaluation.loss,
+        };
+        let best = self
+            .best_evaluated
+            .as_ref()
+            .map_or(f64::INFINITY, |b| b.loss);
+        if evaluated.loss < best {
+            self.best_evaluated = Some(evaluated.clone());
+        }
+        self.last_evaluated = Some(evaluated);
         if let Some(gradient) = gradient {
             if evaluation.loss.is_finite() && all_finite(&self.y_bar) {
                 let g = rollout_vjp(
@@ -594,6 +641,9 @@ impl Mpc {
         self.loss_history.clear();
         self.loss_evaluations = 0;
         self.gradient_evaluations = 0;
+        self.last_evaluated = None;
+        self.best_evaluated = None;
+        self.predicted_outputs = None;
         let problem = Origin {
             x_hat,
             theta_hat,
@@ -641,6 +691,11 @@ impl Mpc {
         for row in self.objective.input_constraint_rows(n) {
             max_constraint_violation = max_constraint_violation.max(-row.slack(&self.plan));
         }
+        self.predicted_outputs = [self.last_evaluated.take(), self.best_evaluated.take()]
+            .into_iter()
+            .flatten()
+            .find(|e| same_bits(&e.plan, &self.plan))
+            .map(|e| e.outputs);
         Ok(MpcSolution {
             u_apply: self.plan[..nu].to_vec(),
             info: SolveInfo {
@@ -890,6 +945,7 @@ impl Mpc {
         self.loss_history = loss_history;
         self.objective.apply_state(objective);
         self.moments = moments;
+        self.predicted_outputs = None;
         Ok(())
     }
 

@@ -1,6 +1,7 @@
 //! What every solve promises, for every solver: `final_loss` is the loss of the returned plan or
-//! estimate (re-evaluated, bit for bit), and a time limit ends the solve with `TimeLimit` and a
-//! feasible best iterate (a deliberately slow plant makes the limit bite).
+//! estimate (re-evaluated, bit for bit), the MPC's `predicted_outputs` are the rollout of the
+//! returned plan (bit for bit), and a time limit ends the solve with `TimeLimit` and a feasible
+//! best iterate (a deliberately slow plant makes the limit bite).
 
 use crate::common;
 
@@ -11,6 +12,7 @@ use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver}
 use diffmpc::control::mpc::{Mpc, MpcOptions, MpcSolver};
 use diffmpc::control::objective::Objective;
 use diffmpc::control::SolveStatus;
+use diffmpc::core::rollout::rollout;
 use diffmpc::linear::LinearPlant;
 use diffmpc::{Dims, Plant, Result};
 
@@ -34,6 +36,23 @@ fn objective(hard: bool) -> Objective {
         r#"{{"terms":[{{"type":"track","outputs":[0,1],"reference":[0.5,-0.4]}},{{"type":"smooth","weight":0.05}}{hard_term}]}}"#
     );
     Objective::from_json(&json, 2, 2).unwrap()
+}
+
+/// The MPC's predicted outputs after a solve are the bits of rolling its returned plan out
+/// again on `plant` from (x0, θ).
+fn assert_predicted_outputs_are_the_plans_rollout(
+    mpc: &Mpc,
+    plant: &mut dyn Plant,
+    x0: &[f64],
+    theta: &[f64],
+    what: &str,
+) {
+    let predicted = mpc
+        .predicted_outputs()
+        .unwrap_or_else(|| panic!("{what}: no predicted outputs after a solve"));
+    let again = rollout(plant, x0, mpc.plan(), theta).unwrap().y;
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(predicted), bits(&again), "{what}");
 }
 
 fn controller(plant: Box<dyn Plant>, solver: MpcSolver, hard: bool, options: MpcOptions) -> Mpc {
@@ -61,6 +80,14 @@ fn final_loss_is_the_loss_of_the_returned_plan_for_every_mpc_solver() {
             // Two solves: the second starts from the shifted plan (warm start).
             for _ in 0..2 {
                 let solution = mpc.solve(&x0, &theta, &u_prev).unwrap();
+                let what = format!("{solver:?} (hard constraints: {hard})");
+                assert_predicted_outputs_are_the_plans_rollout(
+                    &mpc,
+                    &mut p.clone(),
+                    &x0,
+                    &theta,
+                    &what,
+                );
                 let plan = mpc.plan().to_vec();
                 let mut gradient = vec![0.0; plan.len()];
                 let again = mpc
@@ -216,6 +243,14 @@ fn a_time_limit_stops_every_mpc_solver_with_a_feasible_plan_and_its_own_loss() {
             let wall = started.elapsed().as_secs_f64();
             let info = &solution.info;
             assert_eq!(info.status, SolveStatus::TimeLimit, "{solver:?}: {info:?}");
+            // The best iterate, not the last one evaluated: still its own rollout.
+            assert_predicted_outputs_are_the_plans_rollout(
+                &mpc,
+                &mut p.inner.clone(),
+                &x0,
+                &theta,
+                &format!("{solver:?} at the time limit (hard constraints: {hard})"),
+            );
             assert!(info.iterations < 1000, "{info:?}");
             // Overrun: at most one trial or gradient evaluation plus the final re-evaluations (a
             // few rollouts of ~35 ms on a loaded machine).

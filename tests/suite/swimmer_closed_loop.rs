@@ -123,6 +123,11 @@ fn run_loop(
                     &mut y_pred,
                 )
                 .unwrap();
+            // The MPC's own rollout of its returned plan (what `swimmer_closed_loop` reports)
+            // is the prediction to the bit: the model's caches never change a result.
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let predicted = closed_loop.mpc().predicted_outputs().unwrap();
+            assert_eq!(bits(predicted), bits(&y_pred), "cycle {t}");
             let p_osc = record.y_true[1];
             assert!(p_osc > 0.0, "cycle {t}: P_osc = {p_osc} must be positive");
             let residual = (0..2)
