@@ -128,6 +128,8 @@ static void null_pointers(void) {
   EXPECT(dmpc_mpc_solve(m, x, 2, th, 2, one, 1, NULL, 1, NULL), NULLP, "u_apply is NULL");
   EXPECT(dmpc_mpc_plan(NULL, buf, 4), NULLP, "mpc handle");
   EXPECT(dmpc_mpc_plan(m, NULL, 4), NULLP, "u_seq is NULL");
+  EXPECT(dmpc_mpc_predicted_outputs(NULL, buf, 4), NULLP, "mpc handle");
+  EXPECT(dmpc_mpc_predicted_outputs(m, NULL, 4), NULLP, "y_seq is NULL");
   EXPECT(dmpc_mpc_loss_history(NULL, buf, 4, &n), NULLP, "mpc handle");
   EXPECT(dmpc_mpc_loss_history(m, NULL, 4, &n), NULLP, "buf is NULL");
   EXPECT(dmpc_mpc_loss_history(m, buf, 4, NULL), NULLP, "written is NULL");
@@ -314,6 +316,7 @@ static void call_order_and_info(void) {
   double plan[5], th[2] = {0.3, 0.0}, x[2] = {0.0, 0.0}, u[1] = {0.0}, y[1] = {0.0};
   size_t n = 99;
   EXPECT(dmpc_mpc_plan(m, plan, 5), INVALID, "call dmpc_mpc_solve first");
+  EXPECT(dmpc_mpc_predicted_outputs(m, plan, 5), INVALID, "there are no predicted outputs");
   EXPECT(dmpc_mpc_loss_history(m, NULL, 0, &n), DMPC_OK, NULL);
   if (n != 0) {
     fprintf(stderr, "FAIL the loss history before any solve should be empty, has %zu\n", n);
@@ -329,6 +332,10 @@ static void call_order_and_info(void) {
   EXPECT(dmpc_mpc_solve(m, x, 2, th, 2, u, 1, u, 1, &info), DMPC_OK, NULL);
   EXPECT(dmpc_mpc_plan(m, plan, 4), LEN, "u_seq has length 4, expected 5");
   EXPECT(dmpc_mpc_plan(m, plan, 5), DMPC_OK, NULL);
+  /* horizon x ny = 5 predicted outputs, from the solve's own rollout of that plan. */
+  EXPECT(dmpc_mpc_predicted_outputs(m, y, 1), LEN, "y_seq has length 1, expected 5");
+  double predicted[5];
+  EXPECT(dmpc_mpc_predicted_outputs(m, predicted, 5), DMPC_OK, NULL);
   double few[2];
   EXPECT(dmpc_mpc_loss_history(m, few, 2, &n), DMPC_OK, NULL);
   if (n != info.iterations && n < 2) {

@@ -648,6 +648,7 @@ enum Op {
     MpcExcitationPrior(u8, u8, Option<Arr>, bool),
     MpcSolve(u8, Option<Arr>, Arr, Arr, Len),
     MpcPlan(u8, Len),
+    MpcPredicted(u8, Len),
     MpcHistory(u8, u8),
     CreateEstimator(u8, u8, EstimatorSpec),
     FreeEstimator(u8),
@@ -1329,6 +1330,15 @@ impl World {
                 let mut plan = output(*len, d.nu * 3);
                 let status = unsafe { dmpc_mpc_plan(self.mpcs[k], plan.mut_ptr(), plan.len()) };
                 self.check("dmpc_mpc_plan", status, &[&plan]);
+            }
+            Op::MpcPredicted(k, len) => {
+                let k = slot(k);
+                let d = self.dims(0);
+                let mut outputs = output(*len, d.ny * 3);
+                let status = unsafe {
+                    dmpc_mpc_predicted_outputs(self.mpcs[k], outputs.mut_ptr(), outputs.len())
+                };
+                self.check("dmpc_mpc_predicted_outputs", status, &[&outputs]);
             }
             Op::MpcHistory(k, len) => {
                 let mut buf = output(Len::Exact, *len as usize % 8);

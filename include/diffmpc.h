@@ -1191,6 +1191,21 @@ enum DmpcStatus dmpc_mpc_solve(struct DmpcMpc *m, const double *x_hat, size_t nx
 enum DmpcStatus dmpc_mpc_plan(const struct DmpcMpc *m, double *u_seq, size_t len);
 
 /**
+ * Copies the model's outputs over the horizon at the plan of the last solve (horizon × ny
+ * values, row-major: y_{t|t}, …, y_{t+N−1|t}, rolled out from that solve's `x_hat` at its
+ * `theta_hat`) to `y_seq`, which must hold exactly that many. They are the solve's own rollout of
+ * the plan it returned, so the same bits as stepping the plant through the plan again, without
+ * the cost (a swimmer control step is seconds). `DMPC_ERROR_INVALID_ARGUMENT` (a call-order
+ * error) before the first solve, after `dmpc_mpc_set_plan`, `dmpc_mpc_reset`,
+ * `dmpc_mpc_restore` or a failed solve, and when the solver returned a plan it had not
+ * evaluated; then step the plant yourself. Thread-safe on a const handle.
+ *
+ * # Safety
+ * `m` NULL or a live controller; `y_seq` NULL or `len` writable doubles.
+ */
+enum DmpcStatus dmpc_mpc_predicted_outputs(const struct DmpcMpc *m, double *y_seq, size_t len);
+
+/**
  * The information about theta that the plan `u_seq` (horizon × nu values, row-major) would
  * carry, rolled out from the state estimate `x_hat` (nx values; `(NULL, 0)` for a static plant)
  * at `theta_hat` (ntheta): F = F0 + eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the

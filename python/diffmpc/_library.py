@@ -167,6 +167,7 @@ FUNCTIONS = {
     "dmpc_mpc_reset": (_s, [_p]),
     "dmpc_mpc_solve": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z, POINTER(DmpcSolveInfo)]),
     "dmpc_mpc_plan": (_s, [_p, _d, _z]),
+    "dmpc_mpc_predicted_outputs": (_s, [_p, _d, _z]),
     "dmpc_mpc_loss_history": (_s, [_p, _d, _z, POINTER(_z)]),
     "dmpc_mpc_plan_information": (_s, [_p, _d, _z, _d, _z, _d, _z, _d, _z]),
     "dmpc_estimator_options_default": (_s, [POINTER(DmpcEstimatorOptions)]),

@@ -254,6 +254,17 @@ class Mpc(Handle):
         check(lib.dmpc_mpc_plan(self._handle, *pointer(out)))
         return out
 
+    @property
+    def predicted_outputs(self) -> np.ndarray:
+        """The model's outputs over the horizon at the plan of the last solve (horizon x ny),
+        from that solve's own rollout of it: the same bits as stepping the plant through the
+        plan again, at no cost. Before the first solve, after ``set_plan``/``reset``/``restore``
+        or a failed solve, or when the solver returned a plan it had not evaluated, this is a
+        call-order error (:class:`DiffmpcError`)."""
+        out = np.empty((self.horizon, self.dims.ny))
+        check(lib.dmpc_mpc_predicted_outputs(self._handle, *pointer(out)))
+        return out
+
     def plan_information(self, x_hat: Optional[ArrayLike], theta_hat: ArrayLike,
                          plan: ArrayLike) -> np.ndarray:
         """The information about theta that ``plan`` (horizon x nu) would carry, rolled out from

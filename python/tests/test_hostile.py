@@ -146,6 +146,8 @@ def test_calls_in_the_wrong_order(plant):
     mpc = diffmpc.Mpc(plant, TRACK)
     with pytest.raises(diffmpc.DiffmpcError, match="call dmpc_mpc_solve first"):
         mpc.plan
+    with pytest.raises(diffmpc.DiffmpcError, match="there are no predicted outputs"):
+        mpc.predicted_outputs
     assert mpc.loss_history.size == 0
     estimator = diffmpc.Estimator(plant)
     with pytest.raises(diffmpc.DiffmpcError, match="push records first"):

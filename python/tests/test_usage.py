@@ -67,6 +67,10 @@ def test_closed_loop_learns_theta_and_tracks_the_set_point(plant):
     for t in range(25):
         x = truth.state
         u, info = mpc.solve(x, theta_hat, u_prev)
+        # The solve's own rollout of its plan, to the bit.
+        y_plan, _ = plant.rollout(mpc.plan, theta_hat, x0=x)
+        assert mpc.predicted_outputs.shape == (8, 1)
+        assert mpc.predicted_outputs.tobytes() == y_plan.tobytes()
         assert isinstance(info, diffmpc.SolveInfo)
         assert info.status in (diffmpc.SolveStatus.CONVERGED, diffmpc.SolveStatus.MAX_ITERATIONS,
                                diffmpc.SolveStatus.STALLED)

@@ -953,6 +953,40 @@ pub unsafe extern "C" fn dmpc_mpc_plan(
     })
 }
 
+/// Copies the model's outputs over the horizon at the plan of the last solve (horizon × ny
+/// values, row-major: y_{t|t}, …, y_{t+N−1|t}, rolled out from that solve's `x_hat` at its
+/// `theta_hat`) to `y_seq`, which must hold exactly that many. They are the solve's own rollout of
+/// the plan it returned, so the same bits as stepping the plant through the plan again, without
+/// the cost (a swimmer control step is seconds). `DMPC_ERROR_INVALID_ARGUMENT` (a call-order
+/// error) before the first solve, after `dmpc_mpc_set_plan`, `dmpc_mpc_reset`,
+/// `dmpc_mpc_restore` or a failed solve, and when the solver returned a plan it had not
+/// evaluated; then step the plant yourself. Thread-safe on a const handle.
+///
+/// # Safety
+/// `m` NULL or a live controller; `y_seq` NULL or `len` writable doubles.
+#[no_mangle]
+pub unsafe extern "C" fn dmpc_mpc_predicted_outputs(
+    m: *const DmpcMpc,
+    y_seq: *mut f64,
+    len: usize,
+) -> DmpcStatus {
+    call("dmpc_mpc_predicted_outputs", || unsafe {
+        let y_seq = Output::new("y_seq", y_seq, len)?;
+        let state = handle_ref(m, "mpc")?.handle.lock()?;
+        let Some(predicted) = state.mpc.predicted_outputs() else {
+            return Err(Failure::invalid(
+                "there are no predicted outputs: they come from the last dmpc_mpc_solve's own \
+                 evaluation of its plan (none yet, or since dmpc_mpc_set_plan, dmpc_mpc_reset or \
+                 dmpc_mpc_restore, or the solve failed or returned a plan it had not evaluated)",
+            ));
+        };
+        y_seq.expect(predicted.len(), "horizon × ny")?;
+        require_finite("y_seq", predicted)?;
+        y_seq.write(predicted);
+        Ok(())
+    })
+}
+
 /// The information about theta that the plan `u_seq` (horizon × nu values, row-major) would
 /// carry, rolled out from the state estimate `x_hat` (nx values; `(NULL, 0)` for a static plant)
 /// at `theta_hat` (ntheta): F = F0 + eps I + sum_k J_kᵀ R J_k with J_k = dy_k/dtheta along the

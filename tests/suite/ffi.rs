@@ -783,6 +783,31 @@ fn mpc_solve_through_the_abi_equals_the_rust_controller() {
     let mut plan = [0.0; 8];
     assert_eq!(unsafe { dmpc_mpc_plan(m, plan.as_mut_ptr(), 8) }, DMPC_OK);
     assert_eq!(plan.to_vec(), reference.plan());
+    // The model's outputs at that plan (horizon 4 × ny 2), the reference's to the bit; a wrong
+    // length is named, and after a set_plan there are none until the next solve.
+    let mut predicted = [0.0; 8];
+    assert_eq!(
+        unsafe { dmpc_mpc_predicted_outputs(m, predicted.as_mut_ptr(), 8) },
+        DMPC_OK
+    );
+    let expected_outputs = reference.predicted_outputs().unwrap();
+    assert_eq!(
+        predicted.map(f64::to_bits).to_vec(),
+        expected_outputs
+            .iter()
+            .map(|y| y.to_bits())
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(
+        unsafe { dmpc_mpc_predicted_outputs(m, predicted.as_mut_ptr(), 7) },
+        DMPC_ERROR_LENGTH_MISMATCH
+    );
+    assert_eq!(unsafe { dmpc_mpc_set_plan(m, plan.as_ptr(), 8) }, DMPC_OK);
+    assert_eq!(
+        unsafe { dmpc_mpc_predicted_outputs(m, predicted.as_mut_ptr(), 8) },
+        DMPC_ERROR_INVALID_ARGUMENT
+    );
+    assert!(last_error().contains("there are no predicted outputs"));
     let mut n = 0usize;
     assert_eq!(
         unsafe { dmpc_mpc_loss_history(m, null_mut(), 0, &mut n) },
