@@ -961,6 +961,8 @@ pub unsafe extern "C" fn dmpc_mpc_plan(
 /// error) before the first solve, after `dmpc_mpc_set_plan`, `dmpc_mpc_reset`,
 /// `dmpc_mpc_restore` or a failed solve, and when the solver returned a plan it had not
 /// evaluated; then step the plant yourself. Thread-safe on a const handle.
+/// The values are in the plant's output units (those of `dmpc_plant_step`'s y); `y_seq` stays
+/// the caller's.
 ///
 /// # Safety
 /// `m` NULL or a live controller; `y_seq` NULL or `len` writable doubles.
