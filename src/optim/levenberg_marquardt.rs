@@ -2,6 +2,14 @@
 //! Gauss–Newton normal equations (JᵀJ + μ (diag JᵀJ + ε I)) δ = −Jᵀr with Marquardt's scaling,
 //! the trial clamped into the box and accepted when it does not raise the cost; μ shrinks threefold
 //! after a success and grows fourfold after a failure.
+//!
+//! A proposed step no larger than the tolerance (or than a few float64 ulps of x, whichever is
+//! larger) ends the run as converged before its trial is evaluated, as MINPACK's `lmder` stops
+//! when its trust region falls below `xtol`·‖x‖ (or below machine precision). At a fit exact to
+//! rounding the residuals are noise: the trial's cost is above or below the current one by
+//! chance, and a rejected trial only shrinks the step further. Without this test the swimmer's
+//! converged estimator paid for at least one such trial per update (five 4 000-step forward runs
+//! at 256²), and for more whenever they were rejected.
 
 use faer::linalg::solvers::Solve;
 use faer::{Col, Mat, Side};
@@ -34,6 +42,15 @@ pub struct LevenbergMarquardtOptions {
     /// Stop when the relative cost decrease or the step (relative to 1 + ‖x‖∞) is below this.
     pub tolerance: f64,
     pub deadline: Deadline,
+}
+
+/// Steps of at most this many ulps of (1 + ‖x‖∞) are below what the cost can resolve: the
+/// outputs of a simulator move by rounding for them.
+const STEP_FLOOR_ULPS: f64 = 4.0;
+
+/// The step below which no trial is evaluated: the tolerance's, or the float64 floor.
+fn smallest_step(tolerance: f64, x: &[f64]) -> f64 {
+    tolerance.max(STEP_FLOOR_ULPS * f64::EPSILON) * (1.0 + norm_inf(x))
 }
 
 /// ‖r‖², the cost LM minimises (and reports).
@@ -135,6 +152,14 @@ pub fn levenberg_marquardt(
             let trial: Vec<f64> = (0..n)
                 .map(|i| (x[i] + delta[i]).clamp(options.lower[i], options.upper[i]))
                 .collect();
+            let step = (0..n).fold(0.0, |m, i| f64::max(m, (trial[i] - x[i]).abs()));
+            if step <= smallest_step(options.tolerance, &x) {
+                // Converged by the step test without paying for a trial that cannot change x
+                // by more than the tolerance (nor, at the floor, be told from rounding).
+                last_step = step;
+                termination = Termination::Converged;
+                break 'outer;
+            }
             let trial_r = match problem.residuals(&trial) {
                 Ok(r) => r,
                 Err(Error::Numerical(_)) => {

@@ -429,6 +429,83 @@ fn levenberg_marquardt_recovers_an_exponential_exactly_and_respects_a_box() {
     assert_eq!(solution.loss.to_bits(), again.to_bits());
 }
 
+/// r_k = a_k (x − 0.7) + noise_k(x): a fit exact up to rounding-sized noise that depends on the
+/// bits of x, as a simulator's outputs do. Counts the residual evaluations.
+struct NoisyFloor {
+    slopes: Vec<f64>,
+    evaluations: usize,
+}
+
+impl NoisyFloor {
+    const MINIMUM: f64 = 0.7;
+
+    /// ±4e-16: a few ulps of the residuals' scale, so that GN steps at the minimum are a few ulps.
+    fn noise(x: f64, k: usize) -> f64 {
+        let mut h = x.to_bits() ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
+        h ^= h >> 33;
+        4e-16 * ((h >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0)
+    }
+}
+
+impl LeastSquares for NoisyFloor {
+    fn residuals(&mut self, x: &[f64]) -> Result<Vec<f64>> {
+        self.evaluations += 1;
+        Ok(self
+            .slopes
+            .iter()
+            .enumerate()
+            .map(|(k, a)| a * (x[0] - Self::MINIMUM) + Self::noise(x[0], k))
+            .collect())
+    }
+    fn jacobian(&mut self, _x: &[f64]) -> Result<Mat<f64>> {
+        Ok(Mat::from_fn(self.slopes.len(), 1, |k, _| self.slopes[k]))
+    }
+}
+
+#[test]
+fn levenberg_marquardt_stops_at_the_rounding_floor_without_paying_for_trials() {
+    let options = LevenbergMarquardtOptions {
+        lower: vec![f64::NEG_INFINITY],
+        upper: vec![f64::INFINITY],
+        max_iterations: 100,
+        // No tolerance: only the float64 floor of the step can end the run before its
+        // iterations do, as in the swimmer's estimator.
+        tolerance: 0.0,
+        deadline: Deadline::none(),
+    };
+    let slopes = vec![1.3, 2.9, 0.6, 1.7, 2.2];
+    // Started at the minimum, the Gauss–Newton step is noise over the slopes (< 1e-15): converged
+    // on the first residuals, with no trial evaluated and x unchanged.
+    let mut fit = NoisyFloor {
+        slopes: slopes.clone(),
+        evaluations: 0,
+    };
+    let solution = levenberg_marquardt(&mut fit, &[NoisyFloor::MINIMUM], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert_eq!(fit.evaluations, 1, "{solution:?}");
+    assert_eq!(solution.x[0].to_bits(), NoisyFloor::MINIMUM.to_bits());
+    assert_eq!(solution.iterations, 1);
+    assert!(solution.optimality < 1e-15, "{solution:?}");
+    // From afar: to the minimum within a few ulps in a few iterations, each one trial, instead of
+    // up to 30 rejected trials per iteration at the floor.
+    let mut fit = NoisyFloor {
+        slopes,
+        evaluations: 0,
+    };
+    let solution = levenberg_marquardt(&mut fit, &[-2.0], &options).unwrap();
+    assert_eq!(solution.termination, Termination::Converged, "{solution:?}");
+    assert!(
+        (solution.x[0] - NoisyFloor::MINIMUM).abs() < 1e-15,
+        "{solution:?}"
+    );
+    assert!(solution.iterations <= 8, "{solution:?}");
+    assert_eq!(fit.evaluations, solution.iterations, "{solution:?}");
+    let again = sum_of_squares(&fit.residuals(&solution.x).unwrap());
+    assert_eq!(solution.loss.to_bits(), again.to_bits());
+}
+
 /// min (x − 2)² + (y − 1)² subject to x + y ≤ 1: the projection of (2, 1) onto the half-plane,
 /// (1, 0), with multiplier 2.
 struct HalfPlane {
