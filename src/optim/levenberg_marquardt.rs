@@ -170,7 +170,7 @@ pub fn levenberg_marquardt(
             };
             let trial_cost = sum_of_squares(&trial_r);
             if trial_cost.is_finite() && trial_cost <= cost {
-                last_step = (0..n).fold(0.0, |m, i| f64::max(m, (trial[i] - x[i]).abs()));
+                last_step = step;
                 let decrease = cost - trial_cost;
                 x = trial;
                 r = trial_r;
