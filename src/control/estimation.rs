@@ -20,7 +20,7 @@ use faer::{Mat, Side};
 
 use crate::control::identifiability::{diagnose, Diagnostics};
 use crate::control::SolveInfo;
-use crate::core::plant::{Dims, Plant};
+use crate::core::plant::{step_each, step_jvp_each, Dims, JvpJob, Plant, StepJob};
 use crate::core::snapshot::{
     malformed, open, plant_fingerprint, Fingerprint, SnapshotKind, Writer,
 };
@@ -33,6 +33,10 @@ use crate::optim::levenberg_marquardt::{
     levenberg_marquardt, sum_of_squares, LeastSquares, LevenbergMarquardtOptions,
 };
 use crate::optim::problem::{validate_time_limit, BoxBounds, Deadline, Problem, Solution};
+
+/// Records handed to the plant per call ([`Plant::step_many`], [`Plant::step_jvp_many`]): the
+/// buffers of one call hold this many states, however long an expanding window grows.
+const RECORDS_PER_CALL: usize = 64;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EstimatorSolver {
@@ -383,8 +387,10 @@ impl Estimator {
     /// Whether estimates run on the plant's record batch where the plant offers one (on by
     /// default): the window's records are handed to the plant once per estimate and every
     /// iteration evaluates them together ([`Plant::batch_prepare`]; the beamline's, when θ is
-    /// only beam keys). Off, every evaluation is one [`Plant::step`] per record. The results
-    /// agree to rounding.
+    /// only beam keys), and the records' forward and forward-mode runs go to the plant in one
+    /// call ([`Plant::step_many`], [`Plant::step_jvp_many`]; the swimmer runs them side by
+    /// side on its pool). Off, every evaluation is one [`Plant::step`] per record, one after
+    /// another. The results agree to rounding (the swimmer's: to the bit).
     pub fn set_record_batching(&mut self, on: bool) {
         self.record_batching = on;
     }
@@ -465,23 +471,40 @@ impl Estimator {
                 return Ok(r);
             }
         }
-        let ny = self.dims.ny;
-        let s = self.options.output_scale;
-        let mut r = Vec::new();
-        let mut x_next = vec![0.0; self.dims.nx];
-        let mut y_hat = vec![0.0; ny];
-        for k in self.window() {
-            let record = &self.records[k];
-            self.plant
-                .step(&record.x_start, &record.u, theta, &mut x_next, &mut y_hat)
-                .map_err(|e| e.context(&format!("estimator record {k}")))?;
-            self.evaluations += 1;
-            for o in 0..ny {
-                r.push(if record.valid[o] {
-                    self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
-                } else {
-                    0.0
-                });
+        let Dims { nx, ny, .. } = self.dims;
+        let window = self.window();
+        let mut r = Vec::with_capacity(window.len() * ny + self.dims.ntheta);
+        // The records in groups, each group in one call: a plant with workers runs them side
+        // by side. (Strides of at least 1, so that a static plant's empty x_next still chunks.)
+        let (x_stride, y_stride) = (nx.max(1), ny.max(1));
+        let group_len = window.len().min(RECORDS_PER_CALL);
+        let mut x_next = vec![0.0; group_len * x_stride];
+        let mut y_hat = vec![0.0; group_len * y_stride];
+        for group in window.clone().step_by(RECORDS_PER_CALL) {
+            let group = group..(group + RECORDS_PER_CALL).min(window.end);
+            let mut jobs: Vec<StepJob> = self
+                .records
+                .range(group.clone())
+                .zip(x_next.chunks_mut(x_stride))
+                .zip(y_hat.chunks_mut(y_stride))
+                .map(|((record, x_next), y)| StepJob {
+                    x: &record.x_start,
+                    u: &record.u,
+                    theta,
+                    x_next: &mut x_next[..nx],
+                    y: &mut y[..ny],
+                })
+                .collect();
+            let run = if self.record_batching {
+                self.plant.step_many(&mut jobs)
+            } else {
+                step_each(self.plant.as_mut(), &mut jobs)
+            };
+            run.map_err(|(j, e)| e.context(&format!("estimator record {}", group.start + j)))?;
+            drop(jobs);
+            self.evaluations += group.len();
+            for (k, y_hat) in group.zip(y_hat.chunks_exact(y_stride)) {
+                self.push_record_residuals(k, &y_hat[..ny], &mut r);
             }
         }
         self.push_prior_residuals(theta, &mut r);
@@ -491,23 +514,28 @@ impl Estimator {
     /// [`Estimator::residuals`] on the record batch.
     fn batch_residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
         let ny = self.dims.ny;
-        let s = self.options.output_scale;
         self.plant.batch_outputs(theta, &mut self.batch_y)?;
         let window = self.window();
         self.evaluations += window.len();
         let mut r = Vec::with_capacity(self.batch_y.len() + self.dims.ntheta);
         for (k, y_hat) in window.zip(self.batch_y.chunks_exact(ny)) {
-            let record = &self.records[k];
-            for o in 0..ny {
-                r.push(if record.valid[o] {
-                    self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
-                } else {
-                    0.0
-                });
-            }
+            self.push_record_residuals(k, y_hat, &mut r);
         }
         self.push_prior_residuals(theta, &mut r);
         Ok(r)
+    }
+
+    /// Record k's weighted residuals at its prediction ŷ onto `r` (0 where an output is masked).
+    fn push_record_residuals(&self, k: usize, y_hat: &[f64], r: &mut Vec<f64>) {
+        let s = self.options.output_scale;
+        let record = &self.records[k];
+        for (o, &y_hat) in y_hat.iter().enumerate() {
+            r.push(if record.valid[o] {
+                self.weights[o].sqrt() * s * (y_hat - record.y[o])
+            } else {
+                0.0
+            });
+        }
     }
 
     fn push_prior_residuals(&self, theta: &[f64], r: &mut Vec<f64>) {
@@ -695,81 +723,15 @@ impl Estimator {
             _ => 0,
         };
         let mut jac = Mat::<f64>::zeros(window.len() * ny + prior_rows, ntheta);
-        let use_jvp = self.assembles_by_jvp();
-        let (zeros_x, mut x_bar, mut u_bar) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nu]);
-        let (mut theta_bar, mut y_bar) = (vec![0.0; ntheta], vec![0.0; ny]);
-        let (zeros_u, mut theta_dot) = (vec![0.0; nu], vec![0.0; ntheta]);
-        let (mut x_next_dot, mut y_dot) = (vec![0.0; nx], vec![0.0; ny]);
-        let (mut x_next, mut y_hat) = (vec![0.0; nx], vec![0.0; ny]);
-        let mut residuals = (with_residuals && use_jvp).then(Vec::new);
-        for (row_block, k) in window.clone().enumerate() {
-            let record = &self.records[k];
-            let mut done = false;
-            if use_jvp {
-                for i in 0..ntheta {
-                    theta_dot.fill(0.0);
-                    theta_dot[i] = 1.0;
-                    let with_value = i == 0 && residuals.is_some();
-                    let run = if with_value {
-                        self.plant
-                            .step_jvp_with_value(
-                                &record.x_start,
-                                &record.u,
-                                theta,
-                                &zeros_x,
-                                &zeros_u,
-                                &theta_dot,
-                                &mut x_next,
-                                &mut y_hat,
-                                &mut x_next_dot,
-                                &mut y_dot,
-                            )
-                            .map_err(|e| e.context(&format!("estimator record {k}")))
-                    } else {
-                        self.plant.step_jvp(
-                            &record.x_start,
-                            &record.u,
-                            theta,
-                            &zeros_x,
-                            &zeros_u,
-                            &theta_dot,
-                            &mut x_next_dot,
-                            &mut y_dot,
-                        )
-                    };
-                    match run {
-                        Ok(()) => {
-                            if let (true, Some(r)) = (with_value, residuals.as_mut()) {
-                                // As in `residuals`, from the same bits of ŷ.
-                                self.evaluations += 1;
-                                for o in 0..ny {
-                                    r.push(if record.valid[o] {
-                                        self.weights[o].sqrt() * s * (y_hat[o] - record.y[o])
-                                    } else {
-                                        0.0
-                                    });
-                                }
-                            }
-                            self.has_jvp = Some(true);
-                            for o in 0..ny {
-                                jac[(row_block * ny + o, i)] = if record.valid[o] {
-                                    self.weights[o].sqrt() * s * y_dot[o]
-                                } else {
-                                    0.0
-                                };
-                            }
-                        }
-                        Err(Error::Unsupported(_)) => {
-                            self.has_jvp = Some(false);
-                            break;
-                        }
-                        Err(e) => return Err(e),
-                    }
-                }
-                done = self.has_jvp == Some(true);
-            }
-            if !done {
-                residuals = None;
+        let mut residuals = (with_residuals && self.assembles_by_jvp()).then(Vec::new);
+        let by_jvp =
+            self.assembles_by_jvp() && self.jvp_rows(theta, &mut jac, residuals.as_mut())?;
+        if !by_jvp {
+            residuals = None;
+            let (zeros_x, mut x_bar, mut u_bar) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nu]);
+            let (mut theta_bar, mut y_bar) = (vec![0.0; ntheta], vec![0.0; ny]);
+            for (row_block, k) in window.clone().enumerate() {
+                let record = &self.records[k];
                 for o in (0..ny).filter(|&o| record.valid[o]) {
                     y_bar.fill(0.0);
                     y_bar[o] = 1.0;
@@ -788,8 +750,8 @@ impl Estimator {
                     }
                 }
             }
-            self.gradients += 1;
         }
+        self.gradients += window.len();
         if prior_rows > 0 {
             let sl = self.prior.as_ref().map(|(_, l)| l.sqrt()).unwrap_or(0.0);
             for i in 0..ntheta {
@@ -800,6 +762,121 @@ impl Estimator {
             self.push_prior_residuals(theta, r);
         }
         Ok((jac, residuals))
+    }
+
+    /// The data rows of the Jacobian by one JVP per record and parameter, every run handed to
+    /// the plant at once ([`Plant::step_jvp_many`]: a plant with workers runs them side by
+    /// side); with `residuals`, also the records' residuals from the first direction's value
+    /// parts. `Ok(false)`: the plant has no JVP (remembered; the caller takes VJPs).
+    fn jvp_rows(
+        &mut self,
+        theta: &[f64],
+        jac: &mut Mat<f64>,
+        mut residuals: Option<&mut Vec<f64>>,
+    ) -> Result<bool> {
+        let window = self.window();
+        let records_per_call = (RECORDS_PER_CALL / self.dims.ntheta.max(1)).max(1);
+        for group in window.clone().step_by(records_per_call) {
+            let group = group..(group + records_per_call).min(window.end);
+            let row_block = group.start - window.start;
+            if !self.jvp_rows_of(theta, group, row_block, jac, residuals.as_deref_mut())? {
+                return Ok(false);
+            }
+        }
+        self.has_jvp = Some(true);
+        Ok(true)
+    }
+
+    /// [`Estimator::jvp_rows`] for the records `group`, whose rows start at block `row_block`.
+    fn jvp_rows_of(
+        &mut self,
+        theta: &[f64],
+        group: std::ops::Range<usize>,
+        row_block: usize,
+        jac: &mut Mat<f64>,
+        residuals: Option<&mut Vec<f64>>,
+    ) -> Result<bool> {
+        let Dims { nx, nu, ny, ntheta } = self.dims;
+        let s = self.options.output_scale;
+        let runs = group.len() * ntheta;
+        let with_value = residuals.is_some();
+        let (x_stride, y_stride) = (nx.max(1), ny.max(1));
+        let (zeros_x, zeros_u) = (vec![0.0; nx], vec![0.0; nu]);
+        let directions: Vec<Vec<f64>> = (0..ntheta)
+            .map(|i| {
+                (0..ntheta)
+                    .map(|j| if i == j { 1.0 } else { 0.0 })
+                    .collect()
+            })
+            .collect();
+        let mut x_next_dot = vec![0.0; runs * x_stride];
+        let mut y_dot = vec![0.0; runs * y_stride];
+        let values = if with_value { group.len() } else { 0 };
+        let mut x_next = vec![0.0; values * x_stride];
+        let mut y_hat = vec![0.0; values * y_stride];
+        let mut value_slots = x_next.chunks_mut(x_stride).zip(y_hat.chunks_mut(y_stride));
+        let mut tangent_slots = x_next_dot
+            .chunks_mut(x_stride)
+            .zip(y_dot.chunks_mut(y_stride));
+        let mut jobs = Vec::with_capacity(runs);
+        for record in self.records.range(group.clone()) {
+            for (i, direction) in directions.iter().enumerate() {
+                let (x_next_dot, y_dot) = tangent_slots.next().expect("one slot per run");
+                let value = (i == 0 && with_value).then(|| {
+                    let (x_next, y) = value_slots.next().expect("one slot per record");
+                    (&mut x_next[..nx], &mut y[..ny])
+                });
+                jobs.push(JvpJob {
+                    x: &record.x_start,
+                    u: &record.u,
+                    theta,
+                    x_dot: &zeros_x,
+                    u_dot: &zeros_u,
+                    theta_dot: direction,
+                    x_next_dot: &mut x_next_dot[..nx],
+                    y_dot: &mut y_dot[..ny],
+                    value,
+                });
+            }
+        }
+        let run = if self.record_batching {
+            self.plant.step_jvp_many(&mut jobs)
+        } else {
+            step_jvp_each(self.plant.as_mut(), &mut jobs)
+        };
+        match run {
+            Ok(()) => {}
+            Err((_, Error::Unsupported(_))) => {
+                self.has_jvp = Some(false);
+                return Ok(false);
+            }
+            Err((j, e)) => {
+                return Err(e.context(&format!("estimator record {}", group.start + j / ntheta)))
+            }
+        }
+        drop(jobs);
+        for (b, k) in group.clone().enumerate() {
+            let record = &self.records[k];
+            for i in 0..ntheta {
+                let run = b * ntheta + i;
+                let y_dot = &y_dot[run * y_stride..run * y_stride + ny];
+                for o in 0..ny {
+                    jac[((row_block + b) * ny + o, i)] = if record.valid[o] {
+                        self.weights[o].sqrt() * s * y_dot[o]
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        if let Some(r) = residuals {
+            // As in `residuals`, from the same bits of ŷ.
+            self.evaluations += group.len();
+            for (k, y_hat) in group.zip(y_hat.chunks_exact(y_stride)) {
+                self.push_record_residuals(k, &y_hat[..ny], r);
+            }
+        }
+        Ok(true)
     }
 
     /// The fitted loss at θ: Σ r² of [`Estimator::residuals`] over the window (the number every

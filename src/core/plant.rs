@@ -30,6 +30,86 @@ pub struct Dims {
 /// stop; it then fails with [`Error::Cancelled`]. Shared (`Arc`) so a cloned plant keeps it.
 pub type Progress = Arc<dyn Fn(f64) -> bool + Send + Sync>;
 
+/// One point of [`Plant::step_many`]: its (x, u, θ) and where x_{t+1} and y_t go.
+pub struct StepJob<'a> {
+    pub x: &'a [f64],
+    pub u: &'a [f64],
+    pub theta: &'a [f64],
+    pub x_next: &'a mut [f64],
+    pub y: &'a mut [f64],
+}
+
+/// One forward-mode run of [`Plant::step_jvp_many`]: a point, its tangent (ẋ, u̇, θ̇), where
+/// (ẋ_{t+1}, ẏ_t) go, and with `value` also where x_{t+1} and y_t go (as
+/// [`Plant::step_jvp_with_value`]).
+pub struct JvpJob<'a> {
+    pub x: &'a [f64],
+    pub u: &'a [f64],
+    pub theta: &'a [f64],
+    pub x_dot: &'a [f64],
+    pub u_dot: &'a [f64],
+    pub theta_dot: &'a [f64],
+    pub x_next_dot: &'a mut [f64],
+    pub y_dot: &'a mut [f64],
+    pub value: Option<(&'a mut [f64], &'a mut [f64])>,
+}
+
+/// A batch's failure: the index of the job that failed and its error.
+pub type JobError = (usize, Error);
+
+/// Runs one [`JvpJob`] by the plant's single-point rules.
+pub fn run_jvp_job<P: Plant + ?Sized>(plant: &mut P, job: &mut JvpJob) -> Result<()> {
+    match job.value.as_mut() {
+        Some((x_next, y)) => plant.step_jvp_with_value(
+            job.x,
+            job.u,
+            job.theta,
+            job.x_dot,
+            job.u_dot,
+            job.theta_dot,
+            x_next,
+            y,
+            job.x_next_dot,
+            job.y_dot,
+        ),
+        None => plant.step_jvp(
+            job.x,
+            job.u,
+            job.theta,
+            job.x_dot,
+            job.u_dot,
+            job.theta_dot,
+            job.x_next_dot,
+            job.y_dot,
+        ),
+    }
+}
+
+/// [`Plant::step_many`] one job after another, stopping at the first failure (the default, and
+/// the fallback of plants that run jobs concurrently).
+pub fn step_each<P: Plant + ?Sized>(
+    plant: &mut P,
+    jobs: &mut [StepJob],
+) -> std::result::Result<(), JobError> {
+    for (k, job) in jobs.iter_mut().enumerate() {
+        plant
+            .step(job.x, job.u, job.theta, job.x_next, job.y)
+            .map_err(|e| (k, e))?;
+    }
+    Ok(())
+}
+
+/// [`Plant::step_jvp_many`] one job after another, stopping at the first failure.
+pub fn step_jvp_each<P: Plant + ?Sized>(
+    plant: &mut P,
+    jobs: &mut [JvpJob],
+) -> std::result::Result<(), JobError> {
+    for (k, job) in jobs.iter_mut().enumerate() {
+        run_jvp_job(plant, job).map_err(|e| (k, e))?;
+    }
+    Ok(())
+}
+
 /// A discrete-time differentiable plant. Every slice argument has exactly the length its
 /// dimension says (`x`: nx, `u`: nu, `theta`: ntheta, `y`: ny); callers check, plants may assume.
 /// Outputs are overwritten, never accumulated. Plants own their scratch buffers, hence `&mut self`.
@@ -209,6 +289,22 @@ pub trait Plant: Send {
             "the {} plant has no record batch",
             self.kind()
         )))
+    }
+
+    /// [`Plant::step`] at several independent points (an estimator's records). A plant with
+    /// worker threads may run them concurrently; every job's results are the bits its own
+    /// [`Plant::step`] call would write. On failure the plant reports one failed job (the lowest
+    /// index among those that failed by themselves) and the other jobs' outputs are unspecified.
+    /// The default runs them one after another.
+    fn step_many(&mut self, jobs: &mut [StepJob]) -> std::result::Result<(), JobError> {
+        step_each(self, jobs)
+    }
+
+    /// [`Plant::step_jvp`] (or [`Plant::step_jvp_with_value`] where a job asks for values) at
+    /// several independent points, under the contract of [`Plant::step_many`]. An unsupported
+    /// JVP fails with [`Error::Unsupported`] as the single-point call does.
+    fn step_jvp_many(&mut self, jobs: &mut [JvpJob]) -> std::result::Result<(), JobError> {
+        step_jvp_each(self, jobs)
     }
 
     /// An independent copy (own scratch buffers), so an MPC and an estimator each own theirs.
