@@ -6,7 +6,8 @@
 //! the median ratio), and the config's `checkpoint_memory_mib` (default 0: automatic, ≈ 2√n
 //! states). `[records]` (default 0: none) then times one Levenberg–Marquardt estimator update
 //! (one iteration, as the closed loop runs it) over that many records of the plant's own
-//! outputs, from η̂ = 2η.
+//! outputs, from η̂ = 2η; a fifth argument `side_by_side` runs those records side by side on
+//! the plant's pool (the config's `side_by_side_records`) instead of one after another.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -70,6 +71,8 @@ fn main() {
     if let Some(mib) = args.get(2).and_then(|s| s.parse::<usize>().ok()) {
         config["checkpoint_memory_mib"] = serde_json::json!(mib);
     }
+    let side_by_side = args.get(4).map(String::as_str) == Some("side_by_side");
+    config["side_by_side_records"] = serde_json::json!(side_by_side);
     let mut plant = SwimmerPlant::from_config(&config).unwrap();
     let c = plant.config().clone();
     let grid = c.solver.grid;
@@ -129,8 +132,13 @@ fn estimator_update(plant: &mut SwimmerPlant, u: &[f64], records: usize) {
     let info = estimator.estimate(&mut theta_hat).unwrap();
     let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
     println!(
-        "estimator update (LM, 1 iteration, {records} records): {wall:.2} s wall, CPU {cpu:.2} s; \
+        "estimator update (LM, 1 iteration, {records} records, {}): {wall:.2} s wall, CPU {cpu:.2} s; \
          {} loss and {} gradient evaluations; eta_hat / eta = {:.6}",
+        if plant.config().side_by_side_records {
+            "side by side"
+        } else {
+            "one after another"
+        },
         info.loss_evaluations,
         info.gradient_evaluations,
         (theta_hat[0] - theta[0]).exp()

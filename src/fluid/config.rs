@@ -65,6 +65,9 @@ pub struct SwimmerConfig {
     pub warmup_periods: usize,
     /// Worker threads (0: one per core).
     pub threads: usize,
+    /// Whether independent control steps handed over together (an estimator's records) run
+    /// side by side on the pool ([`super::batch`]) instead of one after another.
+    pub side_by_side_records: bool,
     /// Memory for the states a gradient's checkpointed sweep holds, in MiB (0: automatic,
     /// ≈ 2√n states); see [`SwimmerConfig::memory_budget`].
     pub checkpoint_memory_mib: usize,
@@ -371,6 +374,7 @@ impl SwimmerConfig {
             sampling,
         };
         let threads = top.usize_in("threads", 0, 0, MAX_THREADS)?;
+        let side_by_side_records = top.bool_or("side_by_side_records", false)?;
         let checkpoint_memory_mib =
             top.usize_in("checkpoint_memory_mib", 0, 0, MAX_CHECKPOINT_MEMORY_MIB)?;
         // The states are allocated as the sweep needs them, infallibly: a budget the machine
@@ -417,6 +421,7 @@ impl SwimmerConfig {
             measure_periods,
             warmup_periods,
             threads,
+            side_by_side_records,
             checkpoint_memory_mib,
             probes,
         })

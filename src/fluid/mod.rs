@@ -14,12 +14,14 @@
 //! - [`probes`]: point sensors of velocity and pressure (bilinear on the MAC grid, read at the end
 //!   of a control step or as window means) and their adjoint;
 //! - [`step`]: one solver step and its adjoint;
+//! - [`batch`]: independent control steps (an estimator's records) side by side on the pool;
 //! - [`real`]: the scalar type (f64, or a dual number for forward mode).
 
 // Parallel arrays indexed by cell or marker are clearer with an index than zipped iterators.
 #![allow(clippy::needless_range_loop)]
 
 pub mod advection;
+pub mod batch;
 pub mod body;
 pub mod config;
 pub mod gait;

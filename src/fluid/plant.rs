@@ -16,7 +16,7 @@ use std::sync::Arc;
 use serde_json::Value;
 
 use crate::core::checkpoint::{first_pass_checkpoints, MemoryBudget, SweepStats};
-use crate::core::plant::{Dims, Plant, Progress};
+use crate::core::plant::{run_jvp_job, Dims, JobError, JvpJob, Plant, Progress, StepJob};
 use crate::core::point_cache::PointCache;
 use crate::error::{check_len, check_vector, Error, Result};
 
@@ -38,18 +38,21 @@ pub const POWERS: usize = 2;
 pub struct SwimmerPlant {
     config: Arc<SwimmerConfig>,
     solver_config: Arc<SolverConfig>,
-    pool: Arc<rayon::ThreadPool>,
+    pub(super) pool: Arc<rayon::ThreadPool>,
     solver: Solver<f64>,
     dual_solver: Option<Solver<Dual>>,
     state: SolverState<f64>,
     scratch: SolverState<f64>,
-    progress: Option<Progress>,
+    pub(super) progress: Option<Progress>,
     budget: MemoryBudget,
     last_sweep: SweepStats,
     /// The checkpoints of the last forward control step, for a gradient at the same point.
     memo: ForwardMemo,
     /// Point sensors read from x_{t+1} or as window means, appended to y after the two powers.
     probes: Arc<Probes>,
+    /// Copies that run a batch's other jobs beside this plant ([`super::batch`]); empty until
+    /// the first batch.
+    pub(super) batch_workers: Vec<SwimmerPlant>,
 }
 
 /// The first-pass checkpoints of the last [`Plant::step`], keyed by its exact (x, u, θ). Every
@@ -95,6 +98,7 @@ impl SwimmerPlant {
             config,
             solver_config,
             pool,
+            batch_workers: Vec::new(),
         }
     }
 
@@ -346,6 +350,73 @@ impl SwimmerPlant {
     }
 }
 
+impl SwimmerPlant {
+    /// [`Plant::step`]; with `keep_for_gradient` the first-pass checkpoints go into the memo for
+    /// a gradient at the same point (a batch's workers run without: a 256² step keeps ≈ 190 MB).
+    pub(super) fn forward(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+        keep_for_gradient: bool,
+    ) -> Result<()> {
+        self.check_inputs(x, u, theta)?;
+        let mut state = std::mem::replace(&mut self.state, SolverState::empty());
+        let psi_end = self.unpack(x, &mut state);
+        let controls = self.controls(u, theta, psi_end, state.time);
+        let plan = self.plan();
+        let (keep, entry) = if keep_for_gradient {
+            let keep = first_pass_checkpoints(plan.steps, self.budget)?;
+            (keep, Some(self.memo.claim()))
+        } else {
+            (Vec::new(), None)
+        };
+        let mut unkept = Vec::new();
+        let (solver, scratch, progress) = (&mut self.solver, &mut self.scratch, &self.progress);
+        let kept = match entry {
+            Some(entry) => self.memo.value_mut(entry),
+            None => &mut unkept,
+        };
+        let window_probes =
+            self.probes.sampling() == ProbeSampling::Mean && !self.probes.is_empty();
+        let probes = &*self.probes;
+        let probe_means = window_probes.then(|| (probes, &mut y[POWERS..]));
+        let means = self.pool.install(|| {
+            run_keeping(
+                solver,
+                &mut state,
+                scratch,
+                &controls,
+                plan,
+                progress,
+                &keep,
+                kept,
+                probe_means,
+            )
+        });
+        if let (true, Some(entry)) = (means.is_ok(), entry) {
+            self.memo.commit(entry, &[x, u, theta]);
+        }
+        let result = means.map(|means| {
+            y[0] = self.solver_config.background_velocity * means.fx;
+            y[1] = means.p_osc;
+            let psi = self
+                .solver_config
+                .gait
+                .kinematics(u, controls.pitch_continuity, state.time)
+                .pitch;
+            self.pack(&state, psi, x_next);
+            if !window_probes {
+                self.probes.sample(x_next, &mut y[POWERS..]);
+            }
+        });
+        self.state = state;
+        result
+    }
+}
+
 impl Plant for SwimmerPlant {
     fn kind(&self) -> &'static str {
         "swimmer"
@@ -419,50 +490,7 @@ impl Plant for SwimmerPlant {
         x_next: &mut [f64],
         y: &mut [f64],
     ) -> Result<()> {
-        self.check_inputs(x, u, theta)?;
-        let mut state = std::mem::replace(&mut self.state, SolverState::empty());
-        let psi_end = self.unpack(x, &mut state);
-        let controls = self.controls(u, theta, psi_end, state.time);
-        let plan = self.plan();
-        let keep = first_pass_checkpoints(plan.steps, self.budget)?;
-        let entry = self.memo.claim();
-        let (solver, scratch, progress) = (&mut self.solver, &mut self.scratch, &self.progress);
-        let kept = self.memo.value_mut(entry);
-        let window_probes =
-            self.probes.sampling() == ProbeSampling::Mean && !self.probes.is_empty();
-        let probes = &*self.probes;
-        let probe_means = window_probes.then(|| (probes, &mut y[POWERS..]));
-        let means = self.pool.install(|| {
-            run_keeping(
-                solver,
-                &mut state,
-                scratch,
-                &controls,
-                plan,
-                progress,
-                &keep,
-                kept,
-                probe_means,
-            )
-        });
-        if means.is_ok() {
-            self.memo.commit(entry, &[x, u, theta]);
-        }
-        let result = means.map(|means| {
-            y[0] = self.solver_config.background_velocity * means.fx;
-            y[1] = means.p_osc;
-            let psi = self
-                .solver_config
-                .gait
-                .kinematics(u, controls.pitch_continuity, state.time)
-                .pitch;
-            self.pack(&state, psi, x_next);
-            if !window_probes {
-                self.probes.sample(x_next, &mut y[POWERS..]);
-            }
-        });
-        self.state = state;
-        result
+        self.forward(x, u, theta, x_next, y, true)
     }
 
     fn step_vjp(
@@ -603,6 +631,16 @@ impl Plant for SwimmerPlant {
         check_len("swimmer: y", y, d.ny)?;
         let tangents = (x_dot, u_dot, theta_dot);
         self.forward_mode(x, u, theta, tangents, x_next_dot, y_dot, Some((x_next, y)))
+    }
+
+    fn step_many(&mut self, jobs: &mut [StepJob]) -> std::result::Result<(), JobError> {
+        self.run_batch(jobs, |plant, job, keep| {
+            plant.forward(job.x, job.u, job.theta, job.x_next, job.y, keep)
+        })
+    }
+
+    fn step_jvp_many(&mut self, jobs: &mut [JvpJob]) -> std::result::Result<(), JobError> {
+        self.run_batch(jobs, |plant, job, _| run_jvp_job(plant, job))
     }
 
     fn clone_box(&self) -> Box<dyn Plant> {

@@ -65,6 +65,7 @@ mod self_contained;
 mod snapshot;
 mod snapshot_closed_loop;
 mod solve_contracts;
+mod swimmer_batch;
 mod swimmer_carreau_yasuda;
 mod swimmer_closed_loop;
 mod swimmer_mhe;
