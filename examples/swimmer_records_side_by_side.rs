@@ -4,8 +4,8 @@
 //! goes first in every round so that a drift of the machine's speed hits both alike.
 //!
 //! `cargo run --release --example swimmer_records_side_by_side [rounds] [records] [periods]`
-//! (defaults 6, 5, 1): the paper's 256² swimmer with `periods` flapping periods per control step
-//! (1 000 solver steps each; the paper's control step is 4), `records` states one control step
+//! (defaults 7, 5, 1): the paper's 256² swimmer with `periods` flapping periods per control step
+//! (2 000 solver steps each; the paper's control step is 2), `records` states one control step
 //! apart. Prints each round's times and ratios, then the median ratios (below 1: side by side is
 //! faster). The results are the same bits either way (`tests/suite/swimmer_batch.rs`).
 
@@ -18,7 +18,12 @@ use diffmpc::Plant;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 fn main() {
@@ -28,7 +33,7 @@ fn main() {
             .and_then(|s| s.parse().ok())
             .unwrap_or(default)
     };
-    let (rounds, records, periods) = (arg(1, 6).max(1), arg(2, 5).max(2), arg(3, 1).max(1));
+    let (rounds, records, periods) = (arg(1, 7).max(1), arg(2, 5).max(2), arg(3, 1).max(1));
     let mut config: serde_json::Value =
         serde_json::from_str(default_config("swimmer").unwrap()).unwrap();
     config["warmup_periods"] = serde_json::json!(0);

@@ -388,9 +388,10 @@ impl Estimator {
     /// default): the window's records are handed to the plant once per estimate and every
     /// iteration evaluates them together ([`Plant::batch_prepare`]; the beamline's, when θ is
     /// only beam keys), and the records' forward and forward-mode runs go to the plant in one
-    /// call ([`Plant::step_many`], [`Plant::step_jvp_many`]; the swimmer runs them side by
-    /// side on its pool). Off, every evaluation is one [`Plant::step`] per record, one after
-    /// another. The results agree to rounding (the swimmer's: to the bit).
+    /// call ([`Plant::step_many`], [`Plant::step_jvp_many`]; the swimmer with
+    /// `side_by_side_records` in its config runs them side by side on its pool). Off, every
+    /// evaluation is one [`Plant::step`] per record, one after another. The results agree to
+    /// rounding (the swimmer's: to the bit).
     pub fn set_record_batching(&mut self, on: bool) {
         self.record_batching = on;
     }

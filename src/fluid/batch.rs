@@ -4,12 +4,12 @@
 //!
 //! Why: one 256² control step uses two cores at ≈ 80 % (`docs/results/scaling.md`): the pool's
 //! fork and join around each of a solver step's dozen parallel loops, and the serial pieces
-//! between them, leave a core idle part of the time. Independent control steps have no such
-//! joins between them, so running them together fills those gaps on two cores and scales with
-//! the records on a host with many.
+//! between them, leave a core idle part of the time. Independent control steps have no joins
+//! between them, so running them together can fill those gaps, and on a host with more cores
+//! than one step uses well, it puts the extra cores to work.
 //!
 //! Off by default (the config's `side_by_side_records`): on the project's 2-core machine the
-//! measured gain was within the machine's noise (`docs/results/README.md`, "records side by
+//! measured gain was within the machine's noise (`docs/results/scaling.md`, "records side by
 //! side"), and each extra job costs a copy of the plant's solvers.
 //!
 //! How: the last job runs on the plant itself (so a forward keeps its checkpoints for a gradient
