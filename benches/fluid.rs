@@ -2,10 +2,12 @@
 //! step (van Leer, 298 markers), its adjoint (with its own recomputation, and taped as the
 //! checkpointed sweep runs it), its forward mode on dual numbers (as the JVP runs it), the
 //! operators that make it up (advection also on dual numbers), and a whole
-//! swimmer-small control step with its gradient. The 4000-step 256² control-step gradient and
+//! swimmer-small control step with its gradient. The three whole-step entries are repeated
+//! under `swimmer_256/in_pool/` run inside a worker pool, as the plant runs them. The 4000-step 256² control-step gradient and
 //! its peak memory are measured by `examples/swimmer_bench.rs` (one run takes a minute).
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use diffmpc::fluid::advection::{advect, advect_vjp, AdvectionScratch, Scheme};
@@ -181,6 +183,41 @@ fn solver_step(c: &mut Criterion) {
     let (mut ux, mut uy, mut p) = (s.ux.clone(), s.uy.clone(), s.p.clone());
     group.bench_function("projection", |b| {
         b.iter(|| projection.project(&grid, &mut ux, &mut uy, &mut p))
+    });
+    // The whole steps again, run inside a worker pool as the plant runs them. The entries above
+    // call from outside any pool, so each of a step's parallel loops also hands its work to the
+    // pool's threads and back (a few percent or less when measured side by side).
+    let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
+    let mut in_pool = |name: &str, step: &mut (dyn FnMut() + Send)| {
+        group.bench_function(format!("in_pool/{name}"), |b| {
+            b.iter_custom(|iterations| {
+                pool.install(|| {
+                    let start = Instant::now();
+                    for _ in 0..iterations {
+                        step();
+                    }
+                    start.elapsed()
+                })
+            })
+        });
+    };
+    in_pool("solver_step", &mut || {
+        solver.step(&s, &controls, &mut next).unwrap();
+    });
+    in_pool("solver_step_dual", &mut || {
+        dual_solver.step(&ds, &dual_controls, &mut dnext).unwrap();
+    });
+    in_pool("solver_step_adjoint_taped", &mut || {
+        solver
+            .step_vjp_taped(
+                &s,
+                &controls,
+                Some(&tape),
+                forces_bar,
+                &mut adjoint,
+                &mut bar,
+            )
+            .unwrap();
     });
     group.finish();
 }
