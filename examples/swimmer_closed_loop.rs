@@ -56,6 +56,8 @@ struct Args {
     gait_steps: usize,
     decay_after: usize,
     threads: usize,
+    /// The config's `side_by_side_records`: the estimator's records side by side on the pool.
+    side_by_side_records: bool,
     profile: bool,
     estimator: Option<String>,
     eta_iterations: usize,
@@ -72,7 +74,7 @@ fn usage() -> ! {
         "usage: swimmer_closed_loop [--plant swimmer|swimmer-small | --config FILE.json] \
          [--cycles N] [--variant paper-adam|paper-backtracking|diffmpc] [--csv FILE] \
          [--offline K] [--eta-rate R] [--estimate-every M] [--window W] [--pitch-rate R] \
-         [--heave-rate R] [--gait-steps S] [--decay-after C] [--threads T] [--profile] \
+         [--heave-rate R] [--gait-steps S] [--decay-after C] [--threads T] [--side-by-side-records] [--profile] \
          [--estimator gradient_descent|adam|levenberg_marquardt] [--eta-iterations K] \
          [--pitch-bound RAD] [--heave-bound M] [--save FILE] [--resume FILE]"
     );
@@ -95,6 +97,7 @@ fn parse_args() -> Args {
         gait_steps: 5,
         decay_after: 0,
         threads: 0,
+        side_by_side_records: false,
         profile: false,
         estimator: None,
         eta_iterations: 1,
@@ -122,6 +125,7 @@ fn parse_args() -> Args {
             "--gait-steps" => a.gait_steps = number(value()) as usize,
             "--decay-after" => a.decay_after = number(value()) as usize,
             "--threads" => a.threads = number(value()) as usize,
+            "--side-by-side-records" => a.side_by_side_records = true,
             "--profile" => a.profile = true,
             "--estimator" => a.estimator = Some(value()),
             "--eta-iterations" => a.eta_iterations = number(value()) as usize,
@@ -145,6 +149,9 @@ fn model(args: &Args) -> Result<SwimmerPlant> {
         serde_json::from_str(&text).map_err(|e| Error::Config(format!("swimmer config: {e}")))?;
     if args.threads > 0 {
         value["threads"] = args.threads.into();
+    }
+    if args.side_by_side_records {
+        value["side_by_side_records"] = true.into();
     }
     SwimmerPlant::from_config(&value)
 }
