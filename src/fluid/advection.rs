@@ -52,11 +52,13 @@ impl Scheme {
 
 /// The van Leer limited slope; its kink set (pq = 0) is measure zero. Both sides are computed
 /// and one selected (no data-dependent branch: the signs of face velocities near the body and in
-/// the wake are unpredictable, and a mispredicted branch costs more than the arithmetic).
+/// the wake are unpredictable, and a mispredicted branch costs more than the arithmetic). The
+/// quotient is 2pq times the reciprocal of p + q, so that a dual number divides once, as f64
+/// does (its tangent's quotient reuses the value's reciprocal).
 #[inline(always)]
 fn van_leer_slope<T: Real>(p: T, q: T) -> T {
     let pq = p * q;
-    let limited = pq * 2.0 / (p + q);
+    let limited = pq * 2.0 * (p + q).recip();
     if pq.value() > 0.0 {
         limited
     } else {

@@ -41,6 +41,11 @@ pub trait Real:
     fn sqrt(self) -> Self;
     fn sin(self) -> Self;
     fn cos(self) -> Self;
+    /// 1/x. One division also on a dual number (its tangent is −d/x² = −d·(1/x)², a product
+    /// of the value's reciprocal), where `1 / x` through [`Div`] takes two.
+    fn recip(self) -> Self {
+        Self::cst(1.0) / self
+    }
     /// |x| with the derivative +1 at 0 (the adjoints use the same convention).
     fn abs(self) -> Self {
         if self.value() < 0.0 {
@@ -92,6 +97,10 @@ impl Real for f64 {
     #[inline(always)]
     fn abs(self) -> Self {
         f64::abs(self)
+    }
+    #[inline(always)]
+    fn recip(self) -> Self {
+        1.0 / self
     }
 }
 
@@ -229,6 +238,11 @@ impl Real for Dual {
     }
     fn cos(self) -> Self {
         Dual::new(self.v.cos(), -self.d * self.v.sin())
+    }
+    #[inline(always)]
+    fn recip(self) -> Self {
+        let r = 1.0 / self.v;
+        Dual::new(r, -(self.d * r) * r)
     }
 }
 
