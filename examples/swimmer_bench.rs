@@ -7,7 +7,10 @@
 //! states). `[records]` (default 0: none) then times one Levenberg–Marquardt estimator update
 //! (one iteration, as the closed loop runs it) over that many records of the plant's own
 //! outputs, from η̂ = 2η; a fifth argument `side_by_side` runs those records side by side on
-//! the plant's pool (the config's `side_by_side_records`) instead of one after another.
+//! the plant's pool (the config's `side_by_side_records`) instead of one after another, `gd`
+//! times one plain gradient step instead (the paper's estimator; its gradient from one JVP per
+//! record, θ having one entry) and `gd_vjp` the same step with the gradient from a forward run
+//! and a VJP per record (`Estimator::set_gradient_by_jvp(false)`).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -71,7 +74,8 @@ fn main() {
     if let Some(mib) = args.get(2).and_then(|s| s.parse::<usize>().ok()) {
         config["checkpoint_memory_mib"] = serde_json::json!(mib);
     }
-    let side_by_side = args.get(4).map(String::as_str) == Some("side_by_side");
+    let mode = args.get(4).map(String::as_str).unwrap_or("");
+    let side_by_side = mode == "side_by_side";
     config["side_by_side_records"] = serde_json::json!(side_by_side);
     let mut plant = SwimmerPlant::from_config(&config).unwrap();
     let c = plant.config().clone();
@@ -96,30 +100,38 @@ fn main() {
     }
     if let Some(records) = args.get(3).and_then(|s| s.parse::<usize>().ok()) {
         if records > 0 {
-            estimator_update(&mut plant, &u, records);
+            estimator_update(&mut plant, &u, records, mode);
         }
     }
 }
 
-/// One estimator update as the 256² closed loop runs it: LM, one iteration, a window of
-/// `records` control steps of the plant's own (noise-free) outputs at the nominal gait.
-fn estimator_update(plant: &mut SwimmerPlant, u: &[f64], records: usize) {
+/// One estimator update as the 256² closed loop runs it: one iteration (LM, or with `mode` `gd`
+/// / `gd_vjp` one gradient step of the paper-adam variant's rate 2), a window of `records`
+/// control steps of the plant's own (noise-free) outputs at the nominal gait.
+fn estimator_update(plant: &mut SwimmerPlant, u: &[f64], records: usize, mode: &str) {
     use diffmpc::control::estimation::{Estimator, EstimatorOptions, EstimatorSolver};
     let d = plant.dims();
     let theta = plant.nominal_theta();
+    let gradient_step = mode == "gd" || mode == "gd_vjp";
     let mut estimator = Estimator::new(
         plant.clone_box(),
         EstimatorOptions {
             window: records,
             capacity: records,
-            solver: EstimatorSolver::LevenbergMarquardt,
+            solver: if gradient_step {
+                EstimatorSolver::GradientDescent
+            } else {
+                EstimatorSolver::LevenbergMarquardt
+            },
             max_iterations: 1,
+            learning_rate: 2.0,
             tolerance: 0.0,
             output_scale: 1.0,
             ..EstimatorOptions::default()
         },
     )
     .unwrap();
+    estimator.set_gradient_by_jvp(mode != "gd_vjp");
     let mut x = plant.initial_state().unwrap();
     let (mut x_next, mut y) = (vec![0.0; d.nx], vec![0.0; d.ny]);
     for _ in 0..records {
@@ -132,8 +144,13 @@ fn estimator_update(plant: &mut SwimmerPlant, u: &[f64], records: usize) {
     let info = estimator.estimate(&mut theta_hat).unwrap();
     let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
     println!(
-        "estimator update (LM, 1 iteration, {records} records, {}): {wall:.2} s wall, CPU {cpu:.2} s; \
-         {} loss and {} gradient evaluations; eta_hat / eta = {:.6}",
+        "estimator update ({}, 1 iteration, {records} records, {}): {wall:.2} s wall, CPU {cpu:.2} s; \
+         {} loss and {} gradient evaluations; eta_hat / eta = {:.15}",
+        match mode {
+            "gd" => "gradient step, gradient from JVPs",
+            "gd_vjp" => "gradient step, gradient from VJPs",
+            _ => "LM",
+        },
         if plant.config().side_by_side_records {
             "side by side"
         } else {

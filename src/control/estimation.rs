@@ -171,6 +171,9 @@ pub struct Estimator {
     gradients: usize,
     /// Whether estimates may run on the plant's record batch ([`Plant::batch_prepare`]).
     record_batching: bool,
+    /// Whether a gradient may come from forward-mode runs when θ has one entry
+    /// ([`Estimator::set_gradient_by_jvp`]).
+    gradient_by_jvp: bool,
     /// Whether the estimate in progress runs on it (the plant accepted the window).
     batched: bool,
     /// The batch's outputs, their cotangents and its Jacobian, window-major.
@@ -231,6 +234,7 @@ impl Estimator {
             evaluations: 0,
             gradients: 0,
             record_batching: true,
+            gradient_by_jvp: true,
             batched: false,
             batch_y: vec![],
             batch_y_bar: vec![],
@@ -394,6 +398,17 @@ impl Estimator {
     /// rounding (the swimmer's: to the bit).
     pub fn set_record_batching(&mut self, on: bool) {
         self.record_batching = on;
+    }
+
+    /// Whether the first-order solvers (Adam, gradient descent) take the loss's gradient from
+    /// one JVP per record when θ has a single entry and the plant has a JVP (on by default);
+    /// off, or with more entries, it is one forward run and one VJP per record. With one
+    /// parameter the JVP is the whole derivative, and a forward-mode run costs less than a
+    /// forward run followed by a reverse sweep (the swimmer at 256²: ≈ 2.4 forward runs against
+    /// ≈ 3.5, and no checkpoints). The loss is the same to the bit (the JVP's value parts are
+    /// the forward run's), the gradient the same to rounding.
+    pub fn set_gradient_by_jvp(&mut self, on: bool) {
+        self.gradient_by_jvp = on;
     }
 
     /// Hands the window to the plant as a record batch, if batching is on and the plant
@@ -594,13 +609,17 @@ impl Estimator {
         Ok(cost)
     }
 
-    /// Cost and its gradient w.r.t. θ by one VJP per record.
+    /// Cost and its gradient w.r.t. θ: by one JVP per record when θ has one entry (see
+    /// [`Estimator::set_gradient_by_jvp`]), otherwise by one VJP per record.
     fn cost_and_gradient(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<f64> {
         if self.batched {
             // As in `residuals`: a failure is reported by the record-by-record path.
             if let Ok(cost) = self.batch_cost_and_gradient(theta, grad) {
                 return Ok(cost);
             }
+        }
+        if let Some(cost) = self.cost_and_gradient_by_jvp(theta, grad)? {
+            return Ok(cost);
         }
         let Dims { nx, ny, ntheta, .. } = self.dims;
         let s = self.options.output_scale;
@@ -645,6 +664,32 @@ impl Estimator {
         }
         self.add_prior(theta, &mut cost, grad);
         Ok(cost)
+    }
+
+    /// [`Estimator::cost_and_gradient`] from the records' JVPs along the one parameter: the
+    /// data rows r and their Jacobian J (the same rows Levenberg–Marquardt sees), cost Σ r²,
+    /// gradient 2 Jᵀr. None where θ has more entries, the option is off, or the plant turns
+    /// out to have no JVP (remembered; the caller then takes VJPs).
+    fn cost_and_gradient_by_jvp(&mut self, theta: &[f64], grad: &mut [f64]) -> Result<Option<f64>> {
+        if !(self.gradient_by_jvp && self.dims.ntheta == 1 && self.has_jvp != Some(false)) {
+            return Ok(None);
+        }
+        let rows = self.window().len() * self.dims.ny;
+        let mut jac = Mat::<f64>::zeros(rows, 1);
+        let mut r = Vec::with_capacity(rows);
+        if !self.jvp_rows(theta, &mut jac, Some(&mut r))? {
+            return Ok(None);
+        }
+        self.gradients += self.window().len();
+        // The sums in record order, as `cost_and_gradient` adds them (the same cost bits).
+        let mut cost = 0.0;
+        grad[0] = 0.0;
+        for (k, r) in r.iter().enumerate() {
+            cost += r * r;
+            grad[0] += 2.0 * r * jac[(k, 0)];
+        }
+        self.add_prior(theta, &mut cost, grad);
+        Ok(Some(cost))
     }
 
     /// [`Estimator::jacobian`] on the record batch (the plant's ∂y/∂θ of every record at once).

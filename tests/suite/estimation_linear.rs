@@ -429,3 +429,195 @@ fn levenberg_marquardt_takes_its_first_residuals_from_the_jvps_values() {
         "{steps_default} vs {steps_joint}"
     );
 }
+
+/// The linear plant with one parameter, tallying its forward runs, JVPs and VJPs; without
+/// `has_jvp` its forward mode is unsupported, as a user plant without a JVP callback.
+#[derive(Clone)]
+struct Tally {
+    inner: LinearPlant,
+    has_jvp: bool,
+    counts: std::sync::Arc<[std::sync::atomic::AtomicUsize; 3]>,
+}
+
+impl Tally {
+    fn count(&self, what: usize) {
+        self.counts[what].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    /// (forward runs, JVPs, VJPs).
+    fn read(&self) -> [usize; 3] {
+        std::array::from_fn(|k| self.counts[k].load(std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+impl Plant for Tally {
+    fn kind(&self) -> &'static str {
+        "linear"
+    }
+    fn dims(&self) -> diffmpc::Dims {
+        self.inner.dims()
+    }
+    fn nominal_input(&self) -> Vec<f64> {
+        self.inner.nominal_input()
+    }
+    fn nominal_theta(&self) -> Vec<f64> {
+        self.inner.nominal_theta()
+    }
+    fn initial_state(&mut self) -> diffmpc::Result<Vec<f64>> {
+        self.inner.initial_state()
+    }
+    fn step(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+    ) -> diffmpc::Result<()> {
+        self.count(0);
+        self.inner.step(x, u, theta, x_next, y)
+    }
+    fn step_vjp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_next_bar: &[f64],
+        y_bar: &[f64],
+        x_bar: &mut [f64],
+        u_bar: &mut [f64],
+        theta_bar: &mut [f64],
+    ) -> diffmpc::Result<()> {
+        self.count(2);
+        self.inner
+            .step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar)
+    }
+    fn step_jvp(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+    ) -> diffmpc::Result<()> {
+        if !self.has_jvp {
+            return Err(Error::Unsupported("no forward mode here".into()));
+        }
+        self.count(1);
+        self.inner
+            .step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)
+    }
+    /// One call (one tallied JVP), as the swimmer's dual run gives its values with it.
+    fn step_jvp_with_value(
+        &mut self,
+        x: &[f64],
+        u: &[f64],
+        theta: &[f64],
+        x_dot: &[f64],
+        u_dot: &[f64],
+        theta_dot: &[f64],
+        x_next: &mut [f64],
+        y: &mut [f64],
+        x_next_dot: &mut [f64],
+        y_dot: &mut [f64],
+    ) -> diffmpc::Result<()> {
+        self.step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)?;
+        self.inner.step(x, u, theta, x_next, y)
+    }
+    fn clone_box(&self) -> Box<dyn Plant> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn a_one_parameter_gradient_comes_from_jvps_and_equals_the_vjp_gradient() {
+    let one_parameter = || {
+        let a = vec![0.9, 0.1, 0.0, -0.2, 0.8, 0.1, 0.0, 0.3, 0.7];
+        let b = vec![1.0, 0.0, 0.5, 1.0, 0.0, 0.3];
+        let c = vec![1.0, 0.4, 0.0, 0.0, 1.0, -0.6];
+        let d = vec![0.1, 0.0, 0.0, 0.2];
+        LinearPlant::new(a, b, c, d, 3, 2, 2, &["C.1.2"]).unwrap()
+    };
+    let records = 9;
+    // Weights, an output scale, masked outputs, a prior and a scaled parameterisation: every
+    // term of the loss the first-order solvers see.
+    let run = |solver: EstimatorSolver, by_jvp: bool, has_jvp: bool| {
+        let plant = Tally {
+            inner: one_parameter(),
+            has_jvp,
+            counts: Default::default(),
+        };
+        let tally = plant.clone();
+        let mut est = Estimator::new(
+            Box::new(plant),
+            EstimatorOptions {
+                solver,
+                max_iterations: 6,
+                learning_rate: 5e-3,
+                output_scale: 3.0,
+                window: 7,
+                ..EstimatorOptions::default()
+            },
+        )
+        .unwrap();
+        est.set_output_weights(&[1.0, 2.5]).unwrap();
+        est.set_prior(&[-0.4], 0.3).unwrap();
+        est.set_reparameterization(&[Reparameterization::Scale(0.7)])
+            .unwrap();
+        est.set_gradient_by_jvp(by_jvp);
+        let (mut truth, mut rng) = (one_parameter(), Rng(23));
+        let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+        for k in 0..records {
+            let (x, u) = (rng.vector(3, -1.0, 1.0), rng.vector(2, -1.0, 1.0));
+            truth.step(&x, &u, &[-0.6], &mut x_next, &mut y).unwrap();
+            let measured: Vec<f64> = y.iter().map(|v| v + 0.05 * rng.gaussian()).collect();
+            let valid = [k % 3 != 1, k % 4 != 2];
+            est.push_masked(&x, &u, &measured, Some(&valid)).unwrap();
+        }
+        let mut theta = vec![0.35];
+        let info = est.estimate(&mut theta).unwrap();
+        (theta[0], info, est.loss_history().to_vec(), tally.read())
+    };
+    for solver in [EstimatorSolver::GradientDescent, EstimatorSolver::Adam] {
+        let (theta_jvp, info_jvp, history_jvp, counts_jvp) = run(solver, true, true);
+        let (theta_vjp, info_vjp, history_vjp, counts_vjp) = run(solver, false, true);
+        let (theta_none, _, history_none, counts_none) = run(solver, true, false);
+        // The loss before the first step is the same to the bit (the JVPs' values are the
+        // forward runs'), every later one and the estimate the same to rounding.
+        assert_eq!(
+            history_jvp[0].to_bits(),
+            history_vjp[0].to_bits(),
+            "{solver:?}"
+        );
+        assert_eq!(history_jvp.len(), history_vjp.len(), "{solver:?}");
+        for (a, b) in history_jvp.iter().zip(&history_vjp) {
+            assert!((a - b).abs() <= 1e-13 * b.abs(), "{solver:?}: {a} vs {b}");
+        }
+        assert!(
+            (theta_jvp - theta_vjp).abs() <= 1e-13 * theta_vjp.abs(),
+            "{solver:?}: {theta_jvp} vs {theta_vjp}"
+        );
+        assert!(
+            (theta_jvp - 0.35).abs() > 1e-3,
+            "{solver:?}: the estimate moved"
+        );
+        assert_eq!(info_jvp.loss_evaluations, info_vjp.loss_evaluations);
+        assert_eq!(info_jvp.gradient_evaluations, info_vjp.gradient_evaluations);
+        // Each gradient is one JVP per record (its values give the loss) and no VJP; the only
+        // forward runs are of the evaluations without a gradient (the final loss).
+        let (loss_runs, gradients) = (info_jvp.loss_evaluations, info_jvp.gradient_evaluations);
+        assert_eq!(gradients, 7 * 6, "{solver:?}: {info_jvp:?}");
+        assert_eq!(
+            counts_jvp,
+            [loss_runs - gradients, gradients, 0],
+            "{solver:?}"
+        );
+        assert_eq!(counts_vjp, [loss_runs, 0, gradients], "{solver:?}");
+        // A plant without a JVP: the first attempt is declined, then VJPs, the same bits as off.
+        assert_eq!(counts_none, [loss_runs, 0, gradients], "{solver:?}");
+        assert_eq!(theta_none.to_bits(), theta_vjp.to_bits(), "{solver:?}");
+        assert_eq!(history_none, history_vjp, "{solver:?}");
+    }
+}
