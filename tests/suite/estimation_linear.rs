@@ -270,172 +270,15 @@ fn gradient_descent_takes_plain_gradient_steps() {
 }
 
 /// The linear plant with one parameter (ntheta < ny, so the estimator's Jacobian is assembled by
-/// JVPs), counting its forward runs; with `joint` it answers `step_jvp_with_value` in one call,
-/// as a plant whose forward mode carries the primal does.
-struct CountingPlant {
-    inner: LinearPlant,
-    joint: bool,
-    steps: std::sync::Arc<std::sync::atomic::AtomicUsize>,
-}
-
-impl Plant for CountingPlant {
-    fn kind(&self) -> &'static str {
-        "linear"
-    }
-    fn dims(&self) -> diffmpc::Dims {
-        self.inner.dims()
-    }
-    fn nominal_input(&self) -> Vec<f64> {
-        self.inner.nominal_input()
-    }
-    fn nominal_theta(&self) -> Vec<f64> {
-        self.inner.nominal_theta()
-    }
-    fn initial_state(&mut self) -> diffmpc::Result<Vec<f64>> {
-        self.inner.initial_state()
-    }
-    fn step(
-        &mut self,
-        x: &[f64],
-        u: &[f64],
-        theta: &[f64],
-        x_next: &mut [f64],
-        y: &mut [f64],
-    ) -> diffmpc::Result<()> {
-        self.steps
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.inner.step(x, u, theta, x_next, y)
-    }
-    fn step_vjp(
-        &mut self,
-        x: &[f64],
-        u: &[f64],
-        theta: &[f64],
-        x_next_bar: &[f64],
-        y_bar: &[f64],
-        x_bar: &mut [f64],
-        u_bar: &mut [f64],
-        theta_bar: &mut [f64],
-    ) -> diffmpc::Result<()> {
-        self.inner
-            .step_vjp(x, u, theta, x_next_bar, y_bar, x_bar, u_bar, theta_bar)
-    }
-    fn step_jvp(
-        &mut self,
-        x: &[f64],
-        u: &[f64],
-        theta: &[f64],
-        x_dot: &[f64],
-        u_dot: &[f64],
-        theta_dot: &[f64],
-        x_next_dot: &mut [f64],
-        y_dot: &mut [f64],
-    ) -> diffmpc::Result<()> {
-        self.inner
-            .step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)
-    }
-    fn step_jvp_with_value(
-        &mut self,
-        x: &[f64],
-        u: &[f64],
-        theta: &[f64],
-        x_dot: &[f64],
-        u_dot: &[f64],
-        theta_dot: &[f64],
-        x_next: &mut [f64],
-        y: &mut [f64],
-        x_next_dot: &mut [f64],
-        y_dot: &mut [f64],
-    ) -> diffmpc::Result<()> {
-        if !self.joint {
-            // The trait's default: a JVP, then a (counted) forward run.
-            self.step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)?;
-            return self.step(x, u, theta, x_next, y);
-        }
-        self.inner
-            .step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)?;
-        self.inner.step(x, u, theta, x_next, y)
-    }
-    fn clone_box(&self) -> Box<dyn Plant> {
-        Box::new(CountingPlant {
-            inner: self.inner.clone(),
-            joint: self.joint,
-            steps: self.steps.clone(),
-        })
-    }
-}
-
-#[test]
-fn levenberg_marquardt_takes_its_first_residuals_from_the_jvps_values() {
-    let one_parameter = || {
-        let a = vec![0.9, 0.1, 0.0, -0.2, 0.8, 0.1, 0.0, 0.3, 0.7];
-        let b = vec![1.0, 0.0, 0.5, 1.0, 0.0, 0.3];
-        let c = vec![1.0, 0.4, 0.0, 0.0, 1.0, -0.6];
-        let d = vec![0.1, 0.0, 0.0, 0.2];
-        LinearPlant::new(a, b, c, d, 3, 2, 2, &["C.0.1"]).unwrap()
-    };
-    let (records, iterations) = (7, 4);
-    let run = |joint: bool| {
-        let steps = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let plant = CountingPlant {
-            inner: one_parameter(),
-            joint,
-            steps: steps.clone(),
-        };
-        let mut est = Estimator::new(
-            Box::new(plant),
-            EstimatorOptions {
-                solver: EstimatorSolver::LevenbergMarquardt,
-                max_iterations: iterations,
-                window: 0,
-                ..EstimatorOptions::default()
-            },
-        )
-        .unwrap();
-        let (mut truth, mut rng) = (one_parameter(), Rng(11));
-        let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
-        for _ in 0..records {
-            let (x, u) = (rng.vector(3, -1.0, 1.0), rng.vector(2, -1.0, 1.0));
-            truth.step(&x, &u, &[0.55], &mut x_next, &mut y).unwrap();
-            // Noise, so that LM does not converge before its last iteration.
-            let measured: Vec<f64> = y.iter().map(|v| v + 0.05 * rng.gaussian()).collect();
-            est.push(&x, &u, &measured).unwrap();
-        }
-        let mut theta = vec![-0.4];
-        let info = est.estimate(&mut theta).unwrap();
-        let history = est.loss_history().to_vec();
-        (
-            theta,
-            info,
-            history,
-            steps.load(std::sync::atomic::Ordering::Relaxed),
-        )
-    };
-    let (theta_default, info_default, history_default, steps_default) = run(false);
-    let (theta_joint, info_joint, history_joint, steps_joint) = run(true);
-    // The same iterates to the bit: the joint values are the forward run's.
-    assert_eq!(theta_default[0].to_bits(), theta_joint[0].to_bits());
-    assert_eq!(history_default, history_joint);
-    assert_eq!(info_default.iterations, info_joint.iterations);
-    assert!(
-        (theta_joint[0] - 0.55).abs() < 0.2,
-        "theta {theta_joint:?}, {info_joint:?}"
-    );
-    // One forward run per record fewer: the start's residuals came with the first Jacobian.
-    assert!(info_joint.iterations >= 2, "{info_joint:?}");
-    assert_eq!(
-        steps_default - steps_joint,
-        records,
-        "{steps_default} vs {steps_joint}"
-    );
-}
-
-/// The linear plant with one parameter, tallying its forward runs, JVPs and VJPs; without
-/// `has_jvp` its forward mode is unsupported, as a user plant without a JVP callback.
+/// JVPs), tallying its forward runs, JVPs and VJPs. Without `has_jvp` its forward mode is
+/// unsupported, as a user plant's without a JVP callback; with `joint` it answers
+/// `step_jvp_with_value` in one call (one tallied JVP), as the swimmer's dual run gives its values
+/// with it, and without it as the trait's default does (a JVP, then a tallied forward run).
 #[derive(Clone)]
 struct Tally {
     inner: LinearPlant,
     has_jvp: bool,
+    joint: bool,
     counts: std::sync::Arc<[std::sync::atomic::AtomicUsize; 3]>,
 }
 
@@ -509,7 +352,6 @@ impl Plant for Tally {
         self.inner
             .step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)
     }
-    /// One call (one tallied JVP), as the swimmer's dual run gives its values with it.
     fn step_jvp_with_value(
         &mut self,
         x: &[f64],
@@ -524,11 +366,76 @@ impl Plant for Tally {
         y_dot: &mut [f64],
     ) -> diffmpc::Result<()> {
         self.step_jvp(x, u, theta, x_dot, u_dot, theta_dot, x_next_dot, y_dot)?;
-        self.inner.step(x, u, theta, x_next, y)
+        if self.joint {
+            self.inner.step(x, u, theta, x_next, y)
+        } else {
+            self.step(x, u, theta, x_next, y)
+        }
     }
     fn clone_box(&self) -> Box<dyn Plant> {
         Box::new(self.clone())
     }
+}
+
+#[test]
+fn levenberg_marquardt_takes_its_first_residuals_from_the_jvps_values() {
+    let one_parameter = || {
+        let a = vec![0.9, 0.1, 0.0, -0.2, 0.8, 0.1, 0.0, 0.3, 0.7];
+        let b = vec![1.0, 0.0, 0.5, 1.0, 0.0, 0.3];
+        let c = vec![1.0, 0.4, 0.0, 0.0, 1.0, -0.6];
+        let d = vec![0.1, 0.0, 0.0, 0.2];
+        LinearPlant::new(a, b, c, d, 3, 2, 2, &["C.0.1"]).unwrap()
+    };
+    let (records, iterations) = (7, 4);
+    let run = |joint: bool| {
+        let plant = Tally {
+            inner: one_parameter(),
+            has_jvp: true,
+            joint,
+            counts: Default::default(),
+        };
+        let tally = plant.clone();
+        let mut est = Estimator::new(
+            Box::new(plant),
+            EstimatorOptions {
+                solver: EstimatorSolver::LevenbergMarquardt,
+                max_iterations: iterations,
+                window: 0,
+                ..EstimatorOptions::default()
+            },
+        )
+        .unwrap();
+        let (mut truth, mut rng) = (one_parameter(), Rng(11));
+        let (mut x_next, mut y) = (vec![0.0; 3], vec![0.0; 2]);
+        for _ in 0..records {
+            let (x, u) = (rng.vector(3, -1.0, 1.0), rng.vector(2, -1.0, 1.0));
+            truth.step(&x, &u, &[0.55], &mut x_next, &mut y).unwrap();
+            // Noise, so that LM does not converge before its last iteration.
+            let measured: Vec<f64> = y.iter().map(|v| v + 0.05 * rng.gaussian()).collect();
+            est.push(&x, &u, &measured).unwrap();
+        }
+        let mut theta = vec![-0.4];
+        let info = est.estimate(&mut theta).unwrap();
+        let history = est.loss_history().to_vec();
+        (theta, info, history, tally.read()[0])
+    };
+    let (theta_default, info_default, history_default, steps_default) = run(false);
+    let (theta_joint, info_joint, history_joint, steps_joint) = run(true);
+    // The same iterates to the bit: the joint values are the forward run's.
+    assert_eq!(theta_default[0].to_bits(), theta_joint[0].to_bits());
+    assert_eq!(history_default, history_joint);
+    assert_eq!(info_default.iterations, info_joint.iterations);
+    assert!(
+        (theta_joint[0] - 0.55).abs() < 0.2,
+        "theta {theta_joint:?}, {info_joint:?}"
+    );
+    // One forward run per record fewer: the start's residuals came with the first Jacobian.
+    assert!(info_joint.iterations >= 2, "{info_joint:?}");
+    assert_eq!(
+        steps_default - steps_joint,
+        records,
+        "{steps_default} vs {steps_joint}"
+    );
 }
 
 #[test]
@@ -547,6 +454,7 @@ fn a_one_parameter_gradient_comes_from_jvps_and_equals_the_vjp_gradient() {
         let plant = Tally {
             inner: one_parameter(),
             has_jvp,
+            joint: true,
             counts: Default::default(),
         };
         let tally = plant.clone();
