@@ -43,9 +43,7 @@ pub trait Real:
     fn cos(self) -> Self;
     /// 1/x. One division also on a dual number (its tangent is −d/x² = −d·(1/x)², a product
     /// of the value's reciprocal), where `1 / x` through [`Div`] takes two.
-    fn recip(self) -> Self {
-        Self::cst(1.0) / self
-    }
+    fn recip(self) -> Self;
     /// |x| with the derivative +1 at 0 (the adjoints use the same convention).
     fn abs(self) -> Self {
         if self.value() < 0.0 {
